@@ -1,0 +1,278 @@
+//! Reading and writing weights under the official parameter names: the `net` dict of the authors'
+//! `.pth`/`.pth.tar` files (PyTorch zip pickles, read without Python) or flat safetensors files.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{VarBuilder, VarMap};
+
+use crate::config::ModelConfig;
+use crate::error::{ModelError, Result};
+use crate::model::Dcpt;
+
+/// What kind of tensor a checkpoint entry is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TensorKind {
+    /// A learnable parameter (PyTorch `nn.Parameter`).
+    Parameter,
+    /// A BatchNorm buffer (`running_mean`, `running_var`, `num_batches_tracked`).
+    Buffer,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+    pub kind: TensorKind,
+}
+
+fn kind_of(name: &str) -> TensorKind {
+    if name.ends_with(".running_mean") || name.ends_with(".running_var") || name.ends_with(".num_batches_tracked")
+    {
+        TensorKind::Buffer
+    } else {
+        TensorKind::Parameter
+    }
+}
+
+/// A backend that records what the model asks for and hands out zero-cost broadcast zeros, so the paper-size
+/// key set and parameter counts are known without allocating 94M floats.
+#[derive(Clone, Default)]
+struct Recorder(std::sync::Arc<Mutex<Vec<TensorSpec>>>);
+
+impl SimpleBackend for Recorder {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut specs = self.0.lock().map_err(|_| candle_core::Error::msg("recorder poisoned"))?;
+        if !specs.iter().any(|t| t.name == name) {
+            specs.push(TensorSpec { name: name.to_string(), shape: s.dims().to_vec(), dtype, kind: kind_of(name) });
+        }
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("recorder: `{name}` requested without a shape")
+    }
+
+    fn contains_tensor(&self, _name: &str) -> bool {
+        true
+    }
+}
+
+/// Every tensor a model of this configuration has, in construction order, under its official name.
+pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
+    cfg.validate().map_err(|message| ModelError::Config { path: PathBuf::from("<config>"), message })?;
+    let recorder = Recorder::default();
+    let vb = VarBuilder::from_backend(Box::new(recorder.clone()), DType::F32, Device::Cpu);
+    Dcpt::new(cfg, vb)?;
+    let specs = recorder.0.lock().map(|s| s.clone()).unwrap_or_default();
+    Ok(specs)
+}
+
+/// On-disk formats this crate reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CheckpointFormat {
+    Safetensors,
+    /// PyTorch ≥ 1.6 zip serialisation (`torch.save`), as the authors' trainer writes.
+    TorchZip,
+}
+
+fn sniff(path: &Path) -> Result<CheckpointFormat> {
+    let mut file = std::fs::File::open(path).map_err(|source| ModelError::Io { path: path.into(), source })?;
+    let mut head = [0u8; 9];
+    let n = file.read(&mut head).map_err(|source| ModelError::Io { path: path.into(), source })?;
+    let not = |message: &str| ModelError::NotACheckpoint { path: path.into(), message: message.into() };
+    if n >= 4 && head[..4] == *b"PK\x03\x04" {
+        return Ok(CheckpointFormat::TorchZip);
+    }
+    if n >= 2 && head[0] == 0x80 && head[1] <= 5 {
+        return Err(not(
+            "legacy (pre-1.6) PyTorch pickle; re-save it with torch.save(obj, path) from a current PyTorch",
+        ));
+    }
+    if n == 9 && head[8] == b'{' {
+        return Ok(CheckpointFormat::Safetensors);
+    }
+    Err(not(if n == 0 {
+        "the file is empty"
+    } else {
+        "neither a safetensors file nor a PyTorch zip checkpoint"
+    }))
+}
+
+/// All tensors of a checkpoint, as stored (dtype unchanged). For `.pth` files the state dict is taken from the
+/// `net` entry when there is one (the authors' format), else the top-level dict itself.
+pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let bad = |e: candle_core::Error| ModelError::NotACheckpoint { path: path.into(), message: e.to_string() };
+    match sniff(path)? {
+        CheckpointFormat::Safetensors => {
+            let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(bad)?;
+            Ok(tensors.into_iter().collect())
+        }
+        CheckpointFormat::TorchZip => {
+            let pth = match candle_core::pickle::PthTensors::new(path, Some("net")) {
+                Ok(p) if !p.tensor_infos().is_empty() => p,
+                Ok(_) | Err(_) => candle_core::pickle::PthTensors::new(path, None).map_err(bad)?,
+            };
+            let mut out = BTreeMap::new();
+            let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
+            names.sort();
+            for name in names {
+                if let Some(t) = pth.get(name).map_err(bad)? {
+                    out.insert(name.clone(), t);
+                }
+            }
+            if out.is_empty() {
+                return Err(ModelError::NotACheckpoint {
+                    path: path.into(),
+                    message: "a PyTorch file without any tensors under `net` or at the top level".into(),
+                });
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// Converts stored tensors to what the model computes in: floats to f32, integers to i64.
+fn normalise_dtype(path: &Path, name: &str, t: Tensor) -> Result<Tensor> {
+    match t.dtype() {
+        DType::F32 => Ok(t),
+        DType::F16 | DType::BF16 | DType::F64 => Ok(t.to_dtype(DType::F32)?),
+        DType::I64 => Ok(t),
+        DType::U8 | DType::U32 | DType::I32 | DType::I16 => Ok(t.to_dtype(DType::I64)?),
+        dtype => Err(ModelError::UnsupportedDtype { path: path.into(), name: name.into(), dtype }),
+    }
+}
+
+/// Which keys may be absent from a checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MissingKeys {
+    /// Every tensor of the model must be present.
+    #[default]
+    Error,
+    /// The prompt machinery may be absent (a foundation checkpoint loaded into a prompted model); it keeps its
+    /// fresh initialisation.
+    AllowPrompt,
+}
+
+pub fn is_prompt_tensor(name: &str) -> bool {
+    ["backbone.prompt_blocks.", "backbone.prompt_norms.", "backbone.prompt_gates.", "backbone.prompt_feature_gates.", "backbone.patch_embed_prompt."]
+        .iter()
+        .any(|p| name.starts_with(p))
+}
+
+/// A checkpoint checked against a configuration: exactly the expected keys (up to `missing`), right shapes.
+pub fn read_checked(
+    cfg: &ModelConfig,
+    path: &Path,
+    missing: MissingKeys,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    let specs = expected_tensors(cfg)?;
+    let stored = read_tensors(path)?;
+    let mut missing_names = Vec::new();
+    let mut out = HashMap::new();
+    for spec in &specs {
+        match stored.get(&spec.name) {
+            None => {
+                if !(missing == MissingKeys::AllowPrompt && is_prompt_tensor(&spec.name)) {
+                    missing_names.push(spec.name.clone());
+                }
+            }
+            Some(t) => {
+                let found = t.dims().to_vec();
+                // PyTorch stores 0-d scalars; some exporters write them as (1,).
+                let same = found == spec.shape || (spec.shape.is_empty() && t.elem_count() == 1);
+                if !same {
+                    return Err(ModelError::ShapeMismatch {
+                        path: path.into(),
+                        name: spec.name.clone(),
+                        expected: spec.shape.clone(),
+                        found,
+                    });
+                }
+                let t = normalise_dtype(path, &spec.name, t.reshape(spec.shape.as_slice())?)?;
+                let t = if spec.dtype == DType::I64 { t.to_dtype(DType::I64)? } else { t.to_dtype(DType::F32)? };
+                out.insert(spec.name.clone(), t.to_device(device)?);
+            }
+        }
+    }
+    let unexpected: Vec<String> =
+        stored.keys().filter(|k| !specs.iter().any(|s| &s.name == *k)).cloned().collect();
+    if !missing_names.is_empty() || !unexpected.is_empty() {
+        return Err(ModelError::KeyMismatch { path: path.into(), missing: missing_names, unexpected });
+    }
+    Ok(out)
+}
+
+/// Builds an inference model from a checkpoint (safetensors or official `.pth.tar`).
+pub fn load_model(cfg: &ModelConfig, path: &Path, device: &Device) -> Result<Dcpt> {
+    let tensors = read_checked(cfg, path, MissingKeys::Error, device)?;
+    Ok(Dcpt::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, device))?)
+}
+
+/// A model whose tensors all live in a [`VarMap`] (freshly initialised), for training.
+pub fn fresh_varmap_model(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Dcpt)> {
+    let varmap = VarMap::new();
+    let model = Dcpt::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+    Ok((varmap, model))
+}
+
+/// Overwrites the variables of `varmap` with the checkpoint's values (in place, so a model built on the
+/// varmap sees them). Returns the names that kept their initial value (only possible with `AllowPrompt`).
+pub fn load_into_varmap(cfg: &ModelConfig, varmap: &VarMap, path: &Path, missing: MissingKeys) -> Result<Vec<String>> {
+    let data = varmap.data().lock().map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let device = data.values().next().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+    let tensors = read_checked(cfg, path, missing, &device)?;
+    let mut untouched = Vec::new();
+    for (name, var) in data.iter() {
+        match tensors.get(name) {
+            Some(t) => var.set(&t.to_dtype(var.dtype())?)?,
+            None => untouched.push(name.clone()),
+        }
+    }
+    untouched.sort();
+    Ok(untouched)
+}
+
+/// Writes tensors as safetensors atomically: a temporary file beside the target, then a rename.
+pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    let tmp = temp_path(path);
+    let contiguous: HashMap<String, Tensor> =
+        tensors.iter().map(|(k, v)| Ok((k.clone(), v.contiguous()?))).collect::<candle_core::Result<_>>()?;
+    candle_core::safetensors::save(&contiguous, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(|source| ModelError::Io { path: path.into(), source })
+}
+
+/// Saves every variable of a varmap (the whole model, buffers included) atomically.
+pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
+    let data = varmap.data().lock().map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let tensors: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    drop(data);
+    save_tensors(&tensors, path)
+}
+
+pub(crate) fn temp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(format!(".tmp{}", std::process::id()));
+    path.with_file_name(name)
+}
+
+/// Converts any readable checkpoint to safetensors, keeping names and stored dtypes.
+pub fn convert_to_safetensors(input: &Path, output: &Path) -> Result<usize> {
+    let tensors = read_tensors(input)?;
+    let n = tensors.len();
+    save_tensors(&tensors.into_iter().collect(), output)?;
+    Ok(n)
+}

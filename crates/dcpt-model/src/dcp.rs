@@ -1,0 +1,142 @@
+//! The darkness clue prompter (DCP) block of SPEC §3: one per transformer layer, on the search map.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::ops::{sigmoid, Conv2d};
+
+/// Convolution followed by a PReLU whose single slope is shared by all channels (`act.weight`, init 0.25).
+#[derive(Debug, Clone)]
+pub struct ConvBlock {
+    conv: Conv2d,
+    slope: Tensor,
+}
+
+impl ConvBlock {
+    pub fn new(in_channels: usize, out_channels: usize, kernel: usize, vb: VarBuilder) -> Result<Self> {
+        let conv = Conv2d::new(in_channels, out_channels, kernel, 1, kernel / 2, vb.pp("conv"))?;
+        let slope = vb.pp("act").get_with_hints(1, "weight", candle_nn::Init::Const(0.25))?;
+        Ok(Self { conv, slope })
+    }
+}
+
+impl Module for ConvBlock {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let ys = self.conv.forward(xs)?;
+        // PReLU: max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)
+        let negative = ys.neg()?.relu()?.broadcast_mul(&self.slope)?;
+        ys.relu()? - negative
+    }
+}
+
+/// Whether the offset branch adds to (DCE, emphasise) or subtracts from (DCU, undermine) the code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClueDirection {
+    Emphasise,
+    Undermine,
+}
+
+/// DCE / DCU: `Decoder(code ± Offset(code))`, `code = Encoder(x)`.
+#[derive(Debug, Clone)]
+pub struct DarknessClue {
+    encoder: ConvBlock,
+    offset: ConvBlock,
+    decoder: ConvBlock,
+    direction: ClueDirection,
+}
+
+impl DarknessClue {
+    pub fn new(channels: usize, direction: ClueDirection, vb: VarBuilder) -> Result<Self> {
+        let half = channels / 2;
+        Ok(Self {
+            encoder: ConvBlock::new(channels, half, 3, vb.pp("conv_Encoder"))?,
+            offset: ConvBlock::new(half, half, 3, vb.pp("conv_Offset"))?,
+            decoder: ConvBlock::new(half, channels, 3, vb.pp("conv_Decoder"))?,
+            direction,
+        })
+    }
+}
+
+impl Module for DarknessClue {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let code = self.encoder.forward(xs)?;
+        let offset = self.offset.forward(&code)?;
+        let shifted = match self.direction {
+            ClueDirection::Emphasise => (code + offset)?,
+            ClueDirection::Undermine => (code - offset)?,
+        };
+        self.decoder.forward(&shifted)
+    }
+}
+
+/// Channel attention (squeeze-excitation with a residual), then a 1×1 ConvBlock.
+#[derive(Debug, Clone)]
+pub struct Fusion {
+    squeeze: Tensor,
+    excite: Tensor,
+    outlayer: ConvBlock,
+}
+
+impl Fusion {
+    pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        let reduced = channels / 16;
+        let init = |fan_in: usize| {
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            candle_nn::Init::Uniform { lo: -bound, up: bound }
+        };
+        let squeeze = vb.pp("fc").pp("0").get_with_hints((reduced, channels), "weight", init(channels))?;
+        let excite = vb.pp("fc").pp("2").get_with_hints((channels, reduced), "weight", init(reduced))?;
+        let outlayer = ConvBlock::new(channels, channels, 1, vb.pp("outlayer"))?;
+        Ok(Self { squeeze, excite, outlayer })
+    }
+}
+
+impl Module for Fusion {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (b, c, _, _) = xs.dims4()?;
+        let pooled = xs.mean((2, 3))?; // (B, c)
+        let hidden = pooled.matmul(&self.squeeze.t()?)?.relu()?;
+        let weights = sigmoid(&hidden.matmul(&self.excite.t()?)?)?.reshape((b, c, 1, 1))?;
+        let ys = (xs.broadcast_mul(&weights)? + xs)?;
+        self.outlayer.forward(&ys)
+    }
+}
+
+/// One DCP block (`prompt_blocks.{i}`): embed-dim map in, embed-dim prompt map out (back-projection, eq. 6).
+#[derive(Debug, Clone)]
+pub struct DcpBlock {
+    conv0: Conv2d,
+    fusion: Fusion,
+    emphasise_in: DarknessClue,
+    undermine: DarknessClue,
+    alpha: ConvBlock,
+    beta: ConvBlock,
+    emphasise_residual: DarknessClue,
+    conv4: Conv2d,
+}
+
+impl DcpBlock {
+    pub fn new(embed_dim: usize, channels: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            conv0: Conv2d::new(embed_dim, channels, 1, 1, 0, vb.pp("conv0"))?,
+            fusion: Fusion::new(channels, vb.pp("fusion"))?,
+            emphasise_in: DarknessClue::new(channels, ClueDirection::Emphasise, vb.pp("conv1_1"))?,
+            undermine: DarknessClue::new(channels, ClueDirection::Undermine, vb.pp("conv2"))?,
+            alpha: ConvBlock::new(channels, channels, 1, vb.pp("local_weight1_1"))?,
+            beta: ConvBlock::new(channels, channels, 1, vb.pp("local_weight2_1"))?,
+            emphasise_residual: DarknessClue::new(channels, ClueDirection::Emphasise, vb.pp("conv3"))?,
+            conv4: Conv2d::new(channels, embed_dim, 1, 1, 0, vb.pp("conv4"))?,
+        })
+    }
+}
+
+impl Module for DcpBlock {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let xs = self.fusion.forward(&self.conv0.forward(xs)?)?;
+        let emphasised = self.emphasise_in.forward(&xs)?; // H_E
+        let undermined = self.undermine.forward(&emphasised)?; // H_U
+        let residual = (self.alpha.forward(&xs)? - undermined)?;
+        let ys = (self.beta.forward(&emphasised)? + self.emphasise_residual.forward(&residual)?)?;
+        self.conv4.forward(&ys)
+    }
+}

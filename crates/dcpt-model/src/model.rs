@@ -1,0 +1,118 @@
+//! The whole tracker network: backbone + corner head.
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::backbone::{Backbone, BlockTrace};
+use crate::config::ModelConfig;
+use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
+use crate::ops::tokens_to_map;
+use crate::vit::DropPathScales;
+
+/// Options of one forward pass. The default is inference: BN running statistics, no stochastic depth.
+#[derive(Debug, Clone, Default)]
+pub struct ForwardOptions {
+    pub batch_norm: BatchNormMode,
+    /// One entry per block; the trainer draws them from its own seeded generator so runs are reproducible.
+    pub drop_path: Option<Vec<DropPathScales>>,
+    /// Keep every block's input and output tokens in [`DcptOutput::blocks`].
+    pub record_blocks: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct DcptOutput {
+    /// (B, 1, 4) normalised (cx, cy, w, h) in search-crop coordinates.
+    pub pred_boxes: Tensor,
+    /// (B, 4) normalised (x1, y1, x2, y2), the form the loss uses.
+    pub pred_corners: Tensor,
+    pub score_map_tl: Tensor,
+    pub score_map_br: Tensor,
+    /// (B, Lz + Lx, D) after the final LayerNorm.
+    pub backbone_out: Tensor,
+    pub blocks: BlockTrace,
+    /// New BN running statistics when the forward ran with [`BatchNormMode::Train`].
+    pub running_stats: Vec<RunningStatsUpdate>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Dcpt {
+    backbone: Backbone,
+    box_head: CornerHead,
+    cfg: ModelConfig,
+}
+
+impl Dcpt {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        Ok(Self {
+            backbone: Backbone::new(cfg, vb.pp("backbone"))?,
+            box_head: CornerHead::new(
+                cfg.embed_dim,
+                cfg.head_channels,
+                cfg.search_grid(),
+                cfg.search_size,
+                vb.pp("box_head"),
+            )?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    pub fn backbone(&self) -> &Backbone {
+        &self.backbone
+    }
+
+    /// Inference forward on normalised template (B,3,Ht,Wt) and search (B,3,Hs,Ws) crops.
+    pub fn forward(&self, template: &Tensor, search: &Tensor) -> Result<DcptOutput> {
+        self.forward_with(template, search, &ForwardOptions::default())
+    }
+
+    pub fn forward_with(&self, template: &Tensor, search: &Tensor, options: &ForwardOptions) -> Result<DcptOutput> {
+        let template_tokens = self.backbone.embed_template(template)?;
+        self.forward_embedded(&template_tokens, search, options)
+    }
+
+    /// Forward with template tokens embedded once per sequence by [`Backbone::embed_template`].
+    pub fn forward_embedded(
+        &self,
+        template_tokens: &Tensor,
+        search: &Tensor,
+        options: &ForwardOptions,
+    ) -> Result<DcptOutput> {
+        let mut trace = BlockTrace::default();
+        let backbone_out = self.backbone.forward_embedded(
+            template_tokens,
+            search,
+            options.drop_path.as_deref(),
+            options.record_blocks.then_some(&mut trace),
+        )?;
+        let lz = self.cfg.template_tokens();
+        let search_tokens = backbone_out.narrow(1, lz, self.cfg.search_tokens())?;
+        let search_map = tokens_to_map(&search_tokens)?.contiguous()?;
+        let head = self.box_head.forward(&search_map, options.batch_norm)?;
+        let pred_boxes = corners_to_cxcywh(&head.corners)?.unsqueeze(1)?;
+        Ok(DcptOutput {
+            pred_boxes,
+            pred_corners: head.corners,
+            score_map_tl: head.score_map_tl,
+            score_map_br: head.score_map_br,
+            backbone_out,
+            blocks: trace,
+            running_stats: head.running_stats,
+        })
+    }
+}
+
+/// (B, 4) x1,y1,x2,y2 → cx,cy,w,h.
+pub fn corners_to_cxcywh(corners: &Tensor) -> Result<Tensor> {
+    let x1 = corners.narrow(1, 0, 1)?;
+    let y1 = corners.narrow(1, 1, 1)?;
+    let x2 = corners.narrow(1, 2, 1)?;
+    let y2 = corners.narrow(1, 3, 1)?;
+    let cx = ((&x1 + &x2)? * 0.5)?;
+    let cy = ((&y1 + &y2)? * 0.5)?;
+    Tensor::cat(&[cx, cy, (x2 - x1)?, (y2 - y1)?], 1)
+}
