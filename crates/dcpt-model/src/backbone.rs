@@ -32,9 +32,17 @@ impl Prompter {
             .map(|j| PromptGate::new(vb.pp("prompt_gates").pp(j)))
             .collect::<Result<_>>()?;
         let feature_gates = (0..cfg.depth)
-            .map(|i| PromptFeatureGate::new(cfg.search_tokens(), vb.pp("prompt_feature_gates").pp(i)))
+            .map(|i| {
+                PromptFeatureGate::new(cfg.search_tokens(), vb.pp("prompt_feature_gates").pp(i))
+            })
             .collect::<Result<_>>()?;
-        Ok(Self { blocks, norms, gates, feature_gates, switches: cfg.prompt })
+        Ok(Self {
+            blocks,
+            norms,
+            gates,
+            feature_gates,
+            switches: cfg.prompt,
+        })
     }
 
     /// Prompt of layer `i` from (already normalised) search tokens.
@@ -72,11 +80,18 @@ pub struct Backbone {
 impl Backbone {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
-        let pos_init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        let pos_init = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
         // Carried by every checkpoint but not used by the tracker's forward: kept for round trips and as the
         // source of the positional embeddings at MAE initialisation.
         vb.get_with_hints((1, 1, d), "cls_token", candle_nn::Init::Const(0.0))?;
-        vb.get_with_hints((1, cfg.mae_grid * cfg.mae_grid + 1, d), "pos_embed", candle_nn::Init::Const(0.0))?;
+        vb.get_with_hints(
+            (1, cfg.mae_grid * cfg.mae_grid + 1, d),
+            "pos_embed",
+            candle_nn::Init::Const(0.0),
+        )?;
         let prompter = if cfg.prompt.dcp {
             // The authors' model builds a second patch embedding that its forward never calls.
             PatchEmbed::new(cfg, vb.pp("patch_embed_prompt"))?;
@@ -86,9 +101,15 @@ impl Backbone {
         };
         Ok(Self {
             patch_embed: PatchEmbed::new(cfg, vb.pp("patch_embed"))?,
-            pos_embed_z: vb.get_with_hints((1, cfg.template_tokens(), d), "pos_embed_z", pos_init)?,
+            pos_embed_z: vb.get_with_hints(
+                (1, cfg.template_tokens(), d),
+                "pos_embed_z",
+                pos_init,
+            )?,
             pos_embed_x: vb.get_with_hints((1, cfg.search_tokens(), d), "pos_embed_x", pos_init)?,
-            blocks: (0..cfg.depth).map(|i| Block::new(cfg, vb.pp("blocks").pp(i))).collect::<Result<_>>()?,
+            blocks: (0..cfg.depth)
+                .map(|i| Block::new(cfg, vb.pp("blocks").pp(i)))
+                .collect::<Result<_>>()?,
             norm: LayerNorm::new(d, LAYER_NORM_EPS, vb.pp("norm"))?,
             prompter,
             template_tokens: cfg.template_tokens(),
@@ -101,7 +122,9 @@ impl Backbone {
 
     /// Template tokens with their positional embedding: the part of the input that stays fixed over a sequence.
     pub fn embed_template(&self, template: &Tensor) -> Result<Tensor> {
-        self.patch_embed.forward(template)?.broadcast_add(&self.pos_embed_z)
+        self.patch_embed
+            .forward(template)?
+            .broadcast_add(&self.pos_embed_z)
     }
 
     /// Runs the backbone on embedded template tokens (from [`Self::embed_template`]) and a search image.
@@ -125,7 +148,9 @@ impl Backbone {
         let template_tokens = if template_tokens.dim(0)? == search_tokens.dim(0)? {
             template_tokens.clone()
         } else {
-            template_tokens.broadcast_as((search_tokens.dim(0)?, lz, template_tokens.dim(2)?))?.contiguous()?
+            template_tokens
+                .broadcast_as((search_tokens.dim(0)?, lz, template_tokens.dim(2)?))?
+                .contiguous()?
         };
         let mut h = Tensor::cat(&[&template_tokens, &search_tokens], 1)?;
         let mut trace = trace;

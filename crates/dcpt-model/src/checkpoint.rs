@@ -32,7 +32,9 @@ pub struct TensorSpec {
 }
 
 fn kind_of(name: &str) -> TensorKind {
-    if name.ends_with(".running_mean") || name.ends_with(".running_var") || name.ends_with(".num_batches_tracked")
+    if name.ends_with(".running_mean")
+        || name.ends_with(".running_var")
+        || name.ends_with(".num_batches_tracked")
     {
         TensorKind::Buffer
     } else {
@@ -54,14 +56,27 @@ impl SimpleBackend for Recorder {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let mut specs = self.0.lock().map_err(|_| candle_core::Error::msg("recorder poisoned"))?;
+        let mut specs = self
+            .0
+            .lock()
+            .map_err(|_| candle_core::Error::msg("recorder poisoned"))?;
         if !specs.iter().any(|t| t.name == name) {
-            specs.push(TensorSpec { name: name.to_string(), shape: s.dims().to_vec(), dtype, kind: kind_of(name) });
+            specs.push(TensorSpec {
+                name: name.to_string(),
+                shape: s.dims().to_vec(),
+                dtype,
+                kind: kind_of(name),
+            });
         }
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         candle_core::bail!("recorder: `{name}` requested without a shape")
     }
 
@@ -72,7 +87,10 @@ impl SimpleBackend for Recorder {
 
 /// Every tensor a model of this configuration has, in construction order, under its official name.
 pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
-    cfg.validate().map_err(|message| ModelError::Config { path: PathBuf::from("<config>"), message })?;
+    cfg.validate().map_err(|message| ModelError::Config {
+        path: PathBuf::from("<config>"),
+        message,
+    })?;
     let recorder = Recorder::default();
     let vb = VarBuilder::from_backend(Box::new(recorder.clone()), DType::F32, Device::Cpu);
     Dcpt::new(cfg, vb)?;
@@ -89,10 +107,19 @@ pub enum CheckpointFormat {
 }
 
 fn sniff(path: &Path) -> Result<CheckpointFormat> {
-    let mut file = std::fs::File::open(path).map_err(|source| ModelError::Io { path: path.into(), source })?;
+    let mut file = std::fs::File::open(path).map_err(|source| ModelError::Io {
+        path: path.into(),
+        source,
+    })?;
     let mut head = [0u8; 9];
-    let n = file.read(&mut head).map_err(|source| ModelError::Io { path: path.into(), source })?;
-    let not = |message: &str| ModelError::NotACheckpoint { path: path.into(), message: message.into() };
+    let n = file.read(&mut head).map_err(|source| ModelError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let not = |message: &str| ModelError::NotACheckpoint {
+        path: path.into(),
+        message: message.into(),
+    };
     if n >= 4 && head[..4] == *b"PK\x03\x04" {
         return Ok(CheckpointFormat::TorchZip);
     }
@@ -114,7 +141,10 @@ fn sniff(path: &Path) -> Result<CheckpointFormat> {
 /// All tensors of a checkpoint, as stored (dtype unchanged). For `.pth` files the state dict is taken from the
 /// `net` entry when there is one (the authors' format), else the top-level dict itself.
 pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let bad = |e: candle_core::Error| ModelError::NotACheckpoint { path: path.into(), message: e.to_string() };
+    let bad = |e: candle_core::Error| ModelError::NotACheckpoint {
+        path: path.into(),
+        message: e.to_string(),
+    };
     match sniff(path)? {
         CheckpointFormat::Safetensors => {
             let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(bad)?;
@@ -136,7 +166,8 @@ pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
             if out.is_empty() {
                 return Err(ModelError::NotACheckpoint {
                     path: path.into(),
-                    message: "a PyTorch file without any tensors under `net` or at the top level".into(),
+                    message: "a PyTorch file without any tensors under `net` or at the top level"
+                        .into(),
                 });
             }
             Ok(out)
@@ -151,7 +182,11 @@ fn normalise_dtype(path: &Path, name: &str, t: Tensor) -> Result<Tensor> {
         DType::F16 | DType::BF16 | DType::F64 => Ok(t.to_dtype(DType::F32)?),
         DType::I64 => Ok(t),
         DType::U8 | DType::U32 | DType::I32 | DType::I16 => Ok(t.to_dtype(DType::I64)?),
-        dtype => Err(ModelError::UnsupportedDtype { path: path.into(), name: name.into(), dtype }),
+        dtype => Err(ModelError::UnsupportedDtype {
+            path: path.into(),
+            name: name.into(),
+            dtype,
+        }),
     }
 }
 
@@ -167,9 +202,15 @@ pub enum MissingKeys {
 }
 
 pub fn is_prompt_tensor(name: &str) -> bool {
-    ["backbone.prompt_blocks.", "backbone.prompt_norms.", "backbone.prompt_gates.", "backbone.prompt_feature_gates.", "backbone.patch_embed_prompt."]
-        .iter()
-        .any(|p| name.starts_with(p))
+    [
+        "backbone.prompt_blocks.",
+        "backbone.prompt_norms.",
+        "backbone.prompt_gates.",
+        "backbone.prompt_feature_gates.",
+        "backbone.patch_embed_prompt.",
+    ]
+    .iter()
+    .any(|p| name.starts_with(p))
 }
 
 /// A checkpoint checked against a configuration: exactly the expected keys (up to `missing`), right shapes.
@@ -203,15 +244,26 @@ pub fn read_checked(
                     });
                 }
                 let t = normalise_dtype(path, &spec.name, t.reshape(spec.shape.as_slice())?)?;
-                let t = if spec.dtype == DType::I64 { t.to_dtype(DType::I64)? } else { t.to_dtype(DType::F32)? };
+                let t = if spec.dtype == DType::I64 {
+                    t.to_dtype(DType::I64)?
+                } else {
+                    t.to_dtype(DType::F32)?
+                };
                 out.insert(spec.name.clone(), t.to_device(device)?);
             }
         }
     }
-    let unexpected: Vec<String> =
-        stored.keys().filter(|k| !specs.iter().any(|s| &s.name == *k)).cloned().collect();
+    let unexpected: Vec<String> = stored
+        .keys()
+        .filter(|k| !specs.iter().any(|s| &s.name == *k))
+        .cloned()
+        .collect();
     if !missing_names.is_empty() || !unexpected.is_empty() {
-        return Err(ModelError::KeyMismatch { path: path.into(), missing: missing_names, unexpected });
+        return Err(ModelError::KeyMismatch {
+            path: path.into(),
+            missing: missing_names,
+            unexpected,
+        });
     }
     Ok(out)
 }
@@ -219,7 +271,10 @@ pub fn read_checked(
 /// Builds an inference model from a checkpoint (safetensors or official `.pth.tar`).
 pub fn load_model(cfg: &ModelConfig, path: &Path, device: &Device) -> Result<Dcpt> {
     let tensors = read_checked(cfg, path, MissingKeys::Error, device)?;
-    Ok(Dcpt::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, device))?)
+    Ok(Dcpt::new(
+        cfg,
+        VarBuilder::from_tensors(tensors, DType::F32, device),
+    )?)
 }
 
 /// A model whose tensors all live in a [`VarMap`] (freshly initialised), for training.
@@ -231,9 +286,21 @@ pub fn fresh_varmap_model(cfg: &ModelConfig, device: &Device) -> Result<(VarMap,
 
 /// Overwrites the variables of `varmap` with the checkpoint's values (in place, so a model built on the
 /// varmap sees them). Returns the names that kept their initial value (only possible with `AllowPrompt`).
-pub fn load_into_varmap(cfg: &ModelConfig, varmap: &VarMap, path: &Path, missing: MissingKeys) -> Result<Vec<String>> {
-    let data = varmap.data().lock().map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
-    let device = data.values().next().map(|v| v.device().clone()).unwrap_or(Device::Cpu);
+pub fn load_into_varmap(
+    cfg: &ModelConfig,
+    varmap: &VarMap,
+    path: &Path,
+    missing: MissingKeys,
+) -> Result<Vec<String>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let device = data
+        .values()
+        .next()
+        .map(|v| v.device().clone())
+        .unwrap_or(Device::Cpu);
     let tensors = read_checked(cfg, path, missing, &device)?;
     let mut untouched = Vec::new();
     for (name, var) in data.iter() {
@@ -249,22 +316,36 @@ pub fn load_into_varmap(cfg: &ModelConfig, varmap: &VarMap, path: &Path, missing
 /// Writes tensors as safetensors atomically: a temporary file beside the target, then a rename.
 pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
     let tmp = temp_path(path);
-    let contiguous: HashMap<String, Tensor> =
-        tensors.iter().map(|(k, v)| Ok((k.clone(), v.contiguous()?))).collect::<candle_core::Result<_>>()?;
+    let contiguous: HashMap<String, Tensor> = tensors
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.contiguous()?)))
+        .collect::<candle_core::Result<_>>()?;
     candle_core::safetensors::save(&contiguous, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(|source| ModelError::Io { path: path.into(), source })
+    std::fs::rename(&tmp, path).map_err(|source| ModelError::Io {
+        path: path.into(),
+        source,
+    })
 }
 
 /// Saves every variable of a varmap (the whole model, buffers included) atomically.
 pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
-    let data = varmap.data().lock().map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
-    let tensors: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let tensors: HashMap<String, Tensor> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
     drop(data);
     save_tensors(&tensors, path)
 }
 
 pub(crate) fn temp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(format!(".tmp{}", std::process::id()));
     path.with_file_name(name)
 }

@@ -28,7 +28,11 @@ fn yes() -> bool {
 
 impl Default for PromptConfig {
     fn default() -> Self {
-        Self { dcp: true, gfa_pp: true, gfa_pb: true }
+        Self {
+            dcp: true,
+            gfa_pp: true,
+            gfa_pb: true,
+        }
     }
 }
 
@@ -125,7 +129,10 @@ impl ModelConfig {
             ));
         }
         if !(0.0..1.0).contains(&self.drop_path_rate) {
-            return Err(format!("drop_path_rate ({}) must be in [0, 1)", self.drop_path_rate));
+            return Err(format!(
+                "drop_path_rate ({}) must be in [0, 1)",
+                self.drop_path_rate
+            ));
         }
         if self.mlp_hidden() == 0 {
             return Err("mlp_ratio gives an empty MLP".into());
@@ -144,7 +151,10 @@ pub struct TrackerConfig {
 
 impl Default for TrackerConfig {
     fn default() -> Self {
-        Self { template_factor: 2.0, search_factor: 4.0 }
+        Self {
+            template_factor: 2.0,
+            search_factor: 4.0,
+        }
     }
 }
 
@@ -167,21 +177,27 @@ impl DcptConfig {
     }
 
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
-        let cfg: DcptConfig = toml::from_str(text)
-            .map_err(|e| ModelError::Config { path: origin.to_path_buf(), message: e.to_string() })?;
-        cfg.model
-            .validate()
-            .map_err(|message| ModelError::Config { path: origin.to_path_buf(), message })?;
+        let cfg: DcptConfig = toml::from_str(text).map_err(|e| ModelError::Config {
+            path: origin.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        cfg.model.validate().map_err(|message| ModelError::Config {
+            path: origin.to_path_buf(),
+            message,
+        })?;
         Ok(cfg)
     }
 
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ModelError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_toml_str(&text, path)
     }
 
     pub fn to_toml_string(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be serialised: {e}\n"))
+        toml::to_string_pretty(self)
+            .unwrap_or_else(|e| format!("# config could not be serialised: {e}\n"))
     }
 }

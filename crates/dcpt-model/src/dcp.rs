@@ -13,9 +13,23 @@ pub struct ConvBlock {
 }
 
 impl ConvBlock {
-    pub fn new(in_channels: usize, out_channels: usize, kernel: usize, vb: VarBuilder) -> Result<Self> {
-        let conv = Conv2d::new(in_channels, out_channels, kernel, 1, kernel / 2, vb.pp("conv"))?;
-        let slope = vb.pp("act").get_with_hints(1, "weight", candle_nn::Init::Const(0.25))?;
+    pub fn new(
+        in_channels: usize,
+        out_channels: usize,
+        kernel: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let conv = Conv2d::new(
+            in_channels,
+            out_channels,
+            kernel,
+            1,
+            kernel / 2,
+            vb.pp("conv"),
+        )?;
+        let slope = vb
+            .pp("act")
+            .get_with_hints(1, "weight", candle_nn::Init::Const(0.25))?;
         Ok(Self { conv, slope })
     }
 }
@@ -82,12 +96,25 @@ impl Fusion {
         let reduced = channels / 16;
         let init = |fan_in: usize| {
             let bound = 1.0 / (fan_in as f64).sqrt();
-            candle_nn::Init::Uniform { lo: -bound, up: bound }
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            }
         };
-        let squeeze = vb.pp("fc").pp("0").get_with_hints((reduced, channels), "weight", init(channels))?;
-        let excite = vb.pp("fc").pp("2").get_with_hints((channels, reduced), "weight", init(reduced))?;
+        let squeeze =
+            vb.pp("fc")
+                .pp("0")
+                .get_with_hints((reduced, channels), "weight", init(channels))?;
+        let excite =
+            vb.pp("fc")
+                .pp("2")
+                .get_with_hints((channels, reduced), "weight", init(reduced))?;
         let outlayer = ConvBlock::new(channels, channels, 1, vb.pp("outlayer"))?;
-        Ok(Self { squeeze, excite, outlayer })
+        Ok(Self {
+            squeeze,
+            excite,
+            outlayer,
+        })
     }
 }
 
@@ -124,7 +151,11 @@ impl DcpBlock {
             undermine: DarknessClue::new(channels, ClueDirection::Undermine, vb.pp("conv2"))?,
             alpha: ConvBlock::new(channels, channels, 1, vb.pp("local_weight1_1"))?,
             beta: ConvBlock::new(channels, channels, 1, vb.pp("local_weight2_1"))?,
-            emphasise_residual: DarknessClue::new(channels, ClueDirection::Emphasise, vb.pp("conv3"))?,
+            emphasise_residual: DarknessClue::new(
+                channels,
+                ClueDirection::Emphasise,
+                vb.pp("conv3"),
+            )?,
             conv4: Conv2d::new(channels, embed_dim, 1, 1, 0, vb.pp("conv4"))?,
         })
     }

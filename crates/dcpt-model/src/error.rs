@@ -34,7 +34,9 @@ pub enum ModelError {
         unexpected: Vec<String>,
     },
 
-    #[error("{path}: tensor `{name}` has dtype {dtype:?}, expected a floating-point or integer tensor")]
+    #[error(
+        "{path}: tensor `{name}` has dtype {dtype:?}, expected a floating-point or integer tensor"
+    )]
     UnsupportedDtype {
         path: PathBuf,
         name: String,

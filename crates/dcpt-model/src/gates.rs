@@ -18,7 +18,9 @@ pub struct PromptGate {
 
 impl PromptGate {
     pub fn new(vb: VarBuilder) -> Result<Self> {
-        Ok(Self { logit: vb.get_with_hints(1, "gate_logit", candle_nn::Init::Const(PROMPT_GATE_INIT))? })
+        Ok(Self {
+            logit: vb.get_with_hints(1, "gate_logit", candle_nn::Init::Const(PROMPT_GATE_INIT))?,
+        })
     }
 
     /// `(1 − g)·prompt + g·previous`.
@@ -38,7 +40,11 @@ pub struct PromptFeatureGate {
 impl PromptFeatureGate {
     pub fn new(search_tokens: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            logit: vb.get_with_hints(search_tokens, "gate_logit", candle_nn::Init::Const(FEATURE_GATE_INIT))?,
+            logit: vb.get_with_hints(
+                search_tokens,
+                "gate_logit",
+                candle_nn::Init::Const(FEATURE_GATE_INIT),
+            )?,
         })
     }
 

@@ -40,14 +40,31 @@ impl BatchNorm2d {
     pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(channels, "weight", candle_nn::Init::Const(1.0))?;
         let bias = vb.get_with_hints(channels, "bias", candle_nn::Init::Const(0.0))?;
-        let running_mean = vb.get_with_hints(channels, "running_mean", candle_nn::Init::Const(0.0))?;
-        let running_var = vb.get_with_hints(channels, "running_var", candle_nn::Init::Const(1.0))?;
+        let running_mean =
+            vb.get_with_hints(channels, "running_mean", candle_nn::Init::Const(0.0))?;
+        let running_var =
+            vb.get_with_hints(channels, "running_var", candle_nn::Init::Const(1.0))?;
         // Present in every checkpoint; only round trips need it.
-        vb.get_with_hints_dtype((), "num_batches_tracked", candle_nn::Init::Const(0.0), DType::I64)?;
-        Ok(Self { name: vb.prefix(), weight, bias, running_mean, running_var })
+        vb.get_with_hints_dtype(
+            (),
+            "num_batches_tracked",
+            candle_nn::Init::Const(0.0),
+            DType::I64,
+        )?;
+        Ok(Self {
+            name: vb.prefix(),
+            weight,
+            bias,
+            running_mean,
+            running_var,
+        })
     }
 
-    pub fn forward(&self, xs: &Tensor, mode: BatchNormMode) -> Result<(Tensor, Option<RunningStatsUpdate>)> {
+    pub fn forward(
+        &self,
+        xs: &Tensor,
+        mode: BatchNormMode,
+    ) -> Result<(Tensor, Option<RunningStatsUpdate>)> {
         let c = xs.dim(1)?;
         let shape = (1, c, 1, 1);
         let (mean, var, update) = match mode {
@@ -55,9 +72,18 @@ impl BatchNorm2d {
             BatchNormMode::Train => {
                 let (b, _, h, w) = xs.dims4()?;
                 let n = (b * h * w) as f64;
-                let mean = xs.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
+                let mean = xs
+                    .mean_keepdim(0)?
+                    .mean_keepdim(2)?
+                    .mean_keepdim(3)?
+                    .flatten_all()?;
                 let centred = xs.broadcast_sub(&mean.reshape(shape)?)?;
-                let var = centred.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
+                let var = centred
+                    .sqr()?
+                    .mean_keepdim(0)?
+                    .mean_keepdim(2)?
+                    .mean_keepdim(3)?
+                    .flatten_all()?;
                 let unbiased = (var.detach() * (n / (n - 1.0).max(1.0)))?;
                 let m = BATCH_NORM_MOMENTUM;
                 let update = RunningStatsUpdate {
@@ -71,7 +97,9 @@ impl BatchNorm2d {
         let inv_std = (var + BATCH_NORM_EPS)?.sqrt()?.recip()?;
         let scale = (inv_std * &self.weight)?;
         let shift = (&self.bias - (&mean * &scale)?)?;
-        let ys = xs.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)?;
+        let ys = xs
+            .broadcast_mul(&scale.reshape(shape)?)?
+            .broadcast_add(&shift.reshape(shape)?)?;
         Ok((ys, update))
     }
 }
@@ -85,10 +113,18 @@ struct ConvBnRelu {
 
 impl ConvBnRelu {
     fn new(in_c: usize, out_c: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { conv: Conv2d::new(in_c, out_c, 3, 1, 1, vb.pp("0"))?, bn: BatchNorm2d::new(out_c, vb.pp("1"))? })
+        Ok(Self {
+            conv: Conv2d::new(in_c, out_c, 3, 1, 1, vb.pp("0"))?,
+            bn: BatchNorm2d::new(out_c, vb.pp("1"))?,
+        })
     }
 
-    fn forward(&self, xs: &Tensor, mode: BatchNormMode, updates: &mut Vec<RunningStatsUpdate>) -> Result<Tensor> {
+    fn forward(
+        &self,
+        xs: &Tensor,
+        mode: BatchNormMode,
+        updates: &mut Vec<RunningStatsUpdate>,
+    ) -> Result<Tensor> {
         let (ys, update) = self.bn.forward(&self.conv.forward(xs)?, mode)?;
         updates.extend(update);
         ys.relu()
@@ -105,13 +141,24 @@ impl CornerTower {
     fn new(in_c: usize, channels: usize, corner: &str, vb: VarBuilder) -> Result<Self> {
         let widths = [in_c, channels, channels / 2, channels / 4, channels / 8];
         let layers = (0..4)
-            .map(|i| ConvBnRelu::new(widths[i], widths[i + 1], vb.pp(format!("conv{}_{corner}", i + 1))))
+            .map(|i| {
+                ConvBnRelu::new(
+                    widths[i],
+                    widths[i + 1],
+                    vb.pp(format!("conv{}_{corner}", i + 1)),
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         let score = Conv2d::new(widths[4], 1, 1, 1, 0, vb.pp(format!("conv5_{corner}")))?;
         Ok(Self { layers, score })
     }
 
-    fn forward(&self, xs: &Tensor, mode: BatchNormMode, updates: &mut Vec<RunningStatsUpdate>) -> Result<Tensor> {
+    fn forward(
+        &self,
+        xs: &Tensor,
+        mode: BatchNormMode,
+        updates: &mut Vec<RunningStatsUpdate>,
+    ) -> Result<Tensor> {
         let mut h = xs.clone();
         for layer in &self.layers {
             h = layer.forward(&h, mode, updates)?;
@@ -142,10 +189,20 @@ pub struct CornerHead {
 }
 
 impl CornerHead {
-    pub fn new(embed_dim: usize, channels: usize, grid: usize, image_size: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        embed_dim: usize,
+        channels: usize,
+        grid: usize,
+        image_size: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let stride = image_size as f32 / grid as f32;
-        let xs: Vec<f32> = (0..grid * grid).map(|k| (k % grid) as f32 * stride).collect();
-        let ys: Vec<f32> = (0..grid * grid).map(|k| (k / grid) as f32 * stride).collect();
+        let xs: Vec<f32> = (0..grid * grid)
+            .map(|k| (k % grid) as f32 * stride)
+            .collect();
+        let ys: Vec<f32> = (0..grid * grid)
+            .map(|k| (k / grid) as f32 * stride)
+            .collect();
         Ok(Self {
             top_left: CornerTower::new(embed_dim, channels, "tl", vb.clone())?,
             bottom_right: CornerTower::new(embed_dim, channels, "br", vb.clone())?,
@@ -166,12 +223,21 @@ impl CornerHead {
     /// `search_map`: (B, D, s, s).
     pub fn forward(&self, search_map: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
         let mut running_stats = Vec::new();
-        let score_map_tl = self.top_left.forward(search_map, mode, &mut running_stats)?;
-        let score_map_br = self.bottom_right.forward(search_map, mode, &mut running_stats)?;
+        let score_map_tl = self
+            .top_left
+            .forward(search_map, mode, &mut running_stats)?;
+        let score_map_br = self
+            .bottom_right
+            .forward(search_map, mode, &mut running_stats)?;
         let (x_tl, y_tl) = self.soft_argmax(&score_map_tl)?;
         let (x_br, y_br) = self.soft_argmax(&score_map_br)?;
         let corners = Tensor::cat(&[x_tl, y_tl, x_br, y_br], 1)?;
-        Ok(CornerPrediction { score_map_tl, score_map_br, corners, running_stats })
+        Ok(CornerPrediction {
+            score_map_tl,
+            score_map_br,
+            corners,
+            running_stats,
+        })
     }
 }
 

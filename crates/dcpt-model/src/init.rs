@@ -27,11 +27,14 @@ pub fn hub_cache_dir() -> PathBuf {
 /// `HF_HUB_OFFLINE=1`); a missing file is an error that says where it was looked for and how to put it there.
 pub fn resolve_from_hub_cache(repo: &str, file: &str) -> Result<PathBuf> {
     let dir = hub_cache_dir();
-    hf_hub::Cache::new(dir.clone()).model(repo.to_string()).get(file).ok_or_else(|| ModelError::NotInHubCache {
-        repo: repo.into(),
-        file: file.into(),
-        cache_dir: dir,
-    })
+    hf_hub::Cache::new(dir.clone())
+        .model(repo.to_string())
+        .get(file)
+        .ok_or_else(|| ModelError::NotInHubCache {
+            repo: repo.into(),
+            file: file.into(),
+            cache_dir: dir,
+        })
 }
 
 /// Report of an MAE initialisation.
@@ -47,10 +50,20 @@ pub struct MaeInitReport {
 /// Copies the MAE encoder into the backbone of a varmap-built model: blocks, patch embedding, final norm,
 /// class token and `pos_embed`, plus `pos_embed_z`/`pos_embed_x` resampled bicubically from its grid.
 /// The head and the prompts keep their fresh initialisation.
-pub fn init_backbone_from_mae(cfg: &ModelConfig, varmap: &VarMap, path: &Path) -> Result<MaeInitReport> {
+pub fn init_backbone_from_mae(
+    cfg: &ModelConfig,
+    varmap: &VarMap,
+    path: &Path,
+) -> Result<MaeInitReport> {
     let stored = read_tensors(path)?;
-    let data = varmap.data().lock().map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
-    let mut report = MaeInitReport { source: path.into(), ..Default::default() };
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let mut report = MaeInitReport {
+        source: path.into(),
+        ..Default::default()
+    };
     let set = |name: &str, value: &Tensor, report: &mut MaeInitReport| -> Result<()> {
         let var = data
             .get(name)
@@ -67,11 +80,18 @@ pub fn init_backbone_from_mae(cfg: &ModelConfig, varmap: &VarMap, path: &Path) -
         report.loaded.push(name.into());
         Ok(())
     };
-    let stripped = |k: &str| k.strip_prefix("module.").or_else(|| k.strip_prefix("model.")).unwrap_or(k).to_string();
+    let stripped = |k: &str| {
+        k.strip_prefix("module.")
+            .or_else(|| k.strip_prefix("model."))
+            .unwrap_or(k)
+            .to_string()
+    };
     let mut saw_blocks = false;
     for (key, value) in &stored {
         let key = stripped(key);
-        let is_encoder = key.starts_with("blocks.") || key.starts_with("patch_embed.") || key.starts_with("norm.");
+        let is_encoder = key.starts_with("blocks.")
+            || key.starts_with("patch_embed.")
+            || key.starts_with("norm.");
         if is_encoder {
             let name = format!("backbone.{key}");
             if data.contains_key(&name) {
@@ -84,7 +104,12 @@ pub fn init_backbone_from_mae(cfg: &ModelConfig, varmap: &VarMap, path: &Path) -
         } else if key == "cls_token" {
             set("backbone.cls_token", value, &mut report)?;
         } else if key == "pos_embed" {
-            let (z, x) = template_and_search_pos_embed(value, cfg.template_grid(), cfg.search_grid(), value.device())?;
+            let (z, x) = template_and_search_pos_embed(
+                value,
+                cfg.template_grid(),
+                cfg.search_grid(),
+                value.device(),
+            )?;
             if data.contains_key("backbone.pos_embed") {
                 set("backbone.pos_embed", value, &mut report)?;
             }

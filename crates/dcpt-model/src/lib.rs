@@ -32,9 +32,14 @@ pub fn parse_device(spec: &str) -> Result<candle_core::Device> {
     }
     let ordinal = match spec.strip_prefix("cuda") {
         Some("") => 0,
-        Some(rest) => rest.strip_prefix(':').and_then(|n| n.parse().ok()).ok_or_else(|| {
-            ModelError::Candle(candle_core::Error::msg(format!("bad device `{spec}`: expected cpu, cuda or cuda:N")))
-        })?,
+        Some(rest) => rest
+            .strip_prefix(':')
+            .and_then(|n| n.parse().ok())
+            .ok_or_else(|| {
+                ModelError::Candle(candle_core::Error::msg(format!(
+                    "bad device `{spec}`: expected cpu, cuda or cuda:N"
+                )))
+            })?,
         None => {
             return Err(ModelError::Candle(candle_core::Error::msg(format!(
                 "bad device `{spec}`: expected cpu, cuda or cuda:N"

@@ -70,7 +70,12 @@ impl Dcpt {
         self.forward_with(template, search, &ForwardOptions::default())
     }
 
-    pub fn forward_with(&self, template: &Tensor, search: &Tensor, options: &ForwardOptions) -> Result<DcptOutput> {
+    pub fn forward_with(
+        &self,
+        template: &Tensor,
+        search: &Tensor,
+        options: &ForwardOptions,
+    ) -> Result<DcptOutput> {
         let template_tokens = self.backbone.embed_template(template)?;
         self.forward_embedded(&template_tokens, search, options)
     }

@@ -87,11 +87,25 @@ impl Conv2d {
         let weight = vb.get_with_hints(
             (out_channels, in_channels, kernel, kernel),
             "weight",
-            candle_nn::Init::Uniform { lo: -bound, up: bound },
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
         )?;
-        let bias =
-            vb.get_with_hints(out_channels, "bias", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Self { weight, bias, padding, stride })
+        let bias = vb.get_with_hints(
+            out_channels,
+            "bias",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        Ok(Self {
+            weight,
+            bias,
+            padding,
+            stride,
+        })
     }
 
     pub fn kernel_size(&self) -> usize {
@@ -107,7 +121,10 @@ impl Module for Conv2d {
             let (b, _, h, w) = xs.dims4()?;
             let flat = xs.reshape((b, in_c, h * w))?;
             let weight = self.weight.reshape((out_c, in_c))?;
-            weight.broadcast_left(b)?.matmul(&flat)?.reshape((b, out_c, h, w))?
+            weight
+                .broadcast_left(b)?
+                .matmul(&flat)?
+                .reshape((b, out_c, h, w))?
         } else {
             xs.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         };

@@ -20,7 +20,9 @@ impl std::str::FromStr for Stage {
         match s {
             "foundation" => Ok(Stage::Foundation),
             "prompt" => Ok(Stage::Prompt),
-            other => Err(format!("unknown stage `{other}` (expected `foundation` or `prompt`)")),
+            other => Err(format!(
+                "unknown stage `{other}` (expected `foundation` or `prompt`)"
+            )),
         }
     }
 }
@@ -36,18 +38,27 @@ impl std::fmt::Display for Stage {
 
 /// The prompt parameters proper: the paper's "3.03M trainable".
 pub fn is_prompt_parameter(name: &str) -> bool {
-    ["backbone.prompt_blocks.", "backbone.prompt_norms.", "backbone.prompt_gates.", "backbone.prompt_feature_gates."]
-        .iter()
-        .any(|p| name.starts_with(p))
+    [
+        "backbone.prompt_blocks.",
+        "backbone.prompt_norms.",
+        "backbone.prompt_gates.",
+        "backbone.prompt_feature_gates.",
+    ]
+    .iter()
+    .any(|p| name.starts_with(p))
 }
 
 /// Parameters stored in checkpoints that the forward never reads, so no stage trains them.
 pub fn is_unused_parameter(name: &str) -> bool {
-    name == "backbone.cls_token" || name == "backbone.pos_embed" || name.starts_with("backbone.patch_embed_prompt.")
+    name == "backbone.cls_token"
+        || name == "backbone.pos_embed"
+        || name.starts_with("backbone.patch_embed_prompt.")
 }
 
 fn is_buffer(name: &str) -> bool {
-    name.ends_with(".running_mean") || name.ends_with(".running_var") || name.ends_with(".num_batches_tracked")
+    name.ends_with(".running_mean")
+        || name.ends_with(".running_var")
+        || name.ends_with(".num_batches_tracked")
 }
 
 pub fn is_trainable(stage: Stage, name: &str) -> bool {
@@ -86,7 +97,7 @@ pub struct ParameterCounts {
 fn module_of(name: &str) -> String {
     let parts: Vec<&str> = name.split('.').collect();
     match parts.as_slice() {
-        ["backbone", m, ..] if parts.len() > 2 => format!("backbone.{m}"),
+        ["backbone", m, ..] => format!("backbone.{m}"),
         [top, ..] => top.to_string(),
         [] => String::new(),
     }
@@ -154,14 +165,22 @@ pub fn forward_cost(cfg: &ModelConfig) -> ForwardCost {
     let c = cfg.dcp_channels as u64;
     let clue = conv(c, c / 2, 3) + conv(c / 2, c / 2, 3) + conv(c / 2, c, 3);
     let squeeze = 2 * c * (c / 16);
-    let per_prompt = conv(d, c, 1) + squeeze + conv(c, c, 1) + 3 * clue + 2 * conv(c, c, 1) + conv(c, d, 1);
+    let per_prompt =
+        conv(d, c, 1) + squeeze + conv(c, c, 1) + 3 * clue + 2 * conv(c, c, 1) + conv(c, d, 1);
     let hc = cfg.head_channels as u64;
     let widths = [d, hc, hc / 2, hc / 4, hc / 8];
-    let tower: u64 = (0..4).map(|i| conv(widths[i], widths[i + 1], 3)).sum::<u64>() + conv(hc / 8, 1, 1);
+    let tower: u64 = (0..4)
+        .map(|i| conv(widths[i], widths[i + 1], 3))
+        .sum::<u64>()
+        + conv(hc / 8, 1, 1);
     ForwardCost {
         patch_embed,
         blocks: cfg.depth as u64 * per_block,
-        prompts: if cfg.prompt.dcp { cfg.depth as u64 * per_prompt } else { 0 },
+        prompts: if cfg.prompt.dcp {
+            cfg.depth as u64 * per_prompt
+        } else {
+            0
+        },
         head: 2 * tower,
     }
 }

@@ -20,7 +20,8 @@ fn taps(input: usize, output: usize) -> Vec<([usize; 4], [f64; 4])> {
             let src = (o as f64 + 0.5) * scale - 0.5;
             let base = src.floor();
             let w = cubic_weights(src - base);
-            let idx = [-1i64, 0, 1, 2].map(|k| (base as i64 + k).clamp(0, input as i64 - 1) as usize);
+            let idx =
+                [-1i64, 0, 1, 2].map(|k| (base as i64 + k).clamp(0, input as i64 - 1) as usize);
             (idx, w)
         })
         .collect()
@@ -35,7 +36,8 @@ pub fn resample_grid(grid: &[f32], channels: usize, side_in: usize, side_out: us
         for x in 0..side_in {
             let dst = &mut rows[(oy * side_in + x) * channels..(oy * side_in + x + 1) * channels];
             for k in 0..4 {
-                let src = &grid[(iy[k] * side_in + x) * channels..(iy[k] * side_in + x + 1) * channels];
+                let src =
+                    &grid[(iy[k] * side_in + x) * channels..(iy[k] * side_in + x + 1) * channels];
                 for (d, s) in dst.iter_mut().zip(src) {
                     *d += wy[k] * *s as f64;
                 }
@@ -45,7 +47,8 @@ pub fn resample_grid(grid: &[f32], channels: usize, side_in: usize, side_out: us
     let mut out = vec![0f32; side_out * side_out * channels];
     for oy in 0..side_out {
         for (ox, (ix, wx)) in t.iter().enumerate() {
-            let dst = &mut out[(oy * side_out + ox) * channels..(oy * side_out + ox + 1) * channels];
+            let dst =
+                &mut out[(oy * side_out + ox) * channels..(oy * side_out + ox + 1) * channels];
             for (c, d) in dst.iter_mut().enumerate() {
                 let mut acc = 0f64;
                 for k in 0..4 {
@@ -71,9 +74,17 @@ pub fn template_and_search_pos_embed(
     if side * side + 1 != n {
         candle_core::bail!("pos_embed has {n} tokens: expected a class token plus a square grid");
     }
-    let grid: Vec<f32> = pos_embed.narrow(1, 1, n - 1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+    let grid: Vec<f32> = pos_embed
+        .narrow(1, 1, n - 1)?
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1()?;
     let make = |s: usize| -> Result<Tensor> {
-        let v = if s == side { grid.clone() } else { resample_grid(&grid, d, side, s) };
+        let v = if s == side {
+            grid.clone()
+        } else {
+            resample_grid(&grid, d, side, s)
+        };
         Tensor::from_vec(v, (1, s * s, d), device)
     };
     Ok((make(template_side)?, make(search_side)?))

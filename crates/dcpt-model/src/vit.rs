@@ -17,7 +17,9 @@ pub struct PatchEmbed {
 impl PatchEmbed {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let p = cfg.patch_size;
-        Ok(Self { proj: Conv2d::new(3, cfg.embed_dim, p, p, 0, vb.pp("proj"))? })
+        Ok(Self {
+            proj: Conv2d::new(3, cfg.embed_dim, p, p, 0, vb.pp("proj"))?,
+        })
     }
 }
 
@@ -31,7 +33,14 @@ impl Module for PatchEmbed {
 
 fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     let bound = 1.0 / (in_dim as f64).sqrt();
-    let weight = vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+    let weight = vb.get_with_hints(
+        (out_dim, in_dim),
+        "weight",
+        candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
     let bias = vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(0.0))?;
     Ok(Linear::new(weight, Some(bias)))
 }
@@ -86,7 +95,10 @@ impl Mlp {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         let h = cfg.mlp_hidden();
-        Ok(Self { fc1: linear(d, h, vb.pp("fc1"))?, fc2: linear(h, d, vb.pp("fc2"))? })
+        Ok(Self {
+            fc1: linear(d, h, vb.pp("fc1"))?,
+            fc2: linear(h, d, vb.pp("fc2"))?,
+        })
     }
 }
 

@@ -21,17 +21,59 @@ fn run_parity(weights: &str) {
     let cfg = config("reference-depth2.toml");
     let device = Device::Cpu;
     let model = load_model(&cfg.model, &dir.join(weights), &device).unwrap();
-    let io = candle_core::safetensors::load(dir.join("dcpt_depth2_io.safetensors"), &device).unwrap();
-    let options = ForwardOptions { record_blocks: true, ..Default::default() };
-    let out = model.forward_with(&io["input.template"], &io["input.search"], &options).unwrap();
+    let io =
+        candle_core::safetensors::load(dir.join("dcpt_depth2_io.safetensors"), &device).unwrap();
+    let options = ForwardOptions {
+        record_blocks: true,
+        ..Default::default()
+    };
+    let out = model
+        .forward_with(&io["input.template"], &io["input.search"], &options)
+        .unwrap();
     for i in 0..cfg.model.depth {
-        check(&format!("block_in.{i}"), &out.blocks.inputs[i], &io[&format!("output.block_in.{i}")], 1e-3, 1e-4);
-        check(&format!("block_out.{i}"), &out.blocks.outputs[i], &io[&format!("output.block_out.{i}")], 1e-3, 1e-4);
+        check(
+            &format!("block_in.{i}"),
+            &out.blocks.inputs[i],
+            &io[&format!("output.block_in.{i}")],
+            1e-3,
+            1e-4,
+        );
+        check(
+            &format!("block_out.{i}"),
+            &out.blocks.outputs[i],
+            &io[&format!("output.block_out.{i}")],
+            1e-3,
+            1e-4,
+        );
     }
-    check("backbone_out", &out.backbone_out, &io["output.backbone_out"], 1e-3, 1e-4);
-    check("score_map_tl", &out.score_map_tl, &io["output.score_map_tl"], 1e-3, 1e-4);
-    check("score_map_br", &out.score_map_br, &io["output.score_map_br"], 1e-3, 1e-4);
-    check("pred_boxes", &out.pred_boxes, &io["output.pred_boxes"], 1e-4, 0.0);
+    check(
+        "backbone_out",
+        &out.backbone_out,
+        &io["output.backbone_out"],
+        1e-3,
+        1e-4,
+    );
+    check(
+        "score_map_tl",
+        &out.score_map_tl,
+        &io["output.score_map_tl"],
+        1e-3,
+        1e-4,
+    );
+    check(
+        "score_map_br",
+        &out.score_map_br,
+        &io["output.score_map_br"],
+        1e-3,
+        1e-4,
+    );
+    check(
+        "pred_boxes",
+        &out.pred_boxes,
+        &io["output.pred_boxes"],
+        1e-4,
+        0.0,
+    );
 }
 
 #[test]
@@ -66,8 +108,22 @@ fn pth_tar_and_safetensors_hold_identical_tensors() {
     for (name, t) in &a {
         let u = &b[name];
         assert_eq!(t.dtype(), u.dtype(), "{name}");
-        let same = t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap()
-            == u.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap();
-        assert!(same, "{name} differs between the .pth.tar and the safetensors file");
+        let same = t
+            .flatten_all()
+            .unwrap()
+            .to_dtype(candle_core::DType::F64)
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()
+            == u.flatten_all()
+                .unwrap()
+                .to_dtype(candle_core::DType::F64)
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
+        assert!(
+            same,
+            "{name} differs between the .pth.tar and the safetensors file"
+        );
     }
 }

@@ -1,0 +1,4 @@
+//! One module per command family; each exposes clap `Args` types and `run`-style functions.
+
+pub mod common;
+pub mod model;

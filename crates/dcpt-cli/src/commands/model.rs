@@ -1,0 +1,249 @@
+//! `dcpt info`, `dcpt forward`, `dcpt convert`: the model tools.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::Tensor;
+use clap::Args;
+use dcpt_model::checkpoint::{
+    convert_to_safetensors, expected_tensors, load_model, read_tensors, save_tensors,
+};
+use dcpt_model::params::{count_parameters, forward_cost};
+use dcpt_model::ForwardOptions;
+
+use super::common::{device, load_config};
+
+#[derive(Args)]
+pub struct InfoArgs {
+    /// Model configuration (TOML); the paper's DCPT-B/256 when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Also check that this checkpoint loads into the configured model.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Print the numbers as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn thousands(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}
+
+pub fn info(args: InfoArgs) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_deref())?;
+    let specs = expected_tensors(&cfg.model)?;
+    let counts = count_parameters(&specs);
+    let cost = forward_cost(&cfg.model);
+    if let Some(w) = &args.weights {
+        load_model(&cfg.model, w, &candle_core::Device::Cpu)
+            .with_context(|| format!("loading {} into the configured model", w.display()))?;
+    }
+    if args.json {
+        let value = serde_json::json!({
+            "tensors": specs.len(),
+            "parameters": counts,
+            "forward": { "macs": cost.macs(), "flops": cost.flops(), "by_part_macs": cost },
+            "weights_checked": args.weights,
+        });
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        return Ok(());
+    }
+    let m = &cfg.model;
+    let kind = if m.prompt.dcp {
+        "DCPT (prompted)"
+    } else {
+        "base (foundation)"
+    };
+    println!(
+        "model: {kind}, ViT depth {} width {} heads {}, patch {}, template {} ({} tokens), search {} ({} tokens)",
+        m.depth,
+        m.embed_dim,
+        m.num_heads,
+        m.patch_size,
+        m.template_size,
+        m.template_tokens(),
+        m.search_size,
+        m.search_tokens()
+    );
+    if m.prompt.dcp {
+        println!(
+            "prompt switches: dcp {}, gfa_pp {}, gfa_pb {}",
+            m.prompt.dcp, m.prompt.gfa_pp, m.prompt.gfa_pb
+        );
+    }
+    println!("tensors in a checkpoint: {}", specs.len());
+    println!("parameters: {:>14}", thousands(counts.total));
+    for (module, n) in &counts.per_module {
+        println!("  {module:<32} {:>12}", thousands(*n));
+    }
+    println!(
+        "prompt parameters:            {:>12}",
+        thousands(counts.prompt)
+    );
+    println!(
+        "trainable, foundation stage:  {:>12}",
+        thousands(counts.trainable_foundation)
+    );
+    println!(
+        "trainable, prompt stage:      {:>12}",
+        thousands(counts.trainable_prompt)
+    );
+    println!(
+        "BatchNorm buffers:            {:>12}",
+        thousands(counts.buffers)
+    );
+    println!(
+        "forward (batch 1): {:.2} GFLOP = {:.2} GMAC (patch embed {:.2}, blocks {:.2}, prompts {:.2}, head {:.2})",
+        cost.flops() as f64 / 1e9,
+        cost.macs() as f64 / 1e9,
+        cost.patch_embed as f64 / 1e9,
+        cost.blocks as f64 / 1e9,
+        cost.prompts as f64 / 1e9,
+        cost.head as f64 / 1e9
+    );
+    if let Some(w) = &args.weights {
+        println!("weights: {} loads into this model", w.display());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct ForwardArgs {
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Checkpoint: safetensors or the authors' .pth/.pth.tar.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// safetensors file with `input.template` (B,3,Ht,Wt) and `input.search` (B,3,Hs,Ws), already normalised.
+    #[arg(long)]
+    pub inputs: PathBuf,
+    /// Where to write the outputs (safetensors, names as in the reference files).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Compare every output with the tensor of the same name in this file and print the max differences.
+    #[arg(long)]
+    pub compare: Option<PathBuf>,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_deref())?;
+    let dev = device(&args.device)?;
+    let model = load_model(&cfg.model, &args.weights, &dev)?;
+    let inputs = candle_core::safetensors::load(&args.inputs, &dev)
+        .with_context(|| format!("reading inputs {}", args.inputs.display()))?;
+    let get = |name: &str| -> anyhow::Result<Tensor> {
+        let t = inputs
+            .get(name)
+            .with_context(|| format!("{}: no tensor `{name}`", args.inputs.display()))?;
+        Ok(t.to_dtype(candle_core::DType::F32)?)
+    };
+    let template = get("input.template")?;
+    let search = get("input.search")?;
+    let m = &cfg.model;
+    let expect = |t: &Tensor, size: usize, what: &str| -> anyhow::Result<()> {
+        let d = t.dims();
+        anyhow::ensure!(
+            d.len() == 4 && d[1] == 3 && d[2] == size && d[3] == size,
+            "{}: `input.{what}` has shape {d:?}, the config expects (B, 3, {size}, {size})",
+            args.inputs.display()
+        );
+        Ok(())
+    };
+    expect(&template, m.template_size, "template")?;
+    expect(&search, m.search_size, "search")?;
+    let options = ForwardOptions {
+        record_blocks: true,
+        ..Default::default()
+    };
+    let out = model.forward_with(&template, &search, &options)?;
+    let mut outputs: HashMap<String, Tensor> = HashMap::new();
+    outputs.insert("output.pred_boxes".into(), out.pred_boxes.clone());
+    outputs.insert("output.backbone_out".into(), out.backbone_out.clone());
+    outputs.insert("output.score_map_tl".into(), out.score_map_tl.clone());
+    outputs.insert("output.score_map_br".into(), out.score_map_br.clone());
+    for (i, t) in out.blocks.inputs.iter().enumerate() {
+        outputs.insert(format!("output.block_in.{i}"), t.clone());
+    }
+    for (i, t) in out.blocks.outputs.iter().enumerate() {
+        outputs.insert(format!("output.block_out.{i}"), t.clone());
+    }
+    let outputs: HashMap<String, Tensor> = outputs
+        .into_iter()
+        .map(|(k, v)| Ok((k, v.to_device(&candle_core::Device::Cpu)?)))
+        .collect::<anyhow::Result<_>>()?;
+    save_tensors(&outputs, &args.out)?;
+    let boxes = out.pred_boxes.flatten_all()?.to_vec1::<f32>()?;
+    println!("pred_boxes (cx, cy, w, h, normalised): {boxes:?}");
+    println!("wrote {} tensors to {}", outputs.len(), args.out.display());
+    if let Some(reference) = &args.compare {
+        let theirs = candle_core::safetensors::load(reference, &candle_core::Device::Cpu)
+            .with_context(|| format!("reading {}", reference.display()))?;
+        let mut names: Vec<&String> = outputs.keys().collect();
+        names.sort();
+        println!("{:<24} {:>12} {:>12}", "tensor", "max |diff|", "max |ref|");
+        for name in names {
+            match theirs.get(name) {
+                Some(r) if r.dims() == outputs[name].dims() => {
+                    let r = r.to_dtype(candle_core::DType::F32)?;
+                    let diff = (&outputs[name] - &r)?
+                        .abs()?
+                        .flatten_all()?
+                        .max(0)?
+                        .to_scalar::<f32>()?;
+                    let scale = r.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                    println!("{name:<24} {diff:>12.3e} {scale:>12.3e}");
+                }
+                Some(r) => println!(
+                    "{name:<24} shape {:?} vs ours {:?}",
+                    r.dims(),
+                    outputs[name].dims()
+                ),
+                None => println!("{name:<24} (not in {})", reference.display()),
+            }
+        }
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct ConvertArgs {
+    /// An official .pth/.pth.tar checkpoint (the `net` dict is taken) or any readable checkpoint.
+    #[arg(long)]
+    pub weights: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also check the result against this model configuration.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
+    let n = convert_to_safetensors(&args.weights, &args.out)?;
+    let dtypes: std::collections::BTreeSet<String> = read_tensors(&args.out)?
+        .values()
+        .map(|t| format!("{:?}", t.dtype()))
+        .collect();
+    println!(
+        "wrote {n} tensors ({}) to {}",
+        dtypes.into_iter().collect::<Vec<_>>().join(", "),
+        args.out.display()
+    );
+    if let Some(c) = &args.config {
+        let cfg = load_config(Some(c))?;
+        load_model(&cfg.model, &args.out, &candle_core::Device::Cpu)?;
+        println!("checked: loads into the model of {}", c.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,139 @@
+//! BDD100K-Night: single-image samples, one per box over 50 px on both sides, from night-time images.
+//!
+//! Two layouts: the official release `<root>/images/100k/{train,val}/<name>.jpg` with
+//! `<root>/labels/bdd100k_labels_images_{train,val}.json`, keeping images whose `attributes.timeofday` is
+//! `night`; or the authors' `<root>/images/<name>` with a pre-filtered `<root>/annotations/bdd100k_night.json`.
+//! Lane and drivable-area labels carry `poly2d` instead of `box2d` and are not boxes.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+use super::{image_sample, read_text, Dataset, LoadReport};
+use crate::error::{DataError, Result};
+
+/// Boxes must be larger than this on both sides.
+pub const BDD_MIN_SIDE: f64 = 50.0;
+
+#[derive(Deserialize)]
+pub(crate) struct LabelledImage {
+    pub name: String,
+    #[serde(default)]
+    pub attributes: Option<Attributes>,
+    #[serde(default)]
+    pub labels: Option<Vec<Label>>,
+}
+
+#[derive(Deserialize)]
+pub(crate) struct Attributes {
+    #[serde(default)]
+    pub timeofday: Option<String>,
+}
+
+#[derive(Deserialize)]
+pub(crate) struct Label {
+    #[serde(default)]
+    pub box2d: Option<Box2d>,
+}
+
+#[derive(Deserialize, Clone, Copy)]
+pub(crate) struct Box2d {
+    pub x1: f64,
+    pub y1: f64,
+    pub x2: f64,
+    pub y2: f64,
+}
+
+/// Loads BDD100K night boxes. `split` selects `train` (default) or `val` in the official layout.
+pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
+    let split = split.unwrap_or("train");
+    if split != "train" && split != "val" {
+        return Err(DataError::Config(format!(
+            "unknown BDD100K split {split:?}: use train or val"
+        )));
+    }
+    let official = root
+        .join("labels")
+        .join(format!("bdd100k_labels_images_{split}.json"));
+    let authors = root.join("annotations").join("bdd100k_night.json");
+    let (labels_path, image_dir, prefiltered) = if official.is_file() {
+        (
+            official,
+            root.join("images").join("100k").join(split),
+            false,
+        )
+    } else if authors.is_file() {
+        (authors, root.join("images"), true)
+    } else {
+        return Err(DataError::format(
+            root,
+            format!(
+                "no BDD100K labels: looked for {} (official layout) and {} (authors' layout)",
+                official.display(),
+                authors.display()
+            ),
+        ));
+    };
+    let text = read_text(&labels_path)?;
+    let images: Vec<LabelledImage> = serde_json::from_str(&text).map_err(|e| {
+        DataError::parse(
+            &labels_path,
+            e.line(),
+            format!("not a BDD100K label list: {e}"),
+        )
+    })?;
+    let mut report = LoadReport::default();
+    let mut sequences = Vec::new();
+    for img in images {
+        let night = img
+            .attributes
+            .as_ref()
+            .and_then(|a| a.timeofday.as_deref())
+            .map(|t| t == "night");
+        match night {
+            Some(true) => {}
+            None if prefiltered => {}
+            _ => continue,
+        }
+        let path = image_dir.join(&img.name);
+        let labels = img.labels.unwrap_or_default();
+        if labels.iter().all(|l| l.box2d.is_none()) {
+            continue;
+        }
+        if !path.is_file() {
+            report.skip("missing image", || path.display().to_string());
+            continue;
+        }
+        let path: Arc<PathBuf> = Arc::new(path);
+        for (k, label) in labels.iter().enumerate() {
+            let Some(b) = label.box2d else {
+                continue;
+            };
+            let bbox = [b.x1, b.y1, b.x2 - b.x1, b.y2 - b.y1];
+            if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
+                report.skip("NaN or negative box", || {
+                    format!("{}: {} label {k}", labels_path.display(), img.name)
+                });
+                continue;
+            }
+            if bbox[2] <= BDD_MIN_SIDE || bbox[3] <= BDD_MIN_SIDE {
+                report.skip("box 50 px or less on a side", || {
+                    format!("{} label {k}: {:.0}x{:.0}", img.name, bbox[2], bbox[3])
+                });
+                continue;
+            }
+            sequences.push(image_sample(
+                format!("{}#{k}", img.name),
+                path.clone(),
+                bbox,
+            ));
+        }
+    }
+    Ok(Dataset {
+        name: "bdd100k-night".into(),
+        is_video: false,
+        sequences,
+        report,
+    })
+}

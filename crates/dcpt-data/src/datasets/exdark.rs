@@ -1,0 +1,99 @@
+//! ExDark: `<root>/ExDark/<Class>/<image>` with per-image annotation files
+//! `<root>/ExDark_Annno/<Class>/<image>.txt` (the release's own spelling; any folder whose name starts with
+//! `ExDark_Ann` is accepted). Each file starts with a `% bbGt` header, then one `<class> left top width height
+//! …` row per object. One single-image sample per box.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use super::{fields, image_sample, read_text, require_dir, sub_dirs, Dataset, LoadReport};
+use crate::error::{DataError, Result};
+
+pub fn load_exdark(root: &Path) -> Result<Dataset> {
+    require_dir(root, "the ExDark root")?;
+    let ann_root = sub_dirs(root)?
+        .into_iter()
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.to_ascii_lowercase().starts_with("exdark_ann"))
+        })
+        .ok_or_else(|| {
+            DataError::format(
+                root,
+                "no annotation folder (expected ExDark_Annno/ beside ExDark/)",
+            )
+        })?;
+    let image_root = if root.join("ExDark").is_dir() {
+        root.join("ExDark")
+    } else {
+        root.to_path_buf()
+    };
+    let mut report = LoadReport::default();
+    let mut sequences = Vec::new();
+    let mut ann_files = Vec::new();
+    for class_dir in sub_dirs(&ann_root)? {
+        let rd = std::fs::read_dir(&class_dir).map_err(|e| DataError::io(&class_dir, e))?;
+        let mut files: Vec<PathBuf> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "txt"))
+            .collect();
+        files.sort();
+        ann_files.extend(files);
+    }
+    for ann in ann_files {
+        let Ok(rel) = ann.strip_prefix(&ann_root) else {
+            continue;
+        };
+        let image = image_root.join(rel.with_extension(""));
+        if !image.is_file() {
+            report.skip("missing image", || {
+                format!("{} (annotated in {})", image.display(), ann.display())
+            });
+            continue;
+        }
+        let image = Arc::new(image);
+        let text = read_text(&ann)?;
+        for (i, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() || line.starts_with('%') {
+                continue;
+            }
+            let vals: Vec<&str> = fields(line).collect();
+            let parsed: Option<Vec<f64>> = vals
+                .get(1..5)
+                .map(|v| v.iter().filter_map(|s| s.parse::<f64>().ok()).collect());
+            let bbox = match parsed {
+                Some(v) if v.len() == 4 => [v[0], v[1], v[2], v[3]],
+                _ => {
+                    report.skip("malformed box row", || {
+                        format!(
+                            "{}:{}: expected <class> left top width height, found {line:?}",
+                            ann.display(),
+                            i + 1
+                        )
+                    });
+                    continue;
+                }
+            };
+            if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
+                report.skip("NaN or negative box", || {
+                    format!("{}:{}: {bbox:?}", ann.display(), i + 1)
+                });
+                continue;
+            }
+            sequences.push(image_sample(
+                format!("{}#{}", rel.display(), i + 1),
+                image.clone(),
+                bbox,
+            ));
+        }
+    }
+    Ok(Dataset {
+        name: "exdark".into(),
+        is_video: false,
+        sequences,
+        report,
+    })
+}

@@ -1,0 +1,285 @@
+//! Scoring result folders of several trackers on one benchmark (pytracking's analysis step), and the tables and
+//! JSON written from the scores.
+
+use std::collections::BTreeMap;
+
+use serde_json::{json, Map, Value};
+
+use crate::benchmarks::{Attributes, Benchmark};
+use crate::error::{EvalError, Result};
+use crate::measures::{sequence_errors, BoxXywh, Curves, MeasureError, Scores};
+use crate::results::ResultDir;
+
+/// One tracker's scores on a benchmark.
+#[derive(Debug, Clone)]
+pub struct TrackerReport {
+    pub name: String,
+    /// Curves averaged over sequences, as fractions.
+    pub curves: Curves,
+    pub scores: Scores,
+    /// Frames per second over the sequences that have time files (`None` when none has).
+    pub fps: Option<f64>,
+    /// Per-sequence curves (fractions), in the benchmark's sequence order.
+    pub sequence_curves: BTreeMap<String, Curves>,
+}
+
+/// Scores of several trackers on one benchmark.
+#[derive(Debug, Clone)]
+pub struct Report {
+    pub benchmark: String,
+    pub sequences: Vec<String>,
+    /// In the order the trackers were given.
+    pub trackers: Vec<TrackerReport>,
+}
+
+fn with_row_context(
+    err: MeasureError,
+    pred_path: &std::path::Path,
+    anno_path: &std::path::Path,
+) -> EvalError {
+    match err {
+        MeasureError::NanPrediction { row } | MeasureError::NegativeSize { row } => {
+            EvalError::Parse {
+                path: pred_path.to_path_buf(),
+                line: row + 1,
+                message: err.to_string(),
+            }
+        }
+        MeasureError::EmptyPrediction => EvalError::BadFile {
+            path: pred_path.to_path_buf(),
+            message: err.to_string(),
+        },
+        MeasureError::NanAnnotation { row } => EvalError::Parse {
+            path: anno_path.to_path_buf(),
+            line: row + 1,
+            message: err.to_string(),
+        },
+        MeasureError::EmptyAnnotation => EvalError::BadFile {
+            path: anno_path.to_path_buf(),
+            message: err.to_string(),
+        },
+        MeasureError::NanOverlap { row } => EvalError::Parse {
+            path: pred_path.to_path_buf(),
+            line: row + 1,
+            message: format!("{err} against {}", anno_path.display()),
+        },
+    }
+}
+
+/// Score tracker result folders against the benchmark's annotations. A tracker missing a sequence's results is
+/// an error naming the file (a partial average would not be comparable with the papers').
+pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Report> {
+    if bench.sequences.is_empty() {
+        return Err(EvalError::Invalid(format!(
+            "{} at {} has no sequences",
+            bench.kind.title(),
+            bench.root.display()
+        )));
+    }
+    let kind = bench.kind.dataset_kind();
+    let mut annos: Vec<(String, std::path::PathBuf, Vec<BoxXywh>)> =
+        Vec::with_capacity(bench.sequences.len());
+    for seq in &bench.sequences {
+        annos.push((
+            seq.name.clone(),
+            seq.anno_path.clone(),
+            bench.annotation(seq)?,
+        ));
+    }
+    let mut reports = Vec::with_capacity(trackers.len());
+    for tracker in trackers {
+        let mut sequence_curves = BTreeMap::new();
+        let mut ordered = Vec::with_capacity(annos.len());
+        let (mut frames, mut seconds) = (0usize, 0.0f64);
+        for (name, anno_path, anno) in &annos {
+            let pred_path = tracker.boxes_path(name);
+            if !pred_path.is_file() {
+                return Err(EvalError::BadFile {
+                    path: pred_path,
+                    message: format!(
+                        "tracker {} has no result for sequence {name}",
+                        tracker.name()
+                    ),
+                });
+            }
+            let pred = tracker.read_boxes(name)?;
+            let errors = sequence_errors(&pred, anno, kind)
+                .map_err(|e| with_row_context(e, &pred_path, anno_path))?;
+            let curves = Curves::from_errors(&errors);
+            ordered.push(curves.clone());
+            sequence_curves.insert(name.clone(), curves);
+            if let Some(times) = tracker.read_times(name)? {
+                frames += times.len();
+                seconds += times.iter().sum::<f64>();
+            }
+        }
+        let curves = Curves::mean(&ordered).expect("at least one sequence");
+        let scores = curves.scores();
+        let fps = (frames > 0 && seconds > 0.0).then(|| frames as f64 / seconds);
+        reports.push(TrackerReport {
+            name: tracker.name(),
+            curves,
+            scores,
+            fps,
+            sequence_curves,
+        });
+    }
+    Ok(Report {
+        benchmark: bench.kind.title().to_string(),
+        sequences: annos.into_iter().map(|(n, _, _)| n).collect(),
+        trackers: reports,
+    })
+}
+
+fn scores_json(s: &Scores) -> Value {
+    json!({
+        "success_auc": s.success_auc,
+        "precision_20px": s.precision_20px,
+        "norm_precision_0.2": s.norm_precision_02,
+    })
+}
+
+impl Report {
+    /// `{"trackers": {name: {scores, curves in percent, fps}}, "sequences": {seq: {name: {scores}}}}`.
+    pub fn to_json(&self) -> Value {
+        let mut trackers = Map::new();
+        for t in &self.trackers {
+            let pct = t.curves.percent();
+            let mut entry = scores_json(&t.scores);
+            if let Value::Object(m) = &mut entry {
+                m.insert("success_curve".into(), json!(pct.success));
+                m.insert("precision_curve".into(), json!(pct.precision));
+                m.insert("norm_precision_curve".into(), json!(pct.norm_precision));
+                m.insert("fps".into(), json!(t.fps));
+            }
+            trackers.insert(t.name.clone(), entry);
+        }
+        let mut sequences = Map::new();
+        for seq in &self.sequences {
+            let mut per = Map::new();
+            for t in &self.trackers {
+                if let Some(c) = t.sequence_curves.get(seq) {
+                    per.insert(t.name.clone(), scores_json(&c.scores()));
+                }
+            }
+            sequences.insert(seq.clone(), Value::Object(per));
+        }
+        json!({ "benchmark": self.benchmark, "trackers": trackers, "sequences": sequences })
+    }
+
+    /// Trackers ordered by success AUC, best first (the order of the papers' tables and legends).
+    pub fn ranked(&self) -> Vec<&TrackerReport> {
+        let mut v: Vec<&TrackerReport> = self.trackers.iter().collect();
+        v.sort_by(|a, b| b.scores.success_auc.total_cmp(&a.scores.success_auc));
+        v
+    }
+
+    /// A markdown table (aligned, so it reads in a terminal too).
+    pub fn markdown_table(&self) -> String {
+        let header = [
+            "Tracker",
+            "Success AUC",
+            "Precision @20px",
+            "Norm. precision @0.2",
+            "FPS",
+        ];
+        let rows: Vec<[String; 5]> = self
+            .ranked()
+            .into_iter()
+            .map(|t| {
+                [
+                    t.name.clone(),
+                    format!("{:.2}", t.scores.success_auc),
+                    format!("{:.2}", t.scores.precision_20px),
+                    format!("{:.2}", t.scores.norm_precision_02),
+                    t.fps
+                        .map(|f| format!("{f:.1}"))
+                        .unwrap_or_else(|| "—".into()),
+                ]
+            })
+            .collect();
+        let mut widths: Vec<usize> = header.iter().map(|h| h.chars().count()).collect();
+        for r in &rows {
+            for (w, c) in widths.iter_mut().zip(r) {
+                *w = (*w).max(c.chars().count());
+            }
+        }
+        let line = |cells: Vec<String>| {
+            let padded: Vec<String> = cells
+                .iter()
+                .zip(&widths)
+                .enumerate()
+                .map(|(i, (c, w))| {
+                    let pad = w - c.chars().count();
+                    if i == 0 {
+                        format!("{c}{}", " ".repeat(pad))
+                    } else {
+                        format!("{}{c}", " ".repeat(pad))
+                    }
+                })
+                .collect();
+            format!("| {} |\n", padded.join(" | "))
+        };
+        let mut out = format!(
+            "{} ({} sequences)\n\n",
+            self.benchmark,
+            self.sequences.len()
+        );
+        out += &line(header.iter().map(|s| s.to_string()).collect());
+        let rule: Vec<String> = widths
+            .iter()
+            .enumerate()
+            .map(|(i, w)| {
+                if i == 0 {
+                    "-".repeat(*w)
+                } else {
+                    format!("{}:", "-".repeat(w - 1))
+                }
+            })
+            .collect();
+        out += &format!("| {} |\n", rule.join(" | "));
+        for r in rows {
+            out += &line(r.to_vec());
+        }
+        out
+    }
+
+    /// For each attribute with at least one sequence in this report: its name, sequence count and every
+    /// tracker's mean curves over those sequences.
+    pub fn attribute_curves(
+        &self,
+        attrs: &Attributes,
+    ) -> Vec<(String, usize, Vec<(String, Curves)>)> {
+        let mut out = Vec::new();
+        for (i, name) in attrs.names.iter().enumerate() {
+            let seqs: Vec<&String> = self
+                .sequences
+                .iter()
+                .filter(|s| {
+                    attrs
+                        .flags
+                        .get(*s)
+                        .and_then(|f| f.get(i))
+                        .copied()
+                        .unwrap_or(false)
+                })
+                .collect();
+            if seqs.is_empty() {
+                continue;
+            }
+            let per_tracker = self
+                .trackers
+                .iter()
+                .filter_map(|t| {
+                    let cs: Vec<Curves> = seqs
+                        .iter()
+                        .filter_map(|s| t.sequence_curves.get(*s).cloned())
+                        .collect();
+                    Curves::mean(&cs).map(|c| (t.name.clone(), c))
+                })
+                .collect();
+            out.push((name.clone(), seqs.len(), per_tracker));
+        }
+        out
+    }
+}

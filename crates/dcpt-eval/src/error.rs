@@ -1,0 +1,64 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong while loading benchmarks, scoring results, tracking or plotting.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+
+    /// A text file with a bad line; `line` is 1-based.
+    #[error("{}:{line}: {message}", path.display())]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+
+    /// A file whose content is wrong as a whole (empty, inconsistent lengths, ...).
+    #[error("{}: {message}", path.display())]
+    BadFile { path: PathBuf, message: String },
+
+    /// No known directory layout fits a benchmark root.
+    #[error("no {benchmark} layout found under {}; looked for:\n  {}", root.display(), looked_for.join("\n  "))]
+    Layout {
+        benchmark: String,
+        root: PathBuf,
+        looked_for: Vec<String>,
+    },
+
+    #[error("{0}")]
+    Invalid(String),
+
+    #[error("{}: {source}", path.display())]
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+
+    #[error("plot {}: {message}", path.display())]
+    Plot { path: PathBuf, message: String },
+
+    #[error(transparent)]
+    Data(#[from] dcpt_data::DataError),
+
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+
+    /// An error raised by a box predictor implemented outside this crate (the model adapter).
+    #[error("predictor: {0}")]
+    Predictor(String),
+}
+
+pub type Result<T> = std::result::Result<T, EvalError>;
+
+impl EvalError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

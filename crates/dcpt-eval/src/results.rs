@@ -1,0 +1,182 @@
+//! Box text files (annotations and tracker results) and per-frame time files, read with line-precise errors and
+//! written atomically so that an interrupted run never leaves a half-written result behind.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::error::{EvalError, Result};
+use crate::measures::BoxXywh;
+
+/// Parse `x,y,w,h` rows separated by commas, tabs or spaces (any mix); blank lines are skipped, `nan` is read as
+/// NaN. `path` is only used in error messages.
+pub fn parse_boxes(text: &str, path: &Path) -> Result<Vec<BoxXywh>> {
+    let mut boxes = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line
+            .split(|c: char| c == ',' || c == ';' || c.is_whitespace())
+            .filter(|f| !f.is_empty())
+            .collect();
+        if fields.len() != 4 {
+            return Err(EvalError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message: format!(
+                    "expected 4 numbers x,y,w,h, found {} field(s): {line:?}",
+                    fields.len()
+                ),
+            });
+        }
+        let mut b = [0.0; 4];
+        for (slot, field) in b.iter_mut().zip(&fields) {
+            *slot = field.parse::<f64>().map_err(|_| EvalError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message: format!("{field:?} is not a number"),
+            })?;
+        }
+        boxes.push(b);
+    }
+    Ok(boxes)
+}
+
+/// Read a box file; an empty file (no rows) is an error.
+pub fn read_boxes(path: &Path) -> Result<Vec<BoxXywh>> {
+    let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+    let boxes = parse_boxes(&text, path)?;
+    if boxes.is_empty() {
+        return Err(EvalError::BadFile {
+            path: path.to_path_buf(),
+            message: "no boxes in file (empty)".into(),
+        });
+    }
+    Ok(boxes)
+}
+
+/// Read a per-frame time file (one number of seconds a line).
+pub fn read_times(path: &Path) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+    let mut times = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let t = line
+            .parse::<f64>()
+            .ok()
+            .filter(|t| t.is_finite() && *t >= 0.0)
+            .ok_or_else(|| EvalError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message: format!("expected a time in seconds (≥ 0), found {line:?}"),
+            })?;
+        times.push(t);
+    }
+    Ok(times)
+}
+
+/// Write `contents` to `path` through a temporary file in the same directory and a rename, so readers see either
+/// the old file or the whole new one.
+pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| EvalError::io(&dir, e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(contents)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(EvalError::io(path, e));
+    }
+    Ok(())
+}
+
+/// Format boxes as `x,y,w,h` lines. Values keep the tracker's f32 precision (shortest round-trip form); pytracking
+/// truncates to integers, which is why scores of its files can differ from ours in the last decimals.
+pub fn format_boxes(boxes: &[BoxXywh]) -> String {
+    let mut s = String::with_capacity(boxes.len() * 32);
+    for b in boxes {
+        s.push_str(&format!(
+            "{},{},{},{}\n",
+            b[0] as f32, b[1] as f32, b[2] as f32, b[3] as f32
+        ));
+    }
+    s
+}
+
+pub fn format_times(times: &[f64]) -> String {
+    let mut s = String::with_capacity(times.len() * 12);
+    for t in times {
+        s.push_str(&format!("{t:.6}\n"));
+    }
+    s
+}
+
+/// The result folder of one tracker: `<dir>/<seq>.txt` and `<dir>/<seq>_time.txt`.
+#[derive(Debug, Clone)]
+pub struct ResultDir {
+    pub dir: PathBuf,
+}
+
+impl ResultDir {
+    pub fn new(dir: impl Into<PathBuf>) -> Self {
+        Self { dir: dir.into() }
+    }
+
+    /// The tracker's name: the folder's last component.
+    pub fn name(&self) -> String {
+        self.dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| self.dir.display().to_string())
+    }
+
+    pub fn boxes_path(&self, seq: &str) -> PathBuf {
+        self.dir.join(format!("{seq}.txt"))
+    }
+
+    pub fn times_path(&self, seq: &str) -> PathBuf {
+        self.dir.join(format!("{seq}_time.txt"))
+    }
+
+    /// A sequence is done when its boxes file exists: it is written last and atomically, so its presence means
+    /// the run of that sequence finished.
+    pub fn is_done(&self, seq: &str) -> bool {
+        self.boxes_path(seq).is_file()
+    }
+
+    /// Write one sequence's results: the time file first, then the boxes file (the completion marker).
+    pub fn write_sequence(&self, seq: &str, boxes: &[BoxXywh], times: &[f64]) -> Result<()> {
+        write_atomic(&self.times_path(seq), format_times(times).as_bytes())?;
+        write_atomic(&self.boxes_path(seq), format_boxes(boxes).as_bytes())
+    }
+
+    pub fn read_boxes(&self, seq: &str) -> Result<Vec<BoxXywh>> {
+        read_boxes(&self.boxes_path(seq))
+    }
+
+    /// Per-frame times, or `None` when the tracker's folder has no time file for the sequence (downloaded
+    /// results often come without).
+    pub fn read_times(&self, seq: &str) -> Result<Option<Vec<f64>>> {
+        let p = self.times_path(seq);
+        if p.is_file() {
+            read_times(&p).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+}

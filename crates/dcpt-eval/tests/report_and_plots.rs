@@ -1,0 +1,122 @@
+//! Tables, JSON and plots written from the reference benchmark's scores.
+
+use std::path::PathBuf;
+
+use dcpt_eval::plots::write_plots;
+use dcpt_eval::{score_trackers, Benchmark, BenchmarkKind, ResultDir};
+
+fn metrics_dir() -> PathBuf {
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../shared/reference/metrics"
+    ));
+    assert!(
+        dir.join("anno").is_dir(),
+        "reference metrics missing at {}",
+        dir.display()
+    );
+    dir
+}
+
+fn report() -> dcpt_eval::Report {
+    let dir = metrics_dir();
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &dir, false).expect("open");
+    score_trackers(
+        &bench,
+        &[
+            ResultDir::new(dir.join("results/alpha")),
+            ResultDir::new(dir.join("results/beta")),
+        ],
+    )
+    .expect("score")
+}
+
+#[test]
+fn markdown_table_ranks_by_success() {
+    let table = report().markdown_table();
+    let alpha = table.find("| alpha").expect("alpha row");
+    let beta = table.find("| beta").expect("beta row");
+    assert!(
+        alpha < beta,
+        "alpha (70.61) ranks above beta (41.86):\n{table}"
+    );
+    assert!(
+        table.contains("70.61") && table.contains("100.00") && table.contains("83.05"),
+        "{table}"
+    );
+    assert!(
+        table.contains("41.86") && table.contains("75.10") && table.contains("26.52"),
+        "{table}"
+    );
+}
+
+#[test]
+fn json_has_the_documented_shape() {
+    let json = report().to_json();
+    let alpha = &json["trackers"]["alpha"];
+    for key in ["success_auc", "precision_20px", "norm_precision_0.2"] {
+        assert!(alpha[key].is_f64(), "{key}");
+    }
+    assert_eq!(alpha["success_curve"].as_array().map(Vec::len), Some(21));
+    assert_eq!(alpha["precision_curve"].as_array().map(Vec::len), Some(51));
+    assert_eq!(
+        alpha["norm_precision_curve"].as_array().map(Vec::len),
+        Some(51)
+    );
+    assert!(json["sequences"]["seq3"]["beta"]["success_auc"].is_f64());
+}
+
+/// Count pixels that are clearly not background inside a region.
+fn dark_pixels(img: &image::RgbImage, x0: u32, y0: u32, x1: u32, y1: u32) -> usize {
+    let mut n = 0;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let p = img.get_pixel(x, y);
+            if p[0] < 100 && p[1] < 100 && p[2] < 100 {
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+#[test]
+fn plots_are_written_with_text_and_curves() {
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dcpt_eval_plots");
+    let _ = std::fs::remove_dir_all(&out);
+    let written = write_plots(&report(), None, &out).expect("plots");
+    assert_eq!(written.len(), 6);
+    for stem in ["success", "precision", "norm_precision"] {
+        let img = image::open(out.join(format!("{stem}.png")))
+            .expect("png")
+            .to_rgb8();
+        let (w, h) = img.dimensions();
+        // The title band holds rendered text (dark glyph pixels); the plot area holds the red best curve.
+        assert!(
+            dark_pixels(&img, 0, 0, w, 40) > 200,
+            "{stem}: no title text"
+        );
+        let red = img
+            .pixels()
+            .filter(|p| p[0] > 200 && p[1] < 60 && p[2] < 60)
+            .count();
+        assert!(
+            red > 300,
+            "{stem}: no curve of the best tracker ({red} red pixels)"
+        );
+        assert!(
+            dark_pixels(&img, 0, h - 50, w, h) > 100,
+            "{stem}: no x-axis label"
+        );
+        let svg = std::fs::read_to_string(out.join(format!("{stem}.svg"))).expect("svg");
+        assert!(
+            svg.contains("alpha [") && svg.contains("beta ["),
+            "{stem}: legend entries"
+        );
+    }
+    let svg = std::fs::read_to_string(out.join("success.svg")).expect("svg");
+    assert!(
+        svg.contains("alpha [0.706]") && svg.contains("beta [0.419]"),
+        "legend holds the AUC"
+    );
+}

@@ -1,0 +1,263 @@
+//! Parameter counts, positional-embedding resampling, checkpoint round trips and loading errors.
+
+mod common;
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use common::{config, max_abs_diff, reference_dir};
+use dcpt_model::checkpoint::{expected_tensors, read_tensors, save_tensors};
+use dcpt_model::params::{count_parameters, forward_cost, is_trainable, lr_multiplier};
+use dcpt_model::{load_model, ModelError, Stage};
+
+#[test]
+fn paper_config_parameter_counts() {
+    let cfg = config("dcpt-vitb-256.toml");
+    let specs = expected_tensors(&cfg.model).unwrap();
+    assert_eq!(
+        specs.len(),
+        765,
+        "the official depth-12 key set has 765 entries"
+    );
+    let counts = count_parameters(&specs);
+    assert_eq!(counts.total, 93_981_725);
+    assert_eq!(counts.prompt, 3_030_683);
+    assert_eq!(counts.trainable_prompt, 3_030_683);
+    assert_eq!(counts.per_module["backbone.patch_embed_prompt"], 590_592);
+    // The forward never reads cls_token, pos_embed or patch_embed_prompt.
+    assert_eq!(
+        counts.trainable_foundation,
+        93_981_725 - 590_592 - 768 - 197 * 768
+    );
+}
+
+#[test]
+fn paper_config_flops() {
+    let cfg = config("dcpt-vitb-256.toml");
+    let cost = forward_cost(&cfg.model);
+    // 62.6 GFLOP in the paper's profile includes the template prompt the authors compute and discard
+    // (0.38 GFLOP); we do not compute it.
+    let gflops = cost.flops() as f64 / 1e9;
+    assert!((gflops - 62.25).abs() < 0.01, "{gflops}");
+    let base = forward_cost(&dcpt_model::ModelConfig {
+        prompt: dcpt_model::PromptConfig {
+            dcp: false,
+            ..Default::default()
+        },
+        ..cfg.model.clone()
+    });
+    assert_eq!(base.prompts, 0);
+}
+
+#[test]
+fn base_config_has_no_prompt_tensors() {
+    let mut cfg = config("dcpt-vitb-256.toml").model;
+    cfg.prompt.dcp = false;
+    let specs = expected_tensors(&cfg).unwrap();
+    assert!(specs.iter().all(|s| !s.name.contains("prompt")));
+    assert_eq!(
+        count_parameters(&specs).total,
+        93_981_725 - 590_592 - 3_030_683
+    );
+}
+
+#[test]
+fn stage_trainability() {
+    assert!(is_trainable(
+        Stage::Prompt,
+        "backbone.prompt_blocks.3.conv0.weight"
+    ));
+    assert!(is_trainable(
+        Stage::Prompt,
+        "backbone.prompt_feature_gates.0.gate_logit"
+    ));
+    assert!(!is_trainable(
+        Stage::Prompt,
+        "backbone.blocks.0.attn.qkv.weight"
+    ));
+    assert!(!is_trainable(Stage::Prompt, "box_head.conv1_tl.0.weight"));
+    assert!(is_trainable(
+        Stage::Foundation,
+        "box_head.conv1_tl.0.weight"
+    ));
+    assert!(!is_trainable(
+        Stage::Foundation,
+        "box_head.conv1_tl.1.running_mean"
+    ));
+    assert!(!is_trainable(
+        Stage::Foundation,
+        "backbone.patch_embed_prompt.proj.weight"
+    ));
+    assert_eq!(
+        lr_multiplier(Stage::Foundation, "backbone.blocks.0.mlp.fc1.weight", 0.1),
+        0.1
+    );
+    assert_eq!(
+        lr_multiplier(Stage::Foundation, "box_head.conv5_tl.bias", 0.1),
+        1.0
+    );
+    assert_eq!(
+        lr_multiplier(Stage::Prompt, "backbone.prompt_norms.0.weight", 0.1),
+        1.0
+    );
+}
+
+#[test]
+fn pos_embed_bicubic_matches_reference() {
+    let dir = reference_dir();
+    let r = candle_core::safetensors::load(dir.join("pos_embed_interp.safetensors"), &Device::Cpu)
+        .unwrap();
+    let (z, x) =
+        dcpt_model::pos_embed::template_and_search_pos_embed(&r["pos_embed"], 8, 16, &Device::Cpu)
+            .unwrap();
+    let dz = max_abs_diff(&z, &r["pos_embed_z"]);
+    let dx = max_abs_diff(&x, &r["pos_embed_x"]);
+    println!("pos_embed_z max diff {dz:.3e}, pos_embed_x max diff {dx:.3e}");
+    assert!(dz < 1e-5 && dx < 1e-5, "z {dz} x {dx}");
+}
+
+fn reference_tensors() -> HashMap<String, Tensor> {
+    read_tensors(&reference_dir().join("dcpt_depth2_weights.safetensors"))
+        .unwrap()
+        .into_iter()
+        .collect()
+}
+
+fn write(tensors: &HashMap<String, Tensor>) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ckpt.safetensors");
+    save_tensors(tensors, &path).unwrap();
+    (dir, path)
+}
+
+#[test]
+fn missing_key_is_named() {
+    let cfg = config("reference-depth2.toml");
+    let mut t = reference_tensors();
+    t.remove("backbone.prompt_gates.0.gate_logit");
+    t.insert(
+        "backbone.extra.weight".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let (_d, path) = write(&t);
+    let err = load_model(&cfg.model, &path, &Device::Cpu).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, ModelError::KeyMismatch { .. }), "{msg}");
+    assert!(
+        msg.contains("backbone.prompt_gates.0.gate_logit") && msg.contains("backbone.extra.weight"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn wrong_shape_names_tensor_and_both_shapes() {
+    let cfg = config("reference-depth2.toml");
+    let mut t = reference_tensors();
+    t.insert(
+        "backbone.norm.weight".into(),
+        Tensor::zeros(767, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let (_d, path) = write(&t);
+    let msg = load_model(&cfg.model, &path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("backbone.norm.weight") && msg.contains("[767]") && msg.contains("[768]"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn truncated_and_foreign_files_are_errors() {
+    let cfg = config("reference-depth2.toml");
+    let dir = tempfile::tempdir().unwrap();
+    for (name, source) in [
+        ("weights.safetensors", "dcpt_depth2_weights.safetensors"),
+        ("official.pth.tar", "dcpt_depth2_official.pth.tar"),
+    ] {
+        let bytes = std::fs::read(reference_dir().join(source)).unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = load_model(&cfg.model, &path, &Device::Cpu).unwrap_err();
+        assert!(err.to_string().contains(name), "{err}");
+    }
+    let text = dir.path().join("notes.txt");
+    std::fs::write(&text, "this is not a checkpoint\n").unwrap();
+    let err = load_model(&cfg.model, &text, &Device::Cpu).unwrap_err();
+    assert!(matches!(err, ModelError::NotACheckpoint { .. }), "{err}");
+    let empty = dir.path().join("empty.pth");
+    std::fs::write(&empty, b"").unwrap();
+    assert!(load_model(&cfg.model, &empty, &Device::Cpu)
+        .unwrap_err()
+        .to_string()
+        .contains("empty"));
+    let err = load_model(&cfg.model, &dir.path().join("absent.pth"), &Device::Cpu).unwrap_err();
+    assert!(err.to_string().contains("absent.pth"), "{err}");
+}
+
+#[test]
+fn half_precision_files_load_and_convert() {
+    let t: HashMap<String, Tensor> = reference_tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            let v = if v.dtype() == DType::F16 {
+                v.to_dtype(DType::BF16).unwrap()
+            } else {
+                v
+            };
+            (k, v)
+        })
+        .collect();
+    let (_d, path) = write(&t);
+    let cfg = config("reference-depth2.toml");
+    load_model(&cfg.model, &path, &Device::Cpu).unwrap();
+}
+
+#[test]
+fn save_and_reload_gives_identical_outputs() {
+    let dir = reference_dir();
+    let cfg = config("reference-depth2.toml");
+    let device = Device::Cpu;
+    let original = load_model(
+        &cfg.model,
+        &dir.join("dcpt_depth2_official.pth.tar"),
+        &device,
+    )
+    .unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let converted = tmp.path().join("converted.safetensors");
+    dcpt_model::checkpoint::convert_to_safetensors(
+        &dir.join("dcpt_depth2_official.pth.tar"),
+        &converted,
+    )
+    .unwrap();
+    let reloaded = load_model(&cfg.model, &converted, &device).unwrap();
+    let io =
+        candle_core::safetensors::load(dir.join("dcpt_depth2_io.safetensors"), &device).unwrap();
+    let a = original
+        .forward(&io["input.template"], &io["input.search"])
+        .unwrap();
+    let b = reloaded
+        .forward(&io["input.template"], &io["input.search"])
+        .unwrap();
+    assert_eq!(max_abs_diff(&a.backbone_out, &b.backbone_out), 0.0);
+    assert_eq!(max_abs_diff(&a.pred_boxes, &b.pred_boxes), 0.0);
+    // The converted file keeps the full official key set, including the unused tensors.
+    assert_eq!(read_tensors(&converted).unwrap().len(), 185);
+}
+
+#[test]
+fn varmap_round_trip_keeps_every_tensor() {
+    let cfg = config("tiny.toml");
+    let (varmap, _model) =
+        dcpt_model::checkpoint::fresh_varmap_model(&cfg.model, &Device::Cpu).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("w.safetensors");
+    dcpt_model::checkpoint::save_varmap(&varmap, &path).unwrap();
+    let model = load_model(&cfg.model, &path, &Device::Cpu).unwrap();
+    let t = Tensor::zeros((2, 3, 64, 64), DType::F32, &Device::Cpu).unwrap();
+    let s = Tensor::ones((2, 3, 128, 128), DType::F32, &Device::Cpu).unwrap();
+    let out = model.forward(&t, &s).unwrap();
+    assert_eq!(out.pred_boxes.dims(), &[2, 1, 4]);
+    assert_eq!(out.score_map_tl.dims(), &[2, 1, 8, 8]);
+}

@@ -1,0 +1,17 @@
+//! Training of DCPT (SPEC §6): the box loss, an AdamW whose state is checkpointed, and the two-stage trainer
+//! (foundation on daytime data, then the darkness clue prompts on night data with the foundation frozen).
+//!
+//! The split follows pytracking/OSTrack: `loss` is the objective, `actor` runs the network and the objective on
+//! one batch, `optim` holds the optimiser, gradient clipping and the learning-rate schedule, `trainer` owns the
+//! loop, the run directory and its checkpoints.
+
+pub mod actor;
+pub mod error;
+pub mod io;
+pub mod loss;
+pub mod optim;
+
+pub use actor::{build_stage_model, Actor, TrainBatch};
+pub use error::{Result, TrainError};
+pub use loss::{box_loss, BoxLoss, LossValues, LossWeights};
+pub use optim::{clip_grad_norm, AdamW, AdamWConfig, StepDecay, TrainableParam};

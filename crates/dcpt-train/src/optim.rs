@@ -1,0 +1,514 @@
+//! AdamW with PyTorch semantics and checkpointable state, total-norm gradient clipping and the step-decay
+//! learning-rate schedule of SPEC §6.
+//!
+//! candle-nn has an AdamW, but its moments are private, so a run could not be resumed exactly; this one keeps
+//! `(exp_avg, exp_avg_sq, step)` per parameter and saves them as safetensors. Only the parameters it was built
+//! with get state — in the prompt stage that is the prompt parameters alone.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::Path;
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+use crate::io;
+
+/// Hyper-parameters other than the learning rate, which comes per step from the schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 1e-4,
+        }
+    }
+}
+
+/// A parameter the optimiser updates, at `lr_multiplier` times the scheduled learning rate.
+#[derive(Debug, Clone)]
+pub struct TrainableParam {
+    pub name: String,
+    pub var: Var,
+    pub lr_multiplier: f64,
+}
+
+#[derive(Debug)]
+struct Slot {
+    name: String,
+    var: Var,
+    lr_multiplier: f64,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    /// Steps this parameter was updated in; like PyTorch, a parameter without a gradient is skipped.
+    step: u64,
+}
+
+const FORMAT: &str = "dcpt-adamw-1";
+
+/// Decoupled-weight-decay Adam (`torch.optim.AdamW`, non-amsgrad): per parameter with gradient `g` and
+/// `lr = base_lr · multiplier`: `p ← p·(1 − lr·wd)`, `m ← β1·m + (1−β1)·g`, `v ← β2·v + (1−β2)·g²`,
+/// `p ← p − lr/(1−β1^t) · m / (√v/√(1−β2^t) + ε)`.
+#[derive(Debug)]
+pub struct AdamW {
+    config: AdamWConfig,
+    slots: Vec<Slot>,
+}
+
+impl AdamW {
+    pub fn new(params: Vec<TrainableParam>, config: AdamWConfig) -> Result<Self> {
+        let mut seen = BTreeSet::new();
+        let mut slots = Vec::with_capacity(params.len());
+        for p in params {
+            if !seen.insert(p.name.clone()) {
+                return Err(TrainError::Usage(format!(
+                    "parameter `{}` given to the optimiser twice",
+                    p.name
+                )));
+            }
+            if !p.var.dtype().is_float() {
+                return Err(TrainError::Usage(format!(
+                    "parameter `{}` has dtype {:?}; only floating-point tensors can be trained",
+                    p.name,
+                    p.var.dtype()
+                )));
+            }
+            let exp_avg = p.var.as_tensor().zeros_like()?;
+            let exp_avg_sq = p.var.as_tensor().zeros_like()?;
+            slots.push(Slot {
+                name: p.name,
+                var: p.var,
+                lr_multiplier: p.lr_multiplier,
+                exp_avg,
+                exp_avg_sq,
+                step: 0,
+            });
+        }
+        Ok(Self { config, slots })
+    }
+
+    pub fn config(&self) -> &AdamWConfig {
+        &self.config
+    }
+
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// Names of the parameters with optimiser state, in the order gradients are given.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.slots.iter().map(|s| s.name.as_str())
+    }
+
+    /// The number of elements the optimiser trains.
+    pub fn trainable_elements(&self) -> usize {
+        self.slots.iter().map(|s| s.var.elem_count()).sum()
+    }
+
+    pub fn var(&self, index: usize) -> Option<&Var> {
+        self.slots.get(index).map(|s| &s.var)
+    }
+
+    /// The gradients of the optimiser's parameters, aligned with [`AdamW::names`].
+    pub fn gradients(&self, grads: &GradStore) -> Vec<Option<Tensor>> {
+        self.slots
+            .iter()
+            .map(|s| grads.get(s.var.as_tensor()).cloned())
+            .collect()
+    }
+
+    /// One update with gradients aligned with [`AdamW::names`]; `None` leaves that parameter and its state alone.
+    pub fn step(&mut self, grads: &[Option<Tensor>], base_lr: f64) -> Result<()> {
+        if grads.len() != self.slots.len() {
+            return Err(TrainError::Usage(format!(
+                "optimiser step got {} gradients for {} parameters",
+                grads.len(),
+                self.slots.len()
+            )));
+        }
+        let AdamWConfig {
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = self.config;
+        for (slot, grad) in self.slots.iter_mut().zip(grads) {
+            let Some(grad) = grad else { continue };
+            let grad = grad.detach();
+            slot.step += 1;
+            let lr = base_lr * slot.lr_multiplier;
+            let bias_correction1 = 1.0 - beta1.powi(slot.step as i32);
+            let bias_correction2_sqrt = (1.0 - beta2.powi(slot.step as i32)).sqrt();
+
+            let param = slot
+                .var
+                .as_tensor()
+                .detach()
+                .affine(1.0 - lr * weight_decay, 0.0)?;
+            slot.exp_avg = (slot.exp_avg.affine(beta1, 0.0)? + grad.affine(1.0 - beta1, 0.0)?)?;
+            slot.exp_avg_sq =
+                (slot.exp_avg_sq.affine(beta2, 0.0)? + grad.sqr()?.affine(1.0 - beta2, 0.0)?)?;
+            let denom = slot
+                .exp_avg_sq
+                .sqrt()?
+                .affine(1.0 / bias_correction2_sqrt, eps)?;
+            let update = slot
+                .exp_avg
+                .div(&denom)?
+                .affine(lr / bias_correction1, 0.0)?;
+            slot.var.set(&(param - update)?)?;
+        }
+        Ok(())
+    }
+
+    /// `exp_avg.<name>` and `exp_avg_sq.<name>` for every parameter.
+    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+        let mut out = HashMap::with_capacity(2 * self.slots.len());
+        for s in &self.slots {
+            out.insert(format!("exp_avg.{}", s.name), s.exp_avg.clone());
+            out.insert(format!("exp_avg_sq.{}", s.name), s.exp_avg_sq.clone());
+        }
+        out
+    }
+
+    /// Per-parameter step counts.
+    pub fn steps(&self) -> HashMap<String, u64> {
+        self.slots
+            .iter()
+            .map(|s| (s.name.clone(), s.step))
+            .collect()
+    }
+
+    /// Writes the state atomically as safetensors; the step counts and hyper-parameters go into the metadata.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), FORMAT.to_string());
+        meta.insert(
+            "config".to_string(),
+            serde_json::to_string(&self.config)
+                .map_err(|e| TrainError::checkpoint(path, e.to_string()))?,
+        );
+        let steps: std::collections::BTreeMap<_, _> = self.steps().into_iter().collect();
+        meta.insert(
+            "steps".to_string(),
+            serde_json::to_string(&steps)
+                .map_err(|e| TrainError::checkpoint(path, e.to_string()))?,
+        );
+        io::save_safetensors_atomic(path, &self.state_tensors(), meta)
+    }
+
+    /// Restores state written by [`AdamW::save`] for exactly this set of parameters.
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let device = self
+            .slots
+            .first()
+            .map(|s| s.var.device().clone())
+            .unwrap_or(Device::Cpu);
+        let (tensors, meta) = io::load_safetensors(path, &device)?;
+        if meta.get("format").map(String::as_str) != Some(FORMAT) {
+            return Err(TrainError::checkpoint(
+                path,
+                format!("not an optimiser state file (format is not {FORMAT})"),
+            ));
+        }
+        let steps: HashMap<String, u64> = meta
+            .get("steps")
+            .ok_or_else(|| TrainError::checkpoint(path, "metadata lacks `steps`"))
+            .and_then(|s| {
+                serde_json::from_str(s)
+                    .map_err(|e| TrainError::checkpoint(path, format!("bad `steps`: {e}")))
+            })?;
+        let saved: BTreeSet<&str> = steps.keys().map(String::as_str).collect();
+        let ours: BTreeSet<&str> = self.names().collect();
+        if saved != ours {
+            let missing: Vec<_> = ours.difference(&saved).copied().collect();
+            let extra: Vec<_> = saved.difference(&ours).copied().collect();
+            return Err(TrainError::checkpoint(
+                path,
+                format!(
+                    "optimiser state is for other parameters: {} missing [{}], {} unexpected [{}]",
+                    missing.len(),
+                    missing.join(", "),
+                    extra.len(),
+                    extra.join(", ")
+                ),
+            ));
+        }
+        for slot in &mut self.slots {
+            let take = |prefix: &str| -> Result<Tensor> {
+                let key = format!("{prefix}.{}", slot.name);
+                let t = tensors.get(&key).ok_or_else(|| {
+                    TrainError::checkpoint(path, format!("missing tensor `{key}`"))
+                })?;
+                if t.dims() != slot.var.dims() {
+                    return Err(TrainError::checkpoint(
+                        path,
+                        format!(
+                            "`{key}` has shape {:?}, the parameter has {:?}",
+                            t.dims(),
+                            slot.var.dims()
+                        ),
+                    ));
+                }
+                Ok(t.to_dtype(slot.var.dtype())?)
+            };
+            slot.exp_avg = take("exp_avg")?;
+            slot.exp_avg_sq = take("exp_avg_sq")?;
+            slot.step = steps[&slot.name];
+        }
+        Ok(())
+    }
+}
+
+/// Scales the gradients so their joint L2 norm is at most `max_norm` (`torch.nn.utils.clip_grad_norm_`:
+/// coefficient `max_norm / (norm + 1e-6)`, capped at 1) and returns the norm before clipping. A non-finite
+/// norm is returned as is and the gradients are left untouched, for the caller to stop on.
+pub fn clip_grad_norm(grads: &mut [Option<Tensor>], max_norm: f64) -> Result<f64> {
+    let total = total_norm(grads)?;
+    if !total.is_finite() {
+        return Ok(total);
+    }
+    let coef = max_norm / (total + 1e-6);
+    if coef < 1.0 {
+        for g in grads.iter_mut().flatten() {
+            *g = g.affine(coef, 0.0)?;
+        }
+    }
+    Ok(total)
+}
+
+/// Joint L2 norm of the gradients present, accumulated in f32 on their device with one transfer at the end.
+pub fn total_norm(grads: &[Option<Tensor>]) -> Result<f64> {
+    let squares: Vec<Tensor> = grads
+        .iter()
+        .flatten()
+        .map(|g| g.to_dtype(DType::F32)?.sqr()?.sum_all())
+        .collect::<candle_core::Result<_>>()?;
+    if squares.is_empty() {
+        return Ok(0.0);
+    }
+    let sum = Tensor::stack(&squares, 0)?.sum_all()?.to_scalar::<f32>()?;
+    Ok((sum as f64).sqrt())
+}
+
+/// Step decay: `base_lr` until `drop_epoch` (0-based), then `base_lr · gamma` (SPEC §6: ×0.1 at epoch 240 of
+/// 300 for the foundation, 48 of 60 for the prompts; PyTorch's StepLR stepped after each epoch gives the same).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepDecay {
+    pub base_lr: f64,
+    pub drop_epoch: usize,
+    pub gamma: f64,
+}
+
+impl StepDecay {
+    /// Learning rate of 0-based `epoch`.
+    pub fn lr(&self, epoch: usize) -> f64 {
+        if epoch >= self.drop_epoch {
+            self.base_lr * self.gamma
+        } else {
+            self.base_lr
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn var(values: &[f32]) -> Var {
+        Var::from_tensor(&Tensor::new(values, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    /// Scalar AdamW in f64 as the reference: the same recursion written out by hand.
+    fn adamw_reference(p0: f64, grads: &[f64], lr: f64, c: AdamWConfig) -> f64 {
+        let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+        for (t, g) in grads.iter().enumerate() {
+            let t = (t + 1) as i32;
+            p *= 1.0 - lr * c.weight_decay;
+            m = c.beta1 * m + (1.0 - c.beta1) * g;
+            v = c.beta2 * v + (1.0 - c.beta2) * g * g;
+            let denom = (v / (1.0 - c.beta2.powi(t))).sqrt() + c.eps;
+            p -= lr / (1.0 - c.beta1.powi(t)) * m / denom;
+        }
+        p
+    }
+
+    #[test]
+    fn adamw_matches_scalar_recursion_with_multipliers() {
+        let c = AdamWConfig::default();
+        let a = var(&[1.0, -2.0]);
+        let b = var(&[0.5]);
+        let mut opt = AdamW::new(
+            vec![
+                TrainableParam {
+                    name: "a".into(),
+                    var: a.clone(),
+                    lr_multiplier: 1.0,
+                },
+                TrainableParam {
+                    name: "b".into(),
+                    var: b.clone(),
+                    lr_multiplier: 0.1,
+                },
+            ],
+            c,
+        )
+        .unwrap();
+        let ga = [[0.3f32, -1.5], [0.1, 0.2], [-0.4, 2.0]];
+        let gb = [0.01f32, -0.02, 0.03];
+        for i in 0..3 {
+            let grads = vec![
+                Some(Tensor::new(&ga[i], &Device::Cpu).unwrap()),
+                Some(Tensor::new(&gb[i..i + 1], &Device::Cpu).unwrap()),
+            ];
+            opt.step(&grads, 4e-4).unwrap();
+        }
+        let got_a = a.as_tensor().to_vec1::<f32>().unwrap();
+        let want_a0 = adamw_reference(1.0, &ga.map(|g| g[0] as f64), 4e-4, c);
+        let want_a1 = adamw_reference(-2.0, &ga.map(|g| g[1] as f64), 4e-4, c);
+        let want_b = adamw_reference(0.5, &gb.map(|g| g as f64), 4e-5, c);
+        assert!(
+            (got_a[0] as f64 - want_a0).abs() < 1e-7,
+            "{} vs {want_a0}",
+            got_a[0]
+        );
+        assert!(
+            (got_a[1] as f64 - want_a1).abs() < 1e-7,
+            "{} vs {want_a1}",
+            got_a[1]
+        );
+        let got_b = b.as_tensor().to_vec1::<f32>().unwrap()[0] as f64;
+        assert!((got_b - want_b).abs() < 1e-7, "{got_b} vs {want_b}");
+        // The first Adam step moves each element by about lr against its gradient's sign.
+        assert!(want_a0 < 1.0 && want_a1 < -2.0 + 3.0 * 4e-4);
+    }
+
+    #[test]
+    fn missing_gradient_skips_parameter_and_state() {
+        let a = var(&[1.0]);
+        let mut opt = AdamW::new(
+            vec![TrainableParam {
+                name: "a".into(),
+                var: a.clone(),
+                lr_multiplier: 1.0,
+            }],
+            AdamWConfig::default(),
+        )
+        .unwrap();
+        opt.step(&[None], 1e-3).unwrap();
+        assert_eq!(a.as_tensor().to_vec1::<f32>().unwrap(), [1.0]);
+        assert_eq!(opt.steps()["a"], 0);
+        assert!(opt.step(&[], 1e-3).is_err());
+    }
+
+    #[test]
+    fn state_round_trips_and_continues_identically() {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |v: &Var| {
+            AdamW::new(
+                vec![TrainableParam {
+                    name: "w".into(),
+                    var: v.clone(),
+                    lr_multiplier: 1.0,
+                }],
+                AdamWConfig::default(),
+            )
+            .unwrap()
+        };
+        let grad = |i: usize| {
+            vec![Some(
+                Tensor::new(&[0.1f32 * i as f32 - 0.2, 0.3], &Device::Cpu).unwrap(),
+            )]
+        };
+        let straight = var(&[0.2, 0.4]);
+        let mut opt = make(&straight);
+        for i in 0..4 {
+            opt.step(&grad(i), 1e-2).unwrap();
+        }
+        let first = var(&[0.2, 0.4]);
+        let mut opt1 = make(&first);
+        for i in 0..2 {
+            opt1.step(&grad(i), 1e-2).unwrap();
+        }
+        let path = dir.path().join("optim.safetensors");
+        opt1.save(&path).unwrap();
+        let resumed = Var::from_tensor(&first.as_tensor().copy().unwrap()).unwrap();
+        let mut opt2 = make(&resumed);
+        opt2.load(&path).unwrap();
+        assert_eq!(opt2.steps()["w"], 2);
+        for i in 2..4 {
+            opt2.step(&grad(i), 1e-2).unwrap();
+        }
+        assert_eq!(
+            resumed.as_tensor().to_vec1::<f32>().unwrap(),
+            straight.as_tensor().to_vec1::<f32>().unwrap()
+        );
+
+        let other = AdamW::new(
+            vec![TrainableParam {
+                name: "other".into(),
+                var: var(&[0.0, 0.0]),
+                lr_multiplier: 1.0,
+            }],
+            AdamWConfig::default(),
+        );
+        let err = other.unwrap().load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("missing [other]") && err.contains("unexpected [w]"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn clipping_follows_torch() {
+        // Norm of (3, 4) and (12,) is 13.
+        let mut grads = vec![
+            Some(Tensor::new(&[3.0f32, 4.0], &Device::Cpu).unwrap()),
+            None,
+            Some(Tensor::new(&[12.0f32], &Device::Cpu).unwrap()),
+        ];
+        let total = clip_grad_norm(&mut grads, 0.1).unwrap();
+        assert!((total - 13.0).abs() < 1e-5);
+        let coef = 0.1 / (13.0 + 1e-6);
+        let g0 = grads[0].as_ref().unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            (g0[0] as f64 - 3.0 * coef).abs() < 1e-8 && (g0[1] as f64 - 4.0 * coef).abs() < 1e-8
+        );
+        assert!((total_norm(&grads).unwrap() - 0.1).abs() < 1e-6);
+        // Below the limit nothing changes.
+        let mut small = vec![Some(Tensor::new(&[0.01f32], &Device::Cpu).unwrap())];
+        clip_grad_norm(&mut small, 0.1).unwrap();
+        assert_eq!(small[0].as_ref().unwrap().to_vec1::<f32>().unwrap(), [0.01]);
+        // A non-finite norm is reported, not hidden.
+        let mut bad = vec![Some(Tensor::new(&[f32::NAN], &Device::Cpu).unwrap())];
+        assert!(clip_grad_norm(&mut bad, 0.1).unwrap().is_nan());
+    }
+
+    #[test]
+    fn step_decay_drops_once() {
+        let s = StepDecay {
+            base_lr: 4e-4,
+            drop_epoch: 240,
+            gamma: 0.1,
+        };
+        assert_eq!(s.lr(0), 4e-4);
+        assert_eq!(s.lr(239), 4e-4);
+        assert!((s.lr(240) - 4e-5).abs() < 1e-18);
+        assert!((s.lr(299) - 4e-5).abs() < 1e-18);
+    }
+}
