@@ -98,7 +98,7 @@ impl ModelConfig {
     /// Checks the relations the architecture needs; every error says which field to change.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let p = self.patch_size;
-        if p == 0 || self.template_size % p != 0 || self.search_size % p != 0 {
+        if p == 0 || !self.template_size.is_multiple_of(p) || !self.search_size.is_multiple_of(p) {
             return Err(format!(
                 "template_size ({}) and search_size ({}) must be multiples of patch_size ({p})",
                 self.template_size, self.search_size
@@ -107,7 +107,7 @@ impl ModelConfig {
         if self.template_size == 0 || self.search_size == 0 {
             return Err("template_size and search_size must be positive".into());
         }
-        if self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
+        if self.num_heads == 0 || !self.embed_dim.is_multiple_of(self.num_heads) {
             return Err(format!(
                 "embed_dim ({}) must be divisible by num_heads ({})",
                 self.embed_dim, self.num_heads
@@ -116,13 +116,13 @@ impl ModelConfig {
         if self.depth == 0 {
             return Err("depth must be at least 1".into());
         }
-        if self.head_channels < 8 || self.head_channels % 8 != 0 {
+        if self.head_channels < 8 || !self.head_channels.is_multiple_of(8) {
             return Err(format!(
                 "head_channels ({}) must be a positive multiple of 8 (the head halves it three times)",
                 self.head_channels
             ));
         }
-        if self.dcp_channels < 16 || self.dcp_channels % 16 != 0 {
+        if self.dcp_channels < 16 || !self.dcp_channels.is_multiple_of(16) {
             return Err(format!(
                 "dcp_channels ({}) must be a positive multiple of 16 (the fusion squeeze divides by 16)",
                 self.dcp_channels

@@ -1,0 +1,97 @@
+//! End-to-end: the model commands of the README, run as a user would (`dcpt info`, `dcpt forward`,
+//! `dcpt convert`) on the reference checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn dcpt() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dcpt"))
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+fn reference() -> PathBuf {
+    let dir = repo().join("../shared/reference");
+    assert!(dir.join("README.md").exists(), "reference vectors not found at {}", dir.display());
+    dir
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run dcpt");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "dcpt failed: {stdout}\n{stderr}");
+    stdout
+}
+
+#[test]
+fn info_reports_the_paper_counts() {
+    let out = run_ok(dcpt().args(["info", "--config"]).arg(repo().join("configs/dcpt-vitb-256.toml")));
+    assert!(out.contains("93,981,725"), "{out}");
+    assert!(out.contains("prompt parameters:               3,030,683"), "{out}");
+    assert!(out.contains("62.25 GFLOP"), "{out}");
+    let json = run_ok(dcpt().args(["info", "--json", "--config"]).arg(repo().join("configs/tiny.toml")));
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert!(v["parameters"]["total"].as_u64().unwrap() > 100_000);
+}
+
+#[test]
+fn forward_reproduces_the_reference_outputs() {
+    let r = reference();
+    let tmp = tempfile::tempdir().unwrap();
+    let out_path = tmp.path().join("out.safetensors");
+    let stdout = run_ok(
+        dcpt()
+            .args(["forward", "--config"])
+            .arg(repo().join("configs/reference-depth2.toml"))
+            .arg("--weights")
+            .arg(r.join("dcpt_depth2_official.pth.tar"))
+            .arg("--inputs")
+            .arg(r.join("dcpt_depth2_io.safetensors"))
+            .arg("--out")
+            .arg(&out_path)
+            .arg("--compare")
+            .arg(r.join("dcpt_depth2_io.safetensors")),
+    );
+    assert!(stdout.contains("output.pred_boxes"), "{stdout}");
+    let ours = candle_core::safetensors::load(&out_path, &candle_core::Device::Cpu).unwrap();
+    let theirs = candle_core::safetensors::load(r.join("dcpt_depth2_io.safetensors"), &candle_core::Device::Cpu).unwrap();
+    for name in ["output.pred_boxes", "output.backbone_out", "output.score_map_tl", "output.score_map_br", "output.block_out.1"] {
+        let d = (&ours[name] - &theirs[name]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-3, "{name}");
+    }
+}
+
+#[test]
+fn convert_then_load_and_errors_name_the_file() {
+    let r = reference();
+    let tmp = tempfile::tempdir().unwrap();
+    let converted = tmp.path().join("converted.safetensors");
+    let stdout = run_ok(
+        dcpt()
+            .args(["convert", "--weights"])
+            .arg(r.join("dcpt_depth2_official.pth.tar"))
+            .arg("--out")
+            .arg(&converted)
+            .arg("--config")
+            .arg(repo().join("configs/reference-depth2.toml")),
+    );
+    assert!(stdout.contains("wrote 185 tensors"), "{stdout}");
+    run_ok(dcpt().args(["info", "--config"]).arg(repo().join("configs/reference-depth2.toml")).arg("--weights").arg(&converted));
+
+    // The paper config does not fit the depth-2 file: a clear error, exit code 1, no panic.
+    let bad = dcpt()
+        .args(["info", "--config"])
+        .arg(repo().join("configs/dcpt-vitb-256.toml"))
+        .arg("--weights")
+        .arg(&converted)
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("missing key") && stderr.contains("backbone.blocks.11"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(Path::new(&converted).exists());
+}
