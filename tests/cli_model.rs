@@ -14,7 +14,11 @@ fn repo() -> PathBuf {
 
 fn reference() -> PathBuf {
     let dir = repo().join("../shared/reference");
-    assert!(dir.join("README.md").exists(), "reference vectors not found at {}", dir.display());
+    assert!(
+        dir.join("README.md").exists(),
+        "reference vectors not found at {}",
+        dir.display()
+    );
     dir
 }
 
@@ -28,11 +32,22 @@ fn run_ok(cmd: &mut Command) -> String {
 
 #[test]
 fn info_reports_the_paper_counts() {
-    let out = run_ok(dcpt().args(["info", "--config"]).arg(repo().join("configs/dcpt-vitb-256.toml")));
+    let out = run_ok(
+        dcpt()
+            .args(["info", "--config"])
+            .arg(repo().join("configs/dcpt-vitb-256.toml")),
+    );
     assert!(out.contains("93,981,725"), "{out}");
-    assert!(out.contains("prompt parameters:               3,030,683"), "{out}");
+    assert!(
+        out.contains("prompt parameters:               3,030,683"),
+        "{out}"
+    );
     assert!(out.contains("62.25 GFLOP"), "{out}");
-    let json = run_ok(dcpt().args(["info", "--json", "--config"]).arg(repo().join("configs/tiny.toml")));
+    let json = run_ok(
+        dcpt()
+            .args(["info", "--json", "--config"])
+            .arg(repo().join("configs/tiny.toml")),
+    );
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert!(v["parameters"]["total"].as_u64().unwrap() > 100_000);
 }
@@ -57,9 +72,26 @@ fn forward_reproduces_the_reference_outputs() {
     );
     assert!(stdout.contains("output.pred_boxes"), "{stdout}");
     let ours = candle_core::safetensors::load(&out_path, &candle_core::Device::Cpu).unwrap();
-    let theirs = candle_core::safetensors::load(r.join("dcpt_depth2_io.safetensors"), &candle_core::Device::Cpu).unwrap();
-    for name in ["output.pred_boxes", "output.backbone_out", "output.score_map_tl", "output.score_map_br", "output.block_out.1"] {
-        let d = (&ours[name] - &theirs[name]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+    let theirs = candle_core::safetensors::load(
+        r.join("dcpt_depth2_io.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    for name in [
+        "output.pred_boxes",
+        "output.backbone_out",
+        "output.score_map_tl",
+        "output.score_map_br",
+        "output.block_out.1",
+    ] {
+        let d = (&ours[name] - &theirs[name])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap();
         assert!(d.to_scalar::<f32>().unwrap() < 1e-3, "{name}");
     }
 }
@@ -79,7 +111,13 @@ fn convert_then_load_and_errors_name_the_file() {
             .arg(repo().join("configs/reference-depth2.toml")),
     );
     assert!(stdout.contains("wrote 185 tensors"), "{stdout}");
-    run_ok(dcpt().args(["info", "--config"]).arg(repo().join("configs/reference-depth2.toml")).arg("--weights").arg(&converted));
+    run_ok(
+        dcpt()
+            .args(["info", "--config"])
+            .arg(repo().join("configs/reference-depth2.toml"))
+            .arg("--weights")
+            .arg(&converted),
+    );
 
     // The paper config does not fit the depth-2 file: a clear error, exit code 1, no panic.
     let bad = dcpt()
@@ -91,7 +129,10 @@ fn convert_then_load_and_errors_name_the_file() {
         .unwrap();
     assert_eq!(bad.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&bad.stderr);
-    assert!(stderr.contains("missing key") && stderr.contains("backbone.blocks.11"), "{stderr}");
+    assert!(
+        stderr.contains("missing key") && stderr.contains("backbone.blocks.11"),
+        "{stderr}"
+    );
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(Path::new(&converted).exists());
 }

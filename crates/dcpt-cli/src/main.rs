@@ -23,6 +23,18 @@ enum Command {
     Forward(commands::model::ForwardArgs),
     /// Convert an official .pth/.pth.tar checkpoint to safetensors.
     Convert(commands::model::ConvertArgs),
+    /// Track every sequence of a benchmark (resumable), then score it and write scores.json, scores.md, plots.
+    Eval(commands::eval::EvalArgs),
+    /// Score existing result folders (<results>/<tracker>/<seq>.txt) on a benchmark; no frames needed.
+    Score(commands::eval::ScoreArgs),
+    /// Track a folder of frames from an initial box; optionally render the boxes onto the frames.
+    Track(commands::eval::TrackArgs),
+    /// Parameters, FLOPs and frames per second of the tracker step (crop + forward + map back).
+    Profile(commands::eval::ProfileArgs),
+    /// Generated datasets in the real formats (synth) and dataset checks (check).
+    Data(commands::data::DataArgs),
+    /// Train the foundation (daytime, all parameters) or the darkness clue prompts (night, foundation frozen).
+    Train(commands::train::TrainArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -42,5 +54,11 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Info(args) => commands::model::info(args),
         Command::Forward(args) => commands::model::forward(args),
         Command::Convert(args) => commands::model::convert(args),
+        Command::Eval(args) => commands::eval::eval(args),
+        Command::Score(args) => commands::eval::score(args),
+        Command::Track(args) => commands::eval::track(args),
+        Command::Profile(args) => commands::eval::profile(args),
+        Command::Data(args) => commands::data::run(args),
+        Command::Train(args) => commands::train::run(args),
     }
 }

@@ -32,8 +32,9 @@ impl Crop {
         self.padding_mask.as_raw().iter().all(|&m| m != 0)
     }
 
-    /// Whether each `stride × stride` cell of the mask is entirely padding, row-major over the token grid. A cell
-    /// only partly covered by padding still carries image content, hence "all" rather than "any".
+    /// The mask pooled to the token grid (`output_size / stride` per side) the way OSTrack does it, with
+    /// nearest-neighbour downsampling (`F.interpolate` default): cell (i, j) takes the mask at
+    /// (i·stride, j·stride). Row-major, true where padding.
     pub fn token_padding(&self, stride: u32) -> Vec<bool> {
         pool_padding(&self.padding_mask, stride)
     }
@@ -43,20 +44,11 @@ impl Crop {
 pub fn pool_padding(mask: &GrayImage, stride: u32) -> Vec<bool> {
     let stride = stride.max(1);
     let (w, h) = mask.dimensions();
-    let (gw, gh) = (w.div_ceil(stride), h.div_ceil(stride));
+    let (gw, gh) = (w / stride, h / stride);
     let mut out = Vec::with_capacity((gw * gh) as usize);
     for gy in 0..gh {
         for gx in 0..gw {
-            let mut all = true;
-            'cell: for y in gy * stride..((gy + 1) * stride).min(h) {
-                for x in gx * stride..((gx + 1) * stride).min(w) {
-                    if mask.get_pixel(x, y)[0] == 0 {
-                        all = false;
-                        break 'cell;
-                    }
-                }
-            }
-            out.push(all);
+            out.push(mask.get_pixel(gx * stride, gy * stride)[0] != 0);
         }
     }
     out

@@ -23,6 +23,16 @@ pub struct TrackerReport {
     pub sequence_curves: BTreeMap<String, Curves>,
 }
 
+/// Every tracker's mean curves over the sequences that have one attribute.
+#[derive(Debug, Clone)]
+pub struct AttributeCurves {
+    pub name: String,
+    /// How many sequences have the attribute.
+    pub sequences: usize,
+    /// (tracker name, mean curves), in the report's tracker order.
+    pub trackers: Vec<(String, Curves)>,
+}
+
 /// Scores of several trackers on one benchmark.
 #[derive(Debug, Clone)]
 pub struct Report {
@@ -246,10 +256,7 @@ impl Report {
 
     /// For each attribute with at least one sequence in this report: its name, sequence count and every
     /// tracker's mean curves over those sequences.
-    pub fn attribute_curves(
-        &self,
-        attrs: &Attributes,
-    ) -> Vec<(String, usize, Vec<(String, Curves)>)> {
+    pub fn attribute_curves(&self, attrs: &Attributes) -> Vec<AttributeCurves> {
         let mut out = Vec::new();
         for (i, name) in attrs.names.iter().enumerate() {
             let seqs: Vec<&String> = self
@@ -278,7 +285,11 @@ impl Report {
                     Curves::mean(&cs).map(|c| (t.name.clone(), c))
                 })
                 .collect();
-            out.push((name.clone(), seqs.len(), per_tracker));
+            out.push(AttributeCurves {
+                name: name.clone(),
+                sequences: seqs.len(),
+                trackers: per_tracker,
+            });
         }
         out
     }

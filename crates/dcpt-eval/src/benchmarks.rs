@@ -216,12 +216,12 @@ fn sequence_frame_dir(parent: &Path, seq: &str) -> Option<PathBuf> {
     }
 }
 
+/// UAV123 sub-sequences: name → (frame folder, first frame, last frame), 1-based inclusive.
+pub type Uav123Ranges = BTreeMap<String, (String, usize, usize)>;
+
 /// UAV123 frame ranges from the toolkit's `configSeqs.m`: entries with `'name','bird1_1'`, `'path',...'bird1\'`,
 /// `'startFrame',1,'endFrame',253`.
-pub fn parse_uav123_config(
-    text: &str,
-    path: &Path,
-) -> Result<BTreeMap<String, (String, usize, usize)>> {
+pub fn parse_uav123_config(text: &str, path: &Path) -> Result<Uav123Ranges> {
     fn quoted_after<'a>(line: &'a str, key: &str) -> Option<&'a str> {
         let at = line.find(&format!("'{key}'"))? + key.len() + 2;
         let rest = &line[at..];
@@ -261,8 +261,7 @@ pub fn parse_uav123_config(
                 let stop = rest.find("'startFrame'").unwrap_or(rest.len());
                 rest[..stop]
                     .split(['\\', '/', '\'', '[', ']', ' ', ','])
-                    .filter(|s| !s.is_empty() && !s.starts_with("seq") && !s.contains(".."))
-                    .last()
+                    .rfind(|s| !s.is_empty() && !s.starts_with("seq") && !s.contains(".."))
                     .map(str::to_string)
             })
             .unwrap_or_else(|| name.clone());
@@ -347,10 +346,7 @@ impl Benchmark {
         })
     }
 
-    fn uav123_ranges(
-        base: &Path,
-        root: &Path,
-    ) -> Result<Option<BTreeMap<String, (String, usize, usize)>>> {
+    fn uav123_ranges(base: &Path, root: &Path) -> Result<Option<Uav123Ranges>> {
         for dir in [base, root] {
             let p = dir.join("configSeqs.m");
             if p.is_file() {
@@ -368,7 +364,7 @@ impl Benchmark {
         anno_dir: PathBuf,
         frames_parent: Option<PathBuf>,
         annos: Vec<(String, PathBuf)>,
-        ranges: Option<BTreeMap<String, (String, usize, usize)>>,
+        ranges: Option<Uav123Ranges>,
     ) -> Self {
         let sequences = annos
             .into_iter()

@@ -10,6 +10,7 @@ pub mod error;
 pub mod measures;
 pub mod model_predictor;
 pub mod plots;
+pub mod render;
 pub mod results;
 pub mod tracker;
 

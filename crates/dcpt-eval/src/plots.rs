@@ -283,17 +283,14 @@ pub fn write_plots(
         written.extend(write_figure(dir, kind.file_stem(), &fig)?);
     }
     if let Some(attrs) = attributes {
-        for (name, count, per_tracker) in report.attribute_curves(attrs) {
+        for attr in report.attribute_curves(attrs) {
             let fig = Figure {
                 kind: PlotKind::Success,
-                title: format!("Success plots of OPE - {name} ({count})"),
-                series: per_tracker.iter().map(|(n, c)| (n.as_str(), c)).collect(),
+                title: format!("Success plots of OPE - {} ({})", attr.name, attr.sequences),
+                series: attr.trackers.iter().map(|(n, c)| (n.as_str(), c)).collect(),
             };
-            written.extend(write_figure(
-                dir,
-                &format!("success_attr_{}", slug(&name)),
-                &fig,
-            )?);
+            let stem = format!("success_attr_{}", slug(&attr.name));
+            written.extend(write_figure(dir, &stem, &fig)?);
         }
     }
     Ok(written)

@@ -139,3 +139,20 @@ fn resumes_only_missing_sequences() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+#[test]
+fn draw_box_outlines_and_clips() {
+    use dcpt_eval::render::draw_box;
+    let mut img = image::RgbImage::new(20, 10);
+    let green = image::Rgb([0, 255, 0]);
+    draw_box(&mut img, [2.0, 3.0, 5.0, 4.0], green, 1);
+    assert_eq!(*img.get_pixel(2, 3), green);
+    assert_eq!(*img.get_pixel(6, 6), green);
+    assert_eq!(
+        *img.get_pixel(4, 4),
+        image::Rgb([0, 0, 0]),
+        "inside stays untouched"
+    );
+    draw_box(&mut img, [15.0, -5.0, 30.0, 30.0], green, 2);
+    assert_eq!(*img.get_pixel(19, 9), green, "clipped at the image border");
+}

@@ -6,12 +6,21 @@
 //! loop, the run directory and its checkpoints.
 
 pub mod actor;
+pub mod config;
+pub mod data;
 pub mod error;
+pub mod interrupt;
 pub mod io;
 pub mod loss;
 pub mod optim;
+pub mod progress;
+pub mod trainer;
 
 pub use actor::{build_stage_model, Actor, TrainBatch};
+pub use config::TrainConfig;
+pub use data::{DataSpec, LoaderSource};
 pub use error::{Result, TrainError};
 pub use loss::{box_loss, BoxLoss, LossValues, LossWeights};
 pub use optim::{clip_grad_norm, AdamW, AdamWConfig, StepDecay, TrainableParam};
+pub use progress::ProgressMode;
+pub use trainer::{BatchSource, Initialisation, RunInfo, RunOutcome, RunSummary, StepRecord, TrainState, Trainer};

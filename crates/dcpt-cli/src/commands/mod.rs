@@ -1,4 +1,7 @@
 //! One module per command family; each exposes clap `Args` types and `run`-style functions.
 
 pub mod common;
+pub mod data;
+pub mod eval;
 pub mod model;
+pub mod train;

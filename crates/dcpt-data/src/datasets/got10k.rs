@@ -149,8 +149,8 @@ fn load_sequence(train: &Path, name: &str) -> Result<(Sequence, LoadReport)> {
         frames,
         boxes,
         |i| {
-            let present = absence.as_ref().map_or(true, |a| a[i] == 0);
-            let covered = cover.as_ref().map_or(true, |c| c[i] > 0);
+            let present = absence.as_ref().is_none_or(|a| a[i] == 0);
+            let covered = cover.as_ref().is_none_or(|c| c[i] > 0);
             present && covered
         },
         &mut report,

@@ -111,12 +111,14 @@ pub struct LoadReport {
     pub examples: Vec<String>,
 }
 
-const MAX_EXAMPLES: usize = 20;
+const MAX_EXAMPLES: usize = 40;
+const EXAMPLES_PER_REASON: usize = 3;
 
 impl LoadReport {
     pub fn skip(&mut self, reason: &str, detail: impl FnOnce() -> String) {
-        *self.skips.entry(reason.to_string()).or_default() += 1;
-        if self.examples.len() < MAX_EXAMPLES {
+        let count = self.skips.entry(reason.to_string()).or_default();
+        *count += 1;
+        if *count <= EXAMPLES_PER_REASON && self.examples.len() < MAX_EXAMPLES {
             self.examples.push(format!("{reason}: {}", detail()));
         }
     }

@@ -17,6 +17,12 @@ pub struct BrightBoxPredictor {
     pub predictions: usize,
 }
 
+impl Default for BrightBoxPredictor {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl BrightBoxPredictor {
     pub fn new() -> Self {
         Self {
@@ -76,7 +82,14 @@ pub fn moving_box(seq_index: usize, frames: usize) -> Vec<BoxXywh> {
         .map(|t| {
             let t = t as f64;
             let x = 40.0 + 10.0 * seq_index as f64 + 3.0 * t;
-            let y = 50.0 + 2.0 * t * if seq_index % 2 == 0 { 1.0 } else { -0.5 };
+            let y = 50.0
+                + 2.0
+                    * t
+                    * if seq_index.is_multiple_of(2) {
+                        1.0
+                    } else {
+                        -0.5
+                    };
             [x, y, 24.0 + seq_index as f64 * 2.0, 18.0]
         })
         .collect()

@@ -1,0 +1,196 @@
+//! `dcpt data synth|check`: generated datasets in the real formats, and a dataset health check.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::{Args, Subcommand};
+use dcpt_data::synth::{write_dataset, SynthConfig, SYNTH_FORMATS};
+use dcpt_data::{dataset_from_spec, dataset_stats, ProcessingConfig};
+
+#[derive(Args)]
+pub struct DataArgs {
+    #[command(subcommand)]
+    command: DataCommand,
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    /// Write a small generated dataset in a real on-disk format (got10k, lasot, bdd100k-night, uavdark135).
+    Synth(SynthArgs),
+    /// Load a dataset, print sequences, frames, visible boxes and what was skipped; fail when nothing is usable.
+    Check(CheckArgs),
+}
+
+#[derive(Args)]
+pub struct SynthArgs {
+    /// got10k | lasot | bdd100k-night | uavdark135
+    #[arg(long)]
+    format: String,
+    /// Output folder (must not exist or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Render the same scenes as night footage.
+    #[arg(long)]
+    night: bool,
+    #[arg(long, default_value_t = 8)]
+    sequences: usize,
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Print nothing on success.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct CheckArgs {
+    /// Dataset format: got10k, lasot, bdd100k-night, coco, trackingnet, exdark, shift-night, uavdark135,
+    /// darktrack2021, nat2021.
+    #[arg(long)]
+    format: String,
+    #[arg(long)]
+    root: PathBuf,
+    /// Format-specific split (GOT-10k train_full|train|val|vottrain|votval, LaSOT train, BDD/COCO train|val).
+    #[arg(long)]
+    split: Option<String>,
+    /// Decode this many frames, spread over the dataset, to catch unreadable images.
+    #[arg(long, default_value_t = 20)]
+    decode: usize,
+}
+
+pub fn run(args: DataArgs) -> anyhow::Result<()> {
+    match args.command {
+        DataCommand::Synth(a) => synth(a),
+        DataCommand::Check(a) => check(a),
+    }
+}
+
+fn synth(a: SynthArgs) -> anyhow::Result<()> {
+    if !SYNTH_FORMATS.contains(&a.format.as_str()) {
+        bail!(
+            "unknown format {:?}; synth writes {}",
+            a.format,
+            SYNTH_FORMATS.join(", ")
+        );
+    }
+    let mut cfg = SynthConfig::new(&a.format, &a.out);
+    cfg.night = a.night;
+    cfg.sequences = a.sequences;
+    cfg.frames = a.frames;
+    cfg.seed = a.seed;
+    cfg.width = a.width;
+    cfg.height = a.height;
+    let start = std::time::Instant::now();
+    let summary = write_dataset(&cfg).with_context(|| format!("writing {} data", a.format))?;
+    if !a.quiet {
+        println!(
+            "wrote {} ({}{}) to {}: {} sequences, {} images, {} boxes in {:.1}s",
+            a.format,
+            if a.night { "night" } else { "day" },
+            if a.format == "bdd100k-night" {
+                ", night/day tagged per image"
+            } else {
+                ""
+            },
+            a.out.display(),
+            summary.sequences,
+            summary.images,
+            summary.boxes,
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+fn check(a: CheckArgs) -> anyhow::Result<()> {
+    let ds = dataset_from_spec(&a.format, &a.root, a.split.as_deref())
+        .with_context(|| format!("loading {} from {}", a.format, a.root.display()))?;
+    let stats = dataset_stats(ds.as_ref());
+    let cfg = ProcessingConfig::default();
+    let usable = (0..ds.num_sequences())
+        .filter(|&i| {
+            let s = ds.sequence(i);
+            if ds.is_video() {
+                s.num_frames() >= cfg.min_sequence_frames
+                    && s.num_visible() > cfg.min_visible_frames_exclusive
+            } else {
+                s.num_visible() > 0
+            }
+        })
+        .count();
+    println!(
+        "dataset      {} ({})",
+        ds.name(),
+        if ds.is_video() { "video" } else { "images" }
+    );
+    println!("root         {}", a.root.display());
+    println!("sequences    {}", stats.sequences);
+    println!("frames       {}", stats.frames);
+    println!("visible      {}", stats.visible_boxes);
+    if ds.is_video() {
+        println!(
+            "samplable    {usable} sequences (>= {} frames, > {} visible)",
+            cfg.min_sequence_frames, cfg.min_visible_frames_exclusive
+        );
+    }
+
+    // Decode a spread of frames: unreadable images only show up when read.
+    let mut decoded = 0;
+    let mut unreadable = Vec::new();
+    let n = ds.num_sequences();
+    if n > 0 && a.decode > 0 {
+        let picks = a.decode.min(n.max(1) * 2);
+        for k in 0..picks {
+            let si = k * n / picks;
+            let seq = ds.sequence(si);
+            let fi = if k % 2 == 0 {
+                0
+            } else {
+                seq.num_frames().saturating_sub(1)
+            };
+            match ds.load_frame(si, fi) {
+                Ok(_) => decoded += 1,
+                Err(e) => unreadable.push(e.to_string()),
+            }
+        }
+        println!(
+            "decoded      {decoded} of {} sampled frames",
+            decoded + unreadable.len()
+        );
+    }
+
+    let report = ds.report();
+    if report.skips.is_empty() && unreadable.is_empty() {
+        println!("skipped      nothing");
+    } else {
+        println!(
+            "skipped      {} items:",
+            report.total_skipped() + unreadable.len()
+        );
+        for (reason, count) in &report.skips {
+            println!("  {count:>8}  {reason}");
+        }
+        if !unreadable.is_empty() {
+            println!(
+                "  {:>8}  unreadable frame (of those decoded)",
+                unreadable.len()
+            );
+        }
+        println!("first occurrences:");
+        for e in report.examples.iter().chain(unreadable.iter()).take(25) {
+            println!("  {e}");
+        }
+    }
+    if usable == 0 || stats.visible_boxes == 0 {
+        bail!("nothing usable in {} as {}", a.root.display(), a.format);
+    }
+    if decoded == 0 && !unreadable.is_empty() {
+        bail!("none of the sampled frames could be decoded");
+    }
+    Ok(())
+}

@@ -1,0 +1,430 @@
+//! `dcpt eval`, `dcpt score`, `dcpt track`, `dcpt profile`: benchmark runs, scoring of result folders, tracking a
+//! frame folder, and the speed of the tracker step.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::Args;
+use dcpt_eval::benchmarks::list_frames;
+use dcpt_eval::measures::BoxXywh;
+use dcpt_eval::plots::write_plots;
+use dcpt_eval::results::{format_boxes, write_atomic, ResultDir};
+use dcpt_eval::tracker::{load_frame, run_benchmark, track_frames, Progress};
+use dcpt_eval::{
+    score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, Report, Tracker,
+};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::common::{device, load_config};
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Benchmark: uavdark135, darktrack2021, nat2021, nat2021l, uav123 or otb.
+    #[arg(long)]
+    pub bench: String,
+    /// Folder the benchmark is unpacked in.
+    #[arg(long)]
+    pub data_root: PathBuf,
+    /// Checkpoint: safetensors or an official .pth.tar.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Model/tracker config (TOML); the paper's DCPT-B/256 when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Tracker name: the results sub-folder and the name in tables and plots (default: the weights file stem).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Results folder; this run writes <out>/<name>/<seq>.txt and <seq>_time.txt.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+    /// Only these sequences (comma separated).
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Vec<String>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// No progress bars.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ScoreArgs {
+    #[arg(long)]
+    pub bench: String,
+    /// Folder the benchmark is unpacked in (only annotations are read).
+    #[arg(long)]
+    pub data_root: PathBuf,
+    /// Folder of tracker result folders: <results>/<tracker>/<seq>.txt.
+    #[arg(long)]
+    pub results: PathBuf,
+    /// Trackers to score (comma separated; default: every sub-folder holding .txt files).
+    #[arg(long, value_delimiter = ',')]
+    pub trackers: Vec<String>,
+    /// Only these sequences (comma separated).
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Vec<String>,
+    /// Write the scores as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the scores table as markdown here.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// Write success/precision/normalised-precision plots (PNG and SVG) into this folder.
+    #[arg(long)]
+    pub plots: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct TrackArgs {
+    /// Folder of JPEG or PNG frames, tracked in name order (numeric names by value).
+    #[arg(long)]
+    pub frames: PathBuf,
+    /// Initial box in the first frame: x,y,w,h in pixels.
+    #[arg(long, allow_hyphen_values = true)]
+    pub init: String,
+    #[arg(long)]
+    pub weights: PathBuf,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where to write one x,y,w,h line per frame.
+    #[arg(long, default_value = "boxes.txt")]
+    pub out: PathBuf,
+    /// Write each frame with its box drawn into this folder (PNG).
+    #[arg(long)]
+    pub render: Option<PathBuf>,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ProfileArgs {
+    /// Model/tracker config (TOML); the paper's DCPT-B/256 when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Checkpoint to time; random weights of the config's shape when omitted (speed does not depend on values).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Timed tracker steps (the median is reported).
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Untimed steps first.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+}
+
+fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(len as u64)
+    };
+    if !quiet {
+        bar.set_draw_target(ProgressDrawTarget::stderr());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>14} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(message);
+    bar
+}
+
+fn load_tracker(
+    config: Option<&Path>,
+    weights: &Path,
+    device_spec: &str,
+) -> anyhow::Result<Tracker<DcptPredictor>> {
+    let cfg = load_config(config)?;
+    let dev = device(device_spec)?;
+    let predictor = DcptPredictor::load(&cfg, weights, &dev)
+        .with_context(|| format!("loading weights {}", weights.display()))?;
+    Ok(Tracker::new(predictor, tracker_params(&cfg)))
+}
+
+fn print_and_write_report(
+    report: &Report,
+    bench: &Benchmark,
+    json: Option<&Path>,
+    markdown: Option<&Path>,
+    plots: Option<&Path>,
+) -> anyhow::Result<()> {
+    let table = report.markdown_table();
+    println!("{table}");
+    if let Some(p) = json {
+        let text = serde_json::to_string_pretty(&report.to_json())?;
+        write_atomic(p, text.as_bytes())?;
+        println!("scores: {}", p.display());
+    }
+    if let Some(p) = markdown {
+        write_atomic(p, table.as_bytes())?;
+        println!("table: {}", p.display());
+    }
+    if let Some(dir) = plots {
+        let written = write_plots(report, bench.attributes.as_ref(), dir)?;
+        println!("plots: {} files in {}", written.len(), dir.display());
+    }
+    Ok(())
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let kind: BenchmarkKind = args.bench.parse()?;
+    let mut bench = Benchmark::open(kind, &args.data_root, true)?;
+    if !args.sequences.is_empty() {
+        bench.select(&args.sequences)?;
+    }
+    let name = match &args.name {
+        Some(n) => n.clone(),
+        None => args
+            .weights
+            .file_stem()
+            .map(|s| s.to_string_lossy().trim_end_matches(".pth").to_string())
+            .context("--weights has no file name; pass --name")?,
+    };
+    let out = ResultDir::new(args.out.join(&name));
+    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
+    eprintln!(
+        "{} from {}: {} sequences -> {}",
+        kind.title(),
+        bench.base.display(),
+        bench.sequences.len(),
+        out.dir.display()
+    );
+
+    let quiet = args.quiet;
+    let mut bar: Option<ProgressBar> = None;
+    let summary = run_benchmark(&mut tracker, &bench, &out, |event| match event {
+        Progress::Skipped { sequence } => {
+            if !quiet {
+                eprintln!("{sequence:>14} done already, skipped");
+            }
+        }
+        Progress::Started { sequence, frames } => {
+            bar = Some(frame_bar(quiet, frames, sequence.to_string()))
+        }
+        Progress::Frame { .. } => {
+            if let Some(b) = &bar {
+                b.inc(1);
+            }
+        }
+        Progress::Finished { sequence, fps } => {
+            if let Some(b) = bar.take() {
+                b.finish_and_clear();
+            }
+            if !quiet {
+                eprintln!("{sequence:>14} {fps:.1} fps");
+            }
+        }
+    })?;
+    eprintln!(
+        "tracked {} sequences, {} already done",
+        summary.tracked.len(),
+        summary.skipped.len()
+    );
+
+    let report = score_trackers(&bench, std::slice::from_ref(&out))?;
+    print_and_write_report(
+        &report,
+        &bench,
+        Some(&out.dir.join("scores.json")),
+        Some(&out.dir.join("scores.md")),
+        Some(&out.dir.join("plots")),
+    )
+}
+
+/// Sub-folders of `results` that hold at least one `.txt` file, sorted.
+fn discover_trackers(results: &Path) -> anyhow::Result<Vec<String>> {
+    let mut names = Vec::new();
+    let entries =
+        std::fs::read_dir(results).with_context(|| format!("reading {}", results.display()))?;
+    for entry in entries {
+        let path = entry?.path();
+        if !path.is_dir() {
+            continue;
+        }
+        let has_txt = std::fs::read_dir(&path)?
+            .flatten()
+            .any(|e| e.path().extension().and_then(|x| x.to_str()) == Some("txt"));
+        if has_txt {
+            if let Some(n) = path.file_name().and_then(|n| n.to_str()) {
+                names.push(n.to_string());
+            }
+        }
+    }
+    names.sort();
+    if names.is_empty() {
+        bail!(
+            "no tracker result folders (<tracker>/<seq>.txt) in {}",
+            results.display()
+        );
+    }
+    Ok(names)
+}
+
+pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
+    let kind: BenchmarkKind = args.bench.parse()?;
+    let mut bench = Benchmark::open(kind, &args.data_root, false)?;
+    if !args.sequences.is_empty() {
+        bench.select(&args.sequences)?;
+    }
+    let names = if args.trackers.is_empty() {
+        discover_trackers(&args.results)?
+    } else {
+        args.trackers.clone()
+    };
+    let mut dirs = Vec::with_capacity(names.len());
+    for n in &names {
+        let dir = args.results.join(n);
+        if !dir.is_dir() {
+            bail!("tracker {n}: no result folder {}", dir.display());
+        }
+        dirs.push(ResultDir::new(dir));
+    }
+    let report = score_trackers(&bench, &dirs)?;
+    print_and_write_report(
+        &report,
+        &bench,
+        args.json.as_deref(),
+        args.markdown.as_deref(),
+        args.plots.as_deref(),
+    )
+}
+
+pub fn track(args: TrackArgs) -> anyhow::Result<()> {
+    let init = parse_init(&args.init)?;
+    let frames = list_frames(&args.frames)
+        .with_context(|| format!("listing frames in {}", args.frames.display()))?;
+    if frames.is_empty() {
+        bail!("no .jpg/.jpeg/.png frames in {}", args.frames.display());
+    }
+    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
+    let bar = frame_bar(args.quiet, frames.len(), "tracking".into());
+    let run = track_frames(&mut tracker, &frames, init, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    write_atomic(&args.out, format_boxes(&run.boxes).as_bytes())?;
+    println!(
+        "{} frames, {:.1} fps (crop + forward + map back), boxes: {}",
+        frames.len(),
+        run.fps(),
+        args.out.display()
+    );
+    if let Some(dir) = &args.render {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let bar = frame_bar(args.quiet, frames.len(), "rendering".into());
+        for (path, b) in frames.iter().zip(&run.boxes) {
+            let mut img = load_frame(path)?;
+            let thickness = (img.width().min(img.height()) / 200).max(2);
+            dcpt_eval::render::draw_box(
+                &mut img,
+                *b,
+                dcpt_eval::render::Rgb([0, 255, 0]),
+                thickness,
+            );
+            let stem = path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            dcpt_eval::render::write_png(&img, &dir.join(format!("{stem}.png")))?;
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        println!("rendered {} frames into {}", frames.len(), dir.display());
+    }
+    Ok(())
+}
+
+fn parse_init(text: &str) -> anyhow::Result<BoxXywh> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--init {text:?}: expected four numbers x,y,w,h"))?;
+    match values.as_slice() {
+        [x, y, w, h] if *w > 0.0 && *h > 0.0 => Ok([*x, *y, *w, *h]),
+        [_, _, _, _] => bail!("--init {text:?}: width and height must be positive"),
+        _ => bail!(
+            "--init {text:?}: expected four numbers x,y,w,h, got {}",
+            values.len()
+        ),
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let cfg = load_config(args.config.as_deref())?;
+    let dev = device(&args.device)?;
+    let model = match &args.weights {
+        Some(w) => dcpt_model::load_model(&cfg.model, w, &dev)
+            .with_context(|| format!("loading {}", w.display()))?,
+        None => dcpt_model::checkpoint::fresh_varmap_model(&cfg.model, &dev)?.1,
+    };
+    let counts = dcpt_model::params::count_parameters(&dcpt_model::checkpoint::expected_tensors(
+        &cfg.model,
+    )?);
+    let cost = dcpt_model::params::forward_cost(&cfg.model);
+    let params = tracker_params(&cfg);
+    let mut tracker = Tracker::new(DcptPredictor::new(model, dev.clone()), params);
+
+    // A textured 640×360 frame (typical of the UAV benchmarks) with a target-sized box in it.
+    let frame = dcpt_eval::render::RgbImage::from_fn(640, 360, |x, y| {
+        dcpt_eval::render::Rgb([
+            (x * 7 % 251) as u8,
+            (y * 13 % 241) as u8,
+            ((x + y) * 3 % 239) as u8,
+        ])
+    });
+    let init = [300.0, 160.0, 48.0, 40.0];
+    tracker.initialize(&frame, init)?;
+    for _ in 0..args.warmup {
+        tracker.track(&frame)?;
+    }
+    let mut step = Vec::with_capacity(args.runs);
+    for _ in 0..args.runs {
+        // The state moves with each step; re-initialising keeps every timed step on the same crop geometry.
+        tracker.initialize(&frame, init)?;
+        let t = Instant::now();
+        tracker.track(&frame)?;
+        dev.synchronize()?;
+        step.push(t.elapsed().as_secs_f64());
+    }
+    let median_step = median(step);
+    println!(
+        "config: {}",
+        args.config
+            .as_deref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "paper (DCPT-B/256)".into())
+    );
+    println!("device: {}", args.device);
+    println!("parameters: {} (prompt {})", counts.total, counts.prompt);
+    println!(
+        "FLOPs per forward: {:.2} G ({:.2} GMACs)",
+        cost.flops() as f64 / 1e9,
+        cost.macs() as f64 / 1e9
+    );
+    println!(
+        "tracker step (crop + forward + map back): median {:.2} ms over {} runs = {:.1} fps",
+        median_step * 1e3,
+        args.runs,
+        1.0 / median_step
+    );
+    Ok(())
+}

@@ -1,0 +1,264 @@
+//! `dcpt train`: the foundation stage (daytime data, all parameters) and the prompt stage (night data, the
+//! foundation frozen), with resumable run directories.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::{Args, ValueEnum};
+use dcpt_model::init::{resolve_from_hub_cache, DEFAULT_MAE_FILE, DEFAULT_MAE_REPO};
+use dcpt_model::Stage;
+use dcpt_train::interrupt::install_stop_handler;
+use dcpt_train::trainer::read_run_info;
+use dcpt_train::{
+    DataSpec, Initialisation, LoaderSource, ProgressMode, RunOutcome, TrainConfig, Trainer,
+};
+
+use super::common::{device, load_config};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum StageArg {
+    Foundation,
+    Prompt,
+}
+
+impl From<StageArg> for Stage {
+    fn from(s: StageArg) -> Self {
+        match s {
+            StageArg::Foundation => Stage::Foundation,
+            StageArg::Prompt => Stage::Prompt,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// foundation: the base tracker, all parameters (backbone at the backbone lr multiplier);
+    /// prompt: only the darkness clue prompts, the foundation frozen.
+    #[arg(long, value_enum, required_unless_present = "resume")]
+    stage: Option<StageArg>,
+    /// Configuration file ([model], [tracker], optional [train], [train.foundation|prompt], [data]).
+    /// Default: the paper's DCPT-B/256 and recipe.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training data, repeatable: FORMAT[/SPLIT]=DIR[:RATIO], e.g. got10k/vottrain=/data/got10k:1.
+    #[arg(long = "data", value_name = "FORMAT[/SPLIT]=DIR[:RATIO]")]
+    data: Vec<String>,
+    /// Run directory to create (config, log, checkpoints, final weights).
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Foundation stage: MAE/timm ViT checkpoint for the backbone (default: timm/vit_base_patch16_224.mae from
+    /// the local Hugging Face cache; nothing is downloaded).
+    #[arg(long, conflicts_with = "from_scratch")]
+    init_from: Option<PathBuf>,
+    /// Foundation stage: start every weight from its fresh initialisation instead of MAE.
+    #[arg(long)]
+    from_scratch: bool,
+    /// Prompt stage: the trained foundation (RUN_DIR/weights.safetensors, a checkpoint's weights.safetensors,
+    /// or an official .pth.tar).
+    #[arg(long)]
+    foundation: Option<PathBuf>,
+    /// Continue the run in this directory exactly where its last checkpoint left it.
+    #[arg(long, conflicts_with_all = ["stage", "config", "out", "init_from", "from_scratch", "foundation"])]
+    resume: Option<PathBuf>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    samples_per_epoch: Option<usize>,
+    /// Pairs per forward pass.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Forward passes per optimiser step (effective batch = batch size × this).
+    #[arg(long)]
+    grad_accum: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop (with a checkpoint, as on Ctrl-C) after this many optimiser steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Threads decoding and cropping data (default: all cores).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// No progress output.
+    #[arg(long, short, conflicts_with = "log_plain")]
+    quiet: bool,
+    /// Plain log lines instead of progress bars (CI, clusters, log files).
+    #[arg(long)]
+    log_plain: bool,
+}
+
+pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    let device = device(&a.device)?;
+    let progress = if a.quiet {
+        ProgressMode::Quiet
+    } else if a.log_plain {
+        ProgressMode::Plain
+    } else {
+        ProgressMode::Bar
+    };
+    let workers = a.workers.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(2)
+    });
+
+    let (mut trainer, data) = match &a.resume {
+        Some(run_dir) => {
+            if a.samples_per_epoch.is_some()
+                || a.batch_size.is_some()
+                || a.grad_accum.is_some()
+                || a.lr.is_some()
+                || a.seed.is_some()
+            {
+                bail!(
+                    "--resume continues a run exactly as configured; only --epochs (to extend it), --max-steps, \
+                     --device, --workers and the output options may be given"
+                );
+            }
+            let trainer = Trainer::resume(run_dir, device, a.epochs)
+                .with_context(|| format!("resuming {}", run_dir.display()))?;
+            let recorded = &read_run_info(run_dir)?.data;
+            let data = if a.data.is_empty() {
+                recorded.clone()
+            } else if &a.data != recorded {
+                bail!(
+                    "--data differs from the run's ({}); an exact resume needs the same data (leave --data out)",
+                    recorded.join(" ")
+                );
+            } else {
+                a.data.clone()
+            };
+            (trainer, data)
+        }
+        None => {
+            let stage: Stage = a.stage.context("--stage is required")?.into();
+            let out = a.out.clone().context("--out is required")?;
+            let config = load_config(a.config.as_deref())?;
+            let origin = a
+                .config
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| "paper defaults".into());
+            let mut recipe = TrainConfig::from_config(&config, stage, &origin)?;
+            if let Some(v) = a.epochs {
+                recipe.epochs = v;
+            }
+            if let Some(v) = a.samples_per_epoch {
+                recipe.samples_per_epoch = v;
+            }
+            if let Some(v) = a.batch_size {
+                recipe.batch_size = v;
+            }
+            if let Some(v) = a.grad_accum {
+                recipe.grad_accum_steps = v;
+            }
+            if let Some(v) = a.lr {
+                recipe.lr = v;
+            }
+            if let Some(v) = a.seed {
+                recipe.seed = v;
+            }
+            let init = initialisation(&a, stage)?;
+            if a.data.is_empty() {
+                bail!("no training data: pass at least one --data FORMAT=DIR[:RATIO]");
+            }
+            let trainer =
+                Trainer::create(&out, &config, recipe, stage, init, device, a.data.clone())?;
+            (trainer, a.data.clone())
+        }
+    };
+
+    let specs: Vec<DataSpec> = data.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
+    let origin = trainer.run_dir().join("config.toml").display().to_string();
+    let mut source = LoaderSource::new(
+        &specs,
+        trainer.config(),
+        trainer.train_config(),
+        workers,
+        &origin,
+    )
+    .context("opening the training data")?;
+    trainer.set_progress(progress);
+    trainer.set_stop_flag(install_stop_handler()?);
+
+    let recipe = trainer.train_config();
+    if progress != ProgressMode::Quiet {
+        eprintln!(
+            "{} stage: {} epochs × {} steps of {} pairs ({} × {} accumulated), lr {:.1e}, {} trainable tensors, \
+             run dir {}",
+            trainer.stage(),
+            recipe.epochs,
+            recipe.steps_per_epoch(),
+            recipe.effective_batch(),
+            recipe.batch_size,
+            recipe.grad_accum_steps,
+            recipe.lr,
+            trainer.optimiser().len(),
+            trainer.run_dir().display()
+        );
+        if trainer.state().step > 0 {
+            eprintln!(
+                "resuming after step {} (epoch {})",
+                trainer.state().step,
+                trainer.state().epoch + 1
+            );
+        }
+    }
+    let summary = trainer.run(&mut source, a.max_steps)?;
+    if progress != ProgressMode::Quiet {
+        let fmt = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "-".into());
+        eprintln!(
+            "{} steps this session, loss {} -> {}, {:.1} samples/s",
+            summary.steps_run,
+            fmt(summary.first_loss),
+            fmt(summary.last_loss),
+            summary.samples_per_s
+        );
+    }
+    match summary.outcome {
+        RunOutcome::Finished { weights } => println!("{}", weights.display()),
+        RunOutcome::Interrupted { checkpoint } => {
+            println!("{}", checkpoint.join("weights.safetensors").display());
+            if progress != ProgressMode::Quiet {
+                eprintln!(
+                    "stopped; continue with: dcpt train --resume {}",
+                    trainer.run_dir().display()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn initialisation(a: &TrainArgs, stage: Stage) -> anyhow::Result<Initialisation> {
+    match stage {
+        Stage::Foundation => {
+            if a.foundation.is_some() {
+                bail!("--foundation is for the prompt stage; the foundation stage takes --init-from or --from-scratch");
+            }
+            if a.from_scratch {
+                return Ok(Initialisation::Scratch);
+            }
+            let path = match &a.init_from {
+                Some(p) => p.clone(),
+                None => resolve_from_hub_cache(DEFAULT_MAE_REPO, DEFAULT_MAE_FILE)
+                    .context("no --init-from given and the default MAE checkpoint is not available; pass --from-scratch to train without it")?,
+            };
+            Ok(Initialisation::Mae(path))
+        }
+        Stage::Prompt => {
+            if a.init_from.is_some() || a.from_scratch {
+                bail!("the prompt stage starts from a trained foundation: pass --foundation PATH (not --init-from / --from-scratch)");
+            }
+            let path = a
+                .foundation
+                .clone()
+                .context("the prompt stage needs --foundation PATH (a trained foundation)")?;
+            Ok(Initialisation::Foundation(path))
+        }
+    }
+}

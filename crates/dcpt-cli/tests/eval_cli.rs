@@ -1,0 +1,259 @@
+//! `dcpt score`, `dcpt eval`, `dcpt track` and `dcpt profile` run as a user runs them.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dcpt_eval::render::{Rgb, RgbImage};
+
+fn dcpt() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dcpt"))
+}
+
+fn workdir(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("eval_cli_{name}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run dcpt");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "dcpt failed:\n{text}");
+    text
+}
+
+fn metrics_dir() -> PathBuf {
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../shared/reference/metrics"
+    ));
+    assert!(
+        dir.join("expected.json").is_file(),
+        "reference metrics missing at {}",
+        dir.display()
+    );
+    dir
+}
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+#[test]
+fn score_reference_results_matches_expected_json() {
+    let dir = workdir("score");
+    let m = metrics_dir();
+    let json = dir.join("scores.json");
+    let text = run_ok(
+        dcpt()
+            .args(["score", "--bench", "uavdark135", "--data-root"])
+            .arg(&m)
+            .arg("--results")
+            .arg(m.join("results"))
+            .arg("--json")
+            .arg(&json)
+            .arg("--plots")
+            .arg(dir.join("plots")),
+    );
+    assert!(text.contains("| alpha") && text.contains("70.61"), "{text}");
+    let got: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let want: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(m.join("expected.json")).unwrap()).unwrap();
+    for t in ["alpha", "beta"] {
+        for k in ["success_auc", "precision_20px", "norm_precision_0.2"] {
+            let (g, w) = (
+                got["trackers"][t][k].as_f64().unwrap(),
+                want["trackers"][t][k].as_f64().unwrap(),
+            );
+            assert!((g - w).abs() < 1e-6, "{t} {k}: {g} vs {w}");
+        }
+    }
+    for f in ["success.png", "precision.svg", "norm_precision.png"] {
+        assert!(dir.join("plots").join(f).is_file(), "{f}");
+    }
+}
+
+#[test]
+fn score_reports_bad_annotation_line() {
+    let dir = workdir("score_bad");
+    std::fs::create_dir_all(dir.join("anno")).unwrap();
+    std::fs::create_dir_all(dir.join("results/t")).unwrap();
+    std::fs::write(dir.join("anno/a.txt"), "1,2,3,4\n1,2,3\n").unwrap();
+    std::fs::write(dir.join("results/t/a.txt"), "1,2,3,4\n1,2,3,4\n").unwrap();
+    let out = dcpt()
+        .args(["score", "--bench", "otb", "--data-root"])
+        .arg(&dir)
+        .arg("--results")
+        .arg(dir.join("results"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("anno/a.txt:2:") && err.contains("expected 4 numbers"),
+        "{err}"
+    );
+}
+
+/// A two-sequence UAVDark135-layout benchmark with a bright moving box.
+fn write_benchmark(root: &Path) {
+    for (s, name) in ["night01", "night02"].iter().enumerate() {
+        let frames = root.join("data_seq").join(name);
+        std::fs::create_dir_all(&frames).unwrap();
+        let mut anno = String::new();
+        for t in 0..4u32 {
+            let (x, y, w, h) = (60 + 4 * t + 10 * s as u32, 40 + 2 * t, 30, 22);
+            let img = RgbImage::from_fn(192, 128, |px, py| {
+                if px >= x && px < x + w && py >= y && py < y + h {
+                    Rgb([230, 220, 200])
+                } else {
+                    Rgb([(px % 17) as u8 + 5, (py % 13) as u8 + 5, 12])
+                }
+            });
+            dcpt_eval::render::write_png(&img, &frames.join(format!("{:05}.png", t + 1))).unwrap();
+            anno.push_str(&format!("{x},{y},{w},{h}\n"));
+        }
+        std::fs::create_dir_all(root.join("anno")).unwrap();
+        std::fs::write(root.join("anno").join(format!("{name}.txt")), anno).unwrap();
+    }
+}
+
+fn tiny_weights(dir: &Path) -> (PathBuf, PathBuf) {
+    let config = repo_root().join("configs/tiny.toml");
+    let cfg = dcpt_model::DcptConfig::from_toml_file(&config).expect("tiny config");
+    let (varmap, _) =
+        dcpt_model::checkpoint::fresh_varmap_model(&cfg.model, &candle_core::Device::Cpu).unwrap();
+    let weights = dir.join("tiny.safetensors");
+    dcpt_model::checkpoint::save_varmap(&varmap, &weights).unwrap();
+    (config, weights)
+}
+
+#[test]
+fn eval_tracks_resumes_and_scores() {
+    let dir = workdir("eval");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let (config, weights) = tiny_weights(&dir);
+    let results = dir.join("results");
+    let eval = |extra: &[&str]| {
+        let mut cmd = dcpt();
+        cmd.args([
+            "eval",
+            "--bench",
+            "uavdark135",
+            "--quiet",
+            "--name",
+            "tiny",
+            "--data-root",
+        ])
+        .arg(&dir)
+        .arg("--weights")
+        .arg(&weights)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&results)
+        .args(extra);
+        run_ok(&mut cmd)
+    };
+    let first = eval(&[]);
+    assert!(
+        first.contains("tracked 2 sequences, 0 already done"),
+        "{first}"
+    );
+    let tracker = results.join("tiny");
+    for seq in ["night01", "night02"] {
+        let boxes = std::fs::read_to_string(tracker.join(format!("{seq}.txt"))).unwrap();
+        assert_eq!(boxes.lines().count(), 4, "{boxes}");
+        assert_eq!(
+            std::fs::read_to_string(tracker.join(format!("{seq}_time.txt")))
+                .unwrap()
+                .lines()
+                .count(),
+            4
+        );
+    }
+    assert!(tracker.join("scores.json").is_file() && tracker.join("scores.md").is_file());
+    assert!(tracker.join("plots/success.png").is_file());
+
+    let again = eval(&[]);
+    assert!(
+        again.contains("tracked 0 sequences, 2 already done"),
+        "{again}"
+    );
+    std::fs::remove_file(tracker.join("night02.txt")).unwrap();
+    let resumed = eval(&[]);
+    assert!(
+        resumed.contains("tracked 1 sequences, 1 already done"),
+        "{resumed}"
+    );
+    let subset = eval(&["--sequences", "night01"]);
+    assert!(subset.contains("(1 sequences)"), "{subset}");
+
+    // The written results read back through `dcpt score`, frames not needed.
+    let json = dir.join("scores.json");
+    let text = run_ok(
+        dcpt()
+            .args(["score", "--bench", "uavdark135", "--data-root"])
+            .arg(&bench)
+            .arg("--results")
+            .arg(&results)
+            .arg("--json")
+            .arg(&json),
+    );
+    assert!(text.contains("| tiny"), "{text}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let auc = v["trackers"]["tiny"]["success_auc"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&auc));
+    assert!(v["trackers"]["tiny"]["fps"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn track_writes_boxes_and_renders() {
+    let dir = workdir("track");
+    write_benchmark(&dir.join("bench"));
+    let (config, weights) = tiny_weights(&dir);
+    let boxes = dir.join("boxes.txt");
+    let text = run_ok(
+        dcpt()
+            .args(["track", "--quiet", "--init", "60,40,30,22", "--frames"])
+            .arg(dir.join("bench/data_seq/night01"))
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(&boxes)
+            .arg("--render")
+            .arg(dir.join("render")),
+    );
+    assert!(text.contains("fps"), "{text}");
+    let lines: Vec<String> = std::fs::read_to_string(&boxes)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    assert_eq!(lines.len(), 4);
+    assert_eq!(lines[0], "60,40,30,22");
+    assert_eq!(std::fs::read_dir(dir.join("render")).unwrap().count(), 4);
+}
+
+#[test]
+fn profile_reports_params_flops_fps() {
+    let text = run_ok(
+        dcpt()
+            .args(["profile", "--runs", "3", "--warmup", "1", "--config"])
+            .arg(repo_root().join("configs/tiny.toml")),
+    );
+    assert!(
+        text.contains("parameters:") && text.contains("FLOPs per forward") && text.contains("fps"),
+        "{text}"
+    );
+}

@@ -1,0 +1,311 @@
+//! Every loader on generated data in its real format, including awkward rows.
+
+mod common;
+
+use std::fs;
+
+use dcpt_data::datasets::{load_bdd100k_night, load_got10k, load_lasot, load_otb_benchmark};
+use dcpt_data::{dataset_from_spec, dataset_stats, DataError, SequenceDataset};
+
+#[test]
+fn got10k_reads_labels_and_counts_awkward_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("got");
+    common::synth("got10k", &root, 4, 40, false, 3);
+    let ds = load_got10k(&root, None).unwrap();
+    assert_eq!(ds.sequences.len(), 4);
+    assert!(ds.report.skips.is_empty(), "{:?}", ds.report.skips);
+    // Visibility equals "not absent and cover > 0" from the label files.
+    let seq_dir = root.join("train/GOT-10k_Train_000001");
+    let absence = fs::read_to_string(seq_dir.join("absence.label")).unwrap();
+    let cover = fs::read_to_string(seq_dir.join("cover.label")).unwrap();
+    let expect: Vec<bool> = absence
+        .lines()
+        .zip(cover.lines())
+        .map(|(a, c)| a.trim() == "0" && c.trim() != "0")
+        .collect();
+    assert_eq!(ds.sequences[0].visible, expect);
+    assert_eq!(ds.sequences[0].num_frames(), 40);
+
+    // Awkward rows in sequence 2: malformed line, negative box, missing frame.
+    let s2 = root.join("train/GOT-10k_Train_000002");
+    let gt = fs::read_to_string(s2.join("groundtruth.txt")).unwrap();
+    let mut lines: Vec<String> = gt.lines().map(str::to_string).collect();
+    lines[4] = "12,13,not-a-number,4".into();
+    lines[5] = "10,10,-5,20".into();
+    fs::write(s2.join("groundtruth.txt"), lines.join("\n")).unwrap();
+    fs::remove_file(s2.join("00000010.jpg")).unwrap();
+    let ds = load_got10k(&root, None).unwrap();
+    let r = &ds.report;
+    assert_eq!(r.skips.get("malformed box row"), Some(&1), "{:?}", r.skips);
+    assert_eq!(r.skips.get("NaN or negative box"), Some(&1));
+    assert!(
+        r.examples.iter().any(|e| e.contains("groundtruth.txt:5")),
+        "{:?}",
+        r.examples
+    );
+    let seq = &ds.sequences[1];
+    assert!(!seq.visible[4] && !seq.visible[5] && !seq.visible[9]);
+    let missing = r.skips.get("missing frame").copied().unwrap_or(0);
+    assert_eq!(missing, usize::from(expect_visible_raw(&s2, 9)));
+
+    // A split naming a missing sequence is a counted skip; a malformed split line is an error with its line.
+    let split = dir.path().join("split.txt");
+    fs::write(&split, "0\n2\n99\n").unwrap();
+    let ds = load_got10k(&root, Some(split.to_str().unwrap())).unwrap();
+    assert_eq!(ds.sequences.len(), 2);
+    assert_eq!(
+        ds.report.skips.get("split names a missing sequence"),
+        Some(&1)
+    );
+    fs::write(&split, "0\nfour\n").unwrap();
+    match load_got10k(&root, Some(split.to_str().unwrap())) {
+        Err(DataError::Parse { line, .. }) => assert_eq!(line, 2),
+        other => panic!(
+            "expected a parse error, got {:?}",
+            other.map(|d| d.sequences.len())
+        ),
+    }
+    // Official split shipped in the crate: indices beyond 4 sequences are all counted.
+    let ds = load_got10k(&root, Some("vottrain")).unwrap();
+    let listed = include_str!("../data_specs/got10k_vot_train_split.txt")
+        .lines()
+        .count();
+    let found = ds.sequences.len()
+        + ds.report
+            .skips
+            .get("sequence without visible frames")
+            .unwrap_or(&0);
+    assert_eq!(
+        found + ds.report.skips["split names a missing sequence"],
+        listed
+    );
+    assert!(load_got10k(&root, Some("nonsense")).is_err());
+}
+
+/// Whether frame `i` of a GOT-10k folder is marked visible by its labels (before the frame went missing).
+fn expect_visible_raw(dir: &std::path::Path, i: usize) -> bool {
+    let a = fs::read_to_string(dir.join("absence.label")).unwrap();
+    let c = fs::read_to_string(dir.join("cover.label")).unwrap();
+    a.lines().nth(i).unwrap().trim() == "0" && c.lines().nth(i).unwrap().trim() != "0"
+}
+
+#[test]
+fn lasot_uses_occlusion_files_and_train_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("lasot");
+    common::synth("lasot", &root, 3, 40, true, 5);
+    let all = load_lasot(&root, None).unwrap();
+    let train = load_lasot(&root, Some("train")).unwrap();
+    assert_eq!(all.sequences.len(), 3);
+    assert_eq!(train.sequences.len(), 3);
+    assert_eq!(
+        train.report.skips["split names a missing sequence"],
+        1120 - 3
+    );
+    for seq in &all.sequences {
+        let class = seq.name.rsplit_once('-').unwrap().0;
+        let occ = fs::read_to_string(root.join(class).join(&seq.name).join("full_occlusion.txt"))
+            .unwrap();
+        let flags: Vec<bool> = occ.trim().split(',').map(|f| f == "0").collect();
+        assert_eq!(seq.visible, flags);
+    }
+    // An occlusion file of the wrong length makes the sequence unreadable (counted, named).
+    let first = &all.sequences[0].name;
+    let class = first.rsplit_once('-').unwrap().0;
+    fs::write(
+        root.join(class).join(first).join("full_occlusion.txt"),
+        "0,0,1",
+    )
+    .unwrap();
+    let ds = load_lasot(&root, None).unwrap();
+    assert_eq!(ds.sequences.len(), 2);
+    assert!(
+        ds.report
+            .examples
+            .iter()
+            .any(|e| e.contains("full_occlusion.txt")),
+        "{:?}",
+        ds.report.examples
+    );
+}
+
+#[test]
+fn bdd100k_keeps_night_boxes_over_50px() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("bdd");
+    // BDD's 50 px rule needs full-size frames.
+    let mut cfg = dcpt_data::synth::SynthConfig::new("bdd100k-night", &root);
+    cfg.sequences = 3;
+    cfg.frames = 30;
+    cfg.seed = 2;
+    dcpt_data::synth::write_dataset(&cfg).unwrap();
+    let ds = load_bdd100k_night(&root, None).unwrap();
+    let labels: serde_json::Value = serde_json::from_str(
+        &fs::read_to_string(root.join("labels/bdd100k_labels_images_train.json")).unwrap(),
+    )
+    .unwrap();
+    let mut expect = 0;
+    for img in labels.as_array().unwrap() {
+        if img["attributes"]["timeofday"] != "night" {
+            continue;
+        }
+        for l in img["labels"].as_array().unwrap() {
+            if let Some(b) = l.get("box2d") {
+                let w = b["x2"].as_f64().unwrap() - b["x1"].as_f64().unwrap();
+                let h = b["y2"].as_f64().unwrap() - b["y1"].as_f64().unwrap();
+                if w > 50.0 && h > 50.0 {
+                    expect += 1;
+                }
+            }
+        }
+    }
+    assert!(expect > 0);
+    assert_eq!(ds.sequences.len(), expect);
+    assert!(!ds.is_video());
+    for s in &ds.sequences {
+        assert!(s.boxes[0][2] > 50.0 && s.boxes[0][3] > 50.0);
+    }
+    // The authors' layout gives the same samples from a pre-filtered file.
+    let alt = dir.path().join("bdd_authors");
+    fs::create_dir_all(alt.join("annotations")).unwrap();
+    fs::rename(root.join("images/100k/train"), alt.join("images")).unwrap();
+    let night: Vec<&serde_json::Value> = labels
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|i| i["attributes"]["timeofday"] == "night")
+        .collect();
+    fs::write(
+        alt.join("annotations/bdd100k_night.json"),
+        serde_json::to_string(&night).unwrap(),
+    )
+    .unwrap();
+    let ds2 = load_bdd100k_night(&alt, None).unwrap();
+    assert_eq!(ds2.sequences.len(), expect);
+    // Broken JSON is an error naming the file and line.
+    fs::write(
+        alt.join("annotations/bdd100k_night.json"),
+        "[\n{\"name\": 3}\n]",
+    )
+    .unwrap();
+    let err = load_bdd100k_night(&alt, None).unwrap_err().to_string();
+    assert!(err.contains("bdd100k_night.json:2"), "{err}");
+    // Neither layout: the error says what it looked for.
+    let err = load_bdd100k_night(dir.path(), None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("official layout") && err.contains("authors' layout"),
+        "{err}"
+    );
+}
+
+#[test]
+fn uavdark135_layout_nan_rows_are_invisible() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("uavdark");
+    common::synth("uavdark135", &root, 2, 40, true, 9);
+    let ds = load_otb_benchmark(&root, "uavdark135").unwrap();
+    assert_eq!(ds.sequences.len(), 2);
+    for s in &ds.sequences {
+        let anno = fs::read_to_string(root.join("anno").join(format!("{}.txt", s.name))).unwrap();
+        let vis: Vec<bool> = anno.lines().map(|l| !l.contains("NaN")).collect();
+        assert_eq!(s.visible, vis);
+        assert_eq!(s.frames.len(), 40);
+    }
+    let stats = dataset_stats(&ds);
+    assert_eq!(stats.frames, 80);
+}
+
+#[test]
+fn factory_knows_formats_and_rejects_unknown() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("got");
+    common::synth("got10k", &root, 2, 30, false, 1);
+    let ds = dataset_from_spec("got10k", &root, None).unwrap();
+    assert_eq!(ds.num_sequences(), 2);
+    let img = ds.load_frame(0, 0).unwrap();
+    assert_eq!(img.dimensions(), (160, 120));
+    assert!(dataset_from_spec("imagenet", &root, None).is_err());
+    assert!(dataset_from_spec("lasot", &dir.path().join("absent"), None).is_err());
+}
+
+#[test]
+fn coco_trackingnet_exdark_shift_read_their_formats() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path();
+    let img = image::RgbImage::from_pixel(64, 48, image::Rgb([90, 120, 30]));
+    // COCO: one good box, one crowd box, one negative box, one pointing at a missing image id.
+    fs::create_dir_all(base.join("coco/annotations")).unwrap();
+    fs::create_dir_all(base.join("coco/train2017")).unwrap();
+    img.save(base.join("coco/train2017/000001.jpg")).unwrap();
+    fs::write(
+        base.join("coco/annotations/instances_train2017.json"),
+        r#"{"images":[{"id":1,"file_name":"000001.jpg"}],"annotations":[
+            {"id":10,"image_id":1,"bbox":[1,2,20,10],"iscrowd":0,"segmentation":[[1,2,3]]},
+            {"id":11,"image_id":1,"bbox":[1,2,20,10],"iscrowd":1},
+            {"id":12,"image_id":1,"bbox":[1,2,-3,10],"iscrowd":0},
+            {"id":13,"image_id":7,"bbox":[1,2,3,10],"iscrowd":0}]}"#,
+    )
+    .unwrap();
+    let coco = dataset_from_spec("coco", &base.join("coco"), None).unwrap();
+    assert_eq!(coco.num_sequences(), 1);
+    assert_eq!(coco.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
+    assert_eq!(coco.report().total_skipped(), 2);
+
+    // TrackingNet: frames 0.jpg.. and an anno with one malformed row.
+    let tn = base.join("tn/TRAIN_0");
+    fs::create_dir_all(tn.join("anno")).unwrap();
+    fs::create_dir_all(tn.join("frames/seqA")).unwrap();
+    let mut rows = Vec::new();
+    for i in 0..25 {
+        img.save(tn.join(format!("frames/seqA/{i}.jpg"))).unwrap();
+        rows.push(if i == 3 {
+            "1,2,3".to_string()
+        } else {
+            format!("{i},4,10,12")
+        });
+    }
+    fs::write(tn.join("anno/seqA.txt"), rows.join("\n")).unwrap();
+    let t = dataset_from_spec("trackingnet", &base.join("tn"), None).unwrap();
+    assert_eq!(t.sequence(0).num_frames(), 25);
+    assert_eq!(t.sequence(0).num_visible(), 24);
+    assert_eq!(t.report().skips["malformed box row"], 1);
+    assert!(t.load_frame(0, 24).is_ok());
+
+    // ExDark: bbGt annotation next to the image folder.
+    fs::create_dir_all(base.join("exdark/ExDark/Car")).unwrap();
+    fs::create_dir_all(base.join("exdark/ExDark_Annno/Car")).unwrap();
+    img.save(base.join("exdark/ExDark/Car/2015_0001.jpg"))
+        .unwrap();
+    fs::write(
+        base.join("exdark/ExDark_Annno/Car/2015_0001.jpg.txt"),
+        "% bbGt version=3\nCar 5 6 30 20 0 0 0 0 0 0 0\nCar 5 x 30 20 0 0 0 0 0 0 0\n",
+    )
+    .unwrap();
+    let ex = dataset_from_spec("exdark", &base.join("exdark"), None).unwrap();
+    assert_eq!(ex.num_sequences(), 1);
+    assert_eq!(ex.sequence(0).boxes[0], [5.0, 6.0, 30.0, 20.0]);
+    assert!(ex.report().examples[0].contains("2015_0001.jpg.txt:3"));
+
+    // SHIFT: Scalabel det_2d.json, night frames only.
+    fs::create_dir_all(base.join("shift/img/0001-abc")).unwrap();
+    img.save(base.join("shift/img/0001-abc/00000000_img_front.jpg"))
+        .unwrap();
+    img.save(base.join("shift/img/0001-abc/00000010_img_front.jpg"))
+        .unwrap();
+    fs::write(
+        base.join("shift/det_2d.json"),
+        r#"{"frames":[
+          {"name":"00000000_img_front.jpg","videoName":"0001-abc","attributes":{"timeofday_coarse":"night"},
+           "labels":[{"id":"1","category":"car","box2d":{"x1":1,"y1":2,"x2":21,"y2":12}}]},
+          {"name":"00000010_img_front.jpg","videoName":"0001-abc","attributes":{"timeofday_coarse":"daytime"},
+           "labels":[{"id":"1","category":"car","box2d":{"x1":1,"y1":2,"x2":21,"y2":12}}]}],
+          "config":{}}"#,
+    )
+    .unwrap();
+    let sh = dataset_from_spec("shift-night", &base.join("shift"), None).unwrap();
+    assert_eq!(sh.num_sequences(), 1);
+    assert_eq!(sh.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
+}

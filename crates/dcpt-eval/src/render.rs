@@ -1,0 +1,45 @@
+//! Drawing tracked boxes onto frames so a person can check a run by eye.
+
+use std::path::Path;
+
+pub use image::{Rgb, RgbImage};
+
+use crate::error::{EvalError, Result};
+use crate::results::write_atomic;
+
+use crate::measures::BoxXywh;
+
+/// Draw the outline of `b` (`thickness` pixels, growing inwards), clipped to the image.
+pub fn draw_box(img: &mut RgbImage, b: BoxXywh, color: Rgb<u8>, thickness: u32) {
+    let (w, h) = img.dimensions();
+    if w == 0 || h == 0 || !b.iter().all(|v| v.is_finite()) {
+        return;
+    }
+    let clamp_x = |v: f64| v.round().clamp(0.0, (w - 1) as f64) as u32;
+    let clamp_y = |v: f64| v.round().clamp(0.0, (h - 1) as f64) as u32;
+    let (x0, y0) = (clamp_x(b[0]), clamp_y(b[1]));
+    let (x1, y1) = (clamp_x(b[0] + b[2] - 1.0), clamp_y(b[1] + b[3] - 1.0));
+    for t in 0..thickness {
+        let (top, bottom) = (y0.saturating_add(t).min(y1), y1.saturating_sub(t).max(y0));
+        let (left, right) = (x0.saturating_add(t).min(x1), x1.saturating_sub(t).max(x0));
+        for x in x0..=x1 {
+            img.put_pixel(x, top, color);
+            img.put_pixel(x, bottom, color);
+        }
+        for y in y0..=y1 {
+            img.put_pixel(left, y, color);
+            img.put_pixel(right, y, color);
+        }
+    }
+}
+
+/// Encode `img` as PNG and write it atomically.
+pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut bytes, image::ImageFormat::Png)
+        .map_err(|source| EvalError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    write_atomic(path, bytes.get_ref())
+}

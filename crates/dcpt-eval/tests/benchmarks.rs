@@ -1,0 +1,102 @@
+//! Layout discovery, frame order, UAV123 frame ranges and attribute files.
+
+mod common;
+
+use common::*;
+use dcpt_eval::benchmarks::{list_frames, parse_uav123_config};
+use dcpt_eval::{Benchmark, BenchmarkKind};
+
+#[test]
+fn frames_sort_numerically() {
+    let dir = tempdir();
+    for name in ["10.jpg", "2.jpg", "1.jpg", "notes.txt", "3.png"] {
+        std::fs::write(dir.path().join(name), b"x").unwrap();
+    }
+    let names: Vec<String> = list_frames(dir.path())
+        .unwrap()
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["1.jpg", "2.jpg", "3.png", "10.jpg"]);
+}
+
+#[test]
+fn nat2021_release_folder_below_root_is_found() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root.join("NAT2021/test"), 2, 3);
+    let bench = Benchmark::open(BenchmarkKind::Nat2021, &root, true).expect("open");
+    assert_eq!(bench.base, root.join("NAT2021/test"));
+    assert_eq!(bench.sequences.len(), 2);
+    assert_eq!(
+        bench.sequences[0].frames_dir.as_deref(),
+        Some(root.join("NAT2021/test/data_seq/seq01").as_path())
+    );
+}
+
+#[test]
+fn otb_layout_with_img_folders() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 1, 3);
+    std::fs::create_dir_all(root.join("Car")).unwrap();
+    std::fs::rename(root.join("data_seq/seq01"), root.join("Car/img")).unwrap();
+    std::fs::remove_dir_all(root.join("data_seq")).unwrap();
+    std::fs::rename(root.join("anno/seq01.txt"), root.join("anno/Car.txt")).unwrap();
+    let bench = Benchmark::open(BenchmarkKind::Otb, &root, true).expect("open");
+    let seq = &bench.sequences[0];
+    assert_eq!(seq.name, "Car");
+    assert_eq!(bench.frames(seq, 3).unwrap().len(), 3);
+}
+
+#[test]
+fn uav123_ranges_split_a_shared_folder() {
+    let text = "seqs={struct('name','bird1_1','path',[seqUAV123 'bird1\\'],'startFrame',2,'endFrame',3,'nz',6,'ext','jpg','init_rect',[0,0,0,0]),...\n\
+                struct('name','car1','path','data_seq/UAV123/car1/','startFrame',1,'endFrame',2,'nz',6,'ext','jpg'),...\n";
+    let ranges = parse_uav123_config(text, std::path::Path::new("configSeqs.m")).expect("parse");
+    assert_eq!(ranges["bird1_1"], ("bird1".to_string(), 2, 3));
+    assert_eq!(ranges["car1"], ("car1".to_string(), 1, 2));
+
+    let dir = tempdir();
+    let root = path_of(&dir);
+    let frames = root.join("data_seq/UAV123/bird1");
+    std::fs::create_dir_all(&frames).unwrap();
+    let gt = moving_box(0, 4);
+    for (t, b) in gt.iter().enumerate() {
+        draw_frame(b)
+            .save(frames.join(format!("{:06}.png", t + 1)))
+            .unwrap();
+    }
+    write_boxes(&root.join("anno/UAV123/bird1_1.txt"), &gt[1..3]);
+    std::fs::write(root.join("configSeqs.m"), text).unwrap();
+    let bench = Benchmark::open(BenchmarkKind::Uav123, &root, true).expect("open");
+    let seq = &bench.sequences[0];
+    let f = bench.frames(seq, 2).expect("frames");
+    let names: Vec<_> = f
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["000002.png", "000003.png"]);
+}
+
+#[test]
+fn attribute_files_are_read_with_names() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 2, 2);
+    std::fs::create_dir_all(root.join("att")).unwrap();
+    std::fs::write(
+        root.join("att/names.txt"),
+        "Illumination Variation\nLow Ambient Intensity\n",
+    )
+    .unwrap();
+    std::fs::write(root.join("att/seq01.txt"), "1,0\n").unwrap();
+    std::fs::write(root.join("att/seq02.txt"), "1,1\n").unwrap();
+    let bench = Benchmark::open(BenchmarkKind::Nat2021, &root, false).expect("open");
+    let attrs = bench.attributes.as_ref().expect("attributes");
+    assert_eq!(
+        attrs.names,
+        ["Illumination Variation", "Low Ambient Intensity"]
+    );
+    assert_eq!(attrs.flags["seq01"], [true, false]);
+}

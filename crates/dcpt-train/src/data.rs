@@ -1,0 +1,170 @@
+//! Training data for the trainer: `--data FORMAT[/SPLIT]=DIR[:RATIO]` specifications and the dcpt-data loader
+//! as a [`BatchSource`].
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use candle_core::Device;
+use dcpt_data::{dataset_from_spec, EpochIter, Loader, ProcessingConfig, SequenceDataset};
+use dcpt_model::DcptConfig;
+
+use crate::actor::TrainBatch;
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
+use crate::trainer::BatchSource;
+
+/// One training dataset: its format (as `dcpt data` names them), an optional format-specific split, its root
+/// folder and its sampling ratio.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DataSpec {
+    pub format: String,
+    pub split: Option<String>,
+    pub root: PathBuf,
+    pub ratio: f64,
+}
+
+impl std::str::FromStr for DataSpec {
+    type Err = TrainError;
+
+    /// `got10k=/data/got10k`, `got10k/vottrain=/data/got10k:1`, `bdd100k-night=/data/bdd:4`.
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = |why: &str| {
+            TrainError::Usage(format!("--data `{s}`: {why}; expected FORMAT[/SPLIT]=DIR[:RATIO], e.g. got10k=/data/got10k:1"))
+        };
+        let (name, rest) = s.split_once('=').ok_or_else(|| bad("no `=`"))?;
+        let (format, split) = match name.split_once('/') {
+            Some((f, sp)) if !sp.is_empty() => (f, Some(sp.to_string())),
+            Some(_) => return Err(bad("empty split after `/`")),
+            None => (name, None),
+        };
+        if format.is_empty() {
+            return Err(bad("empty dataset format"));
+        }
+        // The ratio is whatever follows the last `:` when it is a number, so folders with `:` still work.
+        let (root, ratio) = match rest.rsplit_once(':') {
+            Some((dir, r)) if r.parse::<f64>().is_ok() => (dir, r.parse::<f64>().unwrap_or(1.0)),
+            _ => (rest, 1.0),
+        };
+        if root.is_empty() {
+            return Err(bad("empty folder"));
+        }
+        if !(ratio > 0.0 && ratio.is_finite()) {
+            return Err(bad("the ratio must be a positive number"));
+        }
+        Ok(Self { format: format.to_string(), split, root: PathBuf::from(root), ratio })
+    }
+}
+
+impl std::fmt::Display for DataSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.format)?;
+        if let Some(s) = &self.split {
+            write!(f, "/{s}")?;
+        }
+        write!(f, "={}:{}", self.root.display(), self.ratio)
+    }
+}
+
+/// The pipeline settings: the config's `[data]` table (every key optional, paper defaults), with crop sizes,
+/// factors and the patch size taken from `[model]` and `[tracker]` so the crops always fit the network.
+pub fn processing_config(cfg: &DcptConfig, origin: &str) -> Result<ProcessingConfig> {
+    let mut p: ProcessingConfig = match cfg.other.get("data") {
+        Some(v) => v
+            .clone()
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainError::Config { origin: origin.into(), message: format!("[data] {}", e.message()) })?,
+        None => ProcessingConfig::default(),
+    };
+    p.template_size = cfg.model.template_size as u32;
+    p.search_size = cfg.model.search_size as u32;
+    p.patch_size = cfg.model.patch_size as u32;
+    p.template_factor = cfg.tracker.template_factor;
+    p.search_factor = cfg.tracker.search_factor;
+    Ok(p)
+}
+
+/// The dcpt-data loader, batch `b` of epoch `e` being a pure function of `(seed, e, b)`. An epoch started at
+/// its beginning is prefetched on worker threads; one resumed in the middle builds its remaining batches on
+/// demand (still on the worker pool), which gives the same batches.
+pub struct LoaderSource {
+    loader: Loader,
+    epoch: usize,
+    next: usize,
+    prefetched: Option<EpochIter>,
+}
+
+impl LoaderSource {
+    pub fn new(specs: &[DataSpec], cfg: &DcptConfig, train: &TrainConfig, workers: usize, origin: &str) -> Result<Self> {
+        if specs.is_empty() {
+            return Err(TrainError::Usage("no training data: pass at least one --data FORMAT=DIR[:RATIO]".into()));
+        }
+        let mut datasets: Vec<(Arc<dyn SequenceDataset>, f64)> = Vec::with_capacity(specs.len());
+        for spec in specs {
+            let ds = dataset_from_spec(&spec.format, &spec.root, spec.split.as_deref())?;
+            datasets.push((ds, spec.ratio));
+        }
+        let processing = processing_config(cfg, origin)?;
+        let samples = train.steps_per_epoch() * train.effective_batch();
+        let loader = Loader::new(datasets, processing, train.batch_size, samples, train.seed, workers, Device::Cpu)?;
+        Ok(Self { loader, epoch: 0, next: 0, prefetched: None })
+    }
+
+    pub fn loader(&self) -> &Loader {
+        &self.loader
+    }
+}
+
+impl BatchSource for LoaderSource {
+    fn start_epoch(&mut self, epoch: usize, first_batch: usize) -> Result<()> {
+        self.epoch = epoch;
+        self.next = first_batch;
+        self.prefetched = (first_batch == 0).then(|| self.loader.epoch(epoch));
+        Ok(())
+    }
+
+    fn next_batch(&mut self) -> Result<TrainBatch> {
+        let batch = match &mut self.prefetched {
+            Some(iter) => iter.next().ok_or_else(|| {
+                TrainError::Usage(format!("the data loader ran out of batches in epoch {}", self.epoch))
+            })??,
+            None => self.loader.batch(self.epoch, self.next)?,
+        };
+        self.next += 1;
+        Ok(TrainBatch { template: batch.template, search: batch.search, search_boxes: batch.search_boxes })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn data_specs_parse() {
+        let s: DataSpec = "got10k/vottrain=/data/got:4".parse().unwrap();
+        assert_eq!(s.format, "got10k");
+        assert_eq!(s.split.as_deref(), Some("vottrain"));
+        assert_eq!(s.root, PathBuf::from("/data/got"));
+        assert_eq!(s.ratio, 4.0);
+        let s: DataSpec = "lasot=C:/x".parse().unwrap();
+        assert_eq!((s.root.to_str().unwrap(), s.ratio), ("C:/x", 1.0));
+        assert_eq!(s.to_string(), "lasot=C:/x:1");
+        for bad in ["got10k", "=dir", "got10k=", "got10k=/d:0", "got10k=/d:-1", "got10k/=/d"] {
+            let e = bad.parse::<DataSpec>().unwrap_err().to_string();
+            assert!(e.contains("FORMAT[/SPLIT]=DIR[:RATIO]"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn processing_follows_the_model() {
+        let cfg = DcptConfig::from_toml_str(
+            "[model]\npatch_size = 16\nembed_dim = 64\ndepth = 1\nnum_heads = 4\nmlp_ratio = 4.0\ntemplate_size = 64\n\
+             search_size = 128\nhead_channels = 64\ndcp_channels = 16\nmae_grid = 14\ndrop_path_rate = 0.1\n\
+             [data]\nflip_prob = 0.0\n",
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap();
+        let p = processing_config(&cfg, "t.toml").unwrap();
+        assert_eq!((p.template_size, p.search_size, p.flip_prob), (64, 128, 0.0));
+        assert_eq!(p.search_scale_jitter, 0.25);
+    }
+}

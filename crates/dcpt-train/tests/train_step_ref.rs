@@ -1,0 +1,134 @@
+//! One prompt-stage training step on the depth-2 reference model against the authors' code
+//! (`shared/reference/train_step_ref.safetensors`): loss terms, the gradient norm, clipped gradients and the
+//! parameters after one AdamW step.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use dcpt_model::checkpoint::{fresh_varmap_model, load_into_varmap, MissingKeys};
+use dcpt_model::{DcptConfig, Stage};
+use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
+
+const REFERENCE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/reference");
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/reference-depth2.toml");
+
+fn reference_file(name: &str) -> PathBuf {
+    let path = Path::new(REFERENCE_DIR).join(name);
+    assert!(
+        path.is_file(),
+        "reference vector {} is missing: this test needs the shared/ folder beside the repository",
+        path.display()
+    );
+    path
+}
+
+fn scalar(t: &HashMap<String, Tensor>, name: &str) -> f64 {
+    t[name].flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()[0]
+}
+
+fn values(t: &Tensor) -> Vec<f64> {
+    t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
+}
+
+fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+/// `‖got − want‖ / ‖want‖`.
+fn norm_relative(got: &[f64], want: &[f64]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let diff: Vec<f64> = got.iter().zip(want).map(|(a, b)| a - b).collect();
+    norm(&diff) / norm(want).max(f64::MIN_POSITIVE)
+}
+
+/// `max|got − want| / max|want|`.
+fn max_relative(got: &[f64], want: &[f64]) -> f64 {
+    let max_diff = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    max_diff / want.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(f64::MIN_POSITIVE)
+}
+
+#[test]
+fn one_prompt_step_matches_the_reference() {
+    let device = Device::Cpu;
+    let reference = candle_core::safetensors::load(reference_file("train_step_ref.safetensors"), &device).unwrap();
+    let cfg = DcptConfig::from_toml_file(Path::new(CONFIG)).unwrap().model;
+    let (varmap, _) = fresh_varmap_model(&cfg, &device).unwrap();
+    load_into_varmap(&cfg, &varmap, &reference_file("dcpt_depth2_weights.safetensors"), MissingKeys::Error).unwrap();
+
+    let (model, trainable) = build_stage_model(&cfg, &varmap, Stage::Prompt, 0.1, &device).unwrap();
+    let actor = Actor::new(model, Stage::Prompt, LossWeights::default());
+    let batch = TrainBatch {
+        template: reference["input.template"].clone(),
+        search: reference["input.search"].clone(),
+        search_boxes: reference["input.gt_xywh"].clone(),
+    };
+    let out = actor.forward(&batch, None).unwrap();
+    assert!(out.running_stats.is_empty(), "the prompt stage must not touch BN statistics");
+
+    let pred = values(&out.loss.pred_xyxy);
+    let want_pred = values(&reference["output.pred_xyxy"]);
+    for (i, (a, b)) in pred.iter().zip(&want_pred).enumerate() {
+        assert!((a - b).abs() < 1e-4, "pred_xyxy[{i}] = {a}, reference {b}");
+    }
+    let v = out.loss.values().unwrap();
+    assert!(!v.degenerate);
+    for (what, got, name) in [
+        ("giou", v.giou, "output.loss_giou"),
+        ("l1", v.l1, "output.loss_l1"),
+        ("total", v.total, "output.loss_total"),
+    ] {
+        let want = scalar(&reference, name);
+        assert!((got - want).abs() < 1e-5, "loss {what} = {got}, reference {want}");
+    }
+    let iou = values(&out.loss.iou);
+    for (a, b) in iou.iter().zip(values(&reference["output.iou"])) {
+        assert!((a - b).abs() < 1e-5, "iou {a} vs {b}");
+    }
+
+    let mut optimiser = AdamW::new(trainable, AdamWConfig::default()).unwrap();
+    let grads = out.loss.total.backward().unwrap();
+    let mut grads = optimiser.gradients(&grads);
+    let names: Vec<String> = optimiser.names().map(String::from).collect();
+    let missing: Vec<&String> = names.iter().zip(&grads).filter(|(_, g)| g.is_none()).map(|(n, _)| n).collect();
+    assert!(missing.is_empty(), "prompt parameters without a gradient: {missing:?}");
+
+    let total = clip_grad_norm(&mut grads, 0.1).unwrap();
+    let want_total = scalar(&reference, "output.grad_total_norm_before_clip");
+    assert!((total - want_total).abs() <= 1e-4 * want_total, "grad norm {total}, reference {want_total}");
+
+    let before: HashMap<String, Vec<f64>> =
+        names.iter().enumerate().map(|(i, n)| (n.clone(), values(optimiser.var(i).unwrap().as_tensor()))).collect();
+    optimiser.step(&grads, 4e-4).unwrap();
+
+    let mut compared = 0;
+    let mut report = Vec::new();
+    for (i, name) in names.iter().enumerate() {
+        let Some(want_grad) = reference.get(&format!("grad_clipped.{name}")) else { continue };
+        let want_after = &reference[&format!("after_step.{name}")];
+        let got_grad = values(grads[i].as_ref().unwrap());
+        let got_after = values(optimiser.var(i).unwrap().as_tensor());
+        let want_grad = values(want_grad);
+        let want_after = values(want_after);
+        // Gradients: relative to the tensor (the gates sum over many tokens, so element-wise relative error
+        // means nothing for them). Measured: at most 1.2e-5.
+        let e_grad = norm_relative(&got_grad, &want_grad).max(max_relative(&got_grad, &want_grad));
+        // Parameters after the step: relative to the tensor, and the update itself relative to the reference
+        // update — a parameter's norm alone would hide a wrong learning rate. Adam's first step is close to
+        // lr·sign(g), so the few elements whose gradient is near zero (f32 summation order decides their sign)
+        // dominate the update error; measured at most 4e-4.
+        let update: Vec<f64> = got_after.iter().zip(&before[name]).map(|(a, b)| a - b).collect();
+        let want_update: Vec<f64> = want_after.iter().zip(&before[name]).map(|(a, b)| a - b).collect();
+        let e_after = norm_relative(&got_after, &want_after);
+        let e_update = norm_relative(&update, &want_update);
+        report.push(format!("{name}: grad {e_grad:.2e}, after {e_after:.2e}, update {e_update:.2e}"));
+        assert!(e_grad < 1e-4, "clipped gradient of {name}: relative error {e_grad:.3e}");
+        assert!(e_after < 1e-4, "{name} after the step: relative error {e_after:.3e}");
+        assert!(e_update < 2e-3, "update of {name}: relative error {e_update:.3e}");
+        assert!(norm(&update) > 0.0, "{name} did not change");
+        compared += 1;
+    }
+    eprintln!("{}", report.join("\n"));
+    assert_eq!(compared, 8, "the reference pins eight parameters");
+}
