@@ -23,8 +23,10 @@ pub fn load_lasot(root: &Path, split: Option<&str>) -> Result<Dataset> {
             let mut names = Vec::new();
             for class_dir in sub_dirs(root)? {
                 for seq_dir in sub_dirs(&class_dir)? {
+                    let class = class_dir.file_name().and_then(|n| n.to_str());
                     if let Some(n) = seq_dir.file_name().and_then(|n| n.to_str()) {
-                        if seq_dir.join("groundtruth.txt").is_file() {
+                        let named_after_class = n.rsplit_once('-').map(|(c, _)| c) == class;
+                        if named_after_class && seq_dir.join("groundtruth.txt").is_file() {
                             names.push(n.to_string());
                         }
                     }

@@ -1,0 +1,260 @@
+#!/usr/bin/env python3
+"""Forward latency of a plain-PyTorch model with the shapes of DCPT-B (SPEC.md §1-§4), for comparison
+with our candle implementation on the same machine. Not part of CI.
+
+The model here is written from the spec, not taken from the authors' code: a one-stream ViT-B (template
+128 -> 64 tokens, search 256 -> 256 tokens), a darkness clue prompter (DCP) block and gates at every layer,
+and the corner head. Weights are random; only the time matters.
+
+    python3 scripts/bench_pytorch.py                       # fp32 eager and bf16 autocast, batch 1
+    python3 scripts/bench_pytorch.py --ours target/release/deps/forward-<hash>
+                                                           # also runs our bench binary, prints the ratio
+
+With --ours, PyTorch and our binary are timed in alternating rounds so that both see the same machine load;
+each side's time is the median over all its runs. Our binary is `cargo bench -p dcpt-model --bench forward
+--no-run`'s executable (the path cargo prints), called with `--forward-only --runs N`.
+"""
+
+import argparse
+import math
+import re
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class Attention(nn.Module):
+    def __init__(self, dim, heads):
+        super().__init__()
+        self.heads = heads
+        self.scale = (dim // heads) ** -0.5
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x):
+        b, n, d = x.shape
+        qkv = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]
+        w = (q @ k.transpose(-2, -1)) * self.scale
+        w = w.softmax(dim=-1)
+        return self.proj((w @ v).transpose(1, 2).reshape(b, n, d))
+
+
+class Block(nn.Module):
+    def __init__(self, dim, heads, mlp_ratio=4):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.fc1 = nn.Linear(dim, dim * mlp_ratio)
+        self.fc2 = nn.Linear(dim * mlp_ratio, dim)
+
+    def forward(self, x):
+        x = x + self.attn(self.norm1(x))
+        return x + self.fc2(F.gelu(self.fc1(self.norm2(x))))
+
+
+class ConvBlock(nn.Module):
+    """conv k x k (padding k//2, bias) -> PReLU with one shared slope."""
+
+    def __init__(self, cin, cout, k):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, padding=k // 2)
+        self.act = nn.PReLU(num_parameters=1, init=0.25)
+
+    def forward(self, x):
+        return self.act(self.conv(x))
+
+
+class DarknessClue(nn.Module):
+    def __init__(self, c, sign):
+        super().__init__()
+        self.sign = sign
+        self.encoder = ConvBlock(c, c // 2, 3)
+        self.offset = ConvBlock(c // 2, c // 2, 3)
+        self.decoder = ConvBlock(c // 2, c, 3)
+
+    def forward(self, x):
+        code = self.encoder(x)
+        return self.decoder(code + self.sign * self.offset(code))
+
+
+class Fusion(nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.fc0 = nn.Linear(c, c // 16, bias=False)
+        self.fc2 = nn.Linear(c // 16, c, bias=False)
+        self.out = ConvBlock(c, c, 1)
+
+    def forward(self, x):
+        y = torch.sigmoid(self.fc2(F.relu(self.fc0(x.mean(dim=(2, 3))))))
+        return self.out(x * y[:, :, None, None] + x)
+
+
+class Dcp(nn.Module):
+    def __init__(self, dim, c):
+        super().__init__()
+        self.conv0 = nn.Conv2d(dim, c, 1)
+        self.fusion = Fusion(c)
+        self.emphasise = DarknessClue(c, 1.0)
+        self.undermine = DarknessClue(c, -1.0)
+        self.alpha = ConvBlock(c, c, 1)
+        self.beta = ConvBlock(c, c, 1)
+        self.emphasise_res = DarknessClue(c, 1.0)
+        self.conv4 = nn.Conv2d(c, dim, 1)
+
+    def forward(self, x):
+        x = self.fusion(self.conv0(x))
+        he = self.emphasise(x)
+        hu = self.undermine(he)
+        return self.conv4(self.beta(he) + self.emphasise_res(self.alpha(x) - hu))
+
+
+def t2f(tokens):
+    b, n, c = tokens.shape
+    s = int(math.isqrt(n))
+    return tokens.transpose(1, 2).reshape(b, c, s, s)
+
+
+def f2t(fmap):
+    b, c, h, w = fmap.shape
+    return fmap.reshape(b, c, h * w).transpose(1, 2)
+
+
+class CornerHead(nn.Module):
+    def __init__(self, dim, ch, grid, image_size):
+        super().__init__()
+
+        def tower():
+            widths = [dim, ch, ch // 2, ch // 4, ch // 8]
+            layers = []
+            for i in range(4):
+                layers += [nn.Conv2d(widths[i], widths[i + 1], 3, padding=1), nn.BatchNorm2d(widths[i + 1]), nn.ReLU()]
+            layers.append(nn.Conv2d(widths[4], 1, 1))
+            return nn.Sequential(*layers)
+
+        self.tl = tower()
+        self.br = tower()
+        stride = image_size / grid
+        idx = torch.arange(grid * grid)
+        self.register_buffer("cx", (idx % grid).float() * stride)
+        self.register_buffer("cy", (idx // grid).float() * stride)
+        self.image_size = image_size
+
+    def soft_argmax(self, scores):
+        p = scores.flatten(1).softmax(dim=1)
+        return (p * self.cx).sum(1) / self.image_size, (p * self.cy).sum(1) / self.image_size
+
+    def forward(self, fmap):
+        x1, y1 = self.soft_argmax(self.tl(fmap))
+        x2, y2 = self.soft_argmax(self.br(fmap))
+        return torch.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1], dim=1)
+
+
+class DcptLike(nn.Module):
+    def __init__(self, dim=768, depth=12, heads=12, patch=16, template=128, search=256, head_ch=256, dcp_ch=64):
+        super().__init__()
+        self.lz = (template // patch) ** 2
+        lx = (search // patch) ** 2
+        self.patch_embed = nn.Conv2d(3, dim, patch, stride=patch)
+        self.pos_z = nn.Parameter(torch.randn(1, self.lz, dim) * 0.02)
+        self.pos_x = nn.Parameter(torch.randn(1, lx, dim) * 0.02)
+        self.blocks = nn.ModuleList(Block(dim, heads) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim, eps=1e-6)
+        self.prompt_blocks = nn.ModuleList(Dcp(dim, dcp_ch) for _ in range(depth))
+        self.prompt_norms = nn.ModuleList(nn.LayerNorm(dim, eps=1e-6) for _ in range(depth))
+        self.prompt_gates = nn.Parameter(torch.full((depth - 1,), -10.0))
+        self.feature_gates = nn.Parameter(torch.full((depth, lx), 10.0))
+        self.head = CornerHead(dim, head_ch, search // patch, search)
+
+    def forward(self, z, x):
+        lz = self.lz
+        z = f2t(self.patch_embed(z))
+        x = f2t(self.patch_embed(x))
+        p = f2t(self.prompt_blocks[0](t2f(self.prompt_norms[0](x))))
+        p_prev = p
+        x = x + torch.sigmoid(self.feature_gates[0])[None, :, None] * p
+        h = torch.cat([z + self.pos_z, x + self.pos_x], dim=1)
+        for i, block in enumerate(self.blocks):
+            if i >= 1:
+                hs = self.prompt_norms[i](h)[:, lz:]
+                p = f2t(self.prompt_blocks[i](t2f(hs)))
+                g = torch.sigmoid(self.prompt_gates[i - 1])
+                p = (1 - g) * p + g * p_prev
+                p_prev = p
+                h = torch.cat([h[:, :lz], h[:, lz:] + torch.sigmoid(self.feature_gates[i])[None, :, None] * p], dim=1)
+            h = block(h)
+        h = self.norm(h)
+        return self.head(t2f(h[:, lz:]).contiguous())
+
+
+def time_runs(fn, runs):
+    out = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def run_ours(binary, runs):
+    res = subprocess.run([binary, "--forward-only", "--runs", str(runs)], capture_output=True, text=True, check=True)
+    times = [float(v) for v in re.findall(r"^forward run ms ([0-9.]+)$", res.stdout, re.M)]
+    if not times:
+        sys.exit(f"no 'forward run ms' lines in the output of {binary}:\n{res.stdout}\n{res.stderr}")
+    return [t / 1e3 for t in times]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
+    ap.add_argument("--runs", type=int, default=10, help="timed runs per round and mode")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (with --ours)")
+    ap.add_argument("--ours", help="our forward bench binary, timed in the same rounds")
+    ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = DcptLike().eval()
+    z = torch.randn(1, 3, 128, 128)
+    x = torch.randn(1, 3, 256, 256)
+
+    def fp32():
+        with torch.inference_mode():
+            model(z, x)
+
+    def bf16():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            model(z, x)
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"{sum(p.numel() for p in model.parameters()):,} parameters")
+    modes = {"pytorch fp32": fp32} if args.no_bf16 else {"pytorch fp32": fp32, "pytorch bf16 autocast": bf16}
+    for fn in modes.values():
+        time_runs(fn, 2)  # warm-up: allocator, oneDNN primitive caches
+    samples = {name: [] for name in modes}
+    if args.ours:
+        samples["ours"] = []
+    for r in range(args.rounds):
+        for name, fn in modes.items():
+            samples[name] += time_runs(fn, args.runs)
+        if args.ours:
+            samples["ours"] += run_ours(args.ours, args.runs)
+        line = ", ".join(f"{n} {statistics.median(s) * 1e3:.1f} ms" for n, s in samples.items())
+        print(f"after round {r + 1}: {line}", flush=True)
+    med = {n: statistics.median(s) for n, s in samples.items()}
+    for name, m in med.items():
+        print(f"{name:24s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
+    if args.ours:
+        for name in modes:
+            print(f"ratio ours / {name}: {med['ours'] / med[name]:.3f}")
+
+
+if __name__ == "__main__":
+    main()
