@@ -215,7 +215,8 @@ def main():
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
     ap.add_argument("--runs", type=int, default=10, help="timed runs per round and mode")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (with --ours)")
-    ap.add_argument("--ours", help="our forward bench binary, timed in the same rounds")
+    ap.add_argument("--ours", action="append", default=[],
+                    help="our forward bench binary, timed in the same rounds (repeat to compare builds)")
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
     args = ap.parse_args()
     if args.threads:
@@ -239,21 +240,23 @@ def main():
     for fn in modes.values():
         time_runs(fn, 2)  # warm-up: allocator, oneDNN primitive caches
     samples = {name: [] for name in modes}
-    if args.ours:
-        samples["ours"] = []
+    ours = {(f"ours {i + 1}" if len(args.ours) > 1 else "ours"): path for i, path in enumerate(args.ours)}
+    for name, path in ours.items():
+        print(f"{name}: {path}")
+        samples[name] = []
     for r in range(args.rounds):
         for name, fn in modes.items():
             samples[name] += time_runs(fn, args.runs)
-        if args.ours:
-            samples["ours"] += run_ours(args.ours, args.runs)
+        for name, path in ours.items():
+            samples[name] += run_ours(path, args.runs)
         line = ", ".join(f"{n} {statistics.median(s) * 1e3:.1f} ms" for n, s in samples.items())
         print(f"after round {r + 1}: {line}", flush=True)
     med = {n: statistics.median(s) for n, s in samples.items()}
     for name, m in med.items():
         print(f"{name:24s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
-    if args.ours:
+    for o in ours:
         for name in modes:
-            print(f"ratio ours / {name}: {med['ours'] / med[name]:.3f}")
+            print(f"ratio {o} / {name}: {med[o] / med[name]:.3f}")
 
 
 if __name__ == "__main__":

@@ -1,68 +1,342 @@
-//! Forward latency of the paper-size model at batch 1 (and of any config given as the first argument):
-//! `cargo bench -p dcpt-model --bench forward [-- CONFIG.toml]`. Reports the median over repeated runs and
-//! the GFLOP/s that implies.
+//! Latency of the model for a config (the paper's by default):
+//!
+//! ```text
+//! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
+//!                                             [--compare] [--breakdown] [--forward-only]]
+//! ```
+//!
+//! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
+//! * `--compare`: the same forward with the fast inference kernels off (candle's ops only), timed in
+//!   alternating rounds with the default so that both see the same machine load;
+//! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
+//!   the corner head), to see where the time goes;
+//! * one training step (forward, loss on `pred_boxes`, backward) of each stage at `--train-batch` (2);
+//! * `--forward-only`: only the batch-1 forward, one `forward run ms X` line per run (read by
+//!   `scripts/bench_pytorch.py --ours`).
+//!
+//! Each line gives the median over the runs and the GFLOP/s implied by the model's forward FLOPs.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::checkpoint::fresh_varmap_model;
-use dcpt_model::params::forward_cost;
-use dcpt_model::{Dcpt, DcptConfig, ForwardOptions};
+use dcpt_model::dcp::DcpBlock;
+use dcpt_model::kernels;
+use dcpt_model::params::{forward_cost, is_trainable};
+use dcpt_model::vit::Block;
+use dcpt_model::{BatchNormMode, Dcpt, DcptConfig, ForwardOptions, ModelConfig, Stage};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
 }
 
-fn time<F: FnMut()>(warmup: usize, runs: usize, mut f: F) -> f64 {
+fn samples<F: FnMut()>(warmup: usize, runs: usize, mut f: F) -> Vec<f64> {
     for _ in 0..warmup {
         f();
     }
-    median(
-        (0..runs)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect()
+}
+
+fn time<F: FnMut()>(warmup: usize, runs: usize, f: F) -> f64 {
+    median(samples(warmup, runs, f))
+}
+
+struct Args {
+    config: PathBuf,
+    runs: Option<usize>,
+    train_batch: usize,
+    train: bool,
+    compare: bool,
+    breakdown: bool,
+    forward_only: bool,
+}
+
+fn parse_args() -> Result<Args, String> {
+    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
+    let mut args = Args {
+        config: root.join("configs/dcpt-vitb-256.toml"),
+        runs: None,
+        train_batch: 2,
+        train: true,
+        compare: false,
+        breakdown: false,
+        forward_only: false,
+    };
+    let mut it = std::env::args().skip(1);
+    let number = |flag: &str, v: Option<String>| -> Result<usize, String> {
+        v.and_then(|v| v.parse().ok())
+            .filter(|&n| n > 0)
+            .ok_or_else(|| format!("{flag} needs a positive number"))
+    };
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--runs" => args.runs = Some(number("--runs", it.next())?),
+            "--train-batch" => args.train_batch = number("--train-batch", it.next())?,
+            "--no-train" => args.train = false,
+            "--compare" => args.compare = true,
+            "--breakdown" => args.breakdown = true,
+            "--forward-only" => args.forward_only = true,
+            // Flags cargo passes to every bench binary.
+            "--bench" | "--nocapture" => {}
+            s if s.starts_with("--") => return Err(format!("unknown flag {s}")),
+            path => args.config = PathBuf::from(path),
+        }
+    }
+    Ok(args)
+}
+
+/// The tensors of a fresh model, none of them a variable (as at inference).
+fn inference_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
+    varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect()
+}
+
+/// A model whose trainable parameters for `stage` are the varmap's variables and the rest detached, as the
+/// trainer builds it.
+fn training_model(m: &ModelConfig, varmap: &VarMap, stage: Stage, device: &Device) -> Dcpt {
+    let tensors = varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(k, v)| {
+            let t = if is_trainable(stage, k) {
+                v.as_tensor().clone()
+            } else {
+                v.as_tensor().detach()
+            };
+            (k.clone(), t)
+        })
+        .collect();
+    Dcpt::new(m, VarBuilder::from_tensors(tensors, DType::F32, device)).expect("model")
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
-    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    let cfg_path = args.first().map(PathBuf::from).unwrap_or_else(|| root.join("configs/dcpt-vitb-256.toml"));
-    let cfg = DcptConfig::from_toml_file(&cfg_path).expect("config");
+    let args = match parse_args() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
+    let cfg = match DcptConfig::from_toml_file(&args.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
     let m = &cfg.model;
     let device = Device::Cpu;
-    let (_varmap, model) = fresh_varmap_model(m, &device).expect("model");
-    // Plain tensors (not Vars), as at inference.
-    let model: Dcpt = {
-        let tensors = _varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
-        drop(model);
-        Dcpt::new(m, candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &device)).expect("model")
-    };
-    let template = Tensor::randn(0f32, 1.0, (1, 3, m.template_size, m.template_size), &device).unwrap();
+    let (varmap, _) = fresh_varmap_model(m, &device).expect("model");
+    let model = Dcpt::new(
+        m,
+        VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device),
+    )
+    .expect("model");
+    let template =
+        Tensor::randn(0f32, 1.0, (1, 3, m.template_size, m.template_size), &device).unwrap();
     let search = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), &device).unwrap();
     let gflop = forward_cost(m).flops() as f64 / 1e9;
-    let runs = if m.embed_dim >= 512 { 10 } else { 50 };
-    let full = time(2, runs, || {
+    let runs = args
+        .runs
+        .unwrap_or(if m.embed_dim >= 512 { 10 } else { 50 });
+    let forward = || {
         model.forward(&template, &search).unwrap();
-    });
+    };
+
+    if args.forward_only {
+        for t in samples(2, runs, forward) {
+            println!("forward run ms {:.3}", t * 1e3);
+        }
+        return;
+    }
+
+    println!("config {}", args.config.display());
+    println!(
+        "threads {}, GEMM {}, fast kernels {}",
+        candle_core::utils::get_num_threads(),
+        kernels::gemm_backend(),
+        if kernels::enabled() { "on" } else { "off" }
+    );
+    let report = |name: &str, secs: f64, flop: f64| {
+        println!(
+            "{name:44} median {:8.2} ms  ({:6.1} GFLOP/s of {:.2} GFLOP)",
+            secs * 1e3,
+            flop / secs,
+            flop
+        );
+    };
+
+    if args.compare {
+        let (mut fast, mut plain) = (Vec::new(), Vec::new());
+        for _ in 0..3 {
+            kernels::set_enabled(true);
+            fast.extend(samples(1, runs.div_ceil(3), forward));
+            kernels::set_enabled(false);
+            plain.extend(samples(1, runs.div_ceil(3), forward));
+        }
+        kernels::set_enabled(true);
+        let (fast, plain) = (median(fast), median(plain));
+        report("forward batch 1, fast kernels", fast, gflop);
+        report("forward batch 1, candle ops only", plain, gflop);
+        println!("speed-up of the fast kernels: {:.2}x", plain / fast);
+    } else {
+        report("forward batch 1", time(2, runs, forward), gflop);
+    }
     let tokens = model.backbone().embed_template(&template).unwrap();
-    let cached = time(2, runs, || {
-        model.forward_embedded(&tokens, &search, &ForwardOptions::default()).unwrap();
+    let cached = time(1, runs, || {
+        model
+            .forward_embedded(&tokens, &search, &ForwardOptions::default())
+            .unwrap();
     });
-    println!("config {}", cfg_path.display());
-    println!("threads {}", candle_core::utils::get_num_threads());
-    println!("forward batch 1:                  median {:8.2} ms  ({:.1} GFLOP/s of {gflop:.2} GFLOP)", full * 1e3, gflop / full);
-    println!("forward, template tokens cached:  median {:8.2} ms", cached * 1e3);
+    report("forward batch 1, template tokens cached", cached, gflop);
+
+    if args.breakdown {
+        breakdown(m, &varmap, runs, &device);
+    }
+
+    if args.train {
+        let b = args.train_batch;
+        let template =
+            Tensor::randn(0f32, 1.0, (b, 3, m.template_size, m.template_size), &device).unwrap();
+        let search =
+            Tensor::randn(0f32, 1.0, (b, 3, m.search_size, m.search_size), &device).unwrap();
+        let target =
+            Tensor::from_vec([0.5f32, 0.5, 0.2, 0.2].repeat(b), (b, 1, 4), &device).unwrap();
+        let train_runs = (runs / 2).max(3);
+        for (stage, bn) in [
+            (Stage::Foundation, BatchNormMode::Train),
+            (Stage::Prompt, BatchNormMode::Eval),
+        ] {
+            if stage == Stage::Prompt && !m.prompt.dcp {
+                continue;
+            }
+            let net = training_model(m, &varmap, stage, &device);
+            let options = ForwardOptions {
+                batch_norm: bn,
+                ..Default::default()
+            };
+            let step = time(1, train_runs, || {
+                let out = net.forward_with(&template, &search, &options).unwrap();
+                let loss = (&out.pred_boxes - &target)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .mean_all()
+                    .unwrap();
+                loss.backward().unwrap();
+            });
+            // Forward plus backward: about three forward passes' worth of FLOPs per sample.
+            report(
+                &format!("train step {stage}, batch {b} (fwd+bwd)"),
+                step,
+                3.0 * gflop * b as f64,
+            );
+        }
+    }
+}
+
+/// Median time of each piece of the forward at batch 1.
+fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
+    let vb = VarBuilder::from_tensors(inference_tensors(varmap), DType::F32, device);
+    let d = m.embed_dim;
+    let n = m.template_tokens() + m.search_tokens();
+    let lx = m.search_tokens();
+    let s = m.search_grid();
+    let hidden = m.mlp_hidden();
+    let h = Tensor::randn(0f32, 1.0, (1, n, d), device).unwrap();
+    let block = Block::new(m, vb.pp("backbone.blocks.0")).unwrap();
+    let cost = forward_cost(m);
+    let per_block = 2.0 * cost.blocks as f64 / m.depth as f64 / 1e9;
+    let line = |name: &str, secs: f64, flop: Option<f64>| match flop {
+        Some(f) => println!(
+            "  {name:42} median {:8.3} ms  ({:6.1} GFLOP/s)",
+            secs * 1e3,
+            f / secs
+        ),
+        None => println!("  {name:42} median {:8.3} ms", secs * 1e3),
+    };
+    println!("breakdown (batch 1):");
+    let t = time(1, runs, || {
+        block.forward(&h, None).unwrap();
+    });
+    line(
+        &format!("ViT block ×{}", m.depth),
+        t * m.depth as f64,
+        Some(per_block * m.depth as f64),
+    );
+    line("  one ViT block", t, Some(per_block));
+    let w = |name: &str| vb.get_unchecked(name).unwrap();
+    let pre = "backbone.blocks.0";
+    for (name, out, inp, rows) in [
+        ("qkv", 3 * d, d, n),
+        ("attn.proj", d, d, n),
+        ("fc1", hidden, d, n),
+        ("fc2", d, hidden, n),
+    ] {
+        let key = match name {
+            "qkv" => format!("{pre}.attn.qkv"),
+            "attn.proj" => format!("{pre}.attn.proj"),
+            other => format!("{pre}.mlp.{other}"),
+        };
+        let lin = dcpt_model::ops::Linear::new(
+            w(&format!("{key}.weight")),
+            Some(w(&format!("{key}.bias"))),
+        );
+        let x = Tensor::randn(0f32, 1.0, (1, rows, inp), device).unwrap();
+        let t = time(1, runs, || {
+            lin.forward(&x).unwrap();
+        });
+        line(
+            &format!("  linear {name} ({rows}×{inp} · {inp}×{out})"),
+            t,
+            Some(2.0 * (rows * inp * out) as f64 / 1e9),
+        );
+    }
+    if m.prompt.dcp {
+        let dcp = DcpBlock::new(d, m.dcp_channels, vb.pp("backbone.prompt_blocks.0")).unwrap();
+        let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+        let t = time(1, runs, || {
+            dcp.forward(&map).unwrap();
+        });
+        line(
+            &format!("DCP block ×{}", m.depth),
+            t * m.depth as f64,
+            Some(2.0 * cost.prompts as f64 / 1e9),
+        );
+    }
+    let head =
+        dcpt_model::head::CornerHead::new(d, m.head_channels, s, m.search_size, vb.pp("box_head"))
+            .unwrap();
+    let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+    let t = time(1, runs, || {
+        head.forward(&map, BatchNormMode::Eval).unwrap();
+    });
+    line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
+    let pe = dcpt_model::vit::PatchEmbed::new(m, vb.pp("backbone.patch_embed")).unwrap();
+    let img = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), device).unwrap();
+    let t = time(1, runs, || {
+        pe.forward(&img).unwrap();
+    });
+    line(
+        "patch embedding (search)",
+        t,
+        Some(2.0 * (lx * d * 3 * m.patch_size * m.patch_size) as f64 / 1e9),
+    );
 }

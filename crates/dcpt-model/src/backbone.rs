@@ -6,7 +6,7 @@ use candle_nn::VarBuilder;
 use crate::config::{ModelConfig, PromptConfig};
 use crate::dcp::DcpBlock;
 use crate::gates::{PromptFeatureGate, PromptGate};
-use crate::ops::{map_to_tokens, tokens_to_map, LayerNorm};
+use crate::ops::LayerNorm;
 use crate::vit::{Block, DropPathScales, PatchEmbed, LAYER_NORM_EPS};
 
 /// The per-layer prompt machinery: DCP blocks, their input norms and the two kinds of gates.
@@ -47,7 +47,7 @@ impl Prompter {
 
     /// Prompt of layer `i` from (already normalised) search tokens.
     fn prompt(&self, layer: usize, search_tokens: &Tensor) -> Result<Tensor> {
-        map_to_tokens(&self.blocks[layer].forward(&tokens_to_map(search_tokens)?)?)
+        self.blocks[layer].forward_tokens(search_tokens)
     }
 
     fn inject(&self, layer: usize, search_tokens: &Tensor, prompt: &Tensor) -> Result<Tensor> {

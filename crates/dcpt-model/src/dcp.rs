@@ -3,6 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::kernels::Epilogue;
 use crate::ops::{sigmoid, Conv2d};
 
 /// Convolution followed by a PReLU whose single slope is shared by all channels (`act.weight`, init 0.25).
@@ -36,6 +37,12 @@ impl ConvBlock {
 
 impl Module for ConvBlock {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if self.conv.is_fast(xs) && !self.slope.track_op() {
+            let slope = self.slope.flatten_all()?.to_vec1::<f32>()?;
+            if let [a] = slope[..] {
+                return self.conv.forward_fused(xs, Epilogue::PRelu(a));
+            }
+        }
         let ys = self.conv.forward(xs)?;
         // PReLU: max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)
         let negative = ys.neg()?.relu()?.broadcast_mul(&self.slope)?;
@@ -161,13 +168,26 @@ impl DcpBlock {
     }
 }
 
-impl Module for DcpBlock {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let xs = self.fusion.forward(&self.conv0.forward(xs)?)?;
+impl DcpBlock {
+    /// The embed-dim-wide middle of the block, on the c-channel map after `conv0`, up to `conv4`'s input.
+    fn core(&self, xs: &Tensor) -> Result<Tensor> {
+        let xs = self.fusion.forward(xs)?;
         let emphasised = self.emphasise_in.forward(&xs)?; // H_E
         let undermined = self.undermine.forward(&emphasised)?; // H_U
         let residual = (self.alpha.forward(&xs)? - undermined)?;
-        let ys = (self.beta.forward(&emphasised)? + self.emphasise_residual.forward(&residual)?)?;
-        self.conv4.forward(&ys)
+        self.beta.forward(&emphasised)? + self.emphasise_residual.forward(&residual)?
+    }
+
+    /// `f2t(DCP(t2f(tokens)))` for (B, s·s, D) tokens; on the inference path the two layout changes are
+    /// folded into the first and last (1×1) convolutions.
+    pub fn forward_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
+        let ys = self.core(&self.conv0.forward_from_tokens(tokens)?)?;
+        self.conv4.forward_to_tokens(&ys)
+    }
+}
+
+impl Module for DcpBlock {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.conv4.forward(&self.core(&self.conv0.forward(xs)?)?)
     }
 }

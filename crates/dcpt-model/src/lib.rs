@@ -10,6 +10,7 @@ pub mod error;
 pub mod gates;
 pub mod head;
 pub mod init;
+pub mod kernels;
 pub mod model;
 pub mod ops;
 pub mod params;

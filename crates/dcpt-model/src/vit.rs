@@ -1,24 +1,40 @@
 //! The ViT pieces of the one-stream backbone: patch embedding, attention, MLP, pre-norm block.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::ops::{softmax_last_dim, Conv2d, LayerNorm};
+use crate::kernels::{self, Epilogue};
+use crate::ops::{softmax_last_dim, LayerNorm, Linear};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
 
 /// Conv patch embedding (`patch_embed.proj`), flattened row-major to tokens.
+///
+/// A stride-p, p×p convolution is a matmul over non-overlapping patches; computing it that way keeps the
+/// backward pass on the GEMM path (candle's conv2d backward also computes a gradient for the image through a
+/// slow direct kernel, ten times the cost of the whole forward at training sizes).
 #[derive(Debug, Clone)]
 pub struct PatchEmbed {
-    proj: Conv2d,
+    /// (D, 3, p, p) as stored in checkpoints.
+    weight: Tensor,
+    bias: Tensor,
+    patch: usize,
 }
 
 impl PatchEmbed {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        let p = cfg.patch_size;
+        let (p, d) = (cfg.patch_size, cfg.embed_dim);
+        let bound = 1.0 / ((3 * p * p) as f64).sqrt();
+        let init = candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let vb = vb.pp("proj");
         Ok(Self {
-            proj: Conv2d::new(3, cfg.embed_dim, p, p, 0, vb.pp("proj"))?,
+            weight: vb.get_with_hints((d, 3, p, p), "weight", init)?,
+            bias: vb.get_with_hints(d, "bias", init)?,
+            patch: p,
         })
     }
 }
@@ -26,8 +42,20 @@ impl PatchEmbed {
 impl Module for PatchEmbed {
     /// (B, 3, H, W) → (B, H/p · W/p, D).
     fn forward(&self, images: &Tensor) -> Result<Tensor> {
-        let map = self.proj.forward(images)?;
-        crate::ops::map_to_tokens(&map)
+        let (b, c, h, w) = images.dims4()?;
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
+        let d = self.weight.dim(0)?;
+        // (B, c, gh, p, gw, p) → (B, gh, gw, c, p, p): one row per patch, channels-then-pixels like the kernel.
+        let patches = images
+            .reshape((b, c, gh, p, gw, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b, gh * gw, c * p * p))?;
+        let weight = self.weight.reshape((d, c * p * p))?;
+        patches
+            .broadcast_matmul(&weight.t()?)?
+            .broadcast_add(&self.bias)
     }
 }
 
@@ -65,14 +93,18 @@ impl Attention {
     }
 }
 
-impl Module for Attention {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl Attention {
+    /// Everything before the output projection: the heads' results concatenated, (B, N, D).
+    fn heads(&self, xs: &Tensor) -> Result<Tensor> {
+        let qkv = self.qkv.forward(xs)?;
+        if kernels::usable(&[&qkv]) {
+            // Inference: heads are read in place from the qkv projection, no permute or contiguous copies.
+            return kernels::attention(&qkv, self.num_heads, self.scale as f32);
+        }
         let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
         // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
-        let qkv = self
-            .qkv
-            .forward(xs)?
+        let qkv = qkv
             .reshape((b, n, 3, self.num_heads, head_dim))?
             .permute((2, 0, 3, 1, 4))?;
         let q = (qkv.get(0)? * self.scale)?.contiguous()?;
@@ -80,8 +112,13 @@ impl Module for Attention {
         let v = qkv.get(2)?.contiguous()?;
         let scores = q.matmul(&k.t()?)?;
         let weights = softmax_last_dim(&scores)?;
-        let out = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
-        self.proj.forward(&out)
+        weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
+    }
+}
+
+impl Module for Attention {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.proj.forward(&self.heads(xs)?)
     }
 }
 
@@ -104,7 +141,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(xs)?.gelu_erf()?)
+        self.fc2.forward(&self.fc1.forward_act(xs, Epilogue::Gelu)?)
     }
 }
 
@@ -136,6 +173,17 @@ impl Block {
     }
 
     pub fn forward(&self, xs: &Tensor, drop_path: Option<&DropPathScales>) -> Result<Tensor> {
+        if drop_path.is_none() {
+            // Both residual additions fused into the GEMMs that end their branch (on the inference path;
+            // each piece falls back to candle's differentiable ops when a gradient flows through it).
+            let heads = self.attn.heads(&self.norm1.forward(xs)?)?;
+            let xs = self.attn.proj.forward_residual(&heads, xs)?;
+            let hidden = self
+                .mlp
+                .fc1
+                .forward_act(&self.norm2.forward(&xs)?, Epilogue::Gelu)?;
+            return self.mlp.fc2.forward_residual(&hidden, &xs);
+        }
         let attn = self.attn.forward(&self.norm1.forward(xs)?)?;
         let attn = match drop_path {
             Some(s) => attn.broadcast_mul(&s.attn)?,

@@ -84,13 +84,18 @@ impl TrainConfig {
 
     /// The recipe of `stage` from a configuration: paper values, then `[train]`, then `[train.<stage>]`.
     pub fn from_config(cfg: &DcptConfig, stage: Stage, origin: &str) -> Result<Self> {
-        let err = |message: String| TrainError::Config { origin: origin.to_string(), message };
+        let err = |message: String| TrainError::Config {
+            origin: origin.to_string(),
+            message,
+        };
         let mut table = match toml::Table::try_from(Self::paper(stage)) {
             Ok(t) => t,
             Err(e) => return Err(err(format!("cannot represent the defaults: {e}"))),
         };
         if let Some(train) = cfg.other.get("train") {
-            let train = train.as_table().ok_or_else(|| err("`train` must be a table".into()))?;
+            let train = train
+                .as_table()
+                .ok_or_else(|| err("`train` must be a table".into()))?;
             for (key, value) in train {
                 match key.as_str() {
                     "foundation" | "prompt" => {
@@ -109,7 +114,9 @@ impl TrainConfig {
                 }
             }
         }
-        let resolved: Self = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+        let resolved: Self = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
         resolved.validate().map_err(err)?;
         Ok(resolved)
     }
@@ -137,8 +144,11 @@ impl TrainConfig {
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(format!("`lr` must be positive, got {}", self.lr));
         }
-        if !(self.grad_clip_norm > 0.0) {
-            return Err(format!("`grad_clip_norm` must be positive, got {}", self.grad_clip_norm));
+        if self.grad_clip_norm.is_nan() || self.grad_clip_norm <= 0.0 {
+            return Err(format!(
+                "`grad_clip_norm` must be positive, got {}",
+                self.grad_clip_norm
+            ));
         }
         if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) {
             return Err("`beta1` and `beta2` must be in [0, 1)".into());
@@ -166,11 +176,20 @@ impl TrainConfig {
     }
 
     pub fn adamw(&self) -> AdamWConfig {
-        AdamWConfig { beta1: self.beta1, beta2: self.beta2, eps: self.eps, weight_decay: self.weight_decay }
+        AdamWConfig {
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+            weight_decay: self.weight_decay,
+        }
     }
 
     pub fn schedule(&self) -> StepDecay {
-        StepDecay { base_lr: self.lr, drop_epoch: self.lr_drop_epoch, gamma: self.lr_gamma }
+        StepDecay {
+            base_lr: self.lr,
+            drop_epoch: self.lr_drop_epoch,
+            gamma: self.lr_gamma,
+        }
     }
 }
 
@@ -206,11 +225,25 @@ mod tests {
 
     #[test]
     fn bad_values_are_named() {
-        let e = TrainConfig::from_config(&cfg("[train]\nbatch_sise = 3\n"), Stage::Prompt, "c.toml").unwrap_err();
-        assert!(e.to_string().contains("batch_sise") && e.to_string().contains("c.toml"), "{e}");
-        let e = TrainConfig::from_config(&cfg("[train]\nsamples_per_epoch = 10\n"), Stage::Prompt, "c").unwrap_err();
-        assert!(e.to_string().contains("smaller than one optimiser step"), "{e}");
-        let e = TrainConfig::from_config(&cfg("[train.prompt]\nepochs = 0\n"), Stage::Prompt, "c").unwrap_err();
+        let e =
+            TrainConfig::from_config(&cfg("[train]\nbatch_sise = 3\n"), Stage::Prompt, "c.toml")
+                .unwrap_err();
+        assert!(
+            e.to_string().contains("batch_sise") && e.to_string().contains("c.toml"),
+            "{e}"
+        );
+        let e = TrainConfig::from_config(
+            &cfg("[train]\nsamples_per_epoch = 10\n"),
+            Stage::Prompt,
+            "c",
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("smaller than one optimiser step"),
+            "{e}"
+        );
+        let e = TrainConfig::from_config(&cfg("[train.prompt]\nepochs = 0\n"), Stage::Prompt, "c")
+            .unwrap_err();
         assert!(e.to_string().contains("`epochs` must be at least 1"), "{e}");
     }
 }

@@ -51,7 +51,12 @@ impl std::str::FromStr for DataSpec {
         if !(ratio > 0.0 && ratio.is_finite()) {
             return Err(bad("the ratio must be a positive number"));
         }
-        Ok(Self { format: format.to_string(), split, root: PathBuf::from(root), ratio })
+        Ok(Self {
+            format: format.to_string(),
+            split,
+            root: PathBuf::from(root),
+            ratio,
+        })
     }
 }
 
@@ -72,7 +77,10 @@ pub fn processing_config(cfg: &DcptConfig, origin: &str) -> Result<ProcessingCon
         Some(v) => v
             .clone()
             .try_into()
-            .map_err(|e: toml::de::Error| TrainError::Config { origin: origin.into(), message: format!("[data] {}", e.message()) })?,
+            .map_err(|e: toml::de::Error| TrainError::Config {
+                origin: origin.into(),
+                message: format!("[data] {}", e.message()),
+            })?,
         None => ProcessingConfig::default(),
     };
     p.template_size = cfg.model.template_size as u32;
@@ -94,9 +102,17 @@ pub struct LoaderSource {
 }
 
 impl LoaderSource {
-    pub fn new(specs: &[DataSpec], cfg: &DcptConfig, train: &TrainConfig, workers: usize, origin: &str) -> Result<Self> {
+    pub fn new(
+        specs: &[DataSpec],
+        cfg: &DcptConfig,
+        train: &TrainConfig,
+        workers: usize,
+        origin: &str,
+    ) -> Result<Self> {
         if specs.is_empty() {
-            return Err(TrainError::Usage("no training data: pass at least one --data FORMAT=DIR[:RATIO]".into()));
+            return Err(TrainError::Usage(
+                "no training data: pass at least one --data FORMAT=DIR[:RATIO]".into(),
+            ));
         }
         let mut datasets: Vec<(Arc<dyn SequenceDataset>, f64)> = Vec::with_capacity(specs.len());
         for spec in specs {
@@ -105,8 +121,21 @@ impl LoaderSource {
         }
         let processing = processing_config(cfg, origin)?;
         let samples = train.steps_per_epoch() * train.effective_batch();
-        let loader = Loader::new(datasets, processing, train.batch_size, samples, train.seed, workers, Device::Cpu)?;
-        Ok(Self { loader, epoch: 0, next: 0, prefetched: None })
+        let loader = Loader::new(
+            datasets,
+            processing,
+            train.batch_size,
+            samples,
+            train.seed,
+            workers,
+            Device::Cpu,
+        )?;
+        Ok(Self {
+            loader,
+            epoch: 0,
+            next: 0,
+            prefetched: None,
+        })
     }
 
     pub fn loader(&self) -> &Loader {
@@ -125,12 +154,19 @@ impl BatchSource for LoaderSource {
     fn next_batch(&mut self) -> Result<TrainBatch> {
         let batch = match &mut self.prefetched {
             Some(iter) => iter.next().ok_or_else(|| {
-                TrainError::Usage(format!("the data loader ran out of batches in epoch {}", self.epoch))
+                TrainError::Usage(format!(
+                    "the data loader ran out of batches in epoch {}",
+                    self.epoch
+                ))
             })??,
             None => self.loader.batch(self.epoch, self.next)?,
         };
         self.next += 1;
-        Ok(TrainBatch { template: batch.template, search: batch.search, search_boxes: batch.search_boxes })
+        Ok(TrainBatch {
+            template: batch.template,
+            search: batch.search,
+            search_boxes: batch.search_boxes,
+        })
     }
 }
 
@@ -148,7 +184,14 @@ mod tests {
         let s: DataSpec = "lasot=C:/x".parse().unwrap();
         assert_eq!((s.root.to_str().unwrap(), s.ratio), ("C:/x", 1.0));
         assert_eq!(s.to_string(), "lasot=C:/x:1");
-        for bad in ["got10k", "=dir", "got10k=", "got10k=/d:0", "got10k=/d:-1", "got10k/=/d"] {
+        for bad in [
+            "got10k",
+            "=dir",
+            "got10k=",
+            "got10k=/d:0",
+            "got10k=/d:-1",
+            "got10k/=/d",
+        ] {
             let e = bad.parse::<DataSpec>().unwrap_err().to_string();
             assert!(e.contains("FORMAT[/SPLIT]=DIR[:RATIO]"), "{bad}: {e}");
         }
@@ -164,7 +207,10 @@ mod tests {
         )
         .unwrap();
         let p = processing_config(&cfg, "t.toml").unwrap();
-        assert_eq!((p.template_size, p.search_size, p.flip_prob), (64, 128, 0.0));
+        assert_eq!(
+            (p.template_size, p.search_size, p.flip_prob),
+            (64, 128, 0.0)
+        );
         assert_eq!(p.search_scale_jitter, 0.25);
     }
 }

@@ -23,4 +23,6 @@ pub use error::{Result, TrainError};
 pub use loss::{box_loss, BoxLoss, LossValues, LossWeights};
 pub use optim::{clip_grad_norm, AdamW, AdamWConfig, StepDecay, TrainableParam};
 pub use progress::ProgressMode;
-pub use trainer::{BatchSource, Initialisation, RunInfo, RunOutcome, RunSummary, StepRecord, TrainState, Trainer};
+pub use trainer::{
+    BatchSource, Initialisation, RunInfo, RunOutcome, RunSummary, StepRecord, TrainState, Trainer,
+};

@@ -71,19 +71,32 @@ pub struct EpochProgress {
 }
 
 impl EpochProgress {
-    pub fn start(mode: ProgressMode, label: String, steps: usize, done: usize, log_every: usize) -> Self {
+    pub fn start(
+        mode: ProgressMode,
+        label: String,
+        steps: usize,
+        done: usize,
+        log_every: usize,
+    ) -> Self {
         let bar = (mode == ProgressMode::Bar).then(|| {
-            let bar = ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
-            let style = ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> ");
+            let bar =
+                ProgressBar::with_draw_target(Some(steps as u64), ProgressDrawTarget::stderr());
+            let style =
+                ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> ");
             bar.set_style(style);
             bar.set_prefix(label.clone());
             bar.set_position(done as u64);
             bar.enable_steady_tick(Duration::from_millis(500));
             bar
         });
-        Self { mode, bar, label, log_every: log_every.max(1) }
+        Self {
+            mode,
+            bar,
+            label,
+            log_every: log_every.max(1),
+        }
     }
 
     pub fn step(&self, position: usize, step: u64, meter: &EpochMeter, lr: f64) {
@@ -95,8 +108,12 @@ impl EpochProgress {
                 }
             }
             ProgressMode::Plain => {
-                if step % self.log_every as u64 == 0 {
-                    eprintln!("{} step {step} ({position}): {}", self.label, meter.summary(lr));
+                if step.checked_rem(self.log_every as u64) == Some(0) {
+                    eprintln!(
+                        "{} step {step} ({position}): {}",
+                        self.label,
+                        meter.summary(lr)
+                    );
                 }
             }
             ProgressMode::Quiet => {}

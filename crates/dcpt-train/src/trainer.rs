@@ -30,7 +30,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::actor::{apply_running_stats, build_stage_model, draw_drop_path, drop_path_rates, Actor, TrainBatch};
+use crate::actor::{
+    apply_running_stats, build_stage_model, draw_drop_path, drop_path_rates, Actor, TrainBatch,
+};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::io::{load_safetensors, save_safetensors_atomic, write_atomic};
@@ -119,9 +121,13 @@ pub struct StepRecord {
 /// How a call to [`Trainer::run`] ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum RunOutcome {
-    Finished { weights: PathBuf },
+    Finished {
+        weights: PathBuf,
+    },
     /// Stopped by the stop flag (Ctrl-C); a checkpoint of the exact position was written.
-    Interrupted { checkpoint: PathBuf },
+    Interrupted {
+        checkpoint: PathBuf,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -162,7 +168,10 @@ impl Trainer {
         device: Device,
         data: Vec<String>,
     ) -> Result<Self> {
-        train.validate().map_err(|message| TrainError::Config { origin: "training options".into(), message })?;
+        train.validate().map_err(|message| TrainError::Config {
+            origin: "training options".into(),
+            message,
+        })?;
         if run_dir.join("run.json").exists() {
             return Err(TrainError::Usage(format!(
                 "{} already holds a run; continue it with --resume {0}, or choose another --out",
@@ -208,7 +217,12 @@ impl Trainer {
         }
 
         std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-        let info = RunInfo { stage, data, init: init.describe(), device: device_name(&device) };
+        let info = RunInfo {
+            stage,
+            data,
+            init: init.describe(),
+            device: device_name(&device),
+        };
         write_json(&run_dir.join("run.json"), &info)?;
         write_resolved_config(run_dir, &config, &train, stage)?;
         write_atomic(&run_dir.join("train.jsonl"), b"")?;
@@ -231,7 +245,8 @@ impl Trainer {
         let info = read_run_info(run_dir)?;
         let config_path = run_dir.join("config.toml");
         let config = DcptConfig::from_toml_file(&config_path)?;
-        let mut train = TrainConfig::from_config(&config, info.stage, &config_path.display().to_string())?;
+        let mut train =
+            TrainConfig::from_config(&config, info.stage, &config_path.display().to_string())?;
         if let Some(e) = epochs {
             if e == 0 {
                 return Err(TrainError::Usage("--epochs must be at least 1".into()));
@@ -249,19 +264,28 @@ impl Trainer {
         if state.format != STATE_FORMAT || state.stage != info.stage {
             return Err(TrainError::checkpoint(
                 checkpoint.join("state.json"),
-                format!("not a {} checkpoint of this program ({} / {})", info.stage, state.format, state.stage),
+                format!(
+                    "not a {} checkpoint of this program ({} / {})",
+                    info.stage, state.format, state.stage
+                ),
             ));
         }
         if state.seed != train.seed {
             return Err(TrainError::checkpoint(
                 checkpoint.join("state.json"),
-                format!("seed {} differs from the config's {}; the run cannot continue exactly", state.seed, train.seed),
+                format!(
+                    "seed {} differs from the config's {}; the run cannot continue exactly",
+                    state.seed, train.seed
+                ),
             ));
         }
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
         load_varmap_exact(&varmap, &checkpoint.join("weights.safetensors"), &device)?;
-        let mut trainer = Self::assemble(run_dir, config, train, info.stage, device, varmap, state)?;
-        trainer.optimiser.load(&checkpoint.join("optimizer.safetensors"))?;
+        let mut trainer =
+            Self::assemble(run_dir, config, train, info.stage, device, varmap, state)?;
+        trainer
+            .optimiser
+            .load(&checkpoint.join("optimizer.safetensors"))?;
         trainer.last_checkpoint = Some(checkpoint);
         truncate_log(&run_dir.join("train.jsonl"), trainer.state.step)?;
         Ok(trainer)
@@ -276,8 +300,13 @@ impl Trainer {
         varmap: VarMap,
         state: TrainState,
     ) -> Result<Self> {
-        let (model, trainable) =
-            build_stage_model(&config.model, &varmap, stage, train.backbone_lr_multiplier, &device)?;
+        let (model, trainable) = build_stage_model(
+            &config.model,
+            &varmap,
+            stage,
+            train.backbone_lr_multiplier,
+            &device,
+        )?;
         let optimiser = AdamW::new(trainable, train.adamw())?;
         let rate = train.drop_path_rate.unwrap_or(config.model.drop_path_rate);
         let drop_path = drop_path_rates(config.model.depth, rate);
@@ -349,13 +378,19 @@ impl Trainer {
 
     /// Trains until the configured number of epochs, or `max_steps` more optimiser steps when given (for tests
     /// and short trials; the position is checkpointed as on Ctrl-C).
-    pub fn run(&mut self, source: &mut dyn BatchSource, max_steps: Option<u64>) -> Result<RunSummary> {
+    pub fn run(
+        &mut self,
+        source: &mut dyn BatchSource,
+        max_steps: Option<u64>,
+    ) -> Result<RunSummary> {
         let steps_per_epoch = self.train.steps_per_epoch();
         let accum = self.train.grad_accum_steps;
         let schedule = self.train.schedule();
         let mut log = open_log(&self.run_dir.join("train.jsonl"))?;
         let mut summary = RunSummary {
-            outcome: RunOutcome::Finished { weights: self.run_dir.join("weights.safetensors") },
+            outcome: RunOutcome::Finished {
+                weights: self.run_dir.join("weights.safetensors"),
+            },
             steps_run: 0,
             first_loss: None,
             last_loss: None,
@@ -381,7 +416,8 @@ impl Trainer {
                 let t0 = Instant::now();
                 let record = match self.step(source, epoch, lr) {
                     Ok(mut r) => {
-                        r.samples_per_s = self.train.effective_batch() as f64 / t0.elapsed().as_secs_f64();
+                        r.samples_per_s =
+                            self.train.effective_batch() as f64 / t0.elapsed().as_secs_f64();
                         r
                     }
                     Err(e) => {
@@ -389,7 +425,12 @@ impl Trainer {
                         return Err(e);
                     }
                 };
-                meter.add(record.loss, record.mean_iou, self.train.effective_batch(), t0.elapsed().as_secs_f64());
+                meter.add(
+                    record.loss,
+                    record.mean_iou,
+                    self.train.effective_batch(),
+                    t0.elapsed().as_secs_f64(),
+                );
                 samples_this_call += self.train.effective_batch();
                 summary.steps_run += 1;
                 summary.first_loss.get_or_insert(record.loss);
@@ -401,9 +442,14 @@ impl Trainer {
                 let budget_spent = max_steps.is_some_and(|m| summary.steps_run >= m);
                 if (stop_requested || budget_spent) && self.state.step_in_epoch < steps_per_epoch {
                     let checkpoint = self.save_checkpoint()?;
-                    progress.finish(&meter, lr, &format!("(stopped; checkpoint {})", checkpoint.display()));
+                    progress.finish(
+                        &meter,
+                        lr,
+                        &format!("(stopped; checkpoint {})", checkpoint.display()),
+                    );
                     summary.outcome = RunOutcome::Interrupted { checkpoint };
-                    summary.samples_per_s = samples_this_call as f64 / started.elapsed().as_secs_f64();
+                    summary.samples_per_s =
+                        samples_this_call as f64 / started.elapsed().as_secs_f64();
                     return Ok(summary);
                 }
             }
@@ -423,7 +469,8 @@ impl Trainer {
         let weights = self.run_dir.join("weights.safetensors");
         save_varmap_atomic(&self.varmap, &weights)?;
         summary.outcome = RunOutcome::Finished { weights };
-        summary.samples_per_s = samples_this_call as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        summary.samples_per_s =
+            samples_this_call as f64 / started.elapsed().as_secs_f64().max(1e-9);
         Ok(summary)
     }
 
@@ -450,7 +497,11 @@ impl Trainer {
                 return Err(self.non_finite("loss", values.total, next_step, epoch));
             }
             apply_running_stats(&self.varmap, &out.running_stats)?;
-            let scaled = if accum > 1 { out.loss.total.affine(1.0 / accum as f64, 0.0)? } else { out.loss.total };
+            let scaled = if accum > 1 {
+                out.loss.total.affine(1.0 / accum as f64, 0.0)?
+            } else {
+                out.loss.total
+            };
             let grads = self.optimiser.gradients(&scaled.backward()?);
             summed = Some(match summed {
                 None => grads,
@@ -493,17 +544,32 @@ impl Trainer {
         })
     }
 
-    fn drop_path_masks(&self, stream: u64, batch: usize) -> Result<Option<Vec<dcpt_model::DropPathScales>>> {
+    fn drop_path_masks(
+        &self,
+        stream: u64,
+        batch: usize,
+    ) -> Result<Option<Vec<dcpt_model::DropPathScales>>> {
         if self.drop_path.iter().all(|&r| r <= 0.0) {
             return Ok(None);
         }
         let mut rng = ChaCha8Rng::seed_from_u64(self.state.seed);
         rng.set_stream(stream);
-        Ok(Some(draw_drop_path(&self.drop_path, batch, &mut rng, &self.device)?))
+        Ok(Some(draw_drop_path(
+            &self.drop_path,
+            batch,
+            &mut rng,
+            &self.device,
+        )?))
     }
 
     fn non_finite(&self, what: &'static str, value: f64, step: u64, epoch: usize) -> TrainError {
-        TrainError::NonFinite { what, value, step, epoch, last_checkpoint: self.last_checkpoint.clone() }
+        TrainError::NonFinite {
+            what,
+            value,
+            step,
+            epoch,
+            last_checkpoint: self.last_checkpoint.clone(),
+        }
     }
 
     /// Writes a checkpoint of the current position and prunes old ones; returns its directory.
@@ -535,7 +601,10 @@ impl Trainer {
 pub fn read_run_info(run_dir: &Path) -> Result<RunInfo> {
     let path = run_dir.join("run.json");
     if !path.is_file() {
-        return Err(TrainError::Usage(format!("{} is not a run directory (it has no run.json)", run_dir.display())));
+        return Err(TrainError::Usage(format!(
+            "{} is not a run directory (it has no run.json)",
+            run_dir.display()
+        )));
     }
     read_json(&path)
 }
@@ -549,8 +618,8 @@ fn device_name(device: &Device) -> String {
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let mut text =
-        serde_json::to_string_pretty(value).map_err(|e| TrainError::checkpoint(path, format!("cannot encode: {e}")))?;
+    let mut text = serde_json::to_string_pretty(value)
+        .map_err(|e| TrainError::checkpoint(path, format!("cannot encode: {e}")))?;
     text.push('\n');
     write_atomic(path, text.as_bytes())
 }
@@ -558,18 +627,29 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| {
-        TrainError::checkpoint(path, format!("line {}, column {}: {e}", e.line(), e.column()))
+        TrainError::checkpoint(
+            path,
+            format!("line {}, column {}: {e}", e.line(), e.column()),
+        )
     })
 }
 
 /// `config.toml` of a run: the model as trained and the stage's complete recipe.
-fn write_resolved_config(run_dir: &Path, config: &DcptConfig, train: &TrainConfig, stage: Stage) -> Result<()> {
+fn write_resolved_config(
+    run_dir: &Path,
+    config: &DcptConfig,
+    train: &TrainConfig,
+    stage: Stage,
+) -> Result<()> {
     let path = run_dir.join("config.toml");
-    let recipe = toml::Table::try_from(train).map_err(|e| TrainError::checkpoint(&path, e.to_string()))?;
+    let recipe =
+        toml::Table::try_from(train).map_err(|e| TrainError::checkpoint(&path, e.to_string()))?;
     let mut train_table = toml::Table::new();
     train_table.insert(stage.to_string(), toml::Value::Table(recipe));
     let mut resolved = config.clone();
-    resolved.other.insert("train".into(), toml::Value::Table(train_table));
+    resolved
+        .other
+        .insert("train".into(), toml::Value::Table(train_table));
     let text = format!(
         "# Resolved configuration of this run ({stage} stage), written by `dcpt train`.\n{}",
         resolved.to_toml_string()
@@ -599,7 +679,9 @@ fn list_checkpoints(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter_map(|e| e.ok())
         .map(|e| e.path())
         .filter(|p| {
-            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-"))
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("step-"))
                 && p.join("state.json").is_file()
         })
         .collect();
@@ -617,24 +699,49 @@ fn prune_checkpoints(dir: &Path, keep: usize) -> Result<()> {
 }
 
 fn save_varmap_atomic(varmap: &VarMap, path: &Path) -> Result<()> {
-    let data = varmap.data().lock().map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
-    let tensors = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
+    let tensors = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
     drop(data);
-    save_safetensors_atomic(path, &tensors, [("format".to_string(), "pt".to_string())].into())
+    save_safetensors_atomic(
+        path,
+        &tensors,
+        [("format".to_string(), "pt".to_string())].into(),
+    )
 }
 
 /// Restores every variable from a checkpoint written by this trainer; names and shapes must match exactly.
 fn load_varmap_exact(varmap: &VarMap, path: &Path, device: &Device) -> Result<()> {
     let (tensors, _) = load_safetensors(path, device)?;
-    let data = varmap.data().lock().map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
-    let mut missing: Vec<&str> = data.keys().filter(|k| !tensors.contains_key(*k)).map(String::as_str).collect();
-    let mut extra: Vec<&str> = tensors.keys().filter(|k| !data.contains_key(*k)).map(String::as_str).collect();
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
+    let mut missing: Vec<&str> = data
+        .keys()
+        .filter(|k| !tensors.contains_key(*k))
+        .map(String::as_str)
+        .collect();
+    let mut extra: Vec<&str> = tensors
+        .keys()
+        .filter(|k| !data.contains_key(*k))
+        .map(String::as_str)
+        .collect();
     if !missing.is_empty() || !extra.is_empty() {
         missing.sort();
         extra.sort();
         return Err(TrainError::checkpoint(
             path,
-            format!("does not match the run's model: missing [{}], unexpected [{}]", missing.join(", "), extra.join(", ")),
+            format!(
+                "does not match the run's model: missing [{}], unexpected [{}]",
+                missing.join(", "),
+                extra.join(", ")
+            ),
         ));
     }
     for (name, var) in data.iter() {
@@ -642,7 +749,13 @@ fn load_varmap_exact(varmap: &VarMap, path: &Path, device: &Device) -> Result<()
         if t.dims() != var.dims() || t.dtype() != var.dtype() {
             return Err(TrainError::checkpoint(
                 path,
-                format!("`{name}` is {:?} {:?}, the model has {:?} {:?}", t.dtype(), t.dims(), var.dtype(), var.dims()),
+                format!(
+                    "`{name}` is {:?} {:?}, the model has {:?} {:?}",
+                    t.dtype(),
+                    t.dims(),
+                    var.dtype(),
+                    var.dims()
+                ),
             ));
         }
         var.set(t)?;
@@ -651,14 +764,20 @@ fn load_varmap_exact(varmap: &VarMap, path: &Path, device: &Device) -> Result<()
 }
 
 fn open_log(path: &Path) -> Result<std::fs::File> {
-    std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| TrainError::io(path, e))
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| TrainError::io(path, e))
 }
 
 fn append_record(log: &mut std::fs::File, run_dir: &Path, record: &StepRecord) -> Result<()> {
     let path = run_dir.join("train.jsonl");
-    let mut line = serde_json::to_string(record).map_err(|e| TrainError::checkpoint(&path, e.to_string()))?;
+    let mut line =
+        serde_json::to_string(record).map_err(|e| TrainError::checkpoint(&path, e.to_string()))?;
     line.push('\n');
-    log.write_all(line.as_bytes()).map_err(|e| TrainError::io(&path, e))
+    log.write_all(line.as_bytes())
+        .map_err(|e| TrainError::io(&path, e))
 }
 
 /// Drops log records past `step` (written after the checkpoint a run resumes from), atomically.
@@ -673,8 +792,9 @@ fn truncate_log(path: &Path, step: u64) -> Result<()> {
         if line.trim().is_empty() {
             continue;
         }
-        let record: StepRecord = serde_json::from_str(line)
-            .map_err(|e| TrainError::checkpoint(path, format!("line {}: not a step record: {e}", i + 1)))?;
+        let record: StepRecord = serde_json::from_str(line).map_err(|e| {
+            TrainError::checkpoint(path, format!("line {}: not a step record: {e}", i + 1))
+        })?;
         if record.step <= step {
             kept.push_str(line);
             kept.push('\n');
@@ -690,7 +810,8 @@ pub fn read_log(path: &Path) -> Result<Vec<StepRecord>> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| TrainError::checkpoint(path, format!("line {}: {e}", i + 1)))
+            serde_json::from_str(l)
+                .map_err(|e| TrainError::checkpoint(path, format!("line {}: {e}", i + 1)))
         })
         .collect()
 }

@@ -12,7 +12,10 @@ use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
 
 const REFERENCE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/reference");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/reference-depth2.toml");
+const CONFIG: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../configs/reference-depth2.toml"
+);
 
 fn reference_file(name: &str) -> PathBuf {
     let path = Path::new(REFERENCE_DIR).join(name);
@@ -25,11 +28,22 @@ fn reference_file(name: &str) -> PathBuf {
 }
 
 fn scalar(t: &HashMap<String, Tensor>, name: &str) -> f64 {
-    t[name].flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()[0]
+    t[name]
+        .flatten_all()
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap()[0]
 }
 
 fn values(t: &Tensor) -> Vec<f64> {
-    t.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
+    t.flatten_all()
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap()
 }
 
 fn norm(v: &[f64]) -> f64 {
@@ -45,17 +59,33 @@ fn norm_relative(got: &[f64], want: &[f64]) -> f64 {
 
 /// `max|got − want| / max|want|`.
 fn max_relative(got: &[f64], want: &[f64]) -> f64 {
-    let max_diff = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-    max_diff / want.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(f64::MIN_POSITIVE)
+    let max_diff = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    max_diff
+        / want
+            .iter()
+            .fold(0.0f64, |m, x| m.max(x.abs()))
+            .max(f64::MIN_POSITIVE)
 }
 
 #[test]
 fn one_prompt_step_matches_the_reference() {
     let device = Device::Cpu;
-    let reference = candle_core::safetensors::load(reference_file("train_step_ref.safetensors"), &device).unwrap();
+    let reference =
+        candle_core::safetensors::load(reference_file("train_step_ref.safetensors"), &device)
+            .unwrap();
     let cfg = DcptConfig::from_toml_file(Path::new(CONFIG)).unwrap().model;
     let (varmap, _) = fresh_varmap_model(&cfg, &device).unwrap();
-    load_into_varmap(&cfg, &varmap, &reference_file("dcpt_depth2_weights.safetensors"), MissingKeys::Error).unwrap();
+    load_into_varmap(
+        &cfg,
+        &varmap,
+        &reference_file("dcpt_depth2_weights.safetensors"),
+        MissingKeys::Error,
+    )
+    .unwrap();
 
     let (model, trainable) = build_stage_model(&cfg, &varmap, Stage::Prompt, 0.1, &device).unwrap();
     let actor = Actor::new(model, Stage::Prompt, LossWeights::default());
@@ -65,7 +95,10 @@ fn one_prompt_step_matches_the_reference() {
         search_boxes: reference["input.gt_xywh"].clone(),
     };
     let out = actor.forward(&batch, None).unwrap();
-    assert!(out.running_stats.is_empty(), "the prompt stage must not touch BN statistics");
+    assert!(
+        out.running_stats.is_empty(),
+        "the prompt stage must not touch BN statistics"
+    );
 
     let pred = values(&out.loss.pred_xyxy);
     let want_pred = values(&reference["output.pred_xyxy"]);
@@ -80,7 +113,10 @@ fn one_prompt_step_matches_the_reference() {
         ("total", v.total, "output.loss_total"),
     ] {
         let want = scalar(&reference, name);
-        assert!((got - want).abs() < 1e-5, "loss {what} = {got}, reference {want}");
+        assert!(
+            (got - want).abs() < 1e-5,
+            "loss {what} = {got}, reference {want}"
+        );
     }
     let iou = values(&out.loss.iou);
     for (a, b) in iou.iter().zip(values(&reference["output.iou"])) {
@@ -91,21 +127,37 @@ fn one_prompt_step_matches_the_reference() {
     let grads = out.loss.total.backward().unwrap();
     let mut grads = optimiser.gradients(&grads);
     let names: Vec<String> = optimiser.names().map(String::from).collect();
-    let missing: Vec<&String> = names.iter().zip(&grads).filter(|(_, g)| g.is_none()).map(|(n, _)| n).collect();
-    assert!(missing.is_empty(), "prompt parameters without a gradient: {missing:?}");
+    let missing: Vec<&String> = names
+        .iter()
+        .zip(&grads)
+        .filter(|(_, g)| g.is_none())
+        .map(|(n, _)| n)
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "prompt parameters without a gradient: {missing:?}"
+    );
 
     let total = clip_grad_norm(&mut grads, 0.1).unwrap();
     let want_total = scalar(&reference, "output.grad_total_norm_before_clip");
-    assert!((total - want_total).abs() <= 1e-4 * want_total, "grad norm {total}, reference {want_total}");
+    assert!(
+        (total - want_total).abs() <= 1e-4 * want_total,
+        "grad norm {total}, reference {want_total}"
+    );
 
-    let before: HashMap<String, Vec<f64>> =
-        names.iter().enumerate().map(|(i, n)| (n.clone(), values(optimiser.var(i).unwrap().as_tensor()))).collect();
+    let before: HashMap<String, Vec<f64>> = names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.clone(), values(optimiser.var(i).unwrap().as_tensor())))
+        .collect();
     optimiser.step(&grads, 4e-4).unwrap();
 
     let mut compared = 0;
     let mut report = Vec::new();
     for (i, name) in names.iter().enumerate() {
-        let Some(want_grad) = reference.get(&format!("grad_clipped.{name}")) else { continue };
+        let Some(want_grad) = reference.get(&format!("grad_clipped.{name}")) else {
+            continue;
+        };
         let want_after = &reference[&format!("after_step.{name}")];
         let got_grad = values(grads[i].as_ref().unwrap());
         let got_after = values(optimiser.var(i).unwrap().as_tensor());
@@ -118,14 +170,33 @@ fn one_prompt_step_matches_the_reference() {
         // update — a parameter's norm alone would hide a wrong learning rate. Adam's first step is close to
         // lr·sign(g), so the few elements whose gradient is near zero (f32 summation order decides their sign)
         // dominate the update error; measured at most 4e-4.
-        let update: Vec<f64> = got_after.iter().zip(&before[name]).map(|(a, b)| a - b).collect();
-        let want_update: Vec<f64> = want_after.iter().zip(&before[name]).map(|(a, b)| a - b).collect();
+        let update: Vec<f64> = got_after
+            .iter()
+            .zip(&before[name])
+            .map(|(a, b)| a - b)
+            .collect();
+        let want_update: Vec<f64> = want_after
+            .iter()
+            .zip(&before[name])
+            .map(|(a, b)| a - b)
+            .collect();
         let e_after = norm_relative(&got_after, &want_after);
         let e_update = norm_relative(&update, &want_update);
-        report.push(format!("{name}: grad {e_grad:.2e}, after {e_after:.2e}, update {e_update:.2e}"));
-        assert!(e_grad < 1e-4, "clipped gradient of {name}: relative error {e_grad:.3e}");
-        assert!(e_after < 1e-4, "{name} after the step: relative error {e_after:.3e}");
-        assert!(e_update < 2e-3, "update of {name}: relative error {e_update:.3e}");
+        report.push(format!(
+            "{name}: grad {e_grad:.2e}, after {e_after:.2e}, update {e_update:.2e}"
+        ));
+        assert!(
+            e_grad < 1e-4,
+            "clipped gradient of {name}: relative error {e_grad:.3e}"
+        );
+        assert!(
+            e_after < 1e-4,
+            "{name} after the step: relative error {e_after:.3e}"
+        );
+        assert!(
+            e_update < 2e-3,
+            "update of {name}: relative error {e_update:.3e}"
+        );
         assert!(norm(&update) > 0.0, "{name} did not change");
         compared += 1;
     }

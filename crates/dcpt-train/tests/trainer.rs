@@ -40,13 +40,22 @@ fn recipe(stage: Stage, steps_per_epoch: usize, epochs: usize) -> TrainConfig {
 }
 
 fn source(cfg: &DcptConfig, t: &TrainConfig) -> Squares {
-    Squares::new(t.seed, t.batch_size, cfg.model.template_size, cfg.model.search_size)
+    Squares::new(
+        t.seed,
+        t.batch_size,
+        cfg.model.template_size,
+        cfg.model.search_size,
+    )
 }
 
 /// Fresh weights written to a file, so that several runs start from exactly the same values.
 fn initial_weights(dir: &Path, cfg: &DcptConfig) -> PathBuf {
     let (varmap, _) = fresh_varmap_model(&cfg.model, &Device::Cpu).unwrap();
-    let path = dir.join(if cfg.model.prompt.dcp { "init-prompted.safetensors" } else { "init-base.safetensors" });
+    let path = dir.join(if cfg.model.prompt.dcp {
+        "init-prompted.safetensors"
+    } else {
+        "init-base.safetensors"
+    });
     save_varmap(&varmap, &path).unwrap();
     path
 }
@@ -58,8 +67,18 @@ fn snapshot(varmap: &VarMap) -> BTreeMap<String, Vec<u64>> {
         .map(|(name, var)| {
             let t = var.as_tensor().flatten_all().unwrap();
             let bits = match t.dtype() {
-                DType::F32 => t.to_vec1::<f32>().unwrap().into_iter().map(|x| x.to_bits() as u64).collect(),
-                DType::I64 => t.to_vec1::<i64>().unwrap().into_iter().map(|x| x as u64).collect(),
+                DType::F32 => t
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .into_iter()
+                    .map(|x| x.to_bits() as u64)
+                    .collect(),
+                DType::I64 => t
+                    .to_vec1::<i64>()
+                    .unwrap()
+                    .into_iter()
+                    .map(|x| x as u64)
+                    .collect(),
                 other => panic!("unexpected dtype {other:?} for {name}"),
             };
             (name.clone(), bits)
@@ -80,13 +99,35 @@ fn prompt_stage_changes_only_prompt_parameters() {
     let t = recipe(Stage::Prompt, 3, 1);
     let run = dir.path().join("prompt");
     let mut trainer = quiet(
-        Trainer::create(&run, &cfg, t.clone(), Stage::Prompt, Initialisation::Foundation(foundation), Device::Cpu, vec![])
-            .unwrap(),
+        Trainer::create(
+            &run,
+            &cfg,
+            t.clone(),
+            Stage::Prompt,
+            Initialisation::Foundation(foundation),
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
     );
     let names: Vec<&str> = trainer.optimiser().names().collect();
-    assert!(!names.is_empty() && names.iter().all(|n| is_prompt_parameter(n)), "optimiser holds {names:?}");
-    let prompt_count = trainer.varmap().data().lock().unwrap().keys().filter(|k| is_prompt_parameter(k)).count();
-    assert_eq!(names.len(), prompt_count, "every prompt parameter has optimiser state");
+    assert!(
+        !names.is_empty() && names.iter().all(|n| is_prompt_parameter(n)),
+        "optimiser holds {names:?}"
+    );
+    let prompt_count = trainer
+        .varmap()
+        .data()
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|k| is_prompt_parameter(k))
+        .count();
+    assert_eq!(
+        names.len(),
+        prompt_count,
+        "every prompt parameter has optimiser state"
+    );
 
     let before = snapshot(trainer.varmap());
     let summary = trainer.run(&mut source(&cfg, &t), None).unwrap();
@@ -104,14 +145,23 @@ fn prompt_stage_changes_only_prompt_parameters() {
         }
     }
     assert!(frozen > 50, "only {frozen} frozen tensors compared");
-    assert!(moved * 10 >= prompt_count * 9, "only {moved} of {prompt_count} prompt tensors moved");
+    assert!(
+        moved * 10 >= prompt_count * 9,
+        "only {moved} of {prompt_count} prompt tensors moved"
+    );
 
     // The optimiser file holds the prompt parameters only.
-    let RunOutcome::Finished { weights } = summary.outcome else { panic!("run did not finish") };
+    let RunOutcome::Finished { weights } = summary.outcome else {
+        panic!("run did not finish")
+    };
     let checkpoint = latest_checkpoint(&run).unwrap().unwrap();
-    let optim = candle_core::safetensors::load(checkpoint.join("optimizer.safetensors"), &Device::Cpu).unwrap();
+    let optim =
+        candle_core::safetensors::load(checkpoint.join("optimizer.safetensors"), &Device::Cpu)
+            .unwrap();
     assert_eq!(optim.len(), 2 * prompt_count);
-    assert!(optim.keys().all(|k| is_prompt_parameter(k.split_once('.').unwrap().1)));
+    assert!(optim
+        .keys()
+        .all(|k| is_prompt_parameter(k.split_once('.').unwrap().1)));
 
     // The saved weights load as a whole model and run.
     let model = load_model(&cfg.model, &weights, &Device::Cpu).unwrap();
@@ -133,25 +183,48 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
 
     let straight_dir = dir.path().join("straight");
     let mut straight = quiet(
-        Trainer::create(&straight_dir, &cfg, t.clone(), Stage::Foundation, Initialisation::Checkpoint(init.clone()), Device::Cpu, vec![])
-            .unwrap(),
+        Trainer::create(
+            &straight_dir,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Checkpoint(init.clone()),
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
     );
     let full = straight.run(&mut source(&cfg, &t), None).unwrap();
     assert_eq!(full.steps_run, 6);
 
     let split_dir = dir.path().join("split");
     let mut first = quiet(
-        Trainer::create(&split_dir, &cfg, t.clone(), Stage::Foundation, Initialisation::Checkpoint(init), Device::Cpu, vec![])
-            .unwrap(),
+        Trainer::create(
+            &split_dir,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Checkpoint(init),
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
     );
     // Stop in the middle of the first epoch.
     let part = first.run(&mut source(&cfg, &t), Some(2)).unwrap();
-    assert!(matches!(part.outcome, RunOutcome::Interrupted { .. }), "{:?}", part.outcome);
+    assert!(
+        matches!(part.outcome, RunOutcome::Interrupted { .. }),
+        "{:?}",
+        part.outcome
+    );
     assert_eq!(first.state().step, 2);
     drop(first);
 
     let mut resumed = quiet(Trainer::resume(&split_dir, Device::Cpu, None).unwrap());
-    assert_eq!((resumed.state().epoch, resumed.state().step_in_epoch), (0, 2));
+    assert_eq!(
+        (resumed.state().epoch, resumed.state().step_in_epoch),
+        (0, 2)
+    );
     let rest = resumed.run(&mut source(&cfg, &t), None).unwrap();
     assert_eq!(rest.steps_run, 4);
 
@@ -167,14 +240,20 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     });
     let tracked = "box_head.conv1_tl.1.num_batches_tracked";
     assert_eq!(a[tracked], vec![12], "6 steps × 2 micro-batches");
-    assert_ne!(a["box_head.conv1_tl.1.running_mean"], init_map["box_head.conv1_tl.1.running_mean"]);
+    assert_ne!(
+        a["box_head.conv1_tl.1.running_mean"],
+        init_map["box_head.conv1_tl.1.running_mean"]
+    );
 
     let log_a = read_log(&straight_dir.join("train.jsonl")).unwrap();
     let log_b = read_log(&split_dir.join("train.jsonl")).unwrap();
     assert_eq!(log_a.len(), 6);
     assert_eq!(log_b.len(), 6);
     for (x, y) in log_a.iter().zip(&log_b) {
-        assert_eq!((x.step, x.epoch, x.loss, x.grad_norm), (y.step, y.epoch, y.loss, y.grad_norm));
+        assert_eq!(
+            (x.step, x.epoch, x.loss, x.grad_norm),
+            (y.step, y.epoch, y.loss, y.grad_norm)
+        );
     }
     assert!(log_a[3].lr < log_a[2].lr, "lr drops at the second epoch");
     let f1 = std::fs::read(straight_dir.join("weights.safetensors")).unwrap();
@@ -188,15 +267,38 @@ fn non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint() {
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 2, 3);
     let run = dir.path().join("nan");
-    let mut trainer =
-        quiet(Trainer::create(&run, &cfg, t.clone(), Stage::Foundation, Initialisation::Scratch, Device::Cpu, vec![]).unwrap());
+    let mut trainer = quiet(
+        Trainer::create(
+            &run,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Scratch,
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
+    );
     let mut src = source(&cfg, &t);
     // Epoch 1 (0-based), micro-batch 1: the first optimiser step of that epoch, global step 3.
     src.poison_at = Some((1, 1));
     let err = trainer.run(&mut src, None).unwrap_err();
     let msg = err.to_string();
-    assert!(matches!(err, TrainError::NonFinite { step: 3, epoch: 1, .. }), "{msg}");
-    assert!(msg.contains("step 3") && msg.contains("step-00000002"), "{msg}");
+    assert!(
+        matches!(
+            err,
+            TrainError::NonFinite {
+                step: 3,
+                epoch: 1,
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("step 3") && msg.contains("step-00000002"),
+        "{msg}"
+    );
     let kept = latest_checkpoint(&run).unwrap().unwrap();
     assert!(kept.ends_with("step-00000002"), "{}", kept.display());
     assert!(!run.join("weights.safetensors").exists());
@@ -211,11 +313,23 @@ fn stop_flag_checkpoints_the_exact_position() {
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 4, 1);
     let run = dir.path().join("stop");
-    let mut trainer =
-        quiet(Trainer::create(&run, &cfg, t.clone(), Stage::Foundation, Initialisation::Scratch, Device::Cpu, vec![]).unwrap());
+    let mut trainer = quiet(
+        Trainer::create(
+            &run,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Scratch,
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
+    );
     trainer.set_stop_flag(Arc::new(AtomicBool::new(true)));
     let summary = trainer.run(&mut source(&cfg, &t), None).unwrap();
-    let RunOutcome::Interrupted { checkpoint } = summary.outcome else { panic!("not interrupted") };
+    let RunOutcome::Interrupted { checkpoint } = summary.outcome else {
+        panic!("not interrupted")
+    };
     assert_eq!(summary.steps_run, 1);
     assert!(checkpoint.ends_with("step-00000001"));
     for f in ["weights.safetensors", "optimizer.safetensors", "state.json"] {
@@ -228,32 +342,67 @@ fn stop_flag_checkpoints_the_exact_position() {
         .filter(|e| e.file_name().to_string_lossy().contains("tmp"))
         .collect();
     assert!(leftovers.is_empty());
-    assert!(Trainer::create(&run, &cfg, t, Stage::Foundation, Initialisation::Scratch, Device::Cpu, vec![])
-        .err()
-        .unwrap()
-        .to_string()
-        .contains("--resume"));
+    assert!(Trainer::create(
+        &run,
+        &cfg,
+        t,
+        Stage::Foundation,
+        Initialisation::Scratch,
+        Device::Cpu,
+        vec![]
+    )
+    .err()
+    .unwrap()
+    .to_string()
+    .contains("--resume"));
 }
 
 #[test]
 fn short_foundation_run_lowers_the_loss() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny(false);
-    let mut t = recipe(Stage::Foundation, 20, 3);
+    let mut t = recipe(Stage::Foundation, 12, 2);
     t.lr = 2e-3;
-    t.lr_drop_epoch = 3;
+    t.lr_drop_epoch = 2;
     t.backbone_lr_multiplier = 1.0;
     let run = dir.path().join("fall");
-    let mut trainer =
-        quiet(Trainer::create(&run, &cfg, t.clone(), Stage::Foundation, Initialisation::Scratch, Device::Cpu, vec![]).unwrap());
+    let mut trainer = quiet(
+        Trainer::create(
+            &run,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Scratch,
+            Device::Cpu,
+            vec![],
+        )
+        .unwrap(),
+    );
     let summary = trainer.run(&mut source(&cfg, &t), None).unwrap();
     let log = read_log(&run.join("train.jsonl")).unwrap();
-    let first: f64 = log[..10].iter().map(|r| r.loss).sum::<f64>() / 10.0;
-    let last: f64 = log[log.len() - 10..].iter().map(|r| r.loss).sum::<f64>() / 10.0;
-    let iou_last: f64 = log[log.len() - 10..].iter().map(|r| r.mean_iou).sum::<f64>() / 10.0;
+    assert_eq!(log.len(), 24);
+    let mean = |rs: &[dcpt_train::StepRecord], f: fn(&dcpt_train::StepRecord) -> f64| {
+        rs.iter().map(f).sum::<f64>() / rs.len() as f64
+    };
+    let (head, tail) = (&log[..6], &log[log.len() - 6..]);
+    let (l1_first, l1_last) = (mean(head, |r| r.loss_l1), mean(tail, |r| r.loss_l1));
     eprintln!(
-        "foundation on squares: loss first10 {first:.4} last10 {last:.4}, IoU last10 {iou_last:.3}, epochs {:?}, {:.1} samples/s",
-        summary.epoch_losses, summary.samples_per_s
+        "foundation on squares: loss {:.4} -> {:.4}, L1 {l1_first:.4} -> {l1_last:.4}, IoU {:.3} -> {:.3} \
+         (first/last 6 steps), {:.1} samples/s",
+        mean(head, |r| r.loss),
+        mean(tail, |r| r.loss),
+        mean(head, |r| r.mean_iou),
+        mean(tail, |r| r.mean_iou),
+        summary.samples_per_s
     );
-    assert!(last < 0.7 * first, "loss did not fall clearly: {first:.4} -> {last:.4}");
+    // A fresh head's first batches can have unordered corners, whose loss is L1 alone: compare the L1 term.
+    assert!(
+        l1_last < 0.7 * l1_first,
+        "L1 did not fall clearly: {l1_first:.4} -> {l1_last:.4}"
+    );
+    let (iou_first, iou_last) = (mean(head, |r| r.mean_iou), mean(tail, |r| r.mean_iou));
+    assert!(
+        iou_last > iou_first + 0.05,
+        "IoU did not rise: {iou_first:.3} -> {iou_last:.3}"
+    );
 }

@@ -21,7 +21,15 @@ pub struct Squares {
 
 impl Squares {
     pub fn new(seed: u64, batch: usize, template: usize, search: usize) -> Self {
-        Self { seed, batch, template, search, epoch: 0, next: 0, poison_at: None }
+        Self {
+            seed,
+            batch,
+            template,
+            search,
+            epoch: 0,
+            next: 0,
+            poison_at: None,
+        }
     }
 }
 
@@ -32,7 +40,8 @@ fn draw(img: &mut [f32], size: usize, x0: f32, y0: f32, w: f32, h: f32, rng: &mu
                 let (fx, fy) = (x as f32 + 0.5, y as f32 + 0.5);
                 let inside = fx >= x0 && fx < x0 + w && fy >= y0 && fy < y0 + h;
                 let noise: f32 = rng.random::<f32>() * 0.4 - 0.2;
-                img[c * size * size + y * size + x] = if inside { 1.5 + noise } else { -0.5 + noise };
+                img[c * size * size + y * size + x] =
+                    if inside { 1.5 + noise } else { -0.5 + noise };
             }
         }
     }
@@ -54,12 +63,28 @@ impl BatchSource for Squares {
         let mut boxes = Vec::with_capacity(b * 4);
         for i in 0..b {
             let side = t as f32 * 0.5;
-            draw(&mut templates[i * 3 * t * t..(i + 1) * 3 * t * t], t, side * 0.5, side * 0.5, side, side, &mut rng);
+            draw(
+                &mut templates[i * 3 * t * t..(i + 1) * 3 * t * t],
+                t,
+                side * 0.5,
+                side * 0.5,
+                side,
+                side,
+                &mut rng,
+            );
             let w = s as f32 * rng.random_range(0.15..0.4);
             let h = s as f32 * rng.random_range(0.15..0.4);
             let x = rng.random_range(0.0..(s as f32 - w));
             let y = rng.random_range(0.0..(s as f32 - h));
-            draw(&mut searches[i * 3 * s * s..(i + 1) * 3 * s * s], s, x, y, w, h, &mut rng);
+            draw(
+                &mut searches[i * 3 * s * s..(i + 1) * 3 * s * s],
+                s,
+                x,
+                y,
+                w,
+                h,
+                &mut rng,
+            );
             boxes.extend([x / s as f32, y / s as f32, w / s as f32, h / s as f32]);
         }
         if self.poison_at == Some((self.epoch, self.next)) {
