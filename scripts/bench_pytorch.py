@@ -10,9 +10,10 @@ and the corner head. Weights are random; only the time matters.
     python3 scripts/bench_pytorch.py --ours target/release/deps/forward-<hash>
                                                            # also runs our bench binary, prints the ratio
 
-With --ours, PyTorch and our binary are timed in alternating rounds so that both see the same machine load;
-each side's time is the median over all its runs. Our binary is `cargo bench -p dcpt-model --bench forward
---no-run`'s executable (the path cargo prints), called with `--forward-only --runs N`.
+With --ours, our binary runs beside this script in `--serve` mode (model built once) and the forwards are
+interleaved one by one (PyTorch fp32, PyTorch bf16, ours, ...) so that every contender sees the same machine
+load; each time is the median over all its runs. Our binary is the executable that
+`cargo bench -p dcpt-model --bench forward --no-run` prints (add `--features openblas` for that build).
 """
 
 import argparse
@@ -202,12 +203,32 @@ def time_runs(fn, runs):
     return out
 
 
-def run_ours(binary, runs):
-    res = subprocess.run([binary, "--forward-only", "--runs", str(runs)], capture_output=True, text=True, check=True)
-    times = [float(v) for v in re.findall(r"^forward run ms ([0-9.]+)$", res.stdout, re.M)]
-    if not times:
-        sys.exit(f"no 'forward run ms' lines in the output of {binary}:\n{res.stdout}\n{res.stderr}")
-    return [t / 1e3 for t in times]
+class Ours:
+    """Our bench binary in `--serve` mode: the model is built once, each request runs N forwards."""
+
+    def __init__(self, binary):
+        self.proc = subprocess.Popen([binary, "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self._read()
+
+    def _read(self):
+        times = []
+        for line in self.proc.stdout:
+            line = line.strip()
+            if line == "ready":
+                return times
+            m = re.match(r"^forward run ms ([0-9.]+)$", line)
+            if m:
+                times.append(float(m.group(1)) / 1e3)
+        sys.exit(f"our bench binary stopped early (exit {self.proc.wait()})")
+
+    def run(self, n):
+        self.proc.stdin.write(f"{n}\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
 def main():
@@ -240,17 +261,23 @@ def main():
     for fn in modes.values():
         time_runs(fn, 2)  # warm-up: allocator, oneDNN primitive caches
     samples = {name: [] for name in modes}
-    ours = {(f"ours {i + 1}" if len(args.ours) > 1 else "ours"): path for i, path in enumerate(args.ours)}
-    for name, path in ours.items():
+    ours = {}
+    for i, path in enumerate(args.ours):
+        name = f"ours {i + 1}" if len(args.ours) > 1 else "ours"
         print(f"{name}: {path}")
+        ours[name] = Ours(path)
         samples[name] = []
     for r in range(args.rounds):
-        for name, fn in modes.items():
-            samples[name] += time_runs(fn, args.runs)
-        for name, path in ours.items():
-            samples[name] += run_ours(path, args.runs)
+        # One run of each in turn, so that every contender sees the same machine load.
+        for _ in range(args.runs):
+            for name, fn in modes.items():
+                samples[name] += time_runs(fn, 1)
+            for name, proc in ours.items():
+                samples[name] += proc.run(1)
         line = ", ".join(f"{n} {statistics.median(s) * 1e3:.1f} ms" for n, s in samples.items())
         print(f"after round {r + 1}: {line}", flush=True)
+    for proc in ours.values():
+        proc.close()
     med = {n: statistics.median(s) for n, s in samples.items()}
     for name, m in med.items():
         print(f"{name:24s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")

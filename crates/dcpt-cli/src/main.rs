@@ -17,6 +17,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Generate day and night data, train Base and DCPT, evaluate both at night and by day (tiny model, CPU).
+    Quickstart(commands::quickstart::QuickstartArgs),
     /// Parameter counts (total, per module, trainable per stage) and FLOPs per forward.
     Info(commands::model::InfoArgs),
     /// Run the network on pre-processed template/search tensors and write its outputs.
@@ -51,6 +53,7 @@ fn main() -> std::process::ExitCode {
 
 fn run(command: Command) -> anyhow::Result<()> {
     match command {
+        Command::Quickstart(args) => commands::quickstart::run(args),
         Command::Info(args) => commands::model::info(args),
         Command::Forward(args) => commands::model::forward(args),
         Command::Convert(args) => commands::model::convert(args),

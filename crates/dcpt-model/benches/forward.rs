@@ -11,8 +11,10 @@
 //! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
 //!   the corner head), to see where the time goes;
 //! * one training step (forward, loss on `pred_boxes`, backward) of each stage at `--train-batch` (2);
-//! * `--forward-only`: only the batch-1 forward, one `forward run ms X` line per run (read by
-//!   `scripts/bench_pytorch.py --ours`).
+//! * `--forward-only`: only the batch-1 forward, one `forward run ms X` line per run;
+//! * `--serve`: build the model once, then for each number N read from stdin run N forwards, print their
+//!   `forward run ms X` lines and `ready` (how `scripts/bench_pytorch.py --ours` interleaves its runs with
+//!   PyTorch's).
 //!
 //! Each line gives the median over the runs and the GFLOP/s implied by the model's forward FLOPs.
 
@@ -59,6 +61,7 @@ struct Args {
     compare: bool,
     breakdown: bool,
     forward_only: bool,
+    serve: bool,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -71,6 +74,7 @@ fn parse_args() -> Result<Args, String> {
         compare: false,
         breakdown: false,
         forward_only: false,
+        serve: false,
     };
     let mut it = std::env::args().skip(1);
     let number = |flag: &str, v: Option<String>| -> Result<usize, String> {
@@ -86,6 +90,7 @@ fn parse_args() -> Result<Args, String> {
             "--compare" => args.compare = true,
             "--breakdown" => args.breakdown = true,
             "--forward-only" => args.forward_only = true,
+            "--serve" => args.serve = true,
             // Flags cargo passes to every bench binary.
             "--bench" | "--nocapture" => {}
             s if s.starts_with("--") => return Err(format!("unknown flag {s}")),
@@ -160,6 +165,24 @@ fn main() {
         model.forward(&template, &search).unwrap();
     };
 
+    if args.serve {
+        use std::io::{BufRead, Write};
+        samples(2, 1, forward);
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "ready").unwrap();
+        out.flush().unwrap();
+        for line in std::io::stdin().lock().lines() {
+            let Ok(n) = line.unwrap_or_default().trim().parse::<usize>() else {
+                break;
+            };
+            for t in samples(0, n, forward) {
+                writeln!(out, "forward run ms {:.3}", t * 1e3).unwrap();
+            }
+            writeln!(out, "ready").unwrap();
+            out.flush().unwrap();
+        }
+        return;
+    }
     if args.forward_only {
         for t in samples(2, runs, forward) {
             println!("forward run ms {:.3}", t * 1e3);

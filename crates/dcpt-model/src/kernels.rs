@@ -68,6 +68,13 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
+impl SendPtr {
+    /// Through a method so that closures capture the wrapper, not the bare pointer field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 fn threads() -> usize {
     candle_core::utils::get_num_threads().max(1)
 }
@@ -400,7 +407,6 @@ pub fn attention(qkv: &Tensor, num_heads: usize, scale: f32) -> Result<Tensor> {
             let q = base[h * hd..].as_ptr();
             let k = base[d + h * hd..].as_ptr();
             let v = base[2 * d + h * hd..].as_ptr();
-            let dst = dst;
             // SAFETY: q (n, hd) rows 3D apart; kᵀ (hd, n) read with strides (1, 3D); each task writes its own
             // (n, hd) column block of out.
             unsafe {
@@ -423,7 +429,7 @@ pub fn attention(qkv: &Tensor, num_heads: usize, scale: f32) -> Result<Tensor> {
             }
             scores.chunks_exact_mut(n).for_each(simd::softmax);
             unsafe {
-                let o = dst.0.add(bi * n * d + h * hd);
+                let o = dst.get().add(bi * n * d + h * hd);
                 sgemm(
                     n,
                     hd,
@@ -709,7 +715,7 @@ pub(crate) mod simd {
         p = p * r + 8.333_452e-3;
         p = p * r + 4.166_579_6e-2;
         p = p * r + 1.666_666_5e-1;
-        p = p * r + 5.000_000_1e-1;
+        p = p * r + 0.5;
         let y = p * r * r + r + 1.0;
         // 2^n without a float→int conversion (which would not vectorise): adding 1.5·2²³ leaves n in the low
         // mantissa bits; n + 127 fits in 8 bits for the clamped range, the rest shifts out.

@@ -4,4 +4,5 @@ pub mod common;
 pub mod data;
 pub mod eval;
 pub mod model;
+pub mod quickstart;
 pub mod train;
