@@ -40,6 +40,13 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // Like any Unix tool, end quietly when the reader of our output goes away (`dcpt data check ... | head`)
+    // instead of panicking on the broken pipe.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 use crate::config::{ModelConfig, PromptConfig};
 use crate::dcp::DcpBlock;
 use crate::gates::{PromptFeatureGate, PromptGate};
+use crate::kernels;
 use crate::ops::LayerNorm;
 use crate::vit::{Block, DropPathScales, PatchEmbed, LAYER_NORM_EPS};
 
@@ -138,6 +139,9 @@ impl Backbone {
     ) -> Result<Tensor> {
         let lz = self.template_tokens;
         let mut search_tokens = self.patch_embed.forward(search)?;
+        if kernels::usable(&[template_tokens, &search_tokens, &self.pos_embed_x]) {
+            return self.forward_inference(template_tokens, search_tokens, drop_path, trace);
+        }
         let mut previous_prompt = None;
         if let Some(prompter) = &self.prompter {
             let prompt = prompter.prompt(0, &prompter.norms[0].forward(&search_tokens)?)?;
@@ -167,6 +171,71 @@ impl Backbone {
                 let search_part = prompter.inject(i, &h.narrow(1, lz, n - lz)?, &prompt)?;
                 h = Tensor::cat(&[&h.narrow(1, 0, lz)?, &search_part], 1)?;
                 previous_prompt = Some(prompt);
+            }
+            if let Some(t) = trace.as_deref_mut() {
+                t.inputs.push(h.clone());
+            }
+            h = block.forward(&h, drop_path.map(|d| &d[i]))?;
+            if let Some(t) = trace.as_deref_mut() {
+                t.outputs.push(h.clone());
+            }
+        }
+        self.norm.forward(&h)
+    }
+
+    /// [`Self::forward_embedded`] on the inference kernels: the prompt mixing, gating and injection of each
+    /// layer is one pass writing the next token sequence (no narrow/cat copies, no broadcast ops).
+    fn forward_inference(
+        &self,
+        template_tokens: &Tensor,
+        search_tokens: Tensor,
+        drop_path: Option<&[DropPathScales]>,
+        mut trace: Option<&mut BlockTrace>,
+    ) -> Result<Tensor> {
+        let lz = self.template_tokens;
+        let gate_values = |prompter: &Prompter, i: usize| -> Result<Option<Vec<f32>>> {
+            if prompter.switches.gfa_pb {
+                Ok(Some(kernels::sigmoid_values(
+                    prompter.feature_gates[i].logit(),
+                )?))
+            } else {
+                Ok(None)
+            }
+        };
+        let mut previous_prompt = None;
+        let mut h = match &self.prompter {
+            Some(prompter) => {
+                let prompt = prompter.prompt(0, &prompter.norms[0].forward(&search_tokens)?)?;
+                let gate = gate_values(prompter, 0)?;
+                let h = kernels::assemble_tokens(
+                    template_tokens,
+                    &search_tokens,
+                    Some((&prompt, gate.as_deref())),
+                    &self.pos_embed_x,
+                )?;
+                previous_prompt = Some(prompt);
+                h
+            }
+            None => {
+                kernels::assemble_tokens(template_tokens, &search_tokens, None, &self.pos_embed_x)?
+            }
+        };
+        for (i, block) in self.blocks.iter().enumerate() {
+            if let (Some(prompter), true) = (&self.prompter, i >= 1) {
+                let n = h.dim(1)?;
+                let normed_search = prompter.norms[i].forward(&h.narrow(1, lz, n - lz)?)?;
+                let prompt = prompter.prompt(i, &normed_search)?;
+                let mix = match (&previous_prompt, prompter.switches.gfa_pp) {
+                    (Some(previous), true) => {
+                        let g = kernels::sigmoid_values(prompter.gates[i - 1].logit())?;
+                        Some((previous, g[0]))
+                    }
+                    _ => None,
+                };
+                let gate = gate_values(prompter, i)?;
+                let (next, mixed) = kernels::gfa_inject(&h, lz, &prompt, mix, gate.as_deref())?;
+                h = next;
+                previous_prompt = Some(mixed);
             }
             if let Some(t) = trace.as_deref_mut() {
                 t.inputs.push(h.clone());

@@ -3,6 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::autograd;
 use crate::kernels::Epilogue;
 use crate::ops::{sigmoid, Conv2d};
 
@@ -44,6 +45,9 @@ impl Module for ConvBlock {
             }
         }
         let ys = self.conv.forward(xs)?;
+        if autograd::usable(&[&ys, &self.slope]) {
+            return autograd::prelu(&ys, &self.slope);
+        }
         // PReLU: max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)
         let negative = ys.neg()?.relu()?.broadcast_mul(&self.slope)?;
         ys.relu()? - negative

@@ -23,6 +23,10 @@ impl PromptGate {
         })
     }
 
+    pub fn logit(&self) -> &Tensor {
+        &self.logit
+    }
+
     /// `(1 − g)·prompt + g·previous`.
     pub fn mix(&self, prompt: &Tensor, previous: &Tensor) -> Result<Tensor> {
         let g = sigmoid(&self.logit)?;
@@ -46,6 +50,10 @@ impl PromptFeatureGate {
                 candle_nn::Init::Const(FEATURE_GATE_INIT),
             )?,
         })
+    }
+
+    pub fn logit(&self) -> &Tensor {
+        &self.logit
     }
 
     /// `σ(logit)[token] · prompt` for a (B, N, D) prompt.

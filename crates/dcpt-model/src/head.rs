@@ -3,6 +3,8 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::autograd;
+use crate::kernels;
 use crate::ops::{softmax_last_dim, Conv2d};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
@@ -57,6 +59,46 @@ impl BatchNorm2d {
             bias,
             running_mean,
             running_var,
+        })
+    }
+
+    /// Inference `(scale, shift)` per channel: BN(y) = scale·y + shift with the running statistics.
+    fn eval_affine(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        let w = self.weight.to_vec1::<f32>()?;
+        let b = self.bias.to_vec1::<f32>()?;
+        let mean = self.running_mean.to_vec1::<f32>()?;
+        let var = self.running_var.to_vec1::<f32>()?;
+        let scale: Vec<f32> = w
+            .iter()
+            .zip(&var)
+            .map(|(w, v)| w / (v + BATCH_NORM_EPS as f32).sqrt())
+            .collect();
+        let shift = b
+            .iter()
+            .zip(&mean)
+            .zip(&scale)
+            .map(|((b, m), k)| b - m * k)
+            .collect();
+        Ok((scale, shift))
+    }
+
+    /// New running statistics from a batch's (biased) statistics: momentum update with the unbiased variance.
+    fn running_update(
+        &self,
+        stats: &autograd::ChannelStats,
+        xs: &Tensor,
+    ) -> Result<RunningStatsUpdate> {
+        let (b, _, h, w) = xs.dims4()?;
+        let n = (b * h * w) as f64;
+        let c = stats.mean.len();
+        let dev = self.running_mean.device();
+        let mean = Tensor::from_vec(stats.mean.clone(), c, dev)?;
+        let unbiased = (Tensor::from_vec(stats.var.clone(), c, dev)? * (n / (n - 1.0).max(1.0)))?;
+        let m = BATCH_NORM_MOMENTUM;
+        Ok(RunningStatsUpdate {
+            layer: self.name.clone(),
+            running_mean: ((&self.running_mean * (1.0 - m))? + (mean * m)?)?,
+            running_var: ((&self.running_var * (1.0 - m))? + (unbiased * m)?)?,
         })
     }
 
@@ -125,7 +167,39 @@ impl ConvBnRelu {
         mode: BatchNormMode,
         updates: &mut Vec<RunningStatsUpdate>,
     ) -> Result<Tensor> {
-        let (ys, update) = self.bn.forward(&self.conv.forward(xs)?, mode)?;
+        let bn = &self.bn;
+        let params = [&bn.weight, &bn.bias, &bn.running_mean, &bn.running_var];
+        if mode == BatchNormMode::Eval && self.conv.is_fast(xs) && kernels::usable(&params) {
+            // Inference: the BN folds into a per-channel affine map applied with the ReLU in the conv's epilogue.
+            let (scale, shift) = bn.eval_affine()?;
+            return self.conv.forward_affine_relu(xs, &scale, &shift);
+        }
+        let ys = self.conv.forward(xs)?;
+        if autograd::usable(&[&ys, &bn.weight, &bn.bias]) {
+            let (stats, batch_stats) = match mode {
+                BatchNormMode::Eval => (
+                    autograd::ChannelStats {
+                        mean: bn.running_mean.to_vec1::<f32>()?,
+                        var: bn.running_var.to_vec1::<f32>()?,
+                    },
+                    false,
+                ),
+                BatchNormMode::Train => {
+                    let stats = autograd::channel_stats(&ys)?;
+                    updates.push(bn.running_update(&stats, &ys)?);
+                    (stats, true)
+                }
+            };
+            return autograd::batch_norm_relu(
+                &ys,
+                &bn.weight,
+                &bn.bias,
+                stats,
+                BATCH_NORM_EPS,
+                batch_stats,
+            );
+        }
+        let (ys, update) = self.bn.forward(&ys, mode)?;
         updates.extend(update);
         ys.relu()
     }

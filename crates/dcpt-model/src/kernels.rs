@@ -34,6 +34,17 @@ pub fn enabled() -> bool {
     }
 }
 
+/// Runs candle's own element-wise ops on the calling thread (sets `CANDLE_NUM_THREADS=1` unless the user
+/// set it). Candle splits every element-wise op over 64k elements across a pool whose threads spin-wait for
+/// each other; with two cores shared with data-loader threads that wait dominated a training step (tiny config,
+/// batch 32: 386 → 161 ms). GEMMs keep all `RAYON_NUM_THREADS` threads. Call it first thing in `main`, before
+/// any other thread exists and before the first tensor op (the pool is sized once).
+pub fn inline_candle_elementwise() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// Which GEMM the multi-threaded kernels call.
 pub fn gemm_backend() -> &'static str {
     if cfg!(feature = "openblas") {
@@ -52,7 +63,7 @@ pub fn usable(ts: &[&Tensor]) -> bool {
 }
 
 /// The f32 elements of a CPU tensor in its layout's contiguous range.
-fn contiguous_f32<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
+pub(crate) fn contiguous_f32<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
     let Storage::Cpu(cpu) = storage else {
         candle_core::bail!("fast kernel called on a non-CPU tensor")
     };
@@ -64,18 +75,18 @@ fn contiguous_f32<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]
 
 /// A raw pointer that rayon tasks may share; each task writes a disjoint region.
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(crate) struct SendPtr(pub(crate) *mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
 impl SendPtr {
     /// Through a method so that closures capture the wrapper, not the bare pointer field.
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }
 
-fn threads() -> usize {
+pub(crate) fn threads() -> usize {
     candle_core::utils::get_num_threads().max(1)
 }
 
@@ -86,7 +97,7 @@ fn threads() -> usize {
 /// # Safety
 /// The pointers must cover every element the strides address; C must not alias A or B.
 #[allow(clippy::too_many_arguments)]
-unsafe fn sgemm(
+pub(crate) unsafe fn sgemm(
     m: usize,
     n: usize,
     k: usize,
@@ -461,6 +472,42 @@ pub fn conv2d(
     padding: usize,
     act: Epilogue,
 ) -> Result<Tensor> {
+    let (mut out, dims) = conv2d_impl(xs, weight, bias, stride, padding)?;
+    apply_parallel(&mut out, act);
+    Tensor::from_vec(out, dims, &Device::Cpu)
+}
+
+/// `relu(scale[o]·conv(x)[o] + shift[o])`: a convolution followed by an inference BatchNorm (folded into a
+/// per-channel affine map) and a ReLU, applied in one pass over the output.
+pub fn conv2d_affine_relu(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    scale: &[f32],
+    shift: &[f32],
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let (mut out, dims) = conv2d_impl(xs, weight, bias, stride, padding)?;
+    let (_, o, oh, ow) = dims;
+    if scale.len() != o || shift.len() != o {
+        candle_core::bail!("conv2d_affine_relu: {o} channels, {} scales", scale.len())
+    }
+    out.chunks_exact_mut(oh * ow)
+        .zip(scale.iter().zip(shift).cycle())
+        .for_each(|(row, (&k, &m))| row.iter_mut().for_each(|v| *v = (*v * k + m).max(0.0)));
+    Tensor::from_vec(out, dims, &Device::Cpu)
+}
+
+type Conv2dOut = (Vec<f32>, (usize, usize, usize, usize));
+
+fn conv2d_impl(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+) -> Result<Conv2dOut> {
     let xs = xs.contiguous()?;
     let weight = weight.contiguous()?;
     let bias = bias.contiguous()?;
@@ -532,8 +579,146 @@ pub fn conv2d(
             );
         }
     }
-    apply_parallel(&mut out, act);
-    Tensor::from_vec(out, (b, o, oh, ow), &Device::Cpu)
+    Ok((out, (b, o, oh, ow)))
+}
+
+/// The logistic sigmoid of every element of a small CPU tensor (gate logits).
+pub fn sigmoid_values(logits: &Tensor) -> Result<Vec<f32>> {
+    Ok(logits
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .into_iter()
+        .map(|v| 1.0 / (1.0 + (-v).exp()))
+        .collect())
+}
+
+/// The backbone input `concat(template, search + gate[token]·prompt + pos)`, (B, Lz + Lx, D), written in one
+/// pass. `template` may have batch 1 (shared by every sample); `gate` None means a factor of 1.
+pub fn assemble_tokens(
+    template: &Tensor,
+    search: &Tensor,
+    prompt: Option<(&Tensor, Option<&[f32]>)>,
+    pos: &Tensor,
+) -> Result<Tensor> {
+    let (b, lx, d) = search.dims3()?;
+    let (bz, lz, dz) = template.dims3()?;
+    if dz != d || (bz != b && bz != 1) || pos.elem_count() != lx * d {
+        candle_core::bail!(
+            "assemble_tokens: template {:?}, search {:?}, pos {:?}",
+            template.dims(),
+            search.dims(),
+            pos.dims()
+        )
+    }
+    let (template, search, pos) = (
+        template.contiguous()?,
+        search.contiguous()?,
+        pos.contiguous()?,
+    );
+    let (t_s, t_l) = template.storage_and_layout();
+    let z = contiguous_f32(&t_s, t_l)?;
+    let (x_s, x_l) = search.storage_and_layout();
+    let x = contiguous_f32(&x_s, x_l)?;
+    let (p_s, p_l) = pos.storage_and_layout();
+    let pe = contiguous_f32(&p_s, p_l)?;
+    let prompt = match prompt {
+        Some((p, gate)) => {
+            if p.dims() != search.dims() || gate.is_some_and(|g| g.len() != lx) {
+                candle_core::bail!(
+                    "assemble_tokens: prompt {:?} vs search {:?}",
+                    p.dims(),
+                    search.dims()
+                )
+            }
+            Some((p.contiguous()?, gate))
+        }
+        None => None,
+    };
+    let guard = prompt.as_ref().map(|(p, _)| p.storage_and_layout());
+    let pv = match (&guard, &prompt) {
+        (Some((s, l)), Some((_, gate))) => Some((contiguous_f32(s, l)?, *gate)),
+        _ => None,
+    };
+    let n = lz + lx;
+    let mut out = vec![0f32; b * n * d];
+    for (bi, sample) in out.chunks_exact_mut(n * d).enumerate() {
+        let zb = if bz == 1 { 0 } else { bi };
+        sample[..lz * d].copy_from_slice(&z[zb * lz * d..(zb + 1) * lz * d]);
+        let xs = &x[bi * lx * d..(bi + 1) * lx * d];
+        for t in 0..lx {
+            let dst = &mut sample[(lz + t) * d..(lz + t + 1) * d];
+            let (xr, pr) = (&xs[t * d..(t + 1) * d], &pe[t * d..(t + 1) * d]);
+            match pv {
+                Some((p, gate)) => {
+                    let f = gate.map_or(1.0, |g| g[t]);
+                    let qr = &p[(bi * lx + t) * d..(bi * lx + t + 1) * d];
+                    for i in 0..d {
+                        dst[i] = xr[i] + f * qr[i] + pr[i];
+                    }
+                }
+                None => {
+                    for i in 0..d {
+                        dst[i] = xr[i] + pr[i];
+                    }
+                }
+            }
+        }
+    }
+    Tensor::from_vec(out, (b, n, d), &Device::Cpu)
+}
+
+/// One GFA step on the token sequence h (B, Lz + Lx, D): the prompt is mixed with the previous one,
+/// `q = (1 − g)·p + g·p_prev` (when `previous` is given), and injected into the search part,
+/// `h[:, Lz + t] += gate[t]·q` (factor 1 without `gate`). Returns the new sequence and `q`, each written once.
+pub fn gfa_inject(
+    h: &Tensor,
+    lz: usize,
+    prompt: &Tensor,
+    previous: Option<(&Tensor, f32)>,
+    gate: Option<&[f32]>,
+) -> Result<(Tensor, Tensor)> {
+    let (b, n, d) = h.dims3()?;
+    let lx = n.saturating_sub(lz);
+    if prompt.dims() != [b, lx, d]
+        || previous.is_some_and(|(p, _)| p.dims() != prompt.dims())
+        || gate.is_some_and(|g| g.len() != lx)
+    {
+        candle_core::bail!(
+            "gfa_inject: tokens {:?} vs prompt {:?}",
+            h.dims(),
+            prompt.dims()
+        )
+    }
+    let (h, prompt) = (h.contiguous()?, prompt.contiguous()?);
+    let (h_s, h_l) = h.storage_and_layout();
+    let hv = contiguous_f32(&h_s, h_l)?;
+    let (p_s, p_l) = prompt.storage_and_layout();
+    let pv = contiguous_f32(&p_s, p_l)?;
+    let mixed: Vec<f32> = match previous {
+        Some((prev, g)) => {
+            let prev = prev.contiguous()?;
+            let (q_s, q_l) = prev.storage_and_layout();
+            let qv = contiguous_f32(&q_s, q_l)?;
+            pv.iter()
+                .zip(qv)
+                .map(|(p, q)| (1.0 - g) * p + g * q)
+                .collect()
+        }
+        None => pv.to_vec(),
+    };
+    let mut out = hv.to_vec();
+    for bi in 0..b {
+        for t in 0..lx {
+            let f = gate.map_or(1.0, |g| g[t]);
+            let dst = &mut out[(bi * n + lz + t) * d..(bi * n + lz + t + 1) * d];
+            let q = &mixed[(bi * lx + t) * d..(bi * lx + t + 1) * d];
+            dst.iter_mut().zip(q.iter()).for_each(|(o, q)| *o += f * q);
+        }
+    }
+    Ok((
+        Tensor::from_vec(out, (b, n, d), &Device::Cpu)?,
+        Tensor::from_vec(mixed, (b, lx, d), &Device::Cpu)?,
+    ))
 }
 
 /// Layout of the tokens side of a 1×1 convolution between a token sequence and a square map.
@@ -655,7 +840,7 @@ pub fn pointwise_tokens(
 }
 
 /// Rows (c, ki, kj), columns (oy, ox): `cols[row, col] = image[c, oy·s + ki − pad, ox·s + kj − pad]` or 0.
-fn im2col(
+pub(crate) fn im2col(
     image: &[f32],
     (c, h, w): (usize, usize, usize),
     (kh, kw): (usize, usize),
@@ -735,6 +920,42 @@ pub(crate) mod simd {
         let erfc = poly * exp(-u * u);
         let phi2 = if x >= 0.0 { 2.0 - erfc } else { erfc };
         0.5 * x * phi2
+    }
+
+    /// d/dx [x·Φ(x)] = Φ(x) + x·φ(x), same erfc approximation as [`gelu_one`].
+    #[inline(always)]
+    fn gelu_grad_one(x: f32) -> f32 {
+        let u = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+        let t = 1.0 / (1.0 + 0.327_591_1 * u);
+        let poly = t
+            * (0.254_829_6
+                + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+        let gauss = exp(-u * u);
+        let erfc = poly * gauss;
+        let phi2 = if x >= 0.0 { 2.0 - erfc } else { erfc };
+        // φ(x) = e^{−x²/2} / √(2π)
+        0.5 * phi2 + x * gauss * 0.398_942_3
+    }
+
+    #[inline(always)]
+    fn gelu_backward_impl(x: &[f32], g: &mut [f32]) {
+        g.iter_mut()
+            .zip(x)
+            .for_each(|(g, &x)| *g *= gelu_grad_one(x));
+    }
+
+    /// `g ← g · GELU'(x)`.
+    pub fn gelu_backward(x: &[f32], g: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+            unsafe fn avx512(x: &[f32], g: &mut [f32]) {
+                gelu_backward_impl(x, g)
+            }
+            // SAFETY: the CPU has the features the function was compiled for.
+            return unsafe { avx512(x, g) };
+        }
+        gelu_backward_impl(x, g)
     }
 
     #[inline(always)]

@@ -2,6 +2,7 @@
 //! head, darkness clue prompter blocks at every layer and the two gated-feature-aggregation gates, under the
 //! official parameter names so that the authors' checkpoints load directly. See `SPEC.md` §1–§4.
 
+pub mod autograd;
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;

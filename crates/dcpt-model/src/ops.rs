@@ -4,6 +4,7 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::autograd;
 use crate::kernels::{self, Epilogue};
 
 /// A linear layer (`weight` (out, in), `bias` (out,)) whose inference forward is one GEMM with the bias and an
@@ -39,6 +40,20 @@ impl Linear {
         if self.fast(xs) {
             return kernels::linear(xs, self.inner.weight(), self.inner.bias(), act);
         }
+        if let Some(bias) = self.inner.bias() {
+            if autograd::usable(&[xs, self.inner.weight(), bias]) {
+                let ys = autograd::linear(xs, self.inner.weight(), bias)?;
+                return match act {
+                    Epilogue::None => Ok(ys),
+                    Epilogue::Gelu => autograd::gelu(&ys),
+                    Epilogue::Relu => ys.relu(),
+                    Epilogue::PRelu(a) => {
+                        let slope = Tensor::new(&[a], ys.device())?;
+                        autograd::prelu(&ys, &slope)
+                    }
+                };
+            }
+        }
         let ys = self.inner.forward(xs)?;
         match act {
             Epilogue::None => Ok(ys),
@@ -58,7 +73,11 @@ impl Linear {
         if self.fast(xs) && kernels::usable(&[residual]) {
             return kernels::linear_residual(xs, self.inner.weight(), self.inner.bias(), residual);
         }
-        residual + self.inner.forward(xs)?
+        let ys = self.forward(xs)?;
+        if autograd::usable(&[residual, &ys]) {
+            return autograd::residual_add(residual, &ys, None);
+        }
+        residual + ys
     }
 }
 
@@ -88,6 +107,9 @@ impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         if kernels::usable(&[xs, &self.weight, &self.bias]) {
             return kernels::layer_norm(xs, &self.weight, &self.bias, self.eps);
+        }
+        if autograd::usable(&[xs, &self.weight, &self.bias]) {
+            return autograd::layer_norm(xs, &self.weight, &self.bias, self.eps);
         }
         if needs_grad(&[xs, &self.weight, &self.bias]) || !xs.is_contiguous() {
             candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, self.eps as f32)
@@ -206,6 +228,21 @@ impl Conv2d {
 }
 
 impl Conv2d {
+    /// Inference only (needs [`Self::is_fast`]): `relu(scale[o]·conv(x)[o] + shift[o])` in one kernel.
+    pub fn forward_affine_relu(&self, xs: &Tensor, scale: &[f32], shift: &[f32]) -> Result<Tensor> {
+        kernels::conv2d_affine_relu(
+            xs,
+            &self.weight,
+            &self.bias,
+            scale,
+            shift,
+            self.stride,
+            self.padding,
+        )
+    }
+}
+
+impl Conv2d {
     /// A 1×1 convolution fed with tokens (B, s·s, C): `conv(t2f(tokens))` → (B, O, s, s).
     pub fn forward_from_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
         if self.kernel_size() == 1 && self.padding == 0 && self.stride == 1 && self.is_fast(tokens)
@@ -245,6 +282,9 @@ impl Module for Conv2d {
                 self.padding,
                 Epilogue::None,
             );
+        }
+        if autograd::usable(&[xs, &self.weight, &self.bias]) {
+            return autograd::conv2d(xs, &self.weight, &self.bias, self.stride, self.padding);
         }
         let (out_c, in_c, kh, _) = self.weight.dims4()?;
         let ys = if kh == 1 && self.stride == 1 && self.padding == 0 {

@@ -3,6 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::autograd;
 use crate::config::ModelConfig;
 use crate::kernels::{self, Epilogue};
 use crate::ops::{softmax_last_dim, LayerNorm, Linear};
@@ -53,6 +54,12 @@ impl Module for PatchEmbed {
             .contiguous()?
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
+        if kernels::usable(&[&patches, &weight, &self.bias]) {
+            return kernels::linear(&patches, &weight, Some(&self.bias), Epilogue::None);
+        }
+        if autograd::usable(&[&patches, &weight, &self.bias]) {
+            return autograd::linear(&patches, &weight, &self.bias);
+        }
         patches
             .broadcast_matmul(&weight.t()?)?
             .broadcast_add(&self.bias)
@@ -100,6 +107,9 @@ impl Attention {
         if kernels::usable(&[&qkv]) {
             // Inference: heads are read in place from the qkv projection, no permute or contiguous copies.
             return kernels::attention(&qkv, self.num_heads, self.scale as f32);
+        }
+        if autograd::usable(&[&qkv]) {
+            return autograd::attention(&qkv, self.num_heads, self.scale as f32);
         }
         let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
@@ -185,6 +195,11 @@ impl Block {
             return self.mlp.fc2.forward_residual(&hidden, &xs);
         }
         let attn = self.attn.forward(&self.norm1.forward(xs)?)?;
+        if let (Some(s), true) = (drop_path, autograd::usable(&[xs, &attn])) {
+            let xs = autograd::residual_add(xs, &attn, Some(&s.attn))?;
+            let mlp = self.mlp.forward(&self.norm2.forward(&xs)?)?;
+            return autograd::residual_add(&xs, &mlp, Some(&s.mlp));
+        }
         let attn = match drop_path {
             Some(s) => attn.broadcast_mul(&s.attn)?,
             None => attn,

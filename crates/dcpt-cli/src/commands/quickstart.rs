@@ -25,7 +25,28 @@ pub struct QuickstartArgs {
     pub minutes: f64,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Every step at a few frames and a few training pairs: for tests of the plumbing, not for numbers.
+    #[arg(long, hide = true)]
+    pub smoke: bool,
 }
+
+/// Sequences and frames of each generated set.
+struct DataSizes {
+    videos: (&'static str, &'static str),
+    images: (&'static str, &'static str),
+    benchmark: (&'static str, &'static str),
+}
+
+const FULL: DataSizes = DataSizes {
+    videos: ("32", "60"),
+    images: ("24", "60"),
+    benchmark: ("10", "80"),
+};
+const SMOKE: DataSizes = DataSizes {
+    videos: ("3", "24"),
+    images: ("2", "20"),
+    benchmark: ("2", "10"),
+};
 
 /// Pairs a second the tiny config trains at on two cores (measured in release builds); used to turn the time
 /// budget into a number of pairs, so a slower machine takes longer rather than learning less.
@@ -139,8 +160,16 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     let results_day = out.join("results/day");
     let seed = a.seed;
     let seed_str = |k: u64| (seed * 1000 + k).to_string();
-    let foundation_pairs = pairs(a.minutes * 2.0 / 3.0, FOUNDATION_PAIRS_PER_SECOND);
-    let prompt_pairs = pairs(a.minutes / 3.0, PROMPT_PAIRS_PER_SECOND);
+    let (sizes, foundation_pairs, prompt_pairs, epochs) = if a.smoke {
+        (&SMOKE, 64, 64, 1)
+    } else {
+        (
+            &FULL,
+            pairs(a.minutes * 2.0 / 3.0, FOUNDATION_PAIRS_PER_SECOND),
+            pairs(a.minutes / 3.0, PROMPT_PAIRS_PER_SECOND),
+            EPOCHS,
+        )
+    };
 
     let mut steps = Steps {
         total: 14,
@@ -174,27 +203,62 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     };
     steps.run(
         "day training videos (GOT-10k format)",
-        &synth("got10k", &day_videos, false, "32", "60", 1),
+        &synth(
+            "got10k",
+            &day_videos,
+            false,
+            sizes.videos.0,
+            sizes.videos.1,
+            1,
+        ),
         exists(&day_videos),
     )?;
     steps.run(
         "night training videos (GOT-10k format, standing in for SHIFT-Night)",
-        &synth("got10k", &night_videos, true, "32", "60", 2),
+        &synth(
+            "got10k",
+            &night_videos,
+            true,
+            sizes.videos.0,
+            sizes.videos.1,
+            2,
+        ),
         exists(&night_videos),
     )?;
     steps.run(
         "night training images (BDD100K format, timeofday=night)",
-        &synth("bdd100k-night", &night_images, true, "24", "60", 3),
+        &synth(
+            "bdd100k-night",
+            &night_images,
+            true,
+            sizes.images.0,
+            sizes.images.1,
+            3,
+        ),
         exists(&night_images),
     )?;
     steps.run(
         "night benchmark, unseen scenes (UAVDark135 format)",
-        &synth("uavdark135", &bench_night, true, "10", "80", 4),
+        &synth(
+            "uavdark135",
+            &bench_night,
+            true,
+            sizes.benchmark.0,
+            sizes.benchmark.1,
+            4,
+        ),
         exists(&bench_night),
     )?;
     steps.run(
         "the same benchmark scenes by day",
-        &synth("uavdark135", &bench_day, false, "10", "80", 4),
+        &synth(
+            "uavdark135",
+            &bench_day,
+            false,
+            sizes.benchmark.0,
+            sizes.benchmark.1,
+            4,
+        ),
         exists(&bench_day),
     )?;
 
@@ -207,7 +271,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     train_f.push(s(&foundation));
     train_f.extend(args(&[
         "--epochs",
-        &EPOCHS.to_string(),
+        &epochs.to_string(),
         "--samples-per-epoch",
         &foundation_pairs.to_string(),
     ]));
@@ -219,6 +283,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         &foundation_weights,
     );
     steps.run(what, &argv, skip)?;
+    ensure_trained(&foundation_weights)?;
 
     let eval = |bench: &Path, weights: &Path, cfg: &Path, name: &str, results: &Path| {
         let mut v = args(&["eval", "--bench", "uavdark135", "--data-root"]);
@@ -275,7 +340,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     train_p.push(s(&prompt));
     train_p.extend(args(&[
         "--epochs",
-        &EPOCHS.to_string(),
+        &epochs.to_string(),
         "--samples-per-epoch",
         &prompt_pairs.to_string(),
     ]));
@@ -287,6 +352,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         &prompt_weights,
     );
     steps.run(what, &argv, skip)?;
+    ensure_trained(&prompt_weights)?;
 
     let prompt_cfg = prompt.join("config.toml");
     steps.run(
@@ -367,6 +433,17 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         steps.started.elapsed().as_secs_f64() / 60.0
     );
     Ok(())
+}
+
+/// After a training step: its final weights, or (interrupted with Ctrl-C) a clear stop.
+fn ensure_trained(weights: &Path) -> anyhow::Result<()> {
+    if weights.exists() {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "training stopped before writing {} (interrupted?); run the same `dcpt quickstart` again to resume it",
+        weights.display()
+    )
 }
 
 /// A training step is skipped when its final weights exist and resumed when its run folder has a checkpoint.

@@ -1,0 +1,211 @@
+//! End-to-end: a new user's pipeline through the binary, as the README gives it — generate data in each real
+//! format and check it, train the tiny foundation, then the prompt stage on it, and load both checkpoints in
+//! `dcpt forward`-style use (`track`, `eval`), plus the quickstart at smoke size.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn dcpt() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dcpt"))
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+fn run(cmd: &mut Command) -> (bool, String, String) {
+    let out = cmd.output().expect("run dcpt");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let (ok, stdout, stderr) = run(cmd);
+    assert!(ok, "dcpt failed\nstdout: {stdout}\nstderr: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    stdout + &stderr
+}
+
+fn synth(format: &str, out: &Path, night: bool, sequences: &str, frames: &str) {
+    let mut cmd = dcpt();
+    cmd.args(["data", "synth", "--format", format, "--out"])
+        .arg(out);
+    if night {
+        cmd.arg("--night");
+    }
+    cmd.args([
+        "--sequences",
+        sequences,
+        "--frames",
+        frames,
+        "--seed",
+        "3",
+        "--quiet",
+    ]);
+    run_ok(&mut cmd);
+}
+
+#[test]
+fn synth_then_check_every_format() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (format, night) in [
+        ("got10k", false),
+        ("lasot", true),
+        ("bdd100k-night", true),
+        ("uavdark135", true),
+    ] {
+        let dir = tmp.path().join(format);
+        synth(format, &dir, night, "2", "24");
+        let report = run_ok(
+            dcpt()
+                .args(["data", "check", "--format", format, "--root"])
+                .arg(&dir),
+        );
+        assert!(report.contains("sequences"), "{format}: {report}");
+    }
+    // Nothing usable: a clear failure, not a panic.
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, _, stderr) = run(dcpt()
+        .args(["data", "check", "--format", "got10k", "--root"])
+        .arg(&empty));
+    assert!(
+        !ok && !stderr.contains("panicked") && stderr.contains("error"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn train_foundation_then_prompt_then_track_and_eval() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let config = repo().join("configs/tiny.toml");
+    synth("got10k", &t.join("day"), false, "3", "30");
+    synth("bdd100k-night", &t.join("night"), true, "2", "30");
+    synth("uavdark135", &t.join("bench"), true, "2", "12");
+
+    let foundation = t.join("runs/foundation");
+    run_ok(
+        dcpt()
+            .args(["train", "--stage", "foundation", "--config"])
+            .arg(&config)
+            .arg("--data")
+            .arg(format!("got10k={}:1", t.join("day").display()))
+            .args(["--from-scratch", "--out"])
+            .arg(&foundation)
+            .args([
+                "--epochs",
+                "1",
+                "--samples-per-epoch",
+                "32",
+                "--batch-size",
+                "8",
+                "--quiet",
+            ]),
+    );
+    let foundation_weights = foundation.join("weights.safetensors");
+    assert!(foundation_weights.exists() && foundation.join("train.jsonl").exists());
+    let log = std::fs::read_to_string(foundation.join("train.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 4, "one line per optimiser step: {log}");
+
+    let prompt = t.join("runs/prompt");
+    run_ok(
+        dcpt()
+            .args(["train", "--stage", "prompt", "--config"])
+            .arg(&config)
+            .arg("--foundation")
+            .arg(&foundation_weights)
+            .arg("--data")
+            .arg(format!("bdd100k-night={}:4", t.join("night").display()))
+            .arg("--data")
+            .arg(format!("got10k={}:1", t.join("day").display()))
+            .arg("--out")
+            .arg(&prompt)
+            .args([
+                "--epochs",
+                "1",
+                "--samples-per-epoch",
+                "16",
+                "--batch-size",
+                "8",
+                "--quiet",
+            ]),
+    );
+    let prompt_weights = prompt.join("weights.safetensors");
+    assert!(prompt_weights.exists());
+
+    // The foundation (base model) loads with its run's resolved config; the prompted one with its own.
+    let frames = t.join("bench/data_seq");
+    let first_seq = std::fs::read_dir(&frames)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .min()
+        .unwrap();
+    let seq_name = first_seq
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    let anno =
+        std::fs::read_to_string(t.join("bench/anno").join(format!("{seq_name}.txt"))).unwrap();
+    let init = anno.lines().next().unwrap().trim().to_string();
+    let boxes = t.join("boxes.txt");
+    run_ok(
+        dcpt()
+            .args(["track", "--frames"])
+            .arg(&first_seq)
+            .args(["--init", &init, "--weights"])
+            .arg(&foundation_weights)
+            .arg("--config")
+            .arg(foundation.join("config.toml"))
+            .arg("--out")
+            .arg(&boxes)
+            .arg("--quiet"),
+    );
+    assert_eq!(std::fs::read_to_string(&boxes).unwrap().lines().count(), 12);
+
+    let out = run_ok(
+        dcpt()
+            .args(["eval", "--bench", "uavdark135", "--data-root"])
+            .arg(t.join("bench"))
+            .arg("--weights")
+            .arg(&prompt_weights)
+            .arg("--config")
+            .arg(prompt.join("config.toml"))
+            .args(["--name", "DCPT", "--out"])
+            .arg(t.join("results"))
+            .arg("--quiet"),
+    );
+    assert!(out.contains("DCPT"), "{out}");
+    assert!(t.join("results/DCPT/scores.json").exists());
+}
+
+#[test]
+fn quickstart_smoke_size_runs_every_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = run_ok(
+        dcpt()
+            .args(["quickstart", "--smoke", "--out"])
+            .arg(tmp.path().join("qs")),
+    );
+    assert!(
+        out.contains("| Base |") && out.contains("| DCPT |"),
+        "{out}"
+    );
+    assert!(tmp
+        .path()
+        .join("qs/results/night/plots/success.png")
+        .exists());
+    assert!(tmp.path().join("qs/summary.md").exists());
+    // A second run finds everything done and only re-scores.
+    let again = run_ok(
+        dcpt()
+            .args(["quickstart", "--smoke", "--out"])
+            .arg(tmp.path().join("qs")),
+    );
+    assert!(again.contains("already trained"), "{again}");
+}
