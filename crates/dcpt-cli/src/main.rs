@@ -47,6 +47,8 @@ fn main() -> std::process::ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // Before any thread or tensor exists: candle's element-wise pool is sized once.
+    dcpt_model::kernels::inline_candle_elementwise();
     let cli = Cli::parse();
     match run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,

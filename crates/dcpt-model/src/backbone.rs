@@ -206,15 +206,27 @@ impl Backbone {
         let mut h = match &self.prompter {
             Some(prompter) => {
                 let prompt = prompter.prompt(0, &prompter.norms[0].forward(&search_tokens)?)?;
-                let gate = gate_values(prompter, 0)?;
-                let h = kernels::assemble_tokens(
-                    template_tokens,
-                    &search_tokens,
-                    Some((&prompt, gate.as_deref())),
-                    &self.pos_embed_x,
-                )?;
-                previous_prompt = Some(prompt);
-                h
+                if !kernels::usable(&[&prompt, prompter.feature_gates[0].logit()]) {
+                    // Prompts that train (the prompt stage): the composed, differentiable form.
+                    let search_tokens = prompter
+                        .inject(0, &search_tokens, &prompt)?
+                        .broadcast_add(&self.pos_embed_x)?;
+                    let template_tokens = template_tokens
+                        .broadcast_as((search_tokens.dim(0)?, lz, template_tokens.dim(2)?))?
+                        .contiguous()?;
+                    previous_prompt = Some(prompt);
+                    Tensor::cat(&[&template_tokens, &search_tokens], 1)?
+                } else {
+                    let gate = gate_values(prompter, 0)?;
+                    let h = kernels::assemble_tokens(
+                        template_tokens,
+                        &search_tokens,
+                        Some((&prompt, gate.as_deref())),
+                        &self.pos_embed_x,
+                    )?;
+                    previous_prompt = Some(prompt);
+                    h
+                }
             }
             None => {
                 kernels::assemble_tokens(template_tokens, &search_tokens, None, &self.pos_embed_x)?
@@ -224,18 +236,37 @@ impl Backbone {
             if let (Some(prompter), true) = (&self.prompter, i >= 1) {
                 let n = h.dim(1)?;
                 let normed_search = prompter.norms[i].forward(&h.narrow(1, lz, n - lz)?)?;
-                let prompt = prompter.prompt(i, &normed_search)?;
-                let mix = match (&previous_prompt, prompter.switches.gfa_pp) {
-                    (Some(previous), true) => {
-                        let g = kernels::sigmoid_values(prompter.gates[i - 1].logit())?;
-                        Some((previous, g[0]))
+                let mut prompt = prompter.prompt(i, &normed_search)?;
+                let frozen = kernels::usable(&[
+                    &h,
+                    &prompt,
+                    prompter.gates[i - 1].logit(),
+                    prompter.feature_gates[i].logit(),
+                ]) && previous_prompt
+                    .as_ref()
+                    .is_none_or(|p| kernels::usable(&[p]));
+                if !frozen {
+                    if prompter.switches.gfa_pp {
+                        if let Some(previous) = &previous_prompt {
+                            prompt = prompter.gates[i - 1].mix(&prompt, previous)?;
+                        }
                     }
-                    _ => None,
-                };
-                let gate = gate_values(prompter, i)?;
-                let (next, mixed) = kernels::gfa_inject(&h, lz, &prompt, mix, gate.as_deref())?;
-                h = next;
-                previous_prompt = Some(mixed);
+                    let search_part = prompter.inject(i, &h.narrow(1, lz, n - lz)?, &prompt)?;
+                    h = Tensor::cat(&[&h.narrow(1, 0, lz)?, &search_part], 1)?;
+                    previous_prompt = Some(prompt);
+                } else {
+                    let mix = match (&previous_prompt, prompter.switches.gfa_pp) {
+                        (Some(previous), true) => {
+                            let g = kernels::sigmoid_values(prompter.gates[i - 1].logit())?;
+                            Some((previous, g[0]))
+                        }
+                        _ => None,
+                    };
+                    let gate = gate_values(prompter, i)?;
+                    let (next, mixed) = kernels::gfa_inject(&h, lz, &prompt, mix, gate.as_deref())?;
+                    h = next;
+                    previous_prompt = Some(mixed);
+                }
             }
             if let Some(t) = trace.as_deref_mut() {
                 t.inputs.push(h.clone());

@@ -45,14 +45,14 @@ fn kind_of(name: &str) -> TensorKind {
 /// A backend that records what the model asks for and hands out zero-cost broadcast zeros, so the paper-size
 /// key set and parameter counts are known without allocating 94M floats.
 #[derive(Clone, Default)]
-struct Recorder(std::sync::Arc<Mutex<Vec<TensorSpec>>>);
+struct Recorder(std::sync::Arc<Mutex<Vec<(TensorSpec, candle_nn::Init)>>>);
 
 impl SimpleBackend for Recorder {
     fn get(
         &self,
         s: Shape,
         name: &str,
-        _h: candle_nn::Init,
+        init: candle_nn::Init,
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
@@ -60,13 +60,14 @@ impl SimpleBackend for Recorder {
             .0
             .lock()
             .map_err(|_| candle_core::Error::msg("recorder poisoned"))?;
-        if !specs.iter().any(|t| t.name == name) {
-            specs.push(TensorSpec {
+        if !specs.iter().any(|(t, _)| t.name == name) {
+            let spec = TensorSpec {
                 name: name.to_string(),
                 shape: s.dims().to_vec(),
                 dtype,
                 kind: kind_of(name),
-            });
+            };
+            specs.push((spec, init));
         }
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
@@ -87,6 +88,14 @@ impl SimpleBackend for Recorder {
 
 /// Every tensor a model of this configuration has, in construction order, under its official name.
 pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
+    Ok(recorded_tensors(cfg)?
+        .into_iter()
+        .map(|(spec, _)| spec)
+        .collect())
+}
+
+/// Every tensor with the initialisation a fresh model gives it.
+fn recorded_tensors(cfg: &ModelConfig) -> Result<Vec<(TensorSpec, candle_nn::Init)>> {
     cfg.validate().map_err(|message| ModelError::Config {
         path: PathBuf::from("<config>"),
         message,
@@ -281,6 +290,55 @@ pub fn load_model(cfg: &ModelConfig, path: &Path, device: &Device) -> Result<Dcp
 pub fn fresh_varmap_model(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Dcpt)> {
     let varmap = VarMap::new();
     let model = Dcpt::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+    Ok((varmap, model))
+}
+
+/// [`fresh_varmap_model`] with every initial value drawn from a generator seeded by `seed` and the tensor's
+/// name, so two runs from scratch with the same seed start from the same weights (candle's own initialisers
+/// cannot be seeded on the CPU).
+pub fn fresh_varmap_model_seeded(
+    cfg: &ModelConfig,
+    device: &Device,
+    seed: u64,
+) -> Result<(VarMap, Dcpt)> {
+    use rand::{Rng, SeedableRng};
+    let (varmap, model) = fresh_varmap_model(cfg, device)?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    for (spec, init) in recorded_tensors(cfg)? {
+        let Some(var) = data.get(&spec.name) else {
+            continue;
+        };
+        if var.dtype() != DType::F32 {
+            continue;
+        }
+        // FNV-1a of the name: each tensor gets its own stream, independent of construction order.
+        let name_hash = spec.name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ name_hash);
+        let n: usize = spec.shape.iter().product();
+        let values: Vec<f32> = match init {
+            candle_nn::Init::Const(v) => vec![v as f32; n],
+            candle_nn::Init::Uniform { lo, up } => {
+                (0..n).map(|_| rng.random_range(lo..up) as f32).collect()
+            }
+            candle_nn::Init::Randn { mean, stdev } => (0..n)
+                .map(|_| {
+                    // Box–Muller
+                    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+                    let u2: f64 = rng.random();
+                    (mean + stdev * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos())
+                        as f32
+                })
+                .collect(),
+            candle_nn::Init::Kaiming { .. } => continue,
+        };
+        var.set(&Tensor::from_vec(values, spec.shape.as_slice(), device)?)?;
+    }
+    drop(data);
     Ok((varmap, model))
 }
 

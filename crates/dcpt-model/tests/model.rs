@@ -261,3 +261,40 @@ fn varmap_round_trip_keeps_every_tensor() {
     assert_eq!(out.pred_boxes.dims(), &[2, 1, 4]);
     assert_eq!(out.score_map_tl.dims(), &[2, 1, 8, 8]);
 }
+
+#[test]
+fn seeded_fresh_models_are_reproducible() {
+    let cfg = config("tiny.toml").model;
+    let snapshot = |seed| {
+        let (varmap, _) =
+            dcpt_model::checkpoint::fresh_varmap_model_seeded(&cfg, &Device::Cpu, seed).unwrap();
+        let data = varmap.data().lock().unwrap();
+        let mut names: Vec<_> = data.keys().cloned().collect();
+        names.sort();
+        names
+            .into_iter()
+            .map(|n| {
+                data[&n]
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_dtype(DType::F64)
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap()
+            })
+            .collect::<Vec<_>>()
+    };
+    let a = snapshot(3);
+    assert_eq!(a, snapshot(3));
+    assert_ne!(a, snapshot(4));
+    // The gates keep their documented initial logits.
+    let (varmap, _) =
+        dcpt_model::checkpoint::fresh_varmap_model_seeded(&cfg, &Device::Cpu, 3).unwrap();
+    let data = varmap.data().lock().unwrap();
+    let g = data["backbone.prompt_gates.0.gate_logit"]
+        .as_tensor()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(g, vec![-10.0]);
+}

@@ -23,7 +23,9 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use dcpt_model::checkpoint::{fresh_varmap_model, load_into_varmap, MissingKeys};
+use dcpt_model::checkpoint::{
+    fresh_varmap_model, fresh_varmap_model_seeded, load_into_varmap, MissingKeys,
+};
 use dcpt_model::init::init_backbone_from_mae;
 use dcpt_model::{DcptConfig, ModelConfig, Stage};
 use rand::SeedableRng;
@@ -202,7 +204,7 @@ impl Trainer {
             }
             _ => {}
         }
-        let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
+        let (varmap, _) = fresh_varmap_model_seeded(&config.model, &device, train.seed)?;
         match &init {
             Initialisation::Scratch => {}
             Initialisation::Mae(path) => {
