@@ -209,3 +209,57 @@ fn quickstart_smoke_size_runs_every_step() {
     );
     assert!(again.contains("already trained"), "{again}");
 }
+
+#[test]
+fn interrupted_training_resumes_from_the_cli() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    synth("got10k", &t.join("day"), false, "3", "30");
+    let run_dir = t.join("run");
+    let out = run_ok(
+        dcpt()
+            .args(["train", "--stage", "foundation", "--config"])
+            .arg(repo().join("configs/tiny.toml"))
+            .arg("--data")
+            .arg(format!("got10k={}:1", t.join("day").display()))
+            .args(["--from-scratch", "--out"])
+            .arg(&run_dir)
+            .args([
+                "--epochs",
+                "2",
+                "--samples-per-epoch",
+                "16",
+                "--batch-size",
+                "8",
+                "--max-steps",
+                "3",
+                "--log-plain",
+            ]),
+    );
+    assert!(
+        out.contains("--resume"),
+        "an interrupted run says how to continue: {out}"
+    );
+    assert!(!run_dir.join("weights.safetensors").exists());
+    run_ok(
+        dcpt()
+            .args(["train", "--resume"])
+            .arg(&run_dir)
+            .arg("--quiet"),
+    );
+    assert!(run_dir.join("weights.safetensors").exists());
+    let log = std::fs::read_to_string(run_dir.join("train.jsonl")).unwrap();
+    let steps: Vec<u64> = log
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(
+        steps,
+        vec![1, 2, 3, 4],
+        "the resumed run continues the step count: {log}"
+    );
+}

@@ -50,8 +50,8 @@ const SMOKE: DataSizes = DataSizes {
 
 /// Pairs a second the tiny config trains at on two cores (measured in release builds); used to turn the time
 /// budget into a number of pairs, so a slower machine takes longer rather than learning less.
-const FOUNDATION_PAIRS_PER_SECOND: f64 = 70.0;
-const PROMPT_PAIRS_PER_SECOND: f64 = 80.0;
+const FOUNDATION_PAIRS_PER_SECOND: f64 = 150.0;
+const PROMPT_PAIRS_PER_SECOND: f64 = 170.0;
 const EPOCHS: usize = 4;
 
 struct Steps {
