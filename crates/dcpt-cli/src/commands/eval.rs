@@ -79,8 +79,11 @@ pub struct ScoreArgs {
 #[derive(Args, Debug)]
 pub struct TrackArgs {
     /// Folder of JPEG or PNG frames, tracked in name order (numeric names by value).
-    #[arg(long)]
-    pub frames: PathBuf,
+    #[arg(long, required_unless_present = "video")]
+    pub frames: Option<PathBuf>,
+    /// A video file. Not supported by this build (no video decoder is linked): extract the frames first.
+    #[arg(long, conflicts_with = "frames")]
+    pub video: Option<PathBuf>,
     /// Initial box in the first frame: x,y,w,h in pixels.
     #[arg(long, allow_hyphen_values = true)]
     pub init: String,
@@ -298,10 +301,20 @@ pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
 
 pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     let init = parse_init(&args.init)?;
-    let frames = list_frames(&args.frames)
-        .with_context(|| format!("listing frames in {}", args.frames.display()))?;
+    let frame_dir = match (&args.frames, &args.video) {
+        (Some(dir), _) => dir,
+        (None, Some(video)) => bail!(
+            "{}: reading video files is not supported by this build (no video decoder is linked); extract \
+             the frames first, e.g. `ffmpeg -i {} frames/%06d.jpg`, then pass --frames frames",
+            video.display(),
+            video.display()
+        ),
+        (None, None) => bail!("pass --frames DIR"),
+    };
+    let frames = list_frames(frame_dir)
+        .with_context(|| format!("listing frames in {}", frame_dir.display()))?;
     if frames.is_empty() {
-        bail!("no .jpg/.jpeg/.png frames in {}", args.frames.display());
+        bail!("no .jpg/.jpeg/.png frames in {}", frame_dir.display());
     }
     let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
     let bar = frame_bar(args.quiet, frames.len(), "tracking".into());
