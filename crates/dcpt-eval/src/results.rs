@@ -1,7 +1,6 @@
 //! Box text files (annotations and tracker results) and per-frame time files, read with line-precise errors and
 //! written atomically so that an interrupted run never leaves a half-written result behind.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::error::{EvalError, Result};
@@ -79,30 +78,10 @@ pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     Ok(times)
 }
 
-/// Write `contents` to `path` through a temporary file in the same directory and a rename, so readers see either
-/// the old file or the whole new one.
+/// Write `contents` to `path` atomically (the one implementation: [`dcpt_model::io::write_atomic`]), so readers
+/// see either the old file or the whole new one.
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&dir).map_err(|e| EvalError::io(&dir, e))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(contents)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(EvalError::io(path, e));
-    }
-    Ok(())
+    dcpt_model::io::write_atomic(path, contents).map_err(|e| EvalError::io(path, e))
 }
 
 /// Format boxes as `x,y,w,h` lines. Values keep the tracker's f32 precision (shortest round-trip form); pytracking

@@ -371,15 +371,18 @@ pub fn load_into_varmap(
     Ok(untouched)
 }
 
-/// Writes tensors as safetensors atomically: a temporary file beside the target, then a rename.
+/// Writes tensors as safetensors atomically ([`crate::io::write_atomic`]).
 pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    let tmp = temp_path(path);
-    let contiguous: HashMap<String, Tensor> = tensors
+    let mut contiguous: Vec<(String, Tensor)> = tensors
         .iter()
-        .map(|(k, v)| Ok((k.clone(), v.contiguous()?)))
+        .map(|(k, v)| Ok((k.clone(), v.to_device(&Device::Cpu)?.contiguous()?)))
         .collect::<candle_core::Result<_>>()?;
-    candle_core::safetensors::save(&contiguous, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(|source| ModelError::Io {
+    contiguous.sort_by(|a, b| a.0.cmp(&b.0));
+    let bytes = safetensors::serialize(contiguous.iter().map(|(n, t)| (n.as_str(), t)), None)
+        .map_err(|e| {
+            ModelError::Candle(candle_core::Error::msg(format!("{}: {e}", path.display())))
+        })?;
+    crate::io::write_atomic(path, &bytes).map_err(|source| ModelError::Io {
         path: path.into(),
         source,
     })
@@ -397,15 +400,6 @@ pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
         .collect();
     drop(data);
     save_tensors(&tensors, path)
-}
-
-pub(crate) fn temp_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(format!(".tmp{}", std::process::id()));
-    path.with_file_name(name)
 }
 
 /// Converts any readable checkpoint to safetensors, keeping names and stored dtypes.

@@ -11,6 +11,7 @@ pub mod error;
 pub mod gates;
 pub mod head;
 pub mod init;
+pub mod io;
 pub mod kernels;
 pub mod model;
 pub mod ops;

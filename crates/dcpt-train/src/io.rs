@@ -2,29 +2,15 @@
 //! so a reader (or a resumed run) never sees half a checkpoint.
 
 use std::collections::HashMap;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 
 use crate::error::{Result, TrainError};
 
-/// Writes `bytes` to `path` atomically.
+/// Writes `bytes` to `path` atomically (the one implementation: [`dcpt_model::io::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = parent_dir(path);
-    std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
-    let tmp = temp_sibling(path);
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(TrainError::io(path, e));
-    }
-    Ok(())
+    dcpt_model::io::write_atomic(path, bytes).map_err(|e| TrainError::io(path, e))
 }
 
 /// Serialises named tensors (moved to the CPU) with string metadata and writes them atomically.
@@ -55,22 +41,6 @@ pub fn load_safetensors(
     let tensors = candle_core::safetensors::load_buffer(&bytes, device)
         .map_err(|e| TrainError::checkpoint(path, format!("cannot read tensors: {e}")))?;
     Ok((tensors, metadata))
-}
-
-fn parent_dir(path: &Path) -> PathBuf {
-    match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    }
-}
-
-/// A hidden sibling name unique to this process, so concurrent writers in one directory never share a temp file.
-pub(crate) fn temp_sibling(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    parent_dir(path).join(format!(".{name}.{}.tmp", std::process::id()))
 }
 
 #[cfg(test)]
