@@ -2,14 +2,15 @@
 //!
 //! ```text
 //! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
-//!                                             [--compare] [--breakdown] [--forward-only]]
+//!                                             [--compare] [--breakdown] [--breakdown-only]
+//!                                             [--forward-only]]
 //! ```
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--compare`: the same forward with the fast inference kernels off (candle's ops only), timed in
 //!   alternating rounds with the default so that both see the same machine load;
 //! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
-//!   the corner head), to see where the time goes;
+//!   the corner head), to see where the time goes; `--breakdown-only` skips the other timings;
 //! * one training step (forward, loss on `pred_boxes`, backward) of each stage at `--train-batch` (2);
 //! * `--forward-only`: only the batch-1 forward, one `forward run ms X` line per run;
 //! * `--serve`: build the model once, then for each number N read from stdin run N forwards, print their
@@ -60,6 +61,7 @@ struct Args {
     train: bool,
     compare: bool,
     breakdown: bool,
+    breakdown_only: bool,
     forward_only: bool,
     serve: bool,
 }
@@ -73,6 +75,7 @@ fn parse_args() -> Result<Args, String> {
         train: true,
         compare: false,
         breakdown: false,
+        breakdown_only: false,
         forward_only: false,
         serve: false,
     };
@@ -89,6 +92,7 @@ fn parse_args() -> Result<Args, String> {
             "--no-train" => args.train = false,
             "--compare" => args.compare = true,
             "--breakdown" => args.breakdown = true,
+            "--breakdown-only" => args.breakdown_only = true,
             "--forward-only" => args.forward_only = true,
             "--serve" => args.serve = true,
             // Flags cargo passes to every bench binary.
@@ -206,6 +210,10 @@ fn main() {
         );
     };
 
+    if args.breakdown_only {
+        breakdown(m, &varmap, runs, &device);
+        return;
+    }
     if args.compare {
         let (mut fast, mut plain) = (Vec::new(), Vec::new());
         for _ in 0..3 {

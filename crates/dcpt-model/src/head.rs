@@ -297,12 +297,24 @@ impl CornerHead {
     /// `search_map`: (B, D, s, s).
     pub fn forward(&self, search_map: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
         let mut running_stats = Vec::new();
-        let score_map_tl = self
-            .top_left
-            .forward(search_map, mode, &mut running_stats)?;
-        let score_map_br = self
-            .bottom_right
-            .forward(search_map, mode, &mut running_stats)?;
+        let (score_map_tl, score_map_br) =
+            if mode == BatchNormMode::Eval && self.top_left.layers[0].conv.is_fast(search_map) {
+                // Inference: the two towers are independent; running them side by side keeps both cores busy
+                // through their small late layers, which one thread computes faster than two share.
+                let (tl, br) = rayon::join(
+                    || self.top_left.forward(search_map, mode, &mut Vec::new()),
+                    || self.bottom_right.forward(search_map, mode, &mut Vec::new()),
+                );
+                (tl?, br?)
+            } else {
+                let tl = self
+                    .top_left
+                    .forward(search_map, mode, &mut running_stats)?;
+                let br = self
+                    .bottom_right
+                    .forward(search_map, mode, &mut running_stats)?;
+                (tl, br)
+            };
         let (x_tl, y_tl) = self.soft_argmax(&score_map_tl)?;
         let (x_br, y_br) = self.soft_argmax(&score_map_br)?;
         let corners = Tensor::cat(&[x_tl, y_tl, x_br, y_br], 1)?;

@@ -113,8 +113,9 @@ pub(crate) unsafe fn sgemm(
     accumulate: bool,
     parallel: bool,
 ) {
-    // Splitting a small product over threads costs more than it saves.
-    let parallel = parallel && m * n * k >= 1 << 21;
+    // Splitting a small product over threads costs more than it saves: on 2 cores the DCP block's convolutions
+    // (m·n·k up to 19M) run 1.3-2× faster on one thread, the head's 75M product about 10% faster on two.
+    let parallel = parallel && m * n * k >= 1 << 25;
     #[cfg(feature = "openblas")]
     if parallel
         && blas::sgemm(
@@ -265,7 +266,44 @@ pub fn linear(
     bias: Option<&Tensor>,
     act: Epilogue,
 ) -> Result<Tensor> {
-    linear_impl(xs, weight, bias, None, act)
+    linear_impl(xs, WeightLayout::OutIn(weight), bias, None, act)
+}
+
+/// [`linear`] with the weight given transposed, `weight_t` (K, N) = wᵀ contiguous. The GEMM then reads its
+/// right-hand side row by row: for the ViT's (320 × 3072 · 3072 × 768) `fc2` that is 1.8× faster than reading
+/// w (N, K) by strides.
+pub fn linear_transposed(
+    xs: &Tensor,
+    weight_t: &Tensor,
+    bias: Option<&Tensor>,
+    act: Epilogue,
+) -> Result<Tensor> {
+    linear_impl(xs, WeightLayout::InOut(weight_t), bias, None, act)
+}
+
+/// [`linear_residual`] with the weight given transposed as in [`linear_transposed`].
+pub fn linear_residual_transposed(
+    xs: &Tensor,
+    weight_t: &Tensor,
+    bias: Option<&Tensor>,
+    residual: &Tensor,
+) -> Result<Tensor> {
+    linear_impl(
+        xs,
+        WeightLayout::InOut(weight_t),
+        bias,
+        Some(residual),
+        Epilogue::None,
+    )
+}
+
+/// How a linear layer's weight is stored.
+#[derive(Clone, Copy)]
+enum WeightLayout<'a> {
+    /// (N, K), as in checkpoints.
+    OutIn(&'a Tensor),
+    /// (K, N), the transpose made contiguous.
+    InOut(&'a Tensor),
 }
 
 /// `residual + x·wᵀ + b`, the GEMM accumulating straight into a copy of the residual stream.
@@ -275,19 +313,33 @@ pub fn linear_residual(
     bias: Option<&Tensor>,
     residual: &Tensor,
 ) -> Result<Tensor> {
-    linear_impl(xs, weight, bias, Some(residual), Epilogue::None)
+    linear_impl(
+        xs,
+        WeightLayout::OutIn(weight),
+        bias,
+        Some(residual),
+        Epilogue::None,
+    )
 }
 
 fn linear_impl(
     xs: &Tensor,
-    weight: &Tensor,
+    weight: WeightLayout,
     bias: Option<&Tensor>,
     residual: Option<&Tensor>,
     act: Epilogue,
 ) -> Result<Tensor> {
     let xs = xs.contiguous()?;
-    let weight = weight.contiguous()?;
-    let (n, k) = weight.dims2()?;
+    let (weight, transposed) = match weight {
+        WeightLayout::OutIn(w) => (w.contiguous()?, false),
+        WeightLayout::InOut(w) => (w.contiguous()?, true),
+    };
+    let (n, k) = if transposed {
+        let (k, n) = weight.dims2()?;
+        (n, k)
+    } else {
+        weight.dims2()?
+    };
     let dims = xs.dims();
     let Some((&last, lead)) = dims.split_last() else {
         candle_core::bail!("linear on a scalar")
@@ -332,7 +384,8 @@ fn linear_impl(
         }
         accumulate = true;
     }
-    // SAFETY: x is (m, k) row-major, wᵀ is read as (k, n) with strides (1, k), out is (m, n).
+    let (w_rs, w_cs) = if transposed { (n, 1) } else { (1, k) };
+    // SAFETY: x is (m, k) row-major, wᵀ is read as (k, n) with strides (w_rs, w_cs), out is (m, n).
     unsafe {
         sgemm(
             m,
@@ -342,8 +395,8 @@ fn linear_impl(
             k,
             1,
             w.as_ptr(),
-            1,
-            k,
+            w_rs,
+            w_cs,
             out.as_mut_ptr(),
             n,
             1.0,
@@ -361,7 +414,8 @@ fn apply_parallel(xs: &mut [f32], act: Epilogue) {
     if act == Epilogue::None {
         return;
     }
-    let chunk = xs.len().div_ceil(threads()).max(4096);
+    // Below ~32k elements waking the pool costs more than the pass itself (the DCP maps are 16k).
+    let chunk = xs.len().div_ceil(threads()).max(1 << 15);
     xs.par_chunks_mut(chunk).for_each(|c| act.apply(c));
 }
 
@@ -839,6 +893,28 @@ pub fn pointwise_tokens(
     }
 }
 
+/// The transpose of a (R, C) matrix, contiguous (C, R), copied in 32 × 32 tiles so that both sides stay in
+/// cache (candle's strided copy of a transposed weight takes several times longer).
+pub fn transpose_2d(t: &Tensor) -> Result<Tensor> {
+    let t = t.contiguous()?;
+    let (r, c) = t.dims2()?;
+    let (s, l) = t.storage_and_layout();
+    let src = contiguous_f32(&s, l)?;
+    let mut out = vec![0f32; r * c];
+    const TILE: usize = 32;
+    for i0 in (0..r).step_by(TILE) {
+        for j0 in (0..c).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(r) {
+                let row = &src[i * c..(i + 1) * c];
+                for j in j0..(j0 + TILE).min(c) {
+                    out[j * r + i] = row[j];
+                }
+            }
+        }
+    }
+    Tensor::from_vec(out, (c, r), &Device::Cpu)
+}
+
 /// Rows (c, ki, kj), columns (oy, ox): `cols[row, col] = image[c, oy·s + ki − pad, ox·s + kj − pad]` or 0.
 pub(crate) fn im2col(
     image: &[f32],
@@ -864,6 +940,18 @@ pub(crate) fn im2col(
                         continue;
                     }
                     let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    if stride == 1 {
+                        // Output columns whose input column kj + ox − pad lies inside the image: one copy.
+                        let lo = padding.saturating_sub(kj).min(ow);
+                        let hi = (w + padding).saturating_sub(kj).clamp(lo, ow);
+                        out_row[..lo].fill(0.0);
+                        out_row[hi..].fill(0.0);
+                        if hi > lo {
+                            let start = lo + kj - padding;
+                            out_row[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
+                        }
+                        continue;
+                    }
                     for (ox, v) in out_row.iter_mut().enumerate() {
                         let ix = (ox * stride + kj) as isize - padding as isize;
                         *v = if ix < 0 || ix >= w as isize {
@@ -882,6 +970,95 @@ pub(crate) fn im2col(
         cols.chunks_mut(per_channel).enumerate().for_each(fill);
     }
     debug_assert_eq!(cols.len(), c * kh * kw * p);
+}
+
+#[cfg(test)]
+mod linear_tests {
+    use super::*;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("difference")
+    }
+
+    /// The transposed-weight GEMMs against the (N, K) ones, with and without bias and residual.
+    #[test]
+    fn transposed_weight_matches_plain() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 7, 13), &dev)?;
+        let w = Tensor::randn(0f32, 1.0, (11, 13), &dev)?;
+        let b = Tensor::randn(0f32, 1.0, 11, &dev)?;
+        let r = Tensor::randn(0f32, 1.0, (2, 7, 11), &dev)?;
+        let wt = w.t()?.contiguous()?;
+        assert_eq!(max_diff(&transpose_2d(&w)?, &wt), 0.0);
+        let expect = x.broadcast_matmul(&w.t()?)?;
+        for (bias, act) in [(None, Epilogue::None), (Some(&b), Epilogue::Gelu)] {
+            let plain = linear(&x, &w, bias, act)?;
+            let ours = linear_transposed(&x, &wt, bias, act)?;
+            assert!(max_diff(&plain, &ours) < 1e-5);
+        }
+        assert!(max_diff(&linear(&x, &w, None, Epilogue::None)?, &expect) < 1e-4);
+        let with_residual = linear_residual_transposed(&x, &wt, Some(&b), &r)?;
+        let composed = ((&expect + &r)?.broadcast_add(&b))?;
+        assert!(max_diff(&with_residual, &composed) < 1e-4);
+        let no_bias = linear_residual_transposed(&x, &wt, None, &r)?;
+        assert!(max_diff(&no_bias, &(&expect + &r)?) < 1e-4);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod im2col_tests {
+    use super::im2col;
+
+    /// The stride-1 row copies against the definition, including paddings wider than the kernel.
+    #[test]
+    fn im2col_matches_definition() {
+        let (c, h, w) = (2, 5, 4);
+        let image: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
+        for (k, stride, pad) in [
+            (3, 1, 1),
+            (1, 1, 3),
+            (5, 1, 2),
+            (2, 1, 0),
+            (3, 2, 1),
+            (3, 1, 6),
+        ] {
+            let oh = (h + 2 * pad - k) / stride + 1;
+            let ow = (w + 2 * pad - k) / stride + 1;
+            let mut cols = vec![f32::NAN; c * k * k * oh * ow];
+            im2col(&image, (c, h, w), (k, k), stride, pad, (oh, ow), &mut cols);
+            for ci in 0..c {
+                for ki in 0..k {
+                    for kj in 0..k {
+                        for oy in 0..oh {
+                            for ox in 0..ow {
+                                let iy = (oy * stride + ki) as isize - pad as isize;
+                                let ix = (ox * stride + kj) as isize - pad as isize;
+                                let inside =
+                                    (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix);
+                                let expect = if inside {
+                                    image[ci * h * w + iy as usize * w + ix as usize]
+                                } else {
+                                    0.0
+                                };
+                                let row = (ci * k + ki) * k + kj;
+                                let got = cols[row * oh * ow + oy * ow + ox];
+                                assert_eq!(
+                                    got, expect,
+                                    "k{k} s{stride} p{pad} c{ci} ({ki},{kj}) ({oy},{ox})"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Element-wise maths written so that the compiler vectorises it, compiled for AVX-512 / AVX2 and picked at

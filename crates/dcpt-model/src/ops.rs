@@ -1,6 +1,8 @@
 //! Small numeric building blocks shared by the modules. Each picks candle's fused kernel when no gradient
 //! flows through it (inference), and a composed, differentiable form when one does (training).
 
+use std::sync::OnceLock;
+
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -9,15 +11,33 @@ use crate::kernels::{self, Epilogue};
 
 /// A linear layer (`weight` (out, in), `bias` (out,)) whose inference forward is one GEMM with the bias and an
 /// optional activation fused into it.
+///
+/// The inference kernels read the weight transposed, (in, out) contiguous, made on first use and kept: weights
+/// that reach the fast path do not track a gradient, and the model never changes such a tensor in place.
 #[derive(Debug, Clone)]
 pub struct Linear {
     inner: candle_nn::Linear,
+    weight_t: OnceLock<Tensor>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self {
             inner: candle_nn::Linear::new(weight, bias),
+            weight_t: OnceLock::new(),
+        }
+    }
+
+    /// wᵀ (in, out), contiguous.
+    fn weight_t(&self) -> Result<&Tensor> {
+        if self.weight_t.get().is_none() {
+            let t = kernels::transpose_2d(self.inner.weight())?;
+            // A concurrent caller may have set it first; both computed the same values.
+            let _ = self.weight_t.set(t);
+        }
+        match self.weight_t.get() {
+            Some(t) => Ok(t),
+            None => candle_core::bail!("linear: transposed weight cache is empty"),
         }
     }
 
@@ -38,7 +58,7 @@ impl Linear {
     /// `act(x·wᵀ + b)`; on the training path the activation is candle's differentiable one.
     pub fn forward_act(&self, xs: &Tensor, act: Epilogue) -> Result<Tensor> {
         if self.fast(xs) {
-            return kernels::linear(xs, self.inner.weight(), self.inner.bias(), act);
+            return kernels::linear_transposed(xs, self.weight_t()?, self.inner.bias(), act);
         }
         if let Some(bias) = self.inner.bias() {
             if autograd::usable(&[xs, self.inner.weight(), bias]) {
@@ -71,7 +91,12 @@ impl Linear {
     /// `residual + x·wᵀ + b`; inference accumulates the GEMM into the residual stream directly.
     pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
         if self.fast(xs) && kernels::usable(&[residual]) {
-            return kernels::linear_residual(xs, self.inner.weight(), self.inner.bias(), residual);
+            return kernels::linear_residual_transposed(
+                xs,
+                self.weight_t()?,
+                self.inner.bias(),
+                residual,
+            );
         }
         let ys = self.forward(xs)?;
         if autograd::usable(&[residual, &ys]) {
