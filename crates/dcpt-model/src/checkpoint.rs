@@ -342,6 +342,24 @@ pub fn fresh_varmap_model_seeded(
     Ok((varmap, model))
 }
 
+/// A freshly initialised model on plain tensors (no `Var`s), as inference sees a loaded checkpoint: for timing
+/// and memory measurements without weights. A model on `Var`s records every op for backprop and so never takes
+/// the fused inference kernels.
+pub fn fresh_inference_model(cfg: &ModelConfig, device: &Device, seed: u64) -> Result<Dcpt> {
+    let (varmap, _) = fresh_varmap_model_seeded(cfg, device, seed)?;
+    let tensors: HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    Ok(Dcpt::new(
+        cfg,
+        VarBuilder::from_tensors(tensors, DType::F32, device),
+    )?)
+}
+
 /// Overwrites the variables of `varmap` with the checkpoint's values (in place, so a model built on the
 /// varmap sees them). Returns the names that kept their initial value (only possible with `AllowPrompt`).
 pub fn load_into_varmap(

@@ -387,7 +387,7 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
     let model = match &args.weights {
         Some(w) => dcpt_model::load_model(&cfg.model, w, &dev)
             .with_context(|| format!("loading {}", w.display()))?,
-        None => dcpt_model::checkpoint::fresh_varmap_model(&cfg.model, &dev)?.1,
+        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0)?,
     };
     let counts = dcpt_model::params::count_parameters(&dcpt_model::checkpoint::expected_tensors(
         &cfg.model,
