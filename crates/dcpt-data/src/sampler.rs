@@ -53,6 +53,18 @@ pub fn sample_seed(seed: u64, a: u64, b: u64) -> u64 {
     z
 }
 
+/// Whether pairs may be drawn from sequence `index` (SPEC §6): a video needs enough frames and more than a
+/// few visible ones; an image needs its box visible.
+pub fn sequence_qualifies(ds: &dyn SequenceDataset, index: usize, cfg: &ProcessingConfig) -> bool {
+    let s = ds.sequence(index);
+    if ds.is_video() {
+        s.num_frames() >= cfg.min_sequence_frames
+            && s.num_visible() > cfg.min_visible_frames_exclusive
+    } else {
+        s.num_visible() > 0
+    }
+}
+
 impl PairSampler {
     pub fn new(
         datasets: Vec<(Arc<dyn SequenceDataset>, f64)>,
@@ -75,15 +87,7 @@ impl PairSampler {
                 )));
             }
             let q: Vec<usize> = (0..ds.num_sequences())
-                .filter(|&i| {
-                    let s = ds.sequence(i);
-                    if ds.is_video() {
-                        s.num_frames() >= cfg.min_sequence_frames
-                            && s.num_visible() > cfg.min_visible_frames_exclusive
-                    } else {
-                        s.num_visible() > 0
-                    }
-                })
+                .filter(|&i| sequence_qualifies(ds.as_ref(), i, &cfg))
                 .collect();
             if q.is_empty() {
                 return Err(DataError::Empty(format!(

@@ -113,15 +113,7 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     let stats = dataset_stats(ds.as_ref());
     let cfg = ProcessingConfig::default();
     let usable = (0..ds.num_sequences())
-        .filter(|&i| {
-            let s = ds.sequence(i);
-            if ds.is_video() {
-                s.num_frames() >= cfg.min_sequence_frames
-                    && s.num_visible() > cfg.min_visible_frames_exclusive
-            } else {
-                s.num_visible() > 0
-            }
-        })
+        .filter(|&i| dcpt_data::sampler::sequence_qualifies(ds.as_ref(), i, &cfg))
         .count();
     println!(
         "dataset      {} ({})",
