@@ -48,7 +48,7 @@ fn main() -> std::process::ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     // Before any thread or tensor exists: candle's element-wise pool is sized once.
-    dcpt_model::kernels::inline_candle_elementwise();
+    inline_candle_elementwise();
     let cli = Cli::parse();
     match run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -57,6 +57,17 @@ fn main() -> std::process::ExitCode {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Runs candle's own element-wise ops on the calling thread (sets `CANDLE_NUM_THREADS=1` unless the user
+/// set it). Candle splits every element-wise op over 64k elements across a pool whose threads spin-wait for
+/// each other; with two cores shared with data-loader threads that wait dominated a training step (tiny config,
+/// batch 32: 386 → 161 ms). GEMMs keep all `RAYON_NUM_THREADS` threads. Called first thing in `main`, before
+/// any other thread exists and before the first tensor op (the pool is sized once).
+fn inline_candle_elementwise() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
 }
 

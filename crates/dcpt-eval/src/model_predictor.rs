@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use dcpt_model::{Dcpt, DcptConfig, ForwardOptions};
+use dcpt_model::{Dcpt, DcptConfig, ForwardOptions, Kernels};
 
 use crate::error::{EvalError, Result};
 use crate::tracker::{BoxPredictor, TrackerParams};
@@ -40,9 +40,15 @@ impl DcptPredictor {
         }
     }
 
-    /// Load a safetensors or official `.pth.tar` checkpoint for the config's model.
-    pub fn load(cfg: &DcptConfig, weights: &Path, device: &Device) -> Result<Self> {
-        let model = dcpt_model::load_model(&cfg.model, weights, device).map_err(model_err)?;
+    /// Load a safetensors or official `.pth.tar` checkpoint for the config's model, on `kernels`.
+    pub fn load(
+        cfg: &DcptConfig,
+        weights: &Path,
+        device: &Device,
+        kernels: Kernels,
+    ) -> Result<Self> {
+        let model = dcpt_model::load_model_with_kernels(&cfg.model, weights, device, kernels)
+            .map_err(model_err)?;
         Ok(Self::new(model, device.clone()))
     }
 

@@ -20,9 +20,13 @@ fn adapter_matches_reference_pred_boxes() {
     let mut cfg = dcpt_model::DcptConfig::paper();
     cfg.model.depth = 2;
     let device = Device::Cpu;
-    let mut predictor =
-        DcptPredictor::load(&cfg, &reference("dcpt_depth2_weights.safetensors"), &device)
-            .expect("load model");
+    let mut predictor = DcptPredictor::load(
+        &cfg,
+        &reference("dcpt_depth2_weights.safetensors"),
+        &device,
+        dcpt_model::Kernels::Fused,
+    )
+    .expect("load model");
     let io = candle_core::safetensors::load(reference("dcpt_depth2_io.safetensors"), &device)
         .expect("io");
     predictor

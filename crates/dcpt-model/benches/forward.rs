@@ -3,12 +3,13 @@
 //! ```text
 //! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
 //!                                             [--compare] [--breakdown] [--breakdown-only]
-//!                                             [--forward-only]]
+//!                                             [--forward-only] [--kernels fused|candle]]
 //! ```
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
-//! * `--compare`: the same forward with the fast inference kernels off (candle's ops only), timed in
-//!   alternating rounds with the default so that both see the same machine load;
+//! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
+//! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating
+//!   rounds so that both see the same machine load;
 //! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
 //!   the corner head), to see where the time goes; `--breakdown-only` skips the other timings;
 //! * one training step (forward, loss on `pred_boxes`, backward) of each stage at `--train-batch` (2);
@@ -27,10 +28,9 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::checkpoint::fresh_varmap_model;
 use dcpt_model::dcp::DcpBlock;
-use dcpt_model::kernels;
 use dcpt_model::params::{forward_cost, is_trainable};
 use dcpt_model::vit::Block;
-use dcpt_model::{BatchNormMode, Dcpt, DcptConfig, ForwardOptions, ModelConfig, Stage};
+use dcpt_model::{BatchNormMode, Dcpt, DcptConfig, ForwardOptions, Kernels, ModelConfig, Stage};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -64,6 +64,7 @@ struct Args {
     breakdown_only: bool,
     forward_only: bool,
     serve: bool,
+    kernels: Kernels,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -78,6 +79,7 @@ fn parse_args() -> Result<Args, String> {
         breakdown_only: false,
         forward_only: false,
         serve: false,
+        kernels: Kernels::Fused,
     };
     let mut it = std::env::args().skip(1);
     let number = |flag: &str, v: Option<String>| -> Result<usize, String> {
@@ -95,6 +97,12 @@ fn parse_args() -> Result<Args, String> {
             "--breakdown-only" => args.breakdown_only = true,
             "--forward-only" => args.forward_only = true,
             "--serve" => args.serve = true,
+            "--kernels" => {
+                args.kernels = it
+                    .next()
+                    .ok_or("--kernels needs fused or candle")?
+                    .parse()?
+            }
             // Flags cargo passes to every bench binary.
             "--bench" | "--nocapture" => {}
             s if s.starts_with("--") => return Err(format!("unknown flag {s}")),
@@ -117,7 +125,13 @@ fn inference_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
 
 /// A model whose trainable parameters for `stage` are the varmap's variables and the rest detached, as the
 /// trainer builds it.
-fn training_model(m: &ModelConfig, varmap: &VarMap, stage: Stage, device: &Device) -> Dcpt {
+fn training_model(
+    m: &ModelConfig,
+    varmap: &VarMap,
+    stage: Stage,
+    kernels: Kernels,
+    device: &Device,
+) -> Dcpt {
     let tensors = varmap
         .data()
         .lock()
@@ -132,7 +146,12 @@ fn training_model(m: &ModelConfig, varmap: &VarMap, stage: Stage, device: &Devic
             (k.clone(), t)
         })
         .collect();
-    Dcpt::new(m, VarBuilder::from_tensors(tensors, DType::F32, device)).expect("model")
+    Dcpt::with_kernels(
+        m,
+        kernels,
+        VarBuilder::from_tensors(tensors, DType::F32, device),
+    )
+    .expect("model")
 }
 
 fn main() {
@@ -153,11 +172,11 @@ fn main() {
     let m = &cfg.model;
     let device = Device::Cpu;
     let (varmap, _) = fresh_varmap_model(m, &device).expect("model");
-    let model = Dcpt::new(
-        m,
-        VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device),
-    )
-    .expect("model");
+    let build = |kernels| {
+        let vb = VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device);
+        Dcpt::with_kernels(m, kernels, vb).expect("model")
+    };
+    let model = build(args.kernels);
     let template =
         Tensor::randn(0f32, 1.0, (1, 3, m.template_size, m.template_size), &device).unwrap();
     let search = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), &device).unwrap();
@@ -196,10 +215,10 @@ fn main() {
 
     println!("config {}", args.config.display());
     println!(
-        "threads {}, GEMM {}, fast kernels {}",
+        "threads {}, GEMM {}, kernels {}",
         candle_core::utils::get_num_threads(),
-        kernels::gemm_backend(),
-        if kernels::enabled() { "on" } else { "off" }
+        dcpt_model::cpu::gemm::backend(),
+        args.kernels
     );
     let report = |name: &str, secs: f64, flop: f64| {
         println!(
@@ -211,22 +230,24 @@ fn main() {
     };
 
     if args.breakdown_only {
-        breakdown(m, &varmap, runs, &device);
+        breakdown(m, &varmap, runs, args.kernels, &device);
         return;
     }
     if args.compare {
+        let (fused, candle) = (build(Kernels::Fused), build(Kernels::Candle));
         let (mut fast, mut plain) = (Vec::new(), Vec::new());
         for _ in 0..3 {
-            kernels::set_enabled(true);
-            fast.extend(samples(1, runs.div_ceil(3), forward));
-            kernels::set_enabled(false);
-            plain.extend(samples(1, runs.div_ceil(3), forward));
+            fast.extend(samples(1, runs.div_ceil(3), || {
+                fused.forward(&template, &search).unwrap();
+            }));
+            plain.extend(samples(1, runs.div_ceil(3), || {
+                candle.forward(&template, &search).unwrap();
+            }));
         }
-        kernels::set_enabled(true);
         let (fast, plain) = (median(fast), median(plain));
-        report("forward batch 1, fast kernels", fast, gflop);
-        report("forward batch 1, candle ops only", plain, gflop);
-        println!("speed-up of the fast kernels: {:.2}x", plain / fast);
+        report("forward batch 1, fused kernels", fast, gflop);
+        report("forward batch 1, candle kernels", plain, gflop);
+        println!("speed-up of the fused kernels: {:.2}x", plain / fast);
     } else {
         report("forward batch 1", time(2, runs, forward), gflop);
     }
@@ -239,7 +260,7 @@ fn main() {
     report("forward batch 1, template tokens cached", cached, gflop);
 
     if args.breakdown {
-        breakdown(m, &varmap, runs, &device);
+        breakdown(m, &varmap, runs, args.kernels, &device);
     }
 
     if args.train {
@@ -258,7 +279,7 @@ fn main() {
             if stage == Stage::Prompt && !m.prompt.dcp {
                 continue;
             }
-            let net = training_model(m, &varmap, stage, &device);
+            let net = training_model(m, &varmap, stage, args.kernels, &device);
             let options = ForwardOptions {
                 batch_norm: bn,
                 ..Default::default()
@@ -284,7 +305,7 @@ fn main() {
 }
 
 /// Median time of each piece of the forward at batch 1.
-fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
+fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, kernels: Kernels, device: &Device) {
     let vb = VarBuilder::from_tensors(inference_tensors(varmap), DType::F32, device);
     let d = m.embed_dim;
     let n = m.template_tokens() + m.search_tokens();
@@ -292,7 +313,7 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
     let s = m.search_grid();
     let hidden = m.mlp_hidden();
     let h = Tensor::randn(0f32, 1.0, (1, n, d), device).unwrap();
-    let block = Block::new(m, vb.pp("backbone.blocks.0")).unwrap();
+    let block = Block::new(m, kernels, vb.pp("backbone.blocks.0")).unwrap();
     let cost = forward_cost(m);
     let per_block = 2.0 * cost.blocks as f64 / m.depth as f64 / 1e9;
     let line = |name: &str, secs: f64, flop: Option<f64>| match flop {
@@ -328,8 +349,10 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
         };
         let lin = dcpt_model::ops::Linear::new(
             w(&format!("{key}.weight")),
-            Some(w(&format!("{key}.bias"))),
-        );
+            w(&format!("{key}.bias")),
+            kernels,
+        )
+        .unwrap();
         let x = Tensor::randn(0f32, 1.0, (1, rows, inp), device).unwrap();
         let t = time(1, runs, || {
             lin.forward(&x).unwrap();
@@ -341,7 +364,13 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
         );
     }
     if m.prompt.dcp {
-        let dcp = DcpBlock::new(d, m.dcp_channels, vb.pp("backbone.prompt_blocks.0")).unwrap();
+        let dcp = DcpBlock::new(
+            d,
+            m.dcp_channels,
+            kernels,
+            vb.pp("backbone.prompt_blocks.0"),
+        )
+        .unwrap();
         let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
         let t = time(1, runs, || {
             dcp.forward(&map).unwrap();
@@ -352,15 +381,21 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, device: &Device) {
             Some(2.0 * cost.prompts as f64 / 1e9),
         );
     }
-    let head =
-        dcpt_model::head::CornerHead::new(d, m.head_channels, s, m.search_size, vb.pp("box_head"))
-            .unwrap();
+    let head = dcpt_model::head::CornerHead::new(
+        d,
+        m.head_channels,
+        s,
+        m.search_size,
+        kernels,
+        vb.pp("box_head"),
+    )
+    .unwrap();
     let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
     let t = time(1, runs, || {
         head.forward(&map, BatchNormMode::Eval).unwrap();
     });
     line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
-    let pe = dcpt_model::vit::PatchEmbed::new(m, vb.pp("backbone.patch_embed")).unwrap();
+    let pe = dcpt_model::vit::PatchEmbed::new(m, kernels, vb.pp("backbone.patch_embed")).unwrap();
     let img = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), device).unwrap();
     let t = time(1, runs, || {
         pe.forward(&img).unwrap();

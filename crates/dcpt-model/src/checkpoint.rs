@@ -12,6 +12,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
+use crate::fused::Kernels;
 use crate::model::Dcpt;
 
 /// What kind of tensor a checkpoint entry is.
@@ -277,11 +278,23 @@ pub fn read_checked(
     Ok(out)
 }
 
-/// Builds an inference model from a checkpoint (safetensors or official `.pth.tar`).
+/// Builds an inference model from a checkpoint (safetensors or official `.pth.tar`), on the default kernels
+/// for `device`.
 pub fn load_model(cfg: &ModelConfig, path: &Path, device: &Device) -> Result<Dcpt> {
+    load_model_with_kernels(cfg, path, device, Kernels::default_for(device))
+}
+
+/// [`load_model`] on the given kernels.
+pub fn load_model_with_kernels(
+    cfg: &ModelConfig,
+    path: &Path,
+    device: &Device,
+    kernels: Kernels,
+) -> Result<Dcpt> {
     let tensors = read_checked(cfg, path, MissingKeys::Error, device)?;
-    Ok(Dcpt::new(
+    Ok(Dcpt::with_kernels(
         cfg,
+        kernels,
         VarBuilder::from_tensors(tensors, DType::F32, device),
     )?)
 }
@@ -343,9 +356,14 @@ pub fn fresh_varmap_model_seeded(
 }
 
 /// A freshly initialised model on plain tensors (no `Var`s), as inference sees a loaded checkpoint: for timing
-/// and memory measurements without weights. A model on `Var`s records every op for backprop and so never takes
-/// the fused inference kernels.
-pub fn fresh_inference_model(cfg: &ModelConfig, device: &Device, seed: u64) -> Result<Dcpt> {
+/// and memory measurements without weights. Plain weights are what the fused linear layers keep a transposed
+/// copy of, so this is the inference model's speed and memory.
+pub fn fresh_inference_model(
+    cfg: &ModelConfig,
+    device: &Device,
+    seed: u64,
+    kernels: Kernels,
+) -> Result<Dcpt> {
     let (varmap, _) = fresh_varmap_model_seeded(cfg, device, seed)?;
     let tensors: HashMap<String, Tensor> = varmap
         .data()
@@ -354,8 +372,9 @@ pub fn fresh_inference_model(cfg: &ModelConfig, device: &Device, seed: u64) -> R
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    Ok(Dcpt::new(
+    Ok(Dcpt::with_kernels(
         cfg,
+        kernels,
         VarBuilder::from_tensors(tensors, DType::F32, device),
     )?)
 }

@@ -3,8 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::autograd;
-use crate::kernels::Epilogue;
+use crate::fused::Kernels;
 use crate::ops::{sigmoid, Conv2d};
 
 /// Convolution followed by a PReLU whose single slope is shared by all channels (`act.weight`, init 0.25).
@@ -19,14 +18,15 @@ impl ConvBlock {
         in_channels: usize,
         out_channels: usize,
         kernel: usize,
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
         let conv = Conv2d::new(
             in_channels,
             out_channels,
             kernel,
-            1,
-            kernel / 2,
+            (1, kernel / 2),
+            kernels,
             vb.pp("conv"),
         )?;
         let slope = vb
@@ -38,19 +38,7 @@ impl ConvBlock {
 
 impl Module for ConvBlock {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if self.conv.is_fast(xs) && !self.slope.track_op() {
-            let slope = self.slope.flatten_all()?.to_vec1::<f32>()?;
-            if let [a] = slope[..] {
-                return self.conv.forward_fused(xs, Epilogue::PRelu(a));
-            }
-        }
-        let ys = self.conv.forward(xs)?;
-        if autograd::usable(&[&ys, &self.slope]) {
-            return autograd::prelu(&ys, &self.slope);
-        }
-        // PReLU: max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)
-        let negative = ys.neg()?.relu()?.broadcast_mul(&self.slope)?;
-        ys.relu()? - negative
+        self.conv.forward_prelu(xs, &self.slope)
     }
 }
 
@@ -71,12 +59,17 @@ pub struct DarknessClue {
 }
 
 impl DarknessClue {
-    pub fn new(channels: usize, direction: ClueDirection, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        channels: usize,
+        direction: ClueDirection,
+        kernels: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let half = channels / 2;
         Ok(Self {
-            encoder: ConvBlock::new(channels, half, 3, vb.pp("conv_Encoder"))?,
-            offset: ConvBlock::new(half, half, 3, vb.pp("conv_Offset"))?,
-            decoder: ConvBlock::new(half, channels, 3, vb.pp("conv_Decoder"))?,
+            encoder: ConvBlock::new(channels, half, 3, kernels, vb.pp("conv_Encoder"))?,
+            offset: ConvBlock::new(half, half, 3, kernels, vb.pp("conv_Offset"))?,
+            decoder: ConvBlock::new(half, channels, 3, kernels, vb.pp("conv_Decoder"))?,
             direction,
         })
     }
@@ -103,7 +96,7 @@ pub struct Fusion {
 }
 
 impl Fusion {
-    pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(channels: usize, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let reduced = channels / 16;
         let init = |fan_in: usize| {
             let bound = 1.0 / (fan_in as f64).sqrt();
@@ -120,7 +113,7 @@ impl Fusion {
             vb.pp("fc")
                 .pp("2")
                 .get_with_hints((channels, reduced), "weight", init(reduced))?;
-        let outlayer = ConvBlock::new(channels, channels, 1, vb.pp("outlayer"))?;
+        let outlayer = ConvBlock::new(channels, channels, 1, kernels, vb.pp("outlayer"))?;
         Ok(Self {
             squeeze,
             excite,
@@ -154,20 +147,24 @@ pub struct DcpBlock {
 }
 
 impl DcpBlock {
-    pub fn new(embed_dim: usize, channels: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        embed_dim: usize,
+        channels: usize,
+        kernels: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let clue =
+            |direction, name: &str| DarknessClue::new(channels, direction, kernels, vb.pp(name));
+        let local = |name: &str| ConvBlock::new(channels, channels, 1, kernels, vb.pp(name));
         Ok(Self {
-            conv0: Conv2d::new(embed_dim, channels, 1, 1, 0, vb.pp("conv0"))?,
-            fusion: Fusion::new(channels, vb.pp("fusion"))?,
-            emphasise_in: DarknessClue::new(channels, ClueDirection::Emphasise, vb.pp("conv1_1"))?,
-            undermine: DarknessClue::new(channels, ClueDirection::Undermine, vb.pp("conv2"))?,
-            alpha: ConvBlock::new(channels, channels, 1, vb.pp("local_weight1_1"))?,
-            beta: ConvBlock::new(channels, channels, 1, vb.pp("local_weight2_1"))?,
-            emphasise_residual: DarknessClue::new(
-                channels,
-                ClueDirection::Emphasise,
-                vb.pp("conv3"),
-            )?,
-            conv4: Conv2d::new(channels, embed_dim, 1, 1, 0, vb.pp("conv4"))?,
+            conv0: Conv2d::new(embed_dim, channels, 1, (1, 0), kernels, vb.pp("conv0"))?,
+            fusion: Fusion::new(channels, kernels, vb.pp("fusion"))?,
+            emphasise_in: clue(ClueDirection::Emphasise, "conv1_1")?,
+            undermine: clue(ClueDirection::Undermine, "conv2")?,
+            alpha: local("local_weight1_1")?,
+            beta: local("local_weight2_1")?,
+            emphasise_residual: clue(ClueDirection::Emphasise, "conv3")?,
+            conv4: Conv2d::new(channels, embed_dim, 1, (1, 0), kernels, vb.pp("conv4"))?,
         })
     }
 }

@@ -3,6 +3,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::fused::{self, Kernels};
 use crate::ops::sigmoid;
 
 /// Initial logits of a fresh model: prompt↔prompt gates start closed (g ≈ 0, the new prompt is used as is),
@@ -14,12 +15,14 @@ pub const FEATURE_GATE_INIT: f64 = 10.0;
 #[derive(Debug, Clone)]
 pub struct PromptGate {
     logit: Tensor,
+    kernels: Kernels,
 }
 
 impl PromptGate {
-    pub fn new(vb: VarBuilder) -> Result<Self> {
+    pub fn new(kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             logit: vb.get_with_hints(1, "gate_logit", candle_nn::Init::Const(PROMPT_GATE_INIT))?,
+            kernels,
         })
     }
 
@@ -29,6 +32,9 @@ impl PromptGate {
 
     /// `(1 − g)·prompt + g·previous`.
     pub fn mix(&self, prompt: &Tensor, previous: &Tensor) -> Result<Tensor> {
+        if self.kernels == Kernels::Fused {
+            return fused::mix_prompts(prompt, previous, &self.logit);
+        }
         let g = sigmoid(&self.logit)?;
         let one_minus_g = g.affine(-1.0, 1.0)?;
         prompt.broadcast_mul(&one_minus_g)? + previous.broadcast_mul(&g)?

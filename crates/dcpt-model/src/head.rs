@@ -3,8 +3,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::autograd;
-use crate::kernels;
+use crate::fused::{self, BatchNormInput, ChannelStats, Kernels};
 use crate::ops::{softmax_last_dim, Conv2d};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
@@ -62,32 +61,8 @@ impl BatchNorm2d {
         })
     }
 
-    /// Inference `(scale, shift)` per channel: BN(y) = scale·y + shift with the running statistics.
-    fn eval_affine(&self) -> Result<(Vec<f32>, Vec<f32>)> {
-        let w = self.weight.to_vec1::<f32>()?;
-        let b = self.bias.to_vec1::<f32>()?;
-        let mean = self.running_mean.to_vec1::<f32>()?;
-        let var = self.running_var.to_vec1::<f32>()?;
-        let scale: Vec<f32> = w
-            .iter()
-            .zip(&var)
-            .map(|(w, v)| w / (v + BATCH_NORM_EPS as f32).sqrt())
-            .collect();
-        let shift = b
-            .iter()
-            .zip(&mean)
-            .zip(&scale)
-            .map(|((b, m), k)| b - m * k)
-            .collect();
-        Ok((scale, shift))
-    }
-
     /// New running statistics from a batch's (biased) statistics: momentum update with the unbiased variance.
-    fn running_update(
-        &self,
-        stats: &autograd::ChannelStats,
-        xs: &Tensor,
-    ) -> Result<RunningStatsUpdate> {
+    fn running_update(&self, stats: &ChannelStats, xs: &Tensor) -> Result<RunningStatsUpdate> {
         let (b, _, h, w) = xs.dims4()?;
         let n = (b * h * w) as f64;
         let c = stats.mean.len();
@@ -154,9 +129,9 @@ struct ConvBnRelu {
 }
 
 impl ConvBnRelu {
-    fn new(in_c: usize, out_c: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(in_c: usize, out_c: usize, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            conv: Conv2d::new(in_c, out_c, 3, 1, 1, vb.pp("0"))?,
+            conv: Conv2d::new(in_c, out_c, 3, (1, 1), kernels, vb.pp("0"))?,
             bn: BatchNorm2d::new(out_c, vb.pp("1"))?,
         })
     }
@@ -168,40 +143,36 @@ impl ConvBnRelu {
         updates: &mut Vec<RunningStatsUpdate>,
     ) -> Result<Tensor> {
         let bn = &self.bn;
-        let params = [&bn.weight, &bn.bias, &bn.running_mean, &bn.running_var];
-        if mode == BatchNormMode::Eval && self.conv.is_fast(xs) && kernels::usable(&params) {
-            // Inference: the BN folds into a per-channel affine map applied with the ReLU in the conv's epilogue.
-            let (scale, shift) = bn.eval_affine()?;
-            return self.conv.forward_affine_relu(xs, &scale, &shift);
-        }
-        let ys = self.conv.forward(xs)?;
-        if autograd::usable(&[&ys, &bn.weight, &bn.bias]) {
-            let (stats, batch_stats) = match mode {
-                BatchNormMode::Eval => (
-                    autograd::ChannelStats {
-                        mean: bn.running_mean.to_vec1::<f32>()?,
-                        var: bn.running_var.to_vec1::<f32>()?,
-                    },
-                    false,
-                ),
-                BatchNormMode::Train => {
-                    let stats = autograd::channel_stats(&ys)?;
+        match self.conv.kernels() {
+            Kernels::Fused => {
+                let (stride, padding) = self.conv.stride_padding();
+                let input = BatchNormInput {
+                    weight: &bn.weight,
+                    bias: &bn.bias,
+                    running_mean: &bn.running_mean,
+                    running_var: &bn.running_var,
+                    eps: BATCH_NORM_EPS,
+                    batch_stats: mode == BatchNormMode::Train,
+                };
+                let (ys, stats) = fused::conv2d_bn_relu(
+                    xs,
+                    self.conv.weight(),
+                    self.conv.bias(),
+                    stride,
+                    padding,
+                    input,
+                )?;
+                if let Some(stats) = stats {
                     updates.push(bn.running_update(&stats, &ys)?);
-                    (stats, true)
                 }
-            };
-            return autograd::batch_norm_relu(
-                &ys,
-                &bn.weight,
-                &bn.bias,
-                stats,
-                BATCH_NORM_EPS,
-                batch_stats,
-            );
+                Ok(ys)
+            }
+            Kernels::Candle => {
+                let (ys, update) = bn.forward(&self.conv.forward(xs)?, mode)?;
+                updates.extend(update);
+                ys.relu()
+            }
         }
-        let (ys, update) = self.bn.forward(&ys, mode)?;
-        updates.extend(update);
-        ys.relu()
     }
 }
 
@@ -212,18 +183,32 @@ struct CornerTower {
 }
 
 impl CornerTower {
-    fn new(in_c: usize, channels: usize, corner: &str, vb: VarBuilder) -> Result<Self> {
+    fn new(
+        in_c: usize,
+        channels: usize,
+        corner: &str,
+        kernels: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let widths = [in_c, channels, channels / 2, channels / 4, channels / 8];
         let layers = (0..4)
             .map(|i| {
                 ConvBnRelu::new(
                     widths[i],
                     widths[i + 1],
+                    kernels,
                     vb.pp(format!("conv{}_{corner}", i + 1)),
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        let score = Conv2d::new(widths[4], 1, 1, 1, 0, vb.pp(format!("conv5_{corner}")))?;
+        let score = Conv2d::new(
+            widths[4],
+            1,
+            1,
+            (1, 0),
+            kernels,
+            vb.pp(format!("conv5_{corner}")),
+        )?;
         Ok(Self { layers, score })
     }
 
@@ -260,6 +245,7 @@ pub struct CornerHead {
     coord_x: Tensor,
     coord_y: Tensor,
     image_size: f64,
+    kernels: Kernels,
 }
 
 impl CornerHead {
@@ -268,6 +254,7 @@ impl CornerHead {
         channels: usize,
         grid: usize,
         image_size: usize,
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
         let stride = image_size as f32 / grid as f32;
@@ -278,11 +265,12 @@ impl CornerHead {
             .map(|k| (k / grid) as f32 * stride)
             .collect();
         Ok(Self {
-            top_left: CornerTower::new(embed_dim, channels, "tl", vb.clone())?,
-            bottom_right: CornerTower::new(embed_dim, channels, "br", vb.clone())?,
+            top_left: CornerTower::new(embed_dim, channels, "tl", kernels, vb.clone())?,
+            bottom_right: CornerTower::new(embed_dim, channels, "br", kernels, vb.clone())?,
             coord_x: Tensor::from_vec(xs, grid * grid, vb.device())?,
             coord_y: Tensor::from_vec(ys, grid * grid, vb.device())?,
             image_size: image_size as f64,
+            kernels,
         })
     }
 
@@ -298,7 +286,7 @@ impl CornerHead {
     pub fn forward(&self, search_map: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
         let mut running_stats = Vec::new();
         let (score_map_tl, score_map_br) =
-            if mode == BatchNormMode::Eval && self.top_left.layers[0].conv.is_fast(search_map) {
+            if mode == BatchNormMode::Eval && self.kernels == Kernels::Fused {
                 // Inference: the two towers are independent; running them side by side keeps both cores busy
                 // through their small late layers, which one thread computes faster than two share.
                 let (tl, br) = rayon::join(

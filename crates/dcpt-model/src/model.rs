@@ -5,6 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
+use crate::fused::Kernels;
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
 use crate::ops::tokens_to_map;
 use crate::vit::DropPathScales;
@@ -39,22 +40,36 @@ pub struct Dcpt {
     backbone: Backbone,
     box_head: CornerHead,
     cfg: ModelConfig,
+    kernels: Kernels,
 }
 
 impl Dcpt {
+    /// The model on the default kernels for the VarBuilder's device ([`Kernels::default_for`]).
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Self::with_kernels(cfg, Kernels::default_for(vb.device()), vb)
+    }
+
+    /// The model with every layer on `kernels`.
+    pub fn with_kernels(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
+        kernels.check_device(vb.device())?;
         Ok(Self {
-            backbone: Backbone::new(cfg, vb.pp("backbone"))?,
+            backbone: Backbone::new(cfg, kernels, vb.pp("backbone"))?,
             box_head: CornerHead::new(
                 cfg.embed_dim,
                 cfg.head_channels,
                 cfg.search_grid(),
                 cfg.search_size,
+                kernels,
                 vb.pp("box_head"),
             )?,
             cfg: cfg.clone(),
+            kernels,
         })
+    }
+
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     pub fn config(&self) -> &ModelConfig {

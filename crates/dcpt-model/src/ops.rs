@@ -1,115 +1,96 @@
-//! Small numeric building blocks shared by the modules. Each picks candle's fused kernel when no gradient
-//! flows through it (inference), and a composed, differentiable form when one does (training).
+//! The layers shared by the modules. Each holds its two implementations side by side — the fused op of
+//! [`crate::fused`] and the composed candle form (the reference, and what non-CPU devices run) — and branches
+//! on the [`Kernels`] it was built with, in one place per layer.
 
-use std::sync::OnceLock;
-
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::autograd;
-use crate::kernels::{self, Epilogue};
+use crate::fused::{self, Activation, Kernels, LinearWeight, TokenSide};
 
-/// A linear layer (`weight` (out, in), `bias` (out,)) whose inference forward is one GEMM with the bias and an
-/// optional activation fused into it.
+/// A linear layer, `weight` (out, in) and `bias` (out,).
 ///
-/// The inference kernels read the weight transposed, (in, out) contiguous, made on first use and kept: weights
-/// that reach the fast path do not track a gradient, and the model never changes such a tensor in place.
+/// The fused path reads a weight that tracks no gradient (a checkpoint's tensor, a frozen parameter) from a
+/// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
+/// A weight that tracks a gradient changes at every optimiser step, so it is read where it is.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    inner: candle_nn::Linear,
-    weight_t: OnceLock<Tensor>,
+    weight: Tensor,
+    bias: Tensor,
+    weight_t: Option<Tensor>,
+    kernels: Kernels,
 }
 
 impl Linear {
-    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self {
-            inner: candle_nn::Linear::new(weight, bias),
-            weight_t: OnceLock::new(),
-        }
-    }
-
-    /// wᵀ (in, out), contiguous.
-    fn weight_t(&self) -> Result<&Tensor> {
-        if self.weight_t.get().is_none() {
-            let t = kernels::transpose_2d(self.inner.weight())?;
-            // A concurrent caller may have set it first; both computed the same values.
-            let _ = self.weight_t.set(t);
-        }
-        match self.weight_t.get() {
-            Some(t) => Ok(t),
-            None => candle_core::bail!("linear: transposed weight cache is empty"),
-        }
+    pub fn new(weight: Tensor, bias: Tensor, kernels: Kernels) -> Result<Self> {
+        let weight_t = if kernels == Kernels::Fused && !weight.track_op() {
+            let (n, k) = weight.dims2()?;
+            let t = fused::with(&weight, |w| crate::cpu::transpose(w, n, k))?;
+            Some(Tensor::from_vec(t, (k, n), weight.device())?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            weight_t,
+            kernels,
+        })
     }
 
     pub fn weight(&self) -> &Tensor {
-        self.inner.weight()
+        &self.weight
     }
 
-    pub fn bias(&self) -> Option<&Tensor> {
-        self.inner.bias()
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
     }
 
-    fn fast(&self, xs: &Tensor) -> bool {
-        let mut ts = vec![xs, self.inner.weight()];
-        ts.extend(self.inner.bias());
-        kernels::usable(&ts)
-    }
-
-    /// `act(x·wᵀ + b)`; on the training path the activation is candle's differentiable one.
-    pub fn forward_act(&self, xs: &Tensor, act: Epilogue) -> Result<Tensor> {
-        if self.fast(xs) {
-            return kernels::linear_transposed(xs, self.weight_t()?, self.inner.bias(), act);
-        }
-        if let Some(bias) = self.inner.bias() {
-            if autograd::usable(&[xs, self.inner.weight(), bias]) {
-                let ys = autograd::linear(xs, self.inner.weight(), bias)?;
-                return match act {
-                    Epilogue::None => Ok(ys),
-                    Epilogue::Gelu => autograd::gelu(&ys),
-                    Epilogue::Relu => ys.relu(),
-                    Epilogue::PRelu(a) => {
-                        let slope = Tensor::new(&[a], ys.device())?;
-                        autograd::prelu(&ys, &slope)
-                    }
-                };
-            }
-        }
-        let ys = self.inner.forward(xs)?;
-        match act {
-            Epilogue::None => Ok(ys),
-            Epilogue::Gelu => ys.gelu_erf(),
-            Epilogue::Relu => ys.relu(),
-            Epilogue::PRelu(a) => {
-                let negative = (ys.neg()?.relu()? * a as f64)?;
-                ys.relu()? - negative
-            }
+    fn fused_weight(&self) -> LinearWeight<'_> {
+        match &self.weight_t {
+            Some(t) => LinearWeight::Transposed(t),
+            None => LinearWeight::Stored(&self.weight),
         }
     }
-}
 
-impl Linear {
-    /// `residual + x·wᵀ + b`; inference accumulates the GEMM into the residual stream directly.
+    /// `x·wᵀ + b` over the last axis.
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.forward_act(xs, Activation::None)
+    }
+
+    /// `act(x·wᵀ + b)`.
+    pub fn forward_act(&self, xs: &Tensor, act: Activation) -> Result<Tensor> {
+        match self.kernels {
+            Kernels::Fused => fused::linear(xs, self.fused_weight(), &self.bias, act),
+            Kernels::Candle => act.apply_composed(
+                xs.broadcast_matmul(&self.weight.t()?)?
+                    .broadcast_add(&self.bias)?,
+            ),
+        }
+    }
+
+    /// `residual + x·wᵀ + b`.
     pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        if self.fast(xs) && kernels::usable(&[residual]) {
-            return kernels::linear_residual_transposed(
-                xs,
-                self.weight_t()?,
-                self.inner.bias(),
-                residual,
-            );
+        match self.kernels {
+            Kernels::Fused => fused::linear_residual(xs, self.fused_weight(), &self.bias, residual),
+            Kernels::Candle => residual + self.forward(xs)?,
         }
-        let ys = self.forward(xs)?;
-        if autograd::usable(&[residual, &ys]) {
-            return autograd::residual_add(residual, &ys, None);
-        }
-        residual + ys
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.forward_act(xs, Epilogue::None)
-    }
+/// A linear layer read under `<prefix>.weight` / `<prefix>.bias`, initialised as PyTorch's `nn.Linear` (bias 0
+/// as timm's ViT).
+pub fn linear(in_dim: usize, out_dim: usize, kernels: Kernels, vb: VarBuilder) -> Result<Linear> {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let weight = vb.get_with_hints(
+        (out_dim, in_dim),
+        "weight",
+        candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
+    let bias = vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(0.0))?;
+    Linear::new(weight, bias, kernels)
 }
 
 /// LayerNorm with weight and bias, eps as configured (1e-6 throughout the backbone).
@@ -118,43 +99,41 @@ pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     eps: f64,
+    kernels: Kernels,
 }
 
 impl LayerNorm {
-    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+    pub fn new(dim: usize, eps: f64, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
         let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(Self { weight, bias, eps })
+        Ok(Self {
+            weight,
+            bias,
+            eps,
+            kernels,
+        })
+    }
+
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (w, b, eps) = (&self.weight, &self.bias, self.eps);
+        match self.kernels {
+            Kernels::Fused => fused::layer_norm(xs, w, b, eps),
+            // candle's fused LayerNorm has no backward.
+            Kernels::Candle if fused::gradient_flows(&[xs, w, b]) || !xs.is_contiguous() => {
+                candle_nn::ops::layer_norm_slow(xs, w, b, eps as f32)
+            }
+            Kernels::Candle => candle_nn::ops::layer_norm(xs, w, b, eps as f32),
+        }
     }
 }
 
-impl Module for LayerNorm {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if kernels::usable(&[xs, &self.weight, &self.bias]) {
-            return kernels::layer_norm(xs, &self.weight, &self.bias, self.eps);
-        }
-        if autograd::usable(&[xs, &self.weight, &self.bias]) {
-            return autograd::layer_norm(xs, &self.weight, &self.bias, self.eps);
-        }
-        if needs_grad(&[xs, &self.weight, &self.bias]) || !xs.is_contiguous() {
-            candle_nn::ops::layer_norm_slow(xs, &self.weight, &self.bias, self.eps as f32)
-        } else {
-            candle_nn::ops::layer_norm(xs, &self.weight, &self.bias, self.eps as f32)
-        }
-    }
-}
-
-/// Softmax over the last dimension.
+/// Softmax over the last dimension (candle's fused kernel has no backward).
 pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
     if xs.track_op() {
         candle_nn::ops::softmax(xs, D::Minus1)
     } else {
         candle_nn::ops::softmax_last_dim(&xs.contiguous()?)
     }
-}
-
-pub fn needs_grad(ts: &[&Tensor]) -> bool {
-    ts.iter().any(|t| t.track_op())
 }
 
 /// Logistic sigmoid, differentiable.
@@ -178,6 +157,12 @@ pub fn map_to_tokens(map: &Tensor) -> Result<Tensor> {
     map.reshape((b, c, h * w))?.transpose(1, 2)
 }
 
+/// PReLU with one shared slope, composed: `max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)`.
+pub fn prelu_composed(ys: &Tensor, slope: &Tensor) -> Result<Tensor> {
+    let negative = ys.neg()?.relu()?.broadcast_mul(slope)?;
+    ys.relu()? - negative
+}
+
 /// A convolution with bias whose weights are read under `<prefix>.weight` / `<prefix>.bias`.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -185,6 +170,7 @@ pub struct Conv2d {
     bias: Tensor,
     padding: usize,
     stride: usize,
+    kernels: Kernels,
 }
 
 impl Conv2d {
@@ -192,127 +178,60 @@ impl Conv2d {
         in_channels: usize,
         out_channels: usize,
         kernel: usize,
-        stride: usize,
-        padding: usize,
+        (stride, padding): (usize, usize),
+        kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
         let fan_in = (in_channels * kernel * kernel) as f64;
         let bound = 1.0 / fan_in.sqrt();
-        let weight = vb.get_with_hints(
-            (out_channels, in_channels, kernel, kernel),
-            "weight",
-            candle_nn::Init::Uniform {
-                lo: -bound,
-                up: bound,
-            },
-        )?;
-        let bias = vb.get_with_hints(
-            out_channels,
-            "bias",
-            candle_nn::Init::Uniform {
-                lo: -bound,
-                up: bound,
-            },
-        )?;
+        let init = candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let weight =
+            vb.get_with_hints((out_channels, in_channels, kernel, kernel), "weight", init)?;
+        let bias = vb.get_with_hints(out_channels, "bias", init)?;
         Ok(Self {
             weight,
             bias,
             padding,
             stride,
+            kernels,
         })
     }
 
-    pub fn kernel_size(&self) -> usize {
-        self.weight.dim(3).unwrap_or(0)
-    }
-}
-
-impl Conv2d {
-    /// Whether [`Self::forward_fused`] runs the fast inference kernel for this input.
-    pub fn is_fast(&self, xs: &Tensor) -> bool {
-        kernels::usable(&[xs, &self.weight, &self.bias])
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
     }
 
-    /// Inference only: the convolution with its bias and `act` fused in (fast kernel), or candle's
-    /// convolution followed by the epilogue when the fast kernels are off.
-    pub fn forward_fused(&self, xs: &Tensor, act: Epilogue) -> Result<Tensor> {
-        if self.is_fast(xs) {
-            return kernels::conv2d(xs, &self.weight, &self.bias, self.stride, self.padding, act);
-        }
-        let ys = self.forward(xs)?;
-        match act {
-            Epilogue::None => Ok(ys),
-            Epilogue::Gelu => ys.gelu_erf(),
-            Epilogue::Relu => ys.relu(),
-            Epilogue::PRelu(a) => {
-                let negative = (ys.neg()?.relu()? * a as f64)?;
-                ys.relu()? - negative
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    pub fn stride_padding(&self) -> (usize, usize) {
+        (self.stride, self.padding)
+    }
+
+    fn is_pointwise(&self) -> bool {
+        self.weight.dim(3).is_ok_and(|k| k == 1) && self.padding == 0 && self.stride == 1
+    }
+
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        match self.kernels {
+            Kernels::Fused => {
+                fused::conv2d(xs, &self.weight, &self.bias, self.stride, self.padding)
             }
+            Kernels::Candle => self.forward_composed(xs),
         }
     }
-}
 
-impl Conv2d {
-    /// Inference only (needs [`Self::is_fast`]): `relu(scale[o]·conv(x)[o] + shift[o])` in one kernel.
-    pub fn forward_affine_relu(&self, xs: &Tensor, scale: &[f32], shift: &[f32]) -> Result<Tensor> {
-        kernels::conv2d_affine_relu(
-            xs,
-            &self.weight,
-            &self.bias,
-            scale,
-            shift,
-            self.stride,
-            self.padding,
-        )
-    }
-}
-
-impl Conv2d {
-    /// A 1×1 convolution fed with tokens (B, s·s, C): `conv(t2f(tokens))` → (B, O, s, s).
-    pub fn forward_from_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
-        if self.kernel_size() == 1 && self.padding == 0 && self.stride == 1 && self.is_fast(tokens)
-        {
-            return kernels::pointwise_tokens(
-                tokens,
-                &self.weight,
-                &self.bias,
-                kernels::TokenSide::Input,
-            );
-        }
-        self.forward(&tokens_to_map(tokens)?)
-    }
-
-    /// `f2t(conv(map))` → (B, s·s, O) for a 1×1 convolution.
-    pub fn forward_to_tokens(&self, map: &Tensor) -> Result<Tensor> {
-        if self.kernel_size() == 1 && self.padding == 0 && self.stride == 1 && self.is_fast(map) {
-            return kernels::pointwise_tokens(
-                map,
-                &self.weight,
-                &self.bias,
-                kernels::TokenSide::Output,
-            );
-        }
-        map_to_tokens(&self.forward(map)?)
-    }
-}
-
-impl Module for Conv2d {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if self.is_fast(xs) {
-            return kernels::conv2d(
-                xs,
-                &self.weight,
-                &self.bias,
-                self.stride,
-                self.padding,
-                Epilogue::None,
-            );
-        }
-        if autograd::usable(&[xs, &self.weight, &self.bias]) {
-            return autograd::conv2d(xs, &self.weight, &self.bias, self.stride, self.padding);
-        }
-        let (out_c, in_c, kh, _) = self.weight.dims4()?;
-        let ys = if kh == 1 && self.stride == 1 && self.padding == 0 {
+    fn forward_composed(&self, xs: &Tensor) -> Result<Tensor> {
+        let (out_c, in_c, _, _) = self.weight.dims4()?;
+        let ys = if self.is_pointwise() {
             // A 1×1 convolution is a matmul over channels; this avoids candle's im2col copy.
             let (b, _, h, w) = xs.dims4()?;
             let flat = xs.reshape((b, in_c, h * w))?;
@@ -321,12 +240,43 @@ impl Module for Conv2d {
                 .broadcast_left(b)?
                 .matmul(&flat)?
                 .reshape((b, out_c, h, w))?
-        } else if self.stride == 1 && needs_grad(&[xs, &self.weight]) {
+        } else if self.stride == 1 && fused::gradient_flows(&[xs, &self.weight]) {
             conv2d_unfolded(xs, &self.weight, self.padding)?
         } else {
             xs.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         };
         ys.broadcast_add(&self.bias.reshape((1, out_c, 1, 1))?)
+    }
+
+    /// `prelu(conv(x))` with one shared slope.
+    pub fn forward_prelu(&self, xs: &Tensor, slope: &Tensor) -> Result<Tensor> {
+        match self.kernels {
+            Kernels::Fused => fused::conv2d_prelu(
+                xs,
+                &self.weight,
+                &self.bias,
+                slope,
+                self.stride,
+                self.padding,
+            ),
+            Kernels::Candle => prelu_composed(&self.forward_composed(xs)?, slope),
+        }
+    }
+
+    /// A 1×1 convolution fed with tokens (B, s·s, C): `conv(t2f(tokens))` → (B, O, s, s).
+    pub fn forward_from_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
+        if self.kernels == Kernels::Fused && self.is_pointwise() {
+            return fused::pointwise_tokens(tokens, &self.weight, &self.bias, TokenSide::Input);
+        }
+        self.forward(&tokens_to_map(tokens)?)
+    }
+
+    /// `f2t(conv(map))` → (B, s·s, O) for a 1×1 convolution.
+    pub fn forward_to_tokens(&self, map: &Tensor) -> Result<Tensor> {
+        if self.kernels == Kernels::Fused && self.is_pointwise() {
+            return fused::pointwise_tokens(map, &self.weight, &self.bias, TokenSide::Output);
+        }
+        map_to_tokens(&self.forward(map)?)
     }
 }
 
@@ -339,9 +289,9 @@ pub fn to_f32(t: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// A stride-1 k×k convolution as shifted views + one matmul. Used when gradients flow: every piece
-/// (pad, narrow, stack, matmul) has a GEMM-speed backward, whereas candle's conv2d backward computes the input
-/// gradient with a direct transposed-convolution loop that dominates a training step.
+/// A stride-1 k×k convolution as shifted views + one matmul, for the composed path when gradients flow:
+/// every piece (pad, narrow, stack, matmul) has a GEMM-speed backward, whereas candle's conv2d backward
+/// computes the input gradient with a direct transposed-convolution loop that dominates a training step.
 pub fn conv2d_unfolded(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
     let (b, c, h, w) = xs.dims4()?;
     let (o, _, k, _) = weight.dims4()?;
@@ -363,7 +313,6 @@ pub fn conv2d_unfolded(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<T
         .matmul(&columns)?
         .reshape((b, o, out_h, out_w))
 }
-
 #[cfg(test)]
 mod conv_tests {
     use super::*;

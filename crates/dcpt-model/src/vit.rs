@@ -1,12 +1,11 @@
 //! The ViT pieces of the one-stream backbone: patch embedding, attention, MLP, pre-norm block.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::autograd;
 use crate::config::ModelConfig;
-use crate::kernels::{self, Epilogue};
-use crate::ops::{softmax_last_dim, LayerNorm, Linear};
+use crate::fused::{self, Activation, Kernels, LinearWeight};
+use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
 
@@ -21,10 +20,11 @@ pub struct PatchEmbed {
     weight: Tensor,
     bias: Tensor,
     patch: usize,
+    kernels: Kernels,
 }
 
 impl PatchEmbed {
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let (p, d) = (cfg.patch_size, cfg.embed_dim);
         let bound = 1.0 / ((3 * p * p) as f64).sqrt();
         let init = candle_nn::Init::Uniform {
@@ -36,13 +36,12 @@ impl PatchEmbed {
             weight: vb.get_with_hints((d, 3, p, p), "weight", init)?,
             bias: vb.get_with_hints(d, "bias", init)?,
             patch: p,
+            kernels,
         })
     }
-}
 
-impl Module for PatchEmbed {
     /// (B, 3, H, W) → (B, H/p · W/p, D).
-    fn forward(&self, images: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
@@ -54,30 +53,18 @@ impl Module for PatchEmbed {
             .contiguous()?
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
-        if kernels::usable(&[&patches, &weight, &self.bias]) {
-            return kernels::linear(&patches, &weight, Some(&self.bias), Epilogue::None);
+        match self.kernels {
+            Kernels::Fused => fused::linear(
+                &patches,
+                LinearWeight::Stored(&weight),
+                &self.bias,
+                Activation::None,
+            ),
+            Kernels::Candle => patches
+                .broadcast_matmul(&weight.t()?)?
+                .broadcast_add(&self.bias),
         }
-        if autograd::usable(&[&patches, &weight, &self.bias]) {
-            return autograd::linear(&patches, &weight, &self.bias);
-        }
-        patches
-            .broadcast_matmul(&weight.t()?)?
-            .broadcast_add(&self.bias)
     }
-}
-
-fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    let bound = 1.0 / (in_dim as f64).sqrt();
-    let weight = vb.get_with_hints(
-        (out_dim, in_dim),
-        "weight",
-        candle_nn::Init::Uniform {
-            lo: -bound,
-            up: bound,
-        },
-    )?;
-    let bias = vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(0.0))?;
-    Ok(Linear::new(weight, Some(bias)))
 }
 
 #[derive(Debug, Clone)]
@@ -86,30 +73,26 @@ pub struct Attention {
     proj: Linear,
     num_heads: usize,
     scale: f64,
+    kernels: Kernels,
 }
 
 impl Attention {
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         Ok(Self {
-            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
-            proj: linear(d, d, vb.pp("proj"))?,
+            qkv: linear(d, 3 * d, kernels, vb.pp("qkv"))?,
+            proj: linear(d, d, kernels, vb.pp("proj"))?,
             num_heads: cfg.num_heads,
             scale: ((d / cfg.num_heads) as f64).powf(-0.5),
+            kernels,
         })
     }
-}
 
-impl Attention {
     /// Everything before the output projection: the heads' results concatenated, (B, N, D).
     fn heads(&self, xs: &Tensor) -> Result<Tensor> {
         let qkv = self.qkv.forward(xs)?;
-        if kernels::usable(&[&qkv]) {
-            // Inference: heads are read in place from the qkv projection, no permute or contiguous copies.
-            return kernels::attention(&qkv, self.num_heads, self.scale as f32);
-        }
-        if autograd::usable(&[&qkv]) {
-            return autograd::attention(&qkv, self.num_heads, self.scale as f32);
+        if self.kernels == Kernels::Fused {
+            return fused::attention(&qkv, self.num_heads, self.scale as f32);
         }
         let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
@@ -124,10 +107,8 @@ impl Attention {
         let weights = softmax_last_dim(&scores)?;
         weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
     }
-}
 
-impl Module for Attention {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.proj.forward(&self.heads(xs)?)
     }
 }
@@ -139,19 +120,21 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         let h = cfg.mlp_hidden();
         Ok(Self {
-            fc1: linear(d, h, vb.pp("fc1"))?,
-            fc2: linear(h, d, vb.pp("fc2"))?,
+            fc1: linear(d, h, kernels, vb.pp("fc1"))?,
+            fc2: linear(h, d, kernels, vb.pp("fc2"))?,
         })
     }
-}
 
-impl Module for Mlp {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward_act(xs, Epilogue::Gelu)?)
+    fn hidden(&self, xs: &Tensor) -> Result<Tensor> {
+        self.fc1.forward_act(xs, Activation::Gelu)
+    }
+
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.hidden(xs)?)
     }
 }
 
@@ -169,47 +152,41 @@ pub struct Block {
     attn: Attention,
     norm2: LayerNorm,
     mlp: Mlp,
+    kernels: Kernels,
 }
 
 impl Block {
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         Ok(Self {
-            norm1: LayerNorm::new(d, LAYER_NORM_EPS, vb.pp("norm1"))?,
-            attn: Attention::new(cfg, vb.pp("attn"))?,
-            norm2: LayerNorm::new(d, LAYER_NORM_EPS, vb.pp("norm2"))?,
-            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            norm1: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm1"))?,
+            attn: Attention::new(cfg, kernels, vb.pp("attn"))?,
+            norm2: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm2"))?,
+            mlp: Mlp::new(cfg, kernels, vb.pp("mlp"))?,
+            kernels,
         })
     }
 
+    /// `x + scale·branch`, with one scale per sample (stochastic depth).
+    fn scaled_residual(&self, xs: &Tensor, branch: &Tensor, scale: &Tensor) -> Result<Tensor> {
+        match self.kernels {
+            Kernels::Fused => fused::residual_add(xs, branch, Some(scale)),
+            Kernels::Candle => xs + branch.broadcast_mul(scale)?,
+        }
+    }
+
+    /// `x + attn(norm1(x))`, then `+ mlp(norm2(·))`; each residual addition is fused into the GEMM that ends
+    /// its branch unless stochastic depth scales the branch.
     pub fn forward(&self, xs: &Tensor, drop_path: Option<&DropPathScales>) -> Result<Tensor> {
-        if drop_path.is_none() {
-            // Both residual additions fused into the GEMMs that end their branch (on the inference path;
-            // each piece falls back to candle's differentiable ops when a gradient flows through it).
-            let heads = self.attn.heads(&self.norm1.forward(xs)?)?;
-            let xs = self.attn.proj.forward_residual(&heads, xs)?;
-            let hidden = self
-                .mlp
-                .fc1
-                .forward_act(&self.norm2.forward(&xs)?, Epilogue::Gelu)?;
-            return self.mlp.fc2.forward_residual(&hidden, &xs);
-        }
-        let attn = self.attn.forward(&self.norm1.forward(xs)?)?;
-        if let (Some(s), true) = (drop_path, autograd::usable(&[xs, &attn])) {
-            let xs = autograd::residual_add(xs, &attn, Some(&s.attn))?;
-            let mlp = self.mlp.forward(&self.norm2.forward(&xs)?)?;
-            return autograd::residual_add(&xs, &mlp, Some(&s.mlp));
-        }
-        let attn = match drop_path {
-            Some(s) => attn.broadcast_mul(&s.attn)?,
-            None => attn,
+        let heads = self.attn.heads(&self.norm1.forward(xs)?)?;
+        let xs = match drop_path {
+            None => self.attn.proj.forward_residual(&heads, xs)?,
+            Some(s) => self.scaled_residual(xs, &self.attn.proj.forward(&heads)?, &s.attn)?,
         };
-        let xs = (xs + attn)?;
-        let mlp = self.mlp.forward(&self.norm2.forward(&xs)?)?;
-        let mlp = match drop_path {
-            Some(s) => mlp.broadcast_mul(&s.mlp)?,
-            None => mlp,
-        };
-        xs + mlp
+        let hidden = self.mlp.hidden(&self.norm2.forward(&xs)?)?;
+        match drop_path {
+            None => self.mlp.fc2.forward_residual(&hidden, &xs),
+            Some(s) => self.scaled_residual(&xs, &self.mlp.fc2.forward(&hidden)?, &s.mlp),
+        }
     }
 }

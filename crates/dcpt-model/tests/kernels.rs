@@ -1,18 +1,17 @@
-//! The fast inference kernels against candle's own ops, piece by piece and for the whole model, and the
-//! training path: with variables in play the kernels must step aside so that gradients flow.
-//! One test function, since switching the kernels off is process-wide.
+//! The fused ops at inference (no gradient: their epilogues fused in) against candle's composed ops, piece by
+//! piece, and the whole model built on `Kernels::Fused` against the same weights on `Kernels::Candle`.
 
 mod common;
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use common::{config, max_abs, max_abs_diff};
-use dcpt_model::checkpoint::fresh_varmap_model;
-use dcpt_model::kernels::{self, Epilogue, TokenSide};
-use dcpt_model::ops::{map_to_tokens, tokens_to_map, Linear};
-use dcpt_model::Dcpt;
+use common::{config, max_abs, max_abs_diff, randn};
+use dcpt_model::checkpoint::fresh_varmap_model_seeded;
+use dcpt_model::fused::{self, Activation, BatchNormInput, LinearWeight, TokenSide};
+use dcpt_model::ops::{map_to_tokens, tokens_to_map};
+use dcpt_model::{Dcpt, Kernels};
 
 fn close(name: &str, ours: &Tensor, theirs: &Tensor, rel: f32) {
     let diff = max_abs_diff(ours, theirs);
@@ -23,32 +22,14 @@ fn close(name: &str, ours: &Tensor, theirs: &Tensor, rel: f32) {
     );
 }
 
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    // Deterministic pseudo-random values without depending on candle's RNG state.
-    let n: usize = shape.iter().product();
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let v: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
-
 #[test]
-fn fast_kernels_match_candle_and_leave_training_alone() {
+fn inference_epilogues_match_candle() {
     let dev = Device::Cpu;
-    kernels::set_enabled(true);
-
     // Linear with each epilogue and with a fused residual (odd sizes: tails of every vector loop).
     let x = randn(&[2, 37, 29], 1);
     let w = randn(&[45, 29], 2);
     let b = randn(&[45], 3);
+    let wt = w.t().unwrap().contiguous().unwrap();
     let reference = x
         .broadcast_matmul(&w.t().unwrap())
         .unwrap()
@@ -56,26 +37,26 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
         .unwrap();
     close(
         "linear",
-        &kernels::linear(&x, &w, Some(&b), Epilogue::None).unwrap(),
+        &fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap(),
         &reference,
         1e-5,
     );
     close(
         "linear+gelu",
-        &kernels::linear(&x, &w, Some(&b), Epilogue::Gelu).unwrap(),
+        &fused::linear(&x, LinearWeight::Transposed(&wt), &b, Activation::Gelu).unwrap(),
         &reference.gelu_erf().unwrap(),
         1e-5,
     );
     close(
         "linear+relu",
-        &kernels::linear(&x, &w, Some(&b), Epilogue::Relu).unwrap(),
+        &fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::Relu).unwrap(),
         &reference.relu().unwrap(),
         1e-5,
     );
     let residual = randn(&[2, 37, 45], 4);
     close(
         "linear+residual",
-        &kernels::linear_residual(&x, &w, Some(&b), &residual).unwrap(),
+        &fused::linear_residual(&x, LinearWeight::Transposed(&wt), &b, &residual).unwrap(),
         &(&residual + &reference).unwrap(),
         1e-5,
     );
@@ -106,7 +87,7 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
         .unwrap();
     close(
         "attention",
-        &kernels::attention(&qkv, heads, scale as f32).unwrap(),
+        &fused::attention(&qkv, heads, scale as f32).unwrap(),
         &expect,
         1e-5,
     );
@@ -123,7 +104,7 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
             .unwrap();
         close(
             &format!("conv {k}x{k} s{stride} p{pad}"),
-            &kernels::conv2d(&img, &w, &b, stride, pad, Epilogue::None).unwrap(),
+            &fused::conv2d(&img, &w, &b, stride, pad).unwrap(),
             &expect,
             1e-5,
         );
@@ -132,7 +113,15 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
         .unwrap();
         close(
             "conv+prelu",
-            &kernels::conv2d(&img, &w, &b, stride, pad, Epilogue::PRelu(0.25)).unwrap(),
+            &fused::conv2d_prelu(
+                &img,
+                &w,
+                &b,
+                &Tensor::new(&[0.25f32], &dev).unwrap(),
+                stride,
+                pad,
+            )
+            .unwrap(),
             &prelu,
             1e-5,
         );
@@ -151,7 +140,7 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
     };
     close(
         "t2f+conv1x1",
-        &kernels::pointwise_tokens(&tokens, &w, &b, TokenSide::Input).unwrap(),
+        &fused::pointwise_tokens(&tokens, &w, &b, TokenSide::Input).unwrap(),
         &conv(
             &tokens_to_map(&tokens).unwrap().contiguous().unwrap(),
             &w,
@@ -162,7 +151,7 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
     let map = randn(&[2, 6, 4, 4], 12);
     close(
         "conv1x1+f2t",
-        &kernels::pointwise_tokens(&map, &w, &b, TokenSide::Output).unwrap(),
+        &fused::pointwise_tokens(&map, &w, &b, TokenSide::Output).unwrap(),
         &map_to_tokens(&conv(&map, &w, &b)).unwrap(),
         1e-5,
     );
@@ -173,14 +162,49 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
     let beta = randn(&[50], 15);
     close(
         "layer_norm",
-        &kernels::layer_norm(&x, &g, &beta, 1e-6).unwrap(),
+        &fused::layer_norm(&x, &g, &beta, 1e-6).unwrap(),
         &candle_nn::ops::layer_norm_slow(&x, &g, &beta, 1e-6).unwrap(),
         1e-5,
     );
 
-    // The whole prompted model, fast kernels on and off.
-    let cfg = config("tiny.toml").model;
-    let (varmap, _) = fresh_varmap_model(&cfg, &dev).unwrap();
+    // Convolution, folded BatchNorm (running statistics) and ReLU in one epilogue.
+    let w = randn(&[7, 5, 3, 3], 18);
+    let b = randn(&[7], 19);
+    let (g, beta) = (randn(&[7], 20), randn(&[7], 21));
+    let rm = randn(&[7], 22);
+    let rv = (randn(&[7], 23).abs().unwrap() + 0.5).unwrap();
+    let bn = BatchNormInput {
+        weight: &g,
+        bias: &beta,
+        running_mean: &rm,
+        running_var: &rv,
+        eps: 1e-5,
+        batch_stats: false,
+    };
+    let (ours, stats) = fused::conv2d_bn_relu(&img, &w, &b, 1, 1, bn).unwrap();
+    assert!(stats.is_none());
+    let shape = (1, 7, 1, 1);
+    let scale = ((&rv + 1e-5).unwrap().sqrt().unwrap().recip().unwrap() * &g).unwrap();
+    let shift = (&beta - (&rm * &scale).unwrap()).unwrap();
+    let expect = img
+        .conv2d(&w, 1, 1, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape(shape).unwrap())
+        .unwrap()
+        .broadcast_mul(&scale.reshape(shape).unwrap())
+        .unwrap()
+        .broadcast_add(&shift.reshape(shape).unwrap())
+        .unwrap()
+        .relu()
+        .unwrap();
+    close("conv+bn+relu folded", &ours, &expect, 1e-5);
+}
+
+/// The model's weights as plain tensors and as a fresh model on each kernel set.
+fn both_models(name: &str) -> (Dcpt, Dcpt, dcpt_model::ModelConfig) {
+    let dev = Device::Cpu;
+    let cfg = config(name).model;
+    let (varmap, _) = fresh_varmap_model_seeded(&cfg, &dev, 5).unwrap();
     let tensors: HashMap<String, Tensor> = varmap
         .data()
         .lock()
@@ -188,51 +212,38 @@ fn fast_kernels_match_candle_and_leave_training_alone() {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    let model = Dcpt::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &dev)).unwrap();
+    let build = |kernels| {
+        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &dev);
+        Dcpt::with_kernels(&cfg, kernels, vb).unwrap()
+    };
+    (build(Kernels::Fused), build(Kernels::Candle), cfg)
+}
+
+#[test]
+fn whole_model_matches_on_both_kernel_sets() {
+    let (fast, plain, cfg) = both_models("tiny.toml");
+    assert_eq!(
+        (fast.kernels(), plain.kernels()),
+        (Kernels::Fused, Kernels::Candle)
+    );
     let z = randn(&[2, 3, cfg.template_size, cfg.template_size], 16);
     let s = randn(&[2, 3, cfg.search_size, cfg.search_size], 17);
-    let fast = model.forward(&z, &s).unwrap();
-    kernels::set_enabled(false);
-    let plain = model.forward(&z, &s).unwrap();
-    kernels::set_enabled(true);
-    close(
-        "model backbone_out",
-        &fast.backbone_out,
-        &plain.backbone_out,
-        1e-4,
-    );
-    close(
-        "model pred_boxes",
-        &fast.pred_boxes,
-        &plain.pred_boxes,
-        1e-5,
-    );
-    close(
-        "model score_map_tl",
-        &fast.score_map_tl,
-        &plain.score_map_tl,
-        1e-4,
-    );
+    let a = fast.forward(&z, &s).unwrap();
+    let b = plain.forward(&z, &s).unwrap();
+    close("model backbone_out", &a.backbone_out, &b.backbone_out, 1e-4);
+    close("model pred_boxes", &a.pred_boxes, &b.pred_boxes, 1e-5);
+    close("model score_map_tl", &a.score_map_tl, &b.score_map_tl, 1e-4);
+    close("model score_map_br", &a.score_map_br, &b.score_map_br, 1e-4);
+}
 
-    // Training: a variable weight keeps the op graph, and its gradient matches the plain path's.
-    let wv = Var::from_tensor(&randn(&[45, 29], 2)).unwrap();
-    let lin = Linear::new(wv.as_tensor().clone(), Some(randn(&[45], 3)));
-    let x = randn(&[2, 37, 29], 1);
-    let y = lin.forward_act(&x, Epilogue::Gelu).unwrap();
-    assert!(y.track_op(), "a variable's output must track its op");
-    let grad = y.sum_all().unwrap().backward().unwrap();
-    let g_fast = grad
-        .get(wv.as_tensor())
-        .expect("gradient for the weight")
-        .clone();
-    kernels::set_enabled(false);
-    let y = lin.forward_act(&x, Epilogue::Gelu).unwrap();
-    let grad = y.sum_all().unwrap().backward().unwrap();
-    kernels::set_enabled(true);
-    close(
-        "linear gradient",
-        &g_fast,
-        grad.get(wv.as_tensor()).unwrap(),
-        1e-6,
-    );
+#[test]
+fn the_fused_kernels_refuse_a_device_they_do_not_run_on() {
+    // Only checkable as a message here (no GPU in CI): the check itself names the way out.
+    assert!(Kernels::Fused.check_device(&Device::Cpu).is_ok());
+    assert!(Kernels::Candle.check_device(&Device::Cpu).is_ok());
+    assert_eq!("candle".parse::<Kernels>().unwrap(), Kernels::Candle);
+    assert!("fast"
+        .parse::<Kernels>()
+        .unwrap_err()
+        .contains("fused or candle"));
 }

@@ -4,7 +4,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::{config, max_abs, max_abs_diff, reference_dir};
-use dcpt_model::{load_model, ForwardOptions};
+use dcpt_model::{load_model_with_kernels, ForwardOptions, Kernels};
 
 fn check(name: &str, ours: &Tensor, theirs: &Tensor, abs_tol: f32, rel_tol: f32) {
     let diff = max_abs_diff(ours, theirs);
@@ -16,11 +16,11 @@ fn check(name: &str, ours: &Tensor, theirs: &Tensor, abs_tol: f32, rel_tol: f32)
     );
 }
 
-fn run_parity(weights: &str) {
+fn run_parity(weights: &str, kernels: Kernels) {
     let dir = reference_dir();
     let cfg = config("reference-depth2.toml");
     let device = Device::Cpu;
-    let model = load_model(&cfg.model, &dir.join(weights), &device).unwrap();
+    let model = load_model_with_kernels(&cfg.model, &dir.join(weights), &device, kernels).unwrap();
     let io =
         candle_core::safetensors::load(dir.join("dcpt_depth2_io.safetensors"), &device).unwrap();
     let options = ForwardOptions {
@@ -78,12 +78,17 @@ fn run_parity(weights: &str) {
 
 #[test]
 fn depth2_safetensors_matches_reference() {
-    run_parity("dcpt_depth2_weights.safetensors");
+    run_parity("dcpt_depth2_weights.safetensors", Kernels::Fused);
+}
+
+#[test]
+fn depth2_safetensors_matches_reference_on_candle_kernels() {
+    run_parity("dcpt_depth2_weights.safetensors", Kernels::Candle);
 }
 
 #[test]
 fn depth2_official_pth_tar_matches_reference() {
-    run_parity("dcpt_depth2_official.pth.tar");
+    run_parity("dcpt_depth2_official.pth.tar", Kernels::Fused);
 }
 
 #[test]

@@ -11,7 +11,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::head::RunningStatsUpdate;
 use dcpt_model::params::{is_trainable, lr_multiplier};
-use dcpt_model::{BatchNormMode, Dcpt, DropPathScales, ForwardOptions, ModelConfig, Stage};
+use dcpt_model::{
+    BatchNormMode, Dcpt, DropPathScales, ForwardOptions, Kernels, ModelConfig, Stage,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -56,7 +58,9 @@ pub fn build_stage_model(
     stage: Stage,
     backbone_lr_multiplier: f64,
     device: &Device,
+    kernels: Kernels,
 ) -> Result<(Dcpt, Vec<TrainableParam>)> {
+    kernels.check_device(device)?;
     let data = varmap
         .data()
         .lock()
@@ -82,7 +86,8 @@ pub fn build_stage_model(
             "the {stage} stage has nothing to train in this model (is the prompt machinery disabled in [model.prompt]?)"
         )));
     }
-    let model = Dcpt::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, device))?;
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let model = Dcpt::with_kernels(cfg, kernels, vb)?;
     Ok((model, trainable))
 }
 

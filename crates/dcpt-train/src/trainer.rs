@@ -27,7 +27,7 @@ use dcpt_model::checkpoint::{
     fresh_varmap_model, fresh_varmap_model_seeded, load_into_varmap, MissingKeys,
 };
 use dcpt_model::init::init_backbone_from_mae;
-use dcpt_model::{DcptConfig, ModelConfig, Stage};
+use dcpt_model::{DcptConfig, Kernels, ModelConfig, Stage};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -167,7 +167,7 @@ impl Trainer {
         train: TrainConfig,
         stage: Stage,
         init: Initialisation,
-        device: Device,
+        (device, kernels): (Device, Kernels),
         data: Vec<String>,
     ) -> Result<Self> {
         train.validate().map_err(|message| TrainError::Config {
@@ -238,12 +238,24 @@ impl Trainer {
             seed: train.seed,
             rng: RNG_KIND.into(),
         };
-        Self::assemble(run_dir, config, train, stage, device, varmap, state)
+        Self::assemble(
+            run_dir,
+            config,
+            train,
+            stage,
+            (device, kernels),
+            varmap,
+            state,
+        )
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint (or from its start when none was written yet
     /// and the run has not moved). `epochs` may extend the run.
-    pub fn resume(run_dir: &Path, device: Device, epochs: Option<usize>) -> Result<Self> {
+    pub fn resume(
+        run_dir: &Path,
+        (device, kernels): (Device, Kernels),
+        epochs: Option<usize>,
+    ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
         let config_path = run_dir.join("config.toml");
         let config = DcptConfig::from_toml_file(&config_path)?;
@@ -283,8 +295,15 @@ impl Trainer {
         }
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
         load_varmap_exact(&varmap, &checkpoint.join("weights.safetensors"), &device)?;
-        let mut trainer =
-            Self::assemble(run_dir, config, train, info.stage, device, varmap, state)?;
+        let mut trainer = Self::assemble(
+            run_dir,
+            config,
+            train,
+            info.stage,
+            (device, kernels),
+            varmap,
+            state,
+        )?;
         trainer
             .optimiser
             .load(&checkpoint.join("optimizer.safetensors"))?;
@@ -298,7 +317,7 @@ impl Trainer {
         config: DcptConfig,
         train: TrainConfig,
         stage: Stage,
-        device: Device,
+        (device, kernels): (Device, Kernels),
         varmap: VarMap,
         state: TrainState,
     ) -> Result<Self> {
@@ -308,6 +327,7 @@ impl Trainer {
             stage,
             train.backbone_lr_multiplier,
             &device,
+            kernels,
         )?;
         let optimiser = AdamW::new(trainable, train.adamw())?;
         let rate = train.drop_path_rate.unwrap_or(config.model.drop_path_rate);
@@ -364,6 +384,11 @@ impl Trainer {
 
     pub fn optimiser(&self) -> &AdamW {
         &self.optimiser
+    }
+
+    /// The kernels the model runs on.
+    pub fn kernels(&self) -> Kernels {
+        self.actor.model().kernels()
     }
 
     pub fn run_dir(&self) -> &Path {

@@ -7,7 +7,7 @@ use std::path::Path;
 use candle_core::Device;
 use dcpt_data::synth::{write_dataset, SynthConfig};
 use dcpt_model::checkpoint::load_model;
-use dcpt_model::{DcptConfig, Stage};
+use dcpt_model::{DcptConfig, Kernels, Stage};
 use dcpt_train::trainer::read_log;
 use dcpt_train::{
     DataSpec, Initialisation, LoaderSource, ProgressMode, RunOutcome, StepRecord, TrainConfig,
@@ -56,7 +56,7 @@ fn foundation_then_prompt_on_generated_data() {
         recipe,
         Stage::Foundation,
         Initialisation::Scratch,
-        Device::Cpu,
+        (Device::Cpu, Kernels::Fused),
         data,
     )
     .unwrap();
@@ -125,7 +125,7 @@ fn foundation_then_prompt_on_generated_data() {
         prompt_recipe,
         Stage::Prompt,
         Initialisation::Foundation(foundation),
-        Device::Cpu,
+        (Device::Cpu, Kernels::Fused),
         data,
     )
     .unwrap();

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use dcpt_model::checkpoint::{fresh_varmap_model, load_into_varmap, MissingKeys};
-use dcpt_model::{DcptConfig, Stage};
+use dcpt_model::{DcptConfig, Kernels, Stage};
 use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
 
@@ -73,6 +73,15 @@ fn max_relative(got: &[f64], want: &[f64]) -> f64 {
 
 #[test]
 fn one_prompt_step_matches_the_reference() {
+    one_prompt_step(Kernels::Fused);
+}
+
+#[test]
+fn one_prompt_step_matches_the_reference_on_candle_kernels() {
+    one_prompt_step(Kernels::Candle);
+}
+
+fn one_prompt_step(kernels: Kernels) {
     let device = Device::Cpu;
     let reference =
         candle_core::safetensors::load(reference_file("train_step_ref.safetensors"), &device)
@@ -87,7 +96,8 @@ fn one_prompt_step_matches_the_reference() {
     )
     .unwrap();
 
-    let (model, trainable) = build_stage_model(&cfg, &varmap, Stage::Prompt, 0.1, &device).unwrap();
+    let (model, trainable) =
+        build_stage_model(&cfg, &varmap, Stage::Prompt, 0.1, &device, kernels).unwrap();
     let actor = Actor::new(model, Stage::Prompt, LossWeights::default());
     let batch = TrainBatch {
         template: reference["input.template"].clone(),
@@ -200,6 +210,6 @@ fn one_prompt_step_matches_the_reference() {
         assert!(norm(&update) > 0.0, "{name} did not change");
         compared += 1;
     }
-    eprintln!("{}", report.join("\n"));
+    eprintln!("kernels {kernels}:\n{}", report.join("\n"));
     assert_eq!(compared, 8, "the reference pins eight parameters");
 }

@@ -12,7 +12,7 @@ use candle_core::{DType, Device};
 use candle_nn::VarMap;
 use dcpt_model::checkpoint::{fresh_varmap_model, load_model, save_varmap};
 use dcpt_model::params::is_prompt_parameter;
-use dcpt_model::{DcptConfig, Stage};
+use dcpt_model::{DcptConfig, Kernels, Stage};
 use dcpt_train::trainer::{latest_checkpoint, read_log};
 use dcpt_train::{Initialisation, ProgressMode, RunOutcome, TrainConfig, TrainError, Trainer};
 
@@ -105,7 +105,7 @@ fn prompt_stage_changes_only_prompt_parameters() {
             t.clone(),
             Stage::Prompt,
             Initialisation::Foundation(foundation),
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),
@@ -189,7 +189,7 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
             t.clone(),
             Stage::Foundation,
             Initialisation::Checkpoint(init.clone()),
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),
@@ -205,7 +205,7 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
             t.clone(),
             Stage::Foundation,
             Initialisation::Checkpoint(init),
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),
@@ -220,7 +220,8 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     assert_eq!(first.state().step, 2);
     drop(first);
 
-    let mut resumed = quiet(Trainer::resume(&split_dir, Device::Cpu, None).unwrap());
+    let mut resumed =
+        quiet(Trainer::resume(&split_dir, (Device::Cpu, Kernels::Fused), None).unwrap());
     assert_eq!(
         (resumed.state().epoch, resumed.state().step_in_epoch),
         (0, 2)
@@ -274,7 +275,7 @@ fn non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint() {
             t.clone(),
             Stage::Foundation,
             Initialisation::Scratch,
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),
@@ -303,7 +304,7 @@ fn non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint() {
     assert!(kept.ends_with("step-00000002"), "{}", kept.display());
     assert!(!run.join("weights.safetensors").exists());
     // The run can be resumed from the good checkpoint.
-    let resumed = Trainer::resume(&run, Device::Cpu, None).unwrap();
+    let resumed = Trainer::resume(&run, (Device::Cpu, Kernels::Fused), None).unwrap();
     assert_eq!(resumed.state().step, 2);
 }
 
@@ -320,7 +321,7 @@ fn stop_flag_checkpoints_the_exact_position() {
             t.clone(),
             Stage::Foundation,
             Initialisation::Scratch,
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),
@@ -348,7 +349,7 @@ fn stop_flag_checkpoints_the_exact_position() {
         t,
         Stage::Foundation,
         Initialisation::Scratch,
-        Device::Cpu,
+        (Device::Cpu, Kernels::Fused),
         vec![]
     )
     .err()
@@ -373,7 +374,7 @@ fn short_foundation_run_lowers_the_loss() {
             t.clone(),
             Stage::Foundation,
             Initialisation::Scratch,
-            Device::Cpu,
+            (Device::Cpu, Kernels::Fused),
             vec![],
         )
         .unwrap(),

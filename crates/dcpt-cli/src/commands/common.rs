@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use dcpt_model::DcptConfig;
+use dcpt_model::{DcptConfig, Kernels};
 
 /// The configuration at `path`, or the paper's DCPT-B/256 when none is given.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
@@ -15,6 +15,41 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
     }
 }
 
+/// The device the user asked for: `cpu`, `cuda` or `cuda:N`.
 pub fn device(spec: &str) -> anyhow::Result<candle_core::Device> {
-    Ok(dcpt_model::parse_device(spec)?)
+    let spec = spec.trim();
+    if spec == "cpu" {
+        return Ok(candle_core::Device::Cpu);
+    }
+    let ordinal = match spec.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => rest
+            .strip_prefix(':')
+            .and_then(|n| n.parse().ok())
+            .with_context(|| format!("bad device `{spec}`: expected cpu, cuda or cuda:N"))?,
+        None => anyhow::bail!("bad device `{spec}`: expected cpu, cuda or cuda:N"),
+    };
+    if !candle_core::utils::cuda_is_available() {
+        anyhow::bail!(
+            "device `{spec}` asked for, but this binary was built without CUDA: rebuild with `--features cuda`"
+        );
+    }
+    Ok(candle_core::Device::new_cuda(ordinal)?)
+}
+
+/// `--kernels fused|candle`.
+pub fn parse_kernels(s: &str) -> Result<Kernels, String> {
+    s.parse()
+}
+
+/// The device and the kernels to run the model on: `--kernels` as given, else fused on the CPU and candle's
+/// ops elsewhere.
+pub fn compute(
+    device_spec: &str,
+    kernels: Option<Kernels>,
+) -> anyhow::Result<(candle_core::Device, Kernels)> {
+    let dev = device(device_spec)?;
+    let kernels = kernels.unwrap_or_else(|| Kernels::default_for(&dev));
+    kernels.check_device(&dev)?;
+    Ok((dev, kernels))
 }

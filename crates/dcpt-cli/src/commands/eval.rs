@@ -16,7 +16,7 @@ use dcpt_eval::{
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::common::{device, load_config};
+use super::common::{compute, load_config};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -44,6 +44,10 @@ pub struct EvalArgs {
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
+    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
+    #[arg(long, value_parser = super::common::parse_kernels)]
+    pub kernels: Option<dcpt_model::Kernels>,
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
@@ -99,6 +103,10 @@ pub struct TrackArgs {
     pub render: Option<PathBuf>,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
+    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
+    #[arg(long, value_parser = super::common::parse_kernels)]
+    pub kernels: Option<dcpt_model::Kernels>,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -113,6 +121,10 @@ pub struct ProfileArgs {
     pub weights: Option<PathBuf>,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
+    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
+    #[arg(long, value_parser = super::common::parse_kernels)]
+    pub kernels: Option<dcpt_model::Kernels>,
     /// Timed tracker steps (the median is reported).
     #[arg(long, default_value_t = 20)]
     pub runs: usize,
@@ -143,11 +155,13 @@ fn load_tracker(
     config: Option<&Path>,
     weights: &Path,
     device_spec: &str,
+    kernels: Option<dcpt_model::Kernels>,
 ) -> anyhow::Result<Tracker<DcptPredictor>> {
     let cfg = load_config(config)?;
-    let dev = device(device_spec)?;
-    let predictor = DcptPredictor::load(&cfg, weights, &dev)
+    let (dev, kernels) = compute(device_spec, kernels)?;
+    let predictor = DcptPredictor::load(&cfg, weights, &dev, kernels)
         .with_context(|| format!("loading weights {}", weights.display()))?;
+    eprintln!("model on {} kernels", predictor.model().kernels());
     Ok(Tracker::new(predictor, tracker_params(&cfg)))
 }
 
@@ -191,7 +205,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .context("--weights has no file name; pass --name")?,
     };
     let out = ResultDir::new(args.out.join(&name));
-    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
+    let mut tracker = load_tracker(
+        args.config.as_deref(),
+        &args.weights,
+        &args.device,
+        args.kernels,
+    )?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
         kind.title(),
@@ -316,7 +335,12 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     if frames.is_empty() {
         bail!("no .jpg/.jpeg/.png frames in {}", frame_dir.display());
     }
-    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
+    let mut tracker = load_tracker(
+        args.config.as_deref(),
+        &args.weights,
+        &args.device,
+        args.kernels,
+    )?;
     let bar = frame_bar(args.quiet, frames.len(), "tracking".into());
     let run = track_frames(&mut tracker, &frames, init, |_| bar.inc(1))?;
     bar.finish_and_clear();
@@ -383,11 +407,11 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         bail!("--runs must be at least 1");
     }
     let cfg = load_config(args.config.as_deref())?;
-    let dev = device(&args.device)?;
+    let (dev, kernels) = compute(&args.device, args.kernels)?;
     let model = match &args.weights {
-        Some(w) => dcpt_model::load_model(&cfg.model, w, &dev)
+        Some(w) => dcpt_model::load_model_with_kernels(&cfg.model, w, &dev, kernels)
             .with_context(|| format!("loading {}", w.display()))?,
-        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0)?,
+        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0, kernels)?,
     };
     let counts = dcpt_model::params::count_parameters(&dcpt_model::checkpoint::expected_tensors(
         &cfg.model,
@@ -426,7 +450,11 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
             .map(|p| p.display().to_string())
             .unwrap_or_else(|| "paper (DCPT-B/256)".into())
     );
-    println!("device: {}", args.device);
+    println!(
+        "device: {}, kernels: {}",
+        args.device,
+        tracker.predictor().model().kernels()
+    );
     println!("parameters: {} (prompt {})", counts.total, counts.prompt);
     println!(
         "FLOPs per forward: {:.2} G ({:.2} GMACs)",

@@ -13,7 +13,7 @@ use dcpt_train::{
     DataSpec, Initialisation, LoaderSource, ProgressMode, RunOutcome, TrainConfig, Trainer,
 };
 
-use super::common::{device, load_config};
+use super::common::{compute, load_config};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum StageArg {
@@ -80,6 +80,10 @@ pub struct TrainArgs {
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
+    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
+    #[arg(long, value_parser = super::common::parse_kernels)]
+    kernels: Option<dcpt_model::Kernels>,
     /// Threads decoding and cropping data (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
@@ -92,7 +96,7 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    let device = device(&a.device)?;
+    let (device, kernels) = compute(&a.device, a.kernels)?;
     let progress = if a.quiet {
         ProgressMode::Quiet
     } else if a.log_plain {
@@ -119,7 +123,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
                      --device, --workers and the output options may be given"
                 );
             }
-            let trainer = Trainer::resume(run_dir, device, a.epochs)
+            let trainer = Trainer::resume(run_dir, (device, kernels), a.epochs)
                 .with_context(|| format!("resuming {}", run_dir.display()))?;
             let recorded = &read_run_info(run_dir)?.data;
             let data = if a.data.is_empty() {
@@ -166,8 +170,15 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             if a.data.is_empty() {
                 bail!("no training data: pass at least one --data FORMAT=DIR[:RATIO]");
             }
-            let trainer =
-                Trainer::create(&out, &config, recipe, stage, init, device, a.data.clone())?;
+            let trainer = Trainer::create(
+                &out,
+                &config,
+                recipe,
+                stage,
+                init,
+                (device, kernels),
+                a.data.clone(),
+            )?;
             (trainer, a.data.clone())
         }
     };
@@ -187,6 +198,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
 
     let recipe = trainer.train_config();
     if progress != ProgressMode::Quiet {
+        eprintln!("model on {} kernels", trainer.kernels());
         eprintln!(
             "{} stage: {} epochs × {} steps of {} pairs ({} × {} accumulated), lr {:.1e}, {} trainable tensors, \
              run dir {}",

@@ -1,52 +1,15 @@
-//! Each fused differentiable op of `dcpt_model::autograd` against candle's composed ops: the forward values
-//! and the gradient of `Σ out·R` (R random) with respect to every input.
+//! Each fused op of `dcpt_model::fused` against candle's composed ops while gradients flow: the forward
+//! values and the gradient of `Σ out·R` (R random) with respect to every input.
+
+mod common;
 
 use candle_core::{Device, Tensor, Var, D};
-use dcpt_model::autograd;
-
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    let n: usize = shape.iter().product();
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let v: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
+use common::{max_abs, max_abs_diff, randn};
+use dcpt_model::fused::{self, Activation, BatchNormInput, LinearWeight, TokenSide};
+use dcpt_model::ops::{map_to_tokens, tokens_to_map};
 
 fn var(shape: &[usize], seed: u64) -> Var {
     Var::from_tensor(&randn(shape, seed)).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
-fn max_abs(a: &Tensor) -> f32 {
-    a.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// Compares outputs and the gradients of `Σ out·R` for every var.
@@ -82,7 +45,7 @@ fn check(name: &str, ours: &Tensor, theirs: &Tensor, vars: &[&Var], rel: f32) {
 #[test]
 fn linear_matches_candle() {
     let (x, w, b) = (var(&[3, 37, 29], 1), var(&[45, 29], 2), var(&[45], 3));
-    let ours = autograd::linear(&x, &w, &b).unwrap();
+    let ours = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
     let theirs = x
         .broadcast_matmul(&w.t().unwrap())
         .unwrap()
@@ -96,7 +59,7 @@ fn frozen_inputs_get_no_gradient() {
     let x = var(&[2, 5, 7], 1);
     let w = randn(&[4, 7], 2);
     let b = randn(&[4], 3);
-    let grads = autograd::linear(&x, &w, &b)
+    let grads = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None)
         .unwrap()
         .sum_all()
         .unwrap()
@@ -116,7 +79,7 @@ fn layer_norm_matches_candle() {
     )
     .unwrap();
     let (w, b) = (var(&[70], 5), var(&[70], 6));
-    let ours = autograd::layer_norm(&x, &w, &b, 1e-6).unwrap();
+    let ours = fused::layer_norm(&x, &w, &b, 1e-6).unwrap();
     let theirs = candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-6).unwrap();
     check("layer_norm", &ours, &theirs, &[&x, &w, &b], 1e-4);
 }
@@ -127,7 +90,7 @@ fn attention_matches_candle() {
     let d = heads * hd;
     let qkv = Var::from_tensor(&(randn(&[b, n, 3 * d], 7) * 2.0).unwrap()).unwrap();
     let scale = (hd as f64).powf(-0.5);
-    let ours = autograd::attention(&qkv, heads, scale as f32).unwrap();
+    let ours = fused::attention(&qkv, heads, scale as f32).unwrap();
     let t = qkv
         .reshape((b, n, 3, heads, hd))
         .unwrap()
@@ -152,7 +115,7 @@ fn gelu_and_prelu_match_candle() {
     let x = Var::from_tensor(&(randn(&[4, 1000], 8) * 6.0).unwrap()).unwrap();
     check(
         "gelu",
-        &autograd::gelu(&x).unwrap(),
+        &fused::gelu(&x).unwrap(),
         &x.gelu_erf().unwrap(),
         &[&x],
         1e-5,
@@ -162,7 +125,7 @@ fn gelu_and_prelu_match_candle() {
         (x.relu().unwrap() - x.neg().unwrap().relu().unwrap().broadcast_mul(&a).unwrap()).unwrap();
     check(
         "prelu",
-        &autograd::prelu(&x, &a).unwrap(),
+        &fused::prelu(&x, &a).unwrap(),
         &theirs,
         &[&x, &a],
         1e-5,
@@ -179,7 +142,7 @@ fn residual_add_matches_candle() {
     let theirs = (x.as_tensor() + y.broadcast_mul(&s).unwrap()).unwrap();
     check(
         "scaled add",
-        &autograd::residual_add(&x, &y, Some(&s)).unwrap(),
+        &fused::residual_add(&x, &y, Some(&s)).unwrap(),
         &theirs,
         &[&x, &y],
         1e-6,
@@ -187,7 +150,7 @@ fn residual_add_matches_candle() {
     let theirs = (x.as_tensor() + y.as_tensor()).unwrap();
     check(
         "add",
-        &autograd::residual_add(&x, &y, None).unwrap(),
+        &fused::residual_add(&x, &y, None).unwrap(),
         &theirs,
         &[&x, &y],
         1e-6,
@@ -201,7 +164,7 @@ fn conv2d_matches_candle() {
         let x = var(&[3, 5, 9 - stride + 1, 8], seed);
         let w = var(&[6, 5, k, k], seed + 100);
         let b = var(&[6], seed + 200);
-        let ours = autograd::conv2d(&x, &w, &b, stride, padding).unwrap();
+        let ours = fused::conv2d(&x, &w, &b, stride, padding).unwrap();
         let theirs = x
             .conv2d(&w, padding, stride, 1, 1)
             .unwrap()
@@ -262,8 +225,8 @@ fn batch_norm_relu_matches_candle_in_both_modes() {
         .unwrap()
         .flatten_all()
         .unwrap();
-    let stats = autograd::channel_stats(&x).unwrap();
-    let ours = autograd::batch_norm_relu(&x, &w, &b, stats, eps, true).unwrap();
+    let stats = fused::channel_stats(&x).unwrap();
+    let ours = fused::batch_norm_relu(&x, &w, &b, stats, eps, true).unwrap();
     check(
         "bn train",
         &ours,
@@ -274,10 +237,147 @@ fn batch_norm_relu_matches_candle_in_both_modes() {
     // Fixed (running) statistics.
     let rm = Tensor::new(&[0.1f32, -0.2, 0.3, 0.0], &Device::Cpu).unwrap();
     let rv = Tensor::new(&[1.5f32, 0.5, 2.0, 1.0], &Device::Cpu).unwrap();
-    let stats = autograd::ChannelStats {
+    let stats = fused::ChannelStats {
         mean: rm.to_vec1().unwrap(),
         var: rv.to_vec1().unwrap(),
     };
-    let ours = autograd::batch_norm_relu(&x, &w, &b, stats, eps, false).unwrap();
+    let ours = fused::batch_norm_relu(&x, &w, &b, stats, eps, false).unwrap();
     check("bn eval", &ours, &composed(&rm, &rv), &[&x, &w, &b], 1e-4);
+}
+
+#[test]
+fn linear_epilogues_and_transposed_weights_keep_their_gradients() {
+    let (x, w, b) = (var(&[2, 9, 13], 21), var(&[11, 13], 22), var(&[11], 23));
+    let reference = x
+        .broadcast_matmul(&w.t().unwrap())
+        .unwrap()
+        .broadcast_add(&b)
+        .unwrap();
+    // GELU asked for while gradients flow: the op runs plain and a differentiable GELU follows.
+    let ours = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
+    check(
+        "linear+gelu",
+        &ours,
+        &reference.gelu_erf().unwrap(),
+        &[&x, &w, &b],
+        1e-5,
+    );
+    let r = var(&[2, 9, 11], 24);
+    let ours = fused::linear_residual(&x, LinearWeight::Stored(&w), &b, &r).unwrap();
+    let theirs = (r.as_tensor() + &reference).unwrap();
+    check("linear+residual", &ours, &theirs, &[&x, &w, &b, &r], 1e-5);
+    // A frozen weight given transposed: the input gradient still flows.
+    let wt = w.as_tensor().t().unwrap().contiguous().unwrap().detach();
+    let ours = fused::linear(&x, LinearWeight::Transposed(&wt), &b, Activation::None).unwrap();
+    let theirs = x
+        .broadcast_matmul(&w.as_tensor().detach().t().unwrap())
+        .unwrap()
+        .broadcast_add(&b)
+        .unwrap();
+    check("linear, transposed weight", &ours, &theirs, &[&x, &b], 1e-5);
+}
+
+#[test]
+fn pointwise_tokens_match_candle_on_both_sides() {
+    let tokens = var(&[2, 16, 6], 31);
+    let map = var(&[2, 6, 4, 4], 32);
+    let (w, b) = (var(&[5, 6, 1, 1], 33), var(&[5], 34));
+    let conv = |m: &Tensor| {
+        m.conv2d(&w, 0, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap())
+            .unwrap()
+    };
+    let ours = fused::pointwise_tokens(&tokens, &w, &b, TokenSide::Input).unwrap();
+    let theirs = conv(&tokens_to_map(&tokens).unwrap().contiguous().unwrap());
+    check("t2f+conv1x1", &ours, &theirs, &[&tokens, &w, &b], 1e-5);
+    let ours = fused::pointwise_tokens(&map, &w, &b, TokenSide::Output).unwrap();
+    let theirs = map_to_tokens(&conv(&map)).unwrap();
+    check("conv1x1+f2t", &ours, &theirs, &[&map, &w, &b], 1e-5);
+}
+
+#[test]
+fn conv_compositions_match_candle_while_training() {
+    let x = var(&[2, 4, 7, 6], 41);
+    let (w, b) = (var(&[5, 4, 3, 3], 42), var(&[5], 43));
+    let slope = Var::from_tensor(&Tensor::new(&[0.2f32], &Device::Cpu).unwrap()).unwrap();
+    let conv = x
+        .conv2d(&w, 1, 1, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap())
+        .unwrap();
+    let prelu = (conv.relu().unwrap()
+        - conv
+            .neg()
+            .unwrap()
+            .relu()
+            .unwrap()
+            .broadcast_mul(&slope)
+            .unwrap())
+    .unwrap();
+    let ours = fused::conv2d_prelu(&x, &w, &b, &slope, 1, 1).unwrap();
+    check("conv+prelu", &ours, &prelu, &[&x, &w, &b, &slope], 1e-4);
+    // Running statistics with a gradient flowing: not folded, the differentiable BatchNorm+ReLU follows.
+    let (g, beta) = (var(&[5], 44), var(&[5], 45));
+    let rm = Tensor::new(&[0.1f32, -0.2, 0.3, 0.0, 0.05], &Device::Cpu).unwrap();
+    let rv = Tensor::new(&[1.5f32, 0.5, 2.0, 1.0, 0.7], &Device::Cpu).unwrap();
+    let bn = BatchNormInput {
+        weight: &g,
+        bias: &beta,
+        running_mean: &rm,
+        running_var: &rv,
+        eps: 1e-5,
+        batch_stats: false,
+    };
+    let (ours, stats) = fused::conv2d_bn_relu(&x, &w, &b, 1, 1, bn).unwrap();
+    assert!(
+        stats.is_none(),
+        "running statistics are not batch statistics"
+    );
+    let scale = ((&rv + 1e-5).unwrap().sqrt().unwrap().recip().unwrap() * g.as_tensor()).unwrap();
+    let shift = (beta.as_tensor() - (&rm * &scale).unwrap()).unwrap();
+    let theirs = conv
+        .broadcast_mul(&scale.reshape((1, 5, 1, 1)).unwrap())
+        .unwrap()
+        .broadcast_add(&shift.reshape((1, 5, 1, 1)).unwrap())
+        .unwrap()
+        .relu()
+        .unwrap();
+    check(
+        "conv+bn(running)+relu",
+        &ours,
+        &theirs,
+        &[&x, &w, &b, &g, &beta],
+        1e-4,
+    );
+}
+
+#[test]
+fn gfa_mix_and_injection_match_candle() {
+    let (b, lz, lx, d) = (2, 4, 9, 6);
+    let p = var(&[b, lx, d], 51);
+    let q = var(&[b, lx, d], 52);
+    let logit = Var::from_tensor(&Tensor::new(&[0.4f32], &Device::Cpu).unwrap()).unwrap();
+    let g = candle_nn::ops::sigmoid(&logit).unwrap();
+    let theirs = (p.broadcast_mul(&g.affine(-1.0, 1.0).unwrap()).unwrap()
+        + q.broadcast_mul(&g).unwrap())
+    .unwrap();
+    let ours = fused::mix_prompts(&p, &q, &logit).unwrap();
+    check("prompt mix", &ours, &theirs, &[&p, &q, &logit], 1e-5);
+
+    let h = var(&[b, lz + lx, d], 53);
+    let gate = Var::from_tensor(&(randn(&[lx], 54) * 3.0).unwrap()).unwrap();
+    let inject = |weighed: &Tensor| {
+        let search = (h.narrow(1, lz, lx).unwrap() + weighed).unwrap();
+        Tensor::cat(&[&h.narrow(1, 0, lz).unwrap(), &search], 1).unwrap()
+    };
+    let f = candle_nn::ops::sigmoid(&gate)
+        .unwrap()
+        .reshape((1, lx, 1))
+        .unwrap();
+    let theirs = inject(&p.broadcast_mul(&f).unwrap());
+    let ours = fused::inject_prompt(&h, lz, &p, Some(&gate)).unwrap();
+    check("gated injection", &ours, &theirs, &[&h, &p, &gate], 1e-5);
+    let ours = fused::inject_prompt(&h, lz, &p, None).unwrap();
+    check("injection", &ours, &inject(p.as_tensor()), &[&h, &p], 1e-5);
 }

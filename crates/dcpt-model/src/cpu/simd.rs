@@ -1,0 +1,257 @@
+//! Element-wise maths written so that the compiler vectorises it, compiled for AVX-512 / AVX2 and picked at
+//! run time.
+
+const LANES: usize = 16;
+
+/// e^x for x in float range, relative error about 2e-7 (Cephes-style polynomial on x − n·ln 2).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    // 2^n without a float→int conversion (which would not vectorise): adding 1.5·2²³ leaves n in the low
+    // mantissa bits; n + 127 fits in 8 bits for the clamped range, the rest shifts out.
+    let magic = (n + 12_582_912.0).to_bits();
+    y * f32::from_bits(magic.wrapping_add(127) << 23)
+}
+
+/// Exact GELU `x·Φ(x)` with erfc from Abramowitz–Stegun 7.1.26 (absolute error below 1.5e-7), evaluated
+/// on |x| so that the negative tail keeps its relative accuracy.
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    let u = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * u);
+    let poly = t
+        * (0.254_829_6
+            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+    let erfc = poly * exp(-u * u);
+    let phi2 = if x >= 0.0 { 2.0 - erfc } else { erfc };
+    0.5 * x * phi2
+}
+
+/// d/dx [x·Φ(x)] = Φ(x) + x·φ(x), same erfc approximation as [`gelu_one`].
+#[inline(always)]
+fn gelu_grad_one(x: f32) -> f32 {
+    let u = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * u);
+    let poly = t
+        * (0.254_829_6
+            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+    let gauss = exp(-u * u);
+    let erfc = poly * gauss;
+    let phi2 = if x >= 0.0 { 2.0 - erfc } else { erfc };
+    // φ(x) = e^{−x²/2} / √(2π)
+    0.5 * phi2 + x * gauss * 0.398_942_3
+}
+
+#[inline(always)]
+fn gelu_backward_impl(x: &[f32], g: &mut [f32]) {
+    g.iter_mut()
+        .zip(x)
+        .for_each(|(g, &x)| *g *= gelu_grad_one(x));
+}
+
+/// `g ← g · GELU'(x)`.
+pub fn gelu_backward(x: &[f32], g: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+        unsafe fn avx512(x: &[f32], g: &mut [f32]) {
+            gelu_backward_impl(x, g)
+        }
+        // SAFETY: the CPU has the features the function was compiled for.
+        return unsafe { avx512(x, g) };
+    }
+    gelu_backward_impl(x, g)
+}
+
+#[inline(always)]
+fn gelu_impl(xs: &mut [f32]) {
+    xs.iter_mut().for_each(|x| *x = gelu_one(*x));
+}
+
+#[inline(always)]
+fn softmax_impl(row: &mut [f32]) {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            acc[i] = acc[i].max(c[i]);
+        }
+    }
+    let mut max = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    max = acc.iter().fold(max, |m, &v| m.max(v));
+    let mut sums = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            c[i] = exp(c[i] - max);
+            sums[i] += c[i];
+        }
+    }
+    let mut sum = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp(*v - max);
+        sum += *v;
+    }
+    sum += sums.iter().sum::<f32>();
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+#[inline(always)]
+fn layer_norm_impl(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    let d = x.len();
+    let mut sums = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            sums[i] += c[i];
+        }
+    }
+    let mean = (sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()) / d as f32;
+    let mut sq = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            let v = c[i] - mean;
+            sq[i] += v * v;
+        }
+    }
+    let rem: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|&v| (v - mean) * (v - mean))
+        .sum();
+    let var = (sq.iter().sum::<f32>() + rem) / d as f32;
+    let inv = 1.0 / (var + eps).sqrt();
+    for (((o, &v), &w), &b) in out.iter_mut().zip(x).zip(w).zip(b) {
+        *o = (v - mean) * inv * w + b;
+    }
+}
+
+pub fn layer_norm_row(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+        unsafe fn avx512(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+            layer_norm_impl(x, w, b, eps, out)
+        }
+        // SAFETY: the CPU has the features the function was compiled for.
+        return unsafe { avx512(x, w, b, eps, out) };
+    }
+    layer_norm_impl(x, w, b, eps, out)
+}
+
+macro_rules! dispatch {
+    ($name:ident, $imp:ident, $avx512:ident, $avx2:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+        unsafe fn $avx512(xs: &mut [f32]) {
+            $imp(xs)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2(xs: &mut [f32]) {
+            $imp(xs)
+        }
+        pub fn $name(xs: &mut [f32]) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features the function was compiled for.
+                    return unsafe { $avx512(xs) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    return unsafe { $avx2(xs) };
+                }
+            }
+            $imp(xs)
+        }
+    };
+}
+
+dispatch!(gelu, gelu_impl, gelu_avx512, gelu_avx2);
+dispatch!(softmax, softmax_impl, softmax_avx512, softmax_avx2);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_std() {
+        for i in -2000..=2000 {
+            let x = i as f32 * 0.04;
+            let (ours, std) = (exp(x), x.exp());
+            assert!(
+                (ours - std).abs() <= 4e-7 * std,
+                "exp({x}): {ours} vs {std}"
+            );
+        }
+    }
+
+    #[test]
+    fn gelu_matches_erf_form() {
+        let xs: Vec<f32> = (-1200..=1200).map(|i| i as f32 * 0.01).collect();
+        let mut ys = xs.clone();
+        gelu(&mut ys);
+        for (&x, &y) in xs.iter().zip(&ys) {
+            let exact = 0.5 * x as f64 * (1.0 + erf_f64(x as f64 / std::f64::consts::SQRT_2));
+            assert!(
+                (y as f64 - exact).abs() < 2e-6 * (1.0 + x.abs() as f64),
+                "gelu({x}): {y} vs {exact}"
+            );
+        }
+    }
+
+    #[test]
+    fn softmax_rows_sum_to_one_and_match() {
+        let mut row: Vec<f32> = (0..37)
+            .map(|i| ((i * 7919) % 101) as f32 * 0.3 - 12.0)
+            .collect();
+        let max = row.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let denom: f64 = row.iter().map(|&v| ((v - max) as f64).exp()).sum();
+        let expect: Vec<f64> = row
+            .iter()
+            .map(|&v| ((v - max) as f64).exp() / denom)
+            .collect();
+        softmax(&mut row);
+        for (a, b) in row.iter().zip(&expect) {
+            assert!((*a as f64 - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    /// erf by its Taylor series (|x| < 3) or continued-fraction tail, in f64.
+    fn erf_f64(x: f64) -> f64 {
+        let ax = x.abs();
+        let v = if ax < 3.0 {
+            let mut term = ax;
+            let mut sum = ax;
+            for n in 1..200 {
+                term *= -ax * ax / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            // erfc(x) ≈ e^{-x²}/(x√π) · continued fraction
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = (k as f64 / 2.0) / (ax + f);
+            }
+            1.0 - (-ax * ax).exp() / (std::f64::consts::PI.sqrt() * (ax + f))
+        };
+        v.copysign(x)
+    }
+}

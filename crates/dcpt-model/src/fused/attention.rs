@@ -1,0 +1,178 @@
+//! Multi-head self-attention core, read straight out of the `qkv` projection: qkv (B, N, 3·D) laid out as
+//! (3, heads, D/heads) per token → softmax(q·kᵀ·scale)·v with heads concatenated, (B, N, D). Heads are read in
+//! place by strides (no permute or contiguous copies); each (sample, head) is one task.
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::{slice, tensor, with};
+use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+use crate::cpu::{simd, SendPtr};
+
+struct AttentionOp {
+    heads: usize,
+    scale: f32,
+}
+
+/// Where one head's q, k and v sit in a sample's (N, 3·D) block.
+#[derive(Clone, Copy)]
+struct HeadLayout {
+    n: usize,
+    d: usize,
+    hd: usize,
+}
+
+impl HeadLayout {
+    fn new(shape: &Shape, heads: usize) -> Result<(usize, Self)> {
+        let (b, n, d3) = shape.dims3()?;
+        let d = d3 / 3;
+        if d * 3 != d3 || heads == 0 || d % heads != 0 {
+            candle_core::bail!("attention: qkv width {d3} does not split into 3 × {heads} heads")
+        }
+        Ok((
+            b,
+            Self {
+                n,
+                d,
+                hd: d / heads,
+            },
+        ))
+    }
+
+    /// Part `part` (0 q, 1 k, 2 v) of head `h`: (N, hd) rows 3·D apart.
+    fn part<'a>(&self, sample: &'a [f32], part: usize, h: usize) -> Mat<'a> {
+        Mat::strided(
+            &sample[part * self.d + h * self.hd..],
+            self.n,
+            self.hd,
+            3 * self.d,
+            1,
+        )
+    }
+
+    /// Row-wise softmax of `scale·q·kᵀ` into `p` (N, N).
+    fn probabilities(&self, sample: &[f32], h: usize, scale: f32, p: &mut [f32]) {
+        let n = self.n;
+        gemm(
+            MatMut::row_major(p, n, n),
+            self.part(sample, 0, h),
+            self.part(sample, 1, h).t(),
+            scale,
+            Store::Overwrite,
+            Threads::One,
+        );
+        p.chunks_exact_mut(n).for_each(simd::softmax);
+    }
+}
+
+impl CustomOp1 for AttentionOp {
+    fn name(&self) -> &'static str {
+        "dcpt-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = slice(s, l)?;
+        let (b, hl) = HeadLayout::new(l.shape(), self.heads)?;
+        let HeadLayout { n, d, hd } = hl;
+        let mut out = vec![0f32; b * n * d];
+        let dst = SendPtr(out.as_mut_ptr());
+        (0..b * self.heads).into_par_iter().for_each_init(
+            || vec![0f32; n * n],
+            |p, task| {
+                let (bi, h) = (task / self.heads, task % self.heads);
+                let sample = &src[bi * n * 3 * d..(bi + 1) * n * 3 * d];
+                hl.probabilities(sample, h, self.scale, p);
+                // SAFETY: each task writes its own (N, hd) column block of its sample's rows of `out`.
+                let o = unsafe { MatMut::from_raw(dst.get().add(bi * n * d + h * hd), n, hd, d) };
+                gemm(
+                    o,
+                    Mat::row_major(p, n, n),
+                    hl.part(sample, 2, h),
+                    1.0,
+                    Store::Overwrite,
+                    Threads::One,
+                );
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from((b, n, d))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        if !qkv.track_op() {
+            return Ok(None);
+        }
+        let (b, hl) = HeadLayout::new(qkv.shape(), self.heads)?;
+        let HeadLayout { n, d, hd } = hl;
+        let (heads, scale) = (self.heads, self.scale);
+        let dqkv = with(grad, |g| {
+            with(qkv, |src| {
+                let mut dqkv = vec![0f32; b * n * 3 * d];
+                let dst = SendPtr(dqkv.as_mut_ptr());
+                (0..b * heads).into_par_iter().for_each_init(
+                    || (vec![0f32; n * n], vec![0f32; n * n]),
+                    |(p, dp), task| {
+                        let (bi, h) = (task / heads, task % heads);
+                        let sample = &src[bi * n * 3 * d..(bi + 1) * n * 3 * d];
+                        let go = Mat::strided(&g[bi * n * d + h * hd..], n, hd, d, 1);
+                        // SAFETY: each task writes only its own head's q, k and v columns of its sample.
+                        let part_out = |part: usize| unsafe {
+                            MatMut::from_raw(
+                                dst.get().add(bi * n * 3 * d + part * d + h * hd),
+                                n,
+                                hd,
+                                3 * d,
+                            )
+                        };
+                        hl.probabilities(sample, h, scale, p);
+                        let pm = Mat::row_major(p, n, n);
+                        // dv (n, hd) = pᵀ (n, n) · dO (n, hd)
+                        gemm(part_out(2), pm.t(), go, 1.0, Store::Overwrite, Threads::One);
+                        // dp (n, n) = dO (n, hd) · vᵀ (hd, n)
+                        let v = hl.part(sample, 2, h);
+                        gemm(
+                            MatMut::row_major(dp, n, n),
+                            go,
+                            v.t(),
+                            1.0,
+                            Store::Overwrite,
+                            Threads::One,
+                        );
+                        // ds = p ⊙ (dp − Σ_j dp·p), stored in dp
+                        for (dpr, pr) in dp.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
+                            let dot: f32 = dpr.iter().zip(pr.iter()).map(|(a, b)| a * b).sum();
+                            dpr.iter_mut()
+                                .zip(pr.iter())
+                                .for_each(|(a, b)| *a = b * (*a - dot));
+                        }
+                        let ds = Mat::row_major(dp, n, n);
+                        // dq = scale · ds · k,  dk = scale · dsᵀ · q
+                        gemm(
+                            part_out(0),
+                            ds,
+                            hl.part(sample, 1, h),
+                            scale,
+                            Store::Overwrite,
+                            Threads::One,
+                        );
+                        gemm(
+                            part_out(1),
+                            ds.t(),
+                            hl.part(sample, 0, h),
+                            scale,
+                            Store::Overwrite,
+                            Threads::One,
+                        );
+                    },
+                );
+                dqkv
+            })
+        })??;
+        Ok(Some(tensor(dqkv, qkv.shape())?))
+    }
+}
+
+/// Multi-head attention core on the `qkv` projection (B, N, 3·D) → (B, N, D), heads concatenated.
+pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
+    HeadLayout::new(qkv.shape(), heads)?;
+    qkv.contiguous()?.apply_op1(AttentionOp { heads, scale })
+}

@@ -1,0 +1,442 @@
+//! Linear layers as one GEMM with the bias (and, at inference, the activation or residual add) fused in, and
+//! 1×1 convolutions between token sequences and square maps with the `t2f`/`f2t` transposes folded into the
+//! GEMM's operand strides.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::{gradient_flows, slice, tensor, with, Activation};
+use crate::cpu::column_sums;
+use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+
+/// A linear layer's weight as the op reads it.
+#[derive(Debug, Clone, Copy)]
+pub enum LinearWeight<'a> {
+    /// (N, K), as checkpoints store it.
+    Stored(&'a Tensor),
+    /// (K, N) = wᵀ contiguous: the GEMM then reads its right-hand side row by row, which for the ViT's
+    /// (320 × 3072 · 3072 × 768) `fc2` is 1.8× faster than reading w (N, K) by strides.
+    Transposed(&'a Tensor),
+}
+
+impl LinearWeight<'_> {
+    fn tensor(&self) -> &Tensor {
+        match self {
+            LinearWeight::Stored(t) | LinearWeight::Transposed(t) => t,
+        }
+    }
+
+    fn transposed(&self) -> bool {
+        matches!(self, LinearWeight::Transposed(_))
+    }
+}
+
+struct LinearOp {
+    transposed: bool,
+    act: Activation,
+    /// Added to the output (inference only: no gradient reaches it).
+    residual: Option<Tensor>,
+}
+
+impl LinearOp {
+    /// (N, K) of the weight and its view as the GEMM's right-hand side, (K, N).
+    fn weight_view<'a>(&self, w: &'a [f32], shape: &Shape) -> Result<(usize, usize, Mat<'a>)> {
+        let (r, c) = shape.dims2()?;
+        Ok(if self.transposed {
+            (c, r, Mat::row_major(w, r, c))
+        } else {
+            (r, c, Mat::row_major(w, r, c).t())
+        })
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "dcpt-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (slice(xs, xl)?, slice(ws, wl)?, slice(bs, bl)?);
+        let (n, k, wt) = self.weight_view(w, wl.shape())?;
+        let m = x.len() / k;
+        let mut out = match &self.residual {
+            Some(r) => with(r, |r| r.to_vec())?,
+            None => vec![0f32; m * n],
+        };
+        if self.residual.is_some() {
+            out.chunks_exact_mut(n)
+                .for_each(|row| row.iter_mut().zip(b).for_each(|(o, v)| *o += v));
+        } else {
+            out.chunks_exact_mut(n)
+                .for_each(|row| row.copy_from_slice(b));
+        }
+        gemm(
+            MatMut::row_major(&mut out, m, n),
+            Mat::row_major(x, m, k),
+            wt,
+            1.0,
+            Store::Accumulate,
+            Threads::All,
+        );
+        self.act.apply(&mut out);
+        let mut shape = xl.shape().dims().to_vec();
+        *shape.last_mut().expect("rank checked by the wrapper") = n;
+        Ok((CpuStorage::F32(out), Shape::from(shape)))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        ws: &Tensor,
+        bs: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if self.act != Activation::None || self.residual.is_some() {
+            candle_core::bail!("dcpt-linear: an inference-only epilogue has no backward")
+        }
+        let (gx, gw, gb) = with(grad, |g| {
+            with(ws, |w| {
+                let (n, k, wt) = self.weight_view(w, ws.shape())?;
+                let m = g.len() / n;
+                let gm = Mat::row_major(g, m, n);
+                let gx = xs.track_op().then(|| {
+                    // dx (m, k) = g (m, n) · w (n, k)
+                    let mut dx = vec![0f32; m * k];
+                    gemm(
+                        MatMut::row_major(&mut dx, m, k),
+                        gm,
+                        wt.t(),
+                        1.0,
+                        Store::Overwrite,
+                        Threads::All,
+                    );
+                    dx
+                });
+                let gw = if ws.track_op() {
+                    Some(with(xs, |x| {
+                        let xm = Mat::row_major(x, m, k);
+                        let mut dw = vec![0f32; n * k];
+                        if self.transposed {
+                            // dwᵀ (k, n) = xᵀ (k, m) · g (m, n)
+                            gemm(
+                                MatMut::row_major(&mut dw, k, n),
+                                xm.t(),
+                                gm,
+                                1.0,
+                                Store::Overwrite,
+                                Threads::All,
+                            );
+                        } else {
+                            // dw (n, k) = gᵀ (n, m) · x (m, k)
+                            gemm(
+                                MatMut::row_major(&mut dw, n, k),
+                                gm.t(),
+                                xm,
+                                1.0,
+                                Store::Overwrite,
+                                Threads::All,
+                            );
+                        }
+                        dw
+                    })?)
+                } else {
+                    None
+                };
+                let gb = bs.track_op().then(|| column_sums(g, n));
+                Ok::<_, candle_core::Error>((gx, gw, gb))
+            })
+        })???;
+        Ok((
+            gx.map(|v| tensor(v, xs.shape())).transpose()?,
+            gw.map(|v| tensor(v, ws.shape())).transpose()?,
+            gb.map(|v| tensor(v, bs.shape())).transpose()?,
+        ))
+    }
+}
+
+fn check_linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor) -> Result<usize> {
+    let (r, c) = weight.tensor().dims2()?;
+    let (n, k) = if weight.transposed() { (c, r) } else { (r, c) };
+    if xs.rank() == 0 || xs.dim(candle_core::D::Minus1)? != k || bias.elem_count() != n {
+        candle_core::bail!(
+            "linear: input {:?}, weight {:?}{}, bias {:?}",
+            xs.dims(),
+            weight.tensor().dims(),
+            if weight.transposed() {
+                " (transposed)"
+            } else {
+                ""
+            },
+            bias.dims()
+        )
+    }
+    Ok(n)
+}
+
+/// `act(x·wᵀ + b)` over the last axis: x (…, K) → (…, N). The activation is fused into the GEMM's output
+/// when no gradient flows; otherwise it is a differentiable op of its own.
+pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation) -> Result<Tensor> {
+    check_linear(xs, weight, bias)?;
+    let grad = gradient_flows(&[xs, weight.tensor(), bias]);
+    let op = LinearOp {
+        transposed: weight.transposed(),
+        act: if grad { Activation::None } else { act },
+        residual: None,
+    };
+    let ys = xs
+        .contiguous()?
+        .apply_op3(&weight.tensor().contiguous()?, &bias.contiguous()?, op)?;
+    if !grad {
+        return Ok(ys);
+    }
+    match act {
+        Activation::None => Ok(ys),
+        Activation::Gelu => super::gelu(&ys),
+        Activation::Relu => ys.relu(),
+        Activation::PRelu(a) => super::prelu(&ys, &Tensor::new(&[a], ys.device())?),
+    }
+}
+
+/// `residual + x·wᵀ + b`: at inference the GEMM accumulates straight into a copy of the residual stream.
+pub fn linear_residual(
+    xs: &Tensor,
+    weight: LinearWeight,
+    bias: &Tensor,
+    residual: &Tensor,
+) -> Result<Tensor> {
+    let n = check_linear(xs, weight, bias)?;
+    let mut expect = xs.dims().to_vec();
+    *expect.last_mut().expect("rank checked") = n;
+    if residual.dims() != expect {
+        candle_core::bail!(
+            "linear: residual {:?} does not match output {expect:?}",
+            residual.dims()
+        )
+    }
+    if gradient_flows(&[xs, weight.tensor(), bias, residual]) {
+        let ys = linear(xs, weight, bias, Activation::None)?;
+        return super::residual_add(residual, &ys, None);
+    }
+    let op = LinearOp {
+        transposed: weight.transposed(),
+        act: Activation::None,
+        residual: Some(residual.contiguous()?),
+    };
+    xs.contiguous()?
+        .apply_op3(&weight.tensor().contiguous()?, &bias.contiguous()?, op)
+}
+
+/// Layout of the tokens side of a 1×1 convolution between a token sequence and a square map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TokenSide {
+    /// tokens (B, P, C) in → map (B, O, s, s) out: `t2f` fused into the convolution.
+    Input,
+    /// map (B, C, s, s) in → tokens (B, P, O) out: `f2t` fused into the convolution.
+    Output,
+}
+
+struct PointwiseTokensOp {
+    side: TokenSide,
+    /// Images, positions per image, input channels, output channels.
+    dims: (usize, usize, usize, usize),
+    out_shape: Shape,
+}
+
+impl CustomOp3 for PointwiseTokensOp {
+    fn name(&self) -> &'static str {
+        "dcpt-pointwise-tokens"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, bias) = (slice(xs, xl)?, slice(ws, wl)?, slice(bs, bl)?);
+        let (b, p, c, o) = self.dims;
+        let wm = Mat::row_major(w, o, c);
+        let mut out = vec![0f32; b * o * p];
+        for (src, dst) in x.chunks_exact(p * c).zip(out.chunks_exact_mut(o * p)) {
+            match self.side {
+                TokenSide::Input => {
+                    // map (O, P) = W (O, C) · tokensᵀ (C, P)
+                    dst.chunks_exact_mut(p)
+                        .zip(bias)
+                        .for_each(|(row, &v)| row.fill(v));
+                    let tokens_t = Mat::row_major(src, p, c).t();
+                    gemm(
+                        MatMut::row_major(dst, o, p),
+                        wm,
+                        tokens_t,
+                        1.0,
+                        Store::Accumulate,
+                        Threads::All,
+                    );
+                }
+                TokenSide::Output => {
+                    // tokens (P, O) = mapᵀ (P, C) · Wᵀ (C, O)
+                    dst.chunks_exact_mut(o)
+                        .for_each(|row| row.copy_from_slice(bias));
+                    let map_t = Mat::row_major(src, c, p).t();
+                    gemm(
+                        MatMut::row_major(dst, p, o),
+                        map_t,
+                        wm.t(),
+                        1.0,
+                        Store::Accumulate,
+                        Threads::All,
+                    );
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), self.out_shape.clone()))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        ws: &Tensor,
+        bs: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (b, p, c, o) = self.dims;
+        let (want_x, want_w, want_b) = (xs.track_op(), ws.track_op(), bs.track_op());
+        let (dx, dw, db) = with(grad, |g| {
+            with(xs, |x| {
+                with(ws, |w| {
+                    let wm = Mat::row_major(w, o, c);
+                    let mut dx = vec![0f32; if want_x { b * p * c } else { 0 }];
+                    let mut dw = vec![0f32; if want_w { o * c } else { 0 }];
+                    let mut db = vec![0f32; if want_b { o } else { 0 }];
+                    for bi in 0..b {
+                        let gi = &g[bi * o * p..(bi + 1) * o * p];
+                        let xi = &x[bi * p * c..(bi + 1) * p * c];
+                        // The gradient as (O, P) and the input as (C, P), whichever side is tokens.
+                        let (gm, xm) = match self.side {
+                            TokenSide::Input => {
+                                (Mat::row_major(gi, o, p), Mat::row_major(xi, p, c).t())
+                            }
+                            TokenSide::Output => {
+                                (Mat::row_major(gi, p, o).t(), Mat::row_major(xi, c, p))
+                            }
+                        };
+                        if want_x {
+                            let dst = &mut dx[bi * p * c..(bi + 1) * p * c];
+                            // dx as (C, P) = Wᵀ (C, O) · g (O, P)
+                            match self.side {
+                                TokenSide::Input => gemm(
+                                    MatMut::row_major(dst, p, c),
+                                    gm.t(),
+                                    wm,
+                                    1.0,
+                                    Store::Overwrite,
+                                    Threads::All,
+                                ),
+                                TokenSide::Output => gemm(
+                                    MatMut::row_major(dst, c, p),
+                                    wm.t(),
+                                    gm,
+                                    1.0,
+                                    Store::Overwrite,
+                                    Threads::All,
+                                ),
+                            }
+                        }
+                        if want_w {
+                            // dW (O, C) += g (O, P) · xᵀ (P, C)
+                            gemm(
+                                MatMut::row_major(&mut dw, o, c),
+                                gm,
+                                xm.t(),
+                                1.0,
+                                Store::Accumulate,
+                                Threads::All,
+                            );
+                        }
+                        if want_b {
+                            match self.side {
+                                TokenSide::Input => db
+                                    .iter_mut()
+                                    .zip(gi.chunks_exact(p))
+                                    .for_each(|(a, r)| *a += r.iter().sum::<f32>()),
+                                TokenSide::Output => db
+                                    .iter_mut()
+                                    .zip(column_sums(gi, o))
+                                    .for_each(|(a, v)| *a += v),
+                            }
+                        }
+                    }
+                    (dx, dw, db)
+                })
+            })
+        })???;
+        Ok((
+            want_x.then(|| tensor(dx, xs.shape())).transpose()?,
+            want_w.then(|| tensor(dw, ws.shape())).transpose()?,
+            want_b.then(|| tensor(db, bs.shape())).transpose()?,
+        ))
+    }
+}
+
+/// A 1×1 convolution (weight (O, C, 1, 1), bias (O,)) whose input or output is in token layout, so that the
+/// `t2f` / `f2t` transposes cost nothing.
+pub fn pointwise_tokens(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    side: TokenSide,
+) -> Result<Tensor> {
+    let (o, c, kh, kw) = weight.dims4()?;
+    if kh != 1 || kw != 1 || bias.elem_count() != o {
+        candle_core::bail!(
+            "pointwise_tokens needs a 1×1 kernel and {o} biases, got {:?} and {:?}",
+            weight.dims(),
+            bias.dims()
+        )
+    }
+    let (dims, out_shape) = match side {
+        TokenSide::Input => {
+            let (b, p, ch) = xs.dims3()?;
+            let s = (p as f64).sqrt().round() as usize;
+            if ch != c || s * s != p {
+                candle_core::bail!(
+                    "pointwise_tokens: tokens {:?} vs weight with {c} inputs",
+                    xs.dims()
+                )
+            }
+            ((b, p, c, o), Shape::from((b, o, s, s)))
+        }
+        TokenSide::Output => {
+            let (b, ch, h, w) = xs.dims4()?;
+            if ch != c {
+                candle_core::bail!(
+                    "pointwise_tokens: map {:?} vs weight with {c} inputs",
+                    xs.dims()
+                )
+            }
+            ((b, h * w, c, o), Shape::from((b, h * w, o)))
+        }
+    };
+    xs.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        PointwiseTokensOp {
+            side,
+            dims,
+            out_shape,
+        },
+    )
+}

@@ -1,0 +1,314 @@
+//! LayerNorm over the last axis, and BatchNorm+ReLU over (B, C, H, W) with given per-channel statistics.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::{rows_per_task, slice, tensor, with};
+use crate::cpu::{simd, sum_partials};
+
+struct LayerNormOp {
+    eps: f32,
+}
+
+/// Mean and 1/std of one row (f32, as candle's composed LayerNorm).
+fn row_stats(x: &[f32], eps: f32) -> (f32, f32) {
+    let d = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / d;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "dcpt-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (slice(xs, xl)?, slice(ws, wl)?, slice(bs, bl)?);
+        let d = w.len();
+        let mut out = vec![0f32; x.len()];
+        let rows = rows_per_task(x.len() / d, 64) * d;
+        out.par_chunks_mut(rows)
+            .zip(x.par_chunks(rows))
+            .for_each(|(o, x)| {
+                for (o, x) in o.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+                    simd::layer_norm_row(x, w, b, self.eps, o);
+                }
+            });
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        ws: &Tensor,
+        bs: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = ws.elem_count();
+        let eps = self.eps;
+        let (dx, dw, db) = with(grad, |g| {
+            with(xs, |x| {
+                with(ws, |w| {
+                    let mut dx = vec![0f32; x.len()];
+                    let rows = rows_per_task(x.len() / d, 64) * d;
+                    let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
+                        .par_chunks_mut(rows)
+                        .zip(x.par_chunks(rows).zip(g.par_chunks(rows)))
+                        .map(|(dx, (x, g))| {
+                            let mut dw = vec![0f32; d];
+                            let mut db = vec![0f32; d];
+                            let mut xhat = vec![0f32; d];
+                            for ((dx, x), g) in dx
+                                .chunks_exact_mut(d)
+                                .zip(x.chunks_exact(d))
+                                .zip(g.chunks_exact(d))
+                            {
+                                let (mean, rstd) = row_stats(x, eps);
+                                let (mut s1, mut s2) = (0f32, 0f32);
+                                for i in 0..d {
+                                    xhat[i] = (x[i] - mean) * rstd;
+                                    let gh = g[i] * w[i];
+                                    s1 += gh;
+                                    s2 += gh * xhat[i];
+                                    dw[i] += g[i] * xhat[i];
+                                    db[i] += g[i];
+                                }
+                                let (s1, s2) = (s1 / d as f32, s2 / d as f32);
+                                for i in 0..d {
+                                    dx[i] = rstd * (g[i] * w[i] - s1 - xhat[i] * s2);
+                                }
+                            }
+                            (dw, db)
+                        })
+                        .collect();
+                    let (pw, pb): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
+                    (dx, sum_partials(pw, d), sum_partials(pb, d))
+                })
+            })
+        })???;
+        Ok((
+            xs.track_op().then(|| tensor(dx, xs.shape())).transpose()?,
+            ws.track_op().then(|| tensor(dw, ws.shape())).transpose()?,
+            bs.track_op().then(|| tensor(db, bs.shape())).transpose()?,
+        ))
+    }
+}
+
+/// LayerNorm over the last axis.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let d = weight.elem_count();
+    if xs.dim(candle_core::D::Minus1)? != d || bias.elem_count() != d {
+        candle_core::bail!(
+            "layer_norm: input {:?} vs weight {:?}",
+            xs.dims(),
+            weight.dims()
+        )
+    }
+    xs.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        LayerNormOp { eps: eps as f32 },
+    )
+}
+
+// BatchNorm + ReLU
+
+/// Per-channel statistics a BatchNorm normalises with.
+#[derive(Debug, Clone)]
+pub struct ChannelStats {
+    pub mean: Vec<f32>,
+    /// Biased variance (what the normalisation divides by).
+    pub var: Vec<f32>,
+}
+
+/// Mean and biased variance per channel of a (B, C, H, W) tensor.
+pub fn channel_stats(xs: &Tensor) -> Result<ChannelStats> {
+    let (b, c, h, w) = xs.dims4()?;
+    let p = h * w;
+    with(xs, |x| {
+        let n = (b * p) as f64;
+        let mut mean = vec![0f64; c];
+        let mut var = vec![0f64; c];
+        for image in x.chunks_exact(c * p) {
+            for (ci, plane) in image.chunks_exact(p).enumerate() {
+                mean[ci] += plane.iter().map(|&v| v as f64).sum::<f64>();
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        for image in x.chunks_exact(c * p) {
+            for (ci, plane) in image.chunks_exact(p).enumerate() {
+                let m = mean[ci];
+                var[ci] += plane.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>();
+            }
+        }
+        ChannelStats {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            var: var.iter().map(|&v| (v / n) as f32).collect(),
+        }
+    })
+}
+
+struct BatchNormReluOp {
+    stats: ChannelStats,
+    eps: f32,
+    /// The statistics are the batch's own, so the gradient flows through them too.
+    batch_stats: bool,
+}
+
+impl BatchNormReluOp {
+    fn rstd(&self) -> Vec<f32> {
+        self.stats
+            .var
+            .iter()
+            .map(|v| 1.0 / (v + self.eps).sqrt())
+            .collect()
+    }
+}
+
+impl CustomOp3 for BatchNormReluOp {
+    fn name(&self) -> &'static str {
+        "dcpt-batch-norm-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = xl.shape().dims4()?;
+        let p = h * w;
+        let (x, wt, bias) = (slice(xs, xl)?, slice(ws, wl)?, slice(bs, bl)?);
+        let rstd = self.rstd();
+        let mut out = vec![0f32; x.len()];
+        for (o, x) in out.chunks_exact_mut(c * p).zip(x.chunks_exact(c * p)) {
+            for ci in 0..c {
+                let scale = rstd[ci] * wt[ci];
+                let shift = bias[ci] - self.stats.mean[ci] * scale;
+                o[ci * p..(ci + 1) * p]
+                    .iter_mut()
+                    .zip(&x[ci * p..(ci + 1) * p])
+                    .for_each(|(o, &v)| *o = (v * scale + shift).max(0.0));
+            }
+        }
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        ws: &Tensor,
+        bs: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (b, c, h, w) = xs.dims4()?;
+        let p = h * w;
+        let n = (b * p) as f32;
+        let rstd = self.rstd();
+        let mean = &self.stats.mean;
+        let (dx, dw, db) = with(grad, |g| {
+            with(xs, |x| {
+                with(res, |y| {
+                    with(ws, |wt| {
+                        // Σ g·[y>0] and Σ g·[y>0]·x̂ per channel.
+                        let mut sum_g = vec![0f32; c];
+                        let mut sum_gx = vec![0f32; c];
+                        for bi in 0..b {
+                            for ci in 0..c {
+                                let r = (bi * c + ci) * p..(bi * c + ci + 1) * p;
+                                let (mut s1, mut s2) = (0f32, 0f32);
+                                for ((&g, &x), &y) in
+                                    g[r.clone()].iter().zip(&x[r.clone()]).zip(&y[r])
+                                {
+                                    if y > 0.0 {
+                                        s1 += g;
+                                        s2 += g * (x - mean[ci]) * rstd[ci];
+                                    }
+                                }
+                                sum_g[ci] += s1;
+                                sum_gx[ci] += s2;
+                            }
+                        }
+                        let dx = xs.track_op().then(|| {
+                            let mut dx = vec![0f32; x.len()];
+                            for bi in 0..b {
+                                for ci in 0..c {
+                                    let r = (bi * c + ci) * p..(bi * c + ci + 1) * p;
+                                    let k = wt[ci] * rstd[ci];
+                                    let (mg, mgx) = (sum_g[ci] / n, sum_gx[ci] / n);
+                                    for (((d, &g), &x), &y) in dx[r.clone()]
+                                        .iter_mut()
+                                        .zip(&g[r.clone()])
+                                        .zip(&x[r.clone()])
+                                        .zip(&y[r])
+                                    {
+                                        let gm = if y > 0.0 { g } else { 0.0 };
+                                        *d = if self.batch_stats {
+                                            let xhat = (x - mean[ci]) * rstd[ci];
+                                            k * (gm - mg - xhat * mgx)
+                                        } else {
+                                            k * gm
+                                        };
+                                    }
+                                }
+                            }
+                            dx
+                        });
+                        (dx, sum_gx, sum_g)
+                    })
+                })
+            })
+        })????;
+        Ok((
+            dx.map(|v| tensor(v, xs.shape())).transpose()?,
+            ws.track_op().then(|| tensor(dw, ws.shape())).transpose()?,
+            bs.track_op().then(|| tensor(db, bs.shape())).transpose()?,
+        ))
+    }
+}
+
+/// `relu(BN(x))` on (B, C, H, W) with the given per-channel statistics; `batch_stats` says they were computed
+/// from `xs` itself (training mode), so that the gradient accounts for them.
+pub fn batch_norm_relu(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stats: ChannelStats,
+    eps: f64,
+    batch_stats: bool,
+) -> Result<Tensor> {
+    let c = xs.dim(1)?;
+    if weight.elem_count() != c
+        || bias.elem_count() != c
+        || stats.mean.len() != c
+        || stats.var.len() != c
+    {
+        candle_core::bail!(
+            "batch_norm_relu: {c} channels but weight {:?}",
+            weight.dims()
+        )
+    }
+    xs.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        BatchNormReluOp {
+            stats,
+            eps: eps as f32,
+            batch_stats,
+        },
+    )
+}

@@ -1,0 +1,76 @@
+//! A few training steps of each stage on both kernel sets, from the same seeded weights and batch: the
+//! losses agree step after step (the fused ops' hand-written backward against candle's autograd).
+
+use candle_core::{Device, Tensor};
+use dcpt_model::checkpoint::fresh_varmap_model_seeded;
+use dcpt_model::{DcptConfig, Kernels, Stage};
+use dcpt_train::actor::apply_running_stats;
+use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
+
+const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml");
+
+fn uniform(shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            lo + (hi - lo) * ((state >> 40) as f32 / (1u64 << 24) as f32)
+        })
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Losses of `steps` optimiser steps of `stage` on `kernels`.
+fn losses(stage: Stage, kernels: Kernels, steps: usize) -> Vec<f64> {
+    let device = Device::Cpu;
+    let mut cfg = DcptConfig::from_toml_file(std::path::Path::new(TINY))
+        .unwrap()
+        .model;
+    cfg.prompt.dcp = stage == Stage::Prompt;
+    let (varmap, _) = fresh_varmap_model_seeded(&cfg, &device, 11).unwrap();
+    let (model, trainable) =
+        build_stage_model(&cfg, &varmap, stage, 0.1, &device, kernels).unwrap();
+    let actor = Actor::new(model, stage, LossWeights::default());
+    let mut optimiser = AdamW::new(trainable, AdamWConfig::default()).unwrap();
+    let b = 3;
+    let batch = TrainBatch {
+        template: uniform(&[b, 3, cfg.template_size, cfg.template_size], 1, -2.0, 2.0),
+        search: uniform(&[b, 3, cfg.search_size, cfg.search_size], 2, -2.0, 2.0),
+        search_boxes: uniform(&[b, 4], 3, 0.2, 0.4),
+    };
+    (0..steps)
+        .map(|_| {
+            let out = actor.forward(&batch, None).unwrap();
+            let total = out.loss.values().unwrap().total;
+            let grads = out.loss.total.backward().unwrap();
+            let mut grads = optimiser.gradients(&grads);
+            clip_grad_norm(&mut grads, 0.1).unwrap();
+            optimiser.step(&grads, 1e-3).unwrap();
+            apply_running_stats(&varmap, &out.running_stats).unwrap();
+            total
+        })
+        .collect()
+}
+
+#[test]
+fn both_stages_train_alike_on_both_kernel_sets() {
+    for stage in [Stage::Foundation, Stage::Prompt] {
+        let fused = losses(stage, Kernels::Fused, 4);
+        let candle = losses(stage, Kernels::Candle, 4);
+        eprintln!("{stage}: fused {fused:?}\n{stage}: candle {candle:?}");
+        assert!(
+            fused.windows(2).any(|w| w[0] != w[1]),
+            "{stage}: the loss never moved, so the steps trained nothing"
+        );
+        for (step, (a, b)) in fused.iter().zip(&candle).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+                "{stage} step {step}: loss {a} on fused kernels, {b} on candle's"
+            );
+        }
+    }
+}
