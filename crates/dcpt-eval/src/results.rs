@@ -78,10 +78,10 @@ pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     Ok(times)
 }
 
-/// Write `contents` to `path` atomically (the one implementation: [`dcpt_model::io::write_atomic`]), so readers
+/// Write `contents` to `path` atomically (the one implementation: [`dcpt_io::write_atomic`]), so readers
 /// see either the old file or the whole new one.
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<()> {
-    dcpt_model::io::write_atomic(path, contents).map_err(|e| EvalError::io(path, e))
+    dcpt_io::write_atomic(path, contents).map_err(|e| EvalError::io(path, e))
 }
 
 /// Format boxes as `x,y,w,h` lines. Values keep the tracker's f32 precision (shortest round-trip form); pytracking

@@ -211,18 +211,6 @@ pub enum MissingKeys {
     AllowPrompt,
 }
 
-pub fn is_prompt_tensor(name: &str) -> bool {
-    [
-        "backbone.prompt_blocks.",
-        "backbone.prompt_norms.",
-        "backbone.prompt_gates.",
-        "backbone.prompt_feature_gates.",
-        "backbone.patch_embed_prompt.",
-    ]
-    .iter()
-    .any(|p| name.starts_with(p))
-}
-
 /// A checkpoint checked against a configuration: exactly the expected keys (up to `missing`), right shapes.
 pub fn read_checked(
     cfg: &ModelConfig,
@@ -237,7 +225,9 @@ pub fn read_checked(
     for spec in &specs {
         match stored.get(&spec.name) {
             None => {
-                if !(missing == MissingKeys::AllowPrompt && is_prompt_tensor(&spec.name)) {
+                if !(missing == MissingKeys::AllowPrompt
+                    && crate::params::is_prompt_tensor(&spec.name))
+                {
                     missing_names.push(spec.name.clone());
                 }
             }
@@ -316,10 +306,7 @@ pub fn fresh_varmap_model_seeded(
 ) -> Result<(VarMap, Dcpt)> {
     use rand::{Rng, SeedableRng};
     let (varmap, model) = fresh_varmap_model(cfg, device)?;
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let data = varmap.data().lock().map_err(|_| ModelError::Lock)?;
     for (spec, init) in recorded_tensors(cfg)? {
         let Some(var) = data.get(&spec.name) else {
             continue;
@@ -368,7 +355,7 @@ pub fn fresh_inference_model(
     let tensors: HashMap<String, Tensor> = varmap
         .data()
         .lock()
-        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?
+        .map_err(|_| ModelError::Lock)?
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
@@ -387,10 +374,7 @@ pub fn load_into_varmap(
     path: &Path,
     missing: MissingKeys,
 ) -> Result<Vec<String>> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let data = varmap.data().lock().map_err(|_| ModelError::Lock)?;
     let device = data
         .values()
         .next()
@@ -408,41 +392,22 @@ pub fn load_into_varmap(
     Ok(untouched)
 }
 
-/// Writes tensors as safetensors atomically ([`crate::io::write_atomic`]).
-pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    let mut contiguous: Vec<(String, Tensor)> = tensors
-        .iter()
-        .map(|(k, v)| Ok((k.clone(), v.to_device(&Device::Cpu)?.contiguous()?)))
-        .collect::<candle_core::Result<_>>()?;
-    contiguous.sort_by(|a, b| a.0.cmp(&b.0));
-    let bytes = safetensors::serialize(contiguous.iter().map(|(n, t)| (n.as_str(), t)), None)
-        .map_err(|e| {
-            ModelError::Candle(candle_core::Error::msg(format!("{}: {e}", path.display())))
-        })?;
-    crate::io::write_atomic(path, &bytes).map_err(|source| ModelError::Io {
-        path: path.into(),
-        source,
-    })
-}
-
-/// Saves every variable of a varmap (the whole model, buffers included) atomically.
+/// Saves every variable of a varmap (the whole model, buffers included) as safetensors, atomically.
 pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let data = varmap.data().lock().map_err(|_| ModelError::Lock)?;
     let tensors: HashMap<String, Tensor> = data
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
     drop(data);
-    save_tensors(&tensors, path)
+    let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
+    Ok(dcpt_io::save_safetensors(path, &tensors, Some(metadata))?)
 }
 
 /// Converts any readable checkpoint to safetensors, keeping names and stored dtypes.
 pub fn convert_to_safetensors(input: &Path, output: &Path) -> Result<usize> {
     let tensors = read_tensors(input)?;
     let n = tensors.len();
-    save_tensors(&tensors.into_iter().collect(), output)?;
+    dcpt_io::save_safetensors(output, &tensors.into_iter().collect(), None)?;
     Ok(n)
 }

@@ -46,6 +46,13 @@ pub enum ModelError {
     #[error("MAE initialisation: {0}")]
     MaeInit(String),
 
+    /// Another thread panicked while holding the model's VarMap.
+    #[error("the model's VarMap lock is poisoned (a thread panicked while holding it)")]
+    Lock,
+
+    #[error(transparent)]
+    Save(#[from] dcpt_io::SaveError),
+
     #[error(
         "`{file}` of `{repo}` is not in the Hugging Face cache at {cache_dir} (offline mode: nothing is downloaded).\n\
          Place it there with, on a machine with network access:\n  \

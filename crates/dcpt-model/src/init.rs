@@ -56,10 +56,7 @@ pub fn init_backbone_from_mae(
     path: &Path,
 ) -> Result<MaeInitReport> {
     let stored = read_tensors(path)?;
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::MaeInit("varmap lock poisoned".into()))?;
+    let data = varmap.data().lock().map_err(|_| ModelError::Lock)?;
     let mut report = MaeInitReport {
         source: path.into(),
         ..Default::default()

@@ -12,7 +12,6 @@ pub mod fused;
 pub mod gates;
 pub mod head;
 pub mod init;
-pub mod io;
 pub mod model;
 pub mod ops;
 pub mod params;

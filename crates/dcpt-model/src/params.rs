@@ -36,16 +36,23 @@ impl std::fmt::Display for Stage {
     }
 }
 
-/// The prompt parameters proper: the paper's "3.03M trainable".
-pub fn is_prompt_parameter(name: &str) -> bool {
+/// The tensors only a prompted model has: the prompt machinery, and the second patch embedding the authors
+/// build and never call (so a foundation checkpoint lacks all of them).
+pub fn is_prompt_tensor(name: &str) -> bool {
     [
         "backbone.prompt_blocks.",
         "backbone.prompt_norms.",
         "backbone.prompt_gates.",
         "backbone.prompt_feature_gates.",
+        "backbone.patch_embed_prompt.",
     ]
     .iter()
     .any(|p| name.starts_with(p))
+}
+
+/// The prompt parameters proper, the paper's "3.03M trainable": the prompt tensors the forward uses.
+pub fn is_prompt_parameter(name: &str) -> bool {
+    is_prompt_tensor(name) && !is_unused_parameter(name)
 }
 
 /// Parameters stored in checkpoints that the forward never reads, so no stage trains them.

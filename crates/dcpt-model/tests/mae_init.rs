@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use common::{config, max_abs_diff};
-use dcpt_model::checkpoint::{expected_tensors, fresh_varmap_model, save_tensors};
+use dcpt_model::checkpoint::{expected_tensors, fresh_varmap_model};
 use dcpt_model::init::{
     init_backbone_from_mae, resolve_from_hub_cache, DEFAULT_MAE_FILE, DEFAULT_MAE_REPO,
 };
@@ -51,7 +51,7 @@ fn mae_init_copies_encoder_and_resamples_positions() {
     let mae = fake_mae(&cfg);
     let tmp = tempfile::tempdir().unwrap();
     let path = tmp.path().join("mae.safetensors");
-    save_tensors(&mae, &path).unwrap();
+    dcpt_io::save_safetensors(&path, &mae, None).unwrap();
 
     let (varmap, _model) = fresh_varmap_model(&cfg, &Device::Cpu).unwrap();
     let head_before = varmap.data().lock().unwrap()["box_head.conv5_tl.weight"]
@@ -101,7 +101,7 @@ fn non_vit_checkpoint_is_refused() {
         "fc.weight".to_string(),
         Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap(),
     );
-    save_tensors(&t, &path).unwrap();
+    dcpt_io::save_safetensors(&path, &t, None).unwrap();
     let (varmap, _m) = fresh_varmap_model(&cfg, &Device::Cpu).unwrap();
     let err = init_backbone_from_mae(&cfg, &varmap, &path)
         .unwrap_err()

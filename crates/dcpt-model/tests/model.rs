@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use common::{config, max_abs_diff, reference_dir};
-use dcpt_model::checkpoint::{expected_tensors, read_tensors, save_tensors};
+use dcpt_model::checkpoint::{expected_tensors, read_tensors};
 use dcpt_model::params::{count_parameters, forward_cost, is_trainable, lr_multiplier};
 use dcpt_model::{load_model, ModelError, Stage};
 
@@ -126,7 +126,7 @@ fn reference_tensors() -> HashMap<String, Tensor> {
 fn write(tensors: &HashMap<String, Tensor>) -> (tempfile::TempDir, std::path::PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ckpt.safetensors");
-    save_tensors(tensors, &path).unwrap();
+    dcpt_io::save_safetensors(&path, tensors, None).unwrap();
     (dir, path)
 }
 

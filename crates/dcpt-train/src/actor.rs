@@ -64,7 +64,7 @@ pub fn build_stage_model(
     let data = varmap
         .data()
         .lock()
-        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
+        .map_err(|_| dcpt_model::ModelError::Lock)?;
     let mut tensors = HashMap::with_capacity(data.len());
     let mut trainable = Vec::new();
     for (name, var) in data.iter() {
@@ -205,7 +205,7 @@ pub fn apply_running_stats(varmap: &VarMap, updates: &[RunningStatsUpdate]) -> R
     let data = varmap
         .data()
         .lock()
-        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
+        .map_err(|_| dcpt_model::ModelError::Lock)?;
     let get = |name: String| {
         data.get(&name)
             .ok_or_else(|| TrainError::Usage(format!("the model has no BatchNorm buffer `{name}`")))

@@ -12,6 +12,9 @@ pub enum TrainError {
     Model(#[from] dcpt_model::ModelError),
 
     #[error(transparent)]
+    Save(#[from] dcpt_io::SaveError),
+
+    #[error(transparent)]
     Data(#[from] dcpt_data::DataError),
 
     #[error("{path}: {source}")]

@@ -8,25 +8,9 @@ use candle_core::{Device, Tensor};
 
 use crate::error::{Result, TrainError};
 
-/// Writes `bytes` to `path` atomically (the one implementation: [`dcpt_model::io::write_atomic`]).
+/// Writes `bytes` to `path` atomically (the one implementation: [`dcpt_io::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    dcpt_model::io::write_atomic(path, bytes).map_err(|e| TrainError::io(path, e))
-}
-
-/// Serialises named tensors (moved to the CPU) with string metadata and writes them atomically.
-pub fn save_safetensors_atomic(
-    path: &Path,
-    tensors: &HashMap<String, Tensor>,
-    metadata: HashMap<String, String>,
-) -> Result<()> {
-    let mut cpu: Vec<(String, Tensor)> = Vec::with_capacity(tensors.len());
-    for (name, t) in tensors {
-        cpu.push((name.clone(), t.to_device(&Device::Cpu)?.contiguous()?));
-    }
-    cpu.sort_by(|a, b| a.0.cmp(&b.0));
-    let bytes = safetensors::serialize(cpu.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| TrainError::checkpoint(path, format!("cannot serialise tensors: {e}")))?;
-    write_atomic(path, &bytes)
+    dcpt_io::write_atomic(path, bytes).map_err(|e| TrainError::io(path, e))
 }
 
 /// Reads a safetensors file: its tensors (on `device`) and its string metadata.
@@ -66,7 +50,12 @@ mod tests {
             .reshape((2, 3))
             .unwrap();
         let tensors = HashMap::from([("x".to_string(), t.clone())]);
-        save_safetensors_atomic(&p, &tensors, HashMap::from([("k".into(), "v".into())])).unwrap();
+        dcpt_io::save_safetensors(
+            &p,
+            &tensors,
+            Some(HashMap::from([("k".into(), "v".into())])),
+        )
+        .unwrap();
         let (back, meta) = load_safetensors(&p, &Device::Cpu).unwrap();
         assert_eq!(
             back["x"].to_vec2::<f32>().unwrap(),

@@ -209,7 +209,11 @@ impl AdamW {
             serde_json::to_string(&steps)
                 .map_err(|e| TrainError::checkpoint(path, e.to_string()))?,
         );
-        io::save_safetensors_atomic(path, &self.state_tensors(), meta)
+        Ok(dcpt_io::save_safetensors(
+            path,
+            &self.state_tensors(),
+            Some(meta),
+        )?)
     }
 
     /// Restores state written by [`AdamW::save`] for exactly this set of parameters.

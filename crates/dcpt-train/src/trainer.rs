@@ -24,7 +24,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use dcpt_model::checkpoint::{
-    fresh_varmap_model, fresh_varmap_model_seeded, load_into_varmap, MissingKeys,
+    fresh_varmap_model, fresh_varmap_model_seeded, load_into_varmap, save_varmap, MissingKeys,
 };
 use dcpt_model::init::init_backbone_from_mae;
 use dcpt_model::{DcptConfig, Kernels, ModelConfig, Stage};
@@ -37,7 +37,7 @@ use crate::actor::{
 };
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
-use crate::io::{load_safetensors, save_safetensors_atomic, write_atomic};
+use crate::io::write_atomic;
 use crate::optim::{clip_grad_norm, AdamW};
 use crate::progress::{EpochMeter, EpochProgress, ProgressMode};
 
@@ -294,7 +294,9 @@ impl Trainer {
             ));
         }
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
-        load_varmap_exact(&varmap, &checkpoint.join("weights.safetensors"), &device)?;
+        // Every tensor of the run's model, by name and shape, buffers included.
+        let weights = checkpoint.join("weights.safetensors");
+        load_into_varmap(&config.model, &varmap, &weights, MissingKeys::Error)?;
         let mut trainer = Self::assemble(
             run_dir,
             config,
@@ -494,7 +496,7 @@ impl Trainer {
             }
         }
         let weights = self.run_dir.join("weights.safetensors");
-        save_varmap_atomic(&self.varmap, &weights)?;
+        save_varmap(&self.varmap, &weights)?;
         summary.outcome = RunOutcome::Finished { weights };
         summary.samples_per_s =
             samples_this_call as f64 / started.elapsed().as_secs_f64().max(1e-9);
@@ -610,7 +612,7 @@ impl Trainer {
             std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
         }
         std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        save_varmap_atomic(&self.varmap, &tmp.join("weights.safetensors"))?;
+        save_varmap(&self.varmap, &tmp.join("weights.safetensors"))?;
         self.optimiser.save(&tmp.join("optimizer.safetensors"))?;
         write_json(&tmp.join("state.json"), &self.state)?;
         if target.exists() {
@@ -721,71 +723,6 @@ fn prune_checkpoints(dir: &Path, keep: usize) -> Result<()> {
     let excess = all.len().saturating_sub(keep.max(1));
     for old in &all[..excess] {
         std::fs::remove_dir_all(old).map_err(|e| TrainError::io(old, e))?;
-    }
-    Ok(())
-}
-
-fn save_varmap_atomic(varmap: &VarMap, path: &Path) -> Result<()> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
-    let tensors = data
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    drop(data);
-    save_safetensors_atomic(
-        path,
-        &tensors,
-        [("format".to_string(), "pt".to_string())].into(),
-    )
-}
-
-/// Restores every variable from a checkpoint written by this trainer; names and shapes must match exactly.
-fn load_varmap_exact(varmap: &VarMap, path: &Path, device: &Device) -> Result<()> {
-    let (tensors, _) = load_safetensors(path, device)?;
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| TrainError::Usage("the model's VarMap lock is poisoned".into()))?;
-    let mut missing: Vec<&str> = data
-        .keys()
-        .filter(|k| !tensors.contains_key(*k))
-        .map(String::as_str)
-        .collect();
-    let mut extra: Vec<&str> = tensors
-        .keys()
-        .filter(|k| !data.contains_key(*k))
-        .map(String::as_str)
-        .collect();
-    if !missing.is_empty() || !extra.is_empty() {
-        missing.sort();
-        extra.sort();
-        return Err(TrainError::checkpoint(
-            path,
-            format!(
-                "does not match the run's model: missing [{}], unexpected [{}]",
-                missing.join(", "),
-                extra.join(", ")
-            ),
-        ));
-    }
-    for (name, var) in data.iter() {
-        let t = &tensors[name];
-        if t.dims() != var.dims() || t.dtype() != var.dtype() {
-            return Err(TrainError::checkpoint(
-                path,
-                format!(
-                    "`{name}` is {:?} {:?}, the model has {:?} {:?}",
-                    t.dtype(),
-                    t.dims(),
-                    var.dtype(),
-                    var.dims()
-                ),
-            ));
-        }
-        var.set(t)?;
     }
     Ok(())
 }

@@ -8,7 +8,6 @@ use candle_core::Tensor;
 use clap::Args;
 use dcpt_model::checkpoint::{
     convert_to_safetensors, expected_tensors, load_model, load_model_with_kernels, read_tensors,
-    save_tensors,
 };
 use dcpt_model::params::{count_parameters, forward_cost};
 use dcpt_model::ForwardOptions;
@@ -189,7 +188,7 @@ pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
         .into_iter()
         .map(|(k, v)| Ok((k, v.to_device(&candle_core::Device::Cpu)?)))
         .collect::<anyhow::Result<_>>()?;
-    save_tensors(&outputs, &args.out)?;
+    dcpt_io::save_safetensors(&args.out, &outputs, None)?;
     let boxes = out.pred_boxes.flatten_all()?.to_vec1::<f32>()?;
     println!("pred_boxes (cx, cy, w, h, normalised): {boxes:?}");
     println!("wrote {} tensors to {}", outputs.len(), args.out.display());

@@ -1,4 +1,4 @@
-//! Atomic file writes shared by every crate: a temporary sibling file, flushed to disk, then renamed over the
+//! Atomic file writes: a temporary sibling file, flushed to disk, then renamed over the
 //! target, so a reader (or a resumed run after a crash) sees either the old file or the whole new one.
 
 use std::io::Write;
