@@ -52,6 +52,10 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     match run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<commands::Interrupted>().is_some() => {
+            eprintln!("{e:#}");
+            std::process::ExitCode::from(commands::INTERRUPTED_EXIT)
+        }
         Err(e) => {
             // `{:#}` prints the whole chain of causes on one line each, without a backtrace.
             eprintln!("error: {e:#}");

@@ -27,17 +27,9 @@ fn run_ok(cmd: &mut Command) -> String {
     text
 }
 
-fn metrics_dir() -> PathBuf {
-    let dir = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/reference/metrics"
-    ));
-    assert!(
-        dir.join("expected.json").is_file(),
-        "reference metrics missing at {}",
-        dir.display()
-    );
-    dir
+/// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
+fn metrics_dir() -> Option<PathBuf> {
+    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
 }
 
 fn repo_root() -> PathBuf {
@@ -47,7 +39,9 @@ fn repo_root() -> PathBuf {
 #[test]
 fn score_reference_results_matches_expected_json() {
     let dir = workdir("score");
-    let m = metrics_dir();
+    let Some(m) = metrics_dir() else {
+        return;
+    };
     let json = dir.join("scores.json");
     let text = run_ok(
         dcpt()

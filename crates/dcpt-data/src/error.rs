@@ -30,6 +30,16 @@ pub enum DataError {
     Config(String),
     #[error("no usable data: {0}")]
     Empty(String),
+    /// A benchmark that cannot be used as asked (unknown name, missing sequence or frames).
+    #[error("{0}")]
+    Benchmark(String),
+    /// No known directory layout fits a benchmark root.
+    #[error("no {benchmark} layout found under {}; looked for:\n  {}", root.display(), looked_for.join("\n  "))]
+    Layout {
+        benchmark: String,
+        root: PathBuf,
+        looked_for: Vec<String>,
+    },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

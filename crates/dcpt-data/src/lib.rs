@@ -1,13 +1,15 @@
-//! Training and benchmark data for DCPT (SPEC §5, §6, §8).
+//! Training and benchmark data for DCPT (SPEC §5, §6, §8; `SPEC` is `docs/SPEC.md`).
 //!
 //! The split follows pytracking/OSTrack: [`datasets`] read sequences as they ship, [`sampler`] draws
-//! template/search frame pairs, [`processing`] turns a pair into jittered, augmented crops, [`loader`] batches
+//! template/search frame pairs, [`benchmarks`] is the one reader of the OTB-style evaluation layouts, [`processing`] turns a pair into jittered, augmented crops, [`loader`] batches
 //! them on worker threads. [`crop`] is the crop of SPEC §5 shared with the tracker, [`tensor`] the image
 //! normalisation of SPEC §2, [`synth`] writes generated datasets in the real formats.
 
+pub mod benchmarks;
 pub mod crop;
 pub mod datasets;
 pub mod error;
+pub mod image_io;
 pub mod loader;
 pub mod processing;
 pub mod sampler;

@@ -1,20 +1,9 @@
-//! Crop parity with the authors' `sample_target` on a real photo (`../shared/reference/crop_ref.safetensors`).
-
-use std::path::PathBuf;
+//! Crop parity with the authors' `sample_target` on a real photo (`crop_ref.safetensors` in the
+//! reference folder, see `dcpt_model::reference`).
 
 use candle_core::{DType, Device, Tensor};
 use dcpt_data::{crop_target, map_box_from_crop, map_box_to_crop};
-
-fn reference_dir() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/reference");
-    assert!(
-        dir.join("crop_ref.safetensors").is_file() && dir.join("coffee.png").is_file(),
-        "reference vectors not found: expected crop_ref.safetensors and coffee.png in {} \
-         (the shared folder must sit beside the repository root)",
-        dir.display()
-    );
-    dir
-}
+use dcpt_model::reference_or_skip;
 
 fn u8_vec(t: &Tensor) -> Vec<u8> {
     t.flatten_all().unwrap().to_vec1::<u8>().unwrap()
@@ -22,7 +11,11 @@ fn u8_vec(t: &Tensor) -> Vec<u8> {
 
 #[test]
 fn crop_matches_reference() {
-    let dir = reference_dir();
+    let Some(dir) = reference_or_skip!("crop_ref.safetensors").and(reference_or_skip!("coffee.png"))
+    else {
+        return;
+    };
+    let dir = dir.parent().unwrap().to_path_buf();
     let refs =
         candle_core::safetensors::load(dir.join("crop_ref.safetensors"), &Device::Cpu).unwrap();
     let img = image::open(dir.join("coffee.png")).unwrap().to_rgb8();

@@ -33,19 +33,24 @@ fn got10k_reads_labels_and_counts_awkward_rows() {
     let mut lines: Vec<String> = gt.lines().map(str::to_string).collect();
     lines[4] = "12,13,not-a-number,4".into();
     lines[5] = "10,10,-5,20".into();
+    lines[6] = "NaN,NaN,NaN,NaN".into();
     fs::write(s2.join("groundtruth.txt"), lines.join("\n")).unwrap();
     fs::remove_file(s2.join("00000010.jpg")).unwrap();
     let ds = load_got10k(&root, None).unwrap();
     let r = &ds.report;
     assert_eq!(r.skips.get("malformed box row"), Some(&1), "{:?}", r.skips);
-    assert_eq!(r.skips.get("NaN or negative box"), Some(&1));
+    assert_eq!(
+        r.skips.get("NaN or negative box"),
+        Some(&2),
+        "a NaN row counts like a negative width"
+    );
     assert!(
         r.examples.iter().any(|e| e.contains("groundtruth.txt:5")),
         "{:?}",
         r.examples
     );
     let seq = &ds.sequences[1];
-    assert!(!seq.visible[4] && !seq.visible[5] && !seq.visible[9]);
+    assert!(!seq.visible[4] && !seq.visible[5] && !seq.visible[6] && !seq.visible[9]);
     let missing = r.skips.get("missing frame").copied().unwrap_or(0);
     assert_eq!(missing, usize::from(expect_visible_raw(&s2, 9)));
 
@@ -206,7 +211,7 @@ fn uavdark135_layout_nan_rows_are_invisible() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("uavdark");
     common::synth("uavdark135", &root, 2, 40, true, 9);
-    let ds = load_otb_benchmark(&root, "uavdark135").unwrap();
+    let ds = load_otb_benchmark(&root, dcpt_data::benchmarks::BenchmarkKind::UavDark135).unwrap();
     assert_eq!(ds.sequences.len(), 2);
     for s in &ds.sequences {
         let anno = fs::read_to_string(root.join("anno").join(format!("{}.txt", s.name))).unwrap();

@@ -7,7 +7,7 @@ use serde_json::{json, Map, Value};
 
 use crate::benchmarks::{Attributes, Benchmark};
 use crate::error::{EvalError, Result};
-use crate::measures::{sequence_errors, BoxXywh, Curves, MeasureError, Scores};
+use crate::measures::{sequence_errors, BoxXywh, Curves, DatasetKind, MeasureError, Scores};
 use crate::results::ResultDir;
 
 /// One tracker's scores on a benchmark.
@@ -19,8 +19,36 @@ pub struct TrackerReport {
     pub scores: Scores,
     /// Frames per second over the sequences that have time files (`None` when none has).
     pub fps: Option<f64>,
+    /// Sequences without a `<seq>_time.txt`, left out of `fps`.
+    pub missing_times: Vec<String>,
     /// Per-sequence curves (fractions), in the benchmark's sequence order.
     pub sequence_curves: BTreeMap<String, Curves>,
+    /// What scoring did to a sequence beyond the plain measures (results padded or cut to the annotation's
+    /// length, invalid annotation rows), in the benchmark's sequence order.
+    pub notes: Vec<SequenceNote>,
+}
+
+/// A per-sequence remark of the scoring, for the user to see next to the scores.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SequenceNote {
+    pub sequence: String,
+    pub message: String,
+}
+
+/// How a results file's length was made to fit its annotation, as pytracking does: longer results are cut,
+/// shorter ones padded with zero boxes (which score as misses). `None` when the lengths agree.
+pub fn length_note(result_rows: usize, anno_rows: usize) -> Option<String> {
+    use std::cmp::Ordering;
+    match result_rows.cmp(&anno_rows) {
+        Ordering::Equal => None,
+        Ordering::Greater => Some(format!(
+            "{result_rows} result rows for {anno_rows} annotation rows: cut to {anno_rows}"
+        )),
+        Ordering::Less => Some(format!(
+            "{result_rows} result rows for {anno_rows} annotation rows: padded with {} zero boxes (misses)",
+            anno_rows - result_rows
+        )),
+    }
 }
 
 /// Every tracker's mean curves over the sequences that have one attribute.
@@ -59,12 +87,7 @@ fn with_row_context(
             path: pred_path.to_path_buf(),
             message: err.to_string(),
         },
-        MeasureError::NanAnnotation { row } => EvalError::Parse {
-            path: anno_path.to_path_buf(),
-            line: row + 1,
-            message: err.to_string(),
-        },
-        MeasureError::EmptyAnnotation => EvalError::BadFile {
+        MeasureError::EmptyAnnotation | MeasureError::NoValidFrames => EvalError::BadFile {
             path: anno_path.to_path_buf(),
             message: err.to_string(),
         },
@@ -86,7 +109,7 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
             bench.root.display()
         )));
     }
-    let kind = bench.kind.dataset_kind();
+    let kind = crate::benchmarks::dataset_kind(bench.kind);
     let mut annos: Vec<(String, std::path::PathBuf, Vec<BoxXywh>)> =
         Vec::with_capacity(bench.sequences.len());
     for seq in &bench.sequences {
@@ -101,6 +124,8 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
         let mut sequence_curves = BTreeMap::new();
         let mut ordered = Vec::with_capacity(annos.len());
         let (mut frames, mut seconds) = (0usize, 0.0f64);
+        let mut missing_times = Vec::new();
+        let mut notes = Vec::new();
         for (name, anno_path, anno) in &annos {
             let pred_path = tracker.boxes_path(name);
             if !pred_path.is_file() {
@@ -118,9 +143,34 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
             let curves = Curves::from_errors(&errors);
             ordered.push(curves.clone());
             sequence_curves.insert(name.clone(), curves);
-            if let Some(times) = tracker.read_times(name)? {
-                frames += times.len();
-                seconds += times.iter().sum::<f64>();
+            let mut note = |message: String| {
+                notes.push(SequenceNote {
+                    sequence: name.clone(),
+                    message,
+                })
+            };
+            if let Some(message) = length_note(pred.len(), anno.len()) {
+                note(message);
+            }
+            let invalid = errors.invalid_frames();
+            if invalid > 0 {
+                note(format!(
+                    "{invalid} of {} annotation rows are invalid (NaN or w/h ≤ 0): {}",
+                    anno.len(),
+                    match kind {
+                        DatasetKind::Uav =>
+                            "misses in success, hits in precision, all frames counted (uav rule)",
+                        DatasetKind::Other =>
+                            "misses, and the curves divide by the valid frames only",
+                    }
+                ));
+            }
+            match tracker.read_times(name)? {
+                Some(times) => {
+                    frames += times.len();
+                    seconds += times.iter().sum::<f64>();
+                }
+                None => missing_times.push(name.clone()),
             }
         }
         let curves = Curves::mean(&ordered).expect("at least one sequence");
@@ -131,7 +181,9 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
             curves,
             scores,
             fps,
+            missing_times,
             sequence_curves,
+            notes,
         });
     }
     Ok(Report {
@@ -139,6 +191,15 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
         sequences: annos.into_iter().map(|(n, _, _)| n).collect(),
         trackers: reports,
     })
+}
+
+/// Up to ten names, then how many more.
+fn list_some(names: &[String]) -> String {
+    let shown: Vec<&str> = names.iter().take(10).map(String::as_str).collect();
+    match names.len().saturating_sub(10) {
+        0 => shown.join(", "),
+        more => format!("{} and {more} more", shown.join(", ")),
+    }
 }
 
 fn scores_json(s: &Scores) -> Value {
@@ -161,6 +222,13 @@ impl Report {
                 m.insert("precision_curve".into(), json!(pct.precision));
                 m.insert("norm_precision_curve".into(), json!(pct.norm_precision));
                 m.insert("fps".into(), json!(t.fps));
+                m.insert("fps_missing_time_files".into(), json!(t.missing_times));
+                let notes: Vec<Value> = t
+                    .notes
+                    .iter()
+                    .map(|n| json!({"sequence": n.sequence, "note": n.message}))
+                    .collect();
+                m.insert("notes".into(), json!(notes));
             }
             trackers.insert(t.name.clone(), entry);
         }
@@ -202,9 +270,11 @@ impl Report {
                     format!("{:.2}", t.scores.success_auc),
                     format!("{:.2}", t.scores.precision_20px),
                     format!("{:.2}", t.scores.norm_precision_02),
-                    t.fps
-                        .map(|f| format!("{f:.1}"))
-                        .unwrap_or_else(|| "—".into()),
+                    match (t.fps, t.missing_times.is_empty()) {
+                        (Some(f), true) => format!("{f:.1}"),
+                        (Some(f), false) => format!("{f:.1}*"),
+                        (None, _) => "—".into(),
+                    },
                 ]
             })
             .collect();
@@ -250,6 +320,38 @@ impl Report {
         out += &format!("| {} |\n", rule.join(" | "));
         for r in rows {
             out += &line(r.to_vec());
+        }
+        out += &self.footnotes();
+        out
+    }
+
+    /// Below the table: FPS left without time files, then every per-sequence note.
+    fn footnotes(&self) -> String {
+        let mut out = String::new();
+        let n = self.sequences.len();
+        for t in &self.trackers {
+            if t.missing_times.is_empty() {
+                continue;
+            }
+            let with = n - t.missing_times.len();
+            let what = if with == 0 {
+                "FPS unknown".to_string()
+            } else {
+                format!("* FPS over {with} of {n} sequences")
+            };
+            out += &format!(
+                "\n{}: {what}; no _time.txt for {}\n",
+                t.name,
+                list_some(&t.missing_times)
+            );
+        }
+        for t in &self.trackers {
+            for note in &t.notes {
+                out += &format!("\n{} / {}: {}", t.name, note.sequence, note.message);
+            }
+            if !t.notes.is_empty() {
+                out += "\n";
+            }
         }
         out
     }

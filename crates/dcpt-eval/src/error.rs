@@ -21,14 +21,6 @@ pub enum EvalError {
     #[error("{}: {message}", path.display())]
     BadFile { path: PathBuf, message: String },
 
-    /// No known directory layout fits a benchmark root.
-    #[error("no {benchmark} layout found under {}; looked for:\n  {}", root.display(), looked_for.join("\n  "))]
-    Layout {
-        benchmark: String,
-        root: PathBuf,
-        looked_for: Vec<String>,
-    },
-
     #[error("{0}")]
     Invalid(String),
 

@@ -9,13 +9,16 @@ use serde::{Deserialize, Serialize};
 /// An axis-aligned box `[x, y, w, h]` in pixels, top-left corner first.
 pub type BoxXywh = [f64; 4];
 
-/// How invalid (absent or unannotated) frames count in the centre-error measures.
+/// How invalid frames (an annotation row that is NaN or has w or h ≤ 0) count, as in pytracking's analysis.
+/// In both kinds such a frame has IoU −1 (a miss in every success threshold) and normalised error −1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum DatasetKind {
-    /// UAV123, UAVDark135, DarkTrack2021, NAT2021(-L): an invalid frame has centre error −1, so it counts as a hit
-    /// in the precision curves; NaN annotation rows are allowed.
+    /// pytracking's `uav` (UAV123, UAVDark135, DarkTrack2021, NAT2021(-L)): an invalid frame has centre error −1,
+    /// so it counts as a hit in the precision curve, and the curves divide by every frame of the annotation.
     Uav,
-    /// Every other benchmark: an invalid frame has centre error +∞; NaN annotation rows are an error.
+    /// Every other pytracking dataset (`otb`, ...): an invalid frame has centre error +∞ (a miss), and the curves
+    /// divide by the number of valid frames only. pytracking itself stops on NaN rows here ("NaNs in
+    /// annotation"); we score them as the invalid frames its rules make of them (docs/SPEC.md §7).
     Other,
 }
 
@@ -54,8 +57,8 @@ pub enum MeasureError {
     NanPrediction { row: usize },
     #[error("prediction row {} has a negative size", row + 1)]
     NegativeSize { row: usize },
-    #[error("annotation row {} is NaN, which only UAV-kind benchmarks allow", row + 1)]
-    NanAnnotation { row: usize },
+    #[error("no annotation row is valid (every row is NaN or has w or h ≤ 0), so the sequence has no frames to score")]
+    NoValidFrames,
     #[error("overlap of frame {} is NaN (empty union)", row + 1)]
     NanOverlap { row: usize },
 }
@@ -63,6 +66,7 @@ pub enum MeasureError {
 /// Per-frame errors of one sequence, all of the annotation's length.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SequenceErrors {
+    pub kind: DatasetKind,
     /// IoU with inclusive pixel corners; −1 on invalid frames.
     pub overlap: Vec<f64>,
     /// Centre distance in pixels; −1 (UAV kind) or +∞ (others) on invalid frames.
@@ -139,14 +143,10 @@ pub fn sequence_errors(
     anno: &[BoxXywh],
     kind: DatasetKind,
 ) -> Result<SequenceErrors, MeasureError> {
-    if kind == DatasetKind::Other {
-        if let Some(row) = anno.iter().position(|a| a.iter().any(|v| v.is_nan())) {
-            return Err(MeasureError::NanAnnotation { row });
-        }
-    }
     let pred = clean_prediction(pred, anno)?;
     let n = anno.len();
     let mut errors = SequenceErrors {
+        kind,
         overlap: Vec::with_capacity(n),
         center: Vec::with_capacity(n),
         center_norm: Vec::with_capacity(n),
@@ -173,7 +173,26 @@ pub fn sequence_errors(
             errors.center_norm.push(-1.0);
         }
     }
+    if errors.frames_scored() == 0 {
+        return Err(MeasureError::NoValidFrames);
+    }
     Ok(errors)
+}
+
+impl SequenceErrors {
+    /// The curves' denominator: every annotated frame for the `uav` kind, the valid frames otherwise (pytracking's
+    /// `seq_length`).
+    pub fn frames_scored(&self) -> usize {
+        match self.kind {
+            DatasetKind::Uav => self.valid.len(),
+            DatasetKind::Other => self.valid.iter().filter(|&&v| v).count(),
+        }
+    }
+
+    /// Annotation rows that are NaN or have w or h ≤ 0.
+    pub fn invalid_frames(&self) -> usize {
+        self.valid.iter().filter(|&&v| !v).count()
+    }
 }
 
 /// The three curves of one sequence as fractions of its frames (0..1).
@@ -194,9 +213,10 @@ pub struct Scores {
 }
 
 impl Curves {
-    /// Curves of one sequence: success counts IoU > t, the precisions count error ≤ t, over all frames.
+    /// Curves of one sequence: success counts IoU > t, the precisions count error ≤ t, over
+    /// [`SequenceErrors::frames_scored`] frames.
     pub fn from_errors(errors: &SequenceErrors) -> Self {
-        let n = errors.overlap.len() as f64;
+        let n = errors.frames_scored() as f64;
         let count_above =
             |values: &[f64], t: f64| values.iter().filter(|&&v| v > t).count() as f64 / n;
         let count_within =

@@ -6,53 +6,16 @@ use std::path::{Path, PathBuf};
 use crate::error::{EvalError, Result};
 use crate::measures::BoxXywh;
 
-/// Parse `x,y,w,h` rows separated by commas, tabs or spaces (any mix); blank lines are skipped, `nan` is read as
-/// NaN. `path` is only used in error messages.
+/// Parse `x,y,w,h` rows separated by commas, semicolons, tabs or spaces (any mix); blank lines are skipped, `nan`
+/// is read as NaN, an empty file is an error. The one box parser ([`dcpt_data::datasets::parse_box_rows`]);
+/// `path` is only used in error messages.
 pub fn parse_boxes(text: &str, path: &Path) -> Result<Vec<BoxXywh>> {
-    let mut boxes = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = line
-            .split(|c: char| c == ',' || c == ';' || c.is_whitespace())
-            .filter(|f| !f.is_empty())
-            .collect();
-        if fields.len() != 4 {
-            return Err(EvalError::Parse {
-                path: path.to_path_buf(),
-                line: i + 1,
-                message: format!(
-                    "expected 4 numbers x,y,w,h, found {} field(s): {line:?}",
-                    fields.len()
-                ),
-            });
-        }
-        let mut b = [0.0; 4];
-        for (slot, field) in b.iter_mut().zip(&fields) {
-            *slot = field.parse::<f64>().map_err(|_| EvalError::Parse {
-                path: path.to_path_buf(),
-                line: i + 1,
-                message: format!("{field:?} is not a number"),
-            })?;
-        }
-        boxes.push(b);
-    }
-    Ok(boxes)
+    Ok(dcpt_data::datasets::parse_box_rows(text, path)?)
 }
 
 /// Read a box file; an empty file (no rows) is an error.
 pub fn read_boxes(path: &Path) -> Result<Vec<BoxXywh>> {
-    let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
-    let boxes = parse_boxes(&text, path)?;
-    if boxes.is_empty() {
-        return Err(EvalError::BadFile {
-            path: path.to_path_buf(),
-            message: "no boxes in file (empty)".into(),
-        });
-    }
-    Ok(boxes)
+    Ok(dcpt_data::datasets::read_box_rows(path)?)
 }
 
 /// Read a per-frame time file (one number of seconds a line).

@@ -169,14 +169,10 @@ impl SequenceRun {
     }
 }
 
-/// Read a frame as RGB.
+/// Read a frame as RGB, strictly: a truncated or corrupt image is an error naming the frame
+/// ([`dcpt_data::image_io`]), never a grey frame.
 pub fn load_frame(path: &Path) -> Result<RgbImage> {
-    image::open(path)
-        .map(|i| i.to_rgb8())
-        .map_err(|source| EvalError::Image {
-            path: path.to_path_buf(),
-            source,
-        })
+    Ok(dcpt_data::image_io::read_rgb(path)?)
 }
 
 /// Track a list of frame files from `init`; `on_frame` is called after each frame with its index.
@@ -226,6 +222,11 @@ pub enum Progress<'a> {
         sequence: &'a str,
         fps: f64,
     },
+    /// Something the user should know about a sequence (e.g. frames beyond its annotation, not tracked).
+    Note {
+        sequence: &'a str,
+        message: &'a str,
+    },
 }
 
 /// Which sequences [`run_benchmark`] tracked and which it found done.
@@ -253,7 +254,13 @@ pub fn run_benchmark<P: BoxPredictor>(
             continue;
         }
         let anno = bench.annotation(seq)?;
-        let frames = bench.frames(seq, anno.len())?;
+        let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+        if let Some(message) = &note {
+            progress(Progress::Note {
+                sequence: &seq.name,
+                message,
+            });
+        }
         progress(Progress::Started {
             sequence: &seq.name,
             frames: frames.len(),

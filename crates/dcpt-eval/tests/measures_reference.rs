@@ -8,17 +8,9 @@ use serde_json::Value;
 
 const TOL: f64 = 1e-6;
 
-fn metrics_dir() -> PathBuf {
-    let dir = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/reference/metrics"
-    ));
-    assert!(
-        dir.join("expected.json").is_file(),
-        "reference metrics missing: expected {} (shared/ sits beside the repository root)",
-        dir.display()
-    );
-    dir
+/// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
+fn metrics_dir() -> Option<PathBuf> {
+    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
 }
 
 fn expected(dir: &Path) -> Value {
@@ -44,7 +36,9 @@ fn curve(v: &Value) -> Vec<f64> {
 
 #[test]
 fn scores_and_curves_match_reference() {
-    let dir = metrics_dir();
+    let Some(dir) = metrics_dir() else {
+        return;
+    };
     let exp = expected(&dir);
     // The reference folder is an OTB-style layout (anno/ only); scored with the UAV rules, as the vectors were.
     let bench =
@@ -97,7 +91,10 @@ fn scores_and_curves_match_reference() {
 
 #[test]
 fn thresholds_match_reference() {
-    let exp = expected(&metrics_dir());
+    let Some(dir) = metrics_dir() else {
+        return;
+    };
+    let exp = expected(&dir);
     let pairs = [
         ("overlap", dcpt_eval::measures::overlap_thresholds()),
         ("center_px", dcpt_eval::measures::center_thresholds()),
@@ -110,15 +107,4 @@ fn thresholds_match_reference() {
             assert!((a - b).abs() < 1e-12, "{key}: {a} vs {b}");
         }
     }
-}
-
-/// The same files scored as a non-UAV benchmark: NaN annotation rows are an error naming the annotation line.
-#[test]
-fn other_kind_rejects_nan_annotation_rows() {
-    let dir = metrics_dir();
-    let bench = Benchmark::open(BenchmarkKind::Otb, &dir, false).expect("open");
-    let err =
-        score_trackers(&bench, &[ResultDir::new(dir.join("results/alpha"))]).expect_err("NaN rows");
-    let msg = err.to_string();
-    assert!(msg.contains("seq2.txt:6"), "{msg}");
 }

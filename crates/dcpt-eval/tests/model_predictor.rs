@@ -1,29 +1,24 @@
 //! The DCPT adapter gives the reference network's box for the reference crops.
 
-use std::path::PathBuf;
-
 use candle_core::Device;
 use dcpt_eval::{BoxPredictor, DcptPredictor};
 
-fn reference(name: &str) -> PathBuf {
-    let p = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/reference"
-    ))
-    .join(name);
-    assert!(p.is_file(), "reference file missing: {}", p.display());
-    p
-}
 
 #[test]
 fn adapter_matches_reference_pred_boxes() {
+    let (Some(weights), Some(io_file)) = (
+        dcpt_model::reference_or_skip!("dcpt_depth2_weights.safetensors"),
+        dcpt_model::reference_or_skip!("dcpt_depth2_io.safetensors"),
+    ) else {
+        return;
+    };
     let mut cfg = dcpt_model::DcptConfig::paper();
     cfg.model.depth = 2;
     let device = Device::Cpu;
     let mut predictor =
-        DcptPredictor::load(&cfg, &reference("dcpt_depth2_weights.safetensors"), &device)
+        DcptPredictor::load(&cfg, &weights, &device)
             .expect("load model");
-    let io = candle_core::safetensors::load(reference("dcpt_depth2_io.safetensors"), &device)
+    let io = candle_core::safetensors::load(io_file, &device)
         .expect("io");
     predictor
         .set_template(&io["input.template"])

@@ -5,21 +5,14 @@ use std::path::PathBuf;
 use dcpt_eval::plots::write_plots;
 use dcpt_eval::{score_trackers, Benchmark, BenchmarkKind, ResultDir};
 
-fn metrics_dir() -> PathBuf {
-    let dir = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/reference/metrics"
-    ));
-    assert!(
-        dir.join("anno").is_dir(),
-        "reference metrics missing at {}",
-        dir.display()
-    );
-    dir
+/// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
+fn metrics_dir() -> Option<PathBuf> {
+    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
 }
 
-fn report() -> dcpt_eval::Report {
-    let dir = metrics_dir();
+/// The reference benchmark's report, or `None` (skip reported) without the reference folder.
+fn report() -> Option<dcpt_eval::Report> {
+    let dir = metrics_dir()?;
     let bench = Benchmark::open(BenchmarkKind::UavDark135, &dir, false).expect("open");
     score_trackers(
         &bench,
@@ -28,12 +21,16 @@ fn report() -> dcpt_eval::Report {
             ResultDir::new(dir.join("results/beta")),
         ],
     )
+    .map(Some)
     .expect("score")
 }
 
 #[test]
 fn markdown_table_ranks_by_success() {
-    let table = report().markdown_table();
+    let Some(report) = report() else {
+        return;
+    };
+    let table = report.markdown_table();
     let alpha = table.find("| alpha").expect("alpha row");
     let beta = table.find("| beta").expect("beta row");
     assert!(
@@ -52,7 +49,10 @@ fn markdown_table_ranks_by_success() {
 
 #[test]
 fn json_has_the_documented_shape() {
-    let json = report().to_json();
+    let Some(report) = report() else {
+        return;
+    };
+    let json = report.to_json();
     let alpha = &json["trackers"]["alpha"];
     for key in ["success_auc", "precision_20px", "norm_precision_0.2"] {
         assert!(alpha[key].is_f64(), "{key}");
@@ -84,7 +84,10 @@ fn dark_pixels(img: &image::RgbImage, x0: u32, y0: u32, x1: u32, y1: u32) -> usi
 fn plots_are_written_with_text_and_curves() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dcpt_eval_plots");
     let _ = std::fs::remove_dir_all(&out);
-    let written = write_plots(&report(), None, &out).expect("plots");
+    let Some(report) = report() else {
+        return;
+    };
+    let written = write_plots(&report, None, &out).expect("plots");
     assert_eq!(written.len(), 6);
     for stem in ["success", "precision", "norm_precision"] {
         let img = image::open(out.join(format!("{stem}.png")))

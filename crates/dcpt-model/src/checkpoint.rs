@@ -222,7 +222,28 @@ pub fn is_prompt_tensor(name: &str) -> bool {
     .any(|p| name.starts_with(p))
 }
 
-/// A checkpoint checked against a configuration: exactly the expected keys (up to `missing`), right shapes.
+/// A float tensor with NaN or ±∞ in it is refused: such weights (a diverged run, a broken export) give constant
+/// boxes that score like a tracker, with nothing said.
+fn refuse_non_finite(path: &Path, name: &str, t: &Tensor) -> Result<()> {
+    // x − x is 0 for every finite x and NaN otherwise, so one reduction tells whether all values are finite.
+    if t.sub(t)?.sum_all()?.to_scalar::<f32>()? == 0.0 {
+        return Ok(());
+    }
+    let values = t.flatten_all()?.to_vec1::<f32>()?;
+    let nan = values.iter().filter(|v| v.is_nan()).count();
+    let inf = values.iter().filter(|v| v.is_infinite()).count();
+    Err(ModelError::NotACheckpoint {
+        path: path.into(),
+        message: format!(
+            "tensor `{name}` holds non-finite values ({nan} NaN, {inf} infinite of {}): the weights are broken, \
+             e.g. saved from a diverged training run",
+            values.len()
+        ),
+    })
+}
+
+/// A checkpoint checked against a configuration: exactly the expected keys (up to `missing`), right shapes, finite
+/// float values.
 pub fn read_checked(
     cfg: &ModelConfig,
     path: &Path,
@@ -256,7 +277,9 @@ pub fn read_checked(
                 let t = if spec.dtype == DType::I64 {
                     t.to_dtype(DType::I64)?
                 } else {
-                    t.to_dtype(DType::F32)?
+                    let t = t.to_dtype(DType::F32)?;
+                    refuse_non_finite(path, &spec.name, &t)?;
+                    t
                 };
                 out.insert(spec.name.clone(), t.to_device(device)?);
             }

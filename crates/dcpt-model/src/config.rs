@@ -176,11 +176,26 @@ impl DcptConfig {
         Self::default()
     }
 
+    /// Top-level tables a configuration may have: `[model]` and `[tracker]` read here, `[train]` and `[data]`
+    /// read by the training crate. Anything else is a misspelling that would silently give defaults.
+    pub const TABLES: [&'static str; 4] = ["model", "tracker", "train", "data"];
+
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self> {
+        // Editors on Windows may save a byte-order mark, which TOML does not allow.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         let cfg: DcptConfig = toml::from_str(text).map_err(|e| ModelError::Config {
             path: origin.to_path_buf(),
             message: e.to_string(),
         })?;
+        if let Some(unknown) = cfg.other.keys().find(|k| !Self::TABLES.contains(&k.as_str())) {
+            return Err(ModelError::Config {
+                path: origin.to_path_buf(),
+                message: format!(
+                    "unknown table or key `{unknown}` at the top level; expected one of `[{}]`",
+                    Self::TABLES.join("]`, `[")
+                ),
+            });
+        }
         cfg.model.validate().map_err(|message| ModelError::Config {
             path: origin.to_path_buf(),
             message,
@@ -199,5 +214,39 @@ impl DcptConfig {
     pub fn to_toml_string(&self) -> String {
         toml::to_string_pretty(self)
             .unwrap_or_else(|e| format!("# config could not be serialised: {e}\n"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<DcptConfig> {
+        DcptConfig::from_toml_str(text, Path::new("c.toml"))
+    }
+
+    #[test]
+    fn misspelt_tables_are_rejected_naming_them() {
+        for bad in ["[modle]\ndepth = 2\n", "[trian]\nepochs = 1\n", "lr = 1.0\n"] {
+            let msg = parse(bad).unwrap_err().to_string();
+            assert!(msg.contains("c.toml") && msg.contains("unknown table"), "{bad}: {msg}");
+        }
+        let msg = parse("[trian]\n").unwrap_err().to_string();
+        assert!(msg.contains("`trian`") && msg.contains("`[model]`"), "{msg}");
+        parse("[train]\nepochs = 1\n[data]\n[tracker]\ntemplate_factor = 2.0\nsearch_factor = 4.0\n").unwrap();
+    }
+
+    #[test]
+    fn unknown_keys_inside_known_tables_are_rejected() {
+        let msg = parse("[tracker]\ntemplate_factor = 2.0\nsearch_factor = 4.0\nserch = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("serch"), "{msg}");
+    }
+
+    #[test]
+    fn a_utf8_byte_order_mark_is_stripped() {
+        let cfg = parse("\u{feff}[tracker]\ntemplate_factor = 3.0\nsearch_factor = 4.0\n").unwrap();
+        assert_eq!(cfg.tracker.template_factor, 3.0);
     }
 }

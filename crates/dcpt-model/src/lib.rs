@@ -1,6 +1,7 @@
 //! DCPT (Darkness Clue-Prompted Tracking, ICRA 2024) in candle: the one-stream ViT tracker with a corner
 //! head, darkness clue prompter blocks at every layer and the two gated-feature-aggregation gates, under the
-//! official parameter names so that the authors' checkpoints load directly. See `SPEC.md` §1–§4.
+//! official parameter names so that the authors' checkpoints load directly. See `docs/SPEC.md` §1–§4 (every
+//! `SPEC §N` in this workspace's comments is a section of `docs/SPEC.md`).
 
 pub mod autograd;
 pub mod backbone;
@@ -17,6 +18,7 @@ pub mod model;
 pub mod ops;
 pub mod params;
 pub mod pos_embed;
+pub mod reference;
 pub mod vit;
 
 pub use checkpoint::{load_model, MissingKeys};

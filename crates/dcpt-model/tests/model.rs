@@ -5,7 +5,8 @@ mod common;
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
-use common::{config, max_abs_diff, reference_dir};
+use common::{config, max_abs_diff};
+use dcpt_model::reference_or_skip;
 use dcpt_model::checkpoint::{expected_tensors, read_tensors, save_tensors};
 use dcpt_model::params::{count_parameters, forward_cost, is_trainable, lr_multiplier};
 use dcpt_model::{load_model, ModelError, Stage};
@@ -104,7 +105,9 @@ fn stage_trainability() {
 
 #[test]
 fn pos_embed_bicubic_matches_reference() {
-    let dir = reference_dir();
+    let Some(dir) = reference_or_skip!("") else {
+        return;
+    };
     let r = candle_core::safetensors::load(dir.join("pos_embed_interp.safetensors"), &Device::Cpu)
         .unwrap();
     let (z, x) =
@@ -116,11 +119,10 @@ fn pos_embed_bicubic_matches_reference() {
     assert!(dz < 1e-5 && dx < 1e-5, "z {dz} x {dx}");
 }
 
-fn reference_tensors() -> HashMap<String, Tensor> {
-    read_tensors(&reference_dir().join("dcpt_depth2_weights.safetensors"))
-        .unwrap()
-        .into_iter()
-        .collect()
+/// The depth-2 reference weights, or `None` (skip reported) without the reference folder.
+fn reference_tensors() -> Option<HashMap<String, Tensor>> {
+    let path = reference_or_skip!("dcpt_depth2_weights.safetensors")?;
+    Some(read_tensors(&path).unwrap().into_iter().collect())
 }
 
 fn write(tensors: &HashMap<String, Tensor>) -> (tempfile::TempDir, std::path::PathBuf) {
@@ -133,7 +135,9 @@ fn write(tensors: &HashMap<String, Tensor>) -> (tempfile::TempDir, std::path::Pa
 #[test]
 fn missing_key_is_named() {
     let cfg = config("reference-depth2.toml");
-    let mut t = reference_tensors();
+    let Some(mut t) = reference_tensors() else {
+        return;
+    };
     t.remove("backbone.prompt_gates.0.gate_logit");
     t.insert(
         "backbone.extra.weight".into(),
@@ -152,7 +156,9 @@ fn missing_key_is_named() {
 #[test]
 fn wrong_shape_names_tensor_and_both_shapes() {
     let cfg = config("reference-depth2.toml");
-    let mut t = reference_tensors();
+    let Some(mut t) = reference_tensors() else {
+        return;
+    };
     t.insert(
         "backbone.norm.weight".into(),
         Tensor::zeros(767, DType::F32, &Device::Cpu).unwrap(),
@@ -169,13 +175,16 @@ fn wrong_shape_names_tensor_and_both_shapes() {
 
 #[test]
 fn truncated_and_foreign_files_are_errors() {
+    let Some(reference) = reference_or_skip!("") else {
+        return;
+    };
     let cfg = config("reference-depth2.toml");
     let dir = tempfile::tempdir().unwrap();
     for (name, source) in [
         ("weights.safetensors", "dcpt_depth2_weights.safetensors"),
         ("official.pth.tar", "dcpt_depth2_official.pth.tar"),
     ] {
-        let bytes = std::fs::read(reference_dir().join(source)).unwrap();
+        let bytes = std::fs::read(reference.join(source)).unwrap();
         let path = dir.path().join(name);
         std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
         let err = load_model(&cfg.model, &path, &Device::Cpu).unwrap_err();
@@ -197,7 +206,10 @@ fn truncated_and_foreign_files_are_errors() {
 
 #[test]
 fn half_precision_files_load_and_convert() {
-    let t: HashMap<String, Tensor> = reference_tensors()
+    let Some(reference) = reference_tensors() else {
+        return;
+    };
+    let t: HashMap<String, Tensor> = reference
         .into_iter()
         .map(|(k, v)| {
             let v = if v.dtype() == DType::F16 {
@@ -215,7 +227,9 @@ fn half_precision_files_load_and_convert() {
 
 #[test]
 fn save_and_reload_gives_identical_outputs() {
-    let dir = reference_dir();
+    let Some(dir) = reference_or_skip!("") else {
+        return;
+    };
     let cfg = config("reference-depth2.toml");
     let device = Device::Cpu;
     let original = load_model(
@@ -297,4 +311,36 @@ fn seeded_fresh_models_are_reproducible() {
         .to_vec1::<f32>()
         .unwrap();
     assert_eq!(g, vec![-10.0]);
+}
+
+#[test]
+fn non_finite_weights_are_refused_naming_the_tensor() {
+    let cfg = config("tiny.toml");
+    let mut tensors: HashMap<String, Tensor> = expected_tensors(&cfg.model)
+        .unwrap()
+        .into_iter()
+        .map(|s| {
+            let t = Tensor::zeros(s.shape.as_slice(), s.dtype, &Device::Cpu).unwrap();
+            (s.name, t)
+        })
+        .collect();
+    let (_d, path) = write(&tensors);
+    load_model(&cfg.model, &path, &Device::Cpu).expect("finite weights load");
+    let name = "backbone.norm.weight";
+    let n = tensors[name].elem_count();
+    let mut values = vec![1.0f32; n];
+    values[0] = f32::NAN;
+    values[n - 1] = f32::INFINITY;
+    tensors.insert(
+        name.into(),
+        Tensor::from_vec(values, n, &Device::Cpu).unwrap(),
+    );
+    let (_d, path) = write(&tensors);
+    let msg = load_model(&cfg.model, &path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains(name) && msg.contains("1 NaN, 1 infinite") && msg.contains("ckpt.safetensors"),
+        "{msg}"
+    );
 }

@@ -3,7 +3,8 @@
 mod common;
 
 use candle_core::{Device, Tensor};
-use common::{config, max_abs, max_abs_diff, reference_dir};
+use common::{config, max_abs, max_abs_diff};
+use dcpt_model::reference_or_skip;
 use dcpt_model::{load_model, ForwardOptions};
 
 fn check(name: &str, ours: &Tensor, theirs: &Tensor, abs_tol: f32, rel_tol: f32) {
@@ -17,7 +18,9 @@ fn check(name: &str, ours: &Tensor, theirs: &Tensor, abs_tol: f32, rel_tol: f32)
 }
 
 fn run_parity(weights: &str) {
-    let dir = reference_dir();
+    let Some(dir) = reference_or_skip!("") else {
+        return;
+    };
     let cfg = config("reference-depth2.toml");
     let device = Device::Cpu;
     let model = load_model(&cfg.model, &dir.join(weights), &device).unwrap();
@@ -88,7 +91,9 @@ fn depth2_official_pth_tar_matches_reference() {
 
 #[test]
 fn pth_tar_and_safetensors_hold_identical_tensors() {
-    let dir = reference_dir();
+    let Some(dir) = reference_or_skip!("") else {
+        return;
+    };
     let cfg = config("reference-depth2.toml");
     let a = dcpt_model::checkpoint::read_checked(
         &cfg.model,

@@ -96,6 +96,8 @@ pub fn processing_config(cfg: &DcptConfig, origin: &str) -> Result<ProcessingCon
 /// demand (still on the worker pool), which gives the same batches.
 pub struct LoaderSource {
     loader: Loader,
+    /// Per `--data` source, what its loader left out.
+    load_reports: Vec<(String, dcpt_data::LoadReport)>,
     epoch: usize,
     next: usize,
     prefetched: Option<EpochIter>,
@@ -115,8 +117,10 @@ impl LoaderSource {
             ));
         }
         let mut datasets: Vec<(Arc<dyn SequenceDataset>, f64)> = Vec::with_capacity(specs.len());
+        let mut load_reports = Vec::with_capacity(specs.len());
         for spec in specs {
             let ds = dataset_from_spec(&spec.format, &spec.root, spec.split.as_deref())?;
+            load_reports.push((spec.to_string(), ds.report().clone()));
             datasets.push((ds, spec.ratio));
         }
         let processing = processing_config(cfg, origin)?;
@@ -132,6 +136,7 @@ impl LoaderSource {
         )?;
         Ok(Self {
             loader,
+            load_reports,
             epoch: 0,
             next: 0,
             prefetched: None,
@@ -140,6 +145,49 @@ impl LoaderSource {
 
     pub fn loader(&self) -> &Loader {
         &self.loader
+    }
+
+    /// What was skipped, for `run.json` and the console: per data source the loader's counted skips and first
+    /// occurrences, and the sampler's redraws (frames that failed to decode, crops that were all padding) so far
+    /// in this process.
+    pub fn data_report(&self) -> serde_json::Value {
+        let sources: Vec<serde_json::Value> = self
+            .load_reports
+            .iter()
+            .map(|(spec, r)| {
+                serde_json::json!({
+                    "data": spec,
+                    "skipped": r.skips,
+                    "first_occurrences": r.examples,
+                })
+            })
+            .collect();
+        let stats = self.loader.sampler().stats();
+        serde_json::json!({
+            "sources": sources,
+            "sampler": {
+                "unreadable_frames_redrawn": stats.unreadable_frames.load(std::sync::atomic::Ordering::Relaxed),
+                "rejected_crops_redrawn": stats.rejected_crops.load(std::sync::atomic::Ordering::Relaxed),
+            },
+        })
+    }
+
+    /// The load skips as lines for the console (nothing when nothing was skipped).
+    pub fn skip_lines(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (spec, r) in &self.load_reports {
+            if r.skips.is_empty() {
+                continue;
+            }
+            out.push(format!("{spec}: skipped {} items", r.total_skipped()));
+            for (reason, count) in &r.skips {
+                out.push(format!("  {count:>8}  {reason}"));
+            }
+            for e in r.examples.iter().take(5) {
+                out.push(format!("  e.g. {e}"));
+            }
+        }
+        out
     }
 }
 

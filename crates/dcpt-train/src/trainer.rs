@@ -3,7 +3,8 @@
 //! ```text
 //! RUN_DIR/
 //!   config.toml            the resolved configuration: [model], [tracker] and the stage's full [train.<stage>]
-//!   run.json               stage, data, initialisation, device
+//!   run.json               stage, data, initialisation, device, what the data loaders skipped
+//!   lock                   held (flock) by the process training in the folder
 //!   train.jsonl            one record per optimiser step
 //!   checkpoints/step-00000468/{weights.safetensors, optimizer.safetensors, state.json}
 //!   checkpoints/latest     name of the newest complete checkpoint
@@ -82,6 +83,68 @@ pub struct RunInfo {
     pub data: Vec<String>,
     pub init: String,
     pub device: String,
+    /// What the data loaders and the sampler left out, as [`crate::data::LoaderSource::data_report`] gives it
+    /// (updated when the run stops).
+    #[serde(default)]
+    pub skipped: serde_json::Value,
+}
+
+/// The run folder's lock: an exclusive `flock` on `RUN_DIR/lock`, held while the trainer lives. The kernel drops
+/// it when the process ends in any way (kill -9 included), so a dead run never blocks its folder.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    pub fn acquire(run_dir: &Path) -> Result<Self> {
+        let path = run_dir.join("lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| TrainError::io(&path, e))?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::io::AsRawFd;
+            // SAFETY: flock on a descriptor this function owns; no memory is shared with the call.
+            let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+            if rc != 0 {
+                let err = std::io::Error::last_os_error();
+                return Err(if err.kind() == std::io::ErrorKind::WouldBlock {
+                    TrainError::Usage(format!(
+                        "{} is in use by another `dcpt train` (it holds {}); wait for it to finish or stop it, \
+                         or choose another --out",
+                        run_dir.display(),
+                        path.display()
+                    ))
+                } else {
+                    TrainError::io(&path, err)
+                });
+            }
+        }
+        Ok(Self { _file: file })
+    }
+}
+
+/// Leftovers of a checkpoint write that was killed: `checkpoints/.step-N.PID.tmp` directories.
+fn remove_partial_checkpoints(run_dir: &Path) -> Result<()> {
+    let dir = run_dir.join("checkpoints");
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(());
+    };
+    for entry in entries.flatten() {
+        let p = entry.path();
+        let partial = p
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with('.') && n.ends_with(".tmp"));
+        if partial && p.is_dir() {
+            std::fs::remove_dir_all(&p).map_err(|e| TrainError::io(&p, e))?;
+        }
+    }
+    Ok(())
 }
 
 /// Position of a run, saved in every checkpoint.
@@ -157,10 +220,12 @@ pub struct Trainer {
     progress: ProgressMode,
     stop: Option<Arc<AtomicBool>>,
     last_checkpoint: Option<PathBuf>,
+    _lock: RunLock,
 }
 
 impl Trainer {
-    /// Starts a new run in `run_dir` (which must not hold one already).
+    /// Starts a new run in `run_dir`. A folder that holds a run with a checkpoint is refused (continue it with
+    /// `--resume`); one whose run stopped before its first checkpoint (a failed or killed start) is started again.
     pub fn create(
         run_dir: &Path,
         config: &DcptConfig,
@@ -174,12 +239,17 @@ impl Trainer {
             origin: "training options".into(),
             message,
         })?;
-        if run_dir.join("run.json").exists() {
-            return Err(TrainError::Usage(format!(
-                "{} already holds a run; continue it with --resume {0}, or choose another --out",
-                run_dir.display()
-            )));
-        }
+        let refuse_existing = || -> Result<()> {
+            if run_dir.join("run.json").exists() && latest_checkpoint(run_dir)?.is_some() {
+                return Err(TrainError::Usage(format!(
+                    "{} already holds a run with checkpoints; continue it with --resume {0}, or choose another \
+                     --out",
+                    run_dir.display()
+                )));
+            }
+            Ok(())
+        };
+        refuse_existing()?;
         let mut config = config.clone();
         if stage == Stage::Foundation {
             // The foundation is the base tracker: the prompt machinery only exists from the prompt stage on.
@@ -219,11 +289,16 @@ impl Trainer {
         }
 
         std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+        let lock = RunLock::acquire(run_dir)?;
+        // Again under the lock: another process may have started in the folder meanwhile.
+        refuse_existing()?;
+        remove_partial_checkpoints(run_dir)?;
         let info = RunInfo {
             stage,
             data,
             init: init.describe(),
             device: device_name(&device),
+            skipped: serde_json::Value::Null,
         };
         write_json(&run_dir.join("run.json"), &info)?;
         write_resolved_config(run_dir, &config, &train, stage)?;
@@ -238,13 +313,15 @@ impl Trainer {
             seed: train.seed,
             rng: RNG_KIND.into(),
         };
-        Self::assemble(run_dir, config, train, stage, device, varmap, state)
+        Self::assemble(run_dir, config, train, stage, device, varmap, state, lock)
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint (or from its start when none was written yet
     /// and the run has not moved). `epochs` may extend the run.
     pub fn resume(run_dir: &Path, device: Device, epochs: Option<usize>) -> Result<Self> {
         let info = read_run_info(run_dir)?;
+        let lock = RunLock::acquire(run_dir)?;
+        remove_partial_checkpoints(run_dir)?;
         let config_path = run_dir.join("config.toml");
         let config = DcptConfig::from_toml_file(&config_path)?;
         let mut train =
@@ -259,7 +336,8 @@ impl Trainer {
         let checkpoint = latest_checkpoint(run_dir)?.ok_or_else(|| {
             TrainError::checkpoint(
                 run_dir.join("checkpoints"),
-                "no checkpoint to resume from (the run stopped before its first checkpoint); start it again",
+                "no checkpoint to resume from (the run stopped before its first checkpoint); start it again with \
+                 the command that created it (same --out): a folder without checkpoints may be started anew",
             )
         })?;
         let state: TrainState = read_json(&checkpoint.join("state.json"))?;
@@ -284,7 +362,7 @@ impl Trainer {
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
         load_varmap_exact(&varmap, &checkpoint.join("weights.safetensors"), &device)?;
         let mut trainer =
-            Self::assemble(run_dir, config, train, info.stage, device, varmap, state)?;
+            Self::assemble(run_dir, config, train, info.stage, device, varmap, state, lock)?;
         trainer
             .optimiser
             .load(&checkpoint.join("optimizer.safetensors"))?;
@@ -293,6 +371,7 @@ impl Trainer {
         Ok(trainer)
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn assemble(
         run_dir: &Path,
         config: DcptConfig,
@@ -301,6 +380,7 @@ impl Trainer {
         device: Device,
         varmap: VarMap,
         state: TrainState,
+        lock: RunLock,
     ) -> Result<Self> {
         let (model, trainable) = build_stage_model(
             &config.model,
@@ -326,7 +406,15 @@ impl Trainer {
             progress: ProgressMode::Bar,
             stop: None,
             last_checkpoint: None,
+            _lock: lock,
         })
+    }
+
+    /// Record in `run.json` what the data loaders and the sampler skipped (see [`RunInfo::skipped`]).
+    pub fn record_skips(&self, skipped: serde_json::Value) -> Result<()> {
+        let mut info = read_run_info(&self.run_dir)?;
+        info.skipped = skipped;
+        write_json(&self.run_dir.join("run.json"), &info)
     }
 
     pub fn set_progress(&mut self, mode: ProgressMode) {
@@ -336,6 +424,11 @@ impl Trainer {
     /// A flag that, once set (by a Ctrl-C handler), makes the run checkpoint and return after the current step.
     pub fn set_stop_flag(&mut self, flag: Arc<AtomicBool>) {
         self.stop = Some(flag);
+    }
+
+    /// Whether the stop flag (Ctrl-C) has been raised.
+    pub fn stop_requested(&self) -> bool {
+        self.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst))
     }
 
     pub fn model_config(&self) -> &ModelConfig {

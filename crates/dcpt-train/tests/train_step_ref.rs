@@ -1,31 +1,20 @@
 //! One prompt-stage training step on the depth-2 reference model against the authors' code
-//! (`shared/reference/train_step_ref.safetensors`): loss terms, the gradient norm, clipped gradients and the
+//! (`train_step_ref.safetensors` in the reference folder, see `dcpt_model::reference`): loss terms, the gradient norm, clipped gradients and the
 //! parameters after one AdamW step.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use dcpt_model::checkpoint::{fresh_varmap_model, load_into_varmap, MissingKeys};
-use dcpt_model::{DcptConfig, Stage};
+use dcpt_model::{reference_or_skip, DcptConfig, Stage};
 use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
 
-const REFERENCE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/reference");
 const CONFIG: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../../configs/reference-depth2.toml"
 );
-
-fn reference_file(name: &str) -> PathBuf {
-    let path = Path::new(REFERENCE_DIR).join(name);
-    assert!(
-        path.is_file(),
-        "reference vector {} is missing: this test needs the shared/ folder beside the repository",
-        path.display()
-    );
-    path
-}
 
 fn scalar(t: &HashMap<String, Tensor>, name: &str) -> f64 {
     t[name]
@@ -73,16 +62,20 @@ fn max_relative(got: &[f64], want: &[f64]) -> f64 {
 
 #[test]
 fn one_prompt_step_matches_the_reference() {
+    let (Some(step_file), Some(weights_file)) = (
+        reference_or_skip!("train_step_ref.safetensors"),
+        reference_or_skip!("dcpt_depth2_weights.safetensors"),
+    ) else {
+        return;
+    };
     let device = Device::Cpu;
-    let reference =
-        candle_core::safetensors::load(reference_file("train_step_ref.safetensors"), &device)
-            .unwrap();
+    let reference = candle_core::safetensors::load(step_file, &device).unwrap();
     let cfg = DcptConfig::from_toml_file(Path::new(CONFIG)).unwrap().model;
     let (varmap, _) = fresh_varmap_model(&cfg, &device).unwrap();
     load_into_varmap(
         &cfg,
         &varmap,
-        &reference_file("dcpt_depth2_weights.safetensors"),
+        &weights_file,
         MissingKeys::Error,
     )
     .unwrap();

@@ -50,7 +50,7 @@ pub struct SynthArgs {
 #[derive(Args)]
 pub struct CheckArgs {
     /// Dataset format: got10k, lasot, bdd100k-night, coco, trackingnet, exdark, shift-night, uavdark135,
-    /// darktrack2021, nat2021.
+    /// darktrack2021, nat2021, nat2021l, uav123, otb.
     #[arg(long)]
     format: String,
     #[arg(long)]
@@ -58,8 +58,9 @@ pub struct CheckArgs {
     /// Format-specific split (GOT-10k train_full|train|val|vottrain|votval, LaSOT train, BDD/COCO train|val).
     #[arg(long)]
     split: Option<String>,
-    /// Decode this many frames, spread over the dataset, to catch unreadable images.
-    #[arg(long, default_value_t = 20)]
+    /// Decode this many frames of every sequence, spread evenly from its first to its last frame, to catch
+    /// truncated or corrupt images (0: decode nothing).
+    #[arg(long, default_value_t = 2)]
     decode: usize,
 }
 
@@ -131,28 +132,22 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
         );
     }
 
-    // Decode a spread of frames: unreadable images only show up when read.
+    // Decode a spread of frames of every sequence: unreadable images only show up when read.
     let mut decoded = 0;
     let mut unreadable = Vec::new();
-    let n = ds.num_sequences();
-    if n > 0 && a.decode > 0 {
-        let picks = a.decode.min(n.max(1) * 2);
-        for k in 0..picks {
-            let si = k * n / picks;
-            let seq = ds.sequence(si);
-            let fi = if k % 2 == 0 {
-                0
-            } else {
-                seq.num_frames().saturating_sub(1)
-            };
-            match ds.load_frame(si, fi) {
-                Ok(_) => decoded += 1,
-                Err(e) => unreadable.push(e.to_string()),
+    if a.decode > 0 {
+        for si in 0..ds.num_sequences() {
+            for fi in spread(ds.sequence(si).num_frames(), a.decode) {
+                match ds.load_frame(si, fi) {
+                    Ok(_) => decoded += 1,
+                    Err(e) => unreadable.push(e.to_string()),
+                }
             }
         }
         println!(
-            "decoded      {decoded} of {} sampled frames",
-            decoded + unreadable.len()
+            "decoded      {decoded} of {} sampled frames ({} a sequence)",
+            decoded + unreadable.len(),
+            a.decode
         );
     }
 
@@ -181,8 +176,38 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     if usable == 0 || stats.visible_boxes == 0 {
         bail!("nothing usable in {} as {}", a.root.display(), a.format);
     }
-    if decoded == 0 && !unreadable.is_empty() {
-        bail!("none of the sampled frames could be decoded");
+    // Scripts gate on the exit status: any damaged row, missing file or unreadable frame fails the check.
+    let problems = report.problems() + unreadable.len();
+    if problems > 0 {
+        bail!(
+            "{problems} problems in {} as {} (listed above)",
+            a.root.display(),
+            a.format
+        );
     }
     Ok(())
+}
+
+/// `count` frame indices spread evenly over `0..len`, first and last included (all of them when `count ≥ len`).
+fn spread(len: usize, count: usize) -> Vec<usize> {
+    match (len, count) {
+        (0, _) | (_, 0) => Vec::new(),
+        (_, 1) => vec![0],
+        _ if count >= len => (0..len).collect(),
+        _ => (0..count).map(|k| k * (len - 1) / (count - 1)).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::spread;
+
+    #[test]
+    fn spread_covers_first_and_last_frames() {
+        assert_eq!(spread(10, 2), vec![0, 9]);
+        assert_eq!(spread(10, 4), vec![0, 3, 6, 9]);
+        assert_eq!(spread(3, 5), vec![0, 1, 2]);
+        assert_eq!(spread(1, 2), vec![0]);
+        assert!(spread(0, 3).is_empty() && spread(5, 0).is_empty());
+    }
 }

@@ -11,8 +11,10 @@ use dcpt_eval::measures::BoxXywh;
 use dcpt_eval::plots::write_plots;
 use dcpt_eval::results::{format_boxes, write_atomic, ResultDir};
 use dcpt_eval::tracker::{load_frame, run_benchmark, track_frames, Progress};
+use dcpt_eval::manifest::MANIFEST_FILE;
 use dcpt_eval::{
-    score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, Report, Tracker,
+    score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, EvalManifest,
+    FolderState, Report, Tracker,
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -32,9 +34,14 @@ pub struct EvalArgs {
     /// Model/tracker config (TOML); the paper's DCPT-B/256 when omitted.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Tracker name: the results sub-folder and the name in tables and plots (default: the weights file stem).
+    /// Tracker name: the results sub-folder and the name in tables and plots (default: the weights file stem, or
+    /// the run folder's name for a run's `weights.safetensors`).
     #[arg(long)]
     pub name: Option<String>,
+    /// When <out>/<name> holds results of other weights, configuration, benchmark or precision, delete them and
+    /// track again (without it, such a folder is refused).
+    #[arg(long)]
+    pub retrack: bool,
     /// Results folder; this run writes <out>/<name>/<seq>.txt and <seq>_time.txt.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
@@ -176,21 +183,108 @@ fn print_and_write_report(
     Ok(())
 }
 
+/// The default tracker name for a weights file: its stem, except for the generic `weights.safetensors` that every
+/// training run writes, where the run folder names the tracker (`runs/prompt/weights.safetensors` → `prompt`,
+/// `runs/prompt/checkpoints/step-00000468/weights.safetensors` → `prompt-step-00000468`).
+pub fn default_tracker_name(weights: &Path) -> Option<String> {
+    let stem = weights
+        .file_stem()?
+        .to_string_lossy()
+        .trim_end_matches(".pth")
+        .to_string();
+    if stem != "weights" {
+        return Some(stem);
+    }
+    let dir = weights.parent().filter(|p| !p.as_os_str().is_empty())?;
+    let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned());
+    let folder = name(&dir)?;
+    let run = dir
+        .parent()
+        .filter(|checkpoints| name(checkpoints).as_deref() == Some("checkpoints"))
+        .and_then(|checkpoints| checkpoints.parent())
+        .and_then(name);
+    Some(match run {
+        Some(run) if folder.starts_with("step-") => format!("{run}-{folder}"),
+        _ => folder,
+    })
+}
+
+/// Decide whether `out` may be written by the run `manifest` describes: resume a match, start an empty folder,
+/// refuse (or with `retrack`, clear) a folder of other results.
+fn prepare_result_dir(
+    out: &ResultDir,
+    manifest: &EvalManifest,
+    retrack: bool,
+) -> anyhow::Result<()> {
+    let refuse = |what: String| -> anyhow::Result<()> {
+        bail!(
+            "{} holds {what}; its results would be mixed with this run's. Evaluate under another --name (or \
+             --out), or pass --retrack to delete those results and track again",
+            out.dir.display()
+        )
+    };
+    match out.folder_state(manifest)? {
+        FolderState::Empty => {}
+        FolderState::Matches => return Ok(()),
+        FolderState::Differs(diff) if !retrack => {
+            return refuse(format!(
+                "results of another run (differs in: {})",
+                diff.join("; ")
+            ))
+        }
+        FolderState::Unknown { result_files } if !retrack => {
+            return refuse(format!(
+                "{result_files} result files without a {MANIFEST_FILE}, so nothing says what made them"
+            ))
+        }
+        FolderState::Differs(_) | FolderState::Unknown { .. } => {
+            let removed = out.clear_results()?;
+            eprintln!(
+                "--retrack: removed {removed} files of another run from {}",
+                out.dir.display()
+            );
+        }
+    }
+    out.write_manifest(manifest)?;
+    Ok(())
+}
+
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let kind: BenchmarkKind = args.bench.parse()?;
     let mut bench = Benchmark::open(kind, &args.data_root, true)?;
     if !args.sequences.is_empty() {
         bench.select(&args.sequences)?;
     }
+    if !bench.unannotated.is_empty() {
+        eprintln!(
+            "{} frame folder(s) in {} have no annotation file in {} and are not evaluated: {}",
+            bench.unannotated.len(),
+            bench
+                .frames_parent
+                .as_deref()
+                .unwrap_or(&bench.base)
+                .display(),
+            bench.anno_dir.display(),
+            bench.unannotated.join(", ")
+        );
+    }
     let name = match &args.name {
         Some(n) => n.clone(),
-        None => args
-            .weights
-            .file_stem()
-            .map(|s| s.to_string_lossy().trim_end_matches(".pth").to_string())
+        None => default_tracker_name(&args.weights)
             .context("--weights has no file name; pass --name")?,
     };
+    let cfg = load_config(args.config.as_deref())?;
     let out = ResultDir::new(args.out.join(&name));
+    let manifest = EvalManifest::new(
+        kind.id(),
+        &args.weights,
+        serde_json::json!({ "model": cfg.model, "tracker": cfg.tracker }),
+        "f32",
+        &args.device,
+        &args.data_root,
+    )?;
+    prepare_result_dir(&out, &manifest, args.retrack)?;
     let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
@@ -205,9 +299,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let summary = run_benchmark(&mut tracker, &bench, &out, |event| match event {
         Progress::Skipped { sequence } => {
             if !quiet {
-                eprintln!("{sequence:>14} done already, skipped");
+                eprintln!("{sequence:>14} done already (same weights and config), skipped");
             }
         }
+        Progress::Note { sequence, message } => eprintln!("{sequence:>14} note: {message}"),
         Progress::Started { sequence, frames } => {
             bar = Some(frame_bar(quiet, frames, sequence.to_string()))
         }

@@ -14,6 +14,7 @@ use dcpt_train::{
 };
 
 use super::common::{device, load_config};
+use super::Interrupted;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum StageArg {
@@ -106,7 +107,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             .unwrap_or(2)
     });
 
-    let (mut trainer, data) = match &a.resume {
+    let (trainer, data) = match &a.resume {
         Some(run_dir) => {
             if a.samples_per_epoch.is_some()
                 || a.batch_size.is_some()
@@ -119,8 +120,6 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
                      --device, --workers and the output options may be given"
                 );
             }
-            let trainer = Trainer::resume(run_dir, device, a.epochs)
-                .with_context(|| format!("resuming {}", run_dir.display()))?;
             let recorded = &read_run_info(run_dir)?.data;
             let data = if a.data.is_empty() {
                 recorded.clone()
@@ -132,7 +131,17 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             } else {
                 a.data.clone()
             };
-            (trainer, data)
+            let trainer = Trainer::resume(run_dir, device, a.epochs)
+                .with_context(|| format!("resuming {}", run_dir.display()))?;
+            let origin = run_dir.join("config.toml").display().to_string();
+            let source = open_data(
+                &data,
+                trainer.config(),
+                trainer.train_config(),
+                workers,
+                &origin,
+            )?;
+            (trainer, source)
         }
         None => {
             let stage: Stage = a.stage.context("--stage is required")?.into();
@@ -166,22 +175,21 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             if a.data.is_empty() {
                 bail!("no training data: pass at least one --data FORMAT=DIR[:RATIO]");
             }
+            // The data is opened before the run folder exists: a bad --data, a zero ratio or unreadable labels
+            // leave nothing behind.
+            let source = open_data(&a.data, &config, &recipe, workers, &origin)?;
             let trainer =
                 Trainer::create(&out, &config, recipe, stage, init, device, a.data.clone())?;
-            (trainer, a.data.clone())
+            (trainer, source)
         }
     };
-
-    let specs: Vec<DataSpec> = data.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
-    let origin = trainer.run_dir().join("config.toml").display().to_string();
-    let mut source = LoaderSource::new(
-        &specs,
-        trainer.config(),
-        trainer.train_config(),
-        workers,
-        &origin,
-    )
-    .context("opening the training data")?;
+    let (mut trainer, mut source) = (trainer, data);
+    if progress != ProgressMode::Quiet {
+        for line in source.skip_lines() {
+            eprintln!("{line}");
+        }
+    }
+    trainer.record_skips(source.data_report())?;
     trainer.set_progress(progress);
     trainer.set_stop_flag(install_stop_handler()?);
 
@@ -208,7 +216,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let summary = trainer.run(&mut source, a.max_steps)?;
+    let summary = trainer.run(&mut source, a.max_steps);
+    // Whatever the outcome, run.json says what was skipped and redrawn up to here.
+    trainer.record_skips(source.data_report())?;
+    let summary = summary?;
     if progress != ProgressMode::Quiet {
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "-".into());
         eprintln!(
@@ -223,15 +234,33 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         RunOutcome::Finished { weights } => println!("{}", weights.display()),
         RunOutcome::Interrupted { checkpoint } => {
             println!("{}", checkpoint.join("weights.safetensors").display());
+            let message = format!(
+                "stopped after writing checkpoint {}; continue with: dcpt train --resume {}",
+                checkpoint.display(),
+                trainer.run_dir().display()
+            );
+            // A budget (--max-steps) reached is a normal end; Ctrl-C ends with the shell's SIGINT status.
+            if trainer.stop_requested() {
+                return Err(Interrupted(message).into());
+            }
             if progress != ProgressMode::Quiet {
-                eprintln!(
-                    "stopped; continue with: dcpt train --resume {}",
-                    trainer.run_dir().display()
-                );
+                eprintln!("{message}");
             }
         }
     }
     Ok(())
+}
+
+fn open_data(
+    data: &[String],
+    config: &dcpt_model::DcptConfig,
+    recipe: &TrainConfig,
+    workers: usize,
+    origin: &str,
+) -> anyhow::Result<LoaderSource> {
+    let specs: Vec<DataSpec> = data.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
+    LoaderSource::new(&specs, config, recipe, workers, origin)
+        .context("opening the training data")
 }
 
 fn initialisation(a: &TrainArgs, stage: Stage) -> anyhow::Result<Initialisation> {

@@ -111,6 +111,9 @@ pub struct LoadReport {
     pub examples: Vec<String>,
 }
 
+/// Skip reasons that are rules of a format, not damage (BDD100K-Night boxes too small to track, SPEC §8).
+pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side"];
+
 const MAX_EXAMPLES: usize = 40;
 const EXAMPLES_PER_REASON: usize = 3;
 
@@ -136,6 +139,16 @@ impl LoadReport {
 
     pub fn total_skipped(&self) -> usize {
         self.skips.values().sum()
+    }
+
+    /// Skips that point at damaged or incomplete data, i.e. all but those the format's own rules make
+    /// ([`BY_DESIGN_SKIPS`]).
+    pub fn problems(&self) -> usize {
+        self.skips
+            .iter()
+            .filter(|(reason, _)| !BY_DESIGN_SKIPS.contains(&reason.as_str()))
+            .map(|(_, n)| n)
+            .sum()
     }
 }
 
@@ -219,6 +232,8 @@ pub const FORMATS: &[&str] = &[
     "uavdark135",
     "darktrack2021",
     "nat2021",
+    "nat2021l",
+    "uav123",
     "otb",
 ];
 
@@ -238,8 +253,8 @@ pub fn dataset_from_spec(
         "trackingnet" => load_trackingnet(root, split)?,
         "exdark" => load_exdark(root)?,
         "shift-night" | "shift" => load_shift_night(root, split)?,
-        "uavdark135" | "darktrack2021" | "nat2021" | "nat2021-l" | "otb" => {
-            load_otb_benchmark(root, format)?
+        other if other.parse::<crate::benchmarks::BenchmarkKind>().is_ok() => {
+            load_otb_benchmark(root, other.parse()?)?
         }
         other => {
             return Err(DataError::Config(format!(
@@ -253,16 +268,9 @@ pub fn dataset_from_spec(
 
 // ---- helpers shared by the loaders ----
 
+/// Frames are read by the workspace's one strict image reader ([`crate::image_io::read_rgb`]).
 pub(crate) fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
-    let reader = reader
-        .with_guessed_format()
-        .map_err(|e| DataError::io(path, e))?;
-    let img = reader.decode().map_err(|e| DataError::Image {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    Ok(img.to_rgb8())
+    crate::image_io::read_rgb(path)
 }
 
 pub(crate) fn read_text(path: &Path) -> Result<String> {
@@ -280,14 +288,15 @@ pub(crate) fn require_dir(path: &Path, what: &str) -> Result<()> {
     }
 }
 
-/// Splits one annotation row on commas, tabs or spaces.
+/// Splits one annotation row on commas, semicolons, tabs or spaces (any mix).
 pub(crate) fn fields(line: &str) -> impl Iterator<Item = &str> {
-    line.split(|c: char| c == ',' || c.is_whitespace())
+    line.split(|c: char| c == ',' || c == ';' || c.is_whitespace())
         .filter(|s| !s.is_empty())
 }
 
-/// One `x,y,w,h` row; `Err` carries what is wrong with it.
-pub(crate) fn parse_box(line: &str) -> std::result::Result<[f64; 4], String> {
+/// One `x,y,w,h` row (the one box parser of the workspace: annotations and tracker results); `nan` reads as NaN.
+/// `Err` carries what is wrong with it.
+pub fn parse_box(line: &str) -> std::result::Result<[f64; 4], String> {
     let vals: Vec<&str> = fields(line).collect();
     if vals.len() != 4 {
         return Err(format!(
@@ -309,8 +318,30 @@ pub(crate) fn box_is_valid(b: &[f64; 4]) -> bool {
     b.iter().all(|v| v.is_finite()) && b[2] > 0.0 && b[3] > 0.0
 }
 
-/// Reads a per-frame box file. Rows that do not parse, and rows with NaN or non-positive sizes, become invisible
-/// frames (the former counted as skips); trailing empty lines are ignored. `None` marks a row left out.
+/// Parses a whole box file strictly: every non-blank line must be a row (error with file and line otherwise);
+/// NaN rows are kept as NaN. An empty file is an error. `path` only names the file in errors.
+pub fn parse_box_rows(text: &str, path: &Path) -> Result<Vec<[f64; 4]>> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut boxes = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        boxes.push(parse_box(line).map_err(|m| DataError::parse(path, i + 1, m))?);
+    }
+    if boxes.is_empty() {
+        return Err(DataError::format(path, "no boxes in file (empty)"));
+    }
+    Ok(boxes)
+}
+
+/// [`parse_box_rows`] on a file.
+pub fn read_box_rows(path: &Path) -> Result<Vec<[f64; 4]>> {
+    parse_box_rows(&read_text(path)?, path)
+}
+
+/// Reads a per-frame box file of a training dataset. Rows that do not parse, and rows with NaN or non-positive
+/// sizes, become invisible frames, counted as skips (except `0,0,0,0`-style absent markers); trailing empty lines are ignored. `None` marks a row left out.
 pub(crate) fn read_box_file(path: &Path, report: &mut LoadReport) -> Result<Vec<Option<[f64; 4]>>> {
     let text = read_text(path)?;
     let mut lines: Vec<&str> = text.lines().collect();
@@ -322,8 +353,10 @@ pub(crate) fn read_box_file(path: &Path, report: &mut LoadReport) -> Result<Vec<
         match parse_box(line) {
             Ok(b) if box_is_valid(&b) => out.push(Some(b)),
             Ok(b) => {
+                // A 0×0 box is how these formats mark an absent target; anything else invalid (NaN, negative) is
+                // a damaged row.
                 let absent_marker = b.iter().all(|v| v.is_finite()) && b[2] == 0.0 && b[3] == 0.0;
-                if !absent_marker && !b.iter().all(|v| v.is_nan()) {
+                if !absent_marker {
                     report.skip("NaN or negative box", || {
                         format!("{}:{}: {b:?}", path.display(), i + 1)
                     });

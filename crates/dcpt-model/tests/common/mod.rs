@@ -3,20 +3,6 @@ use std::path::PathBuf;
 
 use dcpt_model::DcptConfig;
 
-/// `../shared/reference`, beside the repository root.
-pub fn reference_dir() -> PathBuf {
-    let dir = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/reference"
-    ));
-    assert!(
-        dir.join("README.md").exists(),
-        "reference vectors not found at {} (the shared/ folder must sit beside the repository)",
-        dir.display()
-    );
-    dir
-}
-
 pub fn config(name: &str) -> DcptConfig {
     let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs")).join(name);
     DcptConfig::from_toml_file(&path).unwrap_or_else(|e| panic!("{e}"))

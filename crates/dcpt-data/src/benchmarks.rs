@@ -1,0 +1,622 @@
+//! Benchmark datasets as they ship (SPEC §8): OTB-style folders of frame directories plus one annotation text
+//! file per sequence. The layout under a root is discovered; when none fits, the error lists every place tried.
+//!
+//! This is the one reader of these layouts: `dcpt data check` and training read benchmarks through
+//! [`crate::datasets::load_otb_benchmark`], which is built on it, and `dcpt eval`/`dcpt score` use it directly.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use crate::datasets::read_box_rows;
+use crate::error::{DataError, Result};
+
+/// An axis-aligned box `[x, y, w, h]` in pixels, top-left corner first.
+pub type BoxXywh = [f64; 4];
+
+/// The benchmarks `dcpt eval` and `dcpt score` know.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BenchmarkKind {
+    UavDark135,
+    DarkTrack2021,
+    Nat2021,
+    Nat2021L,
+    Uav123,
+    /// Any folder of `<seq>` frame directories plus `anno/<seq>.txt`.
+    Otb,
+}
+
+impl BenchmarkKind {
+    pub const ALL: [BenchmarkKind; 6] = [
+        BenchmarkKind::UavDark135,
+        BenchmarkKind::DarkTrack2021,
+        BenchmarkKind::Nat2021,
+        BenchmarkKind::Nat2021L,
+        BenchmarkKind::Uav123,
+        BenchmarkKind::Otb,
+    ];
+
+    /// The command-line name.
+    pub fn id(&self) -> &'static str {
+        match self {
+            Self::UavDark135 => "uavdark135",
+            Self::DarkTrack2021 => "darktrack2021",
+            Self::Nat2021 => "nat2021",
+            Self::Nat2021L => "nat2021l",
+            Self::Uav123 => "uav123",
+            Self::Otb => "otb",
+        }
+    }
+
+    /// The name the benchmark papers use (plot titles, tables).
+    pub fn title(&self) -> &'static str {
+        match self {
+            Self::UavDark135 => "UAVDark135",
+            Self::DarkTrack2021 => "DarkTrack2021",
+            Self::Nat2021 => "NAT2021",
+            Self::Nat2021L => "NAT2021-L",
+            Self::Uav123 => "UAV123",
+            Self::Otb => "OTB-style benchmark",
+        }
+    }
+
+    /// Scored with pytracking's `uav` rules (every benchmark here but the generic OTB-style one).
+    pub fn is_uav_kind(&self) -> bool {
+        !matches!(self, Self::Otb)
+    }
+
+    /// Folder names the release may be unpacked under, tried below the given root.
+    fn release_dirs(&self) -> &'static [&'static str] {
+        match self {
+            Self::UavDark135 => &["UAVDark135"],
+            Self::DarkTrack2021 => &["DarkTrack2021"],
+            Self::Nat2021 => &["NAT2021", "test", "NAT2021/test"],
+            Self::Nat2021L => &["NAT2021L", "NAT2021-L", "NAT2021_L", "test_L"],
+            Self::Uav123 => &["UAV123", "Dataset_UAV123/UAV123"],
+            Self::Otb => &[],
+        }
+    }
+
+    fn anno_dirs(&self) -> &'static [&'static str] {
+        match self {
+            Self::Uav123 => &["anno/UAV123", "anno"],
+            _ => &["anno", "anno_revise", "annotations"],
+        }
+    }
+
+    /// Frame-folder parents relative to the release base; "" is the base itself (sequence folders beside anno/).
+    fn frame_dirs(&self) -> &'static [&'static str] {
+        match self {
+            Self::Uav123 => &["data_seq/UAV123", "data_seq"],
+            Self::Otb => &["", "data_seq", "sequences"],
+            _ => &["data_seq", "sequences", ""],
+        }
+    }
+}
+
+impl FromStr for BenchmarkKind {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self> {
+        let key: String = s
+            .chars()
+            .filter(|c| c.is_ascii_alphanumeric())
+            .collect::<String>()
+            .to_ascii_lowercase();
+        Self::ALL
+            .into_iter()
+            .find(|k| k.id() == key)
+            .ok_or_else(|| {
+                DataError::Benchmark(format!(
+                    "unknown benchmark {s:?}; known: {}",
+                    Self::ALL
+                        .iter()
+                        .map(|k| k.id())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ))
+            })
+    }
+}
+
+impl std::fmt::Display for BenchmarkKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.id())
+    }
+}
+
+/// One sequence of a benchmark, before its files are read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SequenceInfo {
+    pub name: String,
+    pub anno_path: PathBuf,
+    /// The folder holding the frames, when known.
+    pub frames_dir: Option<PathBuf>,
+    /// 1-based inclusive frame range inside `frames_dir` (UAV123 sub-sequences share one folder).
+    pub frame_range: Option<(usize, usize)>,
+}
+
+/// Per-sequence attribute flags (e.g. illumination variation), for per-attribute plots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attributes {
+    pub dir: PathBuf,
+    pub names: Vec<String>,
+    pub flags: BTreeMap<String, Vec<bool>>,
+}
+
+/// A benchmark found on disk.
+#[derive(Debug, Clone)]
+pub struct Benchmark {
+    pub kind: BenchmarkKind,
+    pub root: PathBuf,
+    /// The folder the layout was found in (the root or a release folder below it).
+    pub base: PathBuf,
+    pub anno_dir: PathBuf,
+    /// Parent of the sequence frame folders; `None` when opened without frames.
+    pub frames_parent: Option<PathBuf>,
+    pub sequences: Vec<SequenceInfo>,
+    /// Folders of frames beside the sequences that have no annotation file: not evaluated, and reported.
+    pub unannotated: Vec<String>,
+    pub attributes: Option<Attributes>,
+}
+
+fn is_image(p: &Path) -> bool {
+    matches!(
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
+        Some("jpg" | "jpeg" | "png")
+    )
+}
+
+/// Image files of a folder in frame order: numeric names by value (so `2.jpg` precedes `10.jpg`), others by name.
+pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
+    let mut frames = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| DataError::io(dir, e))?.path();
+        if path.is_file() && is_image(&path) {
+            frames.push(path);
+        }
+    }
+    frames.sort_by_cached_key(|p| {
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let number = if !stem.is_empty() && stem.bytes().all(|b| b.is_ascii_digit()) {
+            stem.parse::<u128>().unwrap_or(u128::MAX)
+        } else {
+            u128::MAX
+        };
+        (number, p.file_name().map(|n| n.to_os_string()))
+    });
+    Ok(frames)
+}
+
+fn annotation_files(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
+        let path = entry.map_err(|e| DataError::io(dir, e))?.path();
+        if path.is_file() && path.extension().and_then(|e| e.to_str()) == Some("txt") {
+            if let Some(stem) = path.file_stem().and_then(|s| s.to_str()) {
+                out.push((stem.to_string(), path.clone()));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The frame folder of a sequence: `<parent>/<seq>/img/` (OTB) or `<parent>/<seq>/`.
+fn sequence_frame_dir(parent: &Path, seq: &str) -> Option<PathBuf> {
+    let dir = parent.join(seq);
+    let img = dir.join("img");
+    if img.is_dir() {
+        Some(img)
+    } else if dir.is_dir() {
+        Some(dir)
+    } else {
+        None
+    }
+}
+
+/// Sub-folders of `parent` that hold frames (directly or in `img/`) but are no annotated sequence, sorted.
+fn unannotated_frame_folders(parent: &Path, sequences: &[SequenceInfo]) -> Vec<String> {
+    let has_frames = |dir: &Path| {
+        std::fs::read_dir(dir).is_ok_and(|rd| rd.flatten().any(|e| is_image(&e.path())))
+    };
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut out: Vec<String> = entries
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .filter_map(|e| e.file_name().to_str().map(str::to_string))
+        .filter(|name| !sequences.iter().any(|s| &s.name == name))
+        .filter(|name| {
+            let dir = parent.join(name);
+            has_frames(&dir) || has_frames(&dir.join("img"))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// UAV123 sub-sequences: name → (frame folder, first frame, last frame), 1-based inclusive.
+pub type Uav123Ranges = BTreeMap<String, (String, usize, usize)>;
+
+/// UAV123 frame ranges from the toolkit's `configSeqs.m`: entries with `'name','bird1_1'`, `'path',...'bird1\'`,
+/// `'startFrame',1,'endFrame',253`.
+pub fn parse_uav123_config(text: &str, path: &Path) -> Result<Uav123Ranges> {
+    fn quoted_after<'a>(line: &'a str, key: &str) -> Option<&'a str> {
+        let at = line.find(&format!("'{key}'"))? + key.len() + 2;
+        let rest = &line[at..];
+        let start = rest.find('\'')? + 1;
+        let end = rest[start..].find('\'')? + start;
+        Some(&rest[start..end])
+    }
+    fn number_after(line: &str, key: &str) -> Option<usize> {
+        let at = line.find(&format!("'{key}'"))? + key.len() + 2;
+        let rest = line[at..].trim_start_matches([',', ' ']);
+        let digits: String = rest.chars().take_while(|c| c.is_ascii_digit()).collect();
+        digits.parse().ok()
+    }
+    let mut out = BTreeMap::new();
+    for (i, line) in text.lines().enumerate() {
+        if !line.contains("'startFrame'") {
+            continue;
+        }
+        let bad = |what: &str| {
+            DataError::parse(
+                path,
+                i + 1,
+                format!("UAV123 sequence entry without a readable {what}"),
+            )
+        };
+        let name = quoted_after(line, "name")
+            .ok_or_else(|| bad("'name'"))?
+            .to_string();
+        let start = number_after(line, "startFrame").ok_or_else(|| bad("'startFrame'"))?;
+        let end = number_after(line, "endFrame").ok_or_else(|| bad("'endFrame'"))?;
+        if start == 0 || end < start {
+            return Err(bad("frame range (1-based, start ≤ end)"));
+        }
+        // The folder is the path's last component; the path may be written with either slash.
+        let folder = line
+            .find("'path'")
+            .and_then(|at| {
+                let rest = &line[at + 6..];
+                let stop = rest.find("'startFrame'").unwrap_or(rest.len());
+                rest[..stop]
+                    .split(['\\', '/', '\'', '[', ']', ' ', ','])
+                    .rfind(|s| !s.is_empty() && !s.starts_with("seq") && !s.contains(".."))
+                    .map(str::to_string)
+            })
+            .unwrap_or_else(|| name.clone());
+        out.insert(name, (folder, start, end));
+    }
+    Ok(out)
+}
+
+impl Benchmark {
+    /// Find the benchmark under `root`. With `need_frames`, every sequence must have its frame folder (tracking);
+    /// without, only annotations are read (scoring).
+    pub fn open(kind: BenchmarkKind, root: &Path, need_frames: bool) -> Result<Self> {
+        if !root.is_dir() {
+            return Err(DataError::Benchmark(format!(
+                "benchmark root {} is not a directory",
+                root.display()
+            )));
+        }
+        let mut bases = vec![root.to_path_buf()];
+        bases.extend(
+            kind.release_dirs()
+                .iter()
+                .map(|d| root.join(d))
+                .filter(|p| p.is_dir()),
+        );
+        let mut looked_for = Vec::new();
+        for base in &bases {
+            for anno_rel in kind.anno_dirs() {
+                let anno_dir = base.join(anno_rel);
+                let annos = if anno_dir.is_dir() {
+                    annotation_files(&anno_dir)?
+                } else {
+                    Vec::new()
+                };
+                if annos.is_empty() {
+                    looked_for.push(format!("{}/<seq>.txt", anno_dir.display()));
+                    continue;
+                }
+                if !need_frames {
+                    return Ok(Self::assemble(
+                        kind, root, base, anno_dir, None, annos, None,
+                    ));
+                }
+                for frames_rel in kind.frame_dirs() {
+                    let parent = if frames_rel.is_empty() {
+                        base.clone()
+                    } else {
+                        base.join(frames_rel)
+                    };
+                    let found = annos
+                        .iter()
+                        .filter(|(s, _)| sequence_frame_dir(&parent, s).is_some())
+                        .count();
+                    let ranges = if kind == BenchmarkKind::Uav123 {
+                        Self::uav123_ranges(base, root)?
+                    } else {
+                        None
+                    };
+                    if found > 0 || (ranges.is_some() && parent.is_dir()) {
+                        return Ok(Self::assemble(
+                            kind,
+                            root,
+                            base,
+                            anno_dir,
+                            Some(parent),
+                            annos,
+                            ranges,
+                        ));
+                    }
+                    looked_for.push(format!(
+                        "{}/<seq>/ (frames) beside {}/<seq>.txt",
+                        parent.display(),
+                        anno_dir.display()
+                    ));
+                }
+            }
+        }
+        Err(DataError::Layout {
+            benchmark: kind.title().to_string(),
+            root: root.to_path_buf(),
+            looked_for,
+        })
+    }
+
+    fn uav123_ranges(base: &Path, root: &Path) -> Result<Option<Uav123Ranges>> {
+        for dir in [base, root] {
+            let p = dir.join("configSeqs.m");
+            if p.is_file() {
+                let text = std::fs::read_to_string(&p).map_err(|e| DataError::io(&p, e))?;
+                return parse_uav123_config(&text, &p).map(Some);
+            }
+        }
+        Ok(None)
+    }
+
+    fn assemble(
+        kind: BenchmarkKind,
+        root: &Path,
+        base: &Path,
+        anno_dir: PathBuf,
+        frames_parent: Option<PathBuf>,
+        annos: Vec<(String, PathBuf)>,
+        ranges: Option<Uav123Ranges>,
+    ) -> Self {
+        let sequences: Vec<SequenceInfo> = annos
+            .into_iter()
+            .map(|(name, anno_path)| {
+                let (frames_dir, frame_range) = match &frames_parent {
+                    None => (None, None),
+                    Some(parent) => match ranges.as_ref().and_then(|r| r.get(&name)) {
+                        Some((folder, start, end)) => {
+                            (sequence_frame_dir(parent, folder), Some((*start, *end)))
+                        }
+                        None => (sequence_frame_dir(parent, &name), None),
+                    },
+                };
+                SequenceInfo {
+                    name,
+                    anno_path,
+                    frames_dir,
+                    frame_range,
+                }
+            })
+            .collect();
+        let unannotated = match (&frames_parent, &ranges) {
+            (Some(parent), None) => unannotated_frame_folders(parent, &sequences),
+            _ => Vec::new(),
+        };
+        let attributes = Self::find_attributes(kind, base, &anno_dir);
+        Self {
+            kind,
+            root: root.to_path_buf(),
+            base: base.to_path_buf(),
+            anno_dir,
+            frames_parent,
+            sequences,
+            unannotated,
+            attributes,
+        }
+    }
+
+    /// Attribute flags: `<seq>.txt` with one line of 0/1 values in `att/` (beside or inside the annotation folder),
+    /// names from a `names.txt` there (one per line or comma separated), or UAV123's twelve.
+    fn find_attributes(kind: BenchmarkKind, base: &Path, anno_dir: &Path) -> Option<Attributes> {
+        let candidates = [
+            anno_dir.join("att"),
+            base.join("att"),
+            base.join("attr"),
+            base.join("attributes"),
+        ];
+        let dir = candidates.into_iter().find(|d| d.is_dir())?;
+        let names_path = dir.join("names.txt");
+        let names: Vec<String> = if let Ok(text) = std::fs::read_to_string(&names_path) {
+            text.split([',', '\n'])
+                .map(|s| s.trim().to_string())
+                .filter(|s| !s.is_empty())
+                .collect()
+        } else if kind == BenchmarkKind::Uav123 {
+            UAV123_ATTRIBUTES.iter().map(|s| s.to_string()).collect()
+        } else {
+            Vec::new()
+        };
+        let mut flags = BTreeMap::new();
+        let entries = std::fs::read_dir(&dir).ok()?;
+        for entry in entries.flatten() {
+            let p = entry.path();
+            let Some(stem) = p.file_stem().and_then(|s| s.to_str()) else {
+                continue;
+            };
+            if stem == "names" || p.extension().and_then(|e| e.to_str()) != Some("txt") {
+                continue;
+            }
+            let Ok(text) = std::fs::read_to_string(&p) else {
+                continue;
+            };
+            let values: Option<Vec<bool>> = text
+                .split(|c: char| c == ',' || c.is_whitespace())
+                .filter(|s| !s.is_empty())
+                .map(|s| match s {
+                    "0" => Some(false),
+                    "1" => Some(true),
+                    _ => None,
+                })
+                .collect();
+            if let Some(v) = values {
+                flags.insert(stem.to_string(), v);
+            }
+        }
+        if flags.is_empty() {
+            return None;
+        }
+        let width = flags.values().map(Vec::len).max().unwrap_or(0);
+        let names = if names.len() == width {
+            names
+        } else {
+            (1..=width).map(|i| format!("attribute {i}")).collect()
+        };
+        Some(Attributes { dir, names, flags })
+    }
+
+    /// Keep only the named sequences, in the order given, each once (`a,b,b` is `a,b`); unknown names are an
+    /// error that lists the known ones.
+    pub fn select(&mut self, names: &[String]) -> Result<()> {
+        let mut chosen: Vec<SequenceInfo> = Vec::with_capacity(names.len());
+        for name in names {
+            if chosen.iter().any(|s| &s.name == name) {
+                continue;
+            }
+            match self.sequences.iter().find(|s| &s.name == name) {
+                Some(s) => chosen.push(s.clone()),
+                None => {
+                    let known: Vec<&str> = self
+                        .sequences
+                        .iter()
+                        .take(20)
+                        .map(|s| s.name.as_str())
+                        .collect();
+                    let more = if self.sequences.len() > 20 {
+                        ", ..."
+                    } else {
+                        ""
+                    };
+                    return Err(DataError::Benchmark(format!(
+                        "sequence {name:?} is not in {} at {} (has {} sequences: {}{more})",
+                        self.kind.title(),
+                        self.anno_dir.display(),
+                        self.sequences.len(),
+                        known.join(", ")
+                    )));
+                }
+            }
+        }
+        self.sequences = chosen;
+        Ok(())
+    }
+
+    /// The ground truth of a sequence; sequences need at least one row and a positive first box.
+    pub fn annotation(&self, seq: &SequenceInfo) -> Result<Vec<BoxXywh>> {
+        let anno = read_box_rows(&seq.anno_path)?;
+        let first = anno[0];
+        if !(first[2] > 0.0 && first[3] > 0.0) {
+            return Err(DataError::parse(
+                &seq.anno_path,
+                1,
+                format!("the first box initialises the tracker and needs a positive size, got {first:?}"),
+            ));
+        }
+        Ok(anno)
+    }
+
+    /// The frames of a sequence, one per annotation row; fewer frames than rows is an error.
+    pub fn frames(&self, seq: &SequenceInfo, anno_len: usize) -> Result<Vec<PathBuf>> {
+        self.frames_with_note(seq, anno_len).map(|(frames, _)| frames)
+    }
+
+    /// [`Self::frames`], and when the folder holds more frames than the annotation has rows (those frames are not
+    /// tracked), a note saying so for the user.
+    pub fn frames_with_note(
+        &self,
+        seq: &SequenceInfo,
+        anno_len: usize,
+    ) -> Result<(Vec<PathBuf>, Option<String>)> {
+        let Some(dir) = &seq.frames_dir else {
+            let parent = self.frames_parent.as_deref().unwrap_or(&self.base);
+            return Err(DataError::Benchmark(format!(
+                "frames of sequence {} not found: looked for {}/{}/ (or its img/ folder){}",
+                seq.name,
+                parent.display(),
+                seq.name,
+                if self.kind == BenchmarkKind::Uav123 {
+                    " and a configSeqs.m entry"
+                } else {
+                    ""
+                }
+            )));
+        };
+        let mut frames = list_frames(dir)?;
+        if let Some((start, end)) = seq.frame_range {
+            if end > frames.len() {
+                return Err(DataError::Benchmark(format!(
+                    "sequence {}: frame range {start}..={end} but {} has {} frames",
+                    seq.name,
+                    dir.display(),
+                    frames.len()
+                )));
+            }
+            frames = frames[start - 1..end].to_vec();
+        }
+        if frames.len() < anno_len {
+            return Err(DataError::format(
+                dir,
+                format!(
+                    "{} frames for {} annotation rows in {} (missing frames)",
+                    frames.len(),
+                    anno_len,
+                    seq.anno_path.display()
+                ),
+            ));
+        }
+        let note = (frames.len() > anno_len).then(|| {
+            format!(
+                "{} frames in {} but {anno_len} annotation rows in {}: the last {} frames are not tracked \
+                 (annotation shorter than the frames)",
+                frames.len(),
+                dir.display(),
+                seq.anno_path.display(),
+                frames.len() - anno_len
+            )
+        });
+        frames.truncate(anno_len);
+        Ok((frames, note))
+    }
+}
+
+/// UAV123's attribute order in its `att/<seq>.txt` files.
+pub const UAV123_ATTRIBUTES: [&str; 12] = [
+    "Scale Variation",
+    "Aspect Ratio Change",
+    "Low Resolution",
+    "Fast Motion",
+    "Full Occlusion",
+    "Partial Occlusion",
+    "Out-of-View",
+    "Background Clutter",
+    "Illumination Variation",
+    "Viewpoint Change",
+    "Camera Motion",
+    "Similar Object",
+];
