@@ -12,7 +12,6 @@ fn repo() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
 }
 
-
 fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().expect("run dcpt");
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
@@ -130,4 +129,72 @@ fn convert_then_load_and_errors_name_the_file() {
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(Path::new(&converted).exists());
+}
+
+/// A tiny-config checkpoint of zeros, with `nan_in` (if any) holding a NaN.
+fn tiny_checkpoint(dir: &Path, nan_in: Option<&str>) -> PathBuf {
+    use candle_core::{Device, Tensor};
+    let cfg = dcpt_model::DcptConfig::from_toml_file(&repo().join("configs/tiny.toml")).unwrap();
+    let mut tensors = std::collections::HashMap::new();
+    for s in dcpt_model::checkpoint::expected_tensors(&cfg.model).unwrap() {
+        let t = Tensor::zeros(s.shape.as_slice(), s.dtype, &Device::Cpu).unwrap();
+        let t = if Some(s.name.as_str()) == nan_in {
+            (t + f64::NAN).unwrap()
+        } else {
+            t
+        };
+        tensors.insert(s.name, t);
+    }
+    let path = dir.join(if nan_in.is_some() {
+        "nan.safetensors"
+    } else {
+        "tiny.safetensors"
+    });
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    path
+}
+
+#[test]
+fn failed_conversions_leave_no_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out.safetensors");
+    let junk = tmp.path().join("junk.pth");
+    std::fs::write(&junk, b"not a checkpoint").unwrap();
+    let good = tiny_checkpoint(tmp.path(), None);
+    let nan = tiny_checkpoint(tmp.path(), Some("backbone.norm.bias"));
+    let cases: [(&Path, &str, &str); 3] = [
+        (&junk, "configs/tiny.toml", "junk.pth"),
+        (&good, "configs/dcpt-vitb-256.toml", "has shape"),
+        (&nan, "configs/tiny.toml", "backbone.norm.bias"),
+    ];
+    for (input, config, expect) in cases {
+        let res = dcpt()
+            .args(["convert", "--weights"])
+            .arg(input)
+            .arg("--out")
+            .arg(&out)
+            .arg("--config")
+            .arg(repo().join(config))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(res.status.code(), Some(1), "{stderr}");
+        assert!(stderr.contains(expect), "{expect}: {stderr}");
+        assert!(
+            !out.exists(),
+            "{} left behind for {}",
+            out.display(),
+            input.display()
+        );
+    }
+    run_ok(
+        dcpt()
+            .args(["convert", "--weights"])
+            .arg(&good)
+            .arg("--out")
+            .arg(&out)
+            .arg("--config")
+            .arg(repo().join("configs/tiny.toml")),
+    );
+    assert!(out.exists());
 }

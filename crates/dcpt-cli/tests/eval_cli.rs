@@ -29,7 +29,8 @@ fn run_ok(cmd: &mut Command) -> String {
 
 /// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
 fn metrics_dir() -> Option<PathBuf> {
-    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
+    dcpt_model::reference_or_skip!("metrics/expected.json")
+        .map(|p| p.parent().unwrap().to_path_buf())
 }
 
 fn repo_root() -> PathBuf {
@@ -250,4 +251,93 @@ fn profile_reports_params_flops_fps() {
         text.contains("parameters:") && text.contains("FLOPs per forward") && text.contains("fps"),
         "{text}"
     );
+}
+
+/// Results are tied to what made them: other weights under the same name are refused (or replaced with
+/// --retrack), a folder without a manifest is refused, the default name of a run's `weights.safetensors` is the
+/// run's folder, `--sequences a,a` counts a once, and frames without annotation or beyond it are reported.
+#[test]
+fn eval_results_are_tied_to_the_weights_that_made_them() {
+    let dir = workdir("manifest");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let (config, weights_a) = tiny_weights(&dir);
+    let cfg = dcpt_model::DcptConfig::from_toml_file(&config).unwrap();
+    let run = dir.join("runs/prompt");
+    std::fs::create_dir_all(&run).unwrap();
+    let (varmap, _) =
+        dcpt_model::checkpoint::fresh_varmap_model_seeded(&cfg.model, &candle_core::Device::Cpu, 7)
+            .unwrap();
+    let weights_b = run.join("weights.safetensors");
+    dcpt_model::checkpoint::save_varmap(&varmap, &weights_b).unwrap();
+    let results = dir.join("results");
+    let eval = |weights: &Path, extra: &[&str]| {
+        let mut cmd = dcpt();
+        cmd.args(["eval", "--bench", "uavdark135", "--quiet", "--data-root"])
+            .arg(&dir)
+            .arg("--weights")
+            .arg(weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(&results)
+            .args(extra);
+        cmd.output().unwrap()
+    };
+    let text = |o: &std::process::Output| {
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        )
+    };
+
+    let first = eval(&weights_a, &["--name", "t"]);
+    assert!(first.status.success(), "{}", text(&first));
+    let other = eval(&weights_b, &["--name", "t"]);
+    let msg = text(&other);
+    assert_eq!(other.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("results of another run")
+            && msg.contains("weights")
+            && msg.contains("--retrack"),
+        "{msg}"
+    );
+    let retracked = eval(&weights_b, &["--name", "t", "--retrack"]);
+    let msg = text(&retracked);
+    assert!(
+        retracked.status.success() && msg.contains("tracked 2 sequences, 0 already done"),
+        "{msg}"
+    );
+    let resumed = eval(&weights_b, &["--name", "t"]);
+    assert!(text(&resumed).contains("tracked 0 sequences, 2 already done"));
+
+    // Results nobody recorded: refused.
+    std::fs::create_dir_all(results.join("old")).unwrap();
+    std::fs::write(results.join("old/night01.txt"), "1,1,1,1\n").unwrap();
+    let msg = text(&eval(&weights_a, &["--name", "old"]));
+    assert!(msg.contains("without a manifest.json"), "{msg}");
+
+    // Default name from the run folder; duplicates in --sequences count once; unannotated and extra frames.
+    std::fs::create_dir_all(bench.join("data_seq/night03")).unwrap();
+    std::fs::copy(
+        bench.join("data_seq/night01/00001.png"),
+        bench.join("data_seq/night03/00001.png"),
+    )
+    .unwrap();
+    std::fs::copy(
+        bench.join("data_seq/night01/00004.png"),
+        bench.join("data_seq/night01/00005.png"),
+    )
+    .unwrap();
+    let named = eval(&weights_b, &["--sequences", "night01,night01"]);
+    let msg = text(&named);
+    assert!(named.status.success(), "{msg}");
+    assert!(results.join("prompt/night01.txt").is_file(), "{msg}");
+    assert!(msg.contains("(1 sequences)"), "{msg}");
+    assert!(
+        msg.contains("have no annotation file") && msg.contains("night03"),
+        "{msg}"
+    );
+    assert!(msg.contains("the last 1 frames are not tracked"), "{msg}");
 }

@@ -543,7 +543,8 @@ impl Benchmark {
 
     /// The frames of a sequence, one per annotation row; fewer frames than rows is an error.
     pub fn frames(&self, seq: &SequenceInfo, anno_len: usize) -> Result<Vec<PathBuf>> {
-        self.frames_with_note(seq, anno_len).map(|(frames, _)| frames)
+        self.frames_with_note(seq, anno_len)
+            .map(|(frames, _)| frames)
     }
 
     /// [`Self::frames`], and when the folder holds more frames than the annotation has rows (those frames are not

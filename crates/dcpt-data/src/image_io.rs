@@ -81,7 +81,9 @@ mod tests {
     use super::*;
 
     fn encoded(format: image::ImageFormat) -> Vec<u8> {
-        let img = RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 4) as u8, (y * 5) as u8, 90]));
+        let img = RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, 90])
+        });
         let mut out = std::io::Cursor::new(Vec::new());
         img.write_to(&mut out, format).unwrap();
         out.into_inner()
@@ -109,7 +111,10 @@ mod tests {
                     panic!("{format:?} cut to {keep} of {} bytes decoded", bytes.len());
                 };
                 let msg = err.to_string();
-                assert!(msg.contains("frames/0007.img") && msg.contains(what), "{msg}");
+                assert!(
+                    msg.contains("frames/0007.img") && msg.contains(what),
+                    "{msg}"
+                );
             }
         }
     }

@@ -11,7 +11,8 @@ fn u8_vec(t: &Tensor) -> Vec<u8> {
 
 #[test]
 fn crop_matches_reference() {
-    let Some(dir) = reference_or_skip!("crop_ref.safetensors").and(reference_or_skip!("coffee.png"))
+    let Some(dir) =
+        reference_or_skip!("crop_ref.safetensors").and(reference_or_skip!("coffee.png"))
     else {
         return;
     };

@@ -182,9 +182,13 @@ impl ResultDir {
         let mut removed = 0;
         let mut files = result_files(self)?;
         files.extend(
-            [self.manifest_path(), self.dir.join("scores.json"), self.dir.join("scores.md")]
-                .into_iter()
-                .filter(|p| p.is_file()),
+            [
+                self.manifest_path(),
+                self.dir.join("scores.json"),
+                self.dir.join("scores.md"),
+            ]
+            .into_iter()
+            .filter(|p| p.is_file()),
         );
         for p in files {
             std::fs::remove_file(&p).map_err(|e| EvalError::io(&p, e))?;

@@ -36,7 +36,10 @@ fn uav_kind_counts_invalid_frames_as_misses_in_success_and_hits_in_precision_ove
     assert_eq!(errors.frames_scored(), 4);
     let c = Curves::from_errors(&errors);
     assert_eq!(c.success[0], 0.5, "2 of 4 frames overlap");
-    assert_eq!(c.precision[0], 1.0, "invalid frames are hits (centre error −1)");
+    assert_eq!(
+        c.precision[0], 1.0,
+        "invalid frames are hits (centre error −1)"
+    );
     assert_eq!(c.norm_precision[0], 1.0);
 }
 
@@ -77,21 +80,41 @@ fn score_notes_invalid_rows_and_padded_or_cut_results() {
     .unwrap();
     std::fs::write(root.join("anno/b.txt"), "10,10,20,20\n10,10,20,20\n").unwrap();
     let out = ResultDir::new(root.join("results/t"));
-    out.write_sequence("a", &[[10.0, 10.0, 20.0, 20.0], [12.0, 10.0, 20.0, 20.0]], &[0.1, 0.1])
-        .unwrap();
+    out.write_sequence(
+        "a",
+        &[[10.0, 10.0, 20.0, 20.0], [12.0, 10.0, 20.0, 20.0]],
+        &[0.1, 0.1],
+    )
+    .unwrap();
     std::fs::write(out.boxes_path("b"), "10,10,20,20\n10,10,20,20\n1,1,1,1\n").unwrap();
     let bench = Benchmark::open(BenchmarkKind::Otb, &root, false).expect("open");
     let report = score_trackers(&bench, std::slice::from_ref(&out)).expect("score NaN rows");
     let t = &report.trackers[0];
-    let notes: Vec<String> = t.notes.iter().map(|n| format!("{}: {}", n.sequence, n.message)).collect();
+    let notes: Vec<String> = t
+        .notes
+        .iter()
+        .map(|n| format!("{}: {}", n.sequence, n.message))
+        .collect();
     let all = notes.join("\n");
-    assert!(all.contains("a: 2 result rows for 4 annotation rows: padded with 2 zero boxes"), "{all}");
-    assert!(all.contains("a: 2 of 4 annotation rows are invalid"), "{all}");
-    assert!(all.contains("b: 3 result rows for 2 annotation rows: cut to 2"), "{all}");
+    assert!(
+        all.contains("a: 2 result rows for 4 annotation rows: padded with 2 zero boxes"),
+        "{all}"
+    );
+    assert!(
+        all.contains("a: 2 of 4 annotation rows are invalid"),
+        "{all}"
+    );
+    assert!(
+        all.contains("b: 3 result rows for 2 annotation rows: cut to 2"),
+        "{all}"
+    );
     // a: frames 0 and 1 are perfect, the padded frames are invalid in the annotation: 2/2 valid frames.
     assert_eq!(t.sequence_curves["a"].success[0], 1.0);
     assert_eq!(t.missing_times, vec!["b".to_string()]);
     let table = report.markdown_table();
-    assert!(table.contains("FPS over 1 of 2 sequences; no _time.txt for b"), "{table}");
+    assert!(
+        table.contains("FPS over 1 of 2 sequences; no _time.txt for b"),
+        "{table}"
+    );
     assert!(table.contains("t / a: 2 result rows"), "{table}");
 }

@@ -10,7 +10,8 @@ const TOL: f64 = 1e-6;
 
 /// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
 fn metrics_dir() -> Option<PathBuf> {
-    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
+    dcpt_model::reference_or_skip!("metrics/expected.json")
+        .map(|p| p.parent().unwrap().to_path_buf())
 }
 
 fn expected(dir: &Path) -> Value {

@@ -3,7 +3,6 @@
 use candle_core::Device;
 use dcpt_eval::{BoxPredictor, DcptPredictor};
 
-
 #[test]
 fn adapter_matches_reference_pred_boxes() {
     let (Some(weights), Some(io_file)) = (
@@ -15,11 +14,8 @@ fn adapter_matches_reference_pred_boxes() {
     let mut cfg = dcpt_model::DcptConfig::paper();
     cfg.model.depth = 2;
     let device = Device::Cpu;
-    let mut predictor =
-        DcptPredictor::load(&cfg, &weights, &device)
-            .expect("load model");
-    let io = candle_core::safetensors::load(io_file, &device)
-        .expect("io");
+    let mut predictor = DcptPredictor::load(&cfg, &weights, &device).expect("load model");
+    let io = candle_core::safetensors::load(io_file, &device).expect("io");
     predictor
         .set_template(&io["input.template"])
         .expect("template");

@@ -7,7 +7,8 @@ use dcpt_eval::{score_trackers, Benchmark, BenchmarkKind, ResultDir};
 
 /// The reference benchmark (`metrics/` in the reference folder), or `None` after reporting the skip.
 fn metrics_dir() -> Option<PathBuf> {
-    dcpt_model::reference_or_skip!("metrics/expected.json").map(|p| p.parent().unwrap().to_path_buf())
+    dcpt_model::reference_or_skip!("metrics/expected.json")
+        .map(|p| p.parent().unwrap().to_path_buf())
 }
 
 /// The reference benchmark's report, or `None` (skip reported) without the reference folder.

@@ -187,7 +187,11 @@ impl DcptConfig {
             path: origin.to_path_buf(),
             message: e.to_string(),
         })?;
-        if let Some(unknown) = cfg.other.keys().find(|k| !Self::TABLES.contains(&k.as_str())) {
+        if let Some(unknown) = cfg
+            .other
+            .keys()
+            .find(|k| !Self::TABLES.contains(&k.as_str()))
+        {
             return Err(ModelError::Config {
                 path: origin.to_path_buf(),
                 message: format!(
@@ -227,13 +231,26 @@ mod tests {
 
     #[test]
     fn misspelt_tables_are_rejected_naming_them() {
-        for bad in ["[modle]\ndepth = 2\n", "[trian]\nepochs = 1\n", "lr = 1.0\n"] {
+        for bad in [
+            "[modle]\ndepth = 2\n",
+            "[trian]\nepochs = 1\n",
+            "lr = 1.0\n",
+        ] {
             let msg = parse(bad).unwrap_err().to_string();
-            assert!(msg.contains("c.toml") && msg.contains("unknown table"), "{bad}: {msg}");
+            assert!(
+                msg.contains("c.toml") && msg.contains("unknown table"),
+                "{bad}: {msg}"
+            );
         }
         let msg = parse("[trian]\n").unwrap_err().to_string();
-        assert!(msg.contains("`trian`") && msg.contains("`[model]`"), "{msg}");
-        parse("[train]\nepochs = 1\n[data]\n[tracker]\ntemplate_factor = 2.0\nsearch_factor = 4.0\n").unwrap();
+        assert!(
+            msg.contains("`trian`") && msg.contains("`[model]`"),
+            "{msg}"
+        );
+        parse(
+            "[train]\nepochs = 1\n[data]\n[tracker]\ntemplate_factor = 2.0\nsearch_factor = 4.0\n",
+        )
+        .unwrap();
     }
 
     #[test]

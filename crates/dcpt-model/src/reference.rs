@@ -99,7 +99,9 @@ mod tests {
     fn missing_file_is_reported_with_the_folder() {
         let path = reference_dir().join("no-such-reference-file.bin");
         let reason = missing_reason(&path).unwrap();
-        assert!(reason.contains("no-such-reference-file.bin") || reason.contains(REFERENCE_DIR_VAR));
+        assert!(
+            reason.contains("no-such-reference-file.bin") || reason.contains(REFERENCE_DIR_VAR)
+        );
         assert!(missing_reason(Path::new(env!("CARGO_MANIFEST_DIR"))).is_none());
     }
 }

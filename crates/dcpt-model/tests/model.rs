@@ -6,9 +6,9 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use common::{config, max_abs_diff};
-use dcpt_model::reference_or_skip;
 use dcpt_model::checkpoint::{expected_tensors, read_tensors, save_tensors};
 use dcpt_model::params::{count_parameters, forward_cost, is_trainable, lr_multiplier};
+use dcpt_model::reference_or_skip;
 use dcpt_model::{load_model, ModelError, Stage};
 
 #[test]

@@ -361,8 +361,9 @@ impl Trainer {
         }
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
         load_varmap_exact(&varmap, &checkpoint.join("weights.safetensors"), &device)?;
-        let mut trainer =
-            Self::assemble(run_dir, config, train, info.stage, device, varmap, state, lock)?;
+        let mut trainer = Self::assemble(
+            run_dir, config, train, info.stage, device, varmap, state, lock,
+        )?;
         trainer
             .optimiser
             .load(&checkpoint.join("optimizer.safetensors"))?;

@@ -72,13 +72,7 @@ fn one_prompt_step_matches_the_reference() {
     let reference = candle_core::safetensors::load(step_file, &device).unwrap();
     let cfg = DcptConfig::from_toml_file(Path::new(CONFIG)).unwrap().model;
     let (varmap, _) = fresh_varmap_model(&cfg, &device).unwrap();
-    load_into_varmap(
-        &cfg,
-        &varmap,
-        &weights_file,
-        MissingKeys::Error,
-    )
-    .unwrap();
+    load_into_varmap(&cfg, &varmap, &weights_file, MissingKeys::Error).unwrap();
 
     let (model, trainable) = build_stage_model(&cfg, &varmap, Stage::Prompt, 0.1, &device).unwrap();
     let actor = Actor::new(model, Stage::Prompt, LossWeights::default());

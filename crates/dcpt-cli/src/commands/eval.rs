@@ -7,11 +7,11 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use dcpt_eval::benchmarks::list_frames;
+use dcpt_eval::manifest::MANIFEST_FILE;
 use dcpt_eval::measures::BoxXywh;
 use dcpt_eval::plots::write_plots;
 use dcpt_eval::results::{format_boxes, write_atomic, ResultDir};
 use dcpt_eval::tracker::{load_frame, run_benchmark, track_frames, Progress};
-use dcpt_eval::manifest::MANIFEST_FILE;
 use dcpt_eval::{
     score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, EvalManifest,
     FolderState, Report, Tracker,
@@ -233,11 +233,9 @@ fn prepare_result_dir(
                 diff.join("; ")
             ))
         }
-        FolderState::Unknown { result_files } if !retrack => {
-            return refuse(format!(
-                "{result_files} result files without a {MANIFEST_FILE}, so nothing says what made them"
-            ))
-        }
+        FolderState::Unknown { result_files } if !retrack => return refuse(format!(
+            "{result_files} result files without a {MANIFEST_FILE}, so nothing says what made them"
+        )),
         FolderState::Differs(_) | FolderState::Unknown { .. } => {
             let removed = out.clear_results()?;
             eprintln!(

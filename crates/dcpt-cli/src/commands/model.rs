@@ -230,6 +230,12 @@ pub struct ConvertArgs {
 }
 
 pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
+    // Every check runs on the input before anything is written, and the write itself is atomic: a failed
+    // conversion leaves no output file behind.
+    if let Some(c) = &args.config {
+        let cfg = load_config(Some(c))?;
+        load_model(&cfg.model, &args.weights, &candle_core::Device::Cpu)?;
+    }
     let n = convert_to_safetensors(&args.weights, &args.out)?;
     let dtypes: std::collections::BTreeSet<String> = read_tensors(&args.out)?
         .values()
@@ -241,8 +247,6 @@ pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     if let Some(c) = &args.config {
-        let cfg = load_config(Some(c))?;
-        load_model(&cfg.model, &args.out, &candle_core::Device::Cpu)?;
         println!("checked: loads into the model of {}", c.display());
     }
     Ok(())

@@ -456,7 +456,9 @@ fn train_step<'a>(
     if weights.exists() {
         return (what, argv, Some("already trained"));
     }
-    if run_dir.exists() {
+    // A folder whose run never reached a checkpoint is started again rather than resumed.
+    let has_checkpoint = dcpt_train::trainer::latest_checkpoint(run_dir).is_ok_and(|c| c.is_some());
+    if run_dir.join("run.json").exists() && has_checkpoint {
         let mut resume = args(&["train", "--resume"]);
         resume.push(s(run_dir));
         resume.push("--log-plain".into());

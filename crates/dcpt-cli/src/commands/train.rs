@@ -259,8 +259,7 @@ fn open_data(
     origin: &str,
 ) -> anyhow::Result<LoaderSource> {
     let specs: Vec<DataSpec> = data.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
-    LoaderSource::new(&specs, config, recipe, workers, origin)
-        .context("opening the training data")
+    LoaderSource::new(&specs, config, recipe, workers, origin).context("opening the training data")
 }
 
 fn initialisation(a: &TrainArgs, stage: Stage) -> anyhow::Result<Initialisation> {

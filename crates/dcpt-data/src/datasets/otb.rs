@@ -13,10 +13,7 @@ pub fn load_otb_benchmark(root: &Path, kind: BenchmarkKind) -> Result<Dataset> {
     let mut report = LoadReport::default();
     for name in &bench.unannotated {
         report.skip("frame folder without annotation file", || {
-            format!(
-                "{name}: no {}/{name}.txt",
-                bench.anno_dir.display()
-            )
+            format!("{name}: no {}/{name}.txt", bench.anno_dir.display())
         });
     }
     let results = bench

@@ -1,0 +1,208 @@
+//! `dcpt data check` and `dcpt train` on damaged input and in awkward situations, run as a user runs them.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn dcpt() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dcpt"))
+}
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn synth_got10k(out: &Path, sequences: &str, frames: &str) {
+    let o = dcpt()
+        .args(["data", "synth", "--format", "got10k", "--out"])
+        .arg(out)
+        .args([
+            "--sequences",
+            sequences,
+            "--frames",
+            frames,
+            "--seed",
+            "5",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+fn check(root: &Path, decode: &str) -> Output {
+    dcpt()
+        .args(["data", "check", "--format", "got10k", "--root"])
+        .arg(root)
+        .args(["--decode", decode])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn data_check_decodes_n_frames_a_sequence_and_fails_on_problems() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("got");
+    synth_got10k(&root, "2", "24");
+    let clean = check(&root, "2");
+    assert!(clean.status.success(), "{}", text(&clean));
+    assert!(
+        text(&clean).contains("decoded      4 of 4 sampled frames"),
+        "{}",
+        text(&clean)
+    );
+
+    // A truncated frame in the middle: the first and last frames do not show it, 24 a sequence do.
+    let frame = root.join("train/GOT-10k_Train_000001/00000012.jpg");
+    let bytes = std::fs::read(&frame).unwrap();
+    std::fs::write(&frame, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(check(&root, "2").status.success());
+    let damaged = check(&root, "24");
+    let msg = text(&damaged);
+    assert_eq!(damaged.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("00000012.jpg") && msg.contains("truncated JPEG") && msg.contains("problems"),
+        "{msg}"
+    );
+    std::fs::write(&frame, &bytes).unwrap();
+
+    // A NaN row is a counted skip, and a problem for the exit status.
+    let gt = root.join("train/GOT-10k_Train_000002/groundtruth.txt");
+    let rows = std::fs::read_to_string(&gt).unwrap();
+    let mut lines: Vec<&str> = rows.lines().collect();
+    lines[3] = "NaN,NaN,NaN,NaN";
+    std::fs::write(&gt, lines.join("\n")).unwrap();
+    let nan = check(&root, "2");
+    let msg = text(&nan);
+    assert_eq!(nan.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("NaN or negative box") && msg.contains("groundtruth.txt:4"),
+        "{msg}"
+    );
+}
+
+fn train(out: &Path, data: &str, extra: &[&str]) -> Command {
+    let mut cmd = dcpt();
+    cmd.args(["train", "--stage", "foundation", "--config"])
+        .arg(repo_root().join("configs/tiny.toml"))
+        .arg("--data")
+        .arg(data)
+        .args(["--from-scratch", "--out"])
+        .arg(out)
+        .args(["--samples-per-epoch", "32", "--batch-size", "8", "--quiet"])
+        .args(extra);
+    cmd
+}
+
+#[test]
+fn failed_starts_leave_nothing_or_a_restartable_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let day = tmp.path().join("day");
+    synth_got10k(&day, "3", "30");
+    let data = format!("got10k={}:1", day.display());
+    let out = tmp.path().join("runs/f");
+
+    // Bad --data: refused before the folder exists.
+    for bad in [
+        format!("got10k={}:1", tmp.path().join("absent").display()),
+        format!("got10k={}:0", day.display()),
+    ] {
+        let o = train(&out, &bad, &["--epochs", "1"]).output().unwrap();
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        assert!(!out.exists(), "{bad}: {} was created", out.display());
+    }
+
+    // A start killed before (or during) its first checkpoint: run.json, no checkpoint, a partial one.
+    let o = train(&out, &data, &["--epochs", "1"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert!(
+        info["skipped"]["sampler"]["unreadable_frames_redrawn"].is_number(),
+        "{info}"
+    );
+    assert!(
+        info["skipped"]["sources"][0]["data"]
+            .as_str()
+            .unwrap()
+            .contains("got10k"),
+        "{info}"
+    );
+    let checkpoints = out.join("checkpoints");
+    std::fs::remove_dir_all(&checkpoints).unwrap();
+    std::fs::remove_file(out.join("weights.safetensors")).unwrap();
+    std::fs::create_dir_all(checkpoints.join(".step-00000002.999.tmp")).unwrap();
+    let again = train(&out, &data, &["--epochs", "1"]).output().unwrap();
+    assert!(again.status.success(), "{}", text(&again));
+    assert!(!checkpoints.join(".step-00000002.999.tmp").exists());
+    assert!(out.join("weights.safetensors").is_file());
+
+    // With checkpoints, starting again is refused; resuming is the way.
+    let o = train(&out, &data, &["--epochs", "1"]).output().unwrap();
+    assert!(text(&o).contains("--resume"), "{}", text(&o));
+}
+
+#[cfg(unix)]
+#[test]
+fn a_locked_run_folder_is_refused() {
+    use std::os::unix::io::AsRawFd;
+    let tmp = tempfile::tempdir().unwrap();
+    let day = tmp.path().join("day");
+    synth_got10k(&day, "3", "30");
+    let data = format!("got10k={}:1", day.display());
+    let out = tmp.path().join("runs/locked");
+    std::fs::create_dir_all(&out).unwrap();
+    let lock = std::fs::File::create(out.join("lock")).unwrap();
+    // SAFETY: flock on a descriptor this test owns.
+    assert_eq!(
+        unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) },
+        0
+    );
+    let o = train(&out, &data, &["--epochs", "1"]).output().unwrap();
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{msg}");
+    assert!(msg.contains("in use by another `dcpt train`"), "{msg}");
+    assert!(!out.join("run.json").exists());
+    drop(lock);
+    let o = train(&out, &data, &["--epochs", "1"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_checkpoints_and_exits_130() {
+    let tmp = tempfile::tempdir().unwrap();
+    let day = tmp.path().join("day");
+    synth_got10k(&day, "3", "30");
+    let data = format!("got10k={}:1", day.display());
+    let out = tmp.path().join("runs/int");
+    let child = train(&out, &data, &["--epochs", "1000"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first logged step, then interrupt as a terminal would.
+    let log = out.join("train.jsonl");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(true, |s| s.is_empty()) {
+        assert!(
+            start.elapsed().as_secs() < 60,
+            "no training step within 60 s"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    // SAFETY: signalling the child this test started.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(130), "{msg}");
+    assert!(msg.contains("--resume"), "{msg}");
+    assert!(out.join("checkpoints/latest").is_file(), "{msg}");
+}
