@@ -203,13 +203,16 @@ fn unreadable_frames_are_counted_not_fatal() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("got");
     common::synth("got10k", &root, 2, 30, false, 6);
-    // Corrupt half the frames of sequence 1.
+    // Corrupt half the frames of sequence 1: garbage, and JPEGs cut short (which the image crate alone would
+    // decode as partly grey frames without an error).
     for i in (1..=30).step_by(2) {
-        std::fs::write(
-            root.join(format!("train/GOT-10k_Train_000001/{i:08}.jpg")),
-            b"not a jpeg",
-        )
-        .unwrap();
+        let path = root.join(format!("train/GOT-10k_Train_000001/{i:08}.jpg"));
+        if i % 4 == 1 {
+            std::fs::write(&path, b"not a jpeg").unwrap();
+        } else {
+            let bytes = std::fs::read(&path).unwrap();
+            std::fs::write(&path, &bytes[..bytes.len() * 3 / 4]).unwrap();
+        }
     }
     let ds = dataset_from_spec("got10k", &root, None).unwrap();
     let sampler = PairSampler::new(vec![(ds, 1.0)], small_cfg(), 3).unwrap();

@@ -1,5 +1,6 @@
-//! Training of DCPT (SPEC §6): the box loss, an AdamW whose state is checkpointed, and the two-stage trainer
-//! (foundation on daytime data, then the darkness clue prompts on night data with the foundation frozen).
+//! Training of DCPT (SPEC §6; `SPEC` is `docs/SPEC.md`): the box loss, an AdamW whose state is checkpointed,
+//! and the two-stage trainer (foundation on daytime data, then the darkness clue prompts on night data with the
+//! foundation frozen).
 //!
 //! The split follows pytracking/OSTrack: `loss` is the objective, `actor` runs the network and the objective on
 //! one batch, `optim` holds the optimiser, gradient clipping and the learning-rate schedule, `trainer` owns the

@@ -302,7 +302,13 @@ fn non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint() {
     let kept = latest_checkpoint(&run).unwrap().unwrap();
     assert!(kept.ends_with("step-00000002"), "{}", kept.display());
     assert!(!run.join("weights.safetensors").exists());
-    // The run can be resumed from the good checkpoint.
+    // The run can be resumed from the good checkpoint, once the stopped trainer has let go of the folder's lock.
+    let locked = Trainer::resume(&run, Device::Cpu, None)
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(locked.contains("in use by another"), "{locked}");
+    drop(trainer);
     let resumed = Trainer::resume(&run, Device::Cpu, None).unwrap();
     assert_eq!(resumed.state().step, 2);
 }

@@ -233,9 +233,11 @@ fn prepare_result_dir(
                 diff.join("; ")
             ))
         }
-        FolderState::Unknown { result_files } if !retrack => return refuse(format!(
+        FolderState::Unknown { result_files } if !retrack => {
+            return refuse(format!(
             "{result_files} result files without a {MANIFEST_FILE}, so nothing says what made them"
-        )),
+        ))
+        }
         FolderState::Differs(_) | FolderState::Unknown { .. } => {
             let removed = out.clear_results()?;
             eprintln!(
