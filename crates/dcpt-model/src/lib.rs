@@ -6,6 +6,7 @@ pub mod autograd;
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;
+pub mod cpu;
 pub mod dcp;
 pub mod error;
 pub mod gates;

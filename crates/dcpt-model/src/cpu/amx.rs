@@ -1,0 +1,1052 @@
+//! bf16 GEMM on Intel AMX tiles for the linear layers: `C = epilogue(A·Wᵀ)`, with W (N × K, `out × in`, as a
+//! linear layer stores it) converted to bf16 and packed once into the tile layout, and A (M × K) converted to
+//! bf16 as it is packed. Products accumulate in f32 tiles; the epilogue (bias, GELU, residual add) runs in f32
+//! on each 32 × 32 output block while it is still in L1.
+//!
+//! Callers resolve a [`Backend`] once ([`Backend::resolve`]) and pack their weights with it. Where AMX is
+//! absent, or not wanted, the same types run today's fp32 path (the `gemm` crate through `kernels::sgemm`), so
+//! a model never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
+//!
+//! Layouts (bf16 as raw `u16` bits):
+//! * A, [`PackedA`]: `[M/16][K/32][16 rows][32 k]`, one contiguous 1 KiB tile per (row block, k step);
+//! * W, [`PackedB`]: `[N/16][K/32][16 k-pairs][16 n][2]`, the "VNNI" form `tdpbf16ps` reads as its B operand;
+//! * both zero-padded to whole tiles, so any M, N and K work; padded rows and columns are never written out.
+
+use std::cell::RefCell;
+use std::ops::Range;
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+use crate::kernels::{self, simd};
+
+/// Rows of an A or C tile.
+const TILE_ROWS: usize = 16;
+/// bf16 values in a tile row (64 bytes): the K of one `tdpbf16ps` step.
+const TILE_K: usize = 32;
+/// Columns of a C tile (16 f32 = 64 bytes).
+const TILE_COLS: usize = 16;
+/// bf16 values in one A or B tile.
+const TILE_LEN: usize = TILE_ROWS * TILE_K;
+/// Side of the output block one pass computes: 2 × 2 accumulator tiles (the other four tile registers hold
+/// two A and two B tiles), which gives each loaded tile two uses.
+const BLOCK: usize = 32;
+/// Below this many multiply-adds (~30 µs on one core) waking the thread pool costs more than it saves.
+const PARALLEL_MIN_MACS: usize = 1 << 23;
+
+#[derive(Debug, thiserror::Error)]
+pub enum AmxError {
+    #[error("the AMX bf16 backend was asked for, but it cannot run here: {0}")]
+    Unavailable(&'static str),
+    #[error("{0}")]
+    Shape(String),
+}
+
+type Result<T> = std::result::Result<T, AmxError>;
+
+fn shape_error(msg: String) -> AmxError {
+    AmxError::Shape(msg)
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Detection
+
+static DETECTED: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+
+fn detect() -> &'static std::result::Result<(), String> {
+    DETECTED.get_or_init(probe)
+}
+
+/// Whether this process can run AMX bf16 tiles: the CPU has AMX-TILE and AMX-BF16 and Linux granted the tile
+/// state. Probed once per process; the first call asks the kernel for the permission.
+pub fn available() -> bool {
+    detect().is_ok()
+}
+
+/// Why [`available`] is false (`None` where AMX runs).
+pub fn unavailable_reason() -> Option<&'static str> {
+    detect().as_ref().err().map(String::as_str)
+}
+
+fn probe() -> std::result::Result<(), String> {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        // `cpuid` is a safe function in current Rust and an unsafe one in older releases.
+        #[allow(unused_unsafe)]
+        let max_leaf = unsafe { __cpuid(0) }.eax;
+        if max_leaf < 7 {
+            return Err(format!(
+                "the CPU has no CPUID leaf 7 (highest leaf {max_leaf}), so no AMX"
+            ));
+        }
+        #[allow(unused_unsafe)]
+        let edx = unsafe { __cpuid_count(7, 0) }.edx;
+        if edx & (1 << 24) == 0 {
+            return Err("the CPU has no AMX-TILE (CPUID.(EAX=7,ECX=0):EDX bit 24)".into());
+        }
+        if edx & (1 << 22) == 0 {
+            return Err("the CPU has no AMX-BF16 (CPUID.(EAX=7,ECX=0):EDX bit 22)".into());
+        }
+        // Linux hands out the 8 KiB tile-data state only on request, once per process; without it the first
+        // tile instruction dies with SIGILL.
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: arch_prctl with these arguments only changes this process's permitted XSAVE features.
+        let rc = unsafe {
+            libc::syscall(
+                libc::SYS_arch_prctl,
+                ARCH_REQ_XCOMP_PERM,
+                XFEATURE_XTILEDATA,
+            )
+        };
+        if rc != 0 {
+            return Err(format!(
+                "Linux refused the AMX tile state (arch_prctl(ARCH_REQ_XCOMP_PERM, XTILEDATA): {})",
+                std::io::Error::last_os_error()
+            ));
+        }
+        Ok(())
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    Err("AMX tiles are only used on x86-64 Linux".into())
+}
+
+/// Which engine runs the GEMMs. Resolve it once and pack weights and activations with it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// bf16 inputs, f32 accumulation, on AMX tiles.
+    AmxBf16,
+    /// f32 throughout, on AVX-512/AVX2 through the `gemm` crate (today's path).
+    Fp32,
+}
+
+impl Backend {
+    /// AMX bf16 where it is wanted and this process can run it, fp32 otherwise.
+    pub fn resolve(prefer_amx: bool) -> Self {
+        if prefer_amx && available() {
+            Backend::AmxBf16
+        } else {
+            Backend::Fp32
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::AmxBf16 => "amx-bf16",
+            Backend::Fp32 => "fp32",
+        }
+    }
+
+    fn check(self) -> Result<()> {
+        match (self, unavailable_reason()) {
+            (Backend::AmxBf16, Some(reason)) => Err(AmxError::Unavailable(reason)),
+            _ => Ok(()),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// f32 → bf16
+
+/// bf16 bits of `x`: round to nearest even, NaN stays a (quiet) NaN, subnormals become signed zero. That is
+/// what `vcvtne2ps2bf16` does, so the vector and scalar paths agree bit for bit.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if bits & 0x7f80_0000 == 0 {
+        return ((bits >> 16) & 0x8000) as u16;
+    }
+    if x.is_nan() {
+        return ((bits >> 16) | 0x0040) as u16;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// The f32 value of bf16 bits (exact).
+#[inline(always)]
+pub fn bf16_to_f32(bits: u16) -> f32 {
+    f32::from_bits((bits as u32) << 16)
+}
+
+/// `dst[i] = bf16(src[i])`, on the AVX-512 BF16 converter where the CPU has it.
+pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
+    debug_assert_eq!(src.len(), dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512bf16") {
+        // SAFETY: the CPU has the features the function was compiled for.
+        return unsafe { to_bf16_avx512(src, dst) };
+    }
+    to_bf16_scalar(src, dst)
+}
+
+fn to_bf16_scalar(src: &[f32], dst: &mut [u16]) {
+    dst.iter_mut()
+        .zip(src)
+        .for_each(|(d, &s)| *d = bf16_bits(s));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let mut s = src.chunks_exact(32);
+    let mut d = dst.chunks_exact_mut(32);
+    for (s, d) in (&mut s).zip(&mut d) {
+        let lo = _mm512_loadu_ps(s.as_ptr());
+        let hi = _mm512_loadu_ps(s.as_ptr().add(16));
+        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+        _mm512_storeu_si512(d.as_mut_ptr().cast(), packed);
+    }
+    to_bf16_scalar(s.remainder(), d.into_remainder());
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Tiles
+
+/// Palette 1 with all eight tiles at 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+const fn tile_config() -> TileConfig {
+    let mut bytes = [0u8; 64];
+    bytes[0] = 1;
+    let mut i = 0;
+    while i < 8 {
+        bytes[16 + 2 * i] = 64; // bytes per row (u16, little-endian)
+        bytes[48 + i] = TILE_ROWS as u8;
+        i += 1;
+    }
+    TileConfig(bytes)
+}
+
+static TILE_CONFIG: TileConfig = tile_config();
+
+/// The tile configuration loaded on this thread for as long as the guard lives. Tile state is per thread:
+/// every thread that runs tile instructions (rayon workers included) takes one, and dropping it releases the
+/// tiles so that the thread stops carrying 8 KiB of extra XSAVE state.
+struct Tiles(std::marker::PhantomData<*const ()>);
+
+impl Tiles {
+    /// # Safety
+    /// [`available`] must have returned true (the process holds the tile permission).
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn configure() -> Self {
+        std::arch::asm!(
+            "ldtilecfg [{cfg}]",
+            cfg = in(reg) &TILE_CONFIG as *const TileConfig,
+            options(nostack, readonly)
+        );
+        Tiles(std::marker::PhantomData)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Drop for Tiles {
+    fn drop(&mut self) {
+        // SAFETY: the tiles were configured by `configure`.
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) }
+    }
+}
+
+/// One output block of `MT` × `NT` accumulator tiles (up to 32 × 32): `acc = A·B` over `k_tiles` steps of 32.
+/// `a` and `b` point at the first tile of the block's first row and column panels; the second row (column)
+/// panel starts `panel` elements later; within a panel the k steps are consecutive tiles. `acc` is a 32 × 32
+/// f32 block with rows 32 floats apart.
+///
+/// # Safety
+/// Tiles configured on this thread; the pointers cover what they address.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn tile_block<const MT: usize, const NT: usize>(
+    a: *const u16,
+    b: *const u16,
+    panel: usize,
+    k_tiles: usize,
+    acc: *mut f32,
+) {
+    use std::arch::asm;
+    // tmm0..3: accumulators (row block, column block) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
+    asm!("tilezero tmm0", options(nostack, nomem));
+    if NT == 2 {
+        asm!("tilezero tmm1", options(nostack, nomem));
+    }
+    if MT == 2 {
+        asm!("tilezero tmm2", options(nostack, nomem));
+    }
+    if MT == 2 && NT == 2 {
+        asm!("tilezero tmm3", options(nostack, nomem));
+    }
+    let stride = 2 * TILE_K; // bytes per tile row, A and B alike
+    for step in 0..k_tiles {
+        let a0 = a.add(step * TILE_LEN);
+        let b0 = b.add(step * TILE_LEN);
+        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) stride, options(nostack, readonly));
+        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) stride, options(nostack, readonly));
+        asm!("tdpbf16ps tmm0, tmm4, tmm6", options(nostack, nomem));
+        if NT == 2 {
+            let b1 = b0.add(panel);
+            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) b1, s = in(reg) stride, options(nostack, readonly));
+            asm!("tdpbf16ps tmm1, tmm4, tmm7", options(nostack, nomem));
+        }
+        if MT == 2 {
+            let a1 = a0.add(panel);
+            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) a1, s = in(reg) stride, options(nostack, readonly));
+            asm!("tdpbf16ps tmm2, tmm5, tmm6", options(nostack, nomem));
+            if NT == 2 {
+                asm!("tdpbf16ps tmm3, tmm5, tmm7", options(nostack, nomem));
+            }
+        }
+    }
+    let ld = BLOCK * 4;
+    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) acc, s = in(reg) ld, options(nostack));
+    if NT == 2 {
+        let p = acc.add(TILE_COLS);
+        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 {
+        let p = acc.add(TILE_ROWS * BLOCK);
+        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 && NT == 2 {
+        let p = acc.add(TILE_ROWS * BLOCK + TILE_COLS);
+        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Packed operands
+
+/// A linear layer's weight (N × K, row-major) in the layout its backend multiplies fastest, packed once.
+pub struct PackedB {
+    n: usize,
+    k: usize,
+    weights: Weights,
+}
+
+enum Weights {
+    /// `[N/16][K/32][16 k-pairs][16 n][2]` bf16 bits, zero beyond N and K.
+    Tiles(Vec<u16>),
+    /// Wᵀ (K × N) row-major: the fp32 GEMM reads its right-hand side fastest by rows (see
+    /// `kernels::linear_transposed`).
+    Fp32(Vec<f32>),
+}
+
+impl PackedB {
+    /// Packs `weight` (N × K, row-major: `weight[j·k + p]` is output `j`, input `p`) for `backend`.
+    pub fn new(backend: Backend, n: usize, k: usize, weight: &[f32]) -> Result<Self> {
+        backend.check()?;
+        if weight.len() != n * k {
+            return Err(shape_error(format!(
+                "PackedB: weight has {} values, expected {n} × {k} = {}",
+                weight.len(),
+                n * k
+            )));
+        }
+        let weights = match backend {
+            Backend::AmxBf16 => {
+                let k_tiles = k.div_ceil(TILE_K);
+                let panel = k_tiles * TILE_LEN;
+                let mut data = vec![0u16; n.div_ceil(TILE_COLS) * panel];
+                data.par_chunks_mut(panel.max(1))
+                    .enumerate()
+                    .for_each(|(nt, panel)| {
+                        for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+                            // tile[p][j][t] = W[16·nt + j][32·kt + 2p + t]
+                            for (idx, v) in tile.iter_mut().enumerate() {
+                                let (p, j, t) = (idx / 32, (idx / 2) % 16, idx % 2);
+                                let (row, col) = (nt * TILE_COLS + j, kt * TILE_K + 2 * p + t);
+                                if row < n && col < k {
+                                    *v = bf16_bits(weight[row * k + col]);
+                                }
+                            }
+                        }
+                    });
+                Weights::Tiles(data)
+            }
+            Backend::Fp32 => {
+                let mut wt = vec![0f32; n * k];
+                for (j, row) in weight.chunks_exact(k.max(1)).enumerate().take(n) {
+                    for (p, &v) in row.iter().enumerate() {
+                        wt[p * n + j] = v;
+                    }
+                }
+                Weights::Fp32(wt)
+            }
+        };
+        Ok(Self { n, k, weights })
+    }
+
+    pub fn backend(&self) -> Backend {
+        match self.weights {
+            Weights::Tiles(_) => Backend::AmxBf16,
+            Weights::Fp32(_) => Backend::Fp32,
+        }
+    }
+
+    /// Outputs (rows of the weight).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Inputs (columns of the weight).
+    pub fn k(&self) -> usize {
+        self.k
+    }
+}
+
+/// The left-hand side (M × K activations) in the layout its backend multiplies: bf16 tiles for AMX, f32 rows
+/// for fp32. Producers (LayerNorm, GELU, another GEMM) write rows into it directly, so the bf16 conversion
+/// happens where the values are made, while they are in cache.
+pub struct PackedA {
+    m: usize,
+    k: usize,
+    rows: Rows,
+}
+
+enum Rows {
+    /// `[M/16][K/32][16][32]` bf16 bits: each 16-row block is one contiguous panel of K/32 tiles.
+    Tiles(Vec<u16>),
+    /// M × K row-major.
+    Fp32(Vec<f32>),
+}
+
+/// Row `r` (0..16) of a 16-row panel (`⌈K/32⌉` tiles) ← bf16(`row`), zero beyond `row.len()`.
+fn write_panel_row(panel: &mut [u16], r: usize, row: &[f32]) {
+    for (kt, chunk) in row.chunks(TILE_K).enumerate() {
+        let dst = &mut panel[kt * TILE_LEN + r * TILE_K..][..TILE_K];
+        to_bf16(chunk, &mut dst[..chunk.len()]);
+        dst[chunk.len()..].fill(0);
+    }
+}
+
+fn zero_panel_row(panel: &mut [u16], r: usize) {
+    for tile in panel.chunks_exact_mut(TILE_LEN) {
+        tile[r * TILE_K..][..TILE_K].fill(0);
+    }
+}
+
+impl PackedA {
+    /// M × K zeros for `backend`.
+    pub fn new(backend: Backend, m: usize, k: usize) -> Result<Self> {
+        backend.check()?;
+        let rows = match backend {
+            Backend::AmxBf16 => {
+                Rows::Tiles(vec![
+                    0;
+                    m.div_ceil(TILE_ROWS) * k.div_ceil(TILE_K) * TILE_LEN
+                ])
+            }
+            Backend::Fp32 => Rows::Fp32(vec![0.0; m * k]),
+        };
+        Ok(Self { m, k, rows })
+    }
+
+    /// `a` (M × K, row `i` at `a[i·lda..]`) packed for `backend`.
+    pub fn from_f32(backend: Backend, m: usize, k: usize, a: &[f32], lda: usize) -> Result<Self> {
+        let mut packed = Self::new(backend, 0, 0)?;
+        packed.repack(m, k, a, lda)?;
+        Ok(packed)
+    }
+
+    /// An empty AMX operand, for scratch buffers (only made where AMX weights exist).
+    fn empty_tiles() -> Self {
+        Self {
+            m: 0,
+            k: 0,
+            rows: Rows::Tiles(Vec::new()),
+        }
+    }
+
+    pub fn backend(&self) -> Backend {
+        match self.rows {
+            Rows::Tiles(_) => Backend::AmxBf16,
+            Rows::Fp32(_) => Backend::Fp32,
+        }
+    }
+
+    pub fn m(&self) -> usize {
+        self.m
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    fn panel_len(&self) -> usize {
+        self.k.div_ceil(TILE_K) * TILE_LEN
+    }
+
+    /// Replaces the contents with `a` (M × K, row `i` at `a[i·lda..]`), reusing the allocation.
+    pub fn repack(&mut self, m: usize, k: usize, a: &[f32], lda: usize) -> Result<()> {
+        check_matrix("PackedA: A", a.len(), m, k, lda)?;
+        self.m = m;
+        self.k = k;
+        let panel = self.panel_len();
+        let parallel = m * k >= 1 << 16;
+        match &mut self.rows {
+            Rows::Tiles(data) => {
+                data.resize(m.div_ceil(TILE_ROWS) * panel, 0);
+                let fill = |(block, panel): (usize, &mut [u16])| {
+                    for r in 0..TILE_ROWS {
+                        let i = block * TILE_ROWS + r;
+                        if i < m {
+                            write_panel_row(panel, r, &a[i * lda..i * lda + k]);
+                        } else {
+                            zero_panel_row(panel, r);
+                        }
+                    }
+                };
+                if parallel {
+                    data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
+                } else {
+                    data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
+                }
+            }
+            Rows::Fp32(data) => {
+                data.resize(m * k, 0.0);
+                for (i, row) in data.chunks_exact_mut(k.max(1)).enumerate().take(m) {
+                    row.copy_from_slice(&a[i * lda..i * lda + k]);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Row `i` ← `row` (K values), converted to the backend's input type.
+    pub fn write_row(&mut self, i: usize, row: &[f32]) -> Result<()> {
+        self.check_row(i, row.len())?;
+        let (k, panel) = (self.k, self.panel_len());
+        match &mut self.rows {
+            Rows::Tiles(data) => {
+                let block = i / TILE_ROWS;
+                write_panel_row(
+                    &mut data[block * panel..(block + 1) * panel],
+                    i % TILE_ROWS,
+                    row,
+                )
+            }
+            Rows::Fp32(data) => data[i * k..(i + 1) * k].copy_from_slice(row),
+        }
+        Ok(())
+    }
+
+    /// Row `i` as f32 (exactly what the GEMM multiplies: bf16 values for AMX).
+    pub fn row(&self, i: usize) -> Result<Vec<f32>> {
+        self.check_row(i, self.k)?;
+        Ok(match &self.rows {
+            Rows::Tiles(data) => {
+                let panel = &data[(i / TILE_ROWS) * self.panel_len()..];
+                (0..self.k)
+                    .map(|p| {
+                        bf16_to_f32(
+                            panel[(p / TILE_K) * TILE_LEN + (i % TILE_ROWS) * TILE_K + p % TILE_K],
+                        )
+                    })
+                    .collect()
+            }
+            Rows::Fp32(data) => data[i * self.k..(i + 1) * self.k].to_vec(),
+        })
+    }
+
+    /// Disjoint blocks of 16 rows, for producers that fill rows in parallel.
+    pub fn row_blocks_mut(&mut self) -> Vec<RowBlock<'_>> {
+        let (m, k, panel) = (self.m, self.k, self.panel_len());
+        let first_rows = (0..m).step_by(TILE_ROWS);
+        match &mut self.rows {
+            Rows::Tiles(data) => data
+                .chunks_mut(panel.max(1))
+                .zip(first_rows)
+                .map(|(d, first)| RowBlock {
+                    first,
+                    rows: TILE_ROWS.min(m - first),
+                    k,
+                    data: BlockData::Tiles(d),
+                })
+                .collect(),
+            Rows::Fp32(data) => data
+                .chunks_mut((TILE_ROWS * k).max(1))
+                .zip(first_rows)
+                .map(|(d, first)| RowBlock {
+                    first,
+                    rows: TILE_ROWS.min(m - first),
+                    k,
+                    data: BlockData::Fp32(d),
+                })
+                .collect(),
+        }
+    }
+
+    fn check_row(&self, i: usize, len: usize) -> Result<()> {
+        if i >= self.m || len != self.k {
+            return Err(shape_error(format!(
+                "PackedA: row {i} of {len} values, but the matrix is {} × {}",
+                self.m, self.k
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Up to 16 consecutive rows of a [`PackedA`], writable independently of the other blocks.
+pub struct RowBlock<'a> {
+    first: usize,
+    rows: usize,
+    k: usize,
+    data: BlockData<'a>,
+}
+
+enum BlockData<'a> {
+    Tiles(&'a mut [u16]),
+    Fp32(&'a mut [f32]),
+}
+
+impl RowBlock<'_> {
+    /// The rows this block holds.
+    pub fn rows(&self) -> Range<usize> {
+        self.first..self.first + self.rows
+    }
+
+    /// Row `i` (an index of the whole matrix, within [`RowBlock::rows`]) ← `row` (K values).
+    pub fn write_row(&mut self, i: usize, row: &[f32]) -> Result<()> {
+        if !self.rows().contains(&i) || row.len() != self.k {
+            return Err(shape_error(format!(
+                "RowBlock: row {i} of {} values, but the block holds rows {:?} of {}",
+                row.len(),
+                self.rows(),
+                self.k
+            )));
+        }
+        let r = i - self.first;
+        match &mut self.data {
+            BlockData::Tiles(panel) => write_panel_row(panel, r, row),
+            BlockData::Fp32(data) => data[r * self.k..(r + 1) * self.k].copy_from_slice(row),
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// GEMM
+
+/// What is done to each output block (in f32) before it is stored. Bias and residual are indexed by output
+/// column; row `i` of the residual starts at `residual[i·ld]`.
+#[derive(Debug, Clone, Copy)]
+pub enum Epilogue<'a> {
+    None,
+    Bias(&'a [f32]),
+    /// `gelu(x + bias)`, the exact (erf) GELU of PyTorch's `nn.GELU()`.
+    BiasGelu(&'a [f32]),
+    /// `x + bias + residual`.
+    BiasResidual {
+        bias: &'a [f32],
+        residual: &'a [f32],
+        ld: usize,
+    },
+}
+
+impl Epilogue<'_> {
+    fn check(&self, m: usize, n: usize) -> Result<()> {
+        let bias = match self {
+            Epilogue::None => return Ok(()),
+            Epilogue::Bias(b) | Epilogue::BiasGelu(b) => b,
+            Epilogue::BiasResidual { bias, residual, ld } => {
+                check_matrix("gemm: residual", residual.len(), m, n, *ld)?;
+                bias
+            }
+        };
+        if bias.len() != n {
+            return Err(shape_error(format!(
+                "gemm: bias has {} values, expected {n}",
+                bias.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Bias, residual and GELU on the `rows` × `cols` corner of a block whose origin is (`m0`, `n0`).
+    fn apply(&self, acc: &mut [f32], m0: usize, n0: usize, rows: usize, cols: usize) {
+        let add_bias = |acc: &mut [f32], bias: &[f32]| {
+            for r in 0..rows {
+                let out = &mut acc[r * BLOCK..r * BLOCK + cols];
+                out.iter_mut()
+                    .zip(&bias[n0..n0 + cols])
+                    .for_each(|(o, b)| *o += b);
+            }
+        };
+        match *self {
+            Epilogue::None => {}
+            Epilogue::Bias(bias) => add_bias(acc, bias),
+            Epilogue::BiasGelu(bias) => {
+                add_bias(acc, bias);
+                // Columns past `cols` are never stored; GELU over whole rows keeps the loop simple.
+                simd::gelu(&mut acc[..rows * BLOCK]);
+            }
+            Epilogue::BiasResidual { bias, residual, ld } => {
+                for r in 0..rows {
+                    let res = &residual[(m0 + r) * ld + n0..][..cols];
+                    let out = &mut acc[r * BLOCK..r * BLOCK + cols];
+                    for ((o, b), x) in out.iter_mut().zip(&bias[n0..n0 + cols]).zip(res) {
+                        *o += b + x;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `m` × `k` values at stride `ld` fit in `len`.
+fn check_matrix(what: &str, len: usize, m: usize, k: usize, ld: usize) -> Result<()> {
+    if m == 0 {
+        return Ok(());
+    }
+    if ld < k || len < (m - 1) * ld + k {
+        return Err(shape_error(format!(
+            "{what}: {len} values with row stride {ld} cannot hold {m} × {k} (need stride ≥ {k} and ≥ {} \
+             values)",
+            (m - 1) * ld.max(k) + k
+        )));
+    }
+    Ok(())
+}
+
+fn check_operands(m: usize, k: usize, b: &PackedB) -> Result<()> {
+    if k != b.k {
+        return Err(shape_error(format!(
+            "gemm: A is {m} × {k} but the weight is {} × {} (out × in)",
+            b.n, b.k
+        )));
+    }
+    Ok(())
+}
+
+fn check_backends(a: &PackedA, b: &PackedB) -> Result<()> {
+    if a.backend() != b.backend() {
+        return Err(shape_error(format!(
+            "gemm: A was packed for {} but the weight for {}",
+            a.backend().name(),
+            b.backend().name()
+        )));
+    }
+    Ok(())
+}
+
+/// `C = epilogue(A·Wᵀ)`: A (M × K, row `i` at `a[i·lda..]`, f32), W packed in `b` (N × K), C (M × N, row `i`
+/// at `c[i·ldc..]`). On AMX, A is converted to bf16 as it is packed (into a per-thread buffer that is reused).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: Epilogue,
+) -> Result<()> {
+    check_matrix("gemm: A", a.len(), m, b.k, lda)?;
+    check_matrix("gemm: C", c.len(), m, b.n, ldc)?;
+    epilogue.check(m, b.n)?;
+    if m == 0 {
+        return Ok(());
+    }
+    match &b.weights {
+        Weights::Fp32(wt) => {
+            fp32_gemm(m, a, lda, b.n, b.k, wt, c, ldc, epilogue);
+            Ok(())
+        }
+        Weights::Tiles(_) => with_scratch(|packed| {
+            packed.repack(m, b.k, a, lda)?;
+            gemm_packed(packed, b, c, ldc, epilogue)
+        }),
+    }
+}
+
+/// [`gemm`] on an A that a producer has already packed (bf16 on AMX).
+pub fn gemm_packed(
+    a: &PackedA,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: Epilogue,
+) -> Result<()> {
+    check_backends(a, b)?;
+    check_operands(a.m, a.k, b)?;
+    check_matrix("gemm: C", c.len(), a.m, b.n, ldc)?;
+    epilogue.check(a.m, b.n)?;
+    if a.m == 0 {
+        return Ok(());
+    }
+    match (&a.rows, &b.weights) {
+        (Rows::Fp32(rows), Weights::Fp32(wt)) => {
+            fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, ldc, epilogue);
+        }
+        (Rows::Tiles(rows), Weights::Tiles(tiles)) => {
+            let sink = Sink::F32 {
+                c: Shared(c.as_mut_ptr()),
+                ldc,
+            };
+            amx_gemm(a.m, rows, b, tiles, sink, epilogue);
+        }
+        _ => unreachable!("backends checked above"),
+    }
+    Ok(())
+}
+
+/// [`gemm_packed`] that writes its output as the next GEMM's input: `out` (M × N) receives
+/// `epilogue(A·Wᵀ)` converted to bf16 on AMX straight from the accumulator block (the MLP's `fc1` + GELU
+/// feeding `fc2`).
+pub fn gemm_packed_into(
+    a: &PackedA,
+    b: &PackedB,
+    out: &mut PackedA,
+    epilogue: Epilogue,
+) -> Result<()> {
+    check_backends(a, b)?;
+    check_operands(a.m, a.k, b)?;
+    if out.backend() != b.backend() || out.m != a.m || out.k != b.n {
+        return Err(shape_error(format!(
+            "gemm: output is {} × {} for {}, expected {} × {} for {}",
+            out.m,
+            out.k,
+            out.backend().name(),
+            a.m,
+            b.n,
+            b.backend().name()
+        )));
+    }
+    epilogue.check(a.m, b.n)?;
+    if a.m == 0 {
+        return Ok(());
+    }
+    let out_panel = out.panel_len();
+    match (&a.rows, &b.weights, &mut out.rows) {
+        (Rows::Fp32(rows), Weights::Fp32(wt), Rows::Fp32(c)) => {
+            fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, b.n, epilogue);
+        }
+        (Rows::Tiles(rows), Weights::Tiles(tiles), Rows::Tiles(c)) => {
+            let sink = Sink::Tiles {
+                out: Shared(c.as_mut_ptr()),
+                panel: out_panel,
+            };
+            amx_gemm(a.m, rows, b, tiles, sink, epilogue);
+        }
+        _ => unreachable!("backends checked above"),
+    }
+    Ok(())
+}
+
+fn with_scratch<T>(f: impl FnOnce(&mut PackedA) -> Result<T>) -> Result<T> {
+    thread_local! {
+        static SCRATCH: RefCell<Option<PackedA>> = const { RefCell::new(None) };
+    }
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut slot) => f(slot.get_or_insert_with(PackedA::empty_tiles)),
+        // Re-entered on this thread (a rayon task stolen while an outer GEMM waits): a fresh buffer.
+        Err(_) => f(&mut PackedA::empty_tiles()),
+    })
+}
+
+/// A raw pointer that rayon tasks may share; each task writes a disjoint region.
+#[derive(Clone, Copy)]
+struct Shared<T>(*mut T);
+unsafe impl<T> Send for Shared<T> {}
+unsafe impl<T> Sync for Shared<T> {}
+
+impl<T> Shared<T> {
+    /// Through a method so that closures capture the wrapper, not the bare pointer field.
+    fn get(self) -> *mut T {
+        self.0
+    }
+}
+
+/// Where finished output blocks go.
+#[derive(Clone, Copy)]
+enum Sink {
+    /// f32 rows at stride `ldc`.
+    F32 { c: Shared<f32>, ldc: usize },
+    /// The tiles of a [`PackedA`] whose K is this GEMM's N (`panel`: bf16 values per 16-row panel).
+    Tiles { out: Shared<u16>, panel: usize },
+}
+
+impl Sink {
+    /// Stores the `rows` × `cols` corner of the finished block at (`m0`, `n0`). For a packed output, the block's
+    /// 32 columns are one k-tile of the output; its padding (columns ≥ N, rows ≥ M) is written as zeros.
+    ///
+    /// # Safety
+    /// The destination covers the block, and no other thread writes it.
+    unsafe fn store(
+        self,
+        acc: &mut [f32],
+        m0: usize,
+        n0: usize,
+        rows: usize,
+        cols: usize,
+        padded_rows: usize,
+    ) {
+        match self {
+            Sink::F32 { c, ldc } => {
+                for r in 0..rows {
+                    let dst =
+                        std::slice::from_raw_parts_mut(c.get().add((m0 + r) * ldc + n0), cols);
+                    dst.copy_from_slice(&acc[r * BLOCK..r * BLOCK + cols]);
+                }
+            }
+            Sink::Tiles { out, panel } => {
+                for r in 0..padded_rows.min(BLOCK) {
+                    let i = m0 + r;
+                    let offset = (i / TILE_ROWS) * panel
+                        + (n0 / TILE_K) * TILE_LEN
+                        + (i % TILE_ROWS) * TILE_K;
+                    let dst = std::slice::from_raw_parts_mut(out.get().add(offset), TILE_K);
+                    if r < rows {
+                        let row = &mut acc[r * BLOCK..(r + 1) * BLOCK];
+                        row[cols..].fill(0.0);
+                        to_bf16(row, dst);
+                    } else {
+                        dst.fill(0);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[repr(C, align(64))]
+struct Block([f32; BLOCK * BLOCK]);
+
+fn split(range: Range<usize>, parts: usize, part: usize) -> Range<usize> {
+    let len = range.end - range.start;
+    range.start + part * len / parts..range.start + (part + 1) * len / parts
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn amx_gemm(_: usize, _: &[u16], _: &PackedB, _: &[u16], _: Sink, _: Epilogue) {
+    unreachable!("AMX operands are only packed on x86-64, where `available()` can hold")
+}
+
+/// The AMX GEMM over 32 × 32 output blocks: column blocks outermost so a 32-column weight panel stays in
+/// cache while A streams past it.
+#[cfg(target_arch = "x86_64")]
+fn amx_gemm(m: usize, a: &[u16], b: &PackedB, b_tiles: &[u16], sink: Sink, epilogue: Epilogue) {
+    let (n, k) = (b.n, b.k);
+    let k_tiles = k.div_ceil(TILE_K);
+    let panel = k_tiles * TILE_LEN;
+    let (m_tiles, n_tiles) = (m.div_ceil(TILE_ROWS), n.div_ceil(TILE_COLS));
+    let (m_blocks, n_blocks) = (m_tiles.div_ceil(2), n_tiles.div_ceil(2));
+    let padded_rows = m_tiles * TILE_ROWS;
+    let run = |n_range: Range<usize>, m_range: Range<usize>| {
+        // SAFETY: a PackedB for AMX exists only where `available()` held.
+        let _tiles = unsafe { Tiles::configure() };
+        let mut acc = Block([0.0; BLOCK * BLOCK]);
+        for nb in n_range {
+            let nt = (n_tiles - 2 * nb).min(2);
+            let b_ptr = b_tiles[2 * nb * panel..].as_ptr();
+            let (n0, cols) = (nb * BLOCK, (n - nb * BLOCK).min(BLOCK));
+            for mb in m_range.clone() {
+                let mt = (m_tiles - 2 * mb).min(2);
+                let a_ptr = a[2 * mb * panel..].as_ptr();
+                let acc_ptr = acc.0.as_mut_ptr();
+                // SAFETY: tiles configured above; the panels hold `k_tiles` tiles for each of the `mt` (`nt`)
+                // row (column) tiles the block reads.
+                unsafe {
+                    match (mt, nt) {
+                        (2, 2) => tile_block::<2, 2>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
+                        (2, _) => tile_block::<2, 1>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
+                        (_, 2) => tile_block::<1, 2>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
+                        _ => tile_block::<1, 1>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
+                    }
+                }
+                let (m0, rows) = (mb * BLOCK, (m - mb * BLOCK).min(BLOCK));
+                epilogue.apply(&mut acc.0, m0, n0, rows, cols);
+                // SAFETY: block (m0, n0) is written by this task only; the sink was checked to cover M × N.
+                unsafe { sink.store(&mut acc.0, m0, n0, rows, cols, padded_rows - m0) };
+            }
+        }
+    };
+    let threads = rayon::current_num_threads();
+    if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
+        run(0..n_blocks, 0..m_blocks);
+    } else if n_blocks >= threads {
+        (0..threads)
+            .into_par_iter()
+            .for_each(|p| run(split(0..n_blocks, threads, p), 0..m_blocks));
+    } else {
+        let parts = threads.min(m_blocks);
+        (0..parts)
+            .into_par_iter()
+            .for_each(|p| run(0..n_blocks, split(0..m_blocks, parts, p)));
+    }
+}
+
+/// Today's fp32 path for the same operation: C pre-filled with bias (and residual), the `gemm` crate
+/// accumulating into it, GELU as a pass over the rows.
+#[allow(clippy::too_many_arguments)]
+fn fp32_gemm(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    n: usize,
+    k: usize,
+    wt: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: Epilogue,
+) {
+    let rows = || c_rows(m, n, ldc);
+    let accumulate = match epilogue {
+        Epilogue::None => false,
+        Epilogue::Bias(bias) | Epilogue::BiasGelu(bias) => {
+            for r in rows() {
+                c[r].copy_from_slice(bias);
+            }
+            true
+        }
+        Epilogue::BiasResidual { bias, residual, ld } => {
+            for (i, r) in rows().enumerate() {
+                let res = &residual[i * ld..i * ld + n];
+                for ((o, b), x) in c[r].iter_mut().zip(bias).zip(res) {
+                    *o = b + x;
+                }
+            }
+            true
+        }
+    };
+    // SAFETY: A is m × k at stride lda, Wᵀ is k × n row-major, C is m × n at stride ldc (all checked by the
+    // callers); C is a unique borrow, so it aliases neither.
+    unsafe {
+        kernels::sgemm(
+            m,
+            n,
+            k,
+            a.as_ptr(),
+            lda,
+            1,
+            wt.as_ptr(),
+            n,
+            1,
+            c.as_mut_ptr(),
+            ldc,
+            1.0,
+            accumulate,
+            true,
+        );
+    }
+    if let Epilogue::BiasGelu(_) = epilogue {
+        let c = &mut c[..(m - 1) * ldc + n];
+        // Below ~32k values waking the pool costs more than the pass itself.
+        let rows_per_task = m
+            .div_ceil(rayon::current_num_threads())
+            .max((1 << 15) / n.max(1));
+        c.par_chunks_mut(rows_per_task * ldc).for_each(|chunk| {
+            chunk
+                .chunks_mut(ldc)
+                .for_each(|row| simd::gelu(&mut row[..n]));
+        });
+    }
+}
+
+/// The index ranges of the `m` rows of an `n`-column matrix stored at stride `ldc`.
+fn c_rows(m: usize, n: usize, ldc: usize) -> impl Iterator<Item = Range<usize>> {
+    (0..m).map(move |i| i * ldc..i * ldc + n)
+}

@@ -1,0 +1,3 @@
+//! Slice-level CPU routines: plain slices in, plain slices out, no tensors.
+
+pub mod amx;
