@@ -561,3 +561,91 @@ fn bad_shapes_are_errors_that_say_what_was_expected() {
         );
     }
 }
+
+/// AMX attention against f64. Per output element the bound follows the error chain: q and k in bf16 put each
+/// score off by at most E = (2u + u² + (d+4)·2⁻²⁴)·scale·Σ|q·k| (plus the f32 scaling); a score error of at most
+/// E changes each probability by a factor within e^{±2E}; rounding p and v to bf16 adds 2u + u²; so
+/// |Δo_c| ≤ ((e^{2E} − 1)(1 + u)² + 2u + u² + (n+4)·2⁻²⁴ + 2e-6)·Σ_j p_j·|v_jc|, where 2e-6 covers the f32
+/// softmax's own error.
+#[test]
+fn amx_attention_matches_f64() {
+    if !amx_or_skip("amx_attention_matches_f64") {
+        return;
+    }
+    for &(batch, tokens, heads, hd) in &[
+        (1, 320, 2, 64),
+        (2, 37, 3, 40),
+        (1, 17, 1, 8),
+        (1, 33, 2, 96),
+    ] {
+        let d = heads * hd;
+        let mut rng = ChaCha8Rng::seed_from_u64((tokens * hd) as u64);
+        let qkv = uniform(&mut rng, batch * tokens * 3 * d, 2.0);
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut out = vec![0f32; batch * tokens * d];
+        amx::attention(batch, tokens, heads, hd, scale, &qkv, &mut out).unwrap();
+        let (mut err2, mut ref2) = (0f64, 0f64);
+        for b in 0..batch {
+            let at = |i: usize, col: usize| qkv[(b * tokens + i) * 3 * d + col] as f64;
+            for h in 0..heads {
+                let (qc, kc, vc) = (h * hd, d + h * hd, 2 * d + h * hd);
+                for i in 0..tokens {
+                    let dot = |j: usize, abs: bool| -> f64 {
+                        (0..hd)
+                            .map(|c| {
+                                let p = at(i, qc + c) * at(j, kc + c);
+                                if abs {
+                                    p.abs()
+                                } else {
+                                    p
+                                }
+                            })
+                            .sum::<f64>()
+                            * scale as f64
+                    };
+                    let scores: Vec<f64> = (0..tokens).map(|j| dot(j, false)).collect();
+                    let max_abs = (0..tokens).map(|j| dot(j, true)).fold(0f64, f64::max);
+                    let top = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let exps: Vec<f64> = scores.iter().map(|s| (s - top).exp()).collect();
+                    let total: f64 = exps.iter().sum();
+                    let score_err = (2.0 * U_BF16 + U_BF16 * U_BF16 + (hd as f64 + 4.0) * U_F32)
+                        * max_abs
+                        + 4.0 * U_F32 * scores.iter().fold(0f64, |m, s| m.max(s.abs()));
+                    let factor = ((2.0 * score_err).exp() - 1.0) * (1.0 + U_BF16).powi(2)
+                        + 2.0 * U_BF16
+                        + U_BF16 * U_BF16
+                        + (tokens as f64 + 4.0) * U_F32
+                        + 2e-6;
+                    for c in 0..hd {
+                        let (mut expect, mut weight) = (0f64, 0f64);
+                        for j in 0..tokens {
+                            let p = exps[j] / total;
+                            expect += p * at(j, vc + c);
+                            weight += p * at(j, vc + c).abs();
+                        }
+                        let got = out[(b * tokens + i) * d + h * hd + c] as f64;
+                        let tol = factor * weight + 1e-7;
+                        assert!(
+                            (got - expect).abs() <= tol,
+                            "{batch}×{tokens} tokens, {heads}×{hd}: out[{b}][{i}][head {h}][{c}] = {got}, \
+                             expected {expect} ± {tol}"
+                        );
+                        err2 += (got - expect).powi(2);
+                        ref2 += expect * expect;
+                    }
+                }
+            }
+        }
+        println!(
+            "amx attention {batch}×{tokens} tokens, {heads} heads × {hd}: relative Frobenius error {:.3e}",
+            (err2 / ref2).sqrt()
+        );
+    }
+    let err = amx::attention(1, 4, 2, 8, 1.0, &[0.0; 10], &mut [0.0; 64])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("need qkv of 192 and out of 64 values, got 10 and 64"),
+        "{err}"
+    );
+}

@@ -253,7 +253,7 @@ impl Drop for Tiles {
 /// One output block of `MT` × `NT` accumulator tiles (up to 32 × 32): `acc = A·B` over `k_tiles` steps of 32.
 /// `a` and `b` point at the first tile of the block's first row and column panels; the second row (column)
 /// panel starts `panel` elements later; within a panel the k steps are consecutive tiles. `acc` is a 32 × 32
-/// f32 block with rows 32 floats apart.
+/// f32 block with rows `acc_ld` floats apart.
 ///
 /// # Safety
 /// Tiles configured on this thread; the pointers cover what they address.
@@ -265,6 +265,7 @@ unsafe fn tile_block<const MT: usize, const NT: usize>(
     panel: usize,
     k_tiles: usize,
     acc: *mut f32,
+    acc_ld: usize,
 ) {
     use std::arch::asm;
     // tmm0..3: accumulators (row block, column block) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
@@ -299,24 +300,108 @@ unsafe fn tile_block<const MT: usize, const NT: usize>(
             }
         }
     }
-    let ld = BLOCK * 4;
+    let ld = acc_ld * 4;
     asm!("tilestored [{p} + {s}], tmm0", p = in(reg) acc, s = in(reg) ld, options(nostack));
     if NT == 2 {
         let p = acc.add(TILE_COLS);
         asm!("tilestored [{p} + {s}], tmm1", p = in(reg) p, s = in(reg) ld, options(nostack));
     }
     if MT == 2 {
-        let p = acc.add(TILE_ROWS * BLOCK);
+        let p = acc.add(TILE_ROWS * acc_ld);
         asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
     }
     if MT == 2 && NT == 2 {
-        let p = acc.add(TILE_ROWS * BLOCK + TILE_COLS);
+        let p = acc.add(TILE_ROWS * acc_ld + TILE_COLS);
         asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+}
+
+/// [`tile_block`] for an `mt` × `nt` block (1 or 2 tiles each way).
+///
+/// # Safety
+/// As for [`tile_block`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_product(
+    mt: usize,
+    nt: usize,
+    a: *const u16,
+    b: *const u16,
+    panel: usize,
+    k_tiles: usize,
+    acc: *mut f32,
+    acc_ld: usize,
+) {
+    match (mt, nt) {
+        (2, 2) => tile_block::<2, 2>(a, b, panel, k_tiles, acc, acc_ld),
+        (2, _) => tile_block::<2, 1>(a, b, panel, k_tiles, acc, acc_ld),
+        (_, 2) => tile_block::<1, 2>(a, b, panel, k_tiles, acc, acc_ld),
+        _ => tile_block::<1, 1>(a, b, panel, k_tiles, acc, acc_ld),
     }
 }
 
 // ---------------------------------------------------------------------------------------------------------
 // Packed operands
+
+/// Column tile `nt` (outputs 16·nt..) of a B operand in VNNI form, `panel[kt][p][j][t] = W[16·nt + j][32·kt +
+/// 2p + t]`, for W (n × k) given by rows (`row(j)`: the k inputs of output j, as a linear layer stores its
+/// weight); zero beyond n and k.
+fn pack_vnni_rows<'a>(
+    panel: &mut [u16],
+    nt: usize,
+    n: usize,
+    k: usize,
+    row: impl Fn(usize) -> &'a [f32],
+) {
+    let mut buf = [0u16; TILE_K];
+    for j in 0..TILE_COLS {
+        let r = nt * TILE_COLS + j;
+        for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+            if r < n {
+                let src = &row(r)[kt * TILE_K..k.min((kt + 1) * TILE_K)];
+                to_bf16(src, &mut buf[..src.len()]);
+                buf[src.len()..].fill(0);
+            } else {
+                buf.fill(0);
+            }
+            for p in 0..TILE_K / 2 {
+                tile[p * TILE_K + 2 * j] = buf[2 * p];
+                tile[p * TILE_K + 2 * j + 1] = buf[2 * p + 1];
+            }
+        }
+    }
+}
+
+/// [`pack_vnni_rows`] for W given by columns (`column(p)`: the n outputs' weights of input p), as attention's
+/// v is stored: one row per key, and the keys are the K of p·v.
+fn pack_vnni_columns<'a>(
+    panel: &mut [u16],
+    nt: usize,
+    n: usize,
+    k: usize,
+    column: impl Fn(usize) -> &'a [f32],
+) {
+    let (j0, cols) = (nt * TILE_COLS, TILE_COLS.min(n - nt * TILE_COLS));
+    let mut pair = [[0u16; TILE_COLS]; 2];
+    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+        for p in 0..TILE_K / 2 {
+            for (t, buf) in pair.iter_mut().enumerate() {
+                let c = kt * TILE_K + 2 * p + t;
+                if c < k {
+                    to_bf16(&column(c)[j0..j0 + cols], &mut buf[..cols]);
+                    buf[cols..].fill(0);
+                } else {
+                    buf.fill(0);
+                }
+            }
+            for j in 0..TILE_COLS {
+                tile[p * TILE_K + 2 * j] = pair[0][j];
+                tile[p * TILE_K + 2 * j + 1] = pair[1][j];
+            }
+        }
+    }
+}
 
 /// A linear layer's weight (N × K, row-major) in the layout its backend multiplies fastest, packed once.
 pub struct PackedB {
@@ -352,16 +437,7 @@ impl PackedB {
                 data.par_chunks_mut(panel.max(1))
                     .enumerate()
                     .for_each(|(nt, panel)| {
-                        for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
-                            // tile[p][j][t] = W[16·nt + j][32·kt + 2p + t]
-                            for (idx, v) in tile.iter_mut().enumerate() {
-                                let (p, j, t) = (idx / 32, (idx / 2) % 16, idx % 2);
-                                let (row, col) = (nt * TILE_COLS + j, kt * TILE_K + 2 * p + t);
-                                if row < n && col < k {
-                                    *v = bf16_bits(weight[row * k + col]);
-                                }
-                            }
-                        }
+                        pack_vnni_rows(panel, nt, n, k, |j| &weight[j * k..(j + 1) * k])
                     });
                 Weights::Tiles(data)
             }
@@ -949,14 +1025,7 @@ fn amx_gemm(m: usize, a: &[u16], b: &PackedB, b_tiles: &[u16], sink: Sink, epilo
                 let acc_ptr = acc.0.as_mut_ptr();
                 // SAFETY: tiles configured above; the panels hold `k_tiles` tiles for each of the `mt` (`nt`)
                 // row (column) tiles the block reads.
-                unsafe {
-                    match (mt, nt) {
-                        (2, 2) => tile_block::<2, 2>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
-                        (2, _) => tile_block::<2, 1>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
-                        (_, 2) => tile_block::<1, 2>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
-                        _ => tile_block::<1, 1>(a_ptr, b_ptr, panel, k_tiles, acc_ptr),
-                    }
-                }
+                unsafe { block_product(mt, nt, a_ptr, b_ptr, panel, k_tiles, acc_ptr, BLOCK) };
                 let (m0, rows) = (mb * BLOCK, (m - mb * BLOCK).min(BLOCK));
                 epilogue.apply(&mut acc.0, m0, n0, rows, cols);
                 // SAFETY: block (m0, n0) is written by this task only; the sink was checked to cover M × N.
@@ -1049,4 +1118,200 @@ fn fp32_gemm(
 /// The index ranges of the `m` rows of an `n`-column matrix stored at stride `ldc`.
 fn c_rows(m: usize, n: usize, ldc: usize) -> impl Iterator<Item = Range<usize>> {
     (0..m).map(move |i| i * ldc..i * ldc + n)
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Attention
+
+/// Multi-head self-attention core on AMX tiles: for each batch item and head, `softmax(scale·q·kᵀ)·v`, with
+/// q, k and v read strided out of the output of the `qkv` projection (`[batch·tokens, 3·heads·head_dim]`, each
+/// token laid out as (3, heads, head_dim)) and the heads written side by side into `out`
+/// (`[batch·tokens, heads·head_dim]`). q, k, the probabilities and v are bf16; scores, softmax and
+/// accumulation are f32. Heads run in parallel, each on one thread. AMX only: the fp32 path is
+/// `kernels::attention`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    batch: usize,
+    tokens: usize,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+    qkv: &[f32],
+    out: &mut [f32],
+) -> Result<()> {
+    Backend::AmxBf16.check()?;
+    let d = heads * head_dim;
+    let rows = batch * tokens;
+    if qkv.len() != rows * 3 * d || out.len() != rows * d {
+        return Err(shape_error(format!(
+            "attention: {batch} × {tokens} tokens of {heads} heads × {head_dim} need qkv of {} and out of {} \
+             values, got {} and {}",
+            rows * 3 * d,
+            rows * d,
+            qkv.len(),
+            out.len()
+        )));
+    }
+    if rows == 0 || d == 0 {
+        return Ok(());
+    }
+    let out = Shared(out.as_mut_ptr());
+    (0..batch * heads).into_par_iter().for_each_init(
+        || HeadScratch::new(tokens, head_dim),
+        |scratch, task| {
+            let (b, h) = (task / heads, task % heads);
+            let src = &qkv[b * tokens * 3 * d..(b + 1) * tokens * 3 * d];
+            let columns = [h * head_dim, d + h * head_dim, 2 * d + h * head_dim];
+            // SAFETY: AMX checked above; each task writes the (tokens × head_dim) block of its own batch item
+            // and head, at row stride d, inside `out` (length checked).
+            unsafe {
+                let dst = out.get().add(b * tokens * d + h * head_dim);
+                attention_head(
+                    scratch,
+                    tokens,
+                    head_dim,
+                    scale,
+                    src,
+                    3 * d,
+                    columns,
+                    dst,
+                    d,
+                );
+            }
+        },
+    );
+    Ok(())
+}
+
+/// One head's operands in tile layout, reused across the heads a thread runs.
+struct HeadScratch {
+    /// q as the A operand of q·kᵀ: `[tokens/16][head_dim/32]` tiles.
+    q: Vec<u16>,
+    /// k as its B operand (keys are the output columns): `[tokens/16][head_dim/32]` tiles.
+    k: Vec<u16>,
+    /// v as the B operand of p·v (keys along K): `[head_dim/16][tokens/32]` tiles.
+    v: Vec<u16>,
+    /// Scores of 32 queries × all keys (rows `score_ld` apart).
+    scores: Vec<f32>,
+    score_ld: usize,
+    /// Probabilities of 32 queries as the A operand of p·v: `[2][tokens/32]` tiles.
+    p: Vec<u16>,
+}
+
+impl HeadScratch {
+    fn new(tokens: usize, head_dim: usize) -> Self {
+        let dim_panel = head_dim.div_ceil(TILE_K) * TILE_LEN;
+        let key_panel = tokens.div_ceil(TILE_K) * TILE_LEN;
+        let score_ld = tokens.div_ceil(BLOCK) * BLOCK;
+        HeadScratch {
+            q: vec![0; tokens.div_ceil(TILE_ROWS) * dim_panel],
+            k: vec![0; tokens.div_ceil(TILE_COLS) * dim_panel],
+            v: vec![0; head_dim.div_ceil(TILE_COLS) * key_panel],
+            scores: vec![0.0; BLOCK * score_ld],
+            score_ld,
+            p: vec![0; 2 * key_panel],
+        }
+    }
+}
+
+/// One head: `out[i][..head_dim] = softmax(scale·q_i·kᵀ)·v` for the `n` tokens of `src` (rows `ld` apart; q, k
+/// and v start at the three `columns`), 32 queries at a time so that their scores stay in L1.
+///
+/// # Safety
+/// AMX available; `out` covers `n` rows of `head_dim` values at row stride `ldo`, written by this call only.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attention_head(
+    s: &mut HeadScratch,
+    n: usize,
+    head_dim: usize,
+    scale: f32,
+    src: &[f32],
+    ld: usize,
+    [qc, kc, vc]: [usize; 3],
+    out: *mut f32,
+    ldo: usize,
+) {
+    let dim_steps = head_dim.div_ceil(TILE_K);
+    let dim_panel = dim_steps * TILE_LEN;
+    let key_steps = n.div_ceil(TILE_K);
+    let key_panel = key_steps * TILE_LEN;
+    let (token_tiles, dim_tiles) = (n.div_ceil(TILE_ROWS), head_dim.div_ceil(TILE_COLS));
+    let row = |i: usize, c: usize| &src[i * ld + c..i * ld + c + head_dim];
+    for (block, panel) in s.q.chunks_exact_mut(dim_panel).enumerate() {
+        for r in 0..TILE_ROWS {
+            let i = block * TILE_ROWS + r;
+            if i < n {
+                write_panel_row(panel, r, row(i, qc));
+            } else {
+                zero_panel_row(panel, r);
+            }
+        }
+    }
+    for (nt, panel) in s.k.chunks_exact_mut(dim_panel).enumerate() {
+        pack_vnni_rows(panel, nt, n, head_dim, |key| row(key, kc));
+    }
+    for (nt, panel) in s.v.chunks_exact_mut(key_panel).enumerate() {
+        pack_vnni_columns(panel, nt, head_dim, n, |key| row(key, vc));
+    }
+    let _tiles = Tiles::configure();
+    let mut acc = Block([0.0; BLOCK * BLOCK]);
+    let ldsc = s.score_ld;
+    for mb in 0..token_tiles.div_ceil(2) {
+        let mt = (token_tiles - 2 * mb).min(2);
+        let (m0, rows) = (mb * BLOCK, (n - mb * BLOCK).min(BLOCK));
+        let q = s.q[2 * mb * dim_panel..].as_ptr();
+        for nb in 0..token_tiles.div_ceil(2) {
+            let nt = (token_tiles - 2 * nb).min(2);
+            let k = s.k[2 * nb * dim_panel..].as_ptr();
+            let dst = s.scores[nb * BLOCK..].as_mut_ptr();
+            block_product(mt, nt, q, k, dim_panel, dim_steps, dst, ldsc);
+        }
+        for r in 0..mt * TILE_ROWS {
+            let panel = &mut s.p[(r / TILE_ROWS) * key_panel..(r / TILE_ROWS + 1) * key_panel];
+            if r < rows {
+                let scores = &mut s.scores[r * ldsc..r * ldsc + n];
+                scores.iter_mut().for_each(|x| *x *= scale);
+                simd::softmax(scores);
+                write_panel_row(panel, r % TILE_ROWS, scores);
+            } else {
+                zero_panel_row(panel, r % TILE_ROWS);
+            }
+        }
+        for db in 0..dim_tiles.div_ceil(2) {
+            let nt = (dim_tiles - 2 * db).min(2);
+            let v = s.v[2 * db * key_panel..].as_ptr();
+            block_product(
+                mt,
+                nt,
+                s.p.as_ptr(),
+                v,
+                key_panel,
+                key_steps,
+                acc.0.as_mut_ptr(),
+                BLOCK,
+            );
+            let (c0, cols) = (db * BLOCK, (head_dim - db * BLOCK).min(BLOCK));
+            for r in 0..rows {
+                let dst = std::slice::from_raw_parts_mut(out.add((m0 + r) * ldo + c0), cols);
+                dst.copy_from_slice(&acc.0[r * BLOCK..r * BLOCK + cols]);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attention_head(
+    _: &mut HeadScratch,
+    _: usize,
+    _: usize,
+    _: f32,
+    _: &[f32],
+    _: usize,
+    _: [usize; 3],
+    _: *mut f32,
+    _: usize,
+) {
+    unreachable!("AMX attention only runs on x86-64, where `available()` can hold")
 }
