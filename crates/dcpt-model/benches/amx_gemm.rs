@@ -7,11 +7,14 @@
 //!
 //! Times include packing A (f32 → bf16 tiles) and the epilogue; the weights are packed once, outside the
 //! timing, as a model does when it is built. The two backends run in alternating rounds so that both see the
-//! same machine load. Each line gives best and median over the runs.
+//! same machine load. Each line gives best and median over the runs. Last, the attention core of one ViT-B
+//! block (12 heads × 320 tokens × 64): `amx::attention` against the fp32 `kernels::attention`.
 
 use std::time::Instant;
 
+use candle_core::{Device, Tensor};
 use dcpt_model::cpu::amx::{self, Backend, Epilogue, PackedB};
+use dcpt_model::kernels;
 use rand::{Rng, SeedableRng};
 
 /// (M, N, K) of the ViT-B block linears at 320 tokens: qkv, fc1, fc2, proj.
@@ -69,6 +72,46 @@ fn stats(mut secs: Vec<f64>, flop: f64) -> (f64, f64) {
     (flop / secs[0] / 1e9, flop / secs[secs.len() / 2] / 1e9)
 }
 
+/// Times `amx` and `fp32` in alternating rounds (after 3 warm-up rounds) on a pool of `threads` threads.
+fn race(
+    threads: usize,
+    runs: usize,
+    mut amx: impl FnMut() + Send,
+    mut fp32: impl FnMut() + Send,
+) -> (Vec<f64>, Vec<f64>) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    pool.install(|| {
+        let time = |f: &mut dyn FnMut()| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        };
+        for _ in 0..3 {
+            time(&mut amx);
+            time(&mut fp32);
+        }
+        let (mut amx_t, mut fp32_t) = (Vec::new(), Vec::new());
+        for _ in 0..runs {
+            amx_t.push(time(&mut amx));
+            fp32_t.push(time(&mut fp32));
+        }
+        (amx_t, fp32_t)
+    })
+}
+
+fn report(label: &str, threads: usize, amx_t: Vec<f64>, fp32_t: Vec<f64>, flop: f64) {
+    let (ab, am) = stats(amx_t, flop);
+    let (fb, fm) = stats(fp32_t, flop);
+    println!(
+        "{label:>16} {threads:>3} | {ab:>9.1} {am:>9.1} | {fb:>9.1} {fm:>9.1} | {:>7.2} {:>7.2}",
+        ab / fb,
+        am / fm
+    );
+}
+
 fn main() {
     let args = parse_args();
     if !amx::available() {
@@ -115,36 +158,38 @@ fn main() {
         let f32_w = PackedB::new(Backend::Fp32, n, k, &w).expect("pack fp32");
         let flop = 2.0 * (m * n * k) as f64;
         for threads in [1, 2] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("thread pool");
-            let (amx_t, f32_t) = pool.install(|| {
-                let mut c = vec![0f32; m * n];
-                let mut time = |b: &PackedB| {
-                    let t = Instant::now();
-                    amx::gemm(m, &a, k, b, &mut c, n, epilogue).expect("gemm");
-                    t.elapsed().as_secs_f64()
-                };
-                for _ in 0..3 {
-                    time(&amx_w);
-                    time(&f32_w);
-                }
-                let (mut amx_t, mut f32_t) = (Vec::new(), Vec::new());
-                for _ in 0..args.runs {
-                    amx_t.push(time(&amx_w));
-                    f32_t.push(time(&f32_w));
-                }
-                (amx_t, f32_t)
-            });
-            let (ab, am) = stats(amx_t, flop);
-            let (fb, fm) = stats(f32_t, flop);
-            println!(
-                "{:>16} {threads:>3} | {ab:>9.1} {am:>9.1} | {fb:>9.1} {fm:>9.1} | {:>7.2} {:>7.2}",
-                format!("{m}×{n}×{k}"),
-                ab / fb,
-                am / fm
+            let (mut c_amx, mut c_f32) = (vec![0f32; m * n], vec![0f32; m * n]);
+            let (amx_t, f32_t) = race(
+                threads,
+                args.runs,
+                || amx::gemm(m, &a, k, &amx_w, &mut c_amx, n, epilogue).expect("gemm"),
+                || amx::gemm(m, &a, k, &f32_w, &mut c_f32, n, epilogue).expect("gemm"),
             );
+            report(&format!("{m}×{n}×{k}"), threads, amx_t, f32_t, flop);
         }
+    }
+    let (tokens, heads, head_dim) = (320, 12, 64);
+    let d = heads * head_dim;
+    let qkv: Vec<f32> = (0..tokens * 3 * d)
+        .map(|_| rng.random_range(-2.0..2.0))
+        .collect();
+    let qkv_tensor = Tensor::from_slice(&qkv, (1, tokens, 3 * d), &Device::Cpu).expect("tensor");
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let flop = 4.0 * (tokens * tokens * head_dim * heads) as f64;
+    println!("attention, {heads} heads × {tokens} tokens × {head_dim} (fp32: kernels::attention):");
+    for threads in [1, 2] {
+        let mut out = vec![0f32; tokens * d];
+        let (amx_t, f32_t) = race(
+            threads,
+            args.runs,
+            || {
+                amx::attention(1, tokens, heads, head_dim, scale, &qkv, &mut out)
+                    .expect("attention")
+            },
+            || {
+                kernels::attention(&qkv_tensor, heads, scale).expect("attention");
+            },
+        );
+        report("attention", threads, amx_t, f32_t, flop);
     }
 }

@@ -618,8 +618,8 @@ fn amx_attention_matches_f64() {
                         + 2e-6;
                     for c in 0..hd {
                         let (mut expect, mut weight) = (0f64, 0f64);
-                        for j in 0..tokens {
-                            let p = exps[j] / total;
+                        for (j, e) in exps.iter().enumerate() {
+                            let p = e / total;
                             expect += p * at(j, vc + c);
                             weight += p * at(j, vc + c).abs();
                         }

@@ -33,6 +33,8 @@ const TILE_LEN: usize = TILE_ROWS * TILE_K;
 const BLOCK: usize = 32;
 /// Below this many multiply-adds (~30 µs on one core) waking the thread pool costs more than it saves.
 const PARALLEL_MIN_MACS: usize = 1 << 23;
+/// Parts of a parallel product per thread.
+const TASKS_PER_THREAD: usize = 4;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AmxError {
@@ -1037,11 +1039,14 @@ fn amx_gemm(m: usize, a: &[u16], b: &PackedB, b_tiles: &[u16], sink: Sink, epilo
     if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
         run(0..n_blocks, 0..m_blocks);
     } else if n_blocks >= threads {
-        (0..threads)
+        // A few parts per thread, so that a thread the OS takes away (the machine is shared) does not hold up
+        // the whole product: the others steal its parts.
+        let parts = n_blocks.min(TASKS_PER_THREAD * threads);
+        (0..parts)
             .into_par_iter()
-            .for_each(|p| run(split(0..n_blocks, threads, p), 0..m_blocks));
+            .for_each(|p| run(split(0..n_blocks, parts, p), 0..m_blocks));
     } else {
-        let parts = threads.min(m_blocks);
+        let parts = m_blocks.min(TASKS_PER_THREAD * threads);
         (0..parts)
             .into_par_iter()
             .for_each(|p| run(0..n_blocks, split(0..m_blocks, parts, p)));
