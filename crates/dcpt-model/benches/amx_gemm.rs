@@ -2,7 +2,8 @@
 //! crate as `kernels::sgemm` calls it, through the fp32 backend of the same API), on 1 and 2 threads:
 //!
 //! ```text
-//! cargo bench -p dcpt-model --bench amx_gemm [-- [--runs N] [--epilogue none|bias|gelu|residual]]
+//! cargo bench -p dcpt-model --bench amx_gemm [-- [--runs N] [--epilogue none|bias|gelu|residual]
+//!                                              [--only gemm|attention]]
 //! ```
 //!
 //! Times include packing A (f32 → bf16 tiles) and the epilogue; the weights are packed once, outside the
@@ -28,12 +29,14 @@ const SHAPES: [(usize, usize, usize); 4] = [
 struct Args {
     runs: usize,
     epilogue: String,
+    only: Option<String>,
 }
 
 fn parse_args() -> Args {
     let mut args = Args {
         runs: 30,
         epilogue: "none".into(),
+        only: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -49,10 +52,14 @@ fn parse_args() -> Args {
                     .next()
                     .unwrap_or_else(|| fail("--epilogue needs a value"))
             }
+            "--only" => match it.next().as_deref() {
+                Some(part @ ("gemm" | "attention")) => args.only = Some(part.into()),
+                _ => fail("--only needs gemm or attention"),
+            },
             // cargo bench passes --bench to every bench binary.
             "--bench" => {}
             other => fail(&format!(
-                "unknown argument `{other}` (expected --runs N, --epilogue none|bias|gelu|residual)"
+                "unknown argument `{other}` (expected --runs N, --epilogue none|bias|gelu|residual, --only gemm|attention)"
             )),
         }
     }
@@ -136,7 +143,8 @@ fn main() {
         "M×N×K", "thr", "amx best", "amx med", "f32 best", "f32 med", "x best", "x med"
     );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
-    for (m, n, k) in SHAPES {
+    let run = |part: &str| args.only.as_deref().is_none_or(|only| only == part);
+    for (m, n, k) in SHAPES.into_iter().filter(|_| run("gemm")) {
         let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
         let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.05..0.05)).collect();
         let bias: Vec<f32> = (0..n).map(|_| rng.random_range(-0.1..0.1)).collect();
@@ -167,6 +175,9 @@ fn main() {
             );
             report(&format!("{m}×{n}×{k}"), threads, amx_t, f32_t, flop);
         }
+    }
+    if !run("attention") {
+        return;
     }
     let (tokens, heads, head_dim) = (320, 12, 64);
     let d = heads * head_dim;

@@ -172,12 +172,20 @@ pub fn bf16_to_f32(bits: u16) -> f32 {
     f32::from_bits((bits as u32) << 16)
 }
 
+/// Whether the AVX-512 BF16 converter (with the byte/word and 256-bit forms its masked tails use) is there.
+#[cfg(target_arch = "x86_64")]
+fn has_avx512_bf16() -> bool {
+    std::arch::is_x86_feature_detected!("avx512bf16")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+}
+
 /// `dst[i] = bf16(src[i])`, on the AVX-512 BF16 converter where the CPU has it.
 pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
-    debug_assert_eq!(src.len(), dst.len());
+    assert_eq!(src.len(), dst.len(), "to_bf16: lengths differ");
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512bf16") {
-        // SAFETY: the CPU has the features the function was compiled for.
+    if has_avx512_bf16() {
+        // SAFETY: the CPU has the features the function was compiled for; the lengths are equal.
         return unsafe { to_bf16_avx512(src, dst) };
     }
     to_bf16_scalar(src, dst)
@@ -189,19 +197,69 @@ fn to_bf16_scalar(src: &[f32], dst: &mut [u16]) {
         .for_each(|(d, &s)| *d = bf16_bits(s));
 }
 
+/// Lanes `0..len` set (`len` ≤ 16).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
+#[inline(always)]
+fn lane_mask(len: usize) -> u16 {
+    (((1u32) << len) - 1) as u16
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
-    let mut s = src.chunks_exact(32);
-    let mut d = dst.chunks_exact_mut(32);
-    for (s, d) in (&mut s).zip(&mut d) {
-        let lo = _mm512_loadu_ps(s.as_ptr());
-        let hi = _mm512_loadu_ps(s.as_ptr().add(16));
+    let n = src.len();
+    let mut i = 0;
+    while i + 32 <= n {
+        let lo = _mm512_loadu_ps(src.as_ptr().add(i));
+        let hi = _mm512_loadu_ps(src.as_ptr().add(i + 16));
         let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
-        _mm512_storeu_si512(d.as_mut_ptr().cast(), packed);
+        _mm512_storeu_si512(dst.as_mut_ptr().add(i).cast(), packed);
+        i += 32;
     }
-    to_bf16_scalar(s.remainder(), d.into_remainder());
+    // Tails (and the 16-value rows of the VNNI packers) through masked loads and stores.
+    while i < n {
+        let mask = lane_mask((n - i).min(16));
+        let v = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
+        let packed: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, packed);
+        i += 16;
+    }
+}
+
+/// `dst[2j + t] = bf16(rows[t][j])` for j < 16, zero where `rows[t]` is shorter: two rows of up to 16 values
+/// interleaved into the (k, k+1) pairs of a VNNI tile row.
+fn interleave_bf16(r0: &[f32], r1: &[f32], dst: &mut [u16]) {
+    assert!(r0.len() <= 16 && r1.len() <= 16 && dst.len() == 32);
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512_bf16() {
+        // SAFETY: the CPU has the features the function was compiled for; the lengths are checked.
+        return unsafe { interleave_bf16_avx512(r0, r1, dst) };
+    }
+    for (j, pair) in dst.chunks_exact_mut(2).enumerate() {
+        pair[0] = r0.get(j).map_or(0, |&v| bf16_bits(v));
+        pair[1] = r1.get(j).map_or(0, |&v| bf16_bits(v));
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn interleave_bf16_avx512(r0: &[f32], r1: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let lo = _mm512_maskz_loadu_ps(lane_mask(r0.len()), r0.as_ptr());
+    let hi = _mm512_maskz_loadu_ps(lane_mask(r1.len()), r1.as_ptr());
+    // Words 0..16 hold r0, 16..32 hold r1; pick them alternately.
+    let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+    let mut index = [0i16; 32];
+    for (j, pair) in index.chunks_exact_mut(2).enumerate() {
+        pair[0] = j as i16;
+        pair[1] = 16 + j as i16;
+    }
+    let index = _mm512_loadu_si512(index.as_ptr().cast());
+    _mm512_storeu_si512(
+        dst.as_mut_ptr().cast(),
+        _mm512_permutexvar_epi16(index, both),
+    );
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -385,22 +443,17 @@ fn pack_vnni_columns<'a>(
     column: impl Fn(usize) -> &'a [f32],
 ) {
     let (j0, cols) = (nt * TILE_COLS, TILE_COLS.min(n - nt * TILE_COLS));
-    let mut pair = [[0u16; TILE_COLS]; 2];
     for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
-        for p in 0..TILE_K / 2 {
-            for (t, buf) in pair.iter_mut().enumerate() {
-                let c = kt * TILE_K + 2 * p + t;
+        for (p, dst) in tile.chunks_exact_mut(TILE_K).enumerate() {
+            let values = |c: usize| {
                 if c < k {
-                    to_bf16(&column(c)[j0..j0 + cols], &mut buf[..cols]);
-                    buf[cols..].fill(0);
+                    &column(c)[j0..j0 + cols]
                 } else {
-                    buf.fill(0);
+                    &[][..]
                 }
-            }
-            for j in 0..TILE_COLS {
-                tile[p * TILE_K + 2 * j] = pair[0][j];
-                tile[p * TILE_K + 2 * j + 1] = pair[1][j];
-            }
+            };
+            let c = kt * TILE_K + 2 * p;
+            interleave_bf16(values(c), values(c + 1), dst);
         }
     }
 }
