@@ -175,9 +175,12 @@ pub fn bf16_to_f32(bits: u16) -> f32 {
 /// Whether the AVX-512 BF16 converter (with the byte/word and 256-bit forms its masked tails use) is there.
 #[cfg(target_arch = "x86_64")]
 fn has_avx512_bf16() -> bool {
-    std::arch::is_x86_feature_detected!("avx512bf16")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512vl")
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+    })
 }
 
 /// `dst[i] = bf16(src[i])`, on the AVX-512 BF16 converter where the CPU has it.
@@ -414,20 +417,22 @@ fn pack_vnni_rows<'a>(
     k: usize,
     row: impl Fn(usize) -> &'a [f32],
 ) {
-    let mut buf = [0u16; TILE_K];
+    // One conversion per row (into a zero-padded buffer), then its k-pairs go 16 pairs apart.
+    let mut buf = vec![0u16; k.div_ceil(TILE_K) * TILE_K];
     for j in 0..TILE_COLS {
         let r = nt * TILE_COLS + j;
-        for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
-            if r < n {
-                let src = &row(r)[kt * TILE_K..k.min((kt + 1) * TILE_K)];
-                to_bf16(src, &mut buf[..src.len()]);
-                buf[src.len()..].fill(0);
-            } else {
-                buf.fill(0);
-            }
+        if r < n {
+            to_bf16(&row(r)[..k], &mut buf[..k]);
+        } else {
+            buf.fill(0);
+        }
+        for (tile, chunk) in panel
+            .chunks_exact_mut(TILE_LEN)
+            .zip(buf.chunks_exact(TILE_K))
+        {
             for p in 0..TILE_K / 2 {
-                tile[p * TILE_K + 2 * j] = buf[2 * p];
-                tile[p * TILE_K + 2 * j + 1] = buf[2 * p + 1];
+                tile[p * TILE_K + 2 * j] = chunk[2 * p];
+                tile[p * TILE_K + 2 * j + 1] = chunk[2 * p + 1];
             }
         }
     }
@@ -545,10 +550,33 @@ enum Rows {
 
 /// Row `r` (0..16) of a 16-row panel (`⌈K/32⌉` tiles) ← bf16(`row`), zero beyond `row.len()`.
 fn write_panel_row(panel: &mut [u16], r: usize, row: &[f32]) {
+    assert!(r < TILE_ROWS && row.len().div_ceil(TILE_K) * TILE_LEN <= panel.len());
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512_bf16() {
+        // SAFETY: the CPU has the features the function was compiled for; the panel holds the row's tiles.
+        return unsafe { write_panel_row_avx512(panel, r, row) };
+    }
     for (kt, chunk) in row.chunks(TILE_K).enumerate() {
         let dst = &mut panel[kt * TILE_LEN + r * TILE_K..][..TILE_K];
-        to_bf16(chunk, &mut dst[..chunk.len()]);
+        to_bf16_scalar(chunk, &mut dst[..chunk.len()]);
         dst[chunk.len()..].fill(0);
+    }
+}
+
+/// [`write_panel_row`] in one call per row: the producers' rows are short (32 values per tile), so a call
+/// per tile would cost as much as the conversion.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn write_panel_row_avx512(panel: &mut [u16], r: usize, row: &[f32]) {
+    use std::arch::x86_64::*;
+    for (kt, start) in (0..row.len()).step_by(TILE_K).enumerate() {
+        let len = (row.len() - start).min(TILE_K);
+        let src = row.as_ptr().add(start);
+        let lo = _mm512_maskz_loadu_ps(lane_mask(len.min(16)), src);
+        let hi = _mm512_maskz_loadu_ps(lane_mask(len.saturating_sub(16)), src.add(16));
+        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+        let dst = panel.as_mut_ptr().add(kt * TILE_LEN + r * TILE_K);
+        _mm512_storeu_si512(dst.cast(), packed);
     }
 }
 
