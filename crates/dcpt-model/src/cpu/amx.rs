@@ -346,6 +346,12 @@ unsafe fn tile_block<const MT: usize, const NT: usize>(
     for step in 0..k_tiles {
         let a0 = a.add(step * TILE_LEN);
         let b0 = b.add(step * TILE_LEN);
+        if step + PREFETCH_STEPS < k_tiles {
+            prefetch_tile(a0.add(PREFETCH_STEPS * TILE_LEN));
+            if MT == 2 {
+                prefetch_tile(a0.add(panel + PREFETCH_STEPS * TILE_LEN));
+            }
+        }
         asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) stride, options(nostack, readonly));
         asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) stride, options(nostack, readonly));
         asm!("tdpbf16ps tmm0, tmm4, tmm6", options(nostack, nomem));
@@ -376,6 +382,20 @@ unsafe fn tile_block<const MT: usize, const NT: usize>(
     if MT == 2 && NT == 2 {
         let p = acc.add(TILE_ROWS * acc_ld + TILE_COLS);
         asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+}
+
+/// How many k steps ahead [`tile_block`] asks for its A tiles. A streams from L2 while the weight panel stays
+/// closer; the hardware's next-line prefetch does not run far enough ahead for 1 KiB tile loads.
+const PREFETCH_STEPS: usize = 4;
+
+/// Asks for the 16 cache lines of a tile to be brought into L1.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn prefetch_tile(tile: *const u16) {
+    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    for line in 0..TILE_ROWS {
+        _mm_prefetch::<_MM_HINT_T0>(tile.add(line * TILE_K).cast());
     }
 }
 
