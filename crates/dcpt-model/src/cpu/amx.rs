@@ -31,7 +31,8 @@ const TILE_LEN: usize = TILE_ROWS * TILE_K;
 /// Side of the output block one pass computes: 2 × 2 accumulator tiles (the other four tile registers hold
 /// two A and two B tiles), which gives each loaded tile two uses.
 const BLOCK: usize = 32;
-/// Below this many multiply-adds (~30 µs on one core) waking the thread pool costs more than it saves.
+/// Below this many multiply-adds (about 30 µs on one core at 600 GFLOP/s) waking the thread pool costs more
+/// than it saves. An estimate, not tuned by measurement: no shape of the paper's model falls near it.
 const PARALLEL_MIN_MACS: usize = 1 << 23;
 /// Parts of a parallel product per thread.
 const TASKS_PER_THREAD: usize = 4;
