@@ -1,7 +1,8 @@
 //! The slice-level CPU routines every fused operation is built from, each written once: the GEMM with its
-//! operand layouts ([`gemm`]), im2col and its adjoint ([`conv`]), and vectorised element-wise maths
-//! ([`simd`]). Nothing here knows about candle tensors; [`crate::fused`] wraps these routines into candle ops.
+//! operand layouts ([`gemm`]), the AMX bf16 GEMM and attention backend ([`amx`]), im2col and its adjoint
+//! ([`conv`]), and vectorised element-wise maths ([`simd`]). Nothing here knows about candle tensors; [`crate::fused`] wraps these routines into candle ops.
 
+pub mod amx;
 pub mod conv;
 pub mod gemm;
 pub mod simd;
