@@ -206,8 +206,10 @@ def time_runs(fn, runs):
 class Ours:
     """Our bench binary in `--serve` mode: the model is built once, each request runs N forwards."""
 
-    def __init__(self, binary):
-        self.proc = subprocess.Popen([binary, "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    def __init__(self, command):
+        # `--ours "BINARY --precision bf16"`: the binary and its own flags, split on spaces.
+        self.proc = subprocess.Popen(command.split() + ["--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
         self._read()
 
     def _read(self):
@@ -237,7 +239,8 @@ def main():
     ap.add_argument("--runs", type=int, default=10, help="timed runs per round and mode")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (with --ours)")
     ap.add_argument("--ours", action="append", default=[],
-                    help="our forward bench binary, timed in the same rounds (repeat to compare builds)")
+                    help="our forward bench binary, with its flags if any (\"BIN --precision bf16\"), timed in the "
+                         "same rounds (repeat to compare builds or settings)")
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
     args = ap.parse_args()
     if args.threads:

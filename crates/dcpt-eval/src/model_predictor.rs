@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use dcpt_model::{Dcpt, DcptConfig, ForwardOptions, Kernels};
+use dcpt_model::{Dcpt, DcptConfig, ForwardOptions, ModelOptions};
 
 use crate::error::{EvalError, Result};
 use crate::tracker::{BoxPredictor, TrackerParams};
@@ -40,14 +40,15 @@ impl DcptPredictor {
         }
     }
 
-    /// Load a safetensors or official `.pth.tar` checkpoint for the config's model, on `kernels`.
+    /// Load a safetensors or official `.pth.tar` checkpoint for the config's model, computing as `options`
+    /// say (kernels and precision).
     pub fn load(
         cfg: &DcptConfig,
         weights: &Path,
         device: &Device,
-        kernels: Kernels,
+        options: ModelOptions,
     ) -> Result<Self> {
-        let model = dcpt_model::load_model_with_kernels(&cfg.model, weights, device, kernels)
+        let model = dcpt_model::load_model_with_options(&cfg.model, weights, device, options)
             .map_err(model_err)?;
         Ok(Self::new(model, device.clone()))
     }

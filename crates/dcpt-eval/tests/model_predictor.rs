@@ -14,8 +14,13 @@ fn adapter_matches_reference_pred_boxes() {
     let mut cfg = dcpt_model::DcptConfig::paper();
     cfg.model.depth = 2;
     let device = Device::Cpu;
-    let mut predictor = DcptPredictor::load(&cfg, &weights, &device, dcpt_model::Kernels::Fused)
-        .expect("load model");
+    let mut predictor = DcptPredictor::load(
+        &cfg,
+        &weights,
+        &device,
+        dcpt_model::ModelOptions::fp32(dcpt_model::Kernels::Fused),
+    )
+    .expect("load model");
     let io = candle_core::safetensors::load(io_file, &device).expect("io");
     predictor
         .set_template(&io["input.template"])

@@ -3,11 +3,15 @@
 //! ```text
 //! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
 //!                                             [--compare] [--breakdown] [--breakdown-only]
-//!                                             [--forward-only] [--kernels fused|candle]]
+//!                                             [--forward-only] [--kernels fused|candle]
+//!                                             [--precision fp32|bf16|auto] [--compare-precision]]
 //! ```
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
+//! * `--precision fp32|bf16|auto`: the ViT blocks' GEMMs on the fused kernels (fp32 by default);
+//! * `--compare-precision`: the forward in fp32 and in bf16 (same weights, same input), timed in alternating
+//!   rounds, with the largest differences of the boxes and score maps between the two;
 //! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating
 //!   rounds so that both see the same machine load;
 //! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
@@ -30,7 +34,10 @@ use dcpt_model::checkpoint::fresh_varmap_model;
 use dcpt_model::dcp::DcpBlock;
 use dcpt_model::params::{forward_cost, is_trainable};
 use dcpt_model::vit::Block;
-use dcpt_model::{BatchNormMode, Dcpt, DcptConfig, ForwardOptions, Kernels, ModelConfig, Stage};
+use dcpt_model::{
+    BatchNormMode, Dcpt, DcptConfig, ForwardOptions, Kernels, ModelConfig, ModelOptions, Precision,
+    PrecisionRequest, Stage,
+};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -65,6 +72,8 @@ struct Args {
     forward_only: bool,
     serve: bool,
     kernels: Kernels,
+    precision: PrecisionRequest,
+    compare_precision: bool,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -80,6 +89,8 @@ fn parse_args() -> Result<Args, String> {
         forward_only: false,
         serve: false,
         kernels: Kernels::Fused,
+        precision: PrecisionRequest::Fp32,
+        compare_precision: false,
     };
     let mut it = std::env::args().skip(1);
     let number = |flag: &str, v: Option<String>| -> Result<usize, String> {
@@ -97,6 +108,13 @@ fn parse_args() -> Result<Args, String> {
             "--breakdown-only" => args.breakdown_only = true,
             "--forward-only" => args.forward_only = true,
             "--serve" => args.serve = true,
+            "--compare-precision" => args.compare_precision = true,
+            "--precision" => {
+                args.precision = it
+                    .next()
+                    .ok_or("--precision needs fp32, bf16 or auto")?
+                    .parse()?
+            }
             "--kernels" => {
                 args.kernels = it
                     .next()
@@ -172,11 +190,22 @@ fn main() {
     let m = &cfg.model;
     let device = Device::Cpu;
     let (varmap, _) = fresh_varmap_model(m, &device).expect("model");
-    let build = |kernels| {
-        let vb = VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device);
-        Dcpt::with_kernels(m, kernels, vb).expect("model")
+    let precision = match args.precision.resolve_here(args.kernels) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
     };
-    let model = build(args.kernels);
+    let options = ModelOptions {
+        kernels: args.kernels,
+        precision,
+    };
+    let build = |options| {
+        let vb = VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device);
+        Dcpt::with_options(m, options, vb).expect("model")
+    };
+    let model = build(options);
     let template =
         Tensor::randn(0f32, 1.0, (1, 3, m.template_size, m.template_size), &device).unwrap();
     let search = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), &device).unwrap();
@@ -215,10 +244,11 @@ fn main() {
 
     println!("config {}", args.config.display());
     println!(
-        "threads {}, GEMM {}, kernels {}",
+        "threads {}, GEMM {}, kernels {}, precision {}",
         candle_core::utils::get_num_threads(),
         dcpt_model::cpu::gemm::backend(),
-        args.kernels
+        args.kernels,
+        precision
     );
     let report = |name: &str, secs: f64, flop: f64| {
         println!(
@@ -230,11 +260,14 @@ fn main() {
     };
 
     if args.breakdown_only {
-        breakdown(m, &varmap, runs, args.kernels, &device);
+        breakdown(m, &varmap, runs, options, &device);
         return;
     }
     if args.compare {
-        let (fused, candle) = (build(Kernels::Fused), build(Kernels::Candle));
+        let (fused, candle) = (
+            build(ModelOptions::fp32(Kernels::Fused)),
+            build(ModelOptions::fp32(Kernels::Candle)),
+        );
         let (mut fast, mut plain) = (Vec::new(), Vec::new());
         for _ in 0..3 {
             fast.extend(samples(1, runs.div_ceil(3), || {
@@ -248,6 +281,8 @@ fn main() {
         report("forward batch 1, fused kernels", fast, gflop);
         report("forward batch 1, candle kernels", plain, gflop);
         println!("speed-up of the fused kernels: {:.2}x", plain / fast);
+    } else if args.compare_precision {
+        compare_precision(&build, &template, &search, runs, gflop);
     } else {
         report("forward batch 1", time(2, runs, forward), gflop);
     }
@@ -260,7 +295,7 @@ fn main() {
     report("forward batch 1, template tokens cached", cached, gflop);
 
     if args.breakdown {
-        breakdown(m, &varmap, runs, args.kernels, &device);
+        breakdown(m, &varmap, runs, options, &device);
     }
 
     if args.train {
@@ -305,7 +340,76 @@ fn main() {
 }
 
 /// Median time of each piece of the forward at batch 1.
-fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, kernels: Kernels, device: &Device) {
+/// The forward in fp32 and in bf16 on the fused kernels, alternating, and how far bf16's outputs are from fp32's.
+fn compare_precision(
+    build: &dyn Fn(ModelOptions) -> Dcpt,
+    template: &Tensor,
+    search: &Tensor,
+    runs: usize,
+    gflop: f64,
+) {
+    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+        println!("no bf16 comparison: {reason}");
+        return;
+    }
+    let fp32 = build(ModelOptions::fp32(Kernels::Fused));
+    let bf16 = build(ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    });
+    let a = fp32.forward(template, search).unwrap();
+    let b = bf16.forward(template, search).unwrap();
+    let max_diff = |x: &Tensor, y: &Tensor| -> f32 {
+        (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    };
+    println!(
+        "bf16 vs fp32, max |diff|: pred_boxes {:.2e} (of the [0, 1] crop), score_map_tl {:.2e}, score_map_br {:.2e}, \
+         backbone_out {:.2e}",
+        max_diff(&a.pred_boxes, &b.pred_boxes),
+        max_diff(&a.score_map_tl, &b.score_map_tl),
+        max_diff(&a.score_map_br, &b.score_map_br),
+        max_diff(&a.backbone_out, &b.backbone_out)
+    );
+    let (mut t32, mut t16) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        t32.extend(samples(1, runs.div_ceil(3), || {
+            fp32.forward(template, search).unwrap();
+        }));
+        t16.extend(samples(1, runs.div_ceil(3), || {
+            bf16.forward(template, search).unwrap();
+        }));
+    }
+    let (t32, t16) = (median(t32), median(t16));
+    for (name, t) in [
+        ("forward batch 1, fp32", t32),
+        ("forward batch 1, bf16", t16),
+    ] {
+        println!(
+            "{name:44} median {:8.2} ms  ({:6.1} GFLOP/s of {gflop:.2} GFLOP)",
+            t * 1e3,
+            gflop / t
+        );
+    }
+    println!("speed-up of bf16: {:.2}x", t32 / t16);
+}
+
+fn breakdown(
+    m: &ModelConfig,
+    varmap: &VarMap,
+    runs: usize,
+    options: ModelOptions,
+    device: &Device,
+) {
+    let kernels = options.kernels;
     let vb = VarBuilder::from_tensors(inference_tensors(varmap), DType::F32, device);
     let d = m.embed_dim;
     let n = m.template_tokens() + m.search_tokens();
@@ -313,7 +417,7 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, kernels: Kernels, de
     let s = m.search_grid();
     let hidden = m.mlp_hidden();
     let h = Tensor::randn(0f32, 1.0, (1, n, d), device).unwrap();
-    let block = Block::new(m, kernels, vb.pp("backbone.blocks.0")).unwrap();
+    let block = Block::new(m, options, vb.pp("backbone.blocks.0")).unwrap();
     let cost = forward_cost(m);
     let per_block = 2.0 * cost.blocks as f64 / m.depth as f64 / 1e9;
     let line = |name: &str, secs: f64, flop: Option<f64>| match flop {
@@ -347,10 +451,10 @@ fn breakdown(m: &ModelConfig, varmap: &VarMap, runs: usize, kernels: Kernels, de
             "attn.proj" => format!("{pre}.attn.proj"),
             other => format!("{pre}.mlp.{other}"),
         };
-        let lin = dcpt_model::ops::Linear::new(
+        let lin = dcpt_model::ops::Linear::with_options(
             w(&format!("{key}.weight")),
             w(&format!("{key}.bias")),
-            kernels,
+            options,
         )
         .unwrap();
         let x = Tensor::randn(0f32, 1.0, (1, rows, inp), device).unwrap();

@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::config::{ModelConfig, PromptConfig};
 use crate::dcp::DcpBlock;
-use crate::fused::{self, Kernels};
+use crate::fused::{self, Kernels, ModelOptions};
 use crate::gates::{PromptFeatureGate, PromptGate};
 use crate::ops::LayerNorm;
 use crate::vit::{Block, DropPathScales, PatchEmbed, LAYER_NORM_EPS};
@@ -105,7 +105,9 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+    /// The backbone; `options.precision` applies to the ViT blocks (the prompter and patch embedding run in f32).
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        let kernels = options.kernels;
         let d = cfg.embed_dim;
         let pos_init = candle_nn::Init::Randn {
             mean: 0.0,
@@ -135,7 +137,7 @@ impl Backbone {
             )?,
             pos_embed_x: vb.get_with_hints((1, cfg.search_tokens(), d), "pos_embed_x", pos_init)?,
             blocks: (0..cfg.depth)
-                .map(|i| Block::new(cfg, kernels, vb.pp("blocks").pp(i)))
+                .map(|i| Block::new(cfg, options, vb.pp("blocks").pp(i)))
                 .collect::<Result<_>>()?,
             norm: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm"))?,
             prompter,

@@ -12,7 +12,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::fused::Kernels;
+use crate::fused::{Kernels, ModelOptions};
 use crate::model::Dcpt;
 
 /// What kind of tensor a checkpoint entry is.
@@ -297,17 +297,27 @@ pub fn load_model(cfg: &ModelConfig, path: &Path, device: &Device) -> Result<Dcp
     load_model_with_kernels(cfg, path, device, Kernels::default_for(device))
 }
 
-/// [`load_model`] on the given kernels.
+/// [`load_model`] on the given kernels, in f32.
 pub fn load_model_with_kernels(
     cfg: &ModelConfig,
     path: &Path,
     device: &Device,
     kernels: Kernels,
 ) -> Result<Dcpt> {
+    load_model_with_options(cfg, path, device, ModelOptions::fp32(kernels))
+}
+
+/// [`load_model`] on the given kernels and precision.
+pub fn load_model_with_options(
+    cfg: &ModelConfig,
+    path: &Path,
+    device: &Device,
+    options: ModelOptions,
+) -> Result<Dcpt> {
     let tensors = read_checked(cfg, path, MissingKeys::Error, device)?;
-    Ok(Dcpt::with_kernels(
+    Ok(Dcpt::with_options(
         cfg,
-        kernels,
+        options,
         VarBuilder::from_tensors(tensors, DType::F32, device),
     )?)
 }
@@ -372,7 +382,7 @@ pub fn fresh_inference_model(
     cfg: &ModelConfig,
     device: &Device,
     seed: u64,
-    kernels: Kernels,
+    options: ModelOptions,
 ) -> Result<Dcpt> {
     let (varmap, _) = fresh_varmap_model_seeded(cfg, device, seed)?;
     let tensors: HashMap<String, Tensor> = varmap
@@ -382,9 +392,9 @@ pub fn fresh_inference_model(
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    Ok(Dcpt::with_kernels(
+    Ok(Dcpt::with_options(
         cfg,
-        kernels,
+        options,
         VarBuilder::from_tensors(tensors, DType::F32, device),
     )?)
 }

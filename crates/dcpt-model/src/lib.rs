@@ -20,10 +20,10 @@ pub mod pos_embed;
 pub mod reference;
 pub mod vit;
 
-pub use checkpoint::{load_model, load_model_with_kernels, MissingKeys};
+pub use checkpoint::{load_model, load_model_with_kernels, load_model_with_options, MissingKeys};
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
 pub use error::{ModelError, Result};
-pub use fused::Kernels;
+pub use fused::{Kernels, ModelOptions, Precision, PrecisionRequest};
 pub use head::BatchNormMode;
 pub use model::{Dcpt, DcptOutput, ForwardOptions};
 pub use params::Stage;

@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
-use crate::fused::Kernels;
+use crate::fused::{Kernels, ModelOptions, Precision};
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
 use crate::ops::tokens_to_map;
 use crate::vit::DropPathScales;
@@ -41,6 +41,7 @@ pub struct Dcpt {
     box_head: CornerHead,
     cfg: ModelConfig,
     kernels: Kernels,
+    precision: Precision,
 }
 
 impl Dcpt {
@@ -49,12 +50,18 @@ impl Dcpt {
         Self::with_kernels(cfg, Kernels::default_for(vb.device()), vb)
     }
 
-    /// The model with every layer on `kernels`.
+    /// The model with every layer on `kernels`, in f32.
     pub fn with_kernels(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
+    }
+
+    /// The model on `options.kernels`, its ViT blocks' GEMMs in `options.precision`.
+    pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
-        kernels.check_device(vb.device())?;
+        options.check_device(vb.device())?;
+        let kernels = options.kernels;
         Ok(Self {
-            backbone: Backbone::new(cfg, kernels, vb.pp("backbone"))?,
+            backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
             box_head: CornerHead::new(
                 cfg.embed_dim,
                 cfg.head_channels,
@@ -65,11 +72,16 @@ impl Dcpt {
             )?,
             cfg: cfg.clone(),
             kernels,
+            precision: options.precision,
         })
     }
 
     pub fn kernels(&self) -> Kernels {
         self.kernels
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     pub fn config(&self) -> &ModelConfig {

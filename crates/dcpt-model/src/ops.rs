@@ -5,24 +5,40 @@
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::fused::{self, Activation, Kernels, LinearWeight, TokenSide};
+use crate::fused::{
+    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision, TokenSide,
+};
 
 /// A linear layer, `weight` (out, in) and `bias` (out,).
 ///
 /// The fused path reads a weight that tracks no gradient (a checkpoint's tensor, a frozen parameter) from a
 /// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
-/// A weight that tracks a gradient changes at every optimiser step, so it is read where it is.
+/// A weight that tracks a gradient changes at every optimiser step, so it is read where it is. In bf16 such a
+/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
     weight_t: Option<Tensor>,
+    packed: Option<PackedWeight>,
     kernels: Kernels,
 }
 
 impl Linear {
+    /// In f32.
     pub fn new(weight: Tensor, bias: Tensor, kernels: Kernels) -> Result<Self> {
-        let weight_t = if kernels == Kernels::Fused && !weight.track_op() {
+        Self::with_options(weight, bias, ModelOptions::fp32(kernels))
+    }
+
+    pub fn with_options(weight: Tensor, bias: Tensor, options: ModelOptions) -> Result<Self> {
+        let kernels = options.kernels;
+        let frozen = kernels == Kernels::Fused && !weight.track_op();
+        let packed = if frozen && options.precision == Precision::Bf16 {
+            Some(PackedWeight::new(&weight)?)
+        } else {
+            None
+        };
+        let weight_t = if frozen && packed.is_none() {
             let (n, k) = weight.dims2()?;
             let t = fused::with(&weight, |w| crate::cpu::transpose(w, n, k))?;
             Some(Tensor::from_vec(t, (k, n), weight.device())?)
@@ -33,6 +49,7 @@ impl Linear {
             weight,
             bias,
             weight_t,
+            packed,
             kernels,
         })
     }
@@ -46,9 +63,10 @@ impl Linear {
     }
 
     fn fused_weight(&self) -> LinearWeight<'_> {
-        match &self.weight_t {
-            Some(t) => LinearWeight::Transposed(t),
-            None => LinearWeight::Stored(&self.weight),
+        match (&self.packed, &self.weight_t) {
+            (Some(p), _) => LinearWeight::Packed(p),
+            (None, Some(t)) => LinearWeight::Transposed(t),
+            (None, None) => LinearWeight::Stored(&self.weight),
         }
     }
 
@@ -79,7 +97,12 @@ impl Linear {
 
 /// A linear layer read under `<prefix>.weight` / `<prefix>.bias`, initialised as PyTorch's `nn.Linear` (bias 0
 /// as timm's ViT).
-pub fn linear(in_dim: usize, out_dim: usize, kernels: Kernels, vb: VarBuilder) -> Result<Linear> {
+pub fn linear(
+    in_dim: usize,
+    out_dim: usize,
+    options: ModelOptions,
+    vb: VarBuilder,
+) -> Result<Linear> {
     let bound = 1.0 / (in_dim as f64).sqrt();
     let weight = vb.get_with_hints(
         (out_dim, in_dim),
@@ -90,7 +113,7 @@ pub fn linear(in_dim: usize, out_dim: usize, kernels: Kernels, vb: VarBuilder) -
         },
     )?;
     let bias = vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(0.0))?;
-    Linear::new(weight, bias, kernels)
+    Linear::with_options(weight, bias, options)
 }
 
 /// LayerNorm with weight and bias, eps as configured (1e-6 throughout the backbone).

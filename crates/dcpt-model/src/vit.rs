@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::fused::{self, Activation, Kernels, LinearWeight};
+use crate::fused::{self, Activation, Kernels, LinearWeight, ModelOptions, Precision};
 use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
@@ -74,17 +74,19 @@ pub struct Attention {
     num_heads: usize,
     scale: f64,
     kernels: Kernels,
+    precision: Precision,
 }
 
 impl Attention {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         Ok(Self {
-            qkv: linear(d, 3 * d, kernels, vb.pp("qkv"))?,
-            proj: linear(d, d, kernels, vb.pp("proj"))?,
+            qkv: linear(d, 3 * d, options, vb.pp("qkv"))?,
+            proj: linear(d, d, options, vb.pp("proj"))?,
             num_heads: cfg.num_heads,
             scale: ((d / cfg.num_heads) as f64).powf(-0.5),
-            kernels,
+            kernels: options.kernels,
+            precision: options.precision,
         })
     }
 
@@ -92,7 +94,7 @@ impl Attention {
     fn heads(&self, xs: &Tensor) -> Result<Tensor> {
         let qkv = self.qkv.forward(xs)?;
         if self.kernels == Kernels::Fused {
-            return fused::attention(&qkv, self.num_heads, self.scale as f32);
+            return fused::attention_with(&qkv, self.num_heads, self.scale as f32, self.precision);
         }
         let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
@@ -120,12 +122,12 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
         let h = cfg.mlp_hidden();
         Ok(Self {
-            fc1: linear(d, h, kernels, vb.pp("fc1"))?,
-            fc2: linear(h, d, kernels, vb.pp("fc2"))?,
+            fc1: linear(d, h, options, vb.pp("fc1"))?,
+            fc2: linear(h, d, options, vb.pp("fc2"))?,
         })
     }
 
@@ -156,13 +158,14 @@ pub struct Block {
 }
 
 impl Block {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         let d = cfg.embed_dim;
+        let kernels = options.kernels;
         Ok(Self {
             norm1: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm1"))?,
-            attn: Attention::new(cfg, kernels, vb.pp("attn"))?,
+            attn: Attention::new(cfg, options, vb.pp("attn"))?,
             norm2: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm2"))?,
-            mlp: Mlp::new(cfg, kernels, vb.pp("mlp"))?,
+            mlp: Mlp::new(cfg, options, vb.pp("mlp"))?,
             kernels,
         })
     }

@@ -247,3 +247,95 @@ fn the_fused_kernels_refuse_a_device_they_do_not_run_on() {
         .unwrap_err()
         .contains("fused or candle"));
 }
+
+#[test]
+fn precision_requests_resolve_as_documented() {
+    use dcpt_model::{Precision, PrecisionRequest};
+    let no_amx = Err("no AMX on this CPU");
+    // auto: bf16 only on the fused kernels where AMX runs — the forced fallback is fp32, never an error.
+    assert_eq!(
+        PrecisionRequest::Auto
+            .resolve(Kernels::Fused, Ok(()))
+            .unwrap(),
+        Precision::Bf16
+    );
+    assert_eq!(
+        PrecisionRequest::Auto
+            .resolve(Kernels::Fused, no_amx)
+            .unwrap(),
+        Precision::Fp32
+    );
+    assert_eq!(
+        PrecisionRequest::Auto
+            .resolve(Kernels::Candle, Ok(()))
+            .unwrap(),
+        Precision::Fp32
+    );
+    assert_eq!(
+        PrecisionRequest::Fp32
+            .resolve(Kernels::Fused, Ok(()))
+            .unwrap(),
+        Precision::Fp32
+    );
+    // An explicit bf16 that cannot run says why.
+    let e = PrecisionRequest::Bf16
+        .resolve(Kernels::Fused, no_amx)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("needs AMX") && e.contains("no AMX on this CPU"),
+        "{e}"
+    );
+    let e = PrecisionRequest::Bf16
+        .resolve(Kernels::Candle, Ok(()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--kernels candle"), "{e}");
+    assert!("fp16"
+        .parse::<PrecisionRequest>()
+        .unwrap_err()
+        .contains("fp32, bf16 or auto"));
+}
+
+/// bf16 (AMX) against fp32 on the same fused model: the boxes agree to a fraction of a pixel of the crop, the
+/// backbone tokens to bf16's rounding. Skipped, with the reason, where AMX cannot run.
+#[test]
+fn bf16_forward_stays_close_to_fp32() {
+    use dcpt_model::{ModelOptions, Precision};
+    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+        eprintln!("skipped bf16_forward_stays_close_to_fp32: {reason}");
+        return;
+    }
+    let dev = Device::Cpu;
+    let cfg = config("tiny.toml").model;
+    let (varmap, _) = fresh_varmap_model_seeded(&cfg, &dev, 5).unwrap();
+    let tensors: HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let build = |precision| {
+        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &dev);
+        let options = ModelOptions {
+            kernels: Kernels::Fused,
+            precision,
+        };
+        Dcpt::with_options(&cfg, options, vb).unwrap()
+    };
+    let (fp32, bf16) = (build(Precision::Fp32), build(Precision::Bf16));
+    assert_eq!(bf16.precision(), Precision::Bf16);
+    let z = randn(&[2, 3, cfg.template_size, cfg.template_size], 26);
+    let s = randn(&[2, 3, cfg.search_size, cfg.search_size], 27);
+    let (a, b) = (fp32.forward(&z, &s).unwrap(), bf16.forward(&z, &s).unwrap());
+    let boxes = max_abs_diff(&a.pred_boxes, &b.pred_boxes);
+    let tokens = max_abs_diff(&a.backbone_out, &b.backbone_out) / max_abs(&a.backbone_out);
+    eprintln!("bf16 vs fp32: pred_boxes {boxes:.2e}, backbone_out {tokens:.2e} of its max");
+    assert!(boxes < 2e-3, "boxes moved by {boxes} of the crop");
+    assert!(
+        tokens < 5e-2,
+        "backbone tokens differ by {tokens} of their scale"
+    );
+    assert!(boxes > 0.0 || tokens > 0.0, "bf16 ran the fp32 path");
+}

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use dcpt_model::{DcptConfig, Kernels};
+use dcpt_model::{DcptConfig, Kernels, ModelOptions, PrecisionRequest};
 
 /// The configuration at `path`, or the paper's DCPT-B/256 when none is given.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
@@ -35,6 +35,23 @@ pub fn device(spec: &str) -> anyhow::Result<candle_core::Device> {
         );
     }
     Ok(candle_core::Device::new_cuda(ordinal)?)
+}
+
+/// `--precision fp32|bf16|auto`.
+pub fn parse_precision(s: &str) -> Result<PrecisionRequest, String> {
+    s.parse()
+}
+
+/// The device and how the model computes on it: `--kernels` as [`compute`] resolves it, and the precision
+/// asked for resolved on this machine (`auto`: bf16 where AMX runs the fused kernels, fp32 otherwise).
+pub fn model_options(
+    device_spec: &str,
+    kernels: Option<Kernels>,
+    precision: PrecisionRequest,
+) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
+    let (dev, kernels) = compute(device_spec, kernels)?;
+    let precision = precision.resolve_here(kernels)?;
+    Ok((dev, ModelOptions { kernels, precision }))
 }
 
 /// `--kernels fused|candle`.

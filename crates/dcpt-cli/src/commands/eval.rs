@@ -18,7 +18,7 @@ use dcpt_eval::{
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::common::{compute, load_config};
+use super::common::{load_config, model_options};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -55,6 +55,10 @@ pub struct EvalArgs {
     /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
     #[arg(long, value_parser = super::common::parse_kernels)]
     pub kernels: Option<dcpt_model::Kernels>,
+    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
+    /// or auto (bf16 where this CPU has AMX).
+    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
+    pub precision: dcpt_model::PrecisionRequest,
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
@@ -114,6 +118,10 @@ pub struct TrackArgs {
     /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
     #[arg(long, value_parser = super::common::parse_kernels)]
     pub kernels: Option<dcpt_model::Kernels>,
+    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
+    /// or auto (bf16 where this CPU has AMX).
+    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
+    pub precision: dcpt_model::PrecisionRequest,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -132,6 +140,10 @@ pub struct ProfileArgs {
     /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
     #[arg(long, value_parser = super::common::parse_kernels)]
     pub kernels: Option<dcpt_model::Kernels>,
+    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
+    /// or auto (bf16 where this CPU has AMX).
+    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
+    pub precision: dcpt_model::PrecisionRequest,
     /// Timed tracker steps (the median is reported).
     #[arg(long, default_value_t = 20)]
     pub runs: usize,
@@ -163,12 +175,18 @@ fn load_tracker(
     weights: &Path,
     device_spec: &str,
     kernels: Option<dcpt_model::Kernels>,
+    precision: dcpt_model::PrecisionRequest,
 ) -> anyhow::Result<Tracker<DcptPredictor>> {
     let cfg = load_config(config)?;
-    let (dev, kernels) = compute(device_spec, kernels)?;
-    let predictor = DcptPredictor::load(&cfg, weights, &dev, kernels)
+    let (dev, options) = model_options(device_spec, kernels, precision)?;
+    let predictor = DcptPredictor::load(&cfg, weights, &dev, options)
         .with_context(|| format!("loading weights {}", weights.display()))?;
-    eprintln!("model on {} kernels", predictor.model().kernels());
+    let model = predictor.model();
+    eprintln!(
+        "model on {} kernels, {}",
+        model.kernels(),
+        model.precision()
+    );
     Ok(Tracker::new(predictor, tracker_params(&cfg)))
 }
 
@@ -290,11 +308,13 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     };
     let cfg = load_config(args.config.as_deref())?;
     let out = ResultDir::new(args.out.join(&name));
+    // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
+    let (_, options) = model_options(&args.device, args.kernels, args.precision)?;
     let manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
         serde_json::json!({ "model": cfg.model, "tracker": cfg.tracker }),
-        "f32",
+        options.precision.name(),
         &args.device,
         &args.data_root,
     )?;
@@ -304,6 +324,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         &args.weights,
         &args.device,
         args.kernels,
+        args.precision,
     )?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
@@ -435,6 +456,7 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         &args.weights,
         &args.device,
         args.kernels,
+        args.precision,
     )?;
     let bar = frame_bar(args.quiet, frames.len(), "tracking".into());
     let run = track_frames(&mut tracker, &frames, init, |_| bar.inc(1))?;
@@ -502,11 +524,11 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         bail!("--runs must be at least 1");
     }
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, kernels) = compute(&args.device, args.kernels)?;
+    let (dev, options) = model_options(&args.device, args.kernels, args.precision)?;
     let model = match &args.weights {
-        Some(w) => dcpt_model::load_model_with_kernels(&cfg.model, w, &dev, kernels)
+        Some(w) => dcpt_model::load_model_with_options(&cfg.model, w, &dev, options)
             .with_context(|| format!("loading {}", w.display()))?,
-        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0, kernels)?,
+        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0, options)?,
     };
     let counts = dcpt_model::params::count_parameters(&dcpt_model::checkpoint::expected_tensors(
         &cfg.model,
@@ -545,10 +567,12 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
             .map(|p| p.display().to_string())
             .unwrap_or_else(|| "paper (DCPT-B/256)".into())
     );
+    let model = tracker.predictor().model();
     println!(
-        "device: {}, kernels: {}",
+        "device: {}, kernels: {}, precision: {}",
         args.device,
-        tracker.predictor().model().kernels()
+        model.kernels(),
+        model.precision()
     );
     println!("parameters: {} (prompt {})", counts.total, counts.prompt);
     println!(

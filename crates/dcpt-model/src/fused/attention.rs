@@ -5,7 +5,8 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{slice, tensor, with};
+use super::{slice, tensor, with, Precision};
+use crate::cpu::amx;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 use crate::cpu::{simd, SendPtr};
 
@@ -171,8 +172,28 @@ impl CustomOp1 for AttentionOp {
     }
 }
 
-/// Multi-head attention core on the `qkv` projection (B, N, 3·D) → (B, N, D), heads concatenated.
+/// Multi-head attention core on the `qkv` projection (B, N, 3·D) → (B, N, D), heads concatenated, in f32.
 pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
     HeadLayout::new(qkv.shape(), heads)?;
     qkv.contiguous()?.apply_op1(AttentionOp { heads, scale })
+}
+
+/// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32) when no gradient
+/// flows; otherwise, and in f32, the differentiable op.
+pub fn attention_with(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f32,
+    precision: Precision,
+) -> Result<Tensor> {
+    if precision == Precision::Fp32 || qkv.track_op() {
+        return attention(qkv, heads, scale);
+    }
+    let (b, hl) = HeadLayout::new(qkv.shape(), heads)?;
+    let mut out = vec![0f32; b * hl.n * hl.d];
+    with(qkv, |src| {
+        amx::attention(b, hl.n, heads, hl.hd, scale, src, &mut out)
+    })?
+    .map_err(candle_core::Error::wrap)?;
+    tensor(out, (b, hl.n, hl.d))
 }

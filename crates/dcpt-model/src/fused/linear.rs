@@ -5,12 +5,42 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::{gradient_flows, slice, tensor, with, Activation};
+use crate::cpu::amx::{self, PackedB};
 use crate::cpu::column_sums;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+
+/// A frozen weight converted to bf16 and packed once for the AMX tiles, with the f32 weight it came from (what
+/// runs when a gradient flows through the layer).
+#[derive(Clone)]
+pub struct PackedWeight {
+    pub packed: std::sync::Arc<PackedB>,
+    pub stored: Tensor,
+}
+
+impl std::fmt::Debug for PackedWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedWeight(bf16, {:?})", self.stored.dims())
+    }
+}
+
+impl PackedWeight {
+    /// Packs a (N, K) weight for the AMX bf16 backend.
+    pub fn new(weight: &Tensor) -> Result<Self> {
+        let (n, k) = weight.dims2()?;
+        let packed = with(weight, |w| PackedB::new(amx::Backend::AmxBf16, n, k, w))?
+            .map_err(candle_core::Error::wrap)?;
+        Ok(Self {
+            packed: std::sync::Arc::new(packed),
+            stored: weight.clone(),
+        })
+    }
+}
 
 /// A linear layer's weight as the op reads it.
 #[derive(Debug, Clone, Copy)]
 pub enum LinearWeight<'a> {
+    /// bf16 on AMX tiles when no gradient flows, else the f32 weight it was packed from.
+    Packed(&'a PackedWeight),
     /// (N, K), as checkpoints store it.
     Stored(&'a Tensor),
     /// (K, N) = wᵀ contiguous: the GEMM then reads its right-hand side row by row, which for the ViT's
@@ -22,6 +52,7 @@ impl LinearWeight<'_> {
     fn tensor(&self) -> &Tensor {
         match self {
             LinearWeight::Stored(t) | LinearWeight::Transposed(t) => t,
+            LinearWeight::Packed(p) => &p.stored,
         }
     }
 
@@ -186,6 +217,13 @@ fn check_linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor) -> Result<usiz
 pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation) -> Result<Tensor> {
     check_linear(xs, weight, bias)?;
     let grad = gradient_flows(&[xs, weight.tensor(), bias]);
+    if let (LinearWeight::Packed(p), false) = (weight, grad) {
+        return packed_linear(xs, p, bias, act, None);
+    }
+    let weight = match weight {
+        LinearWeight::Packed(p) => LinearWeight::Stored(&p.stored),
+        other => other,
+    };
     let op = LinearOp {
         transposed: weight.transposed(),
         act: if grad { Activation::None } else { act },
@@ -225,6 +263,9 @@ pub fn linear_residual(
         let ys = linear(xs, weight, bias, Activation::None)?;
         return super::residual_add(residual, &ys, None);
     }
+    if let LinearWeight::Packed(p) = weight {
+        return packed_linear(xs, p, bias, Activation::None, Some(residual));
+    }
     let op = LinearOp {
         transposed: weight.transposed(),
         act: Activation::None,
@@ -232,6 +273,48 @@ pub fn linear_residual(
     };
     xs.contiguous()?
         .apply_op3(&weight.tensor().contiguous()?, &bias.contiguous()?, op)
+}
+
+/// `act(x·wᵀ + b) (+ residual)` on the AMX bf16 backend: x converted to bf16 as it is packed, f32
+/// accumulation, bias, GELU and residual applied in f32 on each output block. Inference only.
+fn packed_linear(
+    xs: &Tensor,
+    weight: &PackedWeight,
+    bias: &Tensor,
+    act: Activation,
+    residual: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (n, k) = (weight.packed.n(), weight.packed.k());
+    let xs = xs.contiguous()?;
+    let m = xs.elem_count() / k;
+    let mut out = vec![0f32; m * n];
+    let residual = residual.map(|r| r.contiguous()).transpose()?;
+    // The residual's values (copied out: the epilogue reads them while the GEMM writes `out`).
+    let residual_values = residual
+        .as_ref()
+        .map(|r| with(r, |r| r.to_vec()))
+        .transpose()?;
+    with(&xs, |x| {
+        with(bias, |b| {
+            let epilogue = match (&residual_values, act) {
+                (Some(r), _) => amx::Epilogue::BiasResidual {
+                    bias: b,
+                    residual: r,
+                    ld: n,
+                },
+                (None, Activation::Gelu) => amx::Epilogue::BiasGelu(b),
+                (None, _) => amx::Epilogue::Bias(b),
+            };
+            amx::gemm(m, x, k, &weight.packed, &mut out, n, epilogue)
+                .map_err(candle_core::Error::wrap)
+        })
+    })???;
+    if residual.is_none() && !matches!(act, Activation::None | Activation::Gelu) {
+        act.apply(&mut out);
+    }
+    let mut shape = xs.dims().to_vec();
+    *shape.last_mut().expect("rank checked") = n;
+    tensor(out, shape)
 }
 
 /// Layout of the tokens side of a 1×1 convolution between a token sequence and a square map.

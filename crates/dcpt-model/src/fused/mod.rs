@@ -18,11 +18,13 @@ mod gfa;
 mod linear;
 mod norm;
 
-pub use attention::attention;
+pub use attention::{attention, attention_with};
 pub use conv::{conv2d, conv2d_bn_relu, conv2d_prelu, BatchNormInput};
 pub use elementwise::{gelu, prelu, residual_add};
 pub use gfa::{inject_prompt, mix_prompts};
-pub use linear::{linear, linear_residual, pointwise_tokens, LinearWeight, TokenSide};
+pub use linear::{
+    linear, linear_residual, pointwise_tokens, LinearWeight, PackedWeight, TokenSide,
+};
 pub use norm::{batch_norm_relu, channel_stats, layer_norm, ChannelStats};
 
 use candle_core::{CpuStorage, Device, Layout, Result, Shape, Storage, Tensor};
@@ -82,6 +84,114 @@ impl std::str::FromStr for Kernels {
                 "unknown kernels `{other}`: expected fused or candle"
             )),
         }
+    }
+}
+
+/// The number format of the model's GEMMs on the fused kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 throughout (the parity path).
+    Fp32,
+    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax), for
+    /// the block linears and attention at inference. Weights are converted and packed once, when the model is
+    /// built; a layer through which a gradient flows runs in f32.
+    Bf16,
+}
+
+/// `--precision fp32|bf16|auto` as asked, before it meets the machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PrecisionRequest {
+    Fp32,
+    Bf16,
+    /// bf16 where this CPU and process can run AMX and the fused kernels are used, fp32 otherwise.
+    Auto,
+}
+
+impl std::str::FromStr for PrecisionRequest {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "fp32" => Ok(PrecisionRequest::Fp32),
+            "bf16" => Ok(PrecisionRequest::Bf16),
+            "auto" => Ok(PrecisionRequest::Auto),
+            other => Err(format!(
+                "unknown precision `{other}`: expected fp32, bf16 or auto"
+            )),
+        }
+    }
+}
+
+impl PrecisionRequest {
+    /// The precision to build with. `amx` is whether AMX can run here ([`crate::cpu::amx::available`], or
+    /// `Err(reason)`); passed in so that the choice on a CPU without AMX is testable on one with it.
+    pub fn resolve(
+        self,
+        kernels: Kernels,
+        amx: std::result::Result<(), &str>,
+    ) -> Result<Precision> {
+        match (self, kernels, amx) {
+            (PrecisionRequest::Fp32, _, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Auto, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
+            (PrecisionRequest::Auto, _, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Bf16, Kernels::Candle, _) => candle_core::bail!(
+                "--precision bf16 runs on the fused kernels' AMX backend; it cannot be combined with --kernels candle"
+            ),
+            (PrecisionRequest::Bf16, Kernels::Fused, Err(reason)) => {
+                candle_core::bail!("--precision bf16 needs AMX, which cannot run here: {reason}")
+            }
+            (PrecisionRequest::Bf16, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
+        }
+    }
+
+    /// [`Self::resolve`] on this machine.
+    pub fn resolve_here(self, kernels: Kernels) -> Result<Precision> {
+        let amx = match crate::cpu::amx::unavailable_reason() {
+            None => Ok(()),
+            Some(reason) => Err(reason),
+        };
+        self.resolve(kernels, amx)
+    }
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How the model's layers compute: the implementation and, on the fused one, the GEMMs' number format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelOptions {
+    pub kernels: Kernels,
+    pub precision: Precision,
+}
+
+impl ModelOptions {
+    /// `kernels` in f32.
+    pub fn fp32(kernels: Kernels) -> Self {
+        Self {
+            kernels,
+            precision: Precision::Fp32,
+        }
+    }
+
+    pub fn check_device(self, device: &Device) -> Result<()> {
+        self.kernels.check_device(device)?;
+        if self.precision == Precision::Bf16 && self.kernels != Kernels::Fused {
+            candle_core::bail!("bf16 precision needs the fused kernels")
+        }
+        Ok(())
     }
 }
 
