@@ -1,0 +1,251 @@
+//! H.264 in MP4/MOV, decoded in-process: samples are read with `mp4` in decode order and turned from
+//! length-prefixed NAL units into an Annex B stream for OpenH264, which returns pictures in display order (its
+//! reorder buffer holds B-frames' references back); they are converted to RGB with the declared colour space.
+
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+use openh264::decoder::{Decoder, DecoderConfig, Flush};
+use openh264::OpenH264API;
+use openh264::formats::YUVSource;
+
+use crate::color::{ColorSpace, YuvToRgb};
+use crate::error::{Result, VideoError};
+use crate::sps::parse_sps_signal_type;
+use crate::{VideoFrames, VideoInfo};
+
+const START_CODE: [u8; 4] = [0, 0, 0, 1];
+
+/// Length-prefixed NAL units (the MP4 `avcC` layout) of one sample.
+fn split_length_prefixed(sample: &[u8], length_size: usize) -> Option<Vec<&[u8]>> {
+    let mut nals = Vec::new();
+    let mut pos = 0;
+    while pos < sample.len() {
+        let len_bytes = sample.get(pos..pos + length_size)?;
+        let len = len_bytes.iter().fold(0usize, |acc, &b| (acc << 8) | b as usize);
+        pos += length_size;
+        nals.push(sample.get(pos..pos + len)?);
+        pos += len;
+    }
+    Some(nals)
+}
+
+fn to_rgb(convert: &YuvToRgb, yuv: &impl YUVSource) -> RgbImage {
+    let (w, h) = yuv.dimensions();
+    let (sy, su, sv) = yuv.strides();
+    convert.convert_420([yuv.y(), yuv.u(), yuv.v()], [sy, su, sv], w as u32, h as u32)
+}
+
+/// Decoded frames of an H.264 track in display order.
+pub struct Mp4H264Reader {
+    path: PathBuf,
+    reader: mp4::Mp4Reader<BufReader<File>>,
+    track_id: u32,
+    length_size: usize,
+    /// Next sample to feed (1-based, as `mp4` counts).
+    next_sample: u32,
+    decoder: Decoder,
+    convert: YuvToRgb,
+    color: ColorSpace,
+    /// Pictures decoded ahead of the caller (OpenH264 returns them in display order, reordering B-frames).
+    ready: std::collections::VecDeque<RgbImage>,
+    flushed: bool,
+    returned: usize,
+    info: VideoInfo,
+}
+
+impl Mp4H264Reader {
+    /// Open the first H.264 video track of an MP4/MOV file (structure already checked by
+    /// [`crate::container::probe`]).
+    pub fn open(path: &Path) -> Result<Self> {
+        let file = File::open(path).map_err(|e| VideoError::io(path, e))?;
+        let size = file.metadata().map_err(|e| VideoError::io(path, e))?.len();
+        let reader = mp4::Mp4Reader::read_header(BufReader::new(file), size)
+            .map_err(|e| VideoError::bad_file(path, format!("reading the MP4 structure: {e}")))?;
+        let track = reader
+            .tracks()
+            .values()
+            .filter(|t| matches!(t.media_type(), Ok(mp4::MediaType::H264)))
+            .min_by_key(|t| t.track_id())
+            .ok_or_else(|| VideoError::bad_file(path, "no H.264 video track"))?;
+        let avc1 = track
+            .trak
+            .mdia
+            .minf
+            .stbl
+            .stsd
+            .avc1
+            .as_ref()
+            .ok_or_else(|| VideoError::bad_file(path, "the H.264 track has no avc1 sample entry"))?;
+        let avcc = &avc1.avcc;
+        let length_size = avcc.length_size_minus_one as usize + 1;
+        if !matches!(length_size, 1 | 2 | 4) {
+            return Err(VideoError::bad_file(path, format!("avcC NAL length size {length_size} (expected 1, 2 or 4)")));
+        }
+        let track_id = track.track_id();
+        let frames = track.sample_count() as usize;
+        let secs = track.duration().as_secs_f64();
+        let fps = (secs > 0.0 && frames > 0).then(|| frames as f64 / secs);
+        let (width, height) = (track.width() as u32, track.height() as u32);
+
+        let mut color = ColorSpace::default();
+        let mut header = Vec::new();
+        for sps in &avcc.sequence_parameter_sets {
+            if let Some(signal) = parse_sps_signal_type(&sps.bytes) {
+                color = signal.color_space();
+            }
+            header.extend_from_slice(&START_CODE);
+            header.extend_from_slice(&sps.bytes);
+        }
+        for pps in &avcc.picture_parameter_sets {
+            header.extend_from_slice(&START_CODE);
+            header.extend_from_slice(&pps.bytes);
+        }
+        // No flush after each packet: flushing while B-frames wait for their later reference breaks the
+        // reorder buffer. The remaining pictures are flushed once after the last sample.
+        let config = DecoderConfig::new().flush_after_decode(Flush::NoFlush);
+        let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config).map_err(|e| VideoError::bad_file(path, format!("starting the H.264 decoder: {e}")))?;
+        if !header.is_empty() {
+            decoder
+                .decode(&header)
+                .map_err(|e| VideoError::bad_file(path, format!("the stream's SPS/PPS do not decode: {e}")))?;
+        }
+        let info = VideoInfo {
+            width,
+            height,
+            frames: Some(frames),
+            fps,
+            codec: "H.264 (in-process, OpenH264)".into(),
+            color: Some(color),
+        };
+        Ok(Self {
+            path: path.to_path_buf(),
+            reader,
+            track_id,
+            length_size,
+            next_sample: 1,
+            decoder,
+            convert: YuvToRgb::new(color),
+            color,
+            ready: Default::default(),
+            flushed: false,
+            returned: 0,
+            info,
+        })
+    }
+
+    fn frame_error(&self, message: impl Into<String>) -> VideoError {
+        VideoError::Decode {
+            path: self.path.clone(),
+            frame: self.returned + self.ready.len(),
+            message: message.into(),
+        }
+    }
+
+    /// Feed the next sample; false when all samples were fed.
+    fn feed_sample(&mut self) -> Result<bool> {
+        let total = self.info.frames.unwrap_or(0) as u32;
+        if self.next_sample > total {
+            return Ok(false);
+        }
+        let id = self.next_sample;
+        self.next_sample += 1;
+        let sample = self
+            .reader
+            .read_sample(self.track_id, id)
+            .map_err(|e| self.frame_error(format!("reading sample {id}: {e}")))?
+            .ok_or_else(|| self.frame_error(format!("sample {id} is missing")))?;
+        let nals = split_length_prefixed(&sample.bytes, self.length_size).ok_or_else(|| {
+            self.frame_error(format!("sample {id}: NAL unit lengths run past the sample (corrupt data)"))
+        })?;
+        let mut annex_b = Vec::with_capacity(sample.bytes.len() + 4 * nals.len());
+        for nal in nals {
+            // An SPS inside the stream may change the colour description.
+            if nal.first().is_some_and(|b| b & 0x1f == 7) {
+                if let Some(signal) = parse_sps_signal_type(nal) {
+                    let color = signal.color_space();
+                    if color != self.color {
+                        self.color = color;
+                        self.convert = YuvToRgb::new(color);
+                    }
+                }
+            }
+            annex_b.extend_from_slice(&START_CODE);
+            annex_b.extend_from_slice(nal);
+        }
+        let frame = self.returned + self.ready.len();
+        let path = &self.path;
+        let decoded = self.decoder.decode(&annex_b).map_err(|e| VideoError::Decode {
+            path: path.clone(),
+            frame,
+            message: format!("H.264 decoding failed at sample {id}: {e}"),
+        })?;
+        if let Some(yuv) = decoded {
+            self.ready.push_back(to_rgb(&self.convert, &yuv));
+        }
+        Ok(true)
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        self.flushed = true;
+        let frames = self
+            .decoder
+            .flush_remaining()
+            .map_err(|e| VideoError::Decode {
+                path: self.path.clone(),
+                frame: self.returned,
+                message: format!("H.264 decoder flush failed: {e}"),
+            })?
+            .iter()
+            .map(|yuv| to_rgb(&self.convert, yuv))
+            .collect::<Vec<_>>();
+        self.ready.extend(frames);
+        Ok(())
+    }
+}
+
+impl VideoFrames for Mp4H264Reader {
+    fn next_frame(&mut self) -> Result<Option<RgbImage>> {
+        while self.ready.is_empty() && !self.flushed {
+            if !self.feed_sample()? {
+                self.flush()?;
+            }
+        }
+        let img = self.ready.pop_front();
+        if img.is_some() {
+            self.returned += 1;
+        } else if let Some(total) = self.info.frames {
+            if self.returned < total {
+                return Err(VideoError::Decode {
+                    path: self.path.clone(),
+                    frame: self.returned,
+                    message: format!(
+                        "the decoder returned {} pictures for {total} samples (corrupt or unsupported stream)",
+                        self.returned
+                    ),
+                });
+            }
+        }
+        Ok(img)
+    }
+
+    fn info(&self) -> &VideoInfo {
+        &self.info
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_length_prefixed_units() {
+        let sample = [0, 0, 0, 2, 0x65, 1, 0, 0, 0, 1, 0x41];
+        assert_eq!(split_length_prefixed(&sample, 4).unwrap(), vec![&[0x65, 1][..], &[0x41][..]]);
+        assert!(split_length_prefixed(&sample[..5], 4).is_none());
+        assert!(split_length_prefixed(&sample[..8], 4).is_none());
+        assert_eq!(split_length_prefixed(&[3, 9, 0], 1), None);
+    }
+}
