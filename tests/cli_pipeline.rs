@@ -263,21 +263,3 @@ fn interrupted_training_resumes_from_the_cli() {
         "the resumed run continues the step count: {log}"
     );
 }
-
-#[test]
-fn video_input_is_reported_missing_not_faked() {
-    let (ok, _, stderr) = run(dcpt().args([
-        "track",
-        "--video",
-        "clip.mp4",
-        "--init",
-        "1,2,3,4",
-        "--weights",
-        "w.safetensors",
-    ]));
-    assert!(!ok);
-    assert!(
-        stderr.contains("not supported") && stderr.contains("--frames"),
-        "{stderr}"
-    );
-}

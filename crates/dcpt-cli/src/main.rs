@@ -29,8 +29,9 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Score existing result folders (<results>/<tracker>/<seq>.txt) on a benchmark; no frames needed.
     Score(commands::eval::ScoreArgs),
-    /// Track a folder of frames from an initial box; optionally render the boxes onto the frames.
-    Track(commands::eval::TrackArgs),
+    /// Track a target through a video, a frame folder or images on stdin from an initial box; render the boxes
+    /// into an MP4, a GIF or PNG frames; with ground truth, plot the per-frame centre error and score.
+    Track(commands::track::TrackArgs),
     /// Parameters, FLOPs and frames per second of the tracker step (crop + forward + map back).
     Profile(commands::eval::ProfileArgs),
     /// Generated datasets in the real formats (synth) and dataset checks (check).
@@ -68,7 +69,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Convert(args) => commands::model::convert(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Score(args) => commands::eval::score(args),
-        Command::Track(args) => commands::eval::track(args),
+        Command::Track(args) => commands::track::track(args),
         Command::Profile(args) => commands::eval::profile(args),
         Command::Data(args) => commands::data::run(args),
         Command::Train(args) => commands::train::run(args),

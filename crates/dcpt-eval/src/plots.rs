@@ -19,10 +19,10 @@ use crate::results::write_atomic;
 /// DejaVu Sans (Bitstream Vera licence, see assets/DejaVuSans-LICENSE.txt): embedded so PNG text renders on
 /// machines without system fonts.
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-const FONT_FAMILY: &str = "sans-serif";
+pub(crate) const FONT_FAMILY: &str = "sans-serif";
 static REGISTER_FONT: Once = Once::new();
 
-fn register_font() {
+pub(crate) fn register_font() {
     REGISTER_FONT.call_once(|| {
         // The embedded font is a valid TTF; a failure here would show up as missing text, caught by the tests.
         let _ = plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT);
@@ -294,4 +294,142 @@ pub fn write_plots(
         }
     }
     Ok(written)
+}
+
+/// The per-frame centre location error of one sequence (the paper's real-world figure): CLE in pixels over the
+/// frame index, with a dashed line at `threshold` px. `frames` and `errors` pair up; `None` (no valid annotation)
+/// leaves a gap. Writes `<dir>/<stem>.png` and `.svg` and returns them.
+pub fn write_center_error_plot(
+    frames: &[usize],
+    errors: &[Option<f64>],
+    threshold: f64,
+    title: &str,
+    dir: &Path,
+    stem: &str,
+) -> Result<Vec<PathBuf>> {
+    let fig = CenterErrorFigure {
+        frames,
+        errors,
+        threshold,
+        title,
+    };
+    let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    register_font();
+    let png_path = dir.join(format!("{stem}.png"));
+    let svg_path = dir.join(format!("{stem}.svg"));
+    {
+        let area = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        fig.draw(area).map_err(|message| EvalError::Plot {
+            path: png_path.clone(),
+            message,
+        })?;
+    }
+    let img = image::RgbImage::from_raw(WIDTH, HEIGHT, rgb).ok_or_else(|| EvalError::Plot {
+        path: png_path.clone(),
+        message: "pixel buffer size".into(),
+    })?;
+    crate::render::write_png(&img, &png_path)?;
+    let mut svg = String::new();
+    {
+        let area = SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area();
+        fig.draw(area).map_err(|message| EvalError::Plot {
+            path: svg_path.clone(),
+            message,
+        })?;
+    }
+    write_atomic(&svg_path, svg.as_bytes())?;
+    Ok(vec![png_path, svg_path])
+}
+
+struct CenterErrorFigure<'a> {
+    frames: &'a [usize],
+    errors: &'a [Option<f64>],
+    threshold: f64,
+    title: &'a str,
+}
+
+impl CenterErrorFigure<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        area: DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        area.fill(&WHITE).map_err(|e| e.to_string())?;
+        let x_max = self.frames.iter().copied().max().unwrap_or(0).max(1) as f64;
+        let x_min = self.frames.iter().copied().min().unwrap_or(0) as f64;
+        let worst = self
+            .errors
+            .iter()
+            .flatten()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max);
+        let y_max = (worst * 1.1).max(2.0 * self.threshold);
+        let mut chart = ChartBuilder::on(&area)
+            .caption(self.title, (FONT_FAMILY, 24))
+            .margin(18)
+            .x_label_area_size(50)
+            .y_label_area_size(64)
+            .build_cartesian_2d(x_min..x_max, 0.0..y_max)
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc("Frame")
+            .y_desc("Centre location error (pixels)")
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .light_line_style(WHITE)
+            .bold_line_style(RGBColor(205, 205, 205))
+            .label_style((FONT_FAMILY, 15))
+            .axis_desc_style((FONT_FAMILY, 18))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        // Consecutive frames with a valid annotation form one polyline each.
+        let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
+        for (&f, err) in self.frames.iter().zip(self.errors) {
+            match err {
+                Some(v) if v.is_finite() => {
+                    runs.last_mut().expect("non-empty").push((f as f64, *v))
+                }
+                _ => runs.push(Vec::new()),
+            }
+        }
+        let colour = PALETTE[0];
+        let mut labelled = false;
+        for run in runs.into_iter().filter(|r| !r.is_empty()) {
+            let series = chart
+                .draw_series(LineSeries::new(run, colour.stroke_width(2)))
+                .map_err(|e| e.to_string())?;
+            if !labelled {
+                series.label("CLE").legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(2))
+                });
+                labelled = true;
+            }
+        }
+        let t = self.threshold;
+        let line = PALETTE[1];
+        // Dashes as short segments, so PNG and SVG show the same line.
+        let step = (x_max - x_min) / 60.0;
+        let dashes = (0..60).map(|i| {
+            let a = x_min + i as f64 * step;
+            PathElement::new(vec![(a, t), (a + 0.6 * step, t)], line.stroke_width(2))
+        });
+        chart
+            .draw_series(dashes)
+            .map_err(|e| e.to_string())?
+            .label(format!("{t:.0} px"))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], line.stroke_width(2))
+            });
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .margin(12)
+            .label_font((FONT_FAMILY, 16))
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| e.to_string())?;
+        area.present().map_err(|e| e.to_string())
+    }
 }

@@ -8,6 +8,7 @@ use crate::error::{EvalError, Result};
 use crate::results::write_atomic;
 
 use crate::measures::BoxXywh;
+use crate::plots::{register_font, FONT_FAMILY};
 
 /// Draw the outline of `b` (`thickness` pixels, growing inwards), clipped to the image.
 pub fn draw_box(img: &mut RgbImage, b: BoxXywh, color: Rgb<u8>, thickness: u32) {
@@ -42,4 +43,31 @@ pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
             source,
         })?;
     write_atomic(path, bytes.get_ref())
+}
+
+/// Write `text` in white on a dark band at the top-left corner, `size` pixels high (the embedded DejaVu font).
+pub fn draw_label(img: &mut RgbImage, text: &str, size: u32) {
+    use plotters::prelude::*;
+    let (w, h) = img.dimensions();
+    if w == 0 || h == 0 {
+        return;
+    }
+    register_font();
+    let band_h = (size + size / 2).min(h);
+    let band_w = ((text.chars().count() as u32 * size * 3) / 5 + size).min(w);
+    for y in 0..band_h {
+        for x in 0..band_w {
+            let p = img.get_pixel_mut(x, y);
+            p.0 = p.0.map(|c| c / 3);
+        }
+    }
+    let area = BitMapBackend::with_buffer(img.as_mut(), (w, h)).into_drawing_area();
+    let style = (FONT_FAMILY, size as f64).into_font().color(&WHITE);
+    // Text that does not fit is clipped by the backend; a failure only loses the label.
+    let _ = area.draw(&Text::new(
+        text.to_string(),
+        ((size / 3) as i32, (size / 4) as i32),
+        style,
+    ));
+    let _ = area.present();
 }

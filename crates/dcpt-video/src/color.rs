@@ -118,12 +118,21 @@ impl YuvToRgb {
 
     /// Convert planar 4:2:0 planes (`strides` in bytes: Y, U, V) of a `width × height` picture. The planes must
     /// hold `height` luma rows and at least one chroma row of `⌈width/2⌉` samples.
-    pub fn convert_420(&self, planes: [&[u8]; 3], strides: [usize; 3], width: u32, height: u32) -> RgbImage {
+    pub fn convert_420(
+        &self,
+        planes: [&[u8]; 3],
+        strides: [usize; 3],
+        width: u32,
+        height: u32,
+    ) -> RgbImage {
         let (w, h) = (width as usize, height as usize);
         let mut out = vec![0u8; w * h * 3];
         // Decoders may hand over ⌊h/2⌋ chroma rows for an odd height; the last luma row then reuses the last one.
         let chroma_rows = |plane: &[u8], stride: usize| (plane.len() / stride.max(1)).max(1);
-        let (u_rows, v_rows) = (chroma_rows(planes[1], strides[1]), chroma_rows(planes[2], strides[2]));
+        let (u_rows, v_rows) = (
+            chroma_rows(planes[1], strides[1]),
+            chroma_rows(planes[2], strides[2]),
+        );
         for (row, line) in out.chunks_exact_mut(w * 3).enumerate() {
             let y_row = &planes[0][row * strides[0]..][..w];
             let u_row = &planes[1][(row / 2).min(u_rows - 1) * strides[1]..];
@@ -187,7 +196,12 @@ mod tests {
     fn chroma_covers_its_2x2_block() {
         // 4×2 picture: two chroma samples, left grey, right strongly red.
         let y = [126u8; 8];
-        let img = YuvToRgb::new(ColorSpace::default()).convert_420([&y, &[128, 128], &[128, 240]], [4, 2, 2], 4, 2);
+        let img = YuvToRgb::new(ColorSpace::default()).convert_420(
+            [&y, &[128, 128], &[128, 240]],
+            [4, 2, 2],
+            4,
+            2,
+        );
         for yy in 0..2 {
             assert_eq!(img.get_pixel(1, yy).0, [128, 128, 128]);
             assert!(img.get_pixel(2, yy).0[0] > 200);

@@ -9,8 +9,8 @@ use crate::error::{Result, VideoError};
 
 /// Top-level box types of MP4 (ISO BMFF) and QuickTime files.
 const TOP_LEVEL: [&[u8; 4]; 13] = [
-    b"ftyp", b"moov", b"mdat", b"free", b"skip", b"wide", b"pnot", b"uuid", b"moof", b"styp", b"sidx", b"meta",
-    b"mfra",
+    b"ftyp", b"moov", b"mdat", b"free", b"skip", b"wide", b"pnot", b"uuid", b"moof", b"styp",
+    b"sidx", b"meta", b"mfra",
 ];
 /// A `moov` larger than this is not read into memory for probing.
 const MAX_MOOV: u64 = 512 << 20;
@@ -85,7 +85,11 @@ fn children(body: &[u8]) -> Vec<([u8; 4], &[u8])> {
         let Some((kind, size, header)) = box_header(&body[pos..]) else {
             break;
         };
-        let size = if size == 0 { (body.len() - pos) as u64 } else { size };
+        let size = if size == 0 {
+            (body.len() - pos) as u64
+        } else {
+            size
+        };
         if size < header || pos as u64 + size > body.len() as u64 {
             break;
         }
@@ -96,7 +100,10 @@ fn children(body: &[u8]) -> Vec<([u8; 4], &[u8])> {
 }
 
 fn child<'a>(body: &'a [u8], kind: &[u8; 4]) -> Option<&'a [u8]> {
-    children(body).into_iter().find(|(k, _)| k == kind).map(|(_, b)| b)
+    children(body)
+        .into_iter()
+        .find(|(k, _)| k == kind)
+        .map(|(_, b)| b)
 }
 
 /// The sample-entry code of the first track whose handler is `vide`.
@@ -105,13 +112,17 @@ fn video_codec(moov: &[u8]) -> Option<[u8; 4]> {
         if &kind != b"trak" {
             continue;
         }
-        let Some(mdia) = child(trak, b"mdia") else { continue };
+        let Some(mdia) = child(trak, b"mdia") else {
+            continue;
+        };
         // hdlr: version/flags (4), pre_defined (4), handler_type (4).
         let handler = child(mdia, b"hdlr").and_then(|h| h.get(8..12));
         if handler != Some(b"vide") {
             continue;
         }
-        let stsd = child(mdia, b"minf").and_then(|m| child(m, b"stbl")).and_then(|s| child(s, b"stsd"))?;
+        let stsd = child(mdia, b"minf")
+            .and_then(|m| child(m, b"stbl"))
+            .and_then(|s| child(s, b"stsd"))?;
         // stsd: version/flags (4), entry_count (4), then the first entry's size (4) and code (4).
         return stsd.get(12..16).and_then(|c| c.try_into().ok());
     }
@@ -127,7 +138,8 @@ pub fn probe(path: &Path) -> Result<Container> {
         return Err(VideoError::bad_file(path, "the file is empty"));
     }
     let mut head = vec![0u8; len.min(512) as usize];
-    file.read_exact(&mut head).map_err(|e| VideoError::io(path, e))?;
+    file.read_exact(&mut head)
+        .map_err(|e| VideoError::io(path, e))?;
     let is_mp4 = box_header(&head).is_some_and(|(k, _, _)| TOP_LEVEL.contains(&&k));
     if !is_mp4 {
         return Ok(Container::Other(signature(&head)));
@@ -137,8 +149,10 @@ pub fn probe(path: &Path) -> Result<Container> {
     while pos < len {
         let mut header = [0u8; 16];
         let n = (len - pos).min(16) as usize;
-        file.seek(SeekFrom::Start(pos)).map_err(|e| VideoError::io(path, e))?;
-        file.read_exact(&mut header[..n]).map_err(|e| VideoError::io(path, e))?;
+        file.seek(SeekFrom::Start(pos))
+            .map_err(|e| VideoError::io(path, e))?;
+        file.read_exact(&mut header[..n])
+            .map_err(|e| VideoError::io(path, e))?;
         let Some((kind, size, header_len)) = box_header(&header[..n]) else {
             return Err(VideoError::bad_file(
                 path,
@@ -148,7 +162,10 @@ pub fn probe(path: &Path) -> Result<Container> {
         let size = if size == 0 { len - pos } else { size };
         let name = String::from_utf8_lossy(&kind).into_owned();
         if size < header_len {
-            return Err(VideoError::bad_file(path, format!("corrupt: box {name:?} at byte {pos} has size {size}")));
+            return Err(VideoError::bad_file(
+                path,
+                format!("corrupt: box {name:?} at byte {pos} has size {size}"),
+            ));
         }
         if pos + size > len {
             return Err(VideoError::bad_file(
@@ -162,11 +179,16 @@ pub fn probe(path: &Path) -> Result<Container> {
         }
         if &kind == b"moov" {
             if size > MAX_MOOV {
-                return Err(VideoError::bad_file(path, format!("the moov box is {size} bytes, more than this reader takes")));
+                return Err(VideoError::bad_file(
+                    path,
+                    format!("the moov box is {size} bytes, more than this reader takes"),
+                ));
             }
             let mut body = vec![0u8; (size - header_len) as usize];
-            file.seek(SeekFrom::Start(pos + header_len)).map_err(|e| VideoError::io(path, e))?;
-            file.read_exact(&mut body).map_err(|e| VideoError::io(path, e))?;
+            file.seek(SeekFrom::Start(pos + header_len))
+                .map_err(|e| VideoError::io(path, e))?;
+            file.read_exact(&mut body)
+                .map_err(|e| VideoError::io(path, e))?;
             moov = Some(body);
         }
         pos += size;
@@ -220,7 +242,12 @@ mod tests {
         let mut file = boxed(b"ftyp", b"isom\0\0\0\0");
         file.extend(boxed(b"mdat", &[1, 2, 3]));
         file.extend(video_moov(b"hvc1"));
-        assert_eq!(probe_bytes(&file).unwrap(), Container::Mp4 { video: Some(*b"hvc1") });
+        assert_eq!(
+            probe_bytes(&file).unwrap(),
+            Container::Mp4 {
+                video: Some(*b"hvc1")
+            }
+        );
         assert_eq!(codec_name(b"hvc1"), "H.265/HEVC (hvc1)");
     }
 
@@ -229,12 +256,23 @@ mod tests {
         let mut file = boxed(b"ftyp", b"isom\0\0\0\0");
         file.extend(video_moov(b"avc1"));
         file.extend(boxed(b"mdat", &[7; 100]));
-        let err = probe_bytes(&file[..file.len() - 10]).unwrap_err().to_string();
-        assert!(err.contains("truncated") && err.contains("\"mdat\""), "{err}");
+        let err = probe_bytes(&file[..file.len() - 10])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("truncated") && err.contains("\"mdat\""),
+            "{err}"
+        );
         let mut no_moov = boxed(b"ftyp", b"isom\0\0\0\0");
         no_moov.extend(boxed(b"mdat", &[7; 100]));
-        assert!(probe_bytes(&no_moov).unwrap_err().to_string().contains("no moov"));
-        assert_eq!(probe_bytes(b"garbage, not a video").unwrap(), Container::Other(None));
+        assert!(probe_bytes(&no_moov)
+            .unwrap_err()
+            .to_string()
+            .contains("no moov"));
+        assert_eq!(
+            probe_bytes(b"garbage, not a video").unwrap(),
+            Container::Other(None)
+        );
         assert_eq!(
             probe_bytes(&[0x1a, 0x45, 0xdf, 0xa3, 1, 2, 3]).unwrap(),
             Container::Other(Some("Matroska/WebM"))

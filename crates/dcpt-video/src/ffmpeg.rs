@@ -24,7 +24,13 @@ pub fn find_ffmpeg() -> Option<PathBuf> {
     }
     let path = std::env::var_os("PATH")?;
     std::env::split_paths(&path)
-        .map(|dir| dir.join(if cfg!(windows) { "ffmpeg.exe" } else { "ffmpeg" }))
+        .map(|dir| {
+            dir.join(if cfg!(windows) {
+                "ffmpeg.exe"
+            } else {
+                "ffmpeg"
+            })
+        })
         .find(|p| p.is_file())
 }
 
@@ -45,8 +51,19 @@ impl FfmpegReader {
             .args(["-hide_banner", "-nostdin", "-loglevel", "error", "-i"])
             .arg(path)
             .args([
-                "-map", "0:v:0", "-an", "-sn", "-f", "image2pipe", "-c:v", "png", "-pix_fmt", "rgb24",
-                "-compression_level", "0", "-",
+                "-map",
+                "0:v:0",
+                "-an",
+                "-sn",
+                "-f",
+                "image2pipe",
+                "-c:v",
+                "png",
+                "-pix_fmt",
+                "rgb24",
+                "-compression_level",
+                "0",
+                "-",
             ])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -84,8 +101,15 @@ impl FfmpegReader {
 
     fn finish(&mut self) -> Result<()> {
         self.finished = true;
-        let status = self.child.wait().map_err(|e| VideoError::io(&self.path, e))?;
-        let stderr = self.stderr.take().and_then(|h| h.join().ok()).unwrap_or_default();
+        let status = self
+            .child
+            .wait()
+            .map_err(|e| VideoError::io(&self.path, e))?;
+        let stderr = self
+            .stderr
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
         if !status.success() {
             return Err(VideoError::Ffmpeg {
                 path: self.path.clone(),

@@ -140,7 +140,10 @@ impl<R: BufRead> ImageStream<R> {
                     let lo = self.read_byte(bytes, start, "JPEG segment length")?;
                     let len = u16::from_be_bytes([hi, lo]) as usize;
                     if len < 2 {
-                        return Err(self.error(start, format!("JPEG segment {marker:#04x} has length {len}")));
+                        return Err(self.error(
+                            start,
+                            format!("JPEG segment {marker:#04x} has length {len}"),
+                        ));
                     }
                     self.read_into(bytes, len - 2, start, "JPEG segment")?;
                     marker = if marker == 0xda {
@@ -256,7 +259,11 @@ mod tests {
 
     fn textured(seed: u32) -> RgbImage {
         RgbImage::from_fn(37, 23, |x, y| {
-            image::Rgb([(x * 7 + seed) as u8, (y * 11 + seed * 3) as u8, ((x ^ y) * 5) as u8])
+            image::Rgb([
+                (x * 7 + seed) as u8,
+                (y * 11 + seed * 3) as u8,
+                ((x ^ y) * 5) as u8,
+            ])
         })
     }
 
@@ -266,7 +273,11 @@ mod tests {
         let mut stream = Vec::new();
         let mut parts = Vec::new();
         for (i, img) in imgs.iter().enumerate() {
-            let f = if i % 2 == 0 { image::ImageFormat::Jpeg } else { image::ImageFormat::Png };
+            let f = if i % 2 == 0 {
+                image::ImageFormat::Jpeg
+            } else {
+                image::ImageFormat::Png
+            };
             let bytes = encode(img, f);
             stream.extend_from_slice(&bytes);
             parts.push(bytes);
@@ -296,16 +307,24 @@ mod tests {
                 let mut s = ImageStream::new(&stream[..], "stdin");
                 assert!(s.next_image().unwrap().is_some());
                 let err = s.next_image().unwrap_err().to_string();
-                assert!(err.contains("truncated") && err.contains("stdin: image 1"), "{name} cut {cut}: {err}");
+                assert!(
+                    err.contains("truncated") && err.contains("stdin: image 1"),
+                    "{name} cut {cut}: {err}"
+                );
             }
         }
-        let err = ImageStream::new(&b"hello"[..], "stdin").next_encoded().unwrap_err();
+        let err = ImageStream::new(&b"hello"[..], "stdin")
+            .next_encoded()
+            .unwrap_err();
         assert!(err.to_string().contains("not the start of a JPEG"), "{err}");
         // Complete structure, corrupt content: the decoder's error, with the image's index.
         let mut bad = png.clone();
         let mid = bad.len() / 2;
         bad[mid..mid + 8].copy_from_slice(&[0; 8]);
-        let err = ImageStream::new(&bad[..], "stdin").next_image().unwrap_err().to_string();
+        let err = ImageStream::new(&bad[..], "stdin")
+            .next_image()
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("image 0") && err.contains("decoding"), "{err}");
     }
 }

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 use openh264::decoder::{Decoder, DecoderConfig, Flush};
-use openh264::OpenH264API;
 use openh264::formats::YUVSource;
+use openh264::OpenH264API;
 
 use crate::color::{ColorSpace, YuvToRgb};
 use crate::error::{Result, VideoError};
@@ -24,7 +24,9 @@ fn split_length_prefixed(sample: &[u8], length_size: usize) -> Option<Vec<&[u8]>
     let mut pos = 0;
     while pos < sample.len() {
         let len_bytes = sample.get(pos..pos + length_size)?;
-        let len = len_bytes.iter().fold(0usize, |acc, &b| (acc << 8) | b as usize);
+        let len = len_bytes
+            .iter()
+            .fold(0usize, |acc, &b| (acc << 8) | b as usize);
         pos += length_size;
         nals.push(sample.get(pos..pos + len)?);
         pos += len;
@@ -35,7 +37,12 @@ fn split_length_prefixed(sample: &[u8], length_size: usize) -> Option<Vec<&[u8]>
 fn to_rgb(convert: &YuvToRgb, yuv: &impl YUVSource) -> RgbImage {
     let (w, h) = yuv.dimensions();
     let (sy, su, sv) = yuv.strides();
-    convert.convert_420([yuv.y(), yuv.u(), yuv.v()], [sy, su, sv], w as u32, h as u32)
+    convert.convert_420(
+        [yuv.y(), yuv.u(), yuv.v()],
+        [sy, su, sv],
+        w as u32,
+        h as u32,
+    )
 }
 
 /// Decoded frames of an H.264 track in display order.
@@ -78,11 +85,16 @@ impl Mp4H264Reader {
             .stsd
             .avc1
             .as_ref()
-            .ok_or_else(|| VideoError::bad_file(path, "the H.264 track has no avc1 sample entry"))?;
+            .ok_or_else(|| {
+                VideoError::bad_file(path, "the H.264 track has no avc1 sample entry")
+            })?;
         let avcc = &avc1.avcc;
         let length_size = avcc.length_size_minus_one as usize + 1;
         if !matches!(length_size, 1 | 2 | 4) {
-            return Err(VideoError::bad_file(path, format!("avcC NAL length size {length_size} (expected 1, 2 or 4)")));
+            return Err(VideoError::bad_file(
+                path,
+                format!("avcC NAL length size {length_size} (expected 1, 2 or 4)"),
+            ));
         }
         let track_id = track.track_id();
         let frames = track.sample_count() as usize;
@@ -106,11 +118,12 @@ impl Mp4H264Reader {
         // No flush after each packet: flushing while B-frames wait for their later reference breaks the
         // reorder buffer. The remaining pictures are flushed once after the last sample.
         let config = DecoderConfig::new().flush_after_decode(Flush::NoFlush);
-        let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config).map_err(|e| VideoError::bad_file(path, format!("starting the H.264 decoder: {e}")))?;
+        let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config)
+            .map_err(|e| VideoError::bad_file(path, format!("starting the H.264 decoder: {e}")))?;
         if !header.is_empty() {
-            decoder
-                .decode(&header)
-                .map_err(|e| VideoError::bad_file(path, format!("the stream's SPS/PPS do not decode: {e}")))?;
+            decoder.decode(&header).map_err(|e| {
+                VideoError::bad_file(path, format!("the stream's SPS/PPS do not decode: {e}"))
+            })?;
         }
         let info = VideoInfo {
             width,
@@ -158,7 +171,9 @@ impl Mp4H264Reader {
             .map_err(|e| self.frame_error(format!("reading sample {id}: {e}")))?
             .ok_or_else(|| self.frame_error(format!("sample {id} is missing")))?;
         let nals = split_length_prefixed(&sample.bytes, self.length_size).ok_or_else(|| {
-            self.frame_error(format!("sample {id}: NAL unit lengths run past the sample (corrupt data)"))
+            self.frame_error(format!(
+                "sample {id}: NAL unit lengths run past the sample (corrupt data)"
+            ))
         })?;
         let mut annex_b = Vec::with_capacity(sample.bytes.len() + 4 * nals.len());
         for nal in nals {
@@ -177,11 +192,14 @@ impl Mp4H264Reader {
         }
         let frame = self.returned + self.ready.len();
         let path = &self.path;
-        let decoded = self.decoder.decode(&annex_b).map_err(|e| VideoError::Decode {
-            path: path.clone(),
-            frame,
-            message: format!("H.264 decoding failed at sample {id}: {e}"),
-        })?;
+        let decoded = self
+            .decoder
+            .decode(&annex_b)
+            .map_err(|e| VideoError::Decode {
+                path: path.clone(),
+                frame,
+                message: format!("H.264 decoding failed at sample {id}: {e}"),
+            })?;
         if let Some(yuv) = decoded {
             self.ready.push_back(to_rgb(&self.convert, &yuv));
         }
@@ -243,7 +261,10 @@ mod tests {
     #[test]
     fn splits_length_prefixed_units() {
         let sample = [0, 0, 0, 2, 0x65, 1, 0, 0, 0, 1, 0x41];
-        assert_eq!(split_length_prefixed(&sample, 4).unwrap(), vec![&[0x65, 1][..], &[0x41][..]]);
+        assert_eq!(
+            split_length_prefixed(&sample, 4).unwrap(),
+            vec![&[0x65, 1][..], &[0x41][..]]
+        );
         assert!(split_length_prefixed(&sample[..5], 4).is_none());
         assert!(split_length_prefixed(&sample[..8], 4).is_none());
         assert_eq!(split_length_prefixed(&[3, 9, 0], 1), None);

@@ -50,7 +50,10 @@ impl<W: Write + Seek> Mp4Writer<W> {
             )));
         }
         if !(fps.is_finite() && fps > 0.0) {
-            return Err(VideoError::Invalid(format!("{}: frame rate {fps} must be positive", path.display())));
+            return Err(VideoError::Invalid(format!(
+                "{}: frame rate {fps} must be positive",
+                path.display()
+            )));
         }
         let bitrate = ((w as f64 * h as f64 * fps * 0.15) as u32).max(500_000);
         let config = EncoderConfig::new()
@@ -58,8 +61,8 @@ impl<W: Write + Seek> Mp4Writer<W> {
             .max_frame_rate(FrameRate::from_hz(fps as f32))
             .skip_frames(false)
             .vui(VuiConfig::bt601());
-        let encoder =
-            Encoder::with_api_config(OpenH264API::from_source(), config).map_err(|e| encode_err(path, e))?;
+        let encoder = Encoder::with_api_config(OpenH264API::from_source(), config)
+            .map_err(|e| encode_err(path, e))?;
         let brand = |s: &str| s.parse::<mp4::FourCC>().expect("four characters");
         let config = mp4::Mp4Config {
             major_brand: brand("isom"),
@@ -100,22 +103,38 @@ impl<W: Write + Seek> Mp4Writer<W> {
             )));
         }
         self.rgb.clear();
-        for row in img.as_raw().chunks_exact(iw as usize * 3).take(self.height as usize) {
+        for row in img
+            .as_raw()
+            .chunks_exact(iw as usize * 3)
+            .take(self.height as usize)
+        {
             self.rgb.extend_from_slice(&row[..self.width as usize * 3]);
         }
-        self.yuv
-            .read_rgb8(RgbSliceU8::new(&self.rgb, (self.width as usize, self.height as usize)));
+        self.yuv.read_rgb8(RgbSliceU8::new(
+            &self.rgb,
+            (self.width as usize, self.height as usize),
+        ));
         let path = self.path.clone();
-        let bitstream = self.encoder.encode(&self.yuv).map_err(|e| encode_err(&path, e))?;
+        let bitstream = self
+            .encoder
+            .encode(&self.yuv)
+            .map_err(|e| encode_err(&path, e))?;
         let is_sync = matches!(bitstream.frame_type(), FrameType::IDR | FrameType::I);
         let mut sample = Vec::new();
         let (mut sps, mut pps) = (None, None);
         for l in 0..bitstream.num_layers() {
-            let Some(layer) = bitstream.layer(l) else { continue };
+            let Some(layer) = bitstream.layer(l) else {
+                continue;
+            };
             for n in 0..layer.nal_count() {
-                let Some(nal) = layer.nal_unit(n) else { continue };
+                let Some(nal) = layer.nal_unit(n) else {
+                    continue;
+                };
                 // Strip the Annex B start code (00 00 01 or 00 00 00 01).
-                let start = nal.iter().position(|&b| b != 0).map_or(nal.len(), |p| p + 1);
+                let start = nal
+                    .iter()
+                    .position(|&b| b != 0)
+                    .map_or(nal.len(), |p| p + 1);
                 let unit = &nal[start.min(nal.len())..];
                 match unit.first().map(|b| b & 0x1f) {
                     Some(7) => sps = Some(unit.to_vec()),
@@ -129,12 +148,18 @@ impl<W: Write + Seek> Mp4Writer<W> {
             }
         }
         if sample.is_empty() {
-            return Err(encode_err(&self.path, format!("the encoder produced no picture for frame {}", self.frames)));
+            return Err(encode_err(
+                &self.path,
+                format!("the encoder produced no picture for frame {}", self.frames),
+            ));
         }
         let muxer = &mut self.muxer;
         if !self.track_added {
             let (Some(sps), Some(pps)) = (sps, pps) else {
-                return Err(encode_err(&path, "the first coded frame carries no SPS/PPS"));
+                return Err(encode_err(
+                    &path,
+                    "the first coded frame carries no SPS/PPS",
+                ));
             };
             let track = mp4::TrackConfig {
                 track_type: mp4::TrackType::Video,
@@ -157,7 +182,9 @@ impl<W: Write + Seek> Mp4Writer<W> {
             is_sync,
             bytes: sample.into(),
         };
-        muxer.write_sample(1, &sample).map_err(|e| encode_err(&path, e))?;
+        muxer
+            .write_sample(1, &sample)
+            .map_err(|e| encode_err(&path, e))?;
         self.frames += 1;
         Ok(())
     }
@@ -167,7 +194,9 @@ impl<W: Write + Seek> Mp4Writer<W> {
         if self.frames == 0 {
             return Err(encode_err(&self.path, "no frames were written"));
         }
-        self.muxer.write_end().map_err(|e| encode_err(&self.path, e))?;
+        self.muxer
+            .write_end()
+            .map_err(|e| encode_err(&self.path, e))?;
         Ok((self.muxer.into_writer(), self.frames))
     }
 }

@@ -222,7 +222,11 @@ mod tests {
             self.bits(x, len);
         }
         fn se(&mut self, v: i32) {
-            self.ue(if v > 0 { 2 * v as u32 - 1 } else { (-2 * v) as u32 });
+            self.ue(if v > 0 {
+                2 * v as u32 - 1
+            } else {
+                (-2 * v) as u32
+            });
         }
     }
 
@@ -303,7 +307,11 @@ mod tests {
         };
         for (scaling, poc) in [(false, 0), (true, 1), (true, 2)] {
             let s = parse_sps_signal_type(&high_sps(vui, scaling, poc)).unwrap();
-            assert_eq!(s.matrix_coefficients, Some(1), "scaling {scaling} poc {poc}");
+            assert_eq!(
+                s.matrix_coefficients,
+                Some(1),
+                "scaling {scaling} poc {poc}"
+            );
             assert_eq!(s.full_range, Some(true));
             assert_eq!(
                 s.color_space(),

@@ -62,7 +62,10 @@ fn h264_high_profile_with_b_frames_decodes_like_ffmpeg() {
         // Display order: each frame is closer to ffmpeg's frame at the same index than to its neighbours.
         for j in [i.wrapping_sub(1), i + 1] {
             if let Some(other) = theirs.get(j) {
-                assert!(diff(a, other).1 > mean, "frame {i} looks like ffmpeg's frame {j}");
+                assert!(
+                    diff(a, other).1 > mean,
+                    "frame {i} looks like ffmpeg's frame {j}"
+                );
             }
         }
     }
@@ -70,7 +73,12 @@ fn h264_high_profile_with_b_frames_decodes_like_ffmpeg() {
     // The decoded YUV is ffmpeg's exactly; the RGB differs by at most 3 levels because ffmpeg's swscale
     // converts with fixed-point tables that land about one level lower (a wrong matrix or frame order would
     // differ by 7 to 100+ levels).
-    assert!(worst.0 <= 3 && worst.1 <= 1.2, "max {} mean {}", worst.0, worst.1);
+    assert!(
+        worst.0 <= 3 && worst.1 <= 1.2,
+        "max {} mean {}",
+        worst.0,
+        worst.1
+    );
 }
 
 #[test]
@@ -120,7 +128,10 @@ fn written_mp4_decodes_back_frame_for_frame() {
     // A frame of another size is refused.
     let file = std::io::Cursor::new(Vec::new());
     let mut w = Mp4Writer::new(file, &path, 320, 180, 25.0).unwrap();
-    let err = w.write_frame(&RgbImage::new(64, 64)).unwrap_err().to_string();
+    let err = w
+        .write_frame(&RgbImage::new(64, 64))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("64x64"), "{err}");
     assert!(w.finish().unwrap_err().to_string().contains("no frames"));
 }
@@ -135,7 +146,10 @@ fn truncated_empty_and_foreign_files_are_clear_errors() {
         let p = dir.path().join(format!("cut{cut}.mp4"));
         std::fs::write(&p, &clip[..cut]).unwrap();
         let err = open_video(&p).err().expect("truncated file").to_string();
-        assert!(err.contains("truncated") && err.contains(&format!("cut{cut}.mp4")), "{err}");
+        assert!(
+            err.contains("truncated") && err.contains(&format!("cut{cut}.mp4")),
+            "{err}"
+        );
     }
     let p = dir.path().join("empty.mp4");
     std::fs::write(&p, b"").unwrap();
@@ -147,12 +161,20 @@ fn truncated_empty_and_foreign_files_are_clear_errors() {
     let p = dir.path().join("clip.mkv");
     std::fs::write(&p, [0x1a, 0x45, 0xdf, 0xa3, 0x93, 0x42, 0x82, 0x88]).unwrap();
     let err = open_video(&p).err().unwrap().to_string();
-    assert!(err.contains("Matroska") && err.contains("install ffmpeg"), "{err}");
+    assert!(
+        err.contains("Matroska") && err.contains("install ffmpeg"),
+        "{err}"
+    );
     // An H.265 track in an MP4: the sample entry code tells, and the message says what to install.
     let mut hevc = clip.clone();
     let at = hevc.windows(4).position(|w| w == b"avc1").unwrap();
     // The first "avc1" is the ftyp's compatible brand; the sample entry follows the stsd header.
-    let at = at + 4 + hevc[at + 4..].windows(4).position(|w| w == b"avc1").unwrap();
+    let at = at
+        + 4
+        + hevc[at + 4..]
+            .windows(4)
+            .position(|w| w == b"avc1")
+            .unwrap();
     hevc[at..at + 4].copy_from_slice(b"hvc1");
     let p = dir.path().join("hevc.mp4");
     std::fs::write(&p, &hevc).unwrap();

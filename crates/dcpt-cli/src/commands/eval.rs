@@ -1,16 +1,14 @@
-//! `dcpt eval`, `dcpt score`, `dcpt track`, `dcpt profile`: benchmark runs, scoring of result folders, tracking a
-//! frame folder, and the speed of the tracker step.
+//! `dcpt eval`, `dcpt score`, `dcpt profile`: benchmark runs, scoring of result folders, and the speed of the
+//! tracker step (`dcpt track` is in `track.rs`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use dcpt_eval::benchmarks::list_frames;
-use dcpt_eval::measures::BoxXywh;
 use dcpt_eval::plots::write_plots;
-use dcpt_eval::results::{format_boxes, write_atomic, ResultDir};
-use dcpt_eval::tracker::{load_frame, run_benchmark, track_frames, Progress};
+use dcpt_eval::results::{write_atomic, ResultDir};
+use dcpt_eval::tracker::{run_benchmark, Progress};
 use dcpt_eval::{
     score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, Report, Tracker,
 };
@@ -77,33 +75,6 @@ pub struct ScoreArgs {
 }
 
 #[derive(Args, Debug)]
-pub struct TrackArgs {
-    /// Folder of JPEG or PNG frames, tracked in name order (numeric names by value).
-    #[arg(long, required_unless_present = "video")]
-    pub frames: Option<PathBuf>,
-    /// A video file. Not supported by this build (no video decoder is linked): extract the frames first.
-    #[arg(long, conflicts_with = "frames")]
-    pub video: Option<PathBuf>,
-    /// Initial box in the first frame: x,y,w,h in pixels.
-    #[arg(long, allow_hyphen_values = true)]
-    pub init: String,
-    #[arg(long)]
-    pub weights: PathBuf,
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Where to write one x,y,w,h line per frame.
-    #[arg(long, default_value = "boxes.txt")]
-    pub out: PathBuf,
-    /// Write each frame with its box drawn into this folder (PNG).
-    #[arg(long)]
-    pub render: Option<PathBuf>,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    #[arg(long, short)]
-    pub quiet: bool,
-}
-
-#[derive(Args, Debug)]
 pub struct ProfileArgs {
     /// Model/tracker config (TOML); the paper's DCPT-B/256 when omitted.
     #[arg(long)]
@@ -121,7 +92,7 @@ pub struct ProfileArgs {
     pub warmup: usize,
 }
 
-fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar {
+pub(super) fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar {
     let bar = if quiet {
         ProgressBar::hidden()
     } else {
@@ -139,7 +110,7 @@ fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar {
     bar
 }
 
-fn load_tracker(
+pub(super) fn load_tracker(
     config: Option<&Path>,
     weights: &Path,
     device_spec: &str,
@@ -297,75 +268,6 @@ pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
         args.markdown.as_deref(),
         args.plots.as_deref(),
     )
-}
-
-pub fn track(args: TrackArgs) -> anyhow::Result<()> {
-    let init = parse_init(&args.init)?;
-    let frame_dir = match (&args.frames, &args.video) {
-        (Some(dir), _) => dir,
-        (None, Some(video)) => bail!(
-            "{}: reading video files is not supported by this build (no video decoder is linked); extract \
-             the frames first, e.g. `ffmpeg -i {} frames/%06d.jpg`, then pass --frames frames",
-            video.display(),
-            video.display()
-        ),
-        (None, None) => bail!("pass --frames DIR"),
-    };
-    let frames = list_frames(frame_dir)
-        .with_context(|| format!("listing frames in {}", frame_dir.display()))?;
-    if frames.is_empty() {
-        bail!("no .jpg/.jpeg/.png frames in {}", frame_dir.display());
-    }
-    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.device)?;
-    let bar = frame_bar(args.quiet, frames.len(), "tracking".into());
-    let run = track_frames(&mut tracker, &frames, init, |_| bar.inc(1))?;
-    bar.finish_and_clear();
-    write_atomic(&args.out, format_boxes(&run.boxes).as_bytes())?;
-    println!(
-        "{} frames, {:.1} fps (crop + forward + map back), boxes: {}",
-        frames.len(),
-        run.fps(),
-        args.out.display()
-    );
-    if let Some(dir) = &args.render {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let bar = frame_bar(args.quiet, frames.len(), "rendering".into());
-        for (path, b) in frames.iter().zip(&run.boxes) {
-            let mut img = load_frame(path)?;
-            let thickness = (img.width().min(img.height()) / 200).max(2);
-            dcpt_eval::render::draw_box(
-                &mut img,
-                *b,
-                dcpt_eval::render::Rgb([0, 255, 0]),
-                thickness,
-            );
-            let stem = path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            dcpt_eval::render::write_png(&img, &dir.join(format!("{stem}.png")))?;
-            bar.inc(1);
-        }
-        bar.finish_and_clear();
-        println!("rendered {} frames into {}", frames.len(), dir.display());
-    }
-    Ok(())
-}
-
-fn parse_init(text: &str) -> anyhow::Result<BoxXywh> {
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--init {text:?}: expected four numbers x,y,w,h"))?;
-    match values.as_slice() {
-        [x, y, w, h] if *w > 0.0 && *h > 0.0 => Ok([*x, *y, *w, *h]),
-        [_, _, _, _] => bail!("--init {text:?}: width and height must be positive"),
-        _ => bail!(
-            "--init {text:?}: expected four numbers x,y,w,h, got {}",
-            values.len()
-        ),
-    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

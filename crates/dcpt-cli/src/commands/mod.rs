@@ -5,4 +5,6 @@ pub mod data;
 pub mod eval;
 pub mod model;
 pub mod quickstart;
+pub mod track;
+pub mod track_io;
 pub mod train;
