@@ -53,7 +53,9 @@ pub trait VideoFrames {
 pub fn open_video(path: &Path) -> Result<Box<dyn VideoFrames>> {
     let container = container::probe(path)?;
     let not_in_process = match &container {
-        Container::Mp4 { video: Some(code) } if code == b"avc1" => {
+        Container::Mp4 {
+            video: Some([b'a', b'v', b'c', b'1']),
+        } => {
             return Ok(Box::new(mp4_input::Mp4H264Reader::open(path)?));
         }
         Container::Mp4 { video: Some(code) } => format!("{} in MP4/MOV", container::codec_name(code)),

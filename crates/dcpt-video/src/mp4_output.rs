@@ -6,7 +6,9 @@ use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
-use openh264::encoder::{BitRate, Encoder, EncoderConfig, FrameRate, FrameType, VuiConfig};
+use openh264::encoder::{
+    BitRate, Encoder, EncoderConfig, FrameRate, FrameType, RateControlMode, VuiConfig,
+};
 use openh264::formats::{RgbSliceU8, YUVBuffer};
 use openh264::OpenH264API;
 
@@ -59,7 +61,10 @@ impl<W: Write + Seek> Mp4Writer<W> {
         let config = EncoderConfig::new()
             .bitrate(BitRate::from_bps(bitrate))
             .max_frame_rate(FrameRate::from_hz(fps as f32))
+            // Every frame coded (the video must have one picture per tracked frame), so no rate control that
+            // relies on skipping frames.
             .skip_frames(false)
+            .rate_control_mode(RateControlMode::Bufferbased)
             .vui(VuiConfig::bt601());
         let encoder = Encoder::with_api_config(OpenH264API::from_source(), config)
             .map_err(|e| encode_err(path, e))?;

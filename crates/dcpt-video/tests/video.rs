@@ -123,7 +123,7 @@ fn written_mp4_decodes_back_frame_for_frame() {
     assert_eq!(decoded.len(), 30);
     for (a, b) in decoded.iter().zip(&frames) {
         let (_, mean) = diff(a, b);
-        assert!(mean < 6.0, "re-encoded frame differs by {mean} on average");
+        assert!(mean < 3.0, "re-encoded frame differs by {mean} on average");
     }
     // A frame of another size is refused.
     let file = std::io::Cursor::new(Vec::new());

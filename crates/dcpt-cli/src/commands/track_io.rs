@@ -225,7 +225,7 @@ impl RenderTarget {
 const GIF_MAX_WIDTH: u32 = 480;
 
 enum Sink {
-    Mp4(Mp4Writer<BufWriter<File>>),
+    Mp4(Box<Mp4Writer<BufWriter<File>>>),
     Gif(gif::Encoder<BufWriter<File>>, u16),
     PngDir,
 }
@@ -248,7 +248,7 @@ impl Renderer {
                 let file =
                     File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
                 let writer = Mp4Writer::new(BufWriter::new(file), p, width, height, fps)?;
-                (Sink::Mp4(writer), Some(tmp))
+                (Sink::Mp4(Box::new(writer)), Some(tmp))
             }
             RenderTarget::Gif(p) => {
                 let tmp = temp_sibling(p);
