@@ -207,34 +207,27 @@ fn video_tracks_like_its_frames_renders_and_scores() {
     // GIF and PNG renderings; --start/--every/--max-frames.
     let gif = t.path().join("look.gif");
     let pngs = t.path().join("pngs/");
-    run_ok(
-        track(&w)
-            .arg("--video")
-            .arg(data().join("clip.mp4"))
-            .args(["--start", "3", "--every", "2", "--max-frames", "5", "--out"])
-            .arg(t.path().join("sub.txt"))
-            .arg("--render")
-            .arg(&gif),
-    );
-    assert_eq!(read_boxes(&t.path().join("sub.txt")).len(), 5);
-    let decoder = gif::DecodeOptions::new()
+    for (i, render) in [&gif, &pngs].into_iter().enumerate() {
+        let out = t.path().join(format!("sub{i}.txt"));
+        run_ok(
+            track(&w)
+                .arg("--video")
+                .arg(data().join("clip.mp4"))
+                .args(["--start", "3", "--every", "2", "--max-frames", "5", "--out"])
+                .arg(&out)
+                .arg("--render")
+                .arg(render),
+        );
+        assert_eq!(read_boxes(&out).len(), 5);
+    }
+    let mut decoder = gif::DecodeOptions::new()
         .read_info(std::fs::File::open(&gif).unwrap())
         .unwrap();
-    let mut decoder = decoder;
     let mut frames = 0;
     while decoder.read_next_frame().unwrap().is_some() {
         frames += 1;
     }
     assert_eq!(frames, 5);
-    run_ok(
-        track(&w)
-            .arg("--video")
-            .arg(data().join("clip.mp4"))
-            .args(["--start", "3", "--every", "2", "--max-frames", "5", "--out"])
-            .arg(t.path().join("sub2.txt"))
-            .arg("--render")
-            .arg(&pngs),
-    );
     let mut names: Vec<String> = std::fs::read_dir(&pngs)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())

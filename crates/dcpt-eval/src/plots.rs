@@ -134,37 +134,73 @@ pub struct Figure<'a> {
     pub series: Vec<(&'a str, &'a Curves)>,
 }
 
+/// Title, ranges and axis labels of a figure; [`Axes::chart`] draws them in the one style of every plot here.
+struct Axes<'a> {
+    title: &'a str,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    x_desc: &'a str,
+    y_desc: &'a str,
+    x_format: &'a dyn Fn(&f64) -> String,
+    y_format: &'a dyn Fn(&f64) -> String,
+}
+
+type Chart<'a, DB> = ChartContext<
+    'a,
+    DB,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+impl Axes<'_> {
+    fn chart<'b, DB: DrawingBackend>(
+        &self,
+        area: &'b DrawingArea<DB, Shift>,
+    ) -> std::result::Result<Chart<'b, DB>, String> {
+        let mut chart = ChartBuilder::on(area)
+            .caption(self.title, (FONT_FAMILY, 24))
+            .margin(18)
+            .x_label_area_size(50)
+            .y_label_area_size(64)
+            .build_cartesian_2d(self.x.clone(), self.y.clone())
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc(self.x_desc)
+            .y_desc(self.y_desc)
+            .x_labels(11)
+            .y_labels(11)
+            .x_label_formatter(self.x_format)
+            .y_label_formatter(self.y_format)
+            .light_line_style(WHITE)
+            .bold_line_style(RGBColor(205, 205, 205))
+            .label_style((FONT_FAMILY, 15))
+            .axis_desc_style((FONT_FAMILY, 18))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        Ok(chart)
+    }
+}
+
 fn draw<DB: DrawingBackend>(
     area: DrawingArea<DB, Shift>,
     fig: &Figure,
 ) -> std::result::Result<(), String> {
     let kind = fig.kind;
     area.fill(&WHITE).map_err(|e| e.to_string())?;
-    let mut chart = ChartBuilder::on(&area)
-        .caption(&fig.title, (FONT_FAMILY, 24))
-        .margin(18)
-        .x_label_area_size(50)
-        .y_label_area_size(64)
-        .build_cartesian_2d(0.0..kind.x_max(), 0.0..1.0)
-        .map_err(|e| e.to_string())?;
-    chart
-        .configure_mesh()
-        .x_desc(kind.x_label())
-        .y_desc(kind.y_label())
-        .x_labels(11)
-        .y_labels(11)
-        .x_label_formatter(&|x| match kind {
+    let axes = Axes {
+        title: &fig.title,
+        x: 0.0..kind.x_max(),
+        y: 0.0..1.0,
+        x_desc: kind.x_label(),
+        y_desc: kind.y_label(),
+        x_format: &|x| match kind {
             PlotKind::Success => format!("{x:.1}"),
             PlotKind::Precision => format!("{x:.0}"),
             PlotKind::NormPrecision => format!("{x:.2}"),
-        })
-        .y_label_formatter(&|y| format!("{y:.1}"))
-        .light_line_style(WHITE)
-        .bold_line_style(RGBColor(205, 205, 205))
-        .label_style((FONT_FAMILY, 15))
-        .axis_desc_style((FONT_FAMILY, 18))
-        .draw()
-        .map_err(|e| e.to_string())?;
+        },
+        y_format: &|y| format!("{y:.1}"),
+    };
+    let mut chart = axes.chart(&area)?;
 
     let mut ranked: Vec<(&str, &Curves, f64)> = fig
         .series
@@ -364,25 +400,16 @@ impl CenterErrorFigure<'_> {
             .filter(|v| v.is_finite())
             .fold(0.0, f64::max);
         let y_max = (worst * 1.1).max(2.0 * self.threshold);
-        let mut chart = ChartBuilder::on(&area)
-            .caption(self.title, (FONT_FAMILY, 24))
-            .margin(18)
-            .x_label_area_size(50)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x_min..x_max, 0.0..y_max)
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc("Frame")
-            .y_desc("Centre location error (pixels)")
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_label_formatter(&|y| format!("{y:.0}"))
-            .light_line_style(WHITE)
-            .bold_line_style(RGBColor(205, 205, 205))
-            .label_style((FONT_FAMILY, 15))
-            .axis_desc_style((FONT_FAMILY, 18))
-            .draw()
-            .map_err(|e| e.to_string())?;
+        let axes = Axes {
+            title: self.title,
+            x: x_min..x_max,
+            y: 0.0..y_max,
+            x_desc: "Frame",
+            y_desc: "Centre location error (pixels)",
+            x_format: &|x| format!("{x:.0}"),
+            y_format: &|y| format!("{y:.0}"),
+        };
+        let mut chart = axes.chart(&area)?;
         // Consecutive frames with a valid annotation form one polyline each.
         let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
         for (&f, err) in self.frames.iter().zip(self.errors) {

@@ -71,3 +71,27 @@ pub fn draw_label(img: &mut RgbImage, text: &str, size: u32) {
     ));
     let _ = area.present();
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn label_writes_light_text_on_a_dark_band() {
+        let mut img = RgbImage::from_pixel(320, 180, Rgb([120, 120, 120]));
+        draw_label(&mut img, "frame 12  3.4 fps", 16);
+        let band = (0..24u32).flat_map(|y| (0..100u32).map(move |x| (x, y)));
+        let (mut light, mut dark) = (0, 0);
+        for (x, y) in band {
+            let v = img.get_pixel(x, y).0[0];
+            if v > 200 {
+                light += 1;
+            } else if v == 40 {
+                dark += 1;
+            }
+        }
+        assert!(light > 30 && dark > 300, "light {light} dark {dark}");
+        // Below the band the frame is untouched.
+        assert_eq!(img.get_pixel(10, 100).0, [120, 120, 120]);
+    }
+}

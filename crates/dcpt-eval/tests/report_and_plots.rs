@@ -120,3 +120,28 @@ fn plots_are_written_with_text_and_curves() {
         "legend holds the AUC"
     );
 }
+
+#[test]
+fn center_error_plot_draws_the_curve_the_gap_and_the_20px_line() {
+    use dcpt_eval::plots::write_center_error_plot;
+    let out = tempfile::tempdir().unwrap();
+    let frames: Vec<usize> = (10..40).collect();
+    // A gap (no valid annotation) in the middle.
+    let errors: Vec<Option<f64>> = frames
+        .iter()
+        .map(|&f| (!(20..23).contains(&f)).then_some(f as f64))
+        .collect();
+    let written =
+        write_center_error_plot(&frames, &errors, 20.0, "CLE test", out.path(), "cle").unwrap();
+    assert_eq!(written.len(), 2);
+    let png = image::open(out.path().join("cle.png")).unwrap().to_rgb8();
+    assert_eq!(png.dimensions(), (800, 640));
+    let count = |c: [u8; 3]| png.pixels().filter(|p| p.0 == c).count();
+    // The curve in the first palette colour, the threshold line in the second.
+    assert!(count([230, 25, 35]) > 200, "curve");
+    assert!(count([0, 90, 200]) > 200, "20 px line");
+    let svg = std::fs::read_to_string(out.path().join("cle.svg")).unwrap();
+    assert!(svg.contains("20 px") && svg.contains("CLE test"));
+    // Two runs of the curve around the gap.
+    assert!(svg.matches("polyline").count() >= 2, "{svg}");
+}
