@@ -106,6 +106,44 @@ fn child<'a>(body: &'a [u8], kind: &[u8; 4]) -> Option<&'a [u8]> {
         .map(|(_, b)| b)
 }
 
+/// Boxes that hold only other boxes, whose children must tile them exactly.
+const CONTAINERS: [&[u8; 4]; 8] = [
+    b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"mvex",
+];
+
+/// Check that the children of every container box inside `body` (the body of `kind`) fit it exactly, so a
+/// corrupt size is reported here instead of sending a demuxer past its box. `trail` names the nesting.
+fn check_tree(kind: &[u8; 4], body: &[u8], trail: &str) -> std::result::Result<(), String> {
+    let trail = format!("{trail}/{}", String::from_utf8_lossy(kind));
+    let mut pos = 0usize;
+    while pos < body.len() {
+        let Some((child, size, header)) = box_header(&body[pos..]) else {
+            return Err(format!("corrupt: a box header in {trail} is cut short"));
+        };
+        let size = if size == 0 {
+            (body.len() - pos) as u64
+        } else {
+            size
+        };
+        let name = String::from_utf8_lossy(&child).into_owned();
+        if size < header || pos as u64 + size > body.len() as u64 {
+            return Err(format!(
+                "corrupt: box {name:?} in {trail} declares {size} bytes, more than the {} left in its parent",
+                body.len() - pos
+            ));
+        }
+        if CONTAINERS.contains(&&child) {
+            check_tree(
+                &child,
+                &body[pos + header as usize..pos + size as usize],
+                &trail,
+            )?;
+        }
+        pos += size as usize;
+    }
+    Ok(())
+}
+
 /// The sample-entry code of the first track whose handler is `vide`.
 fn video_codec(moov: &[u8]) -> Option<[u8; 4]> {
     for (kind, trak) in children(moov) {
@@ -200,6 +238,7 @@ pub fn probe(path: &Path) -> Result<Container> {
              file is truncated",
         ));
     };
+    check_tree(b"moov", &moov, "").map_err(|m| VideoError::bad_file(path, m))?;
     Ok(Container::Mp4 {
         video: video_codec(&moov),
     })
@@ -278,5 +317,16 @@ mod tests {
             Container::Other(Some("Matroska/WebM"))
         );
         assert!(probe_bytes(b"").unwrap_err().to_string().contains("empty"));
+        // A box inside moov whose size runs past its parent.
+        let mut bad = boxed(b"ftyp", b"isom\0\0\0\0");
+        let mut moov = video_moov(b"avc1");
+        let at = moov.windows(4).position(|w| w == b"stsd").unwrap() - 4;
+        moov[at + 3] = 0xff;
+        bad.extend(moov);
+        let err = probe_bytes(&bad).unwrap_err().to_string();
+        assert!(
+            err.contains("\"stsd\" in /moov/trak/mdia/minf/stbl"),
+            "{err}"
+        );
     }
 }
