@@ -120,12 +120,11 @@ fn check_tree(kind: &[u8; 4], body: &[u8], trail: &str) -> std::result::Result<(
         let Some((child, size, header)) = box_header(&body[pos..]) else {
             return Err(format!("corrupt: a box header in {trail} is cut short"));
         };
-        let size = if size == 0 {
-            (body.len() - pos) as u64
-        } else {
-            size
-        };
         let name = String::from_utf8_lossy(&child).into_owned();
+        // Size 0 ("to the end") is only meaningful at the top level; inside a box it stalls demuxers.
+        if size == 0 {
+            return Err(format!("corrupt: box {name:?} in {trail} has size 0"));
+        }
         if size < header || pos as u64 + size > body.len() as u64 {
             return Err(format!(
                 "corrupt: box {name:?} in {trail} declares {size} bytes, more than the {} left in its parent",
@@ -328,5 +327,11 @@ mod tests {
             err.contains("\"stsd\" in /moov/trak/mdia/minf/stbl"),
             "{err}"
         );
+        let mut zero = boxed(b"ftyp", b"isom\0\0\0\0");
+        let mut moov = video_moov(b"avc1");
+        moov[at..at + 4].copy_from_slice(&[0; 4]);
+        zero.extend(moov);
+        let err = probe_bytes(&zero).unwrap_err().to_string();
+        assert!(err.contains("size 0"), "{err}");
     }
 }

@@ -18,6 +18,26 @@ use crate::{VideoFrames, VideoInfo};
 
 const START_CODE: [u8; 4] = [0, 0, 0, 1];
 
+/// Run a call into the `mp4` crate, which panics on some corrupt tables (a zero timescale, a missing `stts`
+/// entry): the panic becomes an error naming the file, and its message is not printed.
+fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    std::panic::set_hook(hook);
+    result.unwrap_or_else(|payload| {
+        let reason = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(VideoError::bad_file(
+            path,
+            format!("corrupt MP4 tables ({what}): {reason}"),
+        ))
+    })
+}
+
 /// Length-prefixed NAL units (the MP4 `avcC` layout) of one sample.
 fn split_length_prefixed(sample: &[u8], length_size: usize) -> Option<Vec<&[u8]>> {
     let mut nals = Vec::new();
@@ -67,6 +87,10 @@ impl Mp4H264Reader {
     /// Open the first H.264 video track of an MP4/MOV file (structure already checked by
     /// [`crate::container::probe`]).
     pub fn open(path: &Path) -> Result<Self> {
+        guarded(path, "index", || Self::open_unguarded(path))
+    }
+
+    fn open_unguarded(path: &Path) -> Result<Self> {
         let file = File::open(path).map_err(|e| VideoError::io(path, e))?;
         let size = file.metadata().map_err(|e| VideoError::io(path, e))?.len();
         let reader = mp4::Mp4Reader::read_header(BufReader::new(file), size)
@@ -165,9 +189,11 @@ impl Mp4H264Reader {
         }
         let id = self.next_sample;
         self.next_sample += 1;
-        let sample = self
-            .reader
-            .read_sample(self.track_id, id)
+        let (reader, track_id) = (&mut self.reader, self.track_id);
+        let read = guarded(&self.path, "sample table", || {
+            Ok(reader.read_sample(track_id, id))
+        })?;
+        let sample = read
             .map_err(|e| self.frame_error(format!("reading sample {id}: {e}")))?
             .ok_or_else(|| self.frame_error(format!("sample {id} is missing")))?;
         let nals = split_length_prefixed(&sample.bytes, self.length_size).ok_or_else(|| {

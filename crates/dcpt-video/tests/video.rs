@@ -181,6 +181,14 @@ fn truncated_empty_and_foreign_files_are_clear_errors() {
     let err = open_video(&p).err().unwrap().to_string();
     assert!(err.contains("H.265") && err.contains("ffmpeg"), "{err}");
     assert!(open_video(&dir.path().join("missing.mp4")).is_err());
+    // A zero media timescale (the mp4 crate divides by it): an error, not a panic.
+    let mut zero = clip.clone();
+    let mdhd = zero.windows(4).position(|w| w == b"mdhd").unwrap() - 4;
+    zero[mdhd + 20..mdhd + 24].copy_from_slice(&[0; 4]);
+    let p = dir.path().join("zero_timescale.mp4");
+    std::fs::write(&p, &zero).unwrap();
+    let err = open_video(&p).err().unwrap().to_string();
+    assert!(err.contains("corrupt MP4 tables"), "{err}");
 }
 
 #[test]
