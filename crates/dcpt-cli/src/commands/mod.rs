@@ -5,6 +5,8 @@ pub mod data;
 pub mod eval;
 pub mod model;
 pub mod quickstart;
+pub mod track;
+pub mod track_io;
 pub mod train;
 
 /// A command stopped by Ctrl-C after saving its state: `dcpt` prints the message and exits with 130, the status a
