@@ -82,8 +82,34 @@ fn every_model_command_honours_kernels_candle() {
                 .args(extra),
         )
     };
-    assert!(profile(&[]).contains("kernels: fused"));
-    assert!(profile(&["--kernels", "candle"]).contains("kernels: candle"));
+    assert!(profile(&[]).contains("kernels: fused, precision: fp32"));
+    assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
+    // bf16 where AMX runs; where it cannot, `auto` falls back to fp32 and an explicit bf16 says why.
+    let auto = profile(&["--precision", "auto"]);
+    match dcpt_model::cpu::amx::unavailable_reason() {
+        None => {
+            assert!(auto.contains("precision: bf16"), "{auto}");
+            assert!(profile(&["--precision", "bf16"]).contains("precision: bf16"));
+        }
+        Some(reason) => {
+            assert!(auto.contains("precision: fp32"), "{auto}");
+            let (ok, text) = run(dcpt()
+                .args(["profile", "--precision", "bf16", "--config"])
+                .arg(&config));
+            assert!(!ok && text.contains(reason), "{text}");
+        }
+    }
+    let (ok, text) = run(dcpt()
+        .args([
+            "profile",
+            "--precision",
+            "bf16",
+            "--kernels",
+            "candle",
+            "--config",
+        ])
+        .arg(&config));
+    assert!(!ok && text.contains("--kernels candle"), "{text}");
 
     // forward
     let dev = candle_core::Device::Cpu;
