@@ -17,13 +17,8 @@ fn workdir(name: &str) -> PathBuf {
 }
 
 fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("run dcpt");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "dcpt failed:\n{text}");
+    let (ok, text) = run(cmd);
+    assert!(ok, "dcpt failed:\n{text}");
     text
 }
 
@@ -340,4 +335,193 @@ fn eval_results_are_tied_to_the_weights_that_made_them() {
         "{msg}"
     );
     assert!(msg.contains("the last 1 frames are not tracked"), "{msg}");
+}
+
+/// Runs dcpt and returns whether it succeeded, with its stdout and stderr together.
+fn run(cmd: &mut Command) -> (bool, String) {
+    let out = cmd.output().expect("run dcpt");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+/// `--kernels candle` and `--precision` are honoured by every command that runs the model (`forward`,
+/// `eval`, `track`, `profile`, `train`): each reports what its model was built on.
+#[test]
+fn every_model_command_honours_kernels_candle() {
+    let dir = &workdir("kernels");
+    let (config, weights) = tiny_weights(dir);
+    let cfg = dcpt_model::DcptConfig::from_toml_file(&config)
+        .unwrap()
+        .model;
+
+    // profile: the default is fused on the CPU; candle when asked.
+    let profile = |extra: &[&str]| {
+        run_ok(
+            dcpt()
+                .args(["profile", "--runs", "2", "--warmup", "1", "--config"])
+                .arg(&config)
+                .args(extra),
+        )
+    };
+    assert!(profile(&[]).contains("kernels: fused, precision: fp32"));
+    assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
+    // bf16 where AMX runs; where it cannot, `auto` falls back to fp32 and an explicit bf16 says why.
+    let auto = profile(&["--precision", "auto"]);
+    match dcpt_model::cpu::amx::unavailable_reason() {
+        None => {
+            assert!(auto.contains("precision: bf16"), "{auto}");
+            assert!(profile(&["--precision", "bf16"]).contains("precision: bf16"));
+        }
+        Some(reason) => {
+            assert!(auto.contains("precision: fp32"), "{auto}");
+            let (ok, text) = run(dcpt()
+                .args(["profile", "--precision", "bf16", "--config"])
+                .arg(&config));
+            assert!(!ok && text.contains(reason), "{text}");
+        }
+    }
+    let (ok, text) = run(dcpt()
+        .args([
+            "profile",
+            "--precision",
+            "bf16",
+            "--kernels",
+            "candle",
+            "--config",
+        ])
+        .arg(&config));
+    assert!(!ok && text.contains("--kernels candle"), "{text}");
+
+    // forward
+    let dev = candle_core::Device::Cpu;
+    let inputs = dir.join("inputs.safetensors");
+    let (t, s) = (cfg.template_size, cfg.search_size);
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([
+            (
+                "input.template".to_string(),
+                candle_core::Tensor::randn(0f32, 1.0, (1, 3, t, t), &dev).unwrap(),
+            ),
+            (
+                "input.search".to_string(),
+                candle_core::Tensor::randn(0f32, 1.0, (1, 3, s, s), &dev).unwrap(),
+            ),
+        ]),
+        &inputs,
+    )
+    .unwrap();
+    let text = run_ok(
+        dcpt()
+            .args(["forward", "--kernels", "candle", "--config"])
+            .arg(&config)
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--inputs")
+            .arg(&inputs)
+            .arg("--out")
+            .arg(dir.join("out.safetensors")),
+    );
+    assert!(text.contains("model on candle kernels"), "{text}");
+
+    // track and eval
+    let bench = dir.join("bench");
+    write_benchmark(&bench);
+    let text = run_ok(
+        dcpt()
+            .args([
+                "track",
+                "--quiet",
+                "--kernels",
+                "candle",
+                "--init",
+                "60,40,30,22",
+            ])
+            .arg("--frames")
+            .arg(bench.join("data_seq/night01"))
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.join("boxes.txt")),
+    );
+    assert!(text.contains("model on candle kernels"), "{text}");
+    let text = run_ok(
+        dcpt()
+            .args([
+                "eval",
+                "--bench",
+                "uavdark135",
+                "--quiet",
+                "--kernels",
+                "candle",
+            ])
+            .arg("--data-root")
+            .arg(&bench)
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.join("results")),
+    );
+    assert!(text.contains("model on candle kernels"), "{text}");
+
+    // train: a couple of foundation steps on generated data
+    let day = dir.join("day");
+    run_ok(
+        dcpt()
+            .args([
+                "data",
+                "synth",
+                "--format",
+                "got10k",
+                "--sequences",
+                "2",
+                "--frames",
+                "24",
+                "--quiet",
+            ])
+            .arg("--out")
+            .arg(&day),
+    );
+    let text = run_ok(
+        dcpt()
+            .args([
+                "train",
+                "--stage",
+                "foundation",
+                "--kernels",
+                "candle",
+                "--config",
+            ])
+            .arg(&config)
+            .arg("--data")
+            .arg(format!("got10k={}:1", day.display()))
+            .args(["--from-scratch", "--out"])
+            .arg(dir.join("run"))
+            .args([
+                "--epochs",
+                "1",
+                "--samples-per-epoch",
+                "8",
+                "--batch-size",
+                "4",
+                "--log-plain",
+            ]),
+    );
+    assert!(text.contains("model on candle kernels"), "{text}");
+}
+
+#[test]
+fn a_misspelt_kernels_value_is_refused() {
+    let (ok, text) = run(dcpt()
+        .args(["profile", "--kernels", "fast", "--config"])
+        .arg(repo_root().join("configs/tiny.toml")));
+    assert!(!ok);
+    assert!(text.contains("expected fused or candle"), "{text}");
 }

@@ -2,6 +2,8 @@
 
 use std::path::Path;
 
+use clap::Args;
+
 use anyhow::Context;
 use dcpt_model::{DcptConfig, Kernels, ModelOptions, PrecisionRequest};
 
@@ -69,4 +71,44 @@ pub fn compute(
     let kernels = kernels.unwrap_or_else(|| Kernels::default_for(&dev));
     kernels.check_device(&dev)?;
     Ok((dev, kernels))
+}
+
+/// Where and how a command that trains runs the model: `--device` and `--kernels`.
+#[derive(Args, Debug, Clone)]
+pub struct DeviceArgs {
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
+    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
+    #[arg(long, value_parser = parse_kernels)]
+    pub kernels: Option<dcpt_model::Kernels>,
+}
+
+impl DeviceArgs {
+    pub fn resolve(&self) -> anyhow::Result<(candle_core::Device, Kernels)> {
+        compute(&self.device, self.kernels)
+    }
+}
+
+/// Where and how an inference command runs the model: `--device`, `--kernels` and `--precision`.
+#[derive(Args, Debug, Clone)]
+pub struct ComputeArgs {
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
+    /// or auto (bf16 where this CPU has AMX).
+    #[arg(long, default_value = "fp32", value_parser = parse_precision)]
+    pub precision: dcpt_model::PrecisionRequest,
+}
+
+impl ComputeArgs {
+    pub fn resolve(&self) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
+        model_options(&self.device.device, self.device.kernels, self.precision)
+    }
+
+    /// The `--device` as given (for messages and manifests).
+    pub fn device_spec(&self) -> &str {
+        &self.device.device
+    }
 }

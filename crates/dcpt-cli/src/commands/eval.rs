@@ -16,7 +16,7 @@ use dcpt_eval::{
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::common::{load_config, model_options};
+use super::common::load_config;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -46,17 +46,8 @@ pub struct EvalArgs {
     /// Only these sequences (comma separated).
     #[arg(long, value_delimiter = ',')]
     pub sequences: Vec<String>,
-    /// cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
-    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
-    #[arg(long, value_parser = super::common::parse_kernels)]
-    pub kernels: Option<dcpt_model::Kernels>,
-    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
-    /// or auto (bf16 where this CPU has AMX).
-    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
-    pub precision: dcpt_model::PrecisionRequest,
+    #[command(flatten)]
+    pub compute: super::common::ComputeArgs,
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
@@ -97,16 +88,8 @@ pub struct ProfileArgs {
     /// Checkpoint to time; random weights of the config's shape when omitted (speed does not depend on values).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
-    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
-    #[arg(long, value_parser = super::common::parse_kernels)]
-    pub kernels: Option<dcpt_model::Kernels>,
-    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
-    /// or auto (bf16 where this CPU has AMX).
-    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
-    pub precision: dcpt_model::PrecisionRequest,
+    #[command(flatten)]
+    pub compute: super::common::ComputeArgs,
     /// Timed tracker steps (the median is reported).
     #[arg(long, default_value_t = 20)]
     pub runs: usize,
@@ -136,12 +119,10 @@ pub(super) fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar
 pub(super) fn load_tracker(
     config: Option<&Path>,
     weights: &Path,
-    device_spec: &str,
-    kernels: Option<dcpt_model::Kernels>,
-    precision: dcpt_model::PrecisionRequest,
+    compute: &super::common::ComputeArgs,
 ) -> anyhow::Result<Tracker<DcptPredictor>> {
     let cfg = load_config(config)?;
-    let (dev, options) = model_options(device_spec, kernels, precision)?;
+    let (dev, options) = compute.resolve()?;
     let predictor = DcptPredictor::load(&cfg, weights, &dev, options)
         .with_context(|| format!("loading weights {}", weights.display()))?;
     let model = predictor.model();
@@ -272,23 +253,17 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
-    let (_, options) = model_options(&args.device, args.kernels, args.precision)?;
+    let (_, options) = args.compute.resolve()?;
     let manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
         serde_json::json!({ "model": cfg.model, "tracker": cfg.tracker }),
         options.precision.name(),
-        &args.device,
+        args.compute.device_spec(),
         &args.data_root,
     )?;
     prepare_result_dir(&out, &manifest, args.retrack)?;
-    let mut tracker = load_tracker(
-        args.config.as_deref(),
-        &args.weights,
-        &args.device,
-        args.kernels,
-        args.precision,
-    )?;
+    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.compute)?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
         kind.title(),
@@ -412,7 +387,7 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         bail!("--runs must be at least 1");
     }
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, options) = model_options(&args.device, args.kernels, args.precision)?;
+    let (dev, options) = args.compute.resolve()?;
     let model = match &args.weights {
         Some(w) => dcpt_model::load_model_with_options(&cfg.model, w, &dev, options)
             .with_context(|| format!("loading {}", w.display()))?,
@@ -458,7 +433,7 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
     let model = tracker.predictor().model();
     println!(
         "device: {}, kernels: {}, precision: {}",
-        args.device,
+        args.compute.device_spec(),
         model.kernels(),
         model.precision()
     );

@@ -7,12 +7,12 @@ use anyhow::Context;
 use candle_core::Tensor;
 use clap::Args;
 use dcpt_model::checkpoint::{
-    convert_to_safetensors, expected_tensors, load_model, load_model_with_kernels, read_tensors,
+    convert_to_safetensors, expected_tensors, load_model, load_model_with_options, read_tensors,
 };
 use dcpt_model::params::{count_parameters, forward_cost};
 use dcpt_model::ForwardOptions;
 
-use super::common::{compute, load_config};
+use super::common::load_config;
 
 #[derive(Args)]
 pub struct InfoArgs {
@@ -133,19 +133,19 @@ pub struct ForwardArgs {
     /// Compare every output with the tensor of the same name in this file and print the max differences.
     #[arg(long)]
     pub compare: Option<PathBuf>,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
-    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
-    #[arg(long, value_parser = super::common::parse_kernels)]
-    pub kernels: Option<dcpt_model::Kernels>,
+    #[command(flatten)]
+    pub compute: super::common::ComputeArgs,
 }
 
 pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, kernels) = compute(&args.device, args.kernels)?;
-    let model = load_model_with_kernels(&cfg.model, &args.weights, &dev, kernels)?;
-    eprintln!("model on {} kernels", model.kernels());
+    let (dev, options) = args.compute.resolve()?;
+    let model = load_model_with_options(&cfg.model, &args.weights, &dev, options)?;
+    eprintln!(
+        "model on {} kernels, {}",
+        model.kernels(),
+        model.precision()
+    );
     let inputs = candle_core::safetensors::load(&args.inputs, &dev)
         .with_context(|| format!("reading inputs {}", args.inputs.display()))?;
     let get = |name: &str| -> anyhow::Result<Tensor> {

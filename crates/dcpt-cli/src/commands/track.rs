@@ -67,16 +67,8 @@ pub struct TrackArgs {
     /// image's arrival to its box.
     #[arg(long)]
     pub times: Option<PathBuf>,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
-    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
-    #[arg(long, value_parser = super::common::parse_kernels)]
-    pub kernels: Option<dcpt_model::Kernels>,
-    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
-    /// or auto (bf16 where this CPU has AMX).
-    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
-    pub precision: dcpt_model::PrecisionRequest,
+    #[command(flatten)]
+    pub compute: super::common::ComputeArgs,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -234,13 +226,7 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     if let Some(d) = source.decoder() {
         eprintln!("{}: {d}", source.name);
     }
-    let mut tracker = load_tracker(
-        args.config.as_deref(),
-        &args.weights,
-        &args.device,
-        args.kernels,
-        args.precision,
-    )?;
+    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.compute)?;
     let stop = install_interrupt();
 
     let mut run = TrackRun {

@@ -13,7 +13,7 @@ use dcpt_train::{
     DataSpec, Initialisation, LoaderSource, ProgressMode, RunOutcome, TrainConfig, Trainer,
 };
 
-use super::common::{compute, load_config};
+use super::common::load_config;
 use super::Interrupted;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -78,13 +78,8 @@ pub struct TrainArgs {
     /// Stop (with a checkpoint, as on Ctrl-C) after this many optimiser steps.
     #[arg(long)]
     max_steps: Option<u64>,
-    /// cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// Implementation of the model's operations: fused (this crate's CPU kernels) or candle (candle's own
-    /// ops, the reference; what CUDA runs). Default: fused on the CPU, candle elsewhere.
-    #[arg(long, value_parser = super::common::parse_kernels)]
-    kernels: Option<dcpt_model::Kernels>,
+    #[command(flatten)]
+    compute: super::common::DeviceArgs,
     /// Threads decoding and cropping data (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
@@ -97,7 +92,7 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    let (device, kernels) = compute(&a.device, a.kernels)?;
+    let (device, kernels) = a.compute.resolve()?;
     let progress = if a.quiet {
         ProgressMode::Quiet
     } else if a.log_plain {
