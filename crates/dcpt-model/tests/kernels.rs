@@ -200,8 +200,13 @@ fn inference_epilogues_match_candle() {
     close("conv+bn+relu folded", &ours, &expect, 1e-5);
 }
 
-/// The model's weights as plain tensors and as a fresh model on each kernel set.
-fn both_models(name: &str) -> (Dcpt, Dcpt, dcpt_model::ModelConfig) {
+/// A builder of models on the same seeded weights, as plain tensors (as a loaded checkpoint gives them).
+fn same_weights(
+    name: &str,
+) -> (
+    impl Fn(dcpt_model::ModelOptions) -> Dcpt,
+    dcpt_model::ModelConfig,
+) {
     let dev = Device::Cpu;
     let cfg = config(name).model;
     let (varmap, _) = fresh_varmap_model_seeded(&cfg, &dev, 5).unwrap();
@@ -212,11 +217,23 @@ fn both_models(name: &str) -> (Dcpt, Dcpt, dcpt_model::ModelConfig) {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    let build = |kernels| {
+    let model_cfg = cfg.clone();
+    let build = move |options| {
         let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &dev);
-        Dcpt::with_kernels(&cfg, kernels, vb).unwrap()
+        Dcpt::with_options(&model_cfg, options, vb).unwrap()
     };
-    (build(Kernels::Fused), build(Kernels::Candle), cfg)
+    (build, cfg)
+}
+
+/// The same weights on each kernel set.
+fn both_models(name: &str) -> (Dcpt, Dcpt, dcpt_model::ModelConfig) {
+    use dcpt_model::ModelOptions;
+    let (build, cfg) = same_weights(name);
+    (
+        build(ModelOptions::fp32(Kernels::Fused)),
+        build(ModelOptions::fp32(Kernels::Candle)),
+        cfg,
+    )
 }
 
 #[test]
@@ -306,25 +323,12 @@ fn bf16_forward_stays_close_to_fp32() {
         eprintln!("skipped bf16_forward_stays_close_to_fp32: {reason}");
         return;
     }
-    let dev = Device::Cpu;
-    let cfg = config("tiny.toml").model;
-    let (varmap, _) = fresh_varmap_model_seeded(&cfg, &dev, 5).unwrap();
-    let tensors: HashMap<String, Tensor> = varmap
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
-    let build = |precision| {
-        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &dev);
-        let options = ModelOptions {
-            kernels: Kernels::Fused,
-            precision,
-        };
-        Dcpt::with_options(&cfg, options, vb).unwrap()
-    };
-    let (fp32, bf16) = (build(Precision::Fp32), build(Precision::Bf16));
+    let (build, cfg) = same_weights("tiny.toml");
+    let fp32 = build(ModelOptions::fp32(Kernels::Fused));
+    let bf16 = build(ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    });
     assert_eq!(bf16.precision(), Precision::Bf16);
     let z = randn(&[2, 3, cfg.template_size, cfg.template_size], 26);
     let s = randn(&[2, 3, cfg.search_size, cfg.search_size], 27);
