@@ -68,7 +68,9 @@ pub fn reference_file_for_test(test: &str, name: &str) -> Option<PathBuf> {
     } else {
         reference_dir().join(name)
     };
-    let reason = missing_reason(&path)?;
+    let Some(reason) = missing_reason(&path) else {
+        return Some(path);
+    };
     if reference_required() {
         panic!("{test}: reference vectors required ({REQUIRE_REFERENCE_VAR} is set) but {reason}");
     }
@@ -94,6 +96,21 @@ macro_rules! reference_or_skip {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_present_reference_is_returned_and_a_missing_one_skipped() {
+        // The crate's own folder stands in for a present reference folder.
+        std::env::set_var(REFERENCE_DIR_VAR, env!("CARGO_MANIFEST_DIR"));
+        let found = reference_file_for_test("t", "Cargo.toml");
+        assert_eq!(
+            found,
+            Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml"))
+        );
+        if !reference_required() {
+            assert_eq!(reference_file_for_test("t", "no-such-file.bin"), None);
+        }
+        std::env::remove_var(REFERENCE_DIR_VAR);
+    }
 
     #[test]
     fn missing_file_is_reported_with_the_folder() {
