@@ -189,18 +189,58 @@ fn quickstart_smoke_size_runs_every_step() {
     let tmp = tempfile::tempdir().unwrap();
     let out = run_ok(
         dcpt()
-            .args(["quickstart", "--smoke", "--out"])
+            .args(["quickstart", "--smoke", "--ablation", "--out"])
             .arg(tmp.path().join("qs")),
     );
     assert!(
         out.contains("| Base |") && out.contains("| DCPT |"),
         "{out}"
     );
+    // The ablation rows, each trained and scored.
+    for row in [
+        "| +DCP |",
+        "| +DCP +GFA_pp |",
+        "| +DCP +GFA_pp +GFA_pb (DCPT) |",
+    ] {
+        assert!(out.contains(row), "no ablation row {row}: {out}");
+    }
+    for run in ["prompt", "prompt-dcp", "prompt-dcp-gfapp"] {
+        assert!(tmp
+            .path()
+            .join(format!("qs/runs/{run}/weights.safetensors"))
+            .exists());
+    }
     assert!(tmp
         .path()
         .join("qs/results/night/plots/success.png")
         .exists());
     assert!(tmp.path().join("qs/summary.md").exists());
+    // The side-by-side GIF of a night sequence holds one frame per benchmark frame, two panels wide.
+    let gif = std::fs::File::open(tmp.path().join("qs/night-side-by-side.gif")).unwrap();
+    let mut decoder = gif::DecodeOptions::new().read_info(gif).unwrap();
+    let width = decoder.width();
+    let mut frames = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    assert_eq!(frames, 10);
+    let still = image::open(tmp.path().join("qs/night-side-by-side.png")).unwrap();
+    assert_eq!(still.width(), 2 * 320 + 4);
+    assert!(width as u32 <= still.width());
+    // `dcpt render` names what is missing.
+    let qs = tmp.path().join("qs");
+    let (ok, _, stderr) = run(dcpt()
+        .args(["render", "--bench", "uavdark135", "--data-root"])
+        .arg(qs.join("data/uavdark135-night"))
+        .arg("--results")
+        .arg(qs.join("results/night"))
+        .args(["--trackers", "Base,Nobody", "--out"])
+        .arg(tmp.path().join("x.gif")));
+    assert!(
+        !ok && stderr.contains("Nobody") && stderr.contains("no result folder"),
+        "{stderr}"
+    );
+    assert!(!tmp.path().join("x.gif").exists());
     // A second run finds everything done and only re-scores.
     let again = run_ok(
         dcpt()

@@ -32,6 +32,9 @@ enum Command {
     /// Track a target through a video, a frame folder or images on stdin from an initial box; render the boxes
     /// into an MP4, a GIF or PNG frames; with ground truth, plot the per-frame centre error and score.
     Track(commands::track::TrackArgs),
+    /// Several trackers' results on one benchmark sequence, side by side with the ground truth: an MP4, a GIF or
+    /// PNG frames, and a still frame.
+    Render(commands::render::RenderArgs),
     /// Parameters, FLOPs and frames per second of the tracker step (crop + forward + map back).
     Profile(commands::eval::ProfileArgs),
     /// Generated datasets in the real formats (synth) and dataset checks (check).
@@ -85,6 +88,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Eval(args) => commands::eval::eval(args),
         Command::Score(args) => commands::eval::score(args),
         Command::Track(args) => commands::track::track(args),
+        Command::Render(args) => commands::render::render(args),
         Command::Profile(args) => commands::eval::profile(args),
         Command::Data(args) => commands::data::run(args),
         Command::Train(args) => commands::train::run(args),

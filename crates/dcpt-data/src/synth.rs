@@ -465,26 +465,32 @@ pub fn to_night(img: &RgbImage, rng: &mut ChaCha8Rng, cast: [f32; 3]) -> RgbImag
     let mut out = RgbImage::new(w, h);
     let gain = 0.28f32;
     let gamma = 2.2f32;
+    // The blurred value is a weighted sum of 9 bytes with integer weights summing to 12, so the darkening curve
+    // is tabulated over every possible sum (the same f32 arithmetic as per pixel, a `powf` fewer each time).
+    const WEIGHT_SUM: usize = 12;
+    let dark_lut: Vec<[f32; 3]> = (0..=255 * WEIGHT_SUM)
+        .map(|sum| {
+            let v = sum as f32 / WEIGHT_SUM as f32 / 255.0;
+            std::array::from_fn(|c| v.powf(gamma) * gain * cast[c] * 255.0)
+        })
+        .collect();
     for y in 0..h {
         for x in 0..w {
-            let mut acc = [0.0f32; 3];
-            let mut n = 0.0;
+            let mut acc = [0usize; 3];
             for dy in -1i64..=1 {
                 for dx in -1i64..=1 {
                     let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as u32;
                     let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as u32;
                     let p = img.get_pixel(xx, yy).0;
-                    let wgt = if dx == 0 && dy == 0 { 4.0 } else { 1.0 };
+                    let wgt = if dx == 0 && dy == 0 { 4 } else { 1 };
                     for c in 0..3 {
-                        acc[c] += p[c] as f32 * wgt;
+                        acc[c] += p[c] as usize * wgt;
                     }
-                    n += wgt;
                 }
             }
             let mut px = [0u8; 3];
             for c in 0..3 {
-                let v = acc[c] / n / 255.0;
-                let dark = v.powf(gamma) * gain * cast[c] * 255.0;
+                let dark = dark_lut[acc[c]][c];
                 // Shot noise grows with the signal, read noise is constant.
                 let sigma = 2.5 + 0.15 * dark;
                 let noise = gaussian(rng) * sigma;

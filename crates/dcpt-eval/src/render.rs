@@ -72,6 +72,58 @@ pub fn draw_label(img: &mut RgbImage, text: &str, size: u32) {
     let _ = area.present();
 }
 
+/// Colours of the trackers' boxes in comparison renders, in the order the trackers are given; the ground truth
+/// is drawn in [`GROUND_TRUTH_COLOR`].
+pub const TRACKER_COLORS: [Rgb<u8>; 6] = [
+    Rgb([255, 64, 64]),
+    Rgb([64, 160, 255]),
+    Rgb([255, 200, 0]),
+    Rgb([255, 80, 255]),
+    Rgb([0, 230, 230]),
+    Rgb([255, 140, 0]),
+];
+pub const GROUND_TRUTH_COLOR: Rgb<u8> = Rgb([0, 255, 0]);
+
+/// One tracker's panel of a side-by-side comparison frame.
+pub struct Panel<'a> {
+    pub name: &'a str,
+    pub color: Rgb<u8>,
+    /// The tracker's box on this frame.
+    pub bbox: BoxXywh,
+}
+
+/// One frame of a comparison: a copy of `frame` per tracker, placed left to right, each with the ground truth
+/// (when the target is annotated on this frame) and that tracker's box, labelled with its name, the frame index
+/// and its IoU. Panels are separated by a 4-pixel dark gap.
+pub fn side_by_side(
+    frame: &RgbImage,
+    index: usize,
+    ground_truth: Option<BoxXywh>,
+    panels: &[Panel<'_>],
+) -> RgbImage {
+    const GAP: u32 = 4;
+    let (w, h) = frame.dimensions();
+    let n = panels.len().max(1) as u32;
+    let mut out = RgbImage::from_pixel(w * n + GAP * (n - 1), h, Rgb([16, 16, 16]));
+    let thickness = (w.min(h) / 160).max(2);
+    let label_size = (h / 16).clamp(12, 48);
+    for (i, p) in panels.iter().enumerate() {
+        let mut img = frame.clone();
+        let iou = ground_truth.map(|gt| crate::measures::iou(&p.bbox, &gt));
+        if let Some(gt) = ground_truth {
+            draw_box(&mut img, gt, GROUND_TRUTH_COLOR, (thickness / 2).max(1));
+        }
+        draw_box(&mut img, p.bbox, p.color, thickness);
+        let label = match iou {
+            Some(v) if v.is_finite() => format!("{}  frame {index}  IoU {v:.2}", p.name),
+            _ => format!("{}  frame {index}  (target not annotated)", p.name),
+        };
+        draw_label(&mut img, &label, label_size);
+        image::imageops::replace(&mut out, &img, (i as u32 * (w + GAP)) as i64, 0);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,5 +145,33 @@ mod tests {
         assert!(light > 30 && dark > 300, "light {light} dark {dark}");
         // Below the band the frame is untouched.
         assert_eq!(img.get_pixel(10, 100).0, [120, 120, 120]);
+    }
+
+    #[test]
+    fn side_by_side_places_one_panel_per_tracker_with_its_box() {
+        let frame = RgbImage::from_pixel(100, 80, Rgb([50, 50, 50]));
+        let gt = [40.0, 40.0, 20.0, 20.0];
+        let panels = [
+            Panel {
+                name: "A",
+                color: TRACKER_COLORS[0],
+                bbox: [10.0, 50.0, 20.0, 20.0],
+            },
+            Panel {
+                name: "B",
+                color: TRACKER_COLORS[1],
+                bbox: gt,
+            },
+        ];
+        let out = side_by_side(&frame, 3, Some(gt), &panels);
+        assert_eq!(out.dimensions(), (204, 80));
+        // A's box is drawn in the left panel only, B's in the right one (offset by the panel width and the gap).
+        assert_eq!(*out.get_pixel(10, 60), TRACKER_COLORS[0]);
+        assert_eq!(*out.get_pixel(104 + 10, 60), Rgb([50, 50, 50]));
+        assert_eq!(*out.get_pixel(104 + 40, 50), TRACKER_COLORS[1]);
+        // The ground truth shows where the tracker's box does not cover it.
+        assert_eq!(*out.get_pixel(40, 50), GROUND_TRUTH_COLOR);
+        // The gap between the panels.
+        assert_eq!(*out.get_pixel(101, 60), Rgb([16, 16, 16]));
     }
 }

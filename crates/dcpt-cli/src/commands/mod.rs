@@ -5,6 +5,7 @@ pub mod data;
 pub mod eval;
 pub mod model;
 pub mod quickstart;
+pub mod render;
 pub mod track;
 pub mod track_io;
 pub mod train;

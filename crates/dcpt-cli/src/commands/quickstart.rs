@@ -14,6 +14,77 @@ const TINY_CONFIG: &str = include_str!("../../../../configs/tiny.toml");
 /// Published numbers (SPEC §9), printed for context beside the synthetic ones.
 const PAPER_UAVDARK135: [(&str, f64, f64); 2] = [("Base", 55.07, 66.23), ("DCPT", 57.74, 70.26)];
 
+/// The paper's ablation (SPEC §9): success on UAVDark135 and DarkTrack2021.
+const PAPER_ABLATION_BASE: (f64, f64) = (55.07, 49.05);
+
+/// A prompted tracker of the quickstart: the prompt stage trained with some of the paper's switches on.
+struct Variant {
+    name: &'static str,
+    /// The ablation table's row label.
+    row: &'static str,
+    /// Config file (under `<out>/configs/`) and run folder (under `<out>/runs/`).
+    config_file: &'static str,
+    run_dir: &'static str,
+    dcp: bool,
+    gfa_pp: bool,
+    gfa_pb: bool,
+    paper_success: (f64, f64),
+}
+
+/// The full DCPT first: it is trained first, so the quickstart's own table is ready before the ablation rows;
+/// without `--ablation` only it is trained. The ablation table lists them in the paper's order.
+const VARIANTS: [Variant; 3] = [
+    Variant {
+        name: "DCPT",
+        row: "+DCP +GFA_pp +GFA_pb (DCPT)",
+        config_file: "tiny.toml",
+        run_dir: "prompt",
+        dcp: true,
+        gfa_pp: true,
+        gfa_pb: true,
+        paper_success: (57.74, 53.98),
+    },
+    Variant {
+        name: "Base+DCP",
+        row: "+DCP",
+        config_file: "tiny-dcp.toml",
+        run_dir: "prompt-dcp",
+        dcp: true,
+        gfa_pp: false,
+        gfa_pb: false,
+        paper_success: (57.02, 52.02),
+    },
+    Variant {
+        name: "Base+DCP+GFA_pp",
+        row: "+DCP +GFA_pp",
+        config_file: "tiny-dcp-gfapp.toml",
+        run_dir: "prompt-dcp-gfapp",
+        dcp: true,
+        gfa_pp: true,
+        gfa_pb: false,
+        paper_success: (57.51, 53.44),
+    },
+];
+const ABLATION_ORDER: [usize; 3] = [1, 2, 0];
+
+/// The prompt table of the embedded tiny config, replaced by each variant's switches.
+const TINY_PROMPT_TABLE: &str = "[model.prompt]\ndcp = true\ngfa_pp = true\ngfa_pb = true\n";
+
+/// The tiny config with `v`'s prompt switches.
+fn variant_config(v: &Variant) -> anyhow::Result<String> {
+    anyhow::ensure!(
+        TINY_CONFIG.contains(TINY_PROMPT_TABLE),
+        "configs/tiny.toml no longer has the prompt table the quickstart edits for its ablation rows"
+    );
+    Ok(TINY_CONFIG.replace(
+        TINY_PROMPT_TABLE,
+        &format!(
+            "[model.prompt]\ndcp = {}\ngfa_pp = {}\ngfa_pb = {}\n",
+            v.dcp, v.gfa_pp, v.gfa_pb
+        ),
+    ))
+}
+
 #[derive(Args)]
 pub struct QuickstartArgs {
     /// Everything (data, runs, results, plots) goes under this folder; rerunning skips finished steps.
@@ -25,6 +96,10 @@ pub struct QuickstartArgs {
     pub minutes: f64,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Also train the paper's ablation rows (prompts without the gates, and with the prompt-prompt gate only)
+    /// and print the ablation table beside the paper's; adds about two thirds of the training time again.
+    #[arg(long)]
+    pub ablation: bool,
     /// Every step at a few frames and a few training pairs: for tests of the plumbing, not for numbers.
     #[arg(long, hide = true)]
     pub smoke: bool,
@@ -37,9 +112,12 @@ struct DataSizes {
     benchmark: (&'static str, &'static str),
 }
 
+/// Many short training scenes rather than a few long ones: with 32 scenes of 60 frames the tiny foundation
+/// learned its 32 targets (76 success on its own training scenes, 27 on unseen ones) instead of matching the
+/// template; 600 scenes of 20 frames cost the same to train on and are cheap to generate.
 const FULL: DataSizes = DataSizes {
-    videos: ("32", "60"),
-    images: ("24", "60"),
+    videos: ("600", "20"),
+    images: ("120", "60"),
     benchmark: ("10", "80"),
 };
 const SMOKE: DataSizes = DataSizes {
@@ -142,11 +220,19 @@ fn read_scores(json: &Path, tracker: &str) -> anyhow::Result<Scores> {
 pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.minutes > 0.0, "--minutes must be positive");
     let out = a.out.clone();
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::create_dir_all(out.join("configs"))
+        .with_context(|| format!("creating {}", out.join("configs").display()))?;
+    let variants: Vec<&Variant> = if a.ablation {
+        VARIANTS.iter().collect()
+    } else {
+        VARIANTS[..1].iter().collect()
+    };
+    for v in &variants {
+        let path = out.join("configs").join(v.config_file);
+        dcpt_io::write_atomic(&path, variant_config(v)?.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     let config = out.join("configs/tiny.toml");
-    std::fs::create_dir_all(out.join("configs"))?;
-    std::fs::write(&config, TINY_CONFIG)
-        .with_context(|| format!("writing {}", config.display()))?;
 
     let data = out.join("data");
     let day_videos = data.join("day-got10k");
@@ -155,7 +241,6 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     let bench_night = data.join("uavdark135-night");
     let bench_day = data.join("uavdark135-day");
     let foundation = out.join("runs/foundation");
-    let prompt = out.join("runs/prompt");
     let results_night = out.join("results/night");
     let results_day = out.join("results/day");
     let seed = a.seed;
@@ -172,15 +257,17 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     };
 
     let mut steps = Steps {
-        total: 14,
+        // Data (5), foundation and its two evaluations (3), per prompted variant the same (3), scores (2), render.
+        total: 5 + 3 + 3 * variants.len() + 2 + 1,
         done: 0,
         started: Instant::now(),
     };
     eprintln!(
-        "dcpt quickstart in {}: synthetic day and night data, the tiny model ({}), about {:.0} min of training",
+        "dcpt quickstart in {}: synthetic day and night data, the tiny model ({}), about {:.0} min of training{}",
         out.display(),
         s(&config),
-        a.minutes
+        a.minutes * (2.0 + variants.len() as f64) / 3.0,
+        if a.ablation { " (with the ablation rows)" } else { "" }
     );
 
     let exists = |p: &Path| non_empty_dir(p).then_some("already generated");
@@ -201,66 +288,55 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         v.push("--quiet".into());
         v
     };
-    steps.run(
-        "day training videos (GOT-10k format)",
-        &synth(
+    let data_steps = [
+        (
+            "day training videos (GOT-10k format)",
             "got10k",
             &day_videos,
             false,
-            sizes.videos.0,
-            sizes.videos.1,
+            sizes.videos,
             1,
         ),
-        exists(&day_videos),
-    )?;
-    steps.run(
-        "night training videos (GOT-10k format, standing in for SHIFT-Night)",
-        &synth(
+        (
+            "night training videos (GOT-10k format, standing in for SHIFT-Night)",
             "got10k",
             &night_videos,
             true,
-            sizes.videos.0,
-            sizes.videos.1,
+            sizes.videos,
             2,
         ),
-        exists(&night_videos),
-    )?;
-    steps.run(
-        "night training images (BDD100K format, timeofday=night)",
-        &synth(
+        (
+            "night training images (BDD100K format, timeofday=night)",
             "bdd100k-night",
             &night_images,
             true,
-            sizes.images.0,
-            sizes.images.1,
+            sizes.images,
             3,
         ),
-        exists(&night_images),
-    )?;
-    steps.run(
-        "night benchmark, unseen scenes (UAVDark135 format)",
-        &synth(
+        (
+            "night benchmark, unseen scenes (UAVDark135 format)",
             "uavdark135",
             &bench_night,
             true,
-            sizes.benchmark.0,
-            sizes.benchmark.1,
+            sizes.benchmark,
             4,
         ),
-        exists(&bench_night),
-    )?;
-    steps.run(
-        "the same benchmark scenes by day",
-        &synth(
+        (
+            "the same benchmark scenes by day",
             "uavdark135",
             &bench_day,
             false,
-            sizes.benchmark.0,
-            sizes.benchmark.1,
+            sizes.benchmark,
             4,
         ),
-        exists(&bench_day),
-    )?;
+    ];
+    for (what, format, dir, night, (sequences, frames), k) in data_steps {
+        steps.run(
+            what,
+            &synth(format, dir, night, sequences, frames, k),
+            exists(dir),
+        )?;
+    }
 
     let foundation_weights = foundation.join("weights.safetensors");
     let mut train_f = args(&["train", "--stage", "foundation", "--config"]);
@@ -297,87 +373,63 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         v.push("--quiet".into());
         v
     };
-    let foundation_cfg = foundation.join("config.toml");
-    steps.run(
-        "Base on the night benchmark",
-        &eval(
-            &bench_night,
-            &foundation_weights,
-            &foundation_cfg,
-            "Base",
-            &results_night,
-        ),
-        None,
-    )?;
-    steps.run(
-        "Base on the day benchmark",
-        &eval(
-            &bench_day,
-            &foundation_weights,
-            &foundation_cfg,
-            "Base",
-            &results_day,
-        ),
-        None,
-    )?;
+    let eval_both = |steps: &mut Steps, name: &str, run_dir: &Path| -> anyhow::Result<()> {
+        let weights = run_dir.join("weights.safetensors");
+        let cfg = run_dir.join("config.toml");
+        for (when, bench, results) in [
+            ("night", &bench_night, &results_night),
+            ("day", &bench_day, &results_day),
+        ] {
+            steps.run(
+                &format!("{name} on the {when} benchmark"),
+                &eval(bench, &weights, &cfg, name, results),
+                None,
+            )?;
+        }
+        Ok(())
+    };
+    eval_both(&mut steps, "Base", &foundation)?;
 
-    let prompt_weights = prompt.join("weights.safetensors");
-    let mut train_p = args(&["train", "--stage", "prompt", "--config"]);
-    train_p.push(s(&config));
-    train_p.push("--foundation".into());
-    train_p.push(s(&foundation_weights));
-    // Night and day mixed as the authors do (night sets 4 each, day sets 1): prompts tuned on night alone
-    // forget the day.
-    for (format, dir, ratio) in [
-        ("bdd100k-night", &night_images, 4),
-        ("got10k", &night_videos, 4),
-        ("got10k", &day_videos, 1),
-    ] {
-        train_p.push("--data".into());
-        train_p.push(format!("{format}={}:{ratio}", s(dir)));
+    for v in &variants {
+        let run_dir = out.join("runs").join(v.run_dir);
+        let weights = run_dir.join("weights.safetensors");
+        let mut train_p = args(&["train", "--stage", "prompt", "--config"]);
+        train_p.push(s(&out.join("configs").join(v.config_file)));
+        train_p.push("--foundation".into());
+        train_p.push(s(&foundation_weights));
+        // Night and day mixed as the authors do (night sets 4 each, day sets 1): prompts tuned on night alone
+        // forget the day.
+        for (format, dir, ratio) in [
+            ("bdd100k-night", &night_images, 4),
+            ("got10k", &night_videos, 4),
+            ("got10k", &day_videos, 1),
+        ] {
+            train_p.push("--data".into());
+            train_p.push(format!("{format}={}:{ratio}", s(dir)));
+        }
+        train_p.push("--out".into());
+        train_p.push(s(&run_dir));
+        train_p.extend(args(&[
+            "--epochs",
+            &epochs.to_string(),
+            "--samples-per-epoch",
+            &prompt_pairs.to_string(),
+        ]));
+        // The same seed for every variant: the rows differ only in their switches.
+        train_p.extend(args(&["--seed", &seed_str(6), "--log-plain"]));
+        let what = format!(
+            "train the prompt stage of {} (foundation frozen) on night + day data",
+            v.name
+        );
+        let (what, argv, skip) = train_step(&what, train_p, &run_dir, &weights);
+        steps.run(what, &argv, skip)?;
+        ensure_trained(&weights)?;
+        eval_both(&mut steps, v.name, &run_dir)?;
     }
-    train_p.push("--out".into());
-    train_p.push(s(&prompt));
-    train_p.extend(args(&[
-        "--epochs",
-        &epochs.to_string(),
-        "--samples-per-epoch",
-        &prompt_pairs.to_string(),
-    ]));
-    train_p.extend(args(&["--seed", &seed_str(6), "--log-plain"]));
-    let (what, argv, skip) = train_step(
-        "train the prompt stage (foundation frozen) on night + day data",
-        train_p,
-        &prompt,
-        &prompt_weights,
-    );
-    steps.run(what, &argv, skip)?;
-    ensure_trained(&prompt_weights)?;
 
-    let prompt_cfg = prompt.join("config.toml");
-    steps.run(
-        "DCPT on the night benchmark",
-        &eval(
-            &bench_night,
-            &prompt_weights,
-            &prompt_cfg,
-            "DCPT",
-            &results_night,
-        ),
-        None,
-    )?;
-    steps.run(
-        "DCPT on the day benchmark",
-        &eval(
-            &bench_day,
-            &prompt_weights,
-            &prompt_cfg,
-            "DCPT",
-            &results_day,
-        ),
-        None,
-    )?;
-
+    let trackers: Vec<&str> = std::iter::once("Base")
+        .chain(variants.iter().map(|v| v.name))
+        .collect();
     for (what, bench, results) in [
         ("score night", &bench_night, &results_night),
         ("score day", &bench_day, &results_day),
@@ -386,7 +438,9 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         v.push(s(bench));
         v.push("--results".into());
         v.push(s(results));
-        v.extend(args(&["--trackers", "Base,DCPT", "--json"]));
+        v.push("--trackers".into());
+        v.push(trackers.join(","));
+        v.push("--json".into());
         v.push(s(&results.join("scores.json")));
         v.push("--markdown".into());
         v.push(s(&results.join("scores.md")));
@@ -395,42 +449,88 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         steps.run(what, &v, None)?;
     }
 
-    let night = [
-        read_scores(&results_night.join("scores.json"), "Base")?,
-        read_scores(&results_night.join("scores.json"), "DCPT")?,
-    ];
-    let day = [
-        read_scores(&results_day.join("scores.json"), "Base")?,
-        read_scores(&results_day.join("scores.json"), "DCPT")?,
-    ];
+    let video = out.join("night-side-by-side.gif");
+    let still = out.join("night-side-by-side.png");
+    let mut render = args(&["render", "--bench", "uavdark135", "--data-root"]);
+    render.push(s(&bench_night));
+    render.push("--results".into());
+    render.push(s(&results_night));
+    render.extend(args(&["--trackers", "Base,DCPT", "--out"]));
+    render.push(s(&video));
+    render.push("--still".into());
+    render.push(s(&still));
+    steps.run(
+        "Base and DCPT side by side on the night sequence where they differ most",
+        &render,
+        None,
+    )?;
+
+    let read = |results: &Path, tracker: &str| read_scores(&results.join("scores.json"), tracker);
     let mut table = String::new();
     table.push_str("| tracker | night success | night precision | night norm. prec. | day success | day precision | day norm. prec. | paper UAVDark135 success / precision |\n");
     table.push_str("|---|---|---|---|---|---|---|---|\n");
-    for (i, (name, paper_s, paper_p)) in PAPER_UAVDARK135.iter().enumerate() {
+    let mut base_and_dcpt = Vec::new();
+    for (name, paper_s, paper_p) in PAPER_UAVDARK135 {
+        let (n, d) = (read(&results_night, name)?, read(&results_day, name)?);
         table.push_str(&format!(
             "| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {paper_s:.2} / {paper_p:.2} |\n",
-            night[i].success, night[i].precision, night[i].norm_precision, day[i].success, day[i].precision, day[i].norm_precision
+            n.success, n.precision, n.norm_precision, d.success, d.precision, d.norm_precision
         ));
+        base_and_dcpt.push((n.success, d.success));
+    }
+    if a.ablation {
+        table.push_str(
+            "\nAblation (success; the paper's rows are DCPT-B on UAVDark135 / DarkTrack2021):\n\n",
+        );
+        table.push_str(
+            "| row | night success | day success | paper UAVDark135 | paper DarkTrack2021 |\n",
+        );
+        table.push_str("|---|---|---|---|---|\n");
+        let rows = std::iter::once(("Base", "Base", PAPER_ABLATION_BASE)).chain(
+            ABLATION_ORDER
+                .iter()
+                .map(|&i| (VARIANTS[i].row, VARIANTS[i].name, VARIANTS[i].paper_success)),
+        );
+        for (row, name, (paper_uav, paper_dark)) in rows {
+            let (n, d) = (read(&results_night, name)?, read(&results_day, name)?);
+            table.push_str(&format!(
+                "| {row} | {:.2} | {:.2} | {paper_uav:.2} | {paper_dark:.2} |\n",
+                n.success, d.success
+            ));
+        }
     }
     let summary = out.join("summary.md");
-    let note = format!(
-        "Synthetic benchmark (10 unseen scenes, night and day renderings of the same scenes), tiny model, {:.0} min of \
-         CPU training; the paper's numbers are for DCPT-B on the real UAVDark135 and are context, not a target.\n\n",
-        a.minutes
+    let sizes_note = format!(
+        "{} unseen scenes of {} frames, night and day renderings of the same scenes",
+        sizes.benchmark.0, sizes.benchmark.1
     );
-    dcpt_eval::results::write_atomic(&summary, format!("{note}{table}").as_bytes())
+    let note = format!(
+        "Synthetic benchmark ({sizes_note}), tiny model, {:.0} min of CPU training; the paper's numbers are for \
+         DCPT-B on the real benchmarks and are context, not a target.\n\n",
+        a.minutes * (2.0 + variants.len() as f64) / 3.0
+    );
+    let elapsed = steps.started.elapsed().as_secs_f64() / 60.0;
+    let footer = format!(
+        "\nSide by side at night: {} (still frame: {}). This run took {elapsed:.1} min.\n",
+        s(&video),
+        s(&still)
+    );
+    dcpt_io::write_atomic(&summary, format!("{note}{table}{footer}").as_bytes())
         .with_context(|| format!("writing {}", summary.display()))?;
     println!("\n{note}{table}");
+    let [(base_night, base_day), (dcpt_night, dcpt_day)] = base_and_dcpt[..] else {
+        unreachable!("two rows: Base and DCPT");
+    };
     println!(
-        "night gap closed by the prompts: Base {:.2} -> DCPT {:.2} success at night (day: {:.2} -> {:.2})",
-        night[0].success, night[1].success, day[0].success, day[1].success
+        "night gap closed by the prompts: Base {base_night:.2} -> DCPT {dcpt_night:.2} success at night (day: \
+         {base_day:.2} -> {dcpt_day:.2})"
     );
     println!(
-        "plots: {} and {}; summary: {}; total {:.1} min",
+        "plots: {} and {}; side by side: {}; summary: {}; total {elapsed:.1} min",
         s(&results_night.join("plots")),
         s(&results_day.join("plots")),
+        s(&video),
         s(&summary),
-        steps.started.elapsed().as_secs_f64() / 60.0
     );
     Ok(())
 }
@@ -465,4 +565,26 @@ fn train_step<'a>(
         return (what, resume, None);
     }
     (what, argv, None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_variant_config_parses_with_its_switches() {
+        for v in &VARIANTS {
+            let text = variant_config(v).unwrap();
+            let cfg =
+                dcpt_model::DcptConfig::from_toml_str(&text, Path::new(v.config_file)).unwrap();
+            let p = &cfg.model.prompt;
+            assert_eq!(
+                (p.dcp, p.gfa_pp, p.gfa_pb),
+                (v.dcp, v.gfa_pp, v.gfa_pb),
+                "{}",
+                v.name
+            );
+        }
+        assert_eq!(variant_config(&VARIANTS[0]).unwrap(), TINY_CONFIG);
+    }
 }

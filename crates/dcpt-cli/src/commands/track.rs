@@ -40,7 +40,7 @@ pub struct TrackArgs {
     /// One x,y,w,h line per tracked frame; `-` prints each box to stdout as soon as it is known.
     #[arg(long, default_value = "boxes.txt")]
     pub out: PathBuf,
-    /// Annotated output (box, frame index, fps): OUT.mp4 (H.264), OUT.gif (at most 480 px wide) or a folder
+    /// Annotated output (box, frame index, fps): OUT.mp4 (H.264), OUT.gif (at most 648 px wide) or a folder
     /// DIR/ of PNG frames named by frame index.
     #[arg(long)]
     pub render: Option<PathBuf>,

@@ -221,8 +221,8 @@ impl RenderTarget {
     }
 }
 
-/// A GIF is a quick look: frames are scaled down to at most this width.
-const GIF_MAX_WIDTH: u32 = 480;
+/// A GIF is a quick look: frames are scaled down to at most this width (two 320-pixel panels side by side fit).
+const GIF_MAX_WIDTH: u32 = 648;
 
 enum Sink {
     Mp4(Box<Mp4Writer<BufWriter<File>>>),
@@ -292,6 +292,11 @@ impl Renderer {
         };
         let size = (image.height() / 24).clamp(12, 48);
         draw_label(&mut image, &label, size);
+        self.write_image(image, index)
+    }
+
+    /// Write `image` as it is (already annotated); PNG frames are named by `index`.
+    pub fn write_image(&mut self, image: RgbImage, index: usize) -> anyhow::Result<()> {
         match self.sink.as_mut() {
             Some(Sink::Mp4(w)) => w.write_frame(&image)?,
             Some(Sink::Gif(enc, delay)) => {
