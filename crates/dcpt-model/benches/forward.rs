@@ -28,7 +28,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::checkpoint::fresh_varmap_model;
 use dcpt_model::dcp::DcpBlock;
@@ -468,16 +468,17 @@ fn breakdown(
         );
     }
     if m.prompt.dcp {
-        let dcp = DcpBlock::new(
+        let dcp = DcpBlock::with_options(
             d,
             m.dcp_channels,
-            kernels,
+            options,
             vb.pp("backbone.prompt_blocks.0"),
         )
         .unwrap();
-        let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+        // On tokens, as the backbone runs it.
+        let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
         let t = time(1, runs, || {
-            dcp.forward(&map).unwrap();
+            dcp.forward_tokens(&tokens).unwrap();
         });
         line(
             &format!("DCP block ×{}", m.depth),

@@ -22,10 +22,13 @@ pub struct Prompter {
 }
 
 impl Prompter {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
-        let d = cfg.embed_dim;
+    /// `options.precision` applies to the DCP blocks' convolutions; norms and gates run in f32.
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        let (d, kernels) = (cfg.embed_dim, options.kernels);
         let blocks = (0..cfg.depth)
-            .map(|i| DcpBlock::new(d, cfg.dcp_channels, kernels, vb.pp("prompt_blocks").pp(i)))
+            .map(|i| {
+                DcpBlock::with_options(d, cfg.dcp_channels, options, vb.pp("prompt_blocks").pp(i))
+            })
             .collect::<Result<_>>()?;
         let norms = (0..cfg.depth)
             .map(|i| LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("prompt_norms").pp(i)))
@@ -105,7 +108,8 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// The backbone; `options.precision` applies to the ViT blocks (the prompter and patch embedding run in f32).
+    /// The backbone; `options.precision` applies to the ViT blocks and the DCP blocks (the patch embedding,
+    /// prompt norms and gates run in f32).
     pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         let kernels = options.kernels;
         let d = cfg.embed_dim;
@@ -124,7 +128,7 @@ impl Backbone {
         let prompter = if cfg.prompt.dcp {
             // The authors' model builds a second patch embedding that its forward never calls.
             PatchEmbed::new(cfg, kernels, vb.pp("patch_embed_prompt"))?;
-            Some(Prompter::new(cfg, kernels, vb.clone())?)
+            Some(Prompter::new(cfg, options, vb.clone())?)
         } else {
             None
         };

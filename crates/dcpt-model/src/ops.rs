@@ -5,6 +5,9 @@
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::cpu::amx::Backend;
+use crate::cpu::nhwc;
+
 use crate::fused::{
     self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision, TokenSide,
 };
@@ -284,6 +287,27 @@ impl Conv2d {
             ),
             Kernels::Candle => prelu_composed(&self.forward_composed(xs)?, slope),
         }
+    }
+
+    /// Whether a gradient can reach this layer's parameters (they are variables being trained).
+    pub fn trainable(&self) -> bool {
+        fused::gradient_flows(&[&self.weight, &self.bias])
+    }
+
+    /// The weights reordered and packed once for position-major maps ([`nhwc::Conv`]), with `affine` (a
+    /// per-output-channel `scale·y + shift`, an inference BatchNorm) folded in. Stride 1 only.
+    pub fn pack_nhwc(
+        &self,
+        backend: Backend,
+        affine: Option<(&[f32], &[f32])>,
+    ) -> Result<nhwc::Conv> {
+        if self.stride != 1 {
+            candle_core::bail!("pack_nhwc: stride {} convolution", self.stride)
+        }
+        let dims = self.weight.dims4()?;
+        let (w, b) = (fused::values(&self.weight)?, fused::values(&self.bias)?);
+        nhwc::Conv::new(backend, &w, dims, &b, self.padding, affine)
+            .map_err(candle_core::Error::wrap)
     }
 
     /// A 1×1 convolution fed with tokens (B, s·s, C): `conv(t2f(tokens))` → (B, O, s, s).

@@ -731,6 +731,27 @@ impl PackedA {
         })
     }
 
+    /// Makes this an M × K operand whose producer will write every row (through [`PackedA::row_blocks_mut`]),
+    /// reusing the allocation: a scratch operand kept across calls. Only the padding rows past M are zeroed;
+    /// the rows' own contents are left as they were until the producer overwrites them.
+    pub fn reshape(&mut self, m: usize, k: usize) {
+        self.m = m;
+        self.k = k;
+        let panel = self.panel_len();
+        match &mut self.rows {
+            Rows::Tiles(data) => {
+                data.resize(m.div_ceil(TILE_ROWS) * panel, 0);
+                if m % TILE_ROWS != 0 {
+                    let last = &mut data[(m / TILE_ROWS) * panel..];
+                    for r in m % TILE_ROWS..TILE_ROWS {
+                        zero_panel_row(last, r);
+                    }
+                }
+            }
+            Rows::Fp32(data) => data.resize(m * k, 0.0),
+        }
+    }
+
     /// Disjoint blocks of 16 rows, for producers that fill rows in parallel.
     pub fn row_blocks_mut(&mut self) -> Vec<RowBlock<'_>> {
         let (m, k, panel) = (self.m, self.k, self.panel_len());

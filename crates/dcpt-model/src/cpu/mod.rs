@@ -1,10 +1,11 @@
 //! The slice-level CPU routines every fused operation is built from, each written once: the GEMM with its
 //! operand layouts ([`gemm`]), the AMX bf16 GEMM and attention backend ([`amx`]), im2col and its adjoint
-//! ([`conv`]), and vectorised element-wise maths ([`simd`]). Nothing here knows about candle tensors; [`crate::fused`] wraps these routines into candle ops.
+//! ([`conv`]), position-major convolutions on the AMX backend ([`nhwc`]), and vectorised element-wise maths ([`simd`]). Nothing here knows about candle tensors; [`crate::fused`] wraps these routines into candle ops.
 
 pub mod amx;
 pub mod conv;
 pub mod gemm;
+pub mod nhwc;
 pub mod simd;
 
 /// Threads the multi-threaded routines split their work over (rayon's pool, as candle sizes it).

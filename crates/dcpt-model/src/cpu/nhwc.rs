@@ -1,0 +1,325 @@
+//! Convolutions (stride 1, groups 1, dilation 1) on position-major maps — (B, H, W, C) row-major, one row of C
+//! channels per position, which is the layout of the ViT's tokens — as GEMMs on the [`amx`] backend.
+//!
+//! Rows of the GEMM's A are the patches ("im2row"), with K ordered (ki, kj, c) so that each kernel tap is a
+//! copy of C contiguous channels; the weight (O, C, kh, kw) is reordered to (O, kh·kw·C) and packed once; the
+//! output comes out position-major (positions × O), ready to be the next convolution's input without a
+//! transpose. The inference paths of the DCP blocks and the corner head run on these in bf16 (where their
+//! NCHW im2col + fp32 GEMMs were overhead- and fp32-bound); with [`Backend::Fp32`] the same code runs in f32,
+//! which is how the fallback is tested.
+
+use std::cell::Cell;
+
+use rayon::prelude::*;
+
+use super::amx::{self, AmxError, Backend, Epilogue, PackedA, PackedB, RowBlock};
+
+type Result<T> = std::result::Result<T, AmxError>;
+
+/// Below this many A values (64 Ki) the patches are gathered on one thread: waking the pool costs more.
+const PARALLEL_MIN_VALUES: usize = 1 << 16;
+
+/// What follows the bias (and folded BatchNorm) of a convolution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    /// PReLU with one shared slope.
+    PRelu(f32),
+}
+
+impl Act {
+    pub fn apply(self, xs: &mut [f32]) {
+        match self {
+            Act::None => {}
+            Act::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
+            Act::PRelu(a) => xs.iter_mut().for_each(|x| {
+                if *x < 0.0 {
+                    *x *= a
+                }
+            }),
+        }
+    }
+}
+
+/// A position-major map: `batch` images of `h` × `w` positions, position `p` (counted over the whole batch)
+/// holding its `c` channels at `data[p·ld..p·ld + c]`. A stride `ld` > `c` reads some of the channels of a
+/// wider map (one tower's half of the corner head's shared first layer).
+#[derive(Debug, Clone, Copy)]
+pub struct Map<'a> {
+    pub data: &'a [f32],
+    pub batch: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub ld: usize,
+}
+
+impl<'a> Map<'a> {
+    /// A dense map, rows `c` apart.
+    pub fn new(data: &'a [f32], (batch, h, w, c): (usize, usize, usize, usize)) -> Self {
+        Self::strided(data, (batch, h, w, c), c)
+    }
+
+    pub fn strided(
+        data: &'a [f32],
+        (batch, h, w, c): (usize, usize, usize, usize),
+        ld: usize,
+    ) -> Self {
+        Map {
+            data,
+            batch,
+            h,
+            w,
+            c,
+            ld,
+        }
+    }
+
+    pub fn positions(&self) -> usize {
+        self.batch * self.h * self.w
+    }
+
+    fn check(&self) -> Result<()> {
+        let p = self.positions();
+        if self.ld < self.c || (p > 0 && self.data.len() < (p - 1) * self.ld + self.c) {
+            return Err(AmxError::Shape(format!(
+                "nhwc map: {} values cannot hold {} × {} × {} positions of {} channels {} apart",
+                self.data.len(),
+                self.batch,
+                self.h,
+                self.w,
+                self.c,
+                self.ld
+            )));
+        }
+        Ok(())
+    }
+
+    fn row(&self, p: usize) -> &'a [f32] {
+        &self.data[p * self.ld..p * self.ld + self.c]
+    }
+}
+
+/// A convolution's weight and bias, packed once for its backend.
+pub struct Conv {
+    o: usize,
+    c: usize,
+    kh: usize,
+    kw: usize,
+    padding: usize,
+    /// (O, kh·kw·C), K ordered (ki, kj, c).
+    weight: PackedB,
+    bias: Vec<f32>,
+}
+
+impl Conv {
+    /// `weight` (O, C, kh, kw) and `bias` (O) as PyTorch stores them. `affine`, a per-output-channel
+    /// `scale·y + shift` after the bias (an inference BatchNorm), is folded into both: weights
+    /// `scale·w`, bias `scale·b + shift` (in f32, before any bf16 rounding).
+    pub fn new(
+        backend: Backend,
+        weight: &[f32],
+        (o, c, kh, kw): (usize, usize, usize, usize),
+        bias: &[f32],
+        padding: usize,
+        affine: Option<(&[f32], &[f32])>,
+    ) -> Result<Self> {
+        let k = kh * kw * c;
+        if weight.len() != o * k || bias.len() != o {
+            return Err(AmxError::Shape(format!(
+                "nhwc conv: weight of {} and bias of {} values for a ({o}, {c}, {kh}, {kw}) kernel",
+                weight.len(),
+                bias.len()
+            )));
+        }
+        if let Some((scale, shift)) = affine {
+            if scale.len() != o || shift.len() != o {
+                return Err(AmxError::Shape(format!(
+                    "nhwc conv: affine of {} and {} values for {o} outputs",
+                    scale.len(),
+                    shift.len()
+                )));
+            }
+        }
+        let mut reordered = vec![0f32; o * k];
+        for j in 0..o {
+            let scale = affine.map_or(1.0, |(s, _)| s[j]);
+            for ci in 0..c {
+                for t in 0..kh * kw {
+                    reordered[j * k + t * c + ci] = scale * weight[(j * c + ci) * kh * kw + t];
+                }
+            }
+        }
+        let bias = match affine {
+            Some((scale, shift)) => bias
+                .iter()
+                .zip(scale.iter().zip(shift))
+                .map(|(b, (s, t))| s * b + t)
+                .collect(),
+            None => bias.to_vec(),
+        };
+        Ok(Self {
+            o,
+            c,
+            kh,
+            kw,
+            padding,
+            weight: PackedB::new(backend, o, k, &reordered)?,
+            bias,
+        })
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.weight.backend()
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.o
+    }
+
+    /// Output height and width for an `h` × `w` input.
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        (
+            (h + 2 * self.padding + 1).saturating_sub(self.kh),
+            (w + 2 * self.padding + 1).saturating_sub(self.kw),
+        )
+    }
+
+    fn pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.padding == 0
+    }
+
+    /// `out` (output positions × O, row-major) ← `act(conv(x) + bias)`.
+    pub fn forward(&self, x: Map, out: &mut [f32], act: Act) -> Result<()> {
+        x.check()?;
+        let (oh, ow) = self.out_size(x.h, x.w);
+        if x.c != self.c || x.h + 2 * self.padding < self.kh || x.w + 2 * self.padding < self.kw {
+            return Err(AmxError::Shape(format!(
+                "nhwc conv: a ({}, {}, {}) kernel (padding {}) on a {} × {} map of {} channels",
+                self.c, self.kh, self.kw, self.padding, x.h, x.w, x.c
+            )));
+        }
+        let m = x.batch * oh * ow;
+        if out.len() != m * self.o {
+            return Err(AmxError::Shape(format!(
+                "nhwc conv: output of {} values for {m} positions × {} channels",
+                out.len(),
+                self.o
+            )));
+        }
+        let epilogue = Epilogue::Bias(&self.bias);
+        if self.pointwise() {
+            amx::gemm(m, x.data, x.ld, &self.weight, out, self.o, epilogue)?;
+        } else {
+            with_scratch(self.backend(), |a| {
+                a.reshape(m, self.weight.k());
+                self.im2row(x, (oh, ow), a.row_blocks_mut())?;
+                amx::gemm_packed(a, &self.weight, out, self.o, epilogue)
+            })?;
+        }
+        act.apply(out);
+        Ok(())
+    }
+
+    /// The patches of `x` as rows of A: row `p` (output position `p` over the batch) is, for each tap
+    /// (ki, kj), the C channels of input position (oy + ki − pad, ox + kj − pad), zero outside the image.
+    fn im2row(&self, x: Map, (oh, ow): (usize, usize), blocks: Vec<RowBlock>) -> Result<()> {
+        let (c, k) = (self.c, self.weight.k());
+        let fill = |mut block: RowBlock| -> Result<()> {
+            // Gathered in f32, then converted by the backend's row writer while the row is in L1.
+            let mut row = vec![0f32; k];
+            for i in block.rows() {
+                let (bi, q) = (i / (oh * ow), i % (oh * ow));
+                let (oy, ox) = (q / ow, q % ow);
+                for ki in 0..self.kh {
+                    let iy = (oy + ki).wrapping_sub(self.padding);
+                    for kj in 0..self.kw {
+                        let ix = (ox + kj).wrapping_sub(self.padding);
+                        let dst = &mut row[(ki * self.kw + kj) * c..][..c];
+                        // Out of the image on either side: `wrapping_sub` turned negatives into huge values.
+                        if iy < x.h && ix < x.w {
+                            dst.copy_from_slice(x.row((bi * x.h + iy) * x.w + ix));
+                        } else {
+                            dst.fill(0.0);
+                        }
+                    }
+                }
+                block.write_row(i, &row)?;
+            }
+            Ok(())
+        };
+        if x.batch * oh * ow * k >= PARALLEL_MIN_VALUES {
+            blocks.into_par_iter().try_for_each(fill)
+        } else {
+            blocks.into_iter().try_for_each(fill)
+        }
+    }
+}
+
+/// Runs `f` on this thread's A scratch for `backend`, kept across calls so that the patch matrix (up to a few
+/// MiB for the head's first layer) is not allocated and faulted in at every convolution. Taken out of its
+/// cell while in use: a call re-entered on this thread (a rayon task stolen while a GEMM waits) gets a fresh
+/// one.
+fn with_scratch<T>(backend: Backend, f: impl FnOnce(&mut PackedA) -> Result<T>) -> Result<T> {
+    thread_local! {
+        static SCRATCH: [Cell<Option<PackedA>>; 2] = const { [Cell::new(None), Cell::new(None)] };
+    }
+    let slot = match backend {
+        Backend::AmxBf16 => 0,
+        Backend::Fp32 => 1,
+    };
+    let mut a = match SCRATCH.with(|s| s[slot].take()) {
+        Some(a) => a,
+        None => PackedA::new(backend, 0, 0)?,
+    };
+    let result = f(&mut a);
+    SCRATCH.with(|s| s[slot].set(Some(a)));
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The padding rows past M that `reshape` zeroes are what the GEMM multiplies but never stores; the
+    /// fp32 path on a non-multiple-of-16 map checks the row bookkeeping of im2row against a direct sum.
+    #[test]
+    fn fp32_im2row_conv_matches_direct_sum() {
+        let (b, h, w, c, o, k, pad) = (2, 5, 3, 3, 4, 3, 1);
+        let x: Vec<f32> = (0..b * h * w * c)
+            .map(|i| ((i * 7) % 11) as f32 - 5.0)
+            .collect();
+        let wt: Vec<f32> = (0..o * c * k * k)
+            .map(|i| ((i * 5) % 7) as f32 - 3.0)
+            .collect();
+        let bias: Vec<f32> = (0..o).map(|j| j as f32).collect();
+        let conv = Conv::new(Backend::Fp32, &wt, (o, c, k, k), &bias, pad, None).unwrap();
+        let mut out = vec![0f32; b * h * w * o];
+        conv.forward(Map::new(&x, (b, h, w, c)), &mut out, Act::None)
+            .unwrap();
+        for bi in 0..b {
+            for y in 0..h {
+                for xx in 0..w {
+                    for j in 0..o {
+                        let mut s = bias[j];
+                        for ci in 0..c {
+                            for ki in 0..k {
+                                for kj in 0..k {
+                                    let (iy, ix) = (y + ki, xx + kj);
+                                    if iy < pad || ix < pad || iy - pad >= h || ix - pad >= w {
+                                        continue;
+                                    }
+                                    let v = x[((bi * h + iy - pad) * w + ix - pad) * c + ci];
+                                    s += v * wt[((j * c + ci) * k + ki) * k + kj];
+                                }
+                            }
+                        }
+                        let got = out[((bi * h + y) * w + xx) * o + j];
+                        assert_eq!(got, s, "({bi}, {y}, {xx}, {j})");
+                    }
+                }
+            }
+        }
+    }
+}
