@@ -486,18 +486,19 @@ fn breakdown(
             Some(2.0 * cost.prompts as f64 / 1e9),
         );
     }
-    let head = dcpt_model::head::CornerHead::new(
+    let head = dcpt_model::head::CornerHead::with_options(
         d,
         m.head_channels,
         s,
         m.search_size,
-        kernels,
+        options,
         vb.pp("box_head"),
     )
     .unwrap();
-    let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+    // On tokens, as the model runs it.
+    let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
     let t = time(1, runs, || {
-        head.forward(&map, BatchNormMode::Eval).unwrap();
+        head.forward_tokens(&tokens, BatchNormMode::Eval).unwrap();
     });
     line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
     let pe = dcpt_model::vit::PatchEmbed::new(m, kernels, vb.pp("backbone.patch_embed")).unwrap();

@@ -3,8 +3,10 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::fused::{self, BatchNormInput, ChannelStats, Kernels};
-use crate::ops::{softmax_last_dim, Conv2d};
+use crate::cpu::amx::Backend;
+use crate::cpu::nhwc::{self, Act, Map};
+use crate::fused::{self, BatchNormInput, ChannelStats, Kernels, ModelOptions, Precision};
+use crate::ops::{softmax_last_dim, tokens_to_map, Conv2d};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
 pub const BATCH_NORM_MOMENTUM: f64 = 0.1;
@@ -59,6 +61,31 @@ impl BatchNorm2d {
             running_mean,
             running_var,
         })
+    }
+
+    /// The inference map `scale·y + shift` with the running statistics, as [`fused::conv2d_bn_relu`] folds it.
+    fn folded(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (w, b) = (fused::values(&self.weight)?, fused::values(&self.bias)?);
+        let (mean, var) = (
+            fused::values(&self.running_mean)?,
+            fused::values(&self.running_var)?,
+        );
+        let scale: Vec<f32> = w
+            .iter()
+            .zip(&var)
+            .map(|(w, v)| w / (v + BATCH_NORM_EPS as f32).sqrt())
+            .collect();
+        let shift = b
+            .iter()
+            .zip(&mean)
+            .zip(&scale)
+            .map(|((b, m), k)| b - m * k)
+            .collect();
+        Ok((scale, shift))
+    }
+
+    fn trainable(&self) -> bool {
+        fused::gradient_flows(&[&self.weight, &self.bias])
     }
 
     /// New running statistics from a batch's (biased) statistics: momentum update with the unbiased variance.
@@ -129,6 +156,10 @@ struct ConvBnRelu {
 }
 
 impl ConvBnRelu {
+    fn trainable(&self) -> bool {
+        self.conv.trainable() || self.bn.trainable()
+    }
+
     fn new(in_c: usize, out_c: usize, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             conv: Conv2d::new(in_c, out_c, 3, (1, 1), kernels, vb.pp("0"))?,
@@ -246,9 +277,12 @@ pub struct CornerHead {
     coord_y: Tensor,
     image_size: f64,
     kernels: Kernels,
+    /// The bf16 inference path: frozen weights with their BatchNorms folded in, packed once.
+    packed: Option<std::sync::Arc<PackedHead>>,
 }
 
 impl CornerHead {
+    /// In f32.
     pub fn new(
         embed_dim: usize,
         channels: usize,
@@ -257,6 +291,21 @@ impl CornerHead {
         kernels: Kernels,
         vb: VarBuilder,
     ) -> Result<Self> {
+        let options = ModelOptions::fp32(kernels);
+        Self::with_options(embed_dim, channels, grid, image_size, options, vb)
+    }
+
+    /// In bf16 on the fused kernels, a head whose parameters are all frozen also packs them for
+    /// [`PackedHead`] (used in [`BatchNormMode::Eval`]); any other head runs the per-layer ops.
+    pub fn with_options(
+        embed_dim: usize,
+        channels: usize,
+        grid: usize,
+        image_size: usize,
+        options: ModelOptions,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let kernels = options.kernels;
         let stride = image_size as f32 / grid as f32;
         let xs: Vec<f32> = (0..grid * grid)
             .map(|k| (k % grid) as f32 * stride)
@@ -264,14 +313,82 @@ impl CornerHead {
         let ys: Vec<f32> = (0..grid * grid)
             .map(|k| (k / grid) as f32 * stride)
             .collect();
-        Ok(Self {
+        let mut head = Self {
             top_left: CornerTower::new(embed_dim, channels, "tl", kernels, vb.clone())?,
             bottom_right: CornerTower::new(embed_dim, channels, "br", kernels, vb.clone())?,
             coord_x: Tensor::from_vec(xs, grid * grid, vb.device())?,
             coord_y: Tensor::from_vec(ys, grid * grid, vb.device())?,
             image_size: image_size as f64,
             kernels,
+            packed: None,
+        };
+        if kernels == Kernels::Fused && options.precision == Precision::Bf16 && !head.trainable() {
+            head.packed = Some(std::sync::Arc::new(head.pack(Backend::AmxBf16)?));
+        }
+        Ok(head)
+    }
+
+    fn trainable(&self) -> bool {
+        [&self.top_left, &self.bottom_right]
+            .iter()
+            .any(|t| t.score.trainable() || t.layers.iter().any(ConvBnRelu::trainable))
+    }
+
+    /// The head's weights with the BatchNorms (running statistics) folded in, packed for `backend` (public
+    /// for the kernel tests, which also pack for [`Backend::Fp32`]).
+    pub fn pack(&self, backend: Backend) -> Result<PackedHead> {
+        let towers = [&self.top_left, &self.bottom_right];
+        // The towers' first layers read the same input: one GEMM with both sets of outputs gathers its
+        // patches (the largest A of the head, 9·D wide) once.
+        let (mut w, mut b, mut scale, mut shift) = (vec![], vec![], vec![], vec![]);
+        let mut dims = towers[0].layers[0].conv.weight().dims4()?;
+        for tower in towers {
+            let first = &tower.layers[0];
+            w.extend(fused::values(first.conv.weight())?);
+            b.extend(fused::values(first.conv.bias())?);
+            let (k, m) = first.bn.folded()?;
+            scale.extend(k);
+            shift.extend(m);
+        }
+        dims.0 *= 2;
+        let padding = towers[0].layers[0].conv.stride_padding().1;
+        let first = nhwc::Conv::new(backend, &w, dims, &b, padding, Some((&scale, &shift)))
+            .map_err(candle_core::Error::wrap)?;
+        let pack_tower = |tower: &CornerTower| -> Result<PackedTower> {
+            let layers = tower.layers[1..]
+                .iter()
+                .map(|l| {
+                    let (k, m) = l.bn.folded()?;
+                    l.conv.pack_nhwc(backend, Some((&k, &m)))
+                })
+                .collect::<Result<_>>()?;
+            let score_bias = match fused::values(tower.score.bias())?[..] {
+                [v] => v,
+                _ => candle_core::bail!("corner head: the score layer must have one output"),
+            };
+            Ok(PackedTower {
+                layers,
+                score: fused::values(tower.score.weight())?,
+                score_bias,
+            })
+        };
+        Ok(PackedHead {
+            embed_dim: dims.1,
+            first,
+            towers: [pack_tower(towers[0])?, pack_tower(towers[1])?],
         })
+    }
+
+    /// [`Self::forward`] on the search tokens (B, s·s, D): the packed position-major path where it applies
+    /// (bf16, running statistics, nothing needs a gradient), the per-layer ops on `t2f(tokens)` otherwise.
+    pub fn forward_tokens(&self, tokens: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
+        if let Some(packed) = &self.packed {
+            if mode == BatchNormMode::Eval && !tokens.track_op() {
+                let (tl, br) = packed.score_maps(tokens)?;
+                return self.predict(tl, br, Vec::new());
+            }
+        }
+        self.forward(&tokens_to_map(tokens)?.contiguous()?, mode)
     }
 
     fn soft_argmax(&self, scores: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -303,6 +420,16 @@ impl CornerHead {
                     .forward(search_map, mode, &mut running_stats)?;
                 (tl, br)
             };
+        self.predict(score_map_tl, score_map_br, running_stats)
+    }
+
+    /// Corners from the two score maps.
+    fn predict(
+        &self,
+        score_map_tl: Tensor,
+        score_map_br: Tensor,
+        running_stats: Vec<RunningStatsUpdate>,
+    ) -> Result<CornerPrediction> {
         let (x_tl, y_tl) = self.soft_argmax(&score_map_tl)?;
         let (x_br, y_br) = self.soft_argmax(&score_map_br)?;
         let corners = Tensor::cat(&[x_tl, y_tl, x_br, y_br], 1)?;
@@ -312,6 +439,104 @@ impl CornerHead {
             corners,
             running_stats,
         })
+    }
+}
+
+struct PackedTower {
+    /// conv2..conv4 with their BatchNorms folded in.
+    layers: Vec<nhwc::Conv>,
+    /// The 1×1 score layer's weights (one output): a dot product per position, in f32.
+    score: Vec<f32>,
+    score_bias: f32,
+}
+
+impl PackedTower {
+    /// The (B·h·w) scores and their (h, w), from this tower's half of the shared first layer's output.
+    fn forward(&self, first: Map) -> Result<(Vec<f32>, (usize, usize))> {
+        let b = first.batch;
+        // The previous layer's output (positions × channels) and its (h, w, c).
+        let mut current: Option<(Vec<f32>, (usize, usize, usize))> = None;
+        for layer in &self.layers {
+            let x = match &current {
+                Some((v, (h, w, c))) => Map::new(v, (b, *h, *w, *c)),
+                None => first,
+            };
+            let (oh, ow) = layer.out_size(x.h, x.w);
+            let mut out = vec![0f32; b * oh * ow * layer.out_channels()];
+            layer
+                .forward(x, &mut out, Act::Relu)
+                .map_err(candle_core::Error::wrap)?;
+            current = Some((out, (oh, ow, layer.out_channels())));
+        }
+        let x = match &current {
+            Some((v, (h, w, c))) => Map::new(v, (b, *h, *w, *c)),
+            None => first,
+        };
+        if x.c != self.score.len() {
+            candle_core::bail!(
+                "corner head: score layer of {} inputs on {} channels",
+                self.score.len(),
+                x.c
+            )
+        }
+        let scores = (0..x.positions())
+            .map(|p| {
+                let row = &x.data[p * x.ld..p * x.ld + x.c];
+                self.score_bias + row.iter().zip(&self.score).map(|(a, w)| a * w).sum::<f32>()
+            })
+            .collect();
+        Ok((scores, (x.h, x.w)))
+    }
+}
+
+/// The corner head for inference on the search tokens (B, s·s, D), which are already a position-major map:
+/// each conv + BatchNorm + ReLU an im2row GEMM on the AMX tiles (bf16 inputs, f32 accumulation) with the
+/// BatchNorm folded into weights and bias, the two towers' first layers one GEMM over patches gathered once,
+/// then the towers side by side. The same computation as the per-layer ops in [`BatchNormMode::Eval`],
+/// without the transposes and the NCHW im2col in f32.
+pub struct PackedHead {
+    embed_dim: usize,
+    /// Both towers' first layers: outputs 0..C top-left, C..2C bottom-right.
+    first: nhwc::Conv,
+    towers: [PackedTower; 2],
+}
+
+impl PackedHead {
+    /// The top-left and bottom-right score maps (B, 1, s, s) for (B, s·s, D) tokens.
+    pub fn score_maps(&self, tokens: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, l, d) = tokens.dims3()?;
+        let s = (l as f64).sqrt().round() as usize;
+        if s * s != l || d != self.embed_dim {
+            candle_core::bail!(
+                "corner head: expected (B, s·s, {}) tokens, got {:?}",
+                self.embed_dim,
+                tokens.dims()
+            )
+        }
+        let both = self.first.out_channels();
+        let (oh, ow) = self.first.out_size(s, s);
+        let mut first = vec![0f32; b * oh * ow * both];
+        fused::with(tokens, |x| {
+            self.first
+                .forward(Map::new(x, (b, s, s, d)), &mut first, Act::Relu)
+        })?
+        .map_err(candle_core::Error::wrap)?;
+        let half = both / 2;
+        let tower = |t: usize| {
+            let x = Map::strided(&first[t * half..], (b, oh, ow, half), both);
+            self.towers[t].forward(x)
+        };
+        let (tl, br) = rayon::join(|| tower(0), || tower(1));
+        let map = |(v, (h, w)): (Vec<f32>, (usize, usize))| {
+            Tensor::from_vec(v, (b, 1, h, w), tokens.device())
+        };
+        Ok((map(tl?)?, map(br?)?))
+    }
+}
+
+impl std::fmt::Debug for PackedHead {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedHead({})", self.first.backend().name())
     }
 }
 

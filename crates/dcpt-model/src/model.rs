@@ -7,7 +7,6 @@ use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
 use crate::fused::{Kernels, ModelOptions, Precision};
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
-use crate::ops::tokens_to_map;
 use crate::vit::DropPathScales;
 
 /// Options of one forward pass. The default is inference: BN running statistics, no stochastic depth.
@@ -62,12 +61,12 @@ impl Dcpt {
         let kernels = options.kernels;
         Ok(Self {
             backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
-            box_head: CornerHead::new(
+            box_head: CornerHead::with_options(
                 cfg.embed_dim,
                 cfg.head_channels,
                 cfg.search_grid(),
                 cfg.search_size,
-                kernels,
+                options,
                 vb.pp("box_head"),
             )?,
             cfg: cfg.clone(),
@@ -123,8 +122,9 @@ impl Dcpt {
         )?;
         let lz = self.cfg.template_tokens();
         let search_tokens = backbone_out.narrow(1, lz, self.cfg.search_tokens())?;
-        let search_map = tokens_to_map(&search_tokens)?.contiguous()?;
-        let head = self.box_head.forward(&search_map, options.batch_norm)?;
+        let head = self
+            .box_head
+            .forward_tokens(&search_tokens, options.batch_norm)?;
         let pred_boxes = corners_to_cxcywh(&head.corners)?.unsqueeze(1)?;
         Ok(DcptOutput {
             pred_boxes,
