@@ -1389,12 +1389,14 @@ unsafe fn attention_head(
             let dst = s.scores[nb * BLOCK..].as_mut_ptr();
             block_product(mt, nt, q, k, dim_panel, dim_steps, dst, ldsc);
         }
+        // p holds the softmax numerators (in (0, 1], which suits bf16); each output row is divided by its sum
+        // below: 64 divisions a query instead of a normalising pass over all its keys.
+        let mut inv_sums = [0f32; BLOCK];
         for r in 0..mt * TILE_ROWS {
             let panel = &mut s.p[(r / TILE_ROWS) * key_panel..(r / TILE_ROWS + 1) * key_panel];
             if r < rows {
                 let scores = &mut s.scores[r * ldsc..r * ldsc + n];
-                scores.iter_mut().for_each(|x| *x *= scale);
-                simd::softmax(scores);
+                inv_sums[r] = 1.0 / simd::softmax_numerators(scores, scale);
                 write_panel_row(panel, r % TILE_ROWS, scores);
             } else {
                 zero_panel_row(panel, r % TILE_ROWS);
@@ -1416,7 +1418,10 @@ unsafe fn attention_head(
             let (c0, cols) = (db * BLOCK, (head_dim - db * BLOCK).min(BLOCK));
             for r in 0..rows {
                 let dst = std::slice::from_raw_parts_mut(out.add((m0 + r) * ldo + c0), cols);
-                dst.copy_from_slice(&acc.0[r * BLOCK..r * BLOCK + cols]);
+                let src = &acc.0[r * BLOCK..r * BLOCK + cols];
+                dst.iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &v)| *d = v * inv_sums[r]);
             }
         }
     }

@@ -109,6 +109,68 @@ fn softmax_impl(row: &mut [f32]) {
     row.iter_mut().for_each(|v| *v *= inv);
 }
 
+/// The numerators of `softmax(scale·row)` in place — `exp(scale·x − max(scale·x))`, each in (0, 1] — and
+/// their sum. For attention on AMX: the caller converts the numerators to bf16 and divides each output row of
+/// p·v by the sum instead (head_dim divisions a row instead of one per key), and the scaling rides in the max
+/// and exp passes instead of a pass of its own.
+pub fn softmax_numerators(row: &mut [f32], scale: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the features the function was compiled for.
+            return unsafe { softmax_numerators_avx512(row, scale) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { softmax_numerators_avx2(row, scale) };
+        }
+    }
+    softmax_numerators_impl(row, scale)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_numerators_avx512(row: &mut [f32], scale: f32) -> f32 {
+    softmax_numerators_impl(row, scale)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_numerators_avx2(row: &mut [f32], scale: f32) -> f32 {
+    softmax_numerators_impl(row, scale)
+}
+
+#[inline(always)]
+fn softmax_numerators_impl(row: &mut [f32], scale: f32) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            acc[i] = acc[i].max(c[i] * scale);
+        }
+    }
+    let max = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
+    let max = acc.iter().fold(max, |m, &v| m.max(v));
+    let mut sums = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            c[i] = exp(c[i] * scale - max);
+            sums[i] += c[i];
+        }
+    }
+    let mut sum = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp(*v * scale - max);
+        sum += *v;
+    }
+    sum + sums.iter().sum::<f32>()
+}
+
 #[inline(always)]
 fn layer_norm_impl(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     let d = x.len();
@@ -230,6 +292,38 @@ mod tests {
         softmax(&mut row);
         for (a, b) in row.iter().zip(&expect) {
             assert!((*a as f64 - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    /// The numerators over their sum are the softmax of the scaled row, for either sign of the scale.
+    #[test]
+    fn softmax_numerators_over_their_sum_are_the_scaled_softmax() {
+        for (len, scale) in [(37, 0.125f32), (320, 0.125), (16, 1.0), (5, -0.7)] {
+            let row: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919) % 101) as f32 * 0.3 - 12.0)
+                .collect();
+            let max = row
+                .iter()
+                .map(|&v| v as f64 * scale as f64)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = row
+                .iter()
+                .map(|&v| (v as f64 * scale as f64 - max).exp())
+                .collect();
+            let denom: f64 = e.iter().sum();
+            let mut ours = row.clone();
+            let sum = softmax_numerators(&mut ours, scale);
+            assert!(
+                ((sum as f64) - denom).abs() < 1e-5 * denom,
+                "{sum} vs {denom}"
+            );
+            for (a, b) in ours.iter().zip(&e) {
+                assert!(*a > 0.0 && *a <= 1.0, "{a}");
+                assert!(
+                    (*a as f64 - b).abs() < 1e-6,
+                    "{a} vs {b} (len {len}, scale {scale})"
+                );
+            }
         }
     }
 
