@@ -22,6 +22,26 @@ fn exp(x: f32) -> f32 {
     y * f32::from_bits(magic.wrapping_add(127) << 23)
 }
 
+/// [`exp`] with fused multiply-adds: the same polynomial in half the instructions where the CPU has FMA
+/// (rounding differs from [`exp`] in the last bit). Only for the bf16 path, whose inputs are rounded to 8 bits
+/// anyway; the f32 path keeps [`exp`] so that its results do not change.
+#[inline(always)]
+fn exp_fma(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = x.mul_add(std::f32::consts::LOG2_E, 0.5).floor();
+    let r = n.mul_add(-0.693_359_4, x);
+    let r = n.mul_add(2.121_944_4e-4, r);
+    let mut p = 1.987_569_1e-4_f32;
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 0.5);
+    let y = (p * r).mul_add(r, r + 1.0);
+    let magic = (n + 12_582_912.0).to_bits();
+    y * f32::from_bits(magic.wrapping_add(127) << 23)
+}
+
 /// Exact GELU `x·Φ(x)` with erfc from Abramowitz–Stegun 7.1.26 (absolute error below 1.5e-7), evaluated
 /// on |x| so that the negative tail keeps its relative accuracy.
 #[inline(always)]
@@ -126,23 +146,26 @@ pub fn softmax_numerators(row: &mut [f32], scale: f32) -> f32 {
             return unsafe { softmax_numerators_avx2(row, scale) };
         }
     }
-    softmax_numerators_impl(row, scale)
+    softmax_numerators_impl::<false>(row, scale)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn softmax_numerators_avx512(row: &mut [f32], scale: f32) -> f32 {
-    softmax_numerators_impl(row, scale)
+    softmax_numerators_impl::<true>(row, scale)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_numerators_avx2(row: &mut [f32], scale: f32) -> f32 {
-    softmax_numerators_impl(row, scale)
+    softmax_numerators_impl::<true>(row, scale)
 }
 
+/// `FMA`: whether the CPU has fused multiply-add (without it `mul_add` is a slow library call, so the
+/// portable fallback keeps [`exp`]).
 #[inline(always)]
-fn softmax_numerators_impl(row: &mut [f32], scale: f32) -> f32 {
+fn softmax_numerators_impl<const FMA: bool>(row: &mut [f32], scale: f32) -> f32 {
+    let e = |x: f32| if FMA { exp_fma(x) } else { exp(x) };
     let mut acc = [f32::NEG_INFINITY; LANES];
     let mut chunks = row.chunks_exact(LANES);
     for c in &mut chunks {
@@ -155,17 +178,19 @@ fn softmax_numerators_impl(row: &mut [f32], scale: f32) -> f32 {
         .iter()
         .fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
     let max = acc.iter().fold(max, |m, &v| m.max(v));
+    // Not fused: `x·scale` rounds exactly as in the max above, so the largest value maps to exp(0) = 1.
+    let shifted = |x: f32| x * scale - max;
     let mut sums = [0f32; LANES];
     let mut chunks = row.chunks_exact_mut(LANES);
     for c in &mut chunks {
         for i in 0..LANES {
-            c[i] = exp(c[i] * scale - max);
+            c[i] = e(shifted(c[i]));
             sums[i] += c[i];
         }
     }
     let mut sum = 0f32;
     for v in chunks.into_remainder() {
-        *v = exp(*v * scale - max);
+        *v = e(shifted(*v));
         sum += *v;
     }
     sum + sums.iter().sum::<f32>()
@@ -260,6 +285,11 @@ mod tests {
             assert!(
                 (ours - std).abs() <= 4e-7 * std,
                 "exp({x}): {ours} vs {std}"
+            );
+            let fma = exp_fma(x);
+            assert!(
+                (fma - std).abs() <= 4e-7 * std,
+                "exp_fma({x}): {fma} vs {std}"
             );
         }
     }
