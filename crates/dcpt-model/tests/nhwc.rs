@@ -198,7 +198,10 @@ impl Problem {
 /// The shapes the model runs (3×3 "same" on 64/32 channels, 1×1 from and to the embedding, the head's
 /// 9·D-wide first layer at a smaller D) and awkward ones: K not a multiple of 32 (C = 3), positions not a
 /// multiple of 16, batches, a non-square map, padding wider than needed, a kernel that shrinks the map.
-const SHAPES: [((usize, usize, usize, usize), usize, usize, usize); 8] = [
+/// ((B, H, W, C), O, k, padding).
+type Shape = ((usize, usize, usize, usize), usize, usize, usize);
+
+const SHAPES: [Shape; 8] = [
     ((1, 16, 16, 64), 32, 3, 1),
     ((1, 16, 16, 32), 64, 3, 1),
     ((1, 16, 16, 96), 64, 1, 0),

@@ -741,7 +741,7 @@ impl PackedA {
         match &mut self.rows {
             Rows::Tiles(data) => {
                 data.resize(m.div_ceil(TILE_ROWS) * panel, 0);
-                if m % TILE_ROWS != 0 {
+                if !m.is_multiple_of(TILE_ROWS) {
                     let last = &mut data[(m / TILE_ROWS) * panel..];
                     for r in m % TILE_ROWS..TILE_ROWS {
                         zero_panel_row(last, r);
@@ -1392,11 +1392,11 @@ unsafe fn attention_head(
         // p holds the softmax numerators (in (0, 1], which suits bf16); each output row is divided by its sum
         // below: 64 divisions a query instead of a normalising pass over all its keys.
         let mut inv_sums = [0f32; BLOCK];
-        for r in 0..mt * TILE_ROWS {
+        for (r, inv_sum) in inv_sums.iter_mut().enumerate().take(mt * TILE_ROWS) {
             let panel = &mut s.p[(r / TILE_ROWS) * key_panel..(r / TILE_ROWS + 1) * key_panel];
             if r < rows {
                 let scores = &mut s.scores[r * ldsc..r * ldsc + n];
-                inv_sums[r] = 1.0 / simd::softmax_numerators(scores, scale);
+                *inv_sum = 1.0 / simd::softmax_numerators(scores, scale);
                 write_panel_row(panel, r % TILE_ROWS, scores);
             } else {
                 zero_panel_row(panel, r % TILE_ROWS);
@@ -1416,12 +1416,10 @@ unsafe fn attention_head(
                 BLOCK,
             );
             let (c0, cols) = (db * BLOCK, (head_dim - db * BLOCK).min(BLOCK));
-            for r in 0..rows {
+            for (r, &inv_sum) in inv_sums.iter().enumerate().take(rows) {
                 let dst = std::slice::from_raw_parts_mut(out.add((m0 + r) * ldo + c0), cols);
                 let src = &acc.0[r * BLOCK..r * BLOCK + cols];
-                dst.iter_mut()
-                    .zip(src)
-                    .for_each(|(d, &v)| *d = v * inv_sums[r]);
+                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v * inv_sum);
             }
         }
     }

@@ -93,9 +93,10 @@ impl std::str::FromStr for Kernels {
 pub enum Precision {
     /// f32 throughout (the parity path).
     Fp32,
-    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax), for
-    /// the block linears and attention at inference. Weights are converted and packed once, when the model is
-    /// built; a layer through which a gradient flows runs in f32.
+    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
+    /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
+    /// convolutions (`cpu::nhwc`) at inference. Weights are converted and packed once, when the model is built;
+    /// a layer through which a gradient flows runs in f32.
     Bf16,
 }
 
