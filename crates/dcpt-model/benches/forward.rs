@@ -409,7 +409,6 @@ fn breakdown(
     options: ModelOptions,
     device: &Device,
 ) {
-    let kernels = options.kernels;
     let vb = VarBuilder::from_tensors(inference_tensors(varmap), DType::F32, device);
     let d = m.embed_dim;
     let n = m.template_tokens() + m.search_tokens();
@@ -501,7 +500,8 @@ fn breakdown(
         head.forward_tokens(&tokens, BatchNormMode::Eval).unwrap();
     });
     line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
-    let pe = dcpt_model::vit::PatchEmbed::new(m, kernels, vb.pp("backbone.patch_embed")).unwrap();
+    let pe = dcpt_model::vit::PatchEmbed::with_options(m, options, vb.pp("backbone.patch_embed"))
+        .unwrap();
     let img = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), device).unwrap();
     let t = time(1, runs, || {
         pe.forward(&img).unwrap();

@@ -108,8 +108,8 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// The backbone; `options.precision` applies to the ViT blocks and the DCP blocks (the patch embedding,
-    /// prompt norms and gates run in f32).
+    /// The backbone; `options.precision` applies to the patch embedding, the ViT blocks and the DCP blocks
+    /// (the prompt norms and gates run in f32).
     pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         let kernels = options.kernels;
         let d = cfg.embed_dim;
@@ -133,7 +133,7 @@ impl Backbone {
             None
         };
         Ok(Self {
-            patch_embed: PatchEmbed::new(cfg, kernels, vb.pp("patch_embed"))?,
+            patch_embed: PatchEmbed::with_options(cfg, options, vb.pp("patch_embed"))?,
             pos_embed_z: vb.get_with_hints(
                 (1, cfg.template_tokens(), d),
                 "pos_embed_z",

@@ -4,7 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::fused::{self, Activation, Kernels, LinearWeight, ModelOptions, Precision};
+use crate::fused::{
+    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision,
+};
 use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
@@ -21,10 +23,18 @@ pub struct PatchEmbed {
     bias: Tensor,
     patch: usize,
     kernels: Kernels,
+    /// In bf16, a frozen weight as (D, 3·p·p) packed once for the AMX tiles.
+    packed: Option<PackedWeight>,
 }
 
 impl PatchEmbed {
+    /// In f32.
     pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
+    }
+
+    pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        let kernels = options.kernels;
         let (p, d) = (cfg.patch_size, cfg.embed_dim);
         let bound = 1.0 / ((3 * p * p) as f64).sqrt();
         let init = candle_nn::Init::Uniform {
@@ -32,11 +42,21 @@ impl PatchEmbed {
             up: bound,
         };
         let vb = vb.pp("proj");
+        let weight = vb.get_with_hints((d, 3, p, p), "weight", init)?;
+        let packed = if kernels == Kernels::Fused
+            && options.precision == Precision::Bf16
+            && !weight.track_op()
+        {
+            Some(PackedWeight::new(&weight.reshape((d, 3 * p * p))?)?)
+        } else {
+            None
+        };
         Ok(Self {
-            weight: vb.get_with_hints((d, 3, p, p), "weight", init)?,
+            weight,
             bias: vb.get_with_hints(d, "bias", init)?,
             patch: p,
             kernels,
+            packed,
         })
     }
 
@@ -53,6 +73,15 @@ impl PatchEmbed {
             .contiguous()?
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
+        // bf16: the packed weight (`fused::linear` falls back to its f32 copy where a gradient flows).
+        if let (Kernels::Fused, Some(packed)) = (self.kernels, &self.packed) {
+            return fused::linear(
+                &patches,
+                LinearWeight::Packed(packed),
+                &self.bias,
+                Activation::None,
+            );
+        }
         match self.kernels {
             Kernels::Fused => fused::linear(
                 &patches,
