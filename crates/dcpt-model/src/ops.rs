@@ -65,6 +65,15 @@ impl Linear {
         &self.bias
     }
 
+    /// The weight packed for AMX (bf16, frozen), with the bias, where a packed op may use it: neither the
+    /// weight nor the bias tracks a gradient.
+    pub fn packed(&self) -> Option<(&PackedWeight, &Tensor)> {
+        match (&self.packed, self.kernels, self.bias.track_op()) {
+            (Some(p), Kernels::Fused, false) => Some((p, &self.bias)),
+            _ => None,
+        }
+    }
+
     fn fused_weight(&self) -> LinearWeight<'_> {
         match (&self.packed, &self.weight_t) {
             (Some(p), _) => LinearWeight::Packed(p),

@@ -167,6 +167,17 @@ impl Mlp {
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.hidden(xs)?)
     }
+
+    /// `residual + fc2(gelu(fc1(x)))`: in one packed op, the hidden activations going from fc1 to fc2 as
+    /// bf16 tiles, where both layers are packed and nothing needs a gradient; composed otherwise.
+    pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if let (Some(fc1), Some(fc2)) = (self.fc1.packed(), self.fc2.packed()) {
+            if !fused::gradient_flows(&[xs, residual]) {
+                return fused::packed_mlp_residual(xs, fc1, fc2, residual);
+            }
+        }
+        self.fc2.forward_residual(&self.hidden(xs)?, residual)
+    }
 }
 
 /// Per-sample keep/scale factors for the two residual branches of one block during training
@@ -215,10 +226,10 @@ impl Block {
             None => self.attn.proj.forward_residual(&heads, xs)?,
             Some(s) => self.scaled_residual(xs, &self.attn.proj.forward(&heads)?, &s.attn)?,
         };
-        let hidden = self.mlp.hidden(&self.norm2.forward(&xs)?)?;
+        let normed = self.norm2.forward(&xs)?;
         match drop_path {
-            None => self.mlp.fc2.forward_residual(&hidden, &xs),
-            Some(s) => self.scaled_residual(&xs, &self.mlp.fc2.forward(&hidden)?, &s.mlp),
+            None => self.mlp.forward_residual(&normed, &xs),
+            Some(s) => self.scaled_residual(&xs, &self.mlp.forward(&normed)?, &s.mlp),
         }
     }
 }

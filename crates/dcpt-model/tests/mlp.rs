@@ -1,0 +1,128 @@
+//! The packed MLP branch (`fused::packed_mlp_residual`: fc1's GELU output written straight into fc2's bf16
+//! tiles) against the composition of the two packed linears, which rounds the same f32 hidden values to bf16
+//! when fc2 packs them: the two must agree exactly. Against the f32 composition it must stay within bf16's
+//! rounding: two GEMMs of relative Frobenius error at most √(2/3)·2⁻⁸ each on random inputs (see
+//! `tests/amx.rs`), so twice that bound.
+
+use candle_core::{Device, Tensor};
+use dcpt_model::fused::{self, Activation};
+use dcpt_model::ops::Linear;
+use dcpt_model::{Kernels, ModelOptions, Precision};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn uniform(rng: &mut ChaCha8Rng, shape: &[usize], scale: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-scale..scale)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn packed_mlp_equals_the_composed_packed_linears() {
+    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+        println!("packed_mlp_equals_the_composed_packed_linears: skipped, {reason}");
+        return;
+    }
+    let bf16 = ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    };
+    // The paper's block (320 tokens, 768 → 3072 → 768) and awkward sizes (K and M off the tile grid).
+    for (seed, (b, m, d, h)) in [(1u64, (1, 320, 768, 3072)), (2, (2, 37, 80, 200))] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = uniform(&mut rng, &[b, m, d], 1.0);
+        let residual = uniform(&mut rng, &[b, m, d], 1.0);
+        let (w1, b1) = (
+            uniform(&mut rng, &[h, d], 1.0 / (d as f32).sqrt()),
+            uniform(&mut rng, &[h], 0.5),
+        );
+        let (w2, b2) = (
+            uniform(&mut rng, &[d, h], 1.0 / (h as f32).sqrt()),
+            uniform(&mut rng, &[d], 0.5),
+        );
+        let fc1 = Linear::with_options(w1.clone(), b1.clone(), bf16).unwrap();
+        let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16).unwrap();
+        let fused_out = fused::packed_mlp_residual(
+            &x,
+            fc1.packed().expect("fc1 packed"),
+            fc2.packed().expect("fc2 packed"),
+            &residual,
+        )
+        .unwrap();
+        let composed = fc2
+            .forward_residual(&fc1.forward_act(&x, Activation::Gelu).unwrap(), &residual)
+            .unwrap();
+        assert_eq!(fused_out.dims(), composed.dims());
+        let (ours, theirs) = (values(&fused_out), values(&composed));
+        let differ = ours.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ,
+            0,
+            "{differ} of {} values differ ({m} × {d} × {h})",
+            ours.len()
+        );
+
+        // Against f32: the branch (output minus residual) within twice one GEMM's bf16 bound.
+        let f32_opts = ModelOptions::fp32(Kernels::Fused);
+        let fc1 = Linear::with_options(w1, b1, f32_opts).unwrap();
+        let fc2 = Linear::with_options(w2, b2, f32_opts).unwrap();
+        let branch = fc2
+            .forward(&fc1.forward_act(&x, Activation::Gelu).unwrap())
+            .unwrap();
+        let (branch, res) = (values(&branch), values(&residual));
+        let (mut err, mut norm) = (0f64, 0f64);
+        for ((o, r), e) in ours.iter().zip(&res).zip(&branch) {
+            let d = (o - r) as f64 - *e as f64;
+            err += d * d;
+            norm += (*e as f64) * (*e as f64);
+        }
+        let rel = (err / norm).sqrt();
+        let bound = 2.0 * (2.0f64 / 3.0).sqrt() / 256.0;
+        println!(
+            "packed MLP vs f32 ({m} × {d} × {h}): relative Frobenius {rel:.2e} (bound {bound:.2e})"
+        );
+        assert!(rel < bound && rel > 0.0, "relative error {rel:.2e}");
+    }
+}
+
+#[test]
+fn packed_mlp_says_which_shapes_disagree() {
+    if dcpt_model::cpu::amx::unavailable_reason().is_some() {
+        return;
+    }
+    let bf16 = ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let fc1 = Linear::with_options(
+        uniform(&mut rng, &[64, 32], 0.1),
+        uniform(&mut rng, &[64], 0.1),
+        bf16,
+    )
+    .unwrap();
+    let fc2 = Linear::with_options(
+        uniform(&mut rng, &[32, 64], 0.1),
+        uniform(&mut rng, &[32], 0.1),
+        bf16,
+    )
+    .unwrap();
+    let x = uniform(&mut rng, &[1, 5, 32], 1.0);
+    let wrong = uniform(&mut rng, &[1, 5, 31], 1.0);
+    let e = fused::packed_mlp_residual(&x, fc1.packed().unwrap(), fc2.packed().unwrap(), &wrong)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("residual [1, 5, 31]"), "{e}");
+    // An f32 layer has no packed weight to offer.
+    let plain = Linear::new(
+        uniform(&mut rng, &[4, 4], 0.1),
+        uniform(&mut rng, &[4], 0.1),
+        Kernels::Fused,
+    )
+    .unwrap();
+    assert!(plain.packed().is_none());
+}
