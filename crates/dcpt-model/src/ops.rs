@@ -149,6 +149,13 @@ impl LayerNorm {
         })
     }
 
+    /// Weight, bias and eps for a fused op that normalises its own input: on the fused kernels, where no
+    /// gradient reaches them.
+    pub fn fused_parts(&self) -> Option<fused::Norm<'_>> {
+        let frozen = !fused::gradient_flows(&[&self.weight, &self.bias]);
+        (self.kernels == Kernels::Fused && frozen).then_some((&self.weight, &self.bias, self.eps))
+    }
+
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let (w, b, eps) = (&self.weight, &self.bias, self.eps);
         match self.kernels {

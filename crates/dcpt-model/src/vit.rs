@@ -168,15 +168,18 @@ impl Mlp {
         self.fc2.forward(&self.hidden(xs)?)
     }
 
-    /// `residual + fc2(gelu(fc1(x)))`: in one packed op, the hidden activations going from fc1 to fc2 as
-    /// bf16 tiles, where both layers are packed and nothing needs a gradient; composed otherwise.
-    pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        if let (Some(fc1), Some(fc2)) = (self.fc1.packed(), self.fc2.packed()) {
-            if !fused::gradient_flows(&[xs, residual]) {
-                return fused::packed_mlp_residual(xs, fc1, fc2, residual);
+    /// `x + fc2(gelu(fc1(norm(x))))`: in one packed op (the LayerNorm writing fc1's bf16 tiles, fc1's
+    /// epilogue writing fc2's) where both layers are packed and nothing needs a gradient; composed otherwise.
+    pub fn forward_norm_residual(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
+        if let (Some(ln), Some(fc1), Some(fc2)) =
+            (norm.fused_parts(), self.fc1.packed(), self.fc2.packed())
+        {
+            if !xs.track_op() {
+                return fused::packed_mlp_residual(xs, ln, fc1, fc2);
             }
         }
-        self.fc2.forward_residual(&self.hidden(xs)?, residual)
+        self.fc2
+            .forward_residual(&self.hidden(&norm.forward(xs)?)?, xs)
     }
 }
 
@@ -226,10 +229,12 @@ impl Block {
             None => self.attn.proj.forward_residual(&heads, xs)?,
             Some(s) => self.scaled_residual(xs, &self.attn.proj.forward(&heads)?, &s.attn)?,
         };
-        let normed = self.norm2.forward(&xs)?;
         match drop_path {
-            None => self.mlp.forward_residual(&normed, &xs),
-            Some(s) => self.scaled_residual(&xs, &self.mlp.forward(&normed)?, &s.mlp),
+            None => self.mlp.forward_norm_residual(&self.norm2, &xs),
+            Some(s) => {
+                let branch = self.mlp.forward(&self.norm2.forward(&xs)?)?;
+                self.scaled_residual(&xs, &branch, &s.mlp)
+            }
         }
     }
 }

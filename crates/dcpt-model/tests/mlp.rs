@@ -1,6 +1,7 @@
-//! The packed MLP branch (`fused::packed_mlp_residual`: fc1's GELU output written straight into fc2's bf16
-//! tiles) against the composition of the two packed linears, which rounds the same f32 hidden values to bf16
-//! when fc2 packs them: the two must agree exactly. Against the f32 composition it must stay within bf16's
+//! The packed MLP branch (`fused::packed_mlp_residual`: the LayerNorm written straight into fc1's bf16 tiles,
+//! fc1's GELU output straight into fc2's) against the composition of the LayerNorm and the two packed
+//! linears, which rounds the same f32 values to bf16 when each GEMM packs its input: the two must agree
+//! exactly. Against the f32 composition it must stay within bf16's
 //! rounding: two GEMMs of relative Frobenius error at most √(2/3)·2⁻⁸ each on random inputs (see
 //! `tests/amx.rs`), so twice that bound.
 
@@ -34,8 +35,13 @@ fn packed_mlp_equals_the_composed_packed_linears() {
     // The paper's block (320 tokens, 768 → 3072 → 768) and awkward sizes (K and M off the tile grid).
     for (seed, (b, m, d, h)) in [(1u64, (1, 320, 768, 3072)), (2, (2, 37, 80, 200))] {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let x = uniform(&mut rng, &[b, m, d], 1.0);
-        let residual = uniform(&mut rng, &[b, m, d], 1.0);
+        let x = uniform(&mut rng, &[b, m, d], 2.0);
+        let (ln_w, ln_b) = (
+            (uniform(&mut rng, &[d], 0.5) + 1.0).unwrap(),
+            uniform(&mut rng, &[d], 0.2),
+        );
+        let eps = 1e-6;
+        let normed = fused::layer_norm(&x, &ln_w, &ln_b, eps).unwrap();
         let (w1, b1) = (
             uniform(&mut rng, &[h, d], 1.0 / (d as f32).sqrt()),
             uniform(&mut rng, &[h], 0.5),
@@ -48,13 +54,13 @@ fn packed_mlp_equals_the_composed_packed_linears() {
         let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16).unwrap();
         let fused_out = fused::packed_mlp_residual(
             &x,
+            (&ln_w, &ln_b, eps),
             fc1.packed().expect("fc1 packed"),
             fc2.packed().expect("fc2 packed"),
-            &residual,
         )
         .unwrap();
         let composed = fc2
-            .forward_residual(&fc1.forward_act(&x, Activation::Gelu).unwrap(), &residual)
+            .forward_residual(&fc1.forward_act(&normed, Activation::Gelu).unwrap(), &x)
             .unwrap();
         assert_eq!(fused_out.dims(), composed.dims());
         let (ours, theirs) = (values(&fused_out), values(&composed));
@@ -71,9 +77,9 @@ fn packed_mlp_equals_the_composed_packed_linears() {
         let fc1 = Linear::with_options(w1, b1, f32_opts).unwrap();
         let fc2 = Linear::with_options(w2, b2, f32_opts).unwrap();
         let branch = fc2
-            .forward(&fc1.forward_act(&x, Activation::Gelu).unwrap())
+            .forward(&fc1.forward_act(&normed, Activation::Gelu).unwrap())
             .unwrap();
-        let (branch, res) = (values(&branch), values(&residual));
+        let (branch, res) = (values(&branch), values(&x));
         let (mut err, mut norm) = (0f64, 0f64);
         for ((o, r), e) in ours.iter().zip(&res).zip(&branch) {
             let d = (o - r) as f64 - *e as f64;
@@ -112,11 +118,16 @@ fn packed_mlp_says_which_shapes_disagree() {
     )
     .unwrap();
     let x = uniform(&mut rng, &[1, 5, 32], 1.0);
-    let wrong = uniform(&mut rng, &[1, 5, 31], 1.0);
-    let e = fused::packed_mlp_residual(&x, fc1.packed().unwrap(), fc2.packed().unwrap(), &wrong)
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("residual [1, 5, 31]"), "{e}");
+    let (w, b) = (uniform(&mut rng, &[31], 1.0), uniform(&mut rng, &[32], 1.0));
+    let e = fused::packed_mlp_residual(
+        &x,
+        (&w, &b, 1e-6),
+        fc1.packed().unwrap(),
+        fc2.packed().unwrap(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("norm [31] and [32]"), "{e}");
     // An f32 layer has no packed weight to offer.
     let plain = Linear::new(
         uniform(&mut rng, &[4, 4], 0.1),

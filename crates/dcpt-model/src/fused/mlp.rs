@@ -1,65 +1,112 @@
-//! The MLP branch of a ViT block at inference on AMX, `residual + fc2(gelu(fc1(x)))`, with fc1's output
-//! written by its GEMM epilogue (bias, GELU, bf16 rounding) straight into fc2's tile operand. Composed of two
-//! packed linears, the hidden activations (M × 4D) would be written as f32, read back and rounded to bf16 as
-//! fc2 packs them: the largest activation of the block, 3.75 MiB at 320 tokens, makes that round trip twice a
-//! block. The values multiplied are the same bf16 numbers either way, so the result equals the composition
-//! exactly (`tests/mlp.rs`).
+//! The MLP branch of a pre-norm ViT block at inference on AMX, `x + fc2(gelu(fc1(LN(x))))`, as one op:
+//! * the LayerNorm writes its rows straight into fc1's bf16 tile operand (no f32 LayerNorm output);
+//! * fc1's output goes from its GEMM epilogue (bias, GELU, bf16 rounding) straight into fc2's tile operand.
+//!
+//! Composed of LayerNorm and two packed linears, the normalised rows (M × D) and the hidden activations
+//! (M × 4D, 3.75 MiB at 320 tokens, the largest of the block) would each be written as f32, read back and
+//! rounded to bf16 as the next GEMM packs them. The values multiplied are the same bf16 numbers either way,
+//! so the result equals the composition exactly (`tests/mlp.rs`).
+
+use std::cell::Cell;
 
 use candle_core::{Result, Tensor};
+use rayon::prelude::*;
 
 use super::{tensor, with, PackedWeight};
 use crate::cpu::amx::{self, Backend, Epilogue, PackedA};
+use crate::cpu::simd;
 
-/// `residual + fc2(gelu(fc1(x) + b1)) + b2` over the last axis; x (…, D), residual (…, N). Inference only:
-/// no gradient.
+/// A LayerNorm's weight, bias and eps.
+pub type Norm<'a> = (&'a Tensor, &'a Tensor, f64);
+
+/// `x + fc2(gelu(fc1(LN(x)) + b1)) + b2` over the last axis, x (…, D) with fc2 back to D outputs. Inference
+/// only: no gradient.
 pub fn packed_mlp_residual(
     xs: &Tensor,
+    (ln_w, ln_b, eps): Norm,
     (fc1, b1): (&PackedWeight, &Tensor),
     (fc2, b2): (&PackedWeight, &Tensor),
-    residual: &Tensor,
 ) -> Result<Tensor> {
     let (hidden, d) = (fc1.packed.n(), fc1.packed.k());
     let n = fc2.packed.n();
-    let mut expect = xs.dims().to_vec();
-    if let Some(last) = expect.last_mut() {
-        *last = n;
-    }
     if xs.rank() == 0
         || xs.dim(candle_core::D::Minus1)? != d
+        || ln_w.elem_count() != d
+        || ln_b.elem_count() != d
         || fc2.packed.k() != hidden
+        || n != d
         || b1.elem_count() != hidden
         || b2.elem_count() != n
-        || residual.dims() != expect
     {
         candle_core::bail!(
-            "mlp: input {:?}, fc1 {hidden} × {d}, fc2 {n} × {}, biases {:?} and {:?}, residual {:?}",
+            "mlp: input {:?}, norm {:?} and {:?}, fc1 {hidden} × {d}, fc2 {n} × {}, biases {:?} and {:?}",
             xs.dims(),
+            ln_w.dims(),
+            ln_b.dims(),
             fc2.packed.k(),
             b1.dims(),
-            b2.dims(),
-            residual.dims()
+            b2.dims()
         )
     }
     let m = xs.elem_count() / d;
     let mut out = vec![0f32; m * n];
     let wrap = candle_core::Error::wrap;
     with(xs, |x| {
-        with(b1, |b1| {
-            with(b2, |b2| {
-                with(residual, |r| -> Result<()> {
-                    let a = PackedA::from_f32(Backend::AmxBf16, m, d, x, d).map_err(wrap)?;
-                    let mut h = PackedA::new(Backend::AmxBf16, m, hidden).map_err(wrap)?;
-                    amx::gemm_packed_into(&a, &fc1.packed, &mut h, Epilogue::BiasGelu(b1))
-                        .map_err(wrap)?;
-                    let epilogue = Epilogue::BiasResidual {
-                        bias: b2,
-                        residual: r,
-                        ld: n,
-                    };
-                    amx::gemm_packed(&h, &fc2.packed, &mut out, n, epilogue).map_err(wrap)
+        with(ln_w, |w| {
+            with(ln_b, |b| {
+                with(b1, |b1| {
+                    with(b2, |b2| {
+                        with_scratch(|a, h| -> Result<()> {
+                            a.reshape(m, d);
+                            normalise_into(x, (w, b, eps as f32), a)?;
+                            h.reshape(m, hidden);
+                            amx::gemm_packed_into(a, &fc1.packed, h, Epilogue::BiasGelu(b1))
+                                .map_err(wrap)?;
+                            let epilogue = Epilogue::BiasResidual {
+                                bias: b2,
+                                residual: x,
+                                ld: n,
+                            };
+                            amx::gemm_packed(h, &fc2.packed, &mut out, n, epilogue).map_err(wrap)
+                        })
+                    })
                 })
             })
         })
-    })?????;
-    tensor(out, expect)
+    })??????;
+    tensor(out, xs.dims())
+}
+
+/// Every row of `a` ← bf16(LN(x row)), the rows' blocks in parallel.
+fn normalise_into(x: &[f32], (w, b, eps): (&[f32], &[f32], f32), a: &mut PackedA) -> Result<()> {
+    let d = w.len();
+    a.row_blocks_mut()
+        .into_par_iter()
+        .try_for_each(|mut block| {
+            let mut row = vec![0f32; d];
+            for i in block.rows() {
+                simd::layer_norm_row(&x[i * d..(i + 1) * d], w, b, eps, &mut row);
+                block.write_row(i, &row).map_err(candle_core::Error::wrap)?;
+            }
+            Ok(())
+        })
+}
+
+/// This thread's two AMX operands (fc1's input, fc2's input), kept across calls: each is fully written by its
+/// producer before it is read, so reusing them saves allocating and zeroing 2.3 MiB a block. Taken out of
+/// their cell while in use (a call re-entered on this thread gets fresh ones).
+fn with_scratch<T>(f: impl FnOnce(&mut PackedA, &mut PackedA) -> Result<T>) -> Result<T> {
+    thread_local! {
+        static SCRATCH: Cell<Option<(PackedA, PackedA)>> = const { Cell::new(None) };
+    }
+    let (mut a, mut h) = match SCRATCH.with(Cell::take) {
+        Some(pair) => pair,
+        None => {
+            let empty = || PackedA::new(Backend::AmxBf16, 0, 0).map_err(candle_core::Error::wrap);
+            (empty()?, empty()?)
+        }
+    };
+    let result = f(&mut a, &mut h);
+    SCRATCH.with(|s| s.set(Some((a, h))));
+    result
 }
