@@ -119,13 +119,29 @@ impl Attention {
         })
     }
 
+    /// Everything before the output projection on `norm(x)`: the heads' results concatenated, (B, N, D). The
+    /// LayerNorm writes the `qkv` GEMM's bf16 operand directly where the projection is packed and nothing
+    /// needs a gradient.
+    fn heads_normed(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
+        if let (Some(ln), Some(qkv), false) = (norm.fused_parts(), self.qkv.packed(), xs.track_op())
+        {
+            let qkv = fused::packed_norm_linear(xs, ln, qkv)?;
+            return self.heads_of(&qkv, xs.dims3()?);
+        }
+        self.heads(&norm.forward(xs)?)
+    }
+
     /// Everything before the output projection: the heads' results concatenated, (B, N, D).
     fn heads(&self, xs: &Tensor) -> Result<Tensor> {
         let qkv = self.qkv.forward(xs)?;
+        self.heads_of(&qkv, xs.dims3()?)
+    }
+
+    /// The heads from the `qkv` projection of (B, N, D) tokens.
+    fn heads_of(&self, qkv: &Tensor, (b, n, d): (usize, usize, usize)) -> Result<Tensor> {
         if self.kernels == Kernels::Fused {
-            return fused::attention_with(&qkv, self.num_heads, self.scale as f32, self.precision);
+            return fused::attention_with(qkv, self.num_heads, self.scale as f32, self.precision);
         }
-        let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
         // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
         let qkv = qkv
@@ -224,7 +240,7 @@ impl Block {
     /// `x + attn(norm1(x))`, then `+ mlp(norm2(·))`; each residual addition is fused into the GEMM that ends
     /// its branch unless stochastic depth scales the branch.
     pub fn forward(&self, xs: &Tensor, drop_path: Option<&DropPathScales>) -> Result<Tensor> {
-        let heads = self.attn.heads(&self.norm1.forward(xs)?)?;
+        let heads = self.attn.heads_normed(&self.norm1, xs)?;
         let xs = match drop_path {
             None => self.attn.proj.forward_residual(&heads, xs)?,
             Some(s) => self.scaled_residual(xs, &self.attn.proj.forward(&heads)?, &s.attn)?,

@@ -137,3 +137,44 @@ fn packed_mlp_says_which_shapes_disagree() {
     .unwrap();
     assert!(plain.packed().is_none());
 }
+
+/// The LayerNorm-fed projection (`fused::packed_norm_linear`, the block's `qkv`) against LayerNorm then the
+/// packed linear: exactly equal, for the paper's shape and an awkward one.
+#[test]
+fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
+    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+        println!("packed_norm_linear_equals_layer_norm_then_the_packed_linear: skipped, {reason}");
+        return;
+    }
+    let bf16 = ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    };
+    for (seed, (b, m, d, n)) in [(4u64, (1, 320, 768, 2304)), (5, (3, 21, 72, 50))] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = uniform(&mut rng, &[b, m, d], 2.0);
+        let (ln_w, ln_b) = (
+            (uniform(&mut rng, &[d], 0.5) + 1.0).unwrap(),
+            uniform(&mut rng, &[d], 0.2),
+        );
+        let lin = Linear::with_options(
+            uniform(&mut rng, &[n, d], 1.0 / (d as f32).sqrt()),
+            uniform(&mut rng, &[n], 0.5),
+            bf16,
+        )
+        .unwrap();
+        let ours =
+            fused::packed_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();
+        let normed = fused::layer_norm(&x, &ln_w, &ln_b, 1e-6).unwrap();
+        let theirs = lin.forward(&normed).unwrap();
+        assert_eq!(ours.dims(), &[b, m, n]);
+        let (ours, theirs) = (values(&ours), values(&theirs));
+        let differ = ours.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ,
+            0,
+            "{differ} of {} values differ ({m} × {d} × {n})",
+            ours.len()
+        );
+    }
+}

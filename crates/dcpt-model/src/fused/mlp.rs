@@ -1,4 +1,4 @@
-//! The MLP branch of a pre-norm ViT block at inference on AMX, `x + fc2(gelu(fc1(LN(x))))`, as one op:
+//! The LayerNorm-fed GEMMs of a pre-norm ViT block at inference on AMX. The MLP branch, `x + fc2(gelu(fc1(LN(x))))`, as one op:
 //! * the LayerNorm writes its rows straight into fc1's bf16 tile operand (no f32 LayerNorm output);
 //! * fc1's output goes from its GEMM epilogue (bias, GELU, bf16 rounding) straight into fc2's tile operand.
 //!
@@ -75,6 +75,51 @@ pub fn packed_mlp_residual(
         })
     })??????;
     tensor(out, xs.dims())
+}
+
+/// `LN(x)·wᵀ + b` over the last axis, the LayerNorm writing its rows straight into the GEMM's bf16 tile
+/// operand: the block's `qkv` projection of its first LayerNorm. Inference only: no gradient. Equal to the
+/// composition of the LayerNorm and the packed linear (`tests/mlp.rs`).
+pub fn packed_norm_linear(
+    xs: &Tensor,
+    (ln_w, ln_b, eps): Norm,
+    (weight, bias): (&PackedWeight, &Tensor),
+) -> Result<Tensor> {
+    let (n, d) = (weight.packed.n(), weight.packed.k());
+    if xs.rank() == 0
+        || xs.dim(candle_core::D::Minus1)? != d
+        || ln_w.elem_count() != d
+        || ln_b.elem_count() != d
+        || bias.elem_count() != n
+    {
+        candle_core::bail!(
+            "norm + linear: input {:?}, norm {:?} and {:?}, weight {n} × {d}, bias {:?}",
+            xs.dims(),
+            ln_w.dims(),
+            ln_b.dims(),
+            bias.dims()
+        )
+    }
+    let m = xs.elem_count() / d;
+    let mut out = vec![0f32; m * n];
+    let wrap = candle_core::Error::wrap;
+    with(xs, |x| {
+        with(ln_w, |w| {
+            with(ln_b, |b| {
+                with(bias, |bias| {
+                    with_scratch(|a, _| -> Result<()> {
+                        a.reshape(m, d);
+                        normalise_into(x, (w, b, eps as f32), a)?;
+                        amx::gemm_packed(a, &weight.packed, &mut out, n, Epilogue::Bias(bias))
+                            .map_err(wrap)
+                    })
+                })
+            })
+        })
+    })?????;
+    let mut shape = xs.dims().to_vec();
+    *shape.last_mut().expect("rank checked") = n;
+    tensor(out, shape)
 }
 
 /// Every row of `a` ← bf16(LN(x row)), the rows' blocks in parallel.

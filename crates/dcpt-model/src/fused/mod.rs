@@ -26,7 +26,7 @@ pub use gfa::{inject_prompt, mix_prompts};
 pub use linear::{
     linear, linear_residual, pointwise_tokens, LinearWeight, PackedWeight, TokenSide,
 };
-pub use mlp::{packed_mlp_residual, Norm};
+pub use mlp::{packed_mlp_residual, packed_norm_linear, Norm};
 pub use norm::{batch_norm_relu, channel_stats, layer_norm, ChannelStats};
 
 use candle_core::{CpuStorage, Device, Layout, Result, Shape, Storage, Tensor};
