@@ -351,7 +351,10 @@ impl CornerHead {
             shift.extend(m);
         }
         dims.0 *= 2;
-        let padding = towers[0].layers[0].conv.stride_padding().1;
+        let (stride, padding) = towers[0].layers[0].conv.stride_padding();
+        if stride != 1 {
+            candle_core::bail!("corner head: packing needs stride-1 convolutions, got {stride}")
+        }
         let first = nhwc::Conv::new(backend, &w, dims, &b, padding, Some((&scale, &shift)))
             .map_err(candle_core::Error::wrap)?;
         let pack_tower = |tower: &CornerTower| -> Result<PackedTower> {
