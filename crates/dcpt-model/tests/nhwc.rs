@@ -489,3 +489,32 @@ fn packed_head_matches_the_per_layer_ops() {
         "training-mode BatchNorm took the packed path"
     );
 }
+
+/// im2row writes rows in tap-sized pieces (`RowBlock::write_row_segment`); a piece off the tile grid is an
+/// error that names the rule, on both backends, and a piece that ends at K may be short.
+#[test]
+fn row_segments_must_start_and_end_on_tiles() {
+    let backends: &[Backend] = if amx::available() {
+        &[Backend::AmxBf16, Backend::Fp32]
+    } else {
+        &[Backend::Fp32]
+    };
+    for &backend in backends {
+        let mut a = amx::PackedA::new(backend, 3, 80).unwrap();
+        let mut blocks = a.row_blocks_mut();
+        let block = &mut blocks[0];
+        block.write_row_segment(1, 32, &[1.0; 32]).unwrap();
+        block.write_row_segment(1, 64, &[2.0; 16]).unwrap();
+        for (k0, len) in [(16, 32), (32, 20), (64, 32)] {
+            let e = block
+                .write_row_segment(1, k0, &vec![0.0; len])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("multiples of 32"), "{}: {e}", backend.name());
+        }
+        drop(blocks);
+        let row = a.row(1).unwrap();
+        assert_eq!(&row[32..64], &[1.0; 32][..]);
+        assert_eq!(&row[64..], &[2.0; 16][..]);
+    }
+}

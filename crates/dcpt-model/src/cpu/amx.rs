@@ -827,6 +827,32 @@ impl RowBlock<'_> {
         }
         Ok(())
     }
+
+    /// Values `k0..k0 + values.len()` of row `i` ← `values`, for producers that assemble a row in pieces
+    /// (im2row, one kernel tap at a time, straight from the input map). `k0` must start a tile (a multiple of
+    /// 32) and the piece must end on one or at K: on AMX the rest of its last tile is zeroed.
+    pub fn write_row_segment(&mut self, i: usize, k0: usize, values: &[f32]) -> Result<()> {
+        let end = k0 + values.len();
+        let aligned = k0 % TILE_K == 0 && (end % TILE_K == 0 || end == self.k);
+        if !self.rows().contains(&i) || end > self.k || !aligned {
+            return Err(shape_error(format!(
+                "RowBlock: values {k0}..{end} of row {i}, but the block holds rows {:?} of {} (pieces start \
+                 and end on multiples of {TILE_K} or at the end)",
+                self.rows(),
+                self.k
+            )));
+        }
+        let r = i - self.first;
+        match &mut self.data {
+            BlockData::Tiles(panel) => {
+                write_panel_row(&mut panel[(k0 / TILE_K) * TILE_LEN..], r, values)
+            }
+            BlockData::Fp32(data) => {
+                data[r * self.k + k0..r * self.k + end].copy_from_slice(values)
+            }
+        }
+        Ok(())
+    }
 }
 
 // ---------------------------------------------------------------------------------------------------------

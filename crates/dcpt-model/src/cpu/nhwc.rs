@@ -226,6 +226,9 @@ impl Conv {
     /// (ki, kj), the C channels of input position (oy + ki − pad, ox + kj − pad), zero outside the image.
     fn im2row(&self, x: Map, (oh, ow): (usize, usize), blocks: Vec<RowBlock>) -> Result<()> {
         let (c, k) = (self.c, self.weight.k());
+        if c % 32 == 0 {
+            return self.im2row_by_taps(x, (oh, ow), blocks);
+        }
         let fill = |mut block: RowBlock| -> Result<()> {
             // Gathered in f32, then converted by the backend's row writer while the row is in L1.
             let mut row = vec![0f32; k];
@@ -250,6 +253,44 @@ impl Conv {
             Ok(())
         };
         if x.batch * oh * ow * k >= PARALLEL_MIN_VALUES {
+            blocks.into_par_iter().try_for_each(fill)
+        } else {
+            blocks.into_iter().try_for_each(fill)
+        }
+    }
+}
+
+impl Conv {
+    /// [`Conv::im2row`] where each tap's C channels fill whole tiles (C a multiple of 32, as in every layer of
+    /// the model): each tap is converted straight from the input map into its tiles, with no f32 row copy.
+    fn im2row_by_taps(
+        &self,
+        x: Map,
+        (oh, ow): (usize, usize),
+        blocks: Vec<RowBlock>,
+    ) -> Result<()> {
+        let c = self.c;
+        let zeros = vec![0f32; c];
+        let fill = |mut block: RowBlock| -> Result<()> {
+            for i in block.rows() {
+                let (bi, q) = (i / (oh * ow), i % (oh * ow));
+                let (oy, ox) = (q / ow, q % ow);
+                for ki in 0..self.kh {
+                    let iy = (oy + ki).wrapping_sub(self.padding);
+                    for kj in 0..self.kw {
+                        let ix = (ox + kj).wrapping_sub(self.padding);
+                        let src = if iy < x.h && ix < x.w {
+                            x.row((bi * x.h + iy) * x.w + ix)
+                        } else {
+                            &zeros
+                        };
+                        block.write_row_segment(i, (ki * self.kw + kj) * c, src)?;
+                    }
+                }
+            }
+            Ok(())
+        };
+        if x.batch * oh * ow * self.weight.k() >= PARALLEL_MIN_VALUES {
             blocks.into_par_iter().try_for_each(fill)
         } else {
             blocks.into_iter().try_for_each(fill)
