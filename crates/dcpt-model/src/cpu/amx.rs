@@ -833,7 +833,7 @@ impl RowBlock<'_> {
     /// 32) and the piece must end on one or at K: on AMX the rest of its last tile is zeroed.
     pub fn write_row_segment(&mut self, i: usize, k0: usize, values: &[f32]) -> Result<()> {
         let end = k0 + values.len();
-        let aligned = k0 % TILE_K == 0 && (end % TILE_K == 0 || end == self.k);
+        let aligned = k0.is_multiple_of(TILE_K) && (end.is_multiple_of(TILE_K) || end == self.k);
         if !self.rows().contains(&i) || end > self.k || !aligned {
             return Err(shape_error(format!(
                 "RowBlock: values {k0}..{end} of row {i}, but the block holds rows {:?} of {} (pieces start \

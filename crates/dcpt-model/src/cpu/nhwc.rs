@@ -226,7 +226,7 @@ impl Conv {
     /// (ki, kj), the C channels of input position (oy + ki − pad, ox + kj − pad), zero outside the image.
     fn im2row(&self, x: Map, (oh, ow): (usize, usize), blocks: Vec<RowBlock>) -> Result<()> {
         let (c, k) = (self.c, self.weight.k());
-        if c % 32 == 0 {
+        if c.is_multiple_of(32) {
             return self.im2row_by_taps(x, (oh, ow), blocks);
         }
         let fill = |mut block: RowBlock| -> Result<()> {
