@@ -28,7 +28,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::checkpoint::fresh_varmap_model;
 use dcpt_model::dcp::DcpBlock;
@@ -409,7 +409,6 @@ fn breakdown(
     options: ModelOptions,
     device: &Device,
 ) {
-    let kernels = options.kernels;
     let vb = VarBuilder::from_tensors(inference_tensors(varmap), DType::F32, device);
     let d = m.embed_dim;
     let n = m.template_tokens() + m.search_tokens();
@@ -468,16 +467,17 @@ fn breakdown(
         );
     }
     if m.prompt.dcp {
-        let dcp = DcpBlock::new(
+        let dcp = DcpBlock::with_options(
             d,
             m.dcp_channels,
-            kernels,
+            options,
             vb.pp("backbone.prompt_blocks.0"),
         )
         .unwrap();
-        let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+        // On tokens, as the backbone runs it.
+        let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
         let t = time(1, runs, || {
-            dcp.forward(&map).unwrap();
+            dcp.forward_tokens(&tokens).unwrap();
         });
         line(
             &format!("DCP block ×{}", m.depth),
@@ -485,21 +485,23 @@ fn breakdown(
             Some(2.0 * cost.prompts as f64 / 1e9),
         );
     }
-    let head = dcpt_model::head::CornerHead::new(
+    let head = dcpt_model::head::CornerHead::with_options(
         d,
         m.head_channels,
         s,
         m.search_size,
-        kernels,
+        options,
         vb.pp("box_head"),
     )
     .unwrap();
-    let map = Tensor::randn(0f32, 1.0, (1, d, s, s), device).unwrap();
+    // On tokens, as the model runs it.
+    let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
     let t = time(1, runs, || {
-        head.forward(&map, BatchNormMode::Eval).unwrap();
+        head.forward_tokens(&tokens, BatchNormMode::Eval).unwrap();
     });
     line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
-    let pe = dcpt_model::vit::PatchEmbed::new(m, kernels, vb.pp("backbone.patch_embed")).unwrap();
+    let pe = dcpt_model::vit::PatchEmbed::with_options(m, options, vb.pp("backbone.patch_embed"))
+        .unwrap();
     let img = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), device).unwrap();
     let t = time(1, runs, || {
         pe.forward(&img).unwrap();

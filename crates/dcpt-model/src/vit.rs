@@ -4,7 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::fused::{self, Activation, Kernels, LinearWeight, ModelOptions, Precision};
+use crate::fused::{
+    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision,
+};
 use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
@@ -21,10 +23,18 @@ pub struct PatchEmbed {
     bias: Tensor,
     patch: usize,
     kernels: Kernels,
+    /// In bf16, a frozen weight as (D, 3·p·p) packed once for the AMX tiles.
+    packed: Option<PackedWeight>,
 }
 
 impl PatchEmbed {
+    /// In f32.
     pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
+    }
+
+    pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        let kernels = options.kernels;
         let (p, d) = (cfg.patch_size, cfg.embed_dim);
         let bound = 1.0 / ((3 * p * p) as f64).sqrt();
         let init = candle_nn::Init::Uniform {
@@ -32,11 +42,21 @@ impl PatchEmbed {
             up: bound,
         };
         let vb = vb.pp("proj");
+        let weight = vb.get_with_hints((d, 3, p, p), "weight", init)?;
+        let packed = if kernels == Kernels::Fused
+            && options.precision == Precision::Bf16
+            && !weight.track_op()
+        {
+            Some(PackedWeight::new(&weight.reshape((d, 3 * p * p))?)?)
+        } else {
+            None
+        };
         Ok(Self {
-            weight: vb.get_with_hints((d, 3, p, p), "weight", init)?,
+            weight,
             bias: vb.get_with_hints(d, "bias", init)?,
             patch: p,
             kernels,
+            packed,
         })
     }
 
@@ -53,6 +73,15 @@ impl PatchEmbed {
             .contiguous()?
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
+        // bf16: the packed weight (`fused::linear` falls back to its f32 copy where a gradient flows).
+        if let (Kernels::Fused, Some(packed)) = (self.kernels, &self.packed) {
+            return fused::linear(
+                &patches,
+                LinearWeight::Packed(packed),
+                &self.bias,
+                Activation::None,
+            );
+        }
         match self.kernels {
             Kernels::Fused => fused::linear(
                 &patches,
@@ -90,13 +119,29 @@ impl Attention {
         })
     }
 
+    /// Everything before the output projection on `norm(x)`: the heads' results concatenated, (B, N, D). The
+    /// LayerNorm writes the `qkv` GEMM's bf16 operand directly where the projection is packed and nothing
+    /// needs a gradient.
+    fn heads_normed(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
+        if let (Some(ln), Some(qkv), false) = (norm.fused_parts(), self.qkv.packed(), xs.track_op())
+        {
+            let qkv = fused::packed_norm_linear(xs, ln, qkv)?;
+            return self.heads_of(&qkv, xs.dims3()?);
+        }
+        self.heads(&norm.forward(xs)?)
+    }
+
     /// Everything before the output projection: the heads' results concatenated, (B, N, D).
     fn heads(&self, xs: &Tensor) -> Result<Tensor> {
         let qkv = self.qkv.forward(xs)?;
+        self.heads_of(&qkv, xs.dims3()?)
+    }
+
+    /// The heads from the `qkv` projection of (B, N, D) tokens.
+    fn heads_of(&self, qkv: &Tensor, (b, n, d): (usize, usize, usize)) -> Result<Tensor> {
         if self.kernels == Kernels::Fused {
-            return fused::attention_with(&qkv, self.num_heads, self.scale as f32, self.precision);
+            return fused::attention_with(qkv, self.num_heads, self.scale as f32, self.precision);
         }
-        let (b, n, d) = xs.dims3()?;
         let head_dim = d / self.num_heads;
         // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
         let qkv = qkv
@@ -137,6 +182,20 @@ impl Mlp {
 
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.hidden(xs)?)
+    }
+
+    /// `x + fc2(gelu(fc1(norm(x))))`: in one packed op (the LayerNorm writing fc1's bf16 tiles, fc1's
+    /// epilogue writing fc2's) where both layers are packed and nothing needs a gradient; composed otherwise.
+    pub fn forward_norm_residual(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
+        if let (Some(ln), Some(fc1), Some(fc2)) =
+            (norm.fused_parts(), self.fc1.packed(), self.fc2.packed())
+        {
+            if !xs.track_op() {
+                return fused::packed_mlp_residual(xs, ln, fc1, fc2);
+            }
+        }
+        self.fc2
+            .forward_residual(&self.hidden(&norm.forward(xs)?)?, xs)
     }
 }
 
@@ -181,15 +240,17 @@ impl Block {
     /// `x + attn(norm1(x))`, then `+ mlp(norm2(·))`; each residual addition is fused into the GEMM that ends
     /// its branch unless stochastic depth scales the branch.
     pub fn forward(&self, xs: &Tensor, drop_path: Option<&DropPathScales>) -> Result<Tensor> {
-        let heads = self.attn.heads(&self.norm1.forward(xs)?)?;
+        let heads = self.attn.heads_normed(&self.norm1, xs)?;
         let xs = match drop_path {
             None => self.attn.proj.forward_residual(&heads, xs)?,
             Some(s) => self.scaled_residual(xs, &self.attn.proj.forward(&heads)?, &s.attn)?,
         };
-        let hidden = self.mlp.hidden(&self.norm2.forward(&xs)?)?;
         match drop_path {
-            None => self.mlp.fc2.forward_residual(&hidden, &xs),
-            Some(s) => self.scaled_residual(&xs, &self.mlp.fc2.forward(&hidden)?, &s.mlp),
+            None => self.mlp.forward_norm_residual(&self.norm2, &xs),
+            Some(s) => {
+                let branch = self.mlp.forward(&self.norm2.forward(&xs)?)?;
+                self.scaled_residual(&xs, &branch, &s.mlp)
+            }
         }
     }
 }

@@ -731,6 +731,27 @@ impl PackedA {
         })
     }
 
+    /// Makes this an M × K operand whose producer will write every row (through [`PackedA::row_blocks_mut`]),
+    /// reusing the allocation: a scratch operand kept across calls. Only the padding rows past M are zeroed;
+    /// the rows' own contents are left as they were until the producer overwrites them.
+    pub fn reshape(&mut self, m: usize, k: usize) {
+        self.m = m;
+        self.k = k;
+        let panel = self.panel_len();
+        match &mut self.rows {
+            Rows::Tiles(data) => {
+                data.resize(m.div_ceil(TILE_ROWS) * panel, 0);
+                if !m.is_multiple_of(TILE_ROWS) {
+                    let last = &mut data[(m / TILE_ROWS) * panel..];
+                    for r in m % TILE_ROWS..TILE_ROWS {
+                        zero_panel_row(last, r);
+                    }
+                }
+            }
+            Rows::Fp32(data) => data.resize(m * k, 0.0),
+        }
+    }
+
     /// Disjoint blocks of 16 rows, for producers that fill rows in parallel.
     pub fn row_blocks_mut(&mut self) -> Vec<RowBlock<'_>> {
         let (m, k, panel) = (self.m, self.k, self.panel_len());
@@ -803,6 +824,32 @@ impl RowBlock<'_> {
         match &mut self.data {
             BlockData::Tiles(panel) => write_panel_row(panel, r, row),
             BlockData::Fp32(data) => data[r * self.k..(r + 1) * self.k].copy_from_slice(row),
+        }
+        Ok(())
+    }
+
+    /// Values `k0..k0 + values.len()` of row `i` ← `values`, for producers that assemble a row in pieces
+    /// (im2row, one kernel tap at a time, straight from the input map). `k0` must start a tile (a multiple of
+    /// 32) and the piece must end on one or at K: on AMX the rest of its last tile is zeroed.
+    pub fn write_row_segment(&mut self, i: usize, k0: usize, values: &[f32]) -> Result<()> {
+        let end = k0 + values.len();
+        let aligned = k0.is_multiple_of(TILE_K) && (end.is_multiple_of(TILE_K) || end == self.k);
+        if !self.rows().contains(&i) || end > self.k || !aligned {
+            return Err(shape_error(format!(
+                "RowBlock: values {k0}..{end} of row {i}, but the block holds rows {:?} of {} (pieces start \
+                 and end on multiples of {TILE_K} or at the end)",
+                self.rows(),
+                self.k
+            )));
+        }
+        let r = i - self.first;
+        match &mut self.data {
+            BlockData::Tiles(panel) => {
+                write_panel_row(&mut panel[(k0 / TILE_K) * TILE_LEN..], r, values)
+            }
+            BlockData::Fp32(data) => {
+                data[r * self.k + k0..r * self.k + end].copy_from_slice(values)
+            }
         }
         Ok(())
     }
@@ -1368,12 +1415,14 @@ unsafe fn attention_head(
             let dst = s.scores[nb * BLOCK..].as_mut_ptr();
             block_product(mt, nt, q, k, dim_panel, dim_steps, dst, ldsc);
         }
-        for r in 0..mt * TILE_ROWS {
+        // p holds the softmax numerators (in (0, 1], which suits bf16); each output row is divided by its sum
+        // below: 64 divisions a query instead of a normalising pass over all its keys.
+        let mut inv_sums = [0f32; BLOCK];
+        for (r, inv_sum) in inv_sums.iter_mut().enumerate().take(mt * TILE_ROWS) {
             let panel = &mut s.p[(r / TILE_ROWS) * key_panel..(r / TILE_ROWS + 1) * key_panel];
             if r < rows {
                 let scores = &mut s.scores[r * ldsc..r * ldsc + n];
-                scores.iter_mut().for_each(|x| *x *= scale);
-                simd::softmax(scores);
+                *inv_sum = 1.0 / simd::softmax_numerators(scores, scale);
                 write_panel_row(panel, r % TILE_ROWS, scores);
             } else {
                 zero_panel_row(panel, r % TILE_ROWS);
@@ -1393,9 +1442,10 @@ unsafe fn attention_head(
                 BLOCK,
             );
             let (c0, cols) = (db * BLOCK, (head_dim - db * BLOCK).min(BLOCK));
-            for r in 0..rows {
+            for (r, &inv_sum) in inv_sums.iter().enumerate().take(rows) {
                 let dst = std::slice::from_raw_parts_mut(out.add((m0 + r) * ldo + c0), cols);
-                dst.copy_from_slice(&acc.0[r * BLOCK..r * BLOCK + cols]);
+                let src = &acc.0[r * BLOCK..r * BLOCK + cols];
+                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v * inv_sum);
             }
         }
     }

@@ -16,6 +16,7 @@ mod conv;
 mod elementwise;
 mod gfa;
 mod linear;
+mod mlp;
 mod norm;
 
 pub use attention::{attention, attention_with};
@@ -25,6 +26,7 @@ pub use gfa::{inject_prompt, mix_prompts};
 pub use linear::{
     linear, linear_residual, pointwise_tokens, LinearWeight, PackedWeight, TokenSide,
 };
+pub use mlp::{packed_mlp_residual, packed_norm_linear, Norm};
 pub use norm::{batch_norm_relu, channel_stats, layer_norm, ChannelStats};
 
 use candle_core::{CpuStorage, Device, Layout, Result, Shape, Storage, Tensor};
@@ -93,9 +95,10 @@ impl std::str::FromStr for Kernels {
 pub enum Precision {
     /// f32 throughout (the parity path).
     Fp32,
-    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax), for
-    /// the block linears and attention at inference. Weights are converted and packed once, when the model is
-    /// built; a layer through which a gradient flows runs in f32.
+    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
+    /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
+    /// convolutions (`cpu::nhwc`) at inference. Weights are converted and packed once, when the model is built;
+    /// a layer through which a gradient flows runs in f32.
     Bf16,
 }
 
