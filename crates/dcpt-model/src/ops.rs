@@ -22,6 +22,7 @@ pub struct Linear {
     weight_t: Option<Tensor>,
     packed: Option<PackedWeight>,
     kernels: Kernels,
+    precision: Precision,
 }
 
 impl Linear {
@@ -51,6 +52,7 @@ impl Linear {
             weight_t,
             packed,
             kernels,
+            precision: options.precision,
         })
     }
 
@@ -66,6 +68,8 @@ impl Linear {
         match (&self.packed, &self.weight_t) {
             (Some(p), _) => LinearWeight::Packed(p),
             (None, Some(t)) => LinearWeight::Transposed(t),
+            // A weight that trains, in bf16: packed from its f32 master in every call (mixed precision).
+            (None, None) if self.precision == Precision::Bf16 => LinearWeight::Bf16(&self.weight),
             (None, None) => LinearWeight::Stored(&self.weight),
         }
     }

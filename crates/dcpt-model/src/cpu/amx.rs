@@ -21,6 +21,10 @@ use rayon::prelude::*;
 use crate::cpu::gemm::{gemm as sgemm, Mat, MatMut, Store, Threads};
 use crate::cpu::simd;
 
+// The packers and kernels of bf16 training (transposed operands, attention's backward), in their own file.
+mod train;
+pub use train::attention_backward;
+
 /// Rows of an A or C tile.
 const TILE_ROWS: usize = 16;
 /// bf16 values in a tile row (64 bytes): the K of one `tdpbf16ps` step.

@@ -178,16 +178,22 @@ pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1(AttentionOp { heads, scale })
 }
 
-/// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32) when no gradient
-/// flows; otherwise, and in f32, the differentiable op.
+/// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32); where a gradient
+/// flows, as an op whose backward is on the tiles too ([`super::mixed`]).
 pub fn attention_with(
     qkv: &Tensor,
     heads: usize,
     scale: f32,
     precision: Precision,
 ) -> Result<Tensor> {
-    if precision == Precision::Fp32 || qkv.track_op() {
+    if precision == Precision::Fp32 {
         return attention(qkv, heads, scale);
+    }
+    if qkv.track_op() {
+        HeadLayout::new(qkv.shape(), heads)?;
+        return qkv
+            .contiguous()?
+            .apply_op1(super::mixed::MixedAttentionOp { heads, scale });
     }
     let (b, hl) = HeadLayout::new(qkv.shape(), heads)?;
     let mut out = vec![0f32; b * hl.n * hl.d];

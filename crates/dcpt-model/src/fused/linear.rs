@@ -9,12 +9,15 @@ use crate::cpu::amx::{self, PackedB};
 use crate::cpu::column_sums;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 
-/// A frozen weight converted to bf16 and packed once for the AMX tiles, with the f32 weight it came from (what
-/// runs when a gradient flows through the layer).
+/// A frozen weight converted to bf16 and packed once for the AMX tiles, with the f32 weight it came from.
+/// When a gradient flows through the layer (bf16 training of the prompt stage, where the frozen foundation
+/// passes gradients on to the prompts), dX = dY·W reads the transpose, packed on first use and kept: the
+/// weight is frozen, so it never changes.
 #[derive(Clone)]
 pub struct PackedWeight {
     pub packed: std::sync::Arc<PackedB>,
     pub stored: Tensor,
+    transposed: std::sync::Arc<std::sync::OnceLock<std::sync::Arc<PackedB>>>,
 }
 
 impl std::fmt::Debug for PackedWeight {
@@ -32,7 +35,23 @@ impl PackedWeight {
         Ok(Self {
             packed: std::sync::Arc::new(packed),
             stored: weight.clone(),
+            transposed: Default::default(),
         })
+    }
+
+    /// wᵀ (K × N) packed as the right-hand side of dX = dY·W (made on the first call).
+    pub fn transposed(&self) -> Result<std::sync::Arc<PackedB>> {
+        if let Some(t) = self.transposed.get() {
+            return Ok(t.clone());
+        }
+        let (n, k) = self.stored.dims2()?;
+        let t = with(&self.stored, |w| {
+            PackedB::from_transposed(amx::Backend::AmxBf16, k, n, w, k)
+        })?
+        .map_err(candle_core::Error::wrap)?;
+        // Two threads racing here pack the same values; whichever copy lands first is kept.
+        let t = self.transposed.get_or_init(|| std::sync::Arc::new(t));
+        Ok(t.clone())
     }
 }
 
@@ -46,12 +65,15 @@ pub enum LinearWeight<'a> {
     /// (K, N) = wᵀ contiguous: the GEMM then reads its right-hand side row by row, which for the ViT's
     /// (320 × 3072 · 3072 × 768) `fc2` is 1.8× faster than reading w (N, K) by strides.
     Transposed(&'a Tensor),
+    /// (N, K), a weight that trains, multiplied in bf16 (mixed precision): packed from its current values on
+    /// every call, forward and backward ([`super::mixed`]).
+    Bf16(&'a Tensor),
 }
 
 impl LinearWeight<'_> {
     fn tensor(&self) -> &Tensor {
         match self {
-            LinearWeight::Stored(t) | LinearWeight::Transposed(t) => t,
+            LinearWeight::Stored(t) | LinearWeight::Transposed(t) | LinearWeight::Bf16(t) => t,
             LinearWeight::Packed(p) => &p.stored,
         }
     }
@@ -217,13 +239,21 @@ fn check_linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor) -> Result<usiz
 pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation) -> Result<Tensor> {
     check_linear(xs, weight, bias)?;
     let grad = gradient_flows(&[xs, weight.tensor(), bias]);
-    if let (LinearWeight::Packed(p), false) = (weight, grad) {
-        return packed_linear(xs, p, bias, act, None);
+    // bf16 weights: AMX with a bf16 backward where a gradient flows, the inference GEMM (epilogue fused)
+    // where none does.
+    match (weight, grad) {
+        (LinearWeight::Packed(p), false) => return packed_linear(xs, p, bias, act, None),
+        (LinearWeight::Bf16(w), false) => {
+            return packed_linear(xs, &PackedWeight::new(w)?, bias, act, None)
+        }
+        (LinearWeight::Packed(p), true) => {
+            return activation(super::mixed::linear(xs, &p.stored, bias, Some(p))?, act)
+        }
+        (LinearWeight::Bf16(w), true) => {
+            return activation(super::mixed::linear(xs, w, bias, None)?, act)
+        }
+        _ => {}
     }
-    let weight = match weight {
-        LinearWeight::Packed(p) => LinearWeight::Stored(&p.stored),
-        other => other,
-    };
     let op = LinearOp {
         transposed: weight.transposed(),
         act: if grad { Activation::None } else { act },
@@ -235,6 +265,11 @@ pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation)
     if !grad {
         return Ok(ys);
     }
+    activation(ys, act)
+}
+
+/// `act(ys)` as a differentiable op of its own (the fused epilogues have no backward).
+fn activation(ys: Tensor, act: Activation) -> Result<Tensor> {
     match act {
         Activation::None => Ok(ys),
         Activation::Gelu => super::gelu(&ys),
@@ -263,8 +298,15 @@ pub fn linear_residual(
         let ys = linear(xs, weight, bias, Activation::None)?;
         return super::residual_add(residual, &ys, None);
     }
-    if let LinearWeight::Packed(p) = weight {
-        return packed_linear(xs, p, bias, Activation::None, Some(residual));
+    match weight {
+        LinearWeight::Packed(p) => {
+            return packed_linear(xs, p, bias, Activation::None, Some(residual))
+        }
+        LinearWeight::Bf16(w) => {
+            let p = PackedWeight::new(w)?;
+            return packed_linear(xs, &p, bias, Activation::None, Some(residual));
+        }
+        _ => {}
     }
     let op = LinearOp {
         transposed: weight.transposed(),

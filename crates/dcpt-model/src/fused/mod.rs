@@ -16,6 +16,7 @@ mod conv;
 mod elementwise;
 mod gfa;
 mod linear;
+mod mixed;
 mod norm;
 
 pub use attention::{attention, attention_with};
@@ -94,8 +95,9 @@ pub enum Precision {
     /// f32 throughout (the parity path).
     Fp32,
     /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax), for
-    /// the block linears and attention at inference. Weights are converted and packed once, when the model is
-    /// built; a layer through which a gradient flows runs in f32.
+    /// the block linears and attention. Frozen weights are converted and packed once, when the model is built;
+    /// weights that train are packed from their f32 masters in every call. Where a gradient flows, the
+    /// backward GEMMs (dX, dW, attention's) run in bf16 too ([`mixed`]): mixed-precision training.
     Bf16,
 }
 
