@@ -12,7 +12,7 @@ use candle_nn::{VarBuilder, VarMap};
 use dcpt_model::head::RunningStatsUpdate;
 use dcpt_model::params::{is_trainable, lr_multiplier};
 use dcpt_model::{
-    BatchNormMode, Dcpt, DropPathScales, ForwardOptions, Kernels, ModelConfig, Stage,
+    BatchNormMode, Dcpt, DropPathScales, ForwardOptions, ModelConfig, ModelOptions, Stage,
 };
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -52,15 +52,21 @@ impl TrainBatch {
 
 /// Builds the model of `stage` over `varmap` and lists what the optimiser trains (sorted by name, so the
 /// optimiser's order — and its checkpoint — does not depend on hash order).
+///
+/// `options` is the kernels, or the kernels and precision: in bf16 (mixed precision) the f32 variables stay
+/// the master weights, and the block linears and attention multiply bf16 copies of their inputs, forward and
+/// backward. The frozen foundation of the prompt stage is packed once here; weights that train are packed
+/// from their current values at every step.
 pub fn build_stage_model(
     cfg: &ModelConfig,
     varmap: &VarMap,
     stage: Stage,
     backbone_lr_multiplier: f64,
     device: &Device,
-    kernels: Kernels,
+    options: impl Into<ModelOptions>,
 ) -> Result<(Dcpt, Vec<TrainableParam>)> {
-    kernels.check_device(device)?;
+    let options = options.into();
+    options.check_device(device)?;
     let data = varmap
         .data()
         .lock()
@@ -87,7 +93,7 @@ pub fn build_stage_model(
         )));
     }
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    let model = Dcpt::with_kernels(cfg, kernels, vb)?;
+    let model = Dcpt::with_options(cfg, options, vb)?;
     Ok((model, trainable))
 }
 

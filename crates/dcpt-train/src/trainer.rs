@@ -28,7 +28,9 @@ use dcpt_model::checkpoint::{
     fresh_varmap_model, fresh_varmap_model_seeded, load_into_varmap, save_varmap, MissingKeys,
 };
 use dcpt_model::init::init_backbone_from_mae;
-use dcpt_model::{DcptConfig, Kernels, ModelConfig, Stage};
+use dcpt_model::{
+    DcptConfig, Kernels, ModelConfig, ModelOptions, Precision, PrecisionRequest, Stage,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -83,10 +85,17 @@ pub struct RunInfo {
     pub data: Vec<String>,
     pub init: String,
     pub device: String,
+    /// The number format the run trains in (`resume` keeps it). Runs recorded before it existed are f32.
+    #[serde(default = "fp32")]
+    pub precision: Precision,
     /// What the data loaders and the sampler left out, as [`crate::data::LoaderSource::data_report`] gives it
     /// (updated when the run stops).
     #[serde(default)]
     pub skipped: serde_json::Value,
+}
+
+fn fp32() -> Precision {
+    Precision::Fp32
 }
 
 /// The run folder's lock: an exclusive `flock` on `RUN_DIR/lock`, held while the trainer lives. The kernel drops
@@ -226,15 +235,19 @@ pub struct Trainer {
 impl Trainer {
     /// Starts a new run in `run_dir`. A folder that holds a run with a checkpoint is refused (continue it with
     /// `--resume`); one whose run stopped before its first checkpoint (a failed or killed start) is started again.
+    /// The model runs on `options`: [`Kernels`] (f32), or [`ModelOptions`] with a resolved precision, which
+    /// `run.json` records.
     pub fn create(
         run_dir: &Path,
         config: &DcptConfig,
         train: TrainConfig,
         stage: Stage,
         init: Initialisation,
-        (device, kernels): (Device, Kernels),
+        (device, options): (Device, impl Into<ModelOptions>),
         data: Vec<String>,
     ) -> Result<Self> {
+        let options = options.into();
+        options.check_device(&device)?;
         train.validate().map_err(|message| TrainError::Config {
             origin: "training options".into(),
             message,
@@ -298,6 +311,7 @@ impl Trainer {
             data,
             init: init.describe(),
             device: device_name(&device),
+            precision: options.precision,
             skipped: serde_json::Value::Null,
         };
         write_json(&run_dir.join("run.json"), &info)?;
@@ -318,7 +332,7 @@ impl Trainer {
             config,
             train,
             stage,
-            (device, kernels),
+            (device, options),
             varmap,
             state,
             lock,
@@ -326,13 +340,25 @@ impl Trainer {
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint (or from its start when none was written yet
-    /// and the run has not moved). `epochs` may extend the run.
+    /// and the run has not moved). `epochs` may extend the run. The run keeps the precision `run.json`
+    /// records; a bf16 run cannot continue where bf16 cannot run (no AMX, or `kernels` candle).
     pub fn resume(
         run_dir: &Path,
         (device, kernels): (Device, Kernels),
         epochs: Option<usize>,
     ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
+        let precision = PrecisionRequest::from(info.precision)
+            .resolve_here(kernels)
+            .map_err(|e| {
+                TrainError::Usage(format!(
+                    "{} trains in {} (run.json), which cannot continue here: {e}",
+                    run_dir.display(),
+                    info.precision
+                ))
+            })?;
+        let options = ModelOptions { kernels, precision };
+        options.check_device(&device)?;
         let lock = RunLock::acquire(run_dir)?;
         remove_partial_checkpoints(run_dir)?;
         let config_path = run_dir.join("config.toml");
@@ -381,7 +407,7 @@ impl Trainer {
             config,
             train,
             info.stage,
-            (device, kernels),
+            (device, options),
             varmap,
             state,
             lock,
@@ -400,7 +426,7 @@ impl Trainer {
         config: DcptConfig,
         train: TrainConfig,
         stage: Stage,
-        (device, kernels): (Device, Kernels),
+        (device, options): (Device, ModelOptions),
         varmap: VarMap,
         state: TrainState,
         lock: RunLock,
@@ -411,7 +437,7 @@ impl Trainer {
             stage,
             train.backbone_lr_multiplier,
             &device,
-            kernels,
+            options,
         )?;
         let optimiser = AdamW::new(trainable, train.adamw())?;
         let rate = train.drop_path_rate.unwrap_or(config.model.drop_path_rate);
@@ -486,6 +512,11 @@ impl Trainer {
     /// The kernels the model runs on.
     pub fn kernels(&self) -> Kernels {
         self.actor.model().kernels()
+    }
+
+    /// The number format of the model's block GEMMs (f32, or bf16 mixed precision).
+    pub fn precision(&self) -> Precision {
+        self.actor.model().precision()
     }
 
     pub fn run_dir(&self) -> &Path {

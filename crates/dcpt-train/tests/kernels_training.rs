@@ -1,9 +1,11 @@
 //! A few training steps of each stage on both kernel sets, from the same seeded weights and batch: the
-//! losses agree step after step (the fused ops' hand-written backward against candle's autograd).
+//! losses agree step after step (the fused ops' hand-written backward against candle's autograd). And the
+//! same in bf16 mixed precision against f32, and the precision resolution that keeps training in f32 where AMX
+//! cannot run.
 
 use candle_core::{Device, Tensor};
 use dcpt_model::checkpoint::fresh_varmap_model_seeded;
-use dcpt_model::{DcptConfig, Kernels, Stage};
+use dcpt_model::{DcptConfig, Kernels, ModelOptions, Precision, PrecisionRequest, Stage};
 use dcpt_train::actor::apply_running_stats;
 use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
@@ -24,8 +26,8 @@ fn uniform(shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
-/// Losses of `steps` optimiser steps of `stage` on `kernels`.
-fn losses(stage: Stage, kernels: Kernels, steps: usize) -> Vec<f64> {
+/// Losses of `steps` optimiser steps of `stage` on `options` (kernels, or kernels and precision).
+fn losses(stage: Stage, options: impl Into<ModelOptions>, steps: usize) -> Vec<f64> {
     let device = Device::Cpu;
     let mut cfg = DcptConfig::from_toml_file(std::path::Path::new(TINY))
         .unwrap()
@@ -33,7 +35,7 @@ fn losses(stage: Stage, kernels: Kernels, steps: usize) -> Vec<f64> {
     cfg.prompt.dcp = stage == Stage::Prompt;
     let (varmap, _) = fresh_varmap_model_seeded(&cfg, &device, 11).unwrap();
     let (model, trainable) =
-        build_stage_model(&cfg, &varmap, stage, 0.1, &device, kernels).unwrap();
+        build_stage_model(&cfg, &varmap, stage, 0.1, &device, options).unwrap();
     let actor = Actor::new(model, stage, LossWeights::default());
     let mut optimiser = AdamW::new(trainable, AdamWConfig::default()).unwrap();
     let b = 3;
@@ -73,4 +75,70 @@ fn both_stages_train_alike_on_both_kernel_sets() {
             );
         }
     }
+}
+
+#[test]
+fn both_stages_train_alike_in_bf16_and_fp32() {
+    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+        eprintln!(
+            "both_stages_train_alike_in_bf16_and_fp32: skipped, AMX not available ({reason})"
+        );
+        return;
+    }
+    let bf16 = ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Bf16,
+    };
+    for stage in [Stage::Foundation, Stage::Prompt] {
+        let mixed = losses(stage, bf16, 4);
+        let full = losses(stage, Kernels::Fused, 4);
+        eprintln!("{stage}: bf16 {mixed:?}\n{stage}: fp32 {full:?}");
+        assert!(
+            mixed.windows(2).any(|w| w[0] != w[1]),
+            "{stage}: the bf16 loss never moved"
+        );
+        // The first loss is a forward only: the tiny model's boxes within the forward criterion of issue 14
+        // (2e-3), through L1 (weight 5) and GIoU (weight 2, ~1/0.3 per unit of box) ≲ 2.5e-2 of a loss ~2.5,
+        // so 1e-2 relative. Later steps add the bf16 gradients' effect on the updates: 3e-2.
+        for (step, (a, b)) in mixed.iter().zip(&full).enumerate() {
+            let bound = if step == 0 { 1e-2 } else { 3e-2 };
+            assert!(
+                (a - b).abs() <= bound * b.abs().max(1.0),
+                "{stage} step {step}: loss {a} in bf16, {b} in fp32"
+            );
+        }
+        assert_ne!(mixed, full, "{stage}: bf16 gave f32's losses bit for bit");
+    }
+}
+
+/// The fallback, forced: where AMX cannot run (`resolve` is given the reason), `auto` trains in f32 — exactly
+/// the f32 run — and an explicit bf16 is refused with the reason instead of running anything else.
+#[test]
+fn without_amx_training_falls_back_to_fp32() {
+    let no_amx = Err("forced for this test: no AMX");
+    let auto = PrecisionRequest::Auto
+        .resolve(Kernels::Fused, no_amx)
+        .unwrap();
+    assert_eq!(auto, Precision::Fp32);
+    let options = ModelOptions {
+        kernels: Kernels::Fused,
+        precision: auto,
+    };
+    for stage in [Stage::Foundation, Stage::Prompt] {
+        assert_eq!(
+            losses(stage, options, 2),
+            losses(stage, Kernels::Fused, 2),
+            "{stage}"
+        );
+    }
+    let err = PrecisionRequest::Bf16
+        .resolve(Kernels::Fused, no_amx)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("forced for this test"), "{err}");
+    let err = PrecisionRequest::Bf16
+        .resolve(Kernels::Candle, Ok(()))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--kernels candle"), "{err}");
 }

@@ -413,3 +413,69 @@ fn short_foundation_run_lowers_the_loss() {
         "IoU did not rise: {iou_first:.3} -> {iou_last:.3}"
     );
 }
+
+/// `run.json` records the precision; `resume` keeps it (bit-exactly, as in f32: every AMX output block is
+/// summed by one task in a fixed order) and refuses to continue a bf16 run where bf16 cannot run.
+#[test]
+fn a_run_keeps_its_precision_across_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(false);
+    let init = initial_weights(dir.path(), &cfg);
+    let t = recipe(Stage::Foundation, 3, 1);
+    let amx = dcpt_model::cpu::amx::available();
+    let options = dcpt_model::ModelOptions {
+        kernels: Kernels::Fused,
+        precision: if amx {
+            dcpt_model::Precision::Bf16
+        } else {
+            dcpt_model::Precision::Fp32
+        },
+    };
+    let start = |name: &str| {
+        quiet(
+            Trainer::create(
+                &dir.path().join(name),
+                &cfg,
+                t.clone(),
+                Stage::Foundation,
+                Initialisation::Checkpoint(init.clone()),
+                (Device::Cpu, options),
+                vec![],
+            )
+            .unwrap(),
+        )
+    };
+    let mut straight = start("straight");
+    assert_eq!(straight.precision(), options.precision);
+    straight.run(&mut source(&cfg, &t), None).unwrap();
+    let mut first = start("split");
+    first.run(&mut source(&cfg, &t), Some(1)).unwrap();
+    drop(first);
+    let split = dir.path().join("split");
+    let info = dcpt_train::trainer::read_run_info(&split).unwrap();
+    assert_eq!(info.precision, options.precision);
+
+    let mut resumed = quiet(Trainer::resume(&split, (Device::Cpu, Kernels::Fused), None).unwrap());
+    assert_eq!(resumed.precision(), options.precision);
+    resumed.run(&mut source(&cfg, &t), None).unwrap();
+    let (a, b) = (snapshot(straight.varmap()), snapshot(resumed.varmap()));
+    for (name, bits) in &a {
+        assert_eq!(&b[name], bits, "{name} differs after resume");
+    }
+    drop(resumed);
+
+    // A bf16 run cannot continue on candle's kernels (nor without AMX): refused, naming the run's precision.
+    let run_json = split.join("run.json");
+    let text = std::fs::read_to_string(&run_json).unwrap();
+    let bf16 = text.replace("\"precision\": \"fp32\"", "\"precision\": \"bf16\"");
+    assert!(bf16.contains("\"precision\": \"bf16\""), "{text}");
+    std::fs::write(&run_json, bf16).unwrap();
+    let err = Trainer::resume(&split, (Device::Cpu, Kernels::Candle), None)
+        .err()
+        .expect("a bf16 run resumed on candle kernels")
+        .to_string();
+    assert!(
+        err.contains("bf16") && err.contains("--kernels candle"),
+        "{err}"
+    );
+}

@@ -59,7 +59,7 @@ pub struct TrainArgs {
     #[arg(long)]
     foundation: Option<PathBuf>,
     /// Continue the run in this directory exactly where its last checkpoint left it.
-    #[arg(long, conflicts_with_all = ["stage", "config", "out", "init_from", "from_scratch", "foundation"])]
+    #[arg(long, conflicts_with_all = ["stage", "config", "out", "init_from", "from_scratch", "foundation", "precision"])]
     resume: Option<PathBuf>,
     #[arg(long)]
     epochs: Option<usize>,
@@ -80,6 +80,11 @@ pub struct TrainArgs {
     max_steps: Option<u64>,
     #[command(flatten)]
     compute: super::common::DeviceArgs,
+    /// Number format of the ViT blocks' GEMMs, forward and backward: fp32, bf16 (mixed precision: f32 master
+    /// weights, optimiser state, loss and reductions; bf16 GEMM inputs on AMX tiles with f32 accumulation) or
+    /// auto (bf16 where this CPU has AMX). Recorded in run.json; --resume keeps the run's.
+    #[arg(long, default_value = "fp32", value_parser = super::common::parse_precision)]
+    precision: dcpt_model::PrecisionRequest,
     /// Threads decoding and cropping data (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
@@ -177,13 +182,17 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             // The data is opened before the run folder exists: a bad --data, a zero ratio or unreadable labels
             // leave nothing behind.
             let source = open_data(&a.data, &config, &recipe, workers, &origin)?;
+            let options = dcpt_model::ModelOptions {
+                kernels,
+                precision: a.precision.resolve_here(kernels)?,
+            };
             let trainer = Trainer::create(
                 &out,
                 &config,
                 recipe,
                 stage,
                 init,
-                (device, kernels),
+                (device, options),
                 a.data.clone(),
             )?;
             (trainer, source)
@@ -201,7 +210,11 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
 
     let recipe = trainer.train_config();
     if progress != ProgressMode::Quiet {
-        eprintln!("model on {} kernels", trainer.kernels());
+        eprintln!(
+            "model on {} kernels, {} precision",
+            trainer.kernels(),
+            trainer.precision()
+        );
         eprintln!(
             "{} stage: {} epochs × {} steps of {} pairs ({} × {} accumulated), lr {:.1e}, {} trainable tensors, \
              run dir {}",

@@ -179,6 +179,23 @@ pub struct ModelOptions {
     pub precision: Precision,
 }
 
+impl From<Kernels> for ModelOptions {
+    /// `kernels` in f32.
+    fn from(kernels: Kernels) -> Self {
+        Self::fp32(kernels)
+    }
+}
+
+impl From<Precision> for PrecisionRequest {
+    /// The request that resolves to `precision` where it can run (and fails where bf16 cannot).
+    fn from(precision: Precision) -> Self {
+        match precision {
+            Precision::Fp32 => PrecisionRequest::Fp32,
+            Precision::Bf16 => PrecisionRequest::Bf16,
+        }
+    }
+}
+
 impl ModelOptions {
     /// `kernels` in f32.
     pub fn fp32(kernels: Kernels) -> Self {
