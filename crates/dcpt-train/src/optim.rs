@@ -57,6 +57,75 @@ struct Slot {
 
 const FORMAT: &str = "dcpt-adamw-1";
 
+/// The per-step constants of one parameter's AdamW update.
+#[derive(Debug, Clone, Copy)]
+struct UpdateConstants {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// 1 − lr·wd.
+    decay: f64,
+    /// 1 / √(1 − β2^t).
+    inv_bias_correction2_sqrt: f64,
+    /// lr / (1 − β1^t).
+    step_size: f64,
+}
+
+/// The AdamW update of one parameter in candle's ops (any device and float type).
+fn composed_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()> {
+    let param = slot.var.as_tensor().detach().affine(k.decay, 0.0)?;
+    slot.exp_avg = (slot.exp_avg.affine(k.beta1, 0.0)? + grad.affine(1.0 - k.beta1, 0.0)?)?;
+    slot.exp_avg_sq =
+        (slot.exp_avg_sq.affine(k.beta2, 0.0)? + grad.sqr()?.affine(1.0 - k.beta2, 0.0)?)?;
+    let denom = slot
+        .exp_avg_sq
+        .sqrt()?
+        .affine(k.inv_bias_correction2_sqrt, k.eps)?;
+    let update = slot.exp_avg.div(&denom)?.affine(k.step_size, 0.0)?;
+    slot.var.set(&(param - update)?)?;
+    Ok(())
+}
+
+/// The AdamW update of one f32 CPU parameter in one pass, with the composed form's operations in its order
+/// and in f32 (candle's `affine(mul, add)` is `x·mul + add` with both cast to f32), so that both give the
+/// same bits.
+fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()> {
+    use rayon::prelude::*;
+    let shape = slot.var.shape().clone();
+    let device = slot.var.device().clone();
+    let values = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+    let mut p = values(slot.var.as_tensor())?;
+    let g = values(grad)?;
+    let mut m = values(&slot.exp_avg)?;
+    let mut v = values(&slot.exp_avg_sq)?;
+    let f = |x: f64| x as f32;
+    let (b1, one_b1, b2, one_b2) = (f(k.beta1), f(1.0 - k.beta1), f(k.beta2), f(1.0 - k.beta2));
+    let (decay, inv_bc2, eps, step) = (
+        f(k.decay),
+        f(k.inv_bias_correction2_sqrt),
+        f(k.eps),
+        f(k.step_size),
+    );
+    const CHUNK: usize = 1 << 14;
+    p.par_chunks_mut(CHUNK)
+        .zip(m.par_chunks_mut(CHUNK))
+        .zip(v.par_chunks_mut(CHUNK))
+        .zip(g.par_chunks(CHUNK))
+        .for_each(|(((p, m), v), g)| {
+            for i in 0..p.len() {
+                let param = p[i] * decay + 0.0;
+                m[i] = (m[i] * b1 + 0.0) + (g[i] * one_b1 + 0.0);
+                v[i] = (v[i] * b2 + 0.0) + ((g[i] * g[i]) * one_b2 + 0.0);
+                let denom = v[i].sqrt() * inv_bc2 + eps;
+                p[i] = param - ((m[i] / denom) * step + 0.0);
+            }
+        });
+    slot.exp_avg = Tensor::from_vec(m, shape.clone(), &device)?;
+    slot.exp_avg_sq = Tensor::from_vec(v, shape.clone(), &device)?;
+    slot.var.set(&Tensor::from_vec(p, shape, &device)?)?;
+    Ok(())
+}
+
 /// Decoupled-weight-decay Adam (`torch.optim.AdamW`, non-amsgrad): per parameter with gradient `g` and
 /// `lr = base_lr · multiplier`: `p ← p·(1 − lr·wd)`, `m ← β1·m + (1−β1)·g`, `v ← β2·v + (1−β2)·g²`,
 /// `p ← p − lr/(1−β1^t) · m / (√v/√(1−β2^t) + ε)`.
@@ -155,23 +224,21 @@ impl AdamW {
             let bias_correction1 = 1.0 - beta1.powi(slot.step as i32);
             let bias_correction2_sqrt = (1.0 - beta2.powi(slot.step as i32)).sqrt();
 
-            let param = slot
-                .var
-                .as_tensor()
-                .detach()
-                .affine(1.0 - lr * weight_decay, 0.0)?;
-            slot.exp_avg = (slot.exp_avg.affine(beta1, 0.0)? + grad.affine(1.0 - beta1, 0.0)?)?;
-            slot.exp_avg_sq =
-                (slot.exp_avg_sq.affine(beta2, 0.0)? + grad.sqr()?.affine(1.0 - beta2, 0.0)?)?;
-            let denom = slot
-                .exp_avg_sq
-                .sqrt()?
-                .affine(1.0 / bias_correction2_sqrt, eps)?;
-            let update = slot
-                .exp_avg
-                .div(&denom)?
-                .affine(lr / bias_correction1, 0.0)?;
-            slot.var.set(&(param - update)?)?;
+            let k = UpdateConstants {
+                beta1,
+                beta2,
+                eps,
+                decay: 1.0 - lr * weight_decay,
+                inv_bias_correction2_sqrt: 1.0 / bias_correction2_sqrt,
+                step_size: lr / bias_correction1,
+            };
+            // One fused pass over f32 CPU values; the composed form (the reference, and what CUDA runs)
+            // allocates a tensor per operation, which for the foundation's 94M parameters was ~1 s a step.
+            if slot.var.device().is_cpu() && slot.var.dtype() == DType::F32 {
+                fused_update(slot, &grad, k)?;
+            } else {
+                composed_update(slot, &grad, k)?;
+            }
         }
         Ok(())
     }
@@ -350,6 +417,67 @@ mod tests {
             p -= lr / (1.0 - c.beta1.powi(t)) * m / denom;
         }
         p
+    }
+
+    /// The fused CPU update gives the composed form's bits, over several steps (moments and bias corrections
+    /// included), on values that exercise rounding (random magnitudes, zeros, negative zeros).
+    #[test]
+    fn fused_update_matches_the_composed_form_bit_for_bit() {
+        let n = 40_000; // more than one parallel chunk
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 10f32.powi((state % 7) as i32 - 3)
+        };
+        let mut p0: Vec<f32> = (0..n).map(|_| next()).collect();
+        p0[0] = 0.0;
+        p0[1] = -0.0;
+        let make = |values: &[f32]| {
+            let t = Tensor::from_vec(values.to_vec(), (200, n / 200), &Device::Cpu).unwrap();
+            Slot {
+                name: "w".into(),
+                var: Var::from_tensor(&t).unwrap(),
+                lr_multiplier: 1.0,
+                exp_avg: t.zeros_like().unwrap(),
+                exp_avg_sq: t.zeros_like().unwrap(),
+                step: 0,
+            }
+        };
+        let (mut fused, mut composed) = (make(&p0), make(&p0));
+        for t in 1..=3 {
+            let mut g: Vec<f32> = (0..n).map(|_| next()).collect();
+            g[2] = 0.0;
+            let g = Tensor::from_vec(g, (200, n / 200), &Device::Cpu).unwrap();
+            let (b1, b2): (f64, f64) = (0.9, 0.999);
+            let k = UpdateConstants {
+                beta1: b1,
+                beta2: b2,
+                eps: 1e-8,
+                decay: 1.0 - 4e-4 * 1e-4,
+                inv_bias_correction2_sqrt: 1.0 / (1.0 - b2.powi(t)).sqrt(),
+                step_size: 4e-4 / (1.0 - b1.powi(t)),
+            };
+            fused_update(&mut fused, &g, k).unwrap();
+            composed_update(&mut composed, &g, k).unwrap();
+        }
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f32::to_bits)
+                .collect()
+        };
+        assert_eq!(bits(fused.var.as_tensor()), bits(composed.var.as_tensor()));
+        assert_eq!(bits(&fused.exp_avg), bits(&composed.exp_avg));
+        assert_eq!(bits(&fused.exp_avg_sq), bits(&composed.exp_avg_sq));
+        assert_ne!(
+            bits(fused.var.as_tensor()),
+            bits(&Tensor::new(p0.as_slice(), &Device::Cpu).unwrap())
+        );
     }
 
     #[test]

@@ -23,7 +23,7 @@ use crate::cpu::simd;
 
 // The packers and kernels of bf16 training (transposed operands, attention's backward), in their own file.
 mod train;
-pub use train::attention_backward;
+pub use train::{attention_backward, attention_train};
 
 /// Rows of an A or C tile.
 const TILE_ROWS: usize = 16;

@@ -193,7 +193,7 @@ pub fn attention_with(
         HeadLayout::new(qkv.shape(), heads)?;
         return qkv
             .contiguous()?
-            .apply_op1(super::mixed::MixedAttentionOp { heads, scale });
+            .apply_op1(super::mixed::MixedAttentionOp::new(heads, scale));
     }
     let (b, hl) = HeadLayout::new(qkv.shape(), heads)?;
     let mut out = vec![0f32; b * hl.n * hl.d];

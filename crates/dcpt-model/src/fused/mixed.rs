@@ -128,10 +128,23 @@ pub(super) fn linear(
     )
 }
 
-/// Attention in bf16 with a backward: [`amx::attention`] forward, [`amx::attention_backward`] backward.
+/// Attention in bf16 with a backward: [`amx::attention_train`] forward, [`amx::attention_backward`] backward.
 pub(super) struct MixedAttentionOp {
-    pub(super) heads: usize,
-    pub(super) scale: f32,
+    heads: usize,
+    scale: f32,
+    /// The forward's softmax probabilities, for the backward (candle keeps the op until the graph is dropped;
+    /// a second backward over the same graph reads them again).
+    probs: std::sync::Mutex<Vec<f32>>,
+}
+
+impl MixedAttentionOp {
+    pub(super) fn new(heads: usize, scale: f32) -> Self {
+        Self {
+            heads,
+            scale,
+            probs: Default::default(),
+        }
+    }
 }
 
 impl MixedAttentionOp {
@@ -158,8 +171,22 @@ impl CustomOp1 for MixedAttentionOp {
         let src = slice(s, l)?;
         let (b, n, d) = self.dims(l.shape())?;
         let mut out = vec![0f32; b * n * d];
-        amx::attention(b, n, self.heads, d / self.heads, self.scale, src, &mut out)
-            .map_err(amx_err)?;
+        let mut probs = vec![0f32; b * self.heads * n * n];
+        amx::attention_train(
+            b,
+            n,
+            self.heads,
+            d / self.heads,
+            self.scale,
+            src,
+            &mut out,
+            &mut probs,
+        )
+        .map_err(amx_err)?;
+        *self
+            .probs
+            .lock()
+            .map_err(|_| candle_core::Error::msg("attention: poisoned lock"))? = probs;
         Ok((CpuStorage::F32(out), Shape::from((b, n, d))))
     }
 
@@ -168,6 +195,10 @@ impl CustomOp1 for MixedAttentionOp {
             return Ok(None);
         }
         let (b, n, d) = self.dims(qkv.shape())?;
+        let probs = self
+            .probs
+            .lock()
+            .map_err(|_| candle_core::Error::msg("attention: poisoned lock"))?;
         let dqkv = with(grad, |g| {
             with(qkv, |src| {
                 let mut dqkv = vec![0f32; src.len()];
@@ -176,8 +207,9 @@ impl CustomOp1 for MixedAttentionOp {
                     n,
                     self.heads,
                     d / self.heads,
-                    self.scale,
                     src,
+                    &probs,
+                    self.scale,
                     g,
                     &mut dqkv,
                 )

@@ -154,59 +154,51 @@ impl PackedA {
     }
 }
 
-/// The gradient of [`super::attention`] (the same bf16 recipe: q, k, v, probabilities and gradients rounded
-/// to bf16 as GEMM inputs; scores, softmax, its backward and every accumulation in f32). `qkv` as the forward
-/// read it, `grad` (batch·tokens × heads·head_dim) the gradient of its output; writes `dqkv` in `qkv`'s
-/// layout. Per (sample, head), on one thread each:
-///
-/// * p = softmax(scale·q·kᵀ), recomputed (the forward keeps nothing);
-/// * dv = pᵀ·dO, dp = dO·vᵀ, ds = p ⊙ (dp − rowsum(dp ⊙ p));
-/// * dq = scale·ds·k, dk = scale·dsᵀ·q.
+/// The forward of attention for training: [`super::attention`]'s recipe (q, k, probabilities and v rounded to
+/// bf16 as GEMM inputs; scores and softmax in f32), which also keeps the probabilities, in f32, for
+/// [`attention_backward`]: `probs` holds `batch·heads` blocks of tokens × tokens, (sample, head) in order.
+/// Keeping them spares the backward the scores GEMM and the softmax's exponentials.
 #[allow(clippy::too_many_arguments)]
-pub fn attention_backward(
+pub fn attention_train(
     batch: usize,
     tokens: usize,
     heads: usize,
     head_dim: usize,
     scale: f32,
     qkv: &[f32],
-    grad: &[f32],
-    dqkv: &mut [f32],
+    out: &mut [f32],
+    probs: &mut [f32],
 ) -> Result<()> {
     Backend::AmxBf16.check()?;
     let d = heads * head_dim;
-    let rows = batch * tokens;
-    if qkv.len() != rows * 3 * d || dqkv.len() != rows * 3 * d || grad.len() != rows * d {
+    let (rows, n) = (batch * tokens, tokens);
+    if qkv.len() != rows * 3 * d || out.len() != rows * d || probs.len() != batch * heads * n * n {
         return Err(shape_error(format!(
-            "attention backward: {batch} × {tokens} tokens of {heads} heads × {head_dim} need qkv and dqkv of \
-             {} and grad of {} values, got {}, {} and {}",
+            "attention (training): {batch} × {tokens} tokens of {heads} heads × {head_dim} need qkv of {}, out \
+             of {} and probabilities of {} values, got {}, {} and {}",
             rows * 3 * d,
             rows * d,
+            batch * heads * n * n,
             qkv.len(),
-            dqkv.len(),
-            grad.len()
+            out.len(),
+            probs.len()
         )));
     }
     if rows == 0 || d == 0 {
         return Ok(());
     }
-    let n = tokens;
     let bf16 = Backend::AmxBf16;
-    let out = Shared(dqkv.as_mut_ptr());
-    (0..batch * heads).into_par_iter().try_for_each_init(
-        || {
-            (
-                vec![0f32; n * n],
-                vec![0f32; n * n],
-                vec![0f32; n * head_dim],
-            )
-        },
-        |(p, dp, part), task| -> Result<()> {
+    let out = Shared(out.as_mut_ptr());
+    probs.par_chunks_mut(n * n).enumerate().try_for_each_init(
+        || vec![0f32; n * head_dim],
+        |part, (task, p)| -> Result<()> {
             let (b, h) = (task / heads, task % heads);
             let src = &qkv[b * n * 3 * d..(b + 1) * n * 3 * d];
-            let go = &grad[b * n * d + h * head_dim..(b + 1) * n * d];
-            let [qc, kc, vc] = [h * head_dim, d + h * head_dim, 2 * d + h * head_dim];
-            let (q, k, v) = (&src[qc..], &src[kc..], &src[vc..]);
+            let (q, k, v) = (
+                &src[h * head_dim..],
+                &src[d + h * head_dim..],
+                &src[2 * d + h * head_dim..],
+            );
             // p = softmax(scale·q·kᵀ): A = q (n × hd), B = k (n keys × hd) by rows.
             let qa = PackedA::from_rows(bf16, n, head_dim, q, 3 * d)?;
             let kb = PackedB::from_rows(bf16, n, head_dim, k, 3 * d)?;
@@ -215,21 +207,99 @@ pub fn attention_backward(
                 row.iter_mut().for_each(|x| *x *= scale);
                 super::simd::softmax(row);
             }
-            // Each task owns its head's columns of its sample's rows; results go through `part`.
-            let store = |column: usize, part: &[f32]| {
-                for (i, r) in part.chunks_exact(head_dim).enumerate() {
-                    // SAFETY: row i of this sample, columns column..column + head_dim: this task's only.
-                    unsafe {
-                        let dst = out.get().add((b * n + i) * 3 * d + column);
-                        std::ptr::copy_nonoverlapping(r.as_ptr(), dst, head_dim);
+            // out = p·v: B (hd × n keys) given by its transpose v.
+            let pa = PackedA::from_rows(bf16, n, n, p, n)?;
+            let vb = PackedB::from_transposed(bf16, head_dim, n, v, 3 * d)?;
+            super::gemm_packed(&pa, &vb, part, head_dim, Epilogue::None)?;
+            for (i, r) in part.chunks_exact(head_dim).enumerate() {
+                // SAFETY: row i of this sample, this head's columns: written by this task only.
+                unsafe {
+                    let dst = out.get().add((b * n + i) * d + h * head_dim);
+                    std::ptr::copy_nonoverlapping(r.as_ptr(), dst, head_dim);
+                }
+            }
+            Ok(())
+        },
+    )
+}
+
+/// The gradient of [`attention_train`] (the same bf16 recipe: probabilities, q, k, v and gradients rounded
+/// to bf16 as GEMM inputs; the softmax's backward and every accumulation in f32). `qkv` and `probs` as the
+/// forward read and wrote them, `grad` (batch·tokens × heads·head_dim) the gradient of its output; writes
+/// `dqkv` in `qkv`'s layout. Per (sample, head), on one thread each:
+///
+/// * dvᵀ = dOᵀ·p, dp = dO·vᵀ, ds = scale · p ⊙ (dp − rowsum(dp ⊙ p));
+/// * dq = ds·k, dkᵀ = qᵀ·ds.
+///
+/// dv and dk are computed transposed so that the tokens × tokens operands (p, ds) are packed as the right-hand
+/// side from their rows, the packer's fast direction; the (head_dim × tokens) results are small to transpose.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    batch: usize,
+    tokens: usize,
+    heads: usize,
+    head_dim: usize,
+    qkv: &[f32],
+    probs: &[f32],
+    scale: f32,
+    grad: &[f32],
+    dqkv: &mut [f32],
+) -> Result<()> {
+    Backend::AmxBf16.check()?;
+    let d = heads * head_dim;
+    let (rows, n) = (batch * tokens, tokens);
+    if qkv.len() != rows * 3 * d
+        || dqkv.len() != rows * 3 * d
+        || grad.len() != rows * d
+        || probs.len() != batch * heads * n * n
+    {
+        return Err(shape_error(format!(
+            "attention backward: {batch} × {tokens} tokens of {heads} heads × {head_dim} need qkv and dqkv of \
+             {}, grad of {} and probabilities of {} values, got {}, {}, {} and {}",
+            rows * 3 * d,
+            rows * d,
+            batch * heads * n * n,
+            qkv.len(),
+            dqkv.len(),
+            grad.len(),
+            probs.len()
+        )));
+    }
+    if rows == 0 || d == 0 {
+        return Ok(());
+    }
+    let bf16 = Backend::AmxBf16;
+    let out = Shared(dqkv.as_mut_ptr());
+    (0..batch * heads).into_par_iter().try_for_each_init(
+        || (vec![0f32; n * n], vec![0f32; n * head_dim]),
+        |(dp, part), task| -> Result<()> {
+            let (b, h) = (task / heads, task % heads);
+            let p = &probs[task * n * n..(task + 1) * n * n];
+            let src = &qkv[b * n * 3 * d..(b + 1) * n * 3 * d];
+            let go = &grad[b * n * d + h * head_dim..(b + 1) * n * d];
+            let [qc, kc, vc] = [h * head_dim, d + h * head_dim, 2 * d + h * head_dim];
+            let (q, k, v) = (&src[qc..], &src[kc..], &src[vc..]);
+            // Row i of this sample, columns column..column + head_dim: written by this task only.
+            let row_out = |i: usize, column: usize| unsafe {
+                std::slice::from_raw_parts_mut(
+                    out.get().add((b * n + i) * 3 * d + column),
+                    head_dim,
+                )
+            };
+            // (hd × n) results, transposed into the sample's rows.
+            let store_t = |column: usize, part_t: &[f32]| {
+                for i in 0..n {
+                    let dst = row_out(i, column);
+                    for (c, x) in dst.iter_mut().enumerate() {
+                        *x = part_t[c * n + i];
                     }
                 }
             };
-            // dv (n × hd) = pᵀ · dO: A = pᵀ from p, B (hd × n keys) given by its transpose dO.
-            let pa = PackedA::from_transposed(bf16, n, n, p, n)?;
-            let gob = PackedB::from_transposed(bf16, head_dim, n, go, d)?;
-            super::gemm_packed(&pa, &gob, part, head_dim, Epilogue::None)?;
-            store(vc, part);
+            // dvᵀ (hd × n) = dOᵀ · p: A = dOᵀ from dO, B (n × n keys) with B[j][i] = p[i][j]: p's transpose.
+            let got = PackedA::from_transposed(bf16, head_dim, n, go, d)?;
+            let pb = PackedB::from_transposed(bf16, n, n, p, n)?;
+            super::gemm_packed(&got, &pb, part, n, Epilogue::None)?;
+            store_t(vc, part);
             // dp (n × n) = dO · vᵀ: A = dO by rows, B = v (n keys × hd) by rows.
             let goa = PackedA::from_rows(bf16, n, head_dim, go, d)?;
             let vb = PackedB::from_rows(bf16, n, head_dim, v, 3 * d)?;
@@ -245,12 +315,14 @@ pub fn attention_backward(
             let dsa = PackedA::from_rows(bf16, n, n, dp, n)?;
             let kt = PackedB::from_transposed(bf16, head_dim, n, k, 3 * d)?;
             super::gemm_packed(&dsa, &kt, part, head_dim, Epilogue::None)?;
-            store(qc, part);
-            // dk (n × hd) = dsᵀ · q.
-            let dsta = PackedA::from_transposed(bf16, n, n, dp, n)?;
-            let qt = PackedB::from_transposed(bf16, head_dim, n, q, 3 * d)?;
-            super::gemm_packed(&dsta, &qt, part, head_dim, Epilogue::None)?;
-            store(kc, part);
+            for (i, r) in part.chunks_exact(head_dim).enumerate() {
+                row_out(i, qc).copy_from_slice(r);
+            }
+            // dkᵀ (hd × n) = qᵀ · ds: A = qᵀ from q, B (n × n) with B[j][i] = ds[i][j]: ds's transpose.
+            let qta = PackedA::from_transposed(bf16, head_dim, n, q, 3 * d)?;
+            let dsb = PackedB::from_transposed(bf16, n, n, dp, n)?;
+            super::gemm_packed(&qta, &dsb, part, n, Epilogue::None)?;
+            store_t(kc, part);
             Ok(())
         },
     )
