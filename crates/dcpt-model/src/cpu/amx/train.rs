@@ -16,6 +16,8 @@ use super::{
     Epilogue, PackedA, PackedB, Result, Rows, Shared, Weights, TILE_COLS, TILE_K, TILE_LEN,
     TILE_ROWS,
 };
+#[cfg(target_arch = "x86_64")]
+use super::{has_avx512_bf16, lane_mask};
 
 /// Below this many values a pack runs on the calling thread (waking the pool costs more).
 const PARALLEL_PACK_MIN: usize = 1 << 16;
@@ -25,19 +27,11 @@ impl PackedB {
     pub fn from_rows(backend: Backend, n: usize, k: usize, w: &[f32], ld: usize) -> Result<Self> {
         backend.check()?;
         check_matrix("PackedB: rows", w.len(), n, k, ld)?;
-        let weights = match backend {
+        match backend {
             Backend::AmxBf16 => {
-                let panel = k.div_ceil(TILE_K) * TILE_LEN;
-                let mut data = vec![0u16; n.div_ceil(TILE_COLS) * panel];
-                let fill = |(nt, panel): (usize, &mut [u16])| {
-                    pack_vnni_rows(panel, nt, n, k, |j| &w[j * ld..j * ld + k])
-                };
-                if n * k >= PARALLEL_PACK_MIN {
-                    data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                } else {
-                    data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                }
-                Weights::Tiles(data)
+                let mut b = Self::empty_tiles();
+                b.repack_rows(n, k, w, ld)?;
+                Ok(b)
             }
             Backend::Fp32 => {
                 let mut wt = vec![0f32; n * k];
@@ -46,10 +40,66 @@ impl PackedB {
                         wt[p * n + j] = v;
                     }
                 }
-                Weights::Fp32(wt)
+                Ok(Self {
+                    n,
+                    k,
+                    weights: Weights::Fp32(wt),
+                })
             }
+        }
+    }
+
+    /// An empty AMX operand, for scratch buffers that [`PackedB::repack_rows`] and
+    /// [`PackedB::repack_transposed`] fill (only made where AMX runs).
+    fn empty_tiles() -> Self {
+        Self {
+            n: 0,
+            k: 0,
+            weights: Weights::Tiles(Vec::new()),
+        }
+    }
+
+    /// The tile buffer resized for N × K (every element is rewritten by the packers, padding included).
+    fn tiles_for(&mut self, n: usize, k: usize) -> Result<&mut Vec<u16>> {
+        let Weights::Tiles(data) = &mut self.weights else {
+            return Err(shape_error(
+                "PackedB: repacking in place is for AMX operands".into(),
+            ));
         };
-        Ok(Self { n, k, weights })
+        data.resize(n.div_ceil(TILE_COLS) * k.div_ceil(TILE_K) * TILE_LEN, 0);
+        self.n = n;
+        self.k = k;
+        Ok(data)
+    }
+
+    /// [`PackedB::from_rows`] into this AMX operand's allocation (a fresh one per GEMM costs page faults).
+    pub fn repack_rows(&mut self, n: usize, k: usize, w: &[f32], ld: usize) -> Result<()> {
+        check_matrix("PackedB: rows", w.len(), n, k, ld)?;
+        let panel = k.div_ceil(TILE_K) * TILE_LEN;
+        let data = self.tiles_for(n, k)?;
+        let fill = |(nt, panel): (usize, &mut [u16])| {
+            pack_vnni_rows(panel, nt, n, k, |j| &w[j * ld..j * ld + k])
+        };
+        if n * k >= PARALLEL_PACK_MIN {
+            data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        } else {
+            data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        }
+        Ok(())
+    }
+
+    /// [`PackedB::from_transposed`] into this AMX operand's allocation.
+    pub fn repack_transposed(&mut self, n: usize, k: usize, bt: &[f32], ld: usize) -> Result<()> {
+        check_matrix("PackedB: transposed", bt.len(), k, n, ld)?;
+        let panel = k.div_ceil(TILE_K) * TILE_LEN;
+        let data = self.tiles_for(n, k)?;
+        let fill = |(nt, panel): (usize, &mut [u16])| pack_columns(panel, nt, n, k, bt, ld);
+        if n * k >= PARALLEL_PACK_MIN {
+            data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        } else {
+            data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        }
+        Ok(())
     }
 
     /// B (N × K) given by its transpose: column `p` of B (the N outputs' values of input `p`) is the row
@@ -64,29 +114,24 @@ impl PackedB {
     ) -> Result<Self> {
         backend.check()?;
         check_matrix("PackedB: transposed", bt.len(), k, n, ld)?;
-        let weights = match backend {
+        match backend {
             Backend::AmxBf16 => {
-                let panel = k.div_ceil(TILE_K) * TILE_LEN;
-                let mut data = vec![0u16; n.div_ceil(TILE_COLS) * panel];
-                let fill = |(nt, panel): (usize, &mut [u16])| {
-                    pack_vnni_columns(panel, nt, n, k, |p| &bt[p * ld..p * ld + n])
-                };
-                if n * k >= PARALLEL_PACK_MIN {
-                    data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                } else {
-                    data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                }
-                Weights::Tiles(data)
+                let mut b = Self::empty_tiles();
+                b.repack_transposed(n, k, bt, ld)?;
+                Ok(b)
             }
             Backend::Fp32 => {
                 let mut wt = vec![0f32; n * k];
                 for (p, row) in wt.chunks_exact_mut(n.max(1)).enumerate().take(k) {
                     row.copy_from_slice(&bt[p * ld..p * ld + n]);
                 }
-                Weights::Fp32(wt)
+                Ok(Self {
+                    n,
+                    k,
+                    weights: Weights::Fp32(wt),
+                })
             }
-        };
-        Ok(Self { n, k, weights })
+        }
     }
 }
 
@@ -109,36 +154,11 @@ impl PackedA {
     ) -> Result<Self> {
         backend.check()?;
         check_matrix("PackedA: transposed", at.len(), k, m, ld)?;
-        let rows = match backend {
+        match backend {
             Backend::AmxBf16 => {
-                let panel = k.div_ceil(TILE_K) * TILE_LEN;
-                let mut data = vec![0u16; m.div_ceil(TILE_ROWS) * panel];
-                let fill = |(block, panel): (usize, &mut [u16])| {
-                    let (i0, rows) = (block * TILE_ROWS, TILE_ROWS.min(m - block * TILE_ROWS));
-                    let source = |p: usize| {
-                        if p < k {
-                            &at[p * ld + i0..p * ld + i0 + rows]
-                        } else {
-                            &[][..]
-                        }
-                    };
-                    let mut pairs = [0u16; 2 * TILE_ROWS];
-                    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
-                        for pair in 0..TILE_K / 2 {
-                            let p = kt * TILE_K + 2 * pair;
-                            interleave_bf16(source(p), source(p + 1), &mut pairs);
-                            for (r, two) in pairs.chunks_exact(2).enumerate() {
-                                tile[r * TILE_K + 2 * pair..][..2].copy_from_slice(two);
-                            }
-                        }
-                    }
-                };
-                if m * k >= PARALLEL_PACK_MIN {
-                    data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                } else {
-                    data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
-                }
-                Rows::Tiles(data)
+                let mut a = Self::empty_tiles();
+                a.repack_transposed(m, k, at, ld)?;
+                Ok(a)
             }
             Backend::Fp32 => {
                 let mut a = vec![0f32; m * k];
@@ -147,10 +167,164 @@ impl PackedA {
                         a[i * k + p] = v;
                     }
                 }
-                Rows::Fp32(a)
+                Ok(Self {
+                    m,
+                    k,
+                    rows: Rows::Fp32(a),
+                })
             }
+        }
+    }
+
+    /// [`PackedA::from_transposed`] into this AMX operand's allocation.
+    pub fn repack_transposed(&mut self, m: usize, k: usize, at: &[f32], ld: usize) -> Result<()> {
+        check_matrix("PackedA: transposed", at.len(), k, m, ld)?;
+        let Rows::Tiles(data) = &mut self.rows else {
+            return Err(shape_error(
+                "PackedA: repacking a transpose in place is for AMX operands".into(),
+            ));
         };
-        Ok(Self { m, k, rows })
+        let panel = k.div_ceil(TILE_K) * TILE_LEN;
+        data.resize(m.div_ceil(TILE_ROWS) * panel, 0);
+        self.m = m;
+        self.k = k;
+        let fill =
+            |(block, panel): (usize, &mut [u16])| pack_transposed_rows(panel, block, m, k, at, ld);
+        if m * k >= PARALLEL_PACK_MIN {
+            data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        } else {
+            data.chunks_mut(panel.max(1)).enumerate().for_each(fill);
+        }
+        Ok(())
+    }
+}
+
+/// `dst[2j + t]` ← word `j` of row `t` of a pair: the VNNI interleave of [`interleave_bf16`].
+#[cfg(target_arch = "x86_64")]
+static INTERLEAVE: [i16; 32] = {
+    let mut index = [0i16; 32];
+    let mut j = 0;
+    while j < 16 {
+        index[2 * j] = j as i16;
+        index[2 * j + 1] = 16 + j as i16;
+        j += 1;
+    }
+    index
+};
+
+/// Column tile `nt` of B (N × K) whose column `p` is `bt[p·ld..p·ld + N]`: [`pack_vnni_columns`] with the
+/// source read directly, in one vectorised loop where the CPU has AVX-512 BF16.
+fn pack_columns(panel: &mut [u16], nt: usize, n: usize, k: usize, bt: &[f32], ld: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512_bf16() {
+        // SAFETY: the CPU has the features; `bt` holds k rows of n values at stride ld (checked by the caller),
+        // and the panel holds ⌈k/32⌉ tiles.
+        return unsafe { pack_columns_avx512(panel, nt, n, k, bt, ld) };
+    }
+    pack_vnni_columns(panel, nt, n, k, |p| &bt[p * ld..p * ld + n])
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn pack_columns_avx512(
+    panel: &mut [u16],
+    nt: usize,
+    n: usize,
+    k: usize,
+    bt: &[f32],
+    ld: usize,
+) {
+    use std::arch::x86_64::*;
+    let j0 = nt * TILE_COLS;
+    let mask = lane_mask(TILE_COLS.min(n - j0));
+    let index = _mm512_loadu_si512(INTERLEAVE.as_ptr().cast());
+    let load = |p: usize| {
+        if p < k {
+            _mm512_maskz_loadu_ps(mask, bt.as_ptr().add(p * ld + j0))
+        } else {
+            _mm512_setzero_ps()
+        }
+    };
+    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+        for pair in 0..TILE_K / 2 {
+            let p = kt * TILE_K + 2 * pair;
+            let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(load(p + 1), load(p)));
+            _mm512_storeu_si512(
+                tile.as_mut_ptr().add(pair * TILE_K).cast(),
+                _mm512_permutexvar_epi16(index, both),
+            );
+        }
+    }
+}
+
+/// Row block `block` (16 rows) of A (M × K) with `A[i][p] = at[p·ld + i]`: each pair of source rows is
+/// converted and interleaved once, and its 16 (k, k+1) pairs go to the 16 tile rows.
+fn pack_transposed_rows(
+    panel: &mut [u16],
+    block: usize,
+    m: usize,
+    k: usize,
+    at: &[f32],
+    ld: usize,
+) {
+    let (i0, rows) = (block * TILE_ROWS, TILE_ROWS.min(m - block * TILE_ROWS));
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512_bf16() {
+        // SAFETY: as in `pack_columns`, with the roles of rows and columns exchanged.
+        return unsafe { pack_transposed_rows_avx512(panel, i0, rows, k, at, ld) };
+    }
+    let source = |p: usize| {
+        if p < k {
+            &at[p * ld + i0..p * ld + i0 + rows]
+        } else {
+            &[][..]
+        }
+    };
+    let mut pairs = [0u16; 2 * TILE_ROWS];
+    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+        for pair in 0..TILE_K / 2 {
+            let p = kt * TILE_K + 2 * pair;
+            interleave_bf16(source(p), source(p + 1), &mut pairs);
+            for (r, two) in pairs.chunks_exact(2).enumerate() {
+                tile[r * TILE_K + 2 * pair..][..2].copy_from_slice(two);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn pack_transposed_rows_avx512(
+    panel: &mut [u16],
+    i0: usize,
+    rows: usize,
+    k: usize,
+    at: &[f32],
+    ld: usize,
+) {
+    use std::arch::x86_64::*;
+    let mask = lane_mask(rows);
+    let index = _mm512_loadu_si512(INTERLEAVE.as_ptr().cast());
+    // Row r's pair sits at 32-bit word r·16 + pair of the tile.
+    let rows_apart = _mm512_mullo_epi32(
+        _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+        _mm512_set1_epi32((TILE_K / 2) as i32),
+    );
+    let load = |p: usize| {
+        if p < k {
+            _mm512_maskz_loadu_ps(mask, at.as_ptr().add(p * ld + i0))
+        } else {
+            _mm512_setzero_ps()
+        }
+    };
+    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+        for pair in 0..TILE_K / 2 {
+            let p = kt * TILE_K + 2 * pair;
+            let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(load(p + 1), load(p)));
+            let pairs = _mm512_permutexvar_epi16(index, both);
+            let offsets = _mm512_add_epi32(rows_apart, _mm512_set1_epi32(pair as i32));
+            _mm512_i32scatter_epi32::<4>(tile.as_mut_ptr().cast(), offsets, pairs);
+        }
     }
 }
 
@@ -187,11 +361,16 @@ pub fn attention_train(
     if rows == 0 || d == 0 {
         return Ok(());
     }
-    let bf16 = Backend::AmxBf16;
     let out = Shared(out.as_mut_ptr());
     probs.par_chunks_mut(n * n).enumerate().try_for_each_init(
-        || vec![0f32; n * head_dim],
-        |part, (task, p)| -> Result<()> {
+        || {
+            (
+                PackedA::empty_tiles(),
+                PackedB::empty_tiles(),
+                vec![0f32; n * head_dim],
+            )
+        },
+        |(a, bm, part), (task, p)| -> Result<()> {
             let (b, h) = (task / heads, task % heads);
             let src = &qkv[b * n * 3 * d..(b + 1) * n * 3 * d];
             let (q, k, v) = (
@@ -200,17 +379,17 @@ pub fn attention_train(
                 &src[2 * d + h * head_dim..],
             );
             // p = softmax(scale·q·kᵀ): A = q (n × hd), B = k (n keys × hd) by rows.
-            let qa = PackedA::from_rows(bf16, n, head_dim, q, 3 * d)?;
-            let kb = PackedB::from_rows(bf16, n, head_dim, k, 3 * d)?;
-            super::gemm_packed(&qa, &kb, p, n, Epilogue::None)?;
+            a.repack(n, head_dim, q, 3 * d)?;
+            bm.repack_rows(n, head_dim, k, 3 * d)?;
+            super::gemm_packed(a, bm, p, n, Epilogue::None)?;
             for row in p.chunks_exact_mut(n) {
                 row.iter_mut().for_each(|x| *x *= scale);
                 super::simd::softmax(row);
             }
             // out = p·v: B (hd × n keys) given by its transpose v.
-            let pa = PackedA::from_rows(bf16, n, n, p, n)?;
-            let vb = PackedB::from_transposed(bf16, head_dim, n, v, 3 * d)?;
-            super::gemm_packed(&pa, &vb, part, head_dim, Epilogue::None)?;
+            a.repack(n, n, p, n)?;
+            bm.repack_transposed(head_dim, n, v, 3 * d)?;
+            super::gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
             for (i, r) in part.chunks_exact(head_dim).enumerate() {
                 // SAFETY: row i of this sample, this head's columns: written by this task only.
                 unsafe {
@@ -268,11 +447,17 @@ pub fn attention_backward(
     if rows == 0 || d == 0 {
         return Ok(());
     }
-    let bf16 = Backend::AmxBf16;
     let out = Shared(dqkv.as_mut_ptr());
     (0..batch * heads).into_par_iter().try_for_each_init(
-        || (vec![0f32; n * n], vec![0f32; n * head_dim]),
-        |(dp, part), task| -> Result<()> {
+        || {
+            (
+                PackedA::empty_tiles(),
+                PackedB::empty_tiles(),
+                vec![0f32; n * n],
+                vec![0f32; n * head_dim],
+            )
+        },
+        |(a, bm, dp, part), task| -> Result<()> {
             let (b, h) = (task / heads, task % heads);
             let p = &probs[task * n * n..(task + 1) * n * n];
             let src = &qkv[b * n * 3 * d..(b + 1) * n * 3 * d];
@@ -296,14 +481,14 @@ pub fn attention_backward(
                 }
             };
             // dvᵀ (hd × n) = dOᵀ · p: A = dOᵀ from dO, B (n × n keys) with B[j][i] = p[i][j]: p's transpose.
-            let got = PackedA::from_transposed(bf16, head_dim, n, go, d)?;
-            let pb = PackedB::from_transposed(bf16, n, n, p, n)?;
-            super::gemm_packed(&got, &pb, part, n, Epilogue::None)?;
+            a.repack_transposed(head_dim, n, go, d)?;
+            bm.repack_transposed(n, n, p, n)?;
+            super::gemm_packed(a, bm, part, n, Epilogue::None)?;
             store_t(vc, part);
             // dp (n × n) = dO · vᵀ: A = dO by rows, B = v (n keys × hd) by rows.
-            let goa = PackedA::from_rows(bf16, n, head_dim, go, d)?;
-            let vb = PackedB::from_rows(bf16, n, head_dim, v, 3 * d)?;
-            super::gemm_packed(&goa, &vb, dp, n, Epilogue::None)?;
+            a.repack(n, head_dim, go, d)?;
+            bm.repack_rows(n, head_dim, v, 3 * d)?;
+            super::gemm_packed(a, bm, dp, n, Epilogue::None)?;
             // ds = scale · p ⊙ (dp − Σⱼ dp·p), in f32, over dp.
             for (dpr, pr) in dp.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
                 let dot: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
@@ -312,16 +497,16 @@ pub fn attention_backward(
                     .for_each(|(a, b)| *a = scale * b * (*a - dot));
             }
             // dq (n × hd) = ds · k: B (hd × n keys) given by its transpose k.
-            let dsa = PackedA::from_rows(bf16, n, n, dp, n)?;
-            let kt = PackedB::from_transposed(bf16, head_dim, n, k, 3 * d)?;
-            super::gemm_packed(&dsa, &kt, part, head_dim, Epilogue::None)?;
+            a.repack(n, n, dp, n)?;
+            bm.repack_transposed(head_dim, n, k, 3 * d)?;
+            super::gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
             for (i, r) in part.chunks_exact(head_dim).enumerate() {
                 row_out(i, qc).copy_from_slice(r);
             }
             // dkᵀ (hd × n) = qᵀ · ds: A = qᵀ from q, B (n × n) with B[j][i] = ds[i][j]: ds's transpose.
-            let qta = PackedA::from_transposed(bf16, head_dim, n, q, 3 * d)?;
-            let dsb = PackedB::from_transposed(bf16, n, n, dp, n)?;
-            super::gemm_packed(&qta, &dsb, part, n, Epilogue::None)?;
+            a.repack_transposed(head_dim, n, q, 3 * d)?;
+            bm.repack_transposed(n, n, dp, n)?;
+            super::gemm_packed(a, bm, part, n, Epilogue::None)?;
             store_t(kc, part);
             Ok(())
         },
