@@ -201,11 +201,22 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
     }
     let ratio = |i: usize| med[0][i] / med[1][i];
     println!(
-        "  {stage} bf16 speed-up: step {:.2}× (forward {:.2}×, backward {:.2}×, optimiser {:.2}×)",
+        "  {stage} bf16 speed-up of the medians: step {:.2}× (forward {:.2}×, backward {:.2}×, optimiser {:.2}×)",
         ratio(3),
         ratio(0),
         ratio(1),
         ratio(2)
+    );
+    // On a shared machine other processes only ever add time, so the fastest step is the least disturbed.
+    let fastest: Vec<f64> = runners
+        .iter()
+        .map(|r| r.times[3].iter().copied().fold(f64::INFINITY, f64::min))
+        .collect();
+    println!(
+        "  {stage} fastest step: fp32 {:.1} ms, bf16 {:.1} ms, speed-up {:.2}×",
+        fastest[0] * 1e3,
+        fastest[1] * 1e3,
+        fastest[0] / fastest[1]
     );
 }
 

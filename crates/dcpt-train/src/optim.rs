@@ -71,6 +71,19 @@ struct UpdateConstants {
     step_size: f64,
 }
 
+/// Runs `f` on the f32 values of a CPU tensor, read in place when it is contiguous (copied otherwise).
+fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(cpu), Some((a, b))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            return Ok(f(&cpu.as_slice::<f32>()?[a..b]));
+        }
+    }
+    Ok(f(&t.flatten_all()?.to_vec1::<f32>()?))
+}
+
 /// The AdamW update of one parameter in candle's ops (any device and float type).
 fn composed_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()> {
     let param = slot.var.as_tensor().detach().affine(k.decay, 0.0)?;
@@ -93,11 +106,6 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
     use rayon::prelude::*;
     let shape = slot.var.shape().clone();
     let device = slot.var.device().clone();
-    let values = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-    let mut p = values(slot.var.as_tensor())?;
-    let g = values(grad)?;
-    let mut m = values(&slot.exp_avg)?;
-    let mut v = values(&slot.exp_avg_sq)?;
     let f = |x: f64| x as f32;
     let (b1, one_b1, b2, one_b2) = (f(k.beta1), f(1.0 - k.beta1), f(k.beta2), f(1.0 - k.beta2));
     let (decay, inv_bc2, eps, step) = (
@@ -106,20 +114,33 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
         f(k.eps),
         f(k.step_size),
     );
-    const CHUNK: usize = 1 << 14;
-    p.par_chunks_mut(CHUNK)
-        .zip(m.par_chunks_mut(CHUNK))
-        .zip(v.par_chunks_mut(CHUNK))
-        .zip(g.par_chunks(CHUNK))
-        .for_each(|(((p, m), v), g)| {
-            for i in 0..p.len() {
-                let param = p[i] * decay + 0.0;
-                m[i] = (m[i] * b1 + 0.0) + (g[i] * one_b1 + 0.0);
-                v[i] = (v[i] * b2 + 0.0) + ((g[i] * g[i]) * one_b2 + 0.0);
-                let denom = v[i].sqrt() * inv_bc2 + eps;
-                p[i] = param - ((m[i] / denom) * step + 0.0);
-            }
-        });
+    let len = shape.elem_count();
+    let (mut p, mut m, mut v) = (vec![0f32; len], vec![0f32; len], vec![0f32; len]);
+    // Read in place (no copies of the 94M-value inputs); the read guards end before `set` writes the var.
+    with_values(slot.var.as_tensor(), |p0| {
+        with_values(grad, |g| {
+            with_values(&slot.exp_avg, |m0| {
+                with_values(&slot.exp_avg_sq, |v0| {
+                    const CHUNK: usize = 1 << 14;
+                    p.par_chunks_mut(CHUNK)
+                        .zip(m.par_chunks_mut(CHUNK))
+                        .zip(v.par_chunks_mut(CHUNK))
+                        .enumerate()
+                        .for_each(|(c, ((p, m), v))| {
+                            let at = c * CHUNK;
+                            for i in 0..p.len() {
+                                let (g, j) = (g[at + i], at + i);
+                                let param = p0[j] * decay + 0.0;
+                                m[i] = (m0[j] * b1 + 0.0) + (g * one_b1 + 0.0);
+                                v[i] = (v0[j] * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
+                                let denom = v[i].sqrt() * inv_bc2 + eps;
+                                p[i] = param - ((m[i] / denom) * step + 0.0);
+                            }
+                        })
+                })
+            })
+        })
+    })????;
     slot.exp_avg = Tensor::from_vec(m, shape.clone(), &device)?;
     slot.exp_avg_sq = Tensor::from_vec(v, shape.clone(), &device)?;
     slot.var.set(&Tensor::from_vec(p, shape, &device)?)?;
