@@ -263,3 +263,70 @@ fn interrupted_training_resumes_from_the_cli() {
         "the resumed run continues the step count: {log}"
     );
 }
+
+#[test]
+fn train_precision_is_recorded_and_kept_by_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    synth("got10k", &t.join("day"), false, "2", "20");
+    let train = |out: &Path, extra: &[&str]| {
+        let mut cmd = dcpt();
+        cmd.args(["train", "--stage", "foundation", "--config"])
+            .arg(repo().join("configs/tiny.toml"))
+            .arg("--data")
+            .arg(format!("got10k={}:1", t.join("day").display()))
+            .args(["--from-scratch", "--out"])
+            .arg(out)
+            .args([
+                "--epochs",
+                "1",
+                "--samples-per-epoch",
+                "16",
+                "--batch-size",
+                "8",
+            ])
+            .args(extra);
+        cmd
+    };
+    // bf16 is the AMX backend of the fused kernels: refused on candle's, before a run folder is made.
+    let refused = t.join("refused");
+    let (ok, _, stderr) = run(&mut train(
+        &refused,
+        &["--precision", "bf16", "--kernels", "candle", "--quiet"],
+    ));
+    assert!(!ok && stderr.contains("--kernels candle"), "{stderr}");
+    assert!(!refused.join("run.json").exists());
+
+    // auto: bf16 where AMX runs, fp32 elsewhere; recorded in run.json and kept by --resume.
+    let expect = if dcpt_model::cpu::amx::available() {
+        "bf16"
+    } else {
+        "fp32"
+    };
+    let run_dir = t.join("auto");
+    let out = run_ok(&mut train(
+        &run_dir,
+        &["--precision", "auto", "--max-steps", "1", "--log-plain"],
+    ));
+    assert!(out.contains(&format!("{expect} precision")), "{out}");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["precision"], expect, "{info}");
+    let (ok, _, stderr) = run(dcpt().args(["train", "--resume"]).arg(&run_dir).args([
+        "--precision",
+        "fp32",
+        "--quiet",
+    ]));
+    assert!(
+        !ok && stderr.contains("--precision"),
+        "--resume keeps the run's precision: {stderr}"
+    );
+    let out = run_ok(
+        dcpt()
+            .args(["train", "--resume"])
+            .arg(&run_dir)
+            .arg("--log-plain"),
+    );
+    assert!(out.contains(&format!("{expect} precision")), "{out}");
+    assert!(run_dir.join("weights.safetensors").exists());
+}
