@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo bench -p dcpt-train --bench train_step [-- [CONFIG.toml] [--batch B] [--rounds R]
-//!                                                [--stage foundation|prompt|both|none] [--parts]]
+//!                                                [--stage foundation|prompt|both|none] [--parts]
+//!                                                [--parts-attention] [--only fp32|bf16]]
 //! ```
 //!
 //! * CONFIG: the model (default `configs/dcpt-vitb-256.toml`, DCPT-B/256), seeded random weights;
@@ -13,7 +14,8 @@
 //!   optimiser and whole step, and the bf16 speed-up of each;
 //! * `--parts`: the ViT block's pieces with a gradient flowing (each block linear and attention, forward +
 //!   backward), fp32 against bf16 alternating, to see what the speed-up is made of; `--parts-attention`:
-//!   only attention.
+//!   only attention;
+//! * `--only fp32|bf16`: one precision alone, no comparison (to run under a profiler).
 //!
 //! Candle's element-wise ops run on the calling thread, as in `dcpt` (`CANDLE_NUM_THREADS=1`).
 
@@ -49,6 +51,8 @@ struct Args {
     parts: bool,
     /// Only attention in `--parts` (for profiling it).
     attention_only: bool,
+    /// `--only fp32|bf16`: time one precision alone (for a profiler).
+    only: Option<Precision>,
 }
 
 fn args() -> Args {
@@ -62,6 +66,7 @@ fn args() -> Args {
         stages: vec![Stage::Foundation, Stage::Prompt],
         parts: false,
         attention_only: false,
+        only: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
@@ -79,6 +84,13 @@ fn args() -> Args {
                 }
             }
             "--parts" => a.parts = true,
+            "--only" => {
+                a.only = Some(match value("--only").as_str() {
+                    "fp32" => Precision::Fp32,
+                    "bf16" => Precision::Bf16,
+                    other => panic!("--only fp32|bf16, not {other}"),
+                })
+            }
             "--parts-attention" => {
                 a.parts = true;
                 a.attention_only = true;
@@ -115,6 +127,7 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
     let (varmap, _) = fresh_varmap_model_seeded(&cfg, &device, 7).unwrap();
     let mut runners: Vec<Runner> = [("fp32", Precision::Fp32), ("bf16", Precision::Bf16)]
         .into_iter()
+        .filter(|(_, p)| a.only.is_none_or(|only| only == *p))
         .map(|(name, precision)| {
             let options = ModelOptions {
                 kernels: Kernels::Fused,
@@ -184,6 +197,9 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
                 t_o * 1e3
             );
         }
+    }
+    if runners.len() < 2 {
+        return;
     }
     let med: Vec<[f64; 4]> = runners
         .iter()
