@@ -14,7 +14,8 @@ use crate::fused::{
 /// The fused path reads a weight that tracks no gradient (a checkpoint's tensor, a frozen parameter) from a
 /// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
 /// A weight that tracks a gradient changes at every optimiser step, so it is read where it is. In bf16 such a
-/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]).
+/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]), and a weight that
+/// trains is packed from its f32 master in every call ([`LinearWeight::Bf16`]: mixed-precision training).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
