@@ -17,6 +17,9 @@
 //!   only attention;
 //! * `--only fp32|bf16`: one precision alone, no comparison (to run under a profiler).
 //!
+//! Besides wall time, each step's CPU time (all threads of the process) is printed: on a shared machine it
+//! does not count the time other processes hold the cores.
+//!
 //! Candle's element-wise ops run on the calling thread, as in `dcpt` (`CANDLE_NUM_THREADS=1`).
 
 use std::path::PathBuf;
@@ -35,6 +38,18 @@ use rand_chacha::ChaCha8Rng;
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
+}
+
+/// CPU time of this process (all its threads), in seconds: unlike wall time, it does not grow while the
+/// shared machine's other processes hold the cores (it still does with their cache and memory traffic).
+fn cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }
 
 fn seconds<F: FnOnce() -> R, R>(f: F) -> (f64, R) {
@@ -111,6 +126,8 @@ struct Runner {
     optimiser: AdamW,
     /// forward, backward, optimiser (clip, AdamW, BN statistics), whole step: seconds per timed step.
     times: [Vec<f64>; 4],
+    /// CPU seconds of each timed step.
+    cpu: Vec<f64>,
 }
 
 fn uniform(shape: &[usize], rng: &mut ChaCha8Rng, lo: f32, hi: f32) -> Tensor {
@@ -140,6 +157,7 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
                 actor: Actor::new(model, stage, LossWeights::default()),
                 optimiser: AdamW::new(trainable, AdamWConfig::default()).unwrap(),
                 times: Default::default(),
+                cpu: Vec::new(),
             }
         })
         .collect();
@@ -169,6 +187,7 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
     for round in 0..=a.rounds {
         for r in runners.iter_mut() {
             let masks = draw_drop_path(&rates, b, &mut rng, &device).unwrap();
+            let cpu_start = cpu_seconds();
             let (t_all, (t_f, t_b, t_o, loss)) = seconds(|| {
                 let (t_f, out) = seconds(|| r.actor.forward(&batch, Some(masks)).unwrap());
                 let loss = out.loss.values().unwrap().total;
@@ -181,6 +200,7 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
                 });
                 (t_f, t_b, t_o, loss)
             });
+            let cpu = cpu_seconds() - cpu_start;
             assert!(loss.is_finite(), "{} loss {loss}", r.name);
             if round == 0 {
                 continue; // warm-up: first-touch allocations, the frozen weights' transposed packs
@@ -188,10 +208,13 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
             for (v, t) in r.times.iter_mut().zip([t_f, t_b, t_o, t_all]) {
                 v.push(t);
             }
+            r.cpu.push(cpu);
             println!(
-                "  round {round} {}: step {:8.1} ms (forward {:7.1}, backward {:7.1}, optimiser {:6.1}), loss {loss:.4}",
+                "  round {round} {}: step {:8.1} ms, cpu {:8.1} ms (forward {:7.1}, backward {:7.1}, optimiser {:6.1}), \
+                 loss {loss:.4}",
                 r.name,
                 t_all * 1e3,
+                cpu * 1e3,
                 t_f * 1e3,
                 t_b * 1e3,
                 t_o * 1e3
@@ -233,6 +256,13 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
         fastest[0] * 1e3,
         fastest[1] * 1e3,
         fastest[0] / fastest[1]
+    );
+    let cpu: Vec<f64> = runners.iter().map(|r| median(r.cpu.clone())).collect();
+    println!(
+        "  {stage} median CPU time per step: fp32 {:.1} ms, bf16 {:.1} ms, ratio {:.2}×",
+        cpu[0] * 1e3,
+        cpu[1] * 1e3,
+        cpu[0] / cpu[1]
     );
 }
 

@@ -115,32 +115,51 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
         f(k.step_size),
     );
     let len = shape.elem_count();
-    let (mut p, mut m, mut v) = (vec![0f32; len], vec![0f32; len], vec![0f32; len]);
+    // Outputs written once each, without zero-filling first (3 × 376 MB of memset for the foundation).
+    let (mut p, mut m, mut v) = (
+        Vec::<f32>::with_capacity(len),
+        Vec::<f32>::with_capacity(len),
+        Vec::<f32>::with_capacity(len),
+    );
+    let (p_out, m_out, v_out) = (
+        &mut p.spare_capacity_mut()[..len],
+        &mut m.spare_capacity_mut()[..len],
+        &mut v.spare_capacity_mut()[..len],
+    );
     // Read in place (no copies of the 94M-value inputs); the read guards end before `set` writes the var.
     with_values(slot.var.as_tensor(), |p0| {
         with_values(grad, |g| {
             with_values(&slot.exp_avg, |m0| {
                 with_values(&slot.exp_avg_sq, |v0| {
                     const CHUNK: usize = 1 << 14;
-                    p.par_chunks_mut(CHUNK)
-                        .zip(m.par_chunks_mut(CHUNK))
-                        .zip(v.par_chunks_mut(CHUNK))
+                    p_out
+                        .par_chunks_mut(CHUNK)
+                        .zip(m_out.par_chunks_mut(CHUNK))
+                        .zip(v_out.par_chunks_mut(CHUNK))
                         .enumerate()
                         .for_each(|(c, ((p, m), v))| {
                             let at = c * CHUNK;
                             for i in 0..p.len() {
                                 let (g, j) = (g[at + i], at + i);
                                 let param = p0[j] * decay + 0.0;
-                                m[i] = (m0[j] * b1 + 0.0) + (g * one_b1 + 0.0);
-                                v[i] = (v0[j] * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
-                                let denom = v[i].sqrt() * inv_bc2 + eps;
-                                p[i] = param - ((m[i] / denom) * step + 0.0);
+                                let mi = (m0[j] * b1 + 0.0) + (g * one_b1 + 0.0);
+                                let vi = (v0[j] * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
+                                let denom = vi.sqrt() * inv_bc2 + eps;
+                                p[i].write(param - ((mi / denom) * step + 0.0));
+                                m[i].write(mi);
+                                v[i].write(vi);
                             }
                         })
                 })
             })
         })
     })????;
+    // SAFETY: the loop above wrote all `len` elements of each vector (the chunks cover 0..len).
+    unsafe {
+        p.set_len(len);
+        m.set_len(len);
+        v.set_len(len);
+    }
     slot.exp_avg = Tensor::from_vec(m, shape.clone(), &device)?;
     slot.exp_avg_sq = Tensor::from_vec(v, shape.clone(), &device)?;
     slot.var.set(&Tensor::from_vec(p, shape, &device)?)?;
