@@ -46,7 +46,7 @@ impl CustomOp3 for MixedLinearOp {
         let packed = match &self.frozen {
             Some(p) => &*p.packed,
             None => {
-                fresh = PackedB::new(Backend::AmxBf16, n, k, w).map_err(amx_err)?;
+                fresh = PackedB::from_rows(Backend::AmxBf16, n, k, w, k).map_err(amx_err)?;
                 &fresh
             }
         };

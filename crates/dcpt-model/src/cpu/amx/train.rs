@@ -77,9 +77,7 @@ impl PackedB {
         check_matrix("PackedB: rows", w.len(), n, k, ld)?;
         let panel = k.div_ceil(TILE_K) * TILE_LEN;
         let data = self.tiles_for(n, k)?;
-        let fill = |(nt, panel): (usize, &mut [u16])| {
-            pack_vnni_rows(panel, nt, n, k, |j| &w[j * ld..j * ld + k])
-        };
+        let fill = |(nt, panel): (usize, &mut [u16])| pack_rows(panel, nt, n, k, w, ld);
         if n * k >= PARALLEL_PACK_MIN {
             data.par_chunks_mut(panel.max(1)).enumerate().for_each(fill);
         } else {
@@ -211,6 +209,57 @@ static INTERLEAVE: [i16; 32] = {
     }
     index
 };
+
+/// Column tile `nt` of B (N × K) given by rows (`w[j·ld..]`): [`pack_vnni_rows`], vectorised where the CPU has
+/// AVX-512 BF16: the tile's 16 rows are converted into a 1 KiB buffer, and each (k, k+1) pair row of the VNNI
+/// tile is one 16-lane gather from it (a 16 × 16 transpose of 32-bit pairs).
+fn pack_rows(panel: &mut [u16], nt: usize, n: usize, k: usize, w: &[f32], ld: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512_bf16() {
+        // SAFETY: the CPU has the features; `w` holds n rows of k values at stride ld (checked by the caller),
+        // and the panel holds ⌈k/32⌉ tiles.
+        return unsafe { pack_rows_avx512(panel, nt, n, k, w, ld) };
+    }
+    pack_vnni_rows(panel, nt, n, k, |j| &w[j * ld..j * ld + k])
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn pack_rows_avx512(panel: &mut [u16], nt: usize, n: usize, k: usize, w: &[f32], ld: usize) {
+    use std::arch::x86_64::*;
+    #[repr(C, align(64))]
+    struct Rows([u16; TILE_LEN]);
+    let mut rows = Rows([0; TILE_LEN]);
+    let j0 = nt * TILE_COLS;
+    let count = TILE_COLS.min(n - j0);
+    // Row j's pair p is 32-bit word j·16 + p of the buffer.
+    let rows_apart = _mm512_mullo_epi32(
+        _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+        _mm512_set1_epi32((TILE_K / 2) as i32),
+    );
+    for (kt, tile) in panel.chunks_exact_mut(TILE_LEN).enumerate() {
+        let k0 = kt * TILE_K;
+        let len = (k - k0).min(TILE_K);
+        let (lo_mask, hi_mask) = (lane_mask(len.min(16)), lane_mask(len.saturating_sub(16)));
+        for r in 0..TILE_COLS {
+            let dst = rows.0.as_mut_ptr().add(r * TILE_K).cast();
+            if r < count {
+                let src = w.as_ptr().add((j0 + r) * ld + k0);
+                let lo = _mm512_maskz_loadu_ps(lo_mask, src);
+                let hi = _mm512_maskz_loadu_ps(hi_mask, src.add(16));
+                let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_store_si512(dst, both);
+            } else {
+                _mm512_store_si512(dst, _mm512_setzero_si512());
+            }
+        }
+        for pair in 0..TILE_K / 2 {
+            let offsets = _mm512_add_epi32(rows_apart, _mm512_set1_epi32(pair as i32));
+            let v = _mm512_i32gather_epi32::<4>(offsets, rows.0.as_ptr().cast());
+            _mm512_storeu_si512(tile.as_mut_ptr().add(pair * TILE_K).cast(), v);
+        }
+    }
+}
 
 /// Column tile `nt` of B (N × K) whose column `p` is `bt[p·ld..p·ld + N]`: [`pack_vnni_columns`] with the
 /// source read directly, in one vectorised loop where the CPU has AVX-512 BF16.
