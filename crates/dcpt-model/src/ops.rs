@@ -5,6 +5,9 @@
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::cpu::amx::Backend;
+use crate::cpu::nhwc;
+
 use crate::fused::{
     self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision, TokenSide,
 };
@@ -63,6 +66,15 @@ impl Linear {
 
     pub fn bias(&self) -> &Tensor {
         &self.bias
+    }
+
+    /// The weight packed for AMX (bf16, frozen), with the bias, where a packed op may use it: neither the
+    /// weight nor the bias tracks a gradient.
+    pub fn packed(&self) -> Option<(&PackedWeight, &Tensor)> {
+        match (&self.packed, self.kernels, self.bias.track_op()) {
+            (Some(p), Kernels::Fused, false) => Some((p, &self.bias)),
+            _ => None,
+        }
     }
 
     fn fused_weight(&self) -> LinearWeight<'_> {
@@ -140,6 +152,13 @@ impl LayerNorm {
             eps,
             kernels,
         })
+    }
+
+    /// Weight, bias and eps for a fused op that normalises its own input: on the fused kernels, where no
+    /// gradient reaches them.
+    pub fn fused_parts(&self) -> Option<fused::Norm<'_>> {
+        let frozen = !fused::gradient_flows(&[&self.weight, &self.bias]);
+        (self.kernels == Kernels::Fused && frozen).then_some((&self.weight, &self.bias, self.eps))
     }
 
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
@@ -289,6 +308,27 @@ impl Conv2d {
             ),
             Kernels::Candle => prelu_composed(&self.forward_composed(xs)?, slope),
         }
+    }
+
+    /// Whether a gradient can reach this layer's parameters (they are variables being trained).
+    pub fn trainable(&self) -> bool {
+        fused::gradient_flows(&[&self.weight, &self.bias])
+    }
+
+    /// The weights reordered and packed once for position-major maps ([`nhwc::Conv`]), with `affine` (a
+    /// per-output-channel `scale·y + shift`, an inference BatchNorm) folded in. Stride 1 only.
+    pub fn pack_nhwc(
+        &self,
+        backend: Backend,
+        affine: Option<(&[f32], &[f32])>,
+    ) -> Result<nhwc::Conv> {
+        if self.stride != 1 {
+            candle_core::bail!("pack_nhwc: stride {} convolution", self.stride)
+        }
+        let dims = self.weight.dims4()?;
+        let (w, b) = (fused::values(&self.weight)?, fused::values(&self.bias)?);
+        nhwc::Conv::new(backend, &w, dims, &b, self.padding, affine)
+            .map_err(candle_core::Error::wrap)
     }
 
     /// A 1×1 convolution fed with tokens (B, s·s, C): `conv(t2f(tokens))` → (B, O, s, s).

@@ -22,6 +22,26 @@ fn exp(x: f32) -> f32 {
     y * f32::from_bits(magic.wrapping_add(127) << 23)
 }
 
+/// [`exp`] with fused multiply-adds: the same polynomial in half the instructions where the CPU has FMA
+/// (rounding differs from [`exp`] in the last bit). Only for the bf16 path, whose inputs are rounded to 8 bits
+/// anyway; the f32 path keeps [`exp`] so that its results do not change.
+#[inline(always)]
+fn exp_fma(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = x.mul_add(std::f32::consts::LOG2_E, 0.5).floor();
+    let r = n.mul_add(-0.693_359_4, x);
+    let r = n.mul_add(2.121_944_4e-4, r);
+    let mut p = 1.987_569_1e-4_f32;
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 0.5);
+    let y = (p * r).mul_add(r, r + 1.0);
+    let magic = (n + 12_582_912.0).to_bits();
+    y * f32::from_bits(magic.wrapping_add(127) << 23)
+}
+
 /// Exact GELU `x·Φ(x)` with erfc from Abramowitz–Stegun 7.1.26 (absolute error below 1.5e-7), evaluated
 /// on |x| so that the negative tail keeps its relative accuracy.
 #[inline(always)]
@@ -107,6 +127,73 @@ fn softmax_impl(row: &mut [f32]) {
     sum += sums.iter().sum::<f32>();
     let inv = 1.0 / sum;
     row.iter_mut().for_each(|v| *v *= inv);
+}
+
+/// The numerators of `softmax(scale·row)` in place — `exp(scale·x − max(scale·x))`, each in (0, 1] — and
+/// their sum. For attention on AMX: the caller converts the numerators to bf16 and divides each output row of
+/// p·v by the sum instead (head_dim divisions a row instead of one per key), and the scaling rides in the max
+/// and exp passes instead of a pass of its own.
+pub fn softmax_numerators(row: &mut [f32], scale: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the features the function was compiled for.
+            return unsafe { softmax_numerators_avx512(row, scale) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { softmax_numerators_avx2(row, scale) };
+        }
+    }
+    softmax_numerators_impl::<false>(row, scale)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_numerators_avx512(row: &mut [f32], scale: f32) -> f32 {
+    softmax_numerators_impl::<true>(row, scale)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_numerators_avx2(row: &mut [f32], scale: f32) -> f32 {
+    softmax_numerators_impl::<true>(row, scale)
+}
+
+/// `FMA`: whether the CPU has fused multiply-add (without it `mul_add` is a slow library call, so the
+/// portable fallback keeps [`exp`]).
+#[inline(always)]
+fn softmax_numerators_impl<const FMA: bool>(row: &mut [f32], scale: f32) -> f32 {
+    let e = |x: f32| if FMA { exp_fma(x) } else { exp(x) };
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            acc[i] = acc[i].max(c[i] * scale);
+        }
+    }
+    let max = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
+    let max = acc.iter().fold(max, |m, &v| m.max(v));
+    // Not fused: `x·scale` rounds exactly as in the max above, so the largest value maps to exp(0) = 1.
+    let shifted = |x: f32| x * scale - max;
+    let mut sums = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            c[i] = e(shifted(c[i]));
+            sums[i] += c[i];
+        }
+    }
+    let mut sum = 0f32;
+    for v in chunks.into_remainder() {
+        *v = e(shifted(*v));
+        sum += *v;
+    }
+    sum + sums.iter().sum::<f32>()
 }
 
 #[inline(always)]
@@ -199,6 +286,11 @@ mod tests {
                 (ours - std).abs() <= 4e-7 * std,
                 "exp({x}): {ours} vs {std}"
             );
+            let fma = exp_fma(x);
+            assert!(
+                (fma - std).abs() <= 4e-7 * std,
+                "exp_fma({x}): {fma} vs {std}"
+            );
         }
     }
 
@@ -230,6 +322,38 @@ mod tests {
         softmax(&mut row);
         for (a, b) in row.iter().zip(&expect) {
             assert!((*a as f64 - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    /// The numerators over their sum are the softmax of the scaled row, for either sign of the scale.
+    #[test]
+    fn softmax_numerators_over_their_sum_are_the_scaled_softmax() {
+        for (len, scale) in [(37, 0.125f32), (320, 0.125), (16, 1.0), (5, -0.7)] {
+            let row: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919) % 101) as f32 * 0.3 - 12.0)
+                .collect();
+            let max = row
+                .iter()
+                .map(|&v| v as f64 * scale as f64)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = row
+                .iter()
+                .map(|&v| (v as f64 * scale as f64 - max).exp())
+                .collect();
+            let denom: f64 = e.iter().sum();
+            let mut ours = row.clone();
+            let sum = softmax_numerators(&mut ours, scale);
+            assert!(
+                ((sum as f64) - denom).abs() < 1e-5 * denom,
+                "{sum} vs {denom}"
+            );
+            for (a, b) in ours.iter().zip(&e) {
+                assert!(*a > 0.0 && *a <= 1.0, "{a}");
+                assert!(
+                    (*a as f64 - b).abs() < 1e-6,
+                    "{a} vs {b} (len {len}, scale {scale})"
+                );
+            }
         }
     }
 

@@ -17,6 +17,7 @@ mod elementwise;
 mod gfa;
 mod linear;
 mod mixed;
+mod mlp;
 mod norm;
 
 pub use attention::{attention, attention_with};
@@ -26,6 +27,7 @@ pub use gfa::{inject_prompt, mix_prompts};
 pub use linear::{
     linear, linear_residual, pointwise_tokens, LinearWeight, PackedWeight, TokenSide,
 };
+pub use mlp::{packed_mlp_residual, packed_norm_linear, Norm};
 pub use norm::{batch_norm_relu, channel_stats, layer_norm, ChannelStats};
 
 use candle_core::{CpuStorage, Device, Layout, Result, Shape, Storage, Tensor};
@@ -94,10 +96,12 @@ impl std::str::FromStr for Kernels {
 pub enum Precision {
     /// f32 throughout (the parity path).
     Fp32,
-    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax), for
-    /// the block linears and attention. Frozen weights are converted and packed once, when the model is built;
-    /// weights that train are packed from their f32 masters in every call. Where a gradient flows, the
-    /// backward GEMMs (dX, dW, attention's) run in bf16 too ([`mixed`]): mixed-precision training.
+    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
+    /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
+    /// convolutions (`cpu::nhwc`) at inference. Frozen weights are converted and packed once, when the model is
+    /// built. Where a gradient flows (training), the block linears and attention run as differentiable bf16 ops
+    /// ([`mixed`]: forward, dX, dW and attention's backward on AMX; weights that train packed from their f32
+    /// masters in every call): mixed-precision training; the other layers then run in f32.
     Bf16,
 }
 
