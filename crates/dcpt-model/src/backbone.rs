@@ -22,10 +22,13 @@ pub struct Prompter {
 }
 
 impl Prompter {
-    pub fn new(cfg: &ModelConfig, kernels: Kernels, vb: VarBuilder) -> Result<Self> {
-        let d = cfg.embed_dim;
+    /// `options.precision` applies to the DCP blocks' convolutions; norms and gates run in f32.
+    pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        let (d, kernels) = (cfg.embed_dim, options.kernels);
         let blocks = (0..cfg.depth)
-            .map(|i| DcpBlock::new(d, cfg.dcp_channels, kernels, vb.pp("prompt_blocks").pp(i)))
+            .map(|i| {
+                DcpBlock::with_options(d, cfg.dcp_channels, options, vb.pp("prompt_blocks").pp(i))
+            })
             .collect::<Result<_>>()?;
         let norms = (0..cfg.depth)
             .map(|i| LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("prompt_norms").pp(i)))
@@ -105,8 +108,20 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// The backbone; `options.precision` applies to the ViT blocks (the prompter and patch embedding run in f32).
+    /// The backbone; `options.precision` applies to the patch embedding, the ViT blocks and the DCP blocks
+    /// (the prompt norms and gates run in f32).
     pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::with_patch_options(cfg, options, options, vb)
+    }
+
+    /// [`Backbone::new`] with the patch embedding on `patch_options` (training keeps it in f32, see
+    /// [`crate::Dcpt::for_training`]).
+    pub fn with_patch_options(
+        cfg: &ModelConfig,
+        options: ModelOptions,
+        patch_options: ModelOptions,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let kernels = options.kernels;
         let d = cfg.embed_dim;
         let pos_init = candle_nn::Init::Randn {
@@ -124,12 +139,12 @@ impl Backbone {
         let prompter = if cfg.prompt.dcp {
             // The authors' model builds a second patch embedding that its forward never calls.
             PatchEmbed::new(cfg, kernels, vb.pp("patch_embed_prompt"))?;
-            Some(Prompter::new(cfg, kernels, vb.clone())?)
+            Some(Prompter::new(cfg, options, vb.clone())?)
         } else {
             None
         };
         Ok(Self {
-            patch_embed: PatchEmbed::new(cfg, kernels, vb.pp("patch_embed"))?,
+            patch_embed: PatchEmbed::with_options(cfg, patch_options, vb.pp("patch_embed"))?,
             pos_embed_z: vb.get_with_hints(
                 (1, cfg.template_tokens(), d),
                 "pos_embed_z",

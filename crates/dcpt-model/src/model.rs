@@ -7,7 +7,6 @@ use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
 use crate::fused::{Kernels, ModelOptions, Precision};
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
-use crate::ops::tokens_to_map;
 use crate::vit::DropPathScales;
 
 /// Options of one forward pass. The default is inference: BN running statistics, no stochastic depth.
@@ -57,17 +56,35 @@ impl Dcpt {
 
     /// The model on `options.kernels`, its ViT blocks' GEMMs in `options.precision`.
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::build(cfg, options, options, vb)
+    }
+
+    /// The model for training on `options`: as [`Self::with_options`], but the patch embedding stays f32. In
+    /// the prompt stage it is frozen, so bf16 would run it (inference-style, packed once); but its output
+    /// feeds the layer-0 prompt block directly, and its rounding tripled the prompt gradients' error in the
+    /// one-step reference (8% → 25% relative), for about 1 ms of a 2 s step. The layers a gradient flows
+    /// through choose their training form themselves.
+    pub fn for_training(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::build(cfg, options, ModelOptions::fp32(options.kernels), vb)
+    }
+
+    fn build(
+        cfg: &ModelConfig,
+        options: ModelOptions,
+        patch_options: ModelOptions,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
         options.check_device(vb.device())?;
         let kernels = options.kernels;
         Ok(Self {
-            backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
-            box_head: CornerHead::new(
+            backbone: Backbone::with_patch_options(cfg, options, patch_options, vb.pp("backbone"))?,
+            box_head: CornerHead::with_options(
                 cfg.embed_dim,
                 cfg.head_channels,
                 cfg.search_grid(),
                 cfg.search_size,
-                kernels,
+                options,
                 vb.pp("box_head"),
             )?,
             cfg: cfg.clone(),
@@ -123,8 +140,9 @@ impl Dcpt {
         )?;
         let lz = self.cfg.template_tokens();
         let search_tokens = backbone_out.narrow(1, lz, self.cfg.search_tokens())?;
-        let search_map = tokens_to_map(&search_tokens)?.contiguous()?;
-        let head = self.box_head.forward(&search_map, options.batch_norm)?;
+        let head = self
+            .box_head
+            .forward_tokens(&search_tokens, options.batch_norm)?;
         let pred_boxes = corners_to_cxcywh(&head.corners)?.unsqueeze(1)?;
         Ok(DcptOutput {
             pred_boxes,

@@ -93,7 +93,7 @@ pub fn build_stage_model(
         )));
     }
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    let model = Dcpt::with_options(cfg, options, vb)?;
+    let model = Dcpt::for_training(cfg, options, vb)?;
     Ok((model, trainable))
 }
 
