@@ -111,6 +111,17 @@ impl Backbone {
     /// The backbone; `options.precision` applies to the patch embedding, the ViT blocks and the DCP blocks
     /// (the prompt norms and gates run in f32).
     pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::with_patch_options(cfg, options, options, vb)
+    }
+
+    /// [`Backbone::new`] with the patch embedding on `patch_options` (training keeps it in f32, see
+    /// [`crate::Dcpt::for_training`]).
+    pub fn with_patch_options(
+        cfg: &ModelConfig,
+        options: ModelOptions,
+        patch_options: ModelOptions,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let kernels = options.kernels;
         let d = cfg.embed_dim;
         let pos_init = candle_nn::Init::Randn {
@@ -133,7 +144,7 @@ impl Backbone {
             None
         };
         Ok(Self {
-            patch_embed: PatchEmbed::with_options(cfg, options, vb.pp("patch_embed"))?,
+            patch_embed: PatchEmbed::with_options(cfg, patch_options, vb.pp("patch_embed"))?,
             pos_embed_z: vb.get_with_hints(
                 (1, cfg.template_tokens(), d),
                 "pos_embed_z",

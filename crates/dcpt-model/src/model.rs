@@ -56,11 +56,29 @@ impl Dcpt {
 
     /// The model on `options.kernels`, its ViT blocks' GEMMs in `options.precision`.
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::build(cfg, options, options, vb)
+    }
+
+    /// The model for training on `options`: as [`Self::with_options`], but the patch embedding stays f32. In
+    /// the prompt stage it is frozen, so bf16 would run it (inference-style, packed once); but its output
+    /// feeds the layer-0 prompt block directly, and its rounding tripled the prompt gradients' error in the
+    /// one-step reference (8% → 25% relative), for about 1 ms of a 2 s step. The layers a gradient flows
+    /// through choose their training form themselves.
+    pub fn for_training(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::build(cfg, options, ModelOptions::fp32(options.kernels), vb)
+    }
+
+    fn build(
+        cfg: &ModelConfig,
+        options: ModelOptions,
+        patch_options: ModelOptions,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
         options.check_device(vb.device())?;
         let kernels = options.kernels;
         Ok(Self {
-            backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
+            backbone: Backbone::with_patch_options(cfg, options, patch_options, vb.pp("backbone"))?,
             box_head: CornerHead::with_options(
                 cfg.embed_dim,
                 cfg.head_channels,

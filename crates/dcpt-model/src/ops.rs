@@ -17,7 +17,8 @@ use crate::fused::{
 /// The fused path reads a weight that tracks no gradient (a checkpoint's tensor, a frozen parameter) from a
 /// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
 /// A weight that tracks a gradient changes at every optimiser step, so it is read where it is. In bf16 such a
-/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]).
+/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]), and a weight that
+/// trains is packed from its f32 master in every call ([`LinearWeight::Bf16`]: mixed-precision training).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
@@ -25,6 +26,7 @@ pub struct Linear {
     weight_t: Option<Tensor>,
     packed: Option<PackedWeight>,
     kernels: Kernels,
+    precision: Precision,
 }
 
 impl Linear {
@@ -54,6 +56,7 @@ impl Linear {
             weight_t,
             packed,
             kernels,
+            precision: options.precision,
         })
     }
 
@@ -78,6 +81,8 @@ impl Linear {
         match (&self.packed, &self.weight_t) {
             (Some(p), _) => LinearWeight::Packed(p),
             (None, Some(t)) => LinearWeight::Transposed(t),
+            // A weight that trains, in bf16: packed from its f32 master in every call (mixed precision).
+            (None, None) if self.precision == Precision::Bf16 => LinearWeight::Bf16(&self.weight),
             (None, None) => LinearWeight::Stored(&self.weight),
         }
     }

@@ -16,6 +16,7 @@ mod conv;
 mod elementwise;
 mod gfa;
 mod linear;
+mod mixed;
 mod mlp;
 mod norm;
 
@@ -97,8 +98,10 @@ pub enum Precision {
     Fp32,
     /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
     /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
-    /// convolutions (`cpu::nhwc`) at inference. Weights are converted and packed once, when the model is built;
-    /// a layer through which a gradient flows runs in f32.
+    /// convolutions (`cpu::nhwc`) at inference. Frozen weights are converted and packed once, when the model is
+    /// built. Where a gradient flows (training), the block linears and attention run as differentiable bf16 ops
+    /// ([`mixed`]: forward, dX, dW and attention's backward on AMX; weights that train packed from their f32
+    /// masters in every call): mixed-precision training; the other layers then run in f32.
     Bf16,
 }
 
@@ -178,6 +181,23 @@ impl std::fmt::Display for Precision {
 pub struct ModelOptions {
     pub kernels: Kernels,
     pub precision: Precision,
+}
+
+impl From<Kernels> for ModelOptions {
+    /// `kernels` in f32.
+    fn from(kernels: Kernels) -> Self {
+        Self::fp32(kernels)
+    }
+}
+
+impl From<Precision> for PrecisionRequest {
+    /// The request that resolves to `precision` where it can run (and fails where bf16 cannot).
+    fn from(precision: Precision) -> Self {
+        match precision {
+            Precision::Fp32 => PrecisionRequest::Fp32,
+            Precision::Bf16 => PrecisionRequest::Bf16,
+        }
+    }
 }
 
 impl ModelOptions {
