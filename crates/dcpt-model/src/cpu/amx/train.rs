@@ -22,6 +22,18 @@ use super::{has_avx512_bf16, lane_mask};
 /// Below this many values a pack runs on the calling thread (waking the pool costs more).
 const PARALLEL_PACK_MIN: usize = 1 << 16;
 
+/// The transpose (cols × rows, dense) of a rows × cols matrix stored with row stride `ld`: the fp32 fallback's
+/// layout for operands given the other way round.
+fn transpose_strided(src: &[f32], rows: usize, cols: usize, ld: usize) -> Vec<f32> {
+    let mut out = vec![0f32; rows * cols];
+    for r in 0..rows {
+        for (c, &v) in src[r * ld..r * ld + cols].iter().enumerate() {
+            out[c * rows + r] = v;
+        }
+    }
+    out
+}
+
 impl PackedB {
     /// B (N × K) given by rows at a stride: row `j` (the K inputs of output `j`) at `w[j·ld..]`.
     pub fn from_rows(backend: Backend, n: usize, k: usize, w: &[f32], ld: usize) -> Result<Self> {
@@ -34,12 +46,7 @@ impl PackedB {
                 Ok(b)
             }
             Backend::Fp32 => {
-                let mut wt = vec![0f32; n * k];
-                for j in 0..n {
-                    for (p, &v) in w[j * ld..j * ld + k].iter().enumerate() {
-                        wt[p * n + j] = v;
-                    }
-                }
+                let wt = transpose_strided(w, n, k, ld);
                 Ok(Self {
                     n,
                     k,
@@ -159,12 +166,7 @@ impl PackedA {
                 Ok(a)
             }
             Backend::Fp32 => {
-                let mut a = vec![0f32; m * k];
-                for p in 0..k {
-                    for (i, &v) in at[p * ld..p * ld + m].iter().enumerate() {
-                        a[i * k + p] = v;
-                    }
-                }
+                let a = transpose_strided(at, k, m, ld);
                 Ok(Self {
                     m,
                     k,
