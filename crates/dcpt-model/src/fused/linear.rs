@@ -4,7 +4,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{gradient_flows, slice, tensor, with, Activation};
+use super::{gradient_flows, slice, tensor, with, with_features, Activation};
 use crate::cpu::amx::{self, PackedB};
 use crate::cpu::column_sums;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
@@ -139,9 +139,7 @@ impl CustomOp3 for LinearOp {
             Threads::All,
         );
         self.act.apply(&mut out);
-        let mut shape = xl.shape().dims().to_vec();
-        *shape.last_mut().expect("rank checked by the wrapper") = n;
-        Ok((CpuStorage::F32(out), Shape::from(shape)))
+        Ok((CpuStorage::F32(out), with_features(xl.shape(), n)))
     }
 
     fn bwd(

@@ -11,7 +11,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::linear::PackedWeight;
-use super::{slice, tensor, with};
+use super::{slice, tensor, with, with_features};
 use crate::cpu::amx::{self, Backend, Epilogue, PackedA, PackedB};
 use crate::cpu::column_sums;
 
@@ -52,9 +52,7 @@ impl CustomOp3 for MixedLinearOp {
         };
         let mut out = vec![0f32; m * n];
         amx::gemm(m, x, k, packed, &mut out, n, Epilogue::Bias(b)).map_err(amx_err)?;
-        let mut shape = xl.shape().dims().to_vec();
-        *shape.last_mut().expect("rank checked by the wrapper") = n;
-        Ok((CpuStorage::F32(out), Shape::from(shape)))
+        Ok((CpuStorage::F32(out), with_features(xl.shape(), n)))
     }
 
     fn bwd(

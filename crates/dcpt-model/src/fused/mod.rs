@@ -294,6 +294,13 @@ pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
 }
 
+/// The shape of a linear layer's output: the input's shape with its last dimension (the features) set to `n`.
+pub(crate) fn with_features(input: &Shape, n: usize) -> Shape {
+    let mut dims = input.dims().to_vec();
+    *dims.last_mut().expect("rank checked by the wrapper") = n;
+    Shape::from(dims)
+}
+
 pub(crate) fn tensor(v: Vec<f32>, shape: impl Into<Shape>) -> Result<Tensor> {
     Tensor::from_vec(v, shape.into(), &Device::Cpu)
 }
