@@ -11,7 +11,8 @@
 //!   depth and the loss, backward, gradient clipping, AdamW, BN running statistics;
 //! * fp32 and bf16 models are built over the same variables and timed in alternating rounds (after one warm-up
 //!   step each), so that both see the same machine load; each prints the median of its forward, backward,
-//!   optimiser and whole step, and the bf16 speed-up of each;
+//!   optimiser and whole step, and the bf16 speed-up of each, then the median of the rounds' paired
+//!   fp32/bf16 ratios (the summary least moved by other processes' load);
 //! * `--parts`: the ViT block's pieces with a gradient flowing (each block linear and attention, forward +
 //!   backward), fp32 against bf16 alternating, to see what the speed-up is made of; `--parts-attention`:
 //!   only attention;
@@ -30,7 +31,7 @@ use dcpt_model::checkpoint::fresh_varmap_model_seeded;
 use dcpt_model::fused::{self, Activation, LinearWeight, PackedWeight};
 use dcpt_model::{DcptConfig, Kernels, ModelConfig, ModelOptions, Precision, Stage};
 use dcpt_train::actor::{apply_running_stats, draw_drop_path, drop_path_rates};
-use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use dcpt_train::optim::{clip_coefficient, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -193,9 +194,12 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
                 let loss = out.loss.values().unwrap().total;
                 let (t_b, grads) = seconds(|| out.loss.total.backward().unwrap());
                 let (t_o, ()) = seconds(|| {
-                    let mut grads = r.optimiser.gradients(&grads);
-                    clip_grad_norm(&mut grads, 0.1).unwrap();
-                    r.optimiser.step(&grads, 1e-4).unwrap();
+                    // As `dcpt train` does it: the clip coefficient applied inside AdamW's update.
+                    let grads = r.optimiser.gradients(&grads);
+                    let (_, clip) = clip_coefficient(&grads, 0.1).unwrap();
+                    r.optimiser
+                        .step_with_grad_scale(&grads, 1e-4, clip)
+                        .unwrap();
                     apply_running_stats(&varmap, &out.running_stats).unwrap();
                 });
                 (t_f, t_b, t_o, loss)
@@ -263,6 +267,25 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
         cpu[0] * 1e3,
         cpu[1] * 1e3,
         cpu[0] / cpu[1]
+    );
+    // Each round's fp32 and bf16 steps ran back to back, so their ratio sees nearly the same machine load:
+    // the median of those paired ratios is the least load-sensitive of these summaries.
+    let mut paired: Vec<f64> = runners[0].times[3]
+        .iter()
+        .zip(&runners[1].times[3])
+        .map(|(f, b)| f / b)
+        .collect();
+    paired.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "  {stage} paired speed-up per round: median {:.2}× (range {:.2}–{:.2}×; sorted: {})",
+        median(paired.clone()),
+        paired[0],
+        paired[paired.len() - 1],
+        paired
+            .iter()
+            .map(|r| format!("{r:.2}"))
+            .collect::<Vec<_>>()
+            .join(" ")
     );
 }
 

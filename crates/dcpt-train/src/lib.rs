@@ -22,7 +22,7 @@ pub use config::TrainConfig;
 pub use data::{DataSpec, LoaderSource};
 pub use error::{Result, TrainError};
 pub use loss::{box_loss, BoxLoss, LossValues, LossWeights};
-pub use optim::{clip_grad_norm, AdamW, AdamWConfig, StepDecay, TrainableParam};
+pub use optim::{clip_coefficient, clip_grad_norm, AdamW, AdamWConfig, StepDecay, TrainableParam};
 pub use progress::ProgressMode;
 pub use trainer::{
     BatchSource, Initialisation, RunInfo, RunOutcome, RunSummary, StepRecord, TrainState, Trainer,

@@ -69,6 +69,8 @@ struct UpdateConstants {
     inv_bias_correction2_sqrt: f64,
     /// lr / (1 − β1^t).
     step_size: f64,
+    /// The factor the gradient is scaled by first (gradient clipping's coefficient), if any.
+    grad_scale: Option<f64>,
 }
 
 /// Runs `f` on the f32 values of a CPU tensor, read in place when it is contiguous (copied otherwise).
@@ -86,6 +88,10 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
 
 /// The AdamW update of one parameter in candle's ops (any device and float type).
 fn composed_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()> {
+    let grad = &match k.grad_scale {
+        Some(s) => grad.affine(s, 0.0)?,
+        None => grad.clone(),
+    };
     let param = slot.var.as_tensor().detach().affine(k.decay, 0.0)?;
     slot.exp_avg = (slot.exp_avg.affine(k.beta1, 0.0)? + grad.affine(1.0 - k.beta1, 0.0)?)?;
     slot.exp_avg_sq =
@@ -99,13 +105,54 @@ fn composed_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result
     Ok(())
 }
 
-/// The AdamW update of one f32 CPU parameter in one pass, with the composed form's operations in its order
-/// and in f32 (candle's `affine(mul, add)` is `x·mul + add` with both cast to f32), so that both give the
-/// same bits.
+/// Runs `f` on the f32 values of a contiguous CPU tensor, mutably and in place (through candle's in-place op,
+/// which holds the storage's write lock while `f` runs). Nesting calls for distinct tensors gives `f` several
+/// mutable slices at once.
+fn with_values_mut<R>(t: &Tensor, f: impl FnOnce(&mut [f32]) -> R) -> Result<R> {
+    use std::cell::RefCell;
+    struct InPlace<F, R> {
+        f: RefCell<Option<F>>,
+        out: RefCell<Option<R>>,
+    }
+    impl<F: FnOnce(&mut [f32]) -> R, R> candle_core::InplaceOp1 for InPlace<F, R> {
+        fn name(&self) -> &'static str {
+            "dcpt-adamw-in-place"
+        }
+        fn cpu_fwd(
+            &self,
+            storage: &mut candle_core::CpuStorage,
+            layout: &candle_core::Layout,
+        ) -> candle_core::Result<()> {
+            let Some((a, b)) = layout.contiguous_offsets() else {
+                candle_core::bail!("in-place update of a non-contiguous tensor")
+            };
+            let candle_core::CpuStorage::F32(values) = storage else {
+                candle_core::bail!("in-place update of a non-f32 tensor")
+            };
+            let f = self
+                .f
+                .borrow_mut()
+                .take()
+                .expect("the in-place op runs once");
+            *self.out.borrow_mut() = Some(f(&mut values[a..b]));
+            Ok(())
+        }
+    }
+    let op = InPlace {
+        f: RefCell::new(Some(f)),
+        out: RefCell::new(None),
+    };
+    t.inplace_op1(&op)?;
+    Ok(op.out.into_inner().expect("the in-place op ran"))
+}
+
+/// The AdamW update of one f32 CPU parameter in one pass, in place: the parameter and both moments are
+/// rewritten where they lie, so a step allocates nothing (fresh outputs cost the foundation 3 × 376 MB of page
+/// faults and a copy into the variable each step). The operations are the composed form's, in its order and in
+/// f32 (candle's `affine(mul, add)` is `x·mul + add` with both cast to f32, `grad_scale` included), so that
+/// both give the same bits.
 fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()> {
     use rayon::prelude::*;
-    let shape = slot.var.shape().clone();
-    let device = slot.var.device().clone();
     let f = |x: f64| x as f32;
     let (b1, one_b1, b2, one_b2) = (f(k.beta1), f(1.0 - k.beta1), f(k.beta2), f(1.0 - k.beta2));
     let (decay, inv_bc2, eps, step) = (
@@ -114,55 +161,49 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
         f(k.eps),
         f(k.step_size),
     );
-    let len = shape.elem_count();
-    // Outputs written once each, without zero-filling first (3 × 376 MB of memset for the foundation).
-    let (mut p, mut m, mut v) = (
-        Vec::<f32>::with_capacity(len),
-        Vec::<f32>::with_capacity(len),
-        Vec::<f32>::with_capacity(len),
-    );
-    let (p_out, m_out, v_out) = (
-        &mut p.spare_capacity_mut()[..len],
-        &mut m.spare_capacity_mut()[..len],
-        &mut v.spare_capacity_mut()[..len],
-    );
-    // Read in place (no copies of the 94M-value inputs); the read guards end before `set` writes the var.
-    with_values(slot.var.as_tensor(), |p0| {
-        with_values(grad, |g| {
-            with_values(&slot.exp_avg, |m0| {
-                with_values(&slot.exp_avg_sq, |v0| {
+    let scale = k.grad_scale.map(f);
+    let grad = grad.contiguous()?;
+    // The moments are this optimiser's own storage (see `AdamW::new` and `load`); the variable is written in
+    // place as `Var::set` would.
+    with_values_mut(&slot.exp_avg, |m| {
+        with_values_mut(&slot.exp_avg_sq, |v| {
+            with_values_mut(slot.var.as_tensor(), |p| {
+                with_values(&grad, |g| {
+                    if [m.len(), v.len(), g.len()] != [p.len(); 3] {
+                        return Err(TrainError::Usage(format!(
+                            "`{}`: parameter, gradient and moments have {}, {}, {} and {} values",
+                            slot.name,
+                            p.len(),
+                            g.len(),
+                            m.len(),
+                            v.len()
+                        )));
+                    }
                     const CHUNK: usize = 1 << 14;
-                    p_out
-                        .par_chunks_mut(CHUNK)
-                        .zip(m_out.par_chunks_mut(CHUNK))
-                        .zip(v_out.par_chunks_mut(CHUNK))
-                        .enumerate()
-                        .for_each(|(c, ((p, m), v))| {
-                            let at = c * CHUNK;
-                            for i in 0..p.len() {
-                                let (g, j) = (g[at + i], at + i);
-                                let param = p0[j] * decay + 0.0;
-                                let mi = (m0[j] * b1 + 0.0) + (g * one_b1 + 0.0);
-                                let vi = (v0[j] * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
+                    p.par_chunks_mut(CHUNK)
+                        .zip(m.par_chunks_mut(CHUNK))
+                        .zip(v.par_chunks_mut(CHUNK))
+                        .zip(g.par_chunks(CHUNK))
+                        .for_each(|(((p, m), v), g)| {
+                            for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
+                                let g = match scale {
+                                    Some(s) => g * s + 0.0,
+                                    None => g,
+                                };
+                                let param = *p * decay + 0.0;
+                                let mi = (*m * b1 + 0.0) + (g * one_b1 + 0.0);
+                                let vi = (*v * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
                                 let denom = vi.sqrt() * inv_bc2 + eps;
-                                p[i].write(param - ((mi / denom) * step + 0.0));
-                                m[i].write(mi);
-                                v[i].write(vi);
+                                *p = param - ((mi / denom) * step + 0.0);
+                                *m = mi;
+                                *v = vi;
                             }
-                        })
+                        });
+                    Ok(())
                 })
             })
         })
-    })????;
-    // SAFETY: the loop above wrote all `len` elements of each vector (the chunks cover 0..len).
-    unsafe {
-        p.set_len(len);
-        m.set_len(len);
-        v.set_len(len);
-    }
-    slot.exp_avg = Tensor::from_vec(m, shape.clone(), &device)?;
-    slot.exp_avg_sq = Tensor::from_vec(v, shape.clone(), &device)?;
-    slot.var.set(&Tensor::from_vec(p, shape, &device)?)?;
+    })?????;
     Ok(())
 }
 
@@ -243,6 +284,18 @@ impl AdamW {
 
     /// One update with gradients aligned with [`AdamW::names`]; `None` leaves that parameter and its state alone.
     pub fn step(&mut self, grads: &[Option<Tensor>], base_lr: f64) -> Result<()> {
+        self.step_with_grad_scale(grads, base_lr, 1.0)
+    }
+
+    /// [`AdamW::step`] on the gradients scaled by `grad_scale` (the coefficient of [`clip_coefficient`]), with
+    /// the scaling done inside the update: the same bits as scaling them first (`clip_grad_norm`), without
+    /// writing a scaled copy of every gradient.
+    pub fn step_with_grad_scale(
+        &mut self,
+        grads: &[Option<Tensor>],
+        base_lr: f64,
+        grad_scale: f64,
+    ) -> Result<()> {
         if grads.len() != self.slots.len() {
             return Err(TrainError::Usage(format!(
                 "optimiser step got {} gradients for {} parameters",
@@ -271,6 +324,7 @@ impl AdamW {
                 decay: 1.0 - lr * weight_decay,
                 inv_bias_correction2_sqrt: 1.0 / bias_correction2_sqrt,
                 step_size: lr / bias_correction1,
+                grad_scale: (grad_scale != 1.0).then_some(grad_scale),
             };
             // One fused pass over f32 CPU values; the composed form (the reference, and what CUDA runs)
             // allocates a tensor per operation, which for the foundation's 94M parameters was ~1 s a step.
@@ -283,14 +337,15 @@ impl AdamW {
         Ok(())
     }
 
-    /// `exp_avg.<name>` and `exp_avg_sq.<name>` for every parameter.
-    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+    /// `exp_avg.<name>` and `exp_avg_sq.<name>` for every parameter: copies, since the optimiser updates its
+    /// own in place.
+    pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::with_capacity(2 * self.slots.len());
         for s in &self.slots {
-            out.insert(format!("exp_avg.{}", s.name), s.exp_avg.clone());
-            out.insert(format!("exp_avg_sq.{}", s.name), s.exp_avg_sq.clone());
+            out.insert(format!("exp_avg.{}", s.name), s.exp_avg.copy()?);
+            out.insert(format!("exp_avg_sq.{}", s.name), s.exp_avg_sq.copy()?);
         }
-        out
+        Ok(out)
     }
 
     /// Per-parameter step counts.
@@ -318,7 +373,7 @@ impl AdamW {
         );
         Ok(dcpt_io::save_safetensors(
             path,
-            &self.state_tensors(),
+            &self.state_tensors()?,
             Some(meta),
         )?)
     }
@@ -376,7 +431,8 @@ impl AdamW {
                         ),
                     ));
                 }
-                Ok(t.to_dtype(slot.var.dtype())?)
+                // A copy: the moments are updated in place and must own their storage.
+                Ok(t.to_dtype(slot.var.dtype())?.copy()?)
             };
             slot.exp_avg = take("exp_avg")?;
             slot.exp_avg_sq = take("exp_avg_sq")?;
@@ -390,17 +446,29 @@ impl AdamW {
 /// coefficient `max_norm / (norm + 1e-6)`, capped at 1) and returns the norm before clipping. A non-finite
 /// norm is returned as is and the gradients are left untouched, for the caller to stop on.
 pub fn clip_grad_norm(grads: &mut [Option<Tensor>], max_norm: f64) -> Result<f64> {
-    let total = total_norm(grads)?;
-    if !total.is_finite() {
-        return Ok(total);
-    }
-    let coef = max_norm / (total + 1e-6);
-    if coef < 1.0 {
+    let (total, coef) = clip_coefficient(grads, max_norm)?;
+    if coef != 1.0 {
         for g in grads.iter_mut().flatten() {
             *g = g.affine(coef, 0.0)?;
         }
     }
     Ok(total)
+}
+
+/// The clipping of [`clip_grad_norm`] without applying it: the joint norm before clipping and the coefficient
+/// to scale the gradients by (1 when the norm is within `max_norm` or not finite), for
+/// [`AdamW::step_with_grad_scale`].
+pub fn clip_coefficient(grads: &[Option<Tensor>], max_norm: f64) -> Result<(f64, f64)> {
+    let total = total_norm(grads)?;
+    let coef = max_norm / (total + 1e-6);
+    Ok((
+        total,
+        if total.is_finite() && coef < 1.0 {
+            coef
+        } else {
+            1.0
+        },
+    ))
 }
 
 /// Joint L2 norm of the gradients present, accumulated in f32 on their device with one transfer at the end.
@@ -459,8 +527,9 @@ mod tests {
         p
     }
 
-    /// The fused CPU update gives the composed form's bits, over several steps (moments and bias corrections
-    /// included), on values that exercise rounding (random magnitudes, zeros, negative zeros).
+    /// The fused CPU update (in place) gives the composed form's bits, over several steps (moments, bias
+    /// corrections and a gradient scale included), on values that exercise rounding (random magnitudes, zeros,
+    /// negative zeros).
     #[test]
     fn fused_update_matches_the_composed_form_bit_for_bit() {
         let n = 40_000; // more than one parallel chunk
@@ -498,6 +567,8 @@ mod tests {
                 decay: 1.0 - 4e-4 * 1e-4,
                 inv_bias_correction2_sqrt: 1.0 / (1.0 - b2.powi(t)).sqrt(),
                 step_size: 4e-4 / (1.0 - b1.powi(t)),
+                // Step 2 also scales the gradient, as clipping does.
+                grad_scale: (t == 2).then_some(0.37),
             };
             fused_update(&mut fused, &g, k).unwrap();
             composed_update(&mut composed, &g, k).unwrap();
@@ -620,6 +691,25 @@ mod tests {
         let path = dir.path().join("optim.safetensors");
         opt1.save(&path).unwrap();
         let resumed = Var::from_tensor(&first.as_tensor().copy().unwrap()).unwrap();
+        // The state handed out is a snapshot: later in-place steps do not change it.
+        let snapshot = opt1.state_tensors().unwrap().remove("exp_avg.w").unwrap();
+        let before = snapshot.to_vec1::<f32>().unwrap();
+        let mut continued = make(&Var::from_tensor(&first.as_tensor().copy().unwrap()).unwrap());
+        continued.load(&path).unwrap();
+        continued.step(&grad(7), 1e-2).unwrap();
+        opt1.step(&grad(7), 1e-2).unwrap();
+        assert_eq!(snapshot.to_vec1::<f32>().unwrap(), before);
+        let after = opt1.state_tensors().unwrap()["exp_avg.w"]
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_ne!(after, before);
+        // Loading copies the file's tensors: two optimisers loaded from one file step independently.
+        assert_eq!(
+            continued.state_tensors().unwrap()["exp_avg.w"]
+                .to_vec1::<f32>()
+                .unwrap(),
+            after
+        );
         let mut opt2 = make(&resumed);
         opt2.load(&path).unwrap();
         assert_eq!(opt2.steps()["w"], 2);
@@ -644,6 +734,66 @@ mod tests {
             err.contains("missing [other]") && err.contains("unexpected [w]"),
             "{err}"
         );
+    }
+
+    /// Scaling inside the update gives the bits of clipping first, on the fused (f32 CPU) and the composed
+    /// (f64) path; a coefficient of 1 leaves the gradients alone.
+    #[test]
+    fn grad_scale_in_the_step_equals_clipping_first() {
+        for dtype in [DType::F32, DType::F64] {
+            let values = [0.7f32, -1.3, 2.9, 1e-3, -0.0, 4.5];
+            let g = [0.5f32, -7.0, 3.25, 1e-4, 2.0, -0.125];
+            let run = |fold: bool, max_norm: f64| {
+                let p = Var::from_tensor(
+                    &Tensor::new(&values, &Device::Cpu)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap(),
+                )
+                .unwrap();
+                let mut opt = AdamW::new(
+                    vec![TrainableParam {
+                        name: "p".into(),
+                        var: p.clone(),
+                        lr_multiplier: 1.0,
+                    }],
+                    AdamWConfig::default(),
+                )
+                .unwrap();
+                for step in 0..3 {
+                    let g = Tensor::new(&g, &Device::Cpu)
+                        .unwrap()
+                        .affine(1.0 + step as f64, 0.0)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap();
+                    let mut grads = vec![Some(g)];
+                    if fold {
+                        let (_, coef) = clip_coefficient(&grads, max_norm).unwrap();
+                        opt.step_with_grad_scale(&grads, 1e-2, coef).unwrap();
+                    } else {
+                        clip_grad_norm(&mut grads, max_norm).unwrap();
+                        opt.step(&grads, 1e-2).unwrap();
+                    }
+                }
+                p.as_tensor()
+                    .to_dtype(DType::F64)
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap()
+                    .into_iter()
+                    .map(f64::to_bits)
+                    .collect::<Vec<_>>()
+            };
+            for max_norm in [0.1, 1e9] {
+                assert_eq!(
+                    run(true, max_norm),
+                    run(false, max_norm),
+                    "{dtype:?} {max_norm}"
+                );
+            }
+            assert_ne!(run(true, 0.1), run(true, 1e9));
+        }
     }
 
     #[test]

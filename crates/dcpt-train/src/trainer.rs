@@ -41,7 +41,7 @@ use crate::actor::{
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::io::write_atomic;
-use crate::optim::{clip_grad_norm, AdamW};
+use crate::optim::{clip_coefficient, AdamW};
 use crate::progress::{EpochMeter, EpochProgress, ProgressMode};
 
 /// Where batches come from. The batches of an epoch must depend only on the source's seed and the epoch, so
@@ -676,12 +676,13 @@ impl Trainer {
             iou += values.mean_iou / n;
             degenerate += values.degenerate as usize;
         }
-        let mut grads = summed.unwrap_or_default();
-        let grad_norm = clip_grad_norm(&mut grads, self.train.grad_clip_norm)?;
+        let grads = summed.unwrap_or_default();
+        // Clipping's coefficient is applied inside the update, not as a scaled copy of every gradient.
+        let (grad_norm, clip) = clip_coefficient(&grads, self.train.grad_clip_norm)?;
         if !grad_norm.is_finite() {
             return Err(self.non_finite("gradient norm", grad_norm, next_step, epoch));
         }
-        self.optimiser.step(&grads, lr)?;
+        self.optimiser.step_with_grad_scale(&grads, lr, clip)?;
         self.state.step = next_step;
         self.state.step_in_epoch += 1;
         self.state.samples_seen += self.train.effective_batch() as u64;
