@@ -473,16 +473,65 @@ pub fn clip_coefficient(grads: &[Option<Tensor>], max_norm: f64) -> Result<(f64,
 
 /// Joint L2 norm of the gradients present, accumulated in f32 on their device with one transfer at the end.
 pub fn total_norm(grads: &[Option<Tensor>]) -> Result<f64> {
-    let squares: Vec<Tensor> = grads
-        .iter()
-        .flatten()
-        .map(|g| g.to_dtype(DType::F32)?.sqr()?.sum_all())
-        .collect::<candle_core::Result<_>>()?;
+    use rayon::prelude::*;
+    let present: Vec<&Tensor> = grads.iter().flatten().collect();
+    // Each tensor's Σg² as candle's `g.sqr()?.sum_all()` gives it, to the bit: read in place, one tensor per
+    // task, where this CPU sums in the order `sum_of_squares_in_candle_order` follows; by candle elsewhere.
+    let fused = candle_sums_with_avx2();
+    let squares: Vec<Tensor> = present
+        .par_iter()
+        .map(|g| -> Result<Tensor> {
+            if fused && g.device().is_cpu() && g.dtype() == DType::F32 {
+                let sum = with_values(g, sum_of_squares_in_candle_order)?;
+                Ok(Tensor::new(sum, g.device())?)
+            } else {
+                Ok(g.to_dtype(DType::F32)?.sqr()?.sum_all()?)
+            }
+        })
+        .collect::<Result<_>>()?;
     if squares.is_empty() {
         return Ok(0.0);
     }
     let sum = Tensor::stack(&squares, 0)?.sum_all()?.to_scalar::<f32>()?;
     Ok((sum as f64).sqrt())
+}
+
+/// Whether candle's f32 `sum_all` on this CPU is its AVX `vec_sum` (x86 with AVX2), whose order
+/// [`sum_of_squares_in_candle_order`] follows.
+fn candle_sums_with_avx2() -> bool {
+    #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+    {
+        false
+    }
+}
+
+/// Σx² in the order of candle 0.11's AVX `vec_sum` over `x.sqr()` (each square rounded to f32 first): 32 lane
+/// sums over the 32-aligned prefix (lane = index mod 32), folded as its four 8-wide registers are
+/// (0+1, 2+3, then 0+2; within the register l + (l+4), then (0+1) + (2+3)), then the tail added in
+/// sequence. Reading the gradient once instead of writing and re-reading its squares; clipping then sees the
+/// norm candle's ops would give (`total_norm_matches_candle_bit_for_bit`), so training results do not move.
+fn sum_of_squares_in_candle_order(x: &[f32]) -> f32 {
+    let aligned = x.len() & !31;
+    let mut lanes = [0f32; 32];
+    for chunk in x[..aligned].chunks_exact(32) {
+        for (lane, v) in lanes.iter_mut().zip(chunk) {
+            *lane += v * v;
+        }
+    }
+    let mut reg = [0f32; 8];
+    for (l, r) in reg.iter_mut().enumerate() {
+        *r = (lanes[l] + lanes[8 + l]) + (lanes[16 + l] + lanes[24 + l]);
+    }
+    let t: [f32; 4] = std::array::from_fn(|l| reg[l] + reg[l + 4]);
+    let mut sum = (t[0] + t[1]) + (t[2] + t[3]);
+    for v in &x[aligned..] {
+        sum += v * v;
+    }
+    sum
 }
 
 /// Step decay: `base_lr` until `drop_epoch` (0-based), then `base_lr · gamma` (SPEC §6: ×0.1 at epoch 240 of
@@ -794,6 +843,71 @@ mod tests {
             }
             assert_ne!(run(true, 0.1), run(true, 1e9));
         }
+    }
+
+    /// The in-place Σg² equals candle's `sqr().sum_all()` bit for bit, on lengths around the 32-lane blocks
+    /// and on values of mixed magnitude (where the order of additions shows).
+    #[test]
+    fn total_norm_matches_candle_bit_for_bit() {
+        let mut state = 99u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 10f32.powi((state % 9) as i32 - 4)
+        };
+        let grads: Vec<Option<Tensor>> = [0usize, 1, 31, 32, 33, 95, 1000, 40_000]
+            .into_iter()
+            .map(|n| {
+                let v: Vec<f32> = (0..n).map(|_| next()).collect();
+                Some(Tensor::from_vec(v, n, &Device::Cpu).unwrap())
+            })
+            .chain([None])
+            .collect();
+        let composed = |gs: &[Option<Tensor>]| -> f64 {
+            let squares: Vec<Tensor> = gs
+                .iter()
+                .flatten()
+                .map(|g| g.sqr().unwrap().sum_all().unwrap())
+                .collect();
+            if squares.is_empty() {
+                return 0.0;
+            }
+            let sum = Tensor::stack(&squares, 0)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            (sum as f64).sqrt()
+        };
+        for g in &grads {
+            let one = std::slice::from_ref(g);
+            assert_eq!(
+                total_norm(one).unwrap().to_bits(),
+                composed(one).to_bits(),
+                "{:?}",
+                g.as_ref().map(|g| g.dims().to_vec())
+            );
+        }
+        assert_eq!(
+            total_norm(&grads).unwrap().to_bits(),
+            composed(&grads).to_bits()
+        );
+        // A strided (non-contiguous) gradient is read through a copy and gives the same norm.
+        let m = Tensor::from_vec(
+            (0..600).map(|_| next()).collect::<Vec<_>>(),
+            (20, 30),
+            &Device::Cpu,
+        )
+        .unwrap()
+        .t()
+        .unwrap();
+        let strided = [Some(m.clone())];
+        assert_eq!(
+            total_norm(&strided).unwrap().to_bits(),
+            composed(&[Some(m.contiguous().unwrap())]).to_bits()
+        );
     }
 
     #[test]
