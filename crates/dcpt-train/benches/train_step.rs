@@ -382,6 +382,8 @@ fn parts(cfg: &ModelConfig, a: &Args) {
 }
 
 fn main() {
+    // As `dcpt train` does (`dcpt_train::memory`); `MALLOC_*` variables set by the caller win.
+    let kept = dcpt_train::memory::keep_freed_memory();
     // As `dcpt` does (see its `inline_candle_elementwise`): before any tensor op sizes candle's pool.
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");
@@ -397,9 +399,14 @@ fn main() {
         .unwrap_or_else(|e| panic!("{}: {e}", a.config.display()))
         .model;
     println!(
-        "config {}, {} cores",
+        "config {}, {} cores, freed memory {}",
         a.config.display(),
-        std::thread::available_parallelism().map_or(1, |n| n.get())
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        if kept {
+            "kept mapped (as dcpt train)"
+        } else {
+            "managed by malloc as configured"
+        }
     );
     if a.parts {
         parts(&cfg, &a);

@@ -13,6 +13,7 @@ pub mod error;
 pub mod interrupt;
 pub mod io;
 pub mod loss;
+pub mod memory;
 pub mod optim;
 pub mod progress;
 pub mod trainer;

@@ -111,6 +111,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             .unwrap_or(2)
     });
 
+    // The step reallocates the same memory every time: keep it mapped (see `dcpt_train::memory`).
+    dcpt_train::memory::keep_freed_memory();
     let (trainer, data) = match &a.resume {
         Some(run_dir) => {
             if a.samples_per_epoch.is_some()
