@@ -562,6 +562,19 @@ mod tests {
         Var::from_tensor(&Tensor::new(values, &Device::Cpu).unwrap()).unwrap()
     }
 
+    /// A seeded stream of values in ±0.5 times powers of ten over `decades` decades around 1, where the order
+    /// of f32 operations shows in the result.
+    fn mixed_magnitudes(seed: u64, decades: u64) -> impl FnMut() -> f32 {
+        let mut state = seed;
+        move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
+                * 10f32.powi((state % decades) as i32 - (decades / 2) as i32)
+        }
+    }
+
     /// Scalar AdamW in f64 as the reference: the same recursion written out by hand.
     fn adamw_reference(p0: f64, grads: &[f64], lr: f64, c: AdamWConfig) -> f64 {
         let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
@@ -582,13 +595,7 @@ mod tests {
     #[test]
     fn fused_update_matches_the_composed_form_bit_for_bit() {
         let n = 40_000; // more than one parallel chunk
-        let mut state = 12345u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 10f32.powi((state % 7) as i32 - 3)
-        };
+        let mut next = mixed_magnitudes(12345, 7);
         let mut p0: Vec<f32> = (0..n).map(|_| next()).collect();
         p0[0] = 0.0;
         p0[1] = -0.0;
@@ -849,13 +856,7 @@ mod tests {
     /// and on values of mixed magnitude (where the order of additions shows).
     #[test]
     fn total_norm_matches_candle_bit_for_bit() {
-        let mut state = 99u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 10f32.powi((state % 9) as i32 - 4)
-        };
+        let mut next = mixed_magnitudes(99, 9);
         let grads: Vec<Option<Tensor>> = [0usize, 1, 31, 32, 33, 95, 1000, 40_000]
             .into_iter()
             .map(|n| {
