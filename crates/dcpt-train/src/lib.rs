@@ -4,7 +4,7 @@
 //!
 //! The split follows pytracking/OSTrack: `loss` is the objective, `actor` runs the network and the objective on
 //! one batch, `optim` holds the optimiser, gradient clipping and the learning-rate schedule, `trainer` owns the
-//! loop, the run directory and its checkpoints.
+//! loop, the run directory and its checkpoints; `memory` sets how the training process keeps freed memory.
 
 pub mod actor;
 pub mod config;
