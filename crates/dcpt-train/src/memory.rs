@@ -5,9 +5,10 @@
 //! to the kernel on `free`, so every step faults all of that memory in again: ~138 000 page faults per
 //! paper-config foundation step at batch 2 (`perf stat -e page-faults`), each a kernel entry that zeroes a page,
 //! and on a multi-threaded process often a TLB shoot-down across the cores. Keeping freed memory in the process
-//! brought that to ~1 800 and made the bf16 step 9–23% faster in five of five paired runs of the `train_step`
-//! bench (fp32 0–18%, less consistently); peak RSS was unchanged (2.86 GB either way). Memory stays mapped
-//! until the process ends, which for a training run is what it needs anyway.
+//! brought that to ~1 800 and made the bf16 step faster in seven of seven alternating runs of the `train_step`
+//! bench (3145 → 2005 and 3252 → 2002 ms in the last two; fp32 gained less, and not in every run); peak RSS was
+//! unchanged (2.86 GB either way). Memory stays mapped until the process ends, which for a training run is what
+//! it needs anyway.
 
 /// The malloc variables that, when the user set any of them, make [`keep_freed_memory`] leave glibc as
 /// configured.
