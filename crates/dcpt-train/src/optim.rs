@@ -185,11 +185,8 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
                         .zip(v.par_chunks_mut(CHUNK))
                         .zip(g.par_chunks(CHUNK))
                         .for_each(|(((p, m), v), g)| {
-                            for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
-                                let g = match scale {
-                                    Some(s) => g * s + 0.0,
-                                    None => g,
-                                };
+                            // One loop per case, so that neither carries a branch per element.
+                            let update = |p: &mut f32, m: &mut f32, v: &mut f32, g: f32| {
                                 let param = *p * decay + 0.0;
                                 let mi = (*m * b1 + 0.0) + (g * one_b1 + 0.0);
                                 let vi = (*v * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
@@ -197,6 +194,13 @@ fn fused_update(slot: &mut Slot, grad: &Tensor, k: UpdateConstants) -> Result<()
                                 *p = param - ((mi / denom) * step + 0.0);
                                 *m = mi;
                                 *v = vi;
+                            };
+                            let rows = p.iter_mut().zip(m).zip(v).zip(g);
+                            match scale {
+                                Some(s) => {
+                                    rows.for_each(|(((p, m), v), &g)| update(p, m, v, g * s + 0.0))
+                                }
+                                None => rows.for_each(|(((p, m), v), &g)| update(p, m, v, g)),
                             }
                         });
                     Ok(())
