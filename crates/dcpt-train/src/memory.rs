@@ -5,7 +5,7 @@
 //! to the kernel on `free`, so every step faults all of that memory in again: ~138 000 page faults per
 //! paper-config foundation step at batch 2 (`perf stat -e page-faults`), each a kernel entry that zeroes a page,
 //! and on a multi-threaded process often a TLB shoot-down across the cores. Keeping freed memory in the process
-//! brought that to ~1 800 and made the bf16 step faster in seven of seven alternating runs of the `train_step`
+//! brought that to ~750 and made the bf16 step faster in seven of seven alternating runs of the `train_step`
 //! bench (3145 → 2005 and 3252 → 2002 ms in the last two; fp32 gained less, and not in every run); peak RSS was
 //! unchanged (2.86 GB either way). Memory stays mapped until the process ends, which for a training run is what
 //! it needs anyway.
