@@ -33,6 +33,8 @@ import sys
 
 import numpy as np
 
+from precision_shift import per_sequence
+
 
 def read_safetensors(path):
     with open(path, "rb") as f:
@@ -73,12 +75,8 @@ def evaluate(args, config, bench_root, weights, name, out, precision):
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr}")
-    with open(os.path.join(out, name, "scores.json")) as f:
-        scores = json.load(f)
-    per_sequence = [s[name] for s in scores["sequences"].values()]
-    success = statistics.mean(s["success_auc"] for s in per_sequence)
-    precision_20 = statistics.mean(s["precision_20px"] for s in per_sequence)
-    return success, precision_20
+    scores = per_sequence(out, name).values()
+    return statistics.mean(s for s, _ in scores), statistics.mean(p for _, p in scores)
 
 
 def main():
