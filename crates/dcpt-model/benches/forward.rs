@@ -9,7 +9,7 @@
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|auto`: the ViT blocks' GEMMs on the fused kernels (fp32 by default);
+//! * `--precision fp32|bf16|auto`: the model's matrix products on the fused kernels (fp32 by default);
 //! * `--compare-precision`: the forward in fp32 and in bf16 (same weights, same input), timed in alternating
 //!   rounds, with the largest differences of the boxes and score maps between the two;
 //! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating

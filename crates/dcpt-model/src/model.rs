@@ -54,7 +54,8 @@ impl Dcpt {
         Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
     }
 
-    /// The model on `options.kernels`, its ViT blocks' GEMMs in `options.precision`.
+    /// The model on `options.kernels`, its matrix products (patch embedding, ViT blocks, DCP and head
+    /// convolutions) in `options.precision`.
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
         Self::build(cfg, options, options, vb)
     }

@@ -96,8 +96,9 @@ impl DeviceArgs {
 pub struct ComputeArgs {
     #[command(flatten)]
     pub device: DeviceArgs,
-    /// Number format of the ViT blocks' GEMMs on the fused kernels: fp32, bf16 (AMX tiles, f32 accumulation)
-    /// or auto (bf16 where this CPU has AMX).
+    /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles, f32
+    /// accumulation: the patch embedding, the ViT blocks' linears and attention, the DCP and corner-head
+    /// convolutions; norms, gates and softmax stay f32) or auto (bf16 where this CPU has AMX).
     #[arg(long, default_value = "fp32", value_parser = parse_precision)]
     pub precision: dcpt_model::PrecisionRequest,
 }
