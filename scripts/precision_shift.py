@@ -118,6 +118,8 @@ def main():
                 fp32.update({(seed, k): v for k, v in seed_fp32.items()})
                 bf16.update({(seed, k): v for k, v in seed_bf16.items()})
             n = len(fp32)
+            if n < 2:
+                sys.exit(f"{name}, {bench}: {n} sequence(s) scored; a standard error needs at least 2")
             counts = ", ".join(f"{sum(1 for s, _ in fp32 if s == seed)} of seed {seed}" for seed in seeds)
             print(f"\n{name}, {bench} ({n} sequences: {counts})")
             for k, measure in ((0, "success"), (1, "precision")):
