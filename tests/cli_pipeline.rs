@@ -337,17 +337,14 @@ fn train_precision_is_recorded_and_kept_by_resume() {
     assert!(!ok && stderr.contains("--kernels candle"), "{stderr}");
     assert!(!refused.join("run.json").exists());
 
-    // auto: bf16 where AMX runs, fp32 elsewhere; recorded in run.json and kept by --resume.
+    // No --precision: auto, bf16 where AMX runs, fp32 elsewhere; recorded in run.json and kept by --resume.
     let expect = if dcpt_model::cpu::amx::available() {
         "bf16"
     } else {
         "fp32"
     };
     let run_dir = t.join("auto");
-    let out = run_ok(&mut train(
-        &run_dir,
-        &["--precision", "auto", "--max-steps", "1", "--log-plain"],
-    ));
+    let out = run_ok(&mut train(&run_dir, &["--max-steps", "1", "--log-plain"]));
     assert!(out.contains(&format!("{expect} precision")), "{out}");
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("run.json")).unwrap()).unwrap();

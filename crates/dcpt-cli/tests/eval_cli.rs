@@ -367,17 +367,28 @@ fn every_model_command_honours_kernels_candle() {
                 .args(extra),
         )
     };
-    assert!(profile(&[]).contains("kernels: fused, precision: fp32"));
+    assert!(profile(&["--precision", "fp32"]).contains("kernels: fused, precision: fp32"));
+    // candle's ops have no bf16 path: the default (auto) is fp32 there on every CPU.
     assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
-    // bf16 where AMX runs; where it cannot, `auto` falls back to fp32 and an explicit bf16 says why.
+    // bf16 where AMX runs; where it cannot, `auto` (also the default) falls back to fp32 and an explicit
+    // bf16 says why.
     let auto = profile(&["--precision", "auto"]);
+    let default = profile(&[]);
     match dcpt_model::cpu::amx::unavailable_reason() {
         None => {
-            assert!(auto.contains("precision: bf16"), "{auto}");
+            assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
+            assert!(
+                default.contains("kernels: fused, precision: bf16"),
+                "{default}"
+            );
             assert!(profile(&["--precision", "bf16"]).contains("precision: bf16"));
         }
         Some(reason) => {
             assert!(auto.contains("precision: fp32"), "{auto}");
+            assert!(
+                default.contains("kernels: fused, precision: fp32"),
+                "{default}"
+            );
             let (ok, text) = run(dcpt()
                 .args(["profile", "--precision", "bf16", "--config"])
                 .arg(&config));
@@ -414,18 +425,26 @@ fn every_model_command_honours_kernels_candle() {
         &inputs,
     )
     .unwrap();
-    let text = run_ok(
-        dcpt()
-            .args(["forward", "--kernels", "candle", "--config"])
-            .arg(&config)
-            .arg("--weights")
-            .arg(&weights)
-            .arg("--inputs")
-            .arg(&inputs)
-            .arg("--out")
-            .arg(dir.join("out.safetensors")),
-    );
+    let forward = |extra: &[&str]| {
+        run_ok(
+            dcpt()
+                .arg("forward")
+                .args(extra)
+                .arg("--config")
+                .arg(&config)
+                .arg("--weights")
+                .arg(&weights)
+                .arg("--inputs")
+                .arg(&inputs)
+                .arg("--out")
+                .arg(dir.join("out.safetensors")),
+        )
+    };
+    let text = forward(&["--kernels", "candle"]);
     assert!(text.contains("model on candle kernels"), "{text}");
+    // `forward` is the parity tool: fp32 unless asked, where the other commands default to auto.
+    let text = forward(&[]);
+    assert!(text.contains("model on fused kernels, fp32"), "{text}");
 
     // track and eval
     let bench = dir.join("bench");

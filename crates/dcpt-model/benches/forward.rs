@@ -9,7 +9,8 @@
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|auto`: the model's matrix products on the fused kernels (fp32 by default);
+//! * `--precision fp32|bf16|auto`: the model's matrix products on the fused kernels (auto by default: bf16
+//!   where this CPU has AMX, else fp32);
 //! * `--compare-precision`: the forward in fp32 and in bf16 (same weights, same input), timed in alternating
 //!   rounds, with the largest differences of the boxes and score maps between the two;
 //! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating
@@ -89,7 +90,7 @@ fn parse_args() -> Result<Args, String> {
         forward_only: false,
         serve: false,
         kernels: Kernels::Fused,
-        precision: PrecisionRequest::Fp32,
+        precision: PrecisionRequest::Auto,
         compare_precision: false,
     };
     let mut it = std::env::args().skip(1);

@@ -98,14 +98,26 @@ pub struct ComputeArgs {
     pub device: DeviceArgs,
     /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles, f32
     /// accumulation: the patch embedding, the ViT blocks' linears and attention, the DCP and corner-head
-    /// convolutions; norms, gates and softmax stay f32) or auto (bf16 where this CPU has AMX).
-    #[arg(long, default_value = "fp32", value_parser = parse_precision)]
-    pub precision: dcpt_model::PrecisionRequest,
+    /// convolutions; norms, gates and softmax stay f32) or auto (bf16 where this CPU has AMX, else fp32).
+    /// Default: auto; fp32 for `forward`, the parity tool.
+    #[arg(long, value_parser = parse_precision)]
+    pub precision: Option<dcpt_model::PrecisionRequest>,
 }
 
 impl ComputeArgs {
+    /// The device and model options, `--precision` defaulting to auto (eval, track, profile).
     pub fn resolve(&self) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
-        model_options(&self.device.device, self.device.kernels, self.precision)
+        self.resolve_or(PrecisionRequest::Auto)
+    }
+
+    /// [`Self::resolve`] with `default` where `--precision` is not given (`forward` passes fp32: it compares
+    /// against the reference, whose tolerances are fp32's).
+    pub fn resolve_or(
+        &self,
+        default: PrecisionRequest,
+    ) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
+        let precision = self.precision.unwrap_or(default);
+        model_options(&self.device.device, self.device.kernels, precision)
     }
 
     /// The `--device` as given (for messages and manifests).

@@ -139,7 +139,9 @@ pub struct ForwardArgs {
 
 pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, options) = args.compute.resolve()?;
+    let (dev, options) = args
+        .compute
+        .resolve_or(dcpt_model::PrecisionRequest::Fp32)?;
     let model = load_model_with_options(&cfg.model, &args.weights, &dev, options)?;
     eprintln!(
         "model on {} kernels, {}",

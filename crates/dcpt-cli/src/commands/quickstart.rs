@@ -351,7 +351,13 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         "--samples-per-epoch",
         &foundation_pairs.to_string(),
     ]));
-    train_f.extend(args(&["--seed", &seed_str(5), "--log-plain"]));
+    train_f.extend(args(&[
+        "--seed",
+        &seed_str(5),
+        "--precision",
+        PRECISION,
+        "--log-plain",
+    ]));
     let (what, argv, skip) = train_step(
         "train the tiny foundation (base tracker) on day data",
         train_f,
@@ -368,7 +374,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         v.push(s(weights));
         v.push("--config".into());
         v.push(s(cfg));
-        v.extend(args(&["--name", name, "--out"]));
+        v.extend(args(&["--name", name, "--precision", PRECISION, "--out"]));
         v.push(s(results));
         v.push("--quiet".into());
         v
@@ -416,7 +422,13 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
             &prompt_pairs.to_string(),
         ]));
         // The same seed for every variant: the rows differ only in their switches.
-        train_p.extend(args(&["--seed", &seed_str(6), "--log-plain"]));
+        train_p.extend(args(&[
+            "--seed",
+            &seed_str(6),
+            "--precision",
+            PRECISION,
+            "--log-plain",
+        ]));
         let what = format!(
             "train the prompt stage of {} (foundation frozen) on night + day data",
             v.name
@@ -545,6 +557,12 @@ fn ensure_trained(weights: &Path) -> anyhow::Result<()> {
         weights.display()
     )
 }
+
+/// The quickstart trains and tracks in fp32 on every CPU, although `auto` (bf16 on AMX) is the default
+/// elsewhere: the tiny model trains no faster in bf16, its four evaluations take about a minute, and on its
+/// 10 sequences bf16 changes which ones are kept (DCPT night success 49.4 fp32, 65.7 bf16, where thousands of
+/// such scenes show no shift: NOTES.md), so the printed table would depend on the CPU it ran on.
+const PRECISION: &str = "fp32";
 
 /// A training step is skipped when its final weights exist and resumed when its run folder has a checkpoint.
 fn train_step<'a>(
