@@ -406,6 +406,21 @@ fn every_model_command_honours_kernels_candle() {
         ])
         .arg(&config));
     assert!(!ok && text.contains("--kernels candle"), "{text}");
+    // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to fp32, bf16 is refused.
+    let no_amx = |extra: &[&str]| {
+        run(dcpt()
+            .env(dcpt_model::cpu::amx::DISABLE_ENV, "1")
+            .args(["profile", "--runs", "2", "--warmup", "1", "--config"])
+            .arg(&config)
+            .args(extra))
+    };
+    let (ok, text) = no_amx(&[]);
+    assert!(
+        ok && text.contains("kernels: fused, precision: fp32"),
+        "{text}"
+    );
+    let (ok, text) = no_amx(&["--precision", "bf16"]);
+    assert!(!ok && text.contains("DCPT_NO_AMX is set"), "{text}");
 
     // forward
     let dev = candle_core::Device::Cpu;

@@ -65,8 +65,13 @@ fn detect() -> &'static std::result::Result<(), String> {
     DETECTED.get_or_init(probe)
 }
 
-/// Whether this process can run AMX bf16 tiles: the CPU has AMX-TILE and AMX-BF16 and Linux granted the tile
-/// state. Probed once per process; the first call asks the kernel for the permission.
+/// Set (to anything but `0`), AMX counts as unavailable in this process: `auto` takes fp32 and `bf16` is
+/// refused, as on a CPU without AMX (to run the fallback on one with it, or to rule bf16 out).
+pub const DISABLE_ENV: &str = "DCPT_NO_AMX";
+
+/// Whether this process can run AMX bf16 tiles: the CPU has AMX-TILE and AMX-BF16, Linux granted the tile
+/// state and [`DISABLE_ENV`] is not set. Probed once per process; the first call asks the kernel for the
+/// permission.
 pub fn available() -> bool {
     detect().is_ok()
 }
@@ -77,6 +82,9 @@ pub fn unavailable_reason() -> Option<&'static str> {
 }
 
 fn probe() -> std::result::Result<(), String> {
+    if std::env::var_os(DISABLE_ENV).is_some_and(|v| v != "0") {
+        return Err(format!("{DISABLE_ENV} is set"));
+    }
     #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
     {
         use std::arch::x86_64::{__cpuid, __cpuid_count};
