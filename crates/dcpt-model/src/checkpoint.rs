@@ -322,6 +322,11 @@ pub fn load_model_with_options(
     )?)
 }
 
+/// [`load_model`] as `compute` says: on its device, kernels and precision.
+pub fn load_model_on(cfg: &ModelConfig, path: &Path, compute: &crate::Compute) -> Result<Dcpt> {
+    load_model_with_options(cfg, path, &compute.device, compute.options())
+}
+
 /// A model whose tensors all live in a [`VarMap`] (freshly initialised), for training.
 pub fn fresh_varmap_model(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Dcpt)> {
     let varmap = VarMap::new();

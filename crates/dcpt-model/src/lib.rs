@@ -5,6 +5,7 @@
 
 pub mod backbone;
 pub mod checkpoint;
+pub mod compute;
 pub mod config;
 pub mod cpu;
 pub mod dcp;
@@ -20,7 +21,10 @@ pub mod pos_embed;
 pub mod reference;
 pub mod vit;
 
-pub use checkpoint::{load_model, load_model_with_kernels, load_model_with_options, MissingKeys};
+pub use checkpoint::{
+    load_model, load_model_on, load_model_with_kernels, load_model_with_options, MissingKeys,
+};
+pub use compute::{parse_device, Compute, ComputeRequest};
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
 pub use error::{ModelError, Result};
 pub use fused::{Kernels, ModelOptions, Precision, PrecisionRequest};

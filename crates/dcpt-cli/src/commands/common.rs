@@ -5,7 +5,7 @@ use std::path::Path;
 use clap::Args;
 
 use anyhow::Context;
-use dcpt_model::{DcptConfig, Kernels, ModelOptions, PrecisionRequest};
+use dcpt_model::{Compute, ComputeRequest, DcptConfig, Kernels, PrecisionRequest};
 
 /// The configuration at `path`, or the paper's DCPT-B/256 when none is given.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
@@ -17,26 +17,19 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
     }
 }
 
-/// The device the user asked for: `cpu`, `cuda` or `cuda:N`.
-pub fn device(spec: &str) -> anyhow::Result<candle_core::Device> {
-    let spec = spec.trim();
-    if spec == "cpu" {
-        return Ok(candle_core::Device::Cpu);
-    }
-    let ordinal = match spec.strip_prefix("cuda") {
-        Some("") => 0,
-        Some(rest) => rest
-            .strip_prefix(':')
-            .and_then(|n| n.parse().ok())
-            .with_context(|| format!("bad device `{spec}`: expected cpu, cuda or cuda:N"))?,
-        None => anyhow::bail!("bad device `{spec}`: expected cpu, cuda or cuda:N"),
-    };
-    if !candle_core::utils::cuda_is_available() {
-        anyhow::bail!(
-            "device `{spec}` asked for, but this binary was built without CUDA: rebuild with `--features cuda`"
-        );
-    }
-    Ok(candle_core::Device::new_cuda(ordinal)?)
+/// The device and how the model computes on it, resolved once by the library ([`Compute::resolve`]):
+/// `--kernels` as given (else fused on the CPU, candle's ops elsewhere), the precision asked for on this
+/// machine (`auto`: bf16 where AMX runs the fused kernels, fp32 otherwise).
+pub fn resolve_compute(
+    device_spec: &str,
+    kernels: Option<Kernels>,
+    precision: PrecisionRequest,
+) -> anyhow::Result<Compute> {
+    Ok(Compute::resolve(&ComputeRequest {
+        device: device_spec.to_string(),
+        kernels,
+        precision,
+    })?)
 }
 
 /// `--precision fp32|bf16|auto`.
@@ -44,33 +37,9 @@ pub fn parse_precision(s: &str) -> Result<PrecisionRequest, String> {
     s.parse()
 }
 
-/// The device and how the model computes on it: `--kernels` as [`compute`] resolves it, and the precision
-/// asked for resolved on this machine (`auto`: bf16 where AMX runs the fused kernels, fp32 otherwise).
-pub fn model_options(
-    device_spec: &str,
-    kernels: Option<Kernels>,
-    precision: PrecisionRequest,
-) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
-    let (dev, kernels) = compute(device_spec, kernels)?;
-    let precision = precision.resolve_here(kernels)?;
-    Ok((dev, ModelOptions { kernels, precision }))
-}
-
 /// `--kernels fused|candle`.
 pub fn parse_kernels(s: &str) -> Result<Kernels, String> {
     s.parse()
-}
-
-/// The device and the kernels to run the model on: `--kernels` as given, else fused on the CPU and candle's
-/// ops elsewhere.
-pub fn compute(
-    device_spec: &str,
-    kernels: Option<Kernels>,
-) -> anyhow::Result<(candle_core::Device, Kernels)> {
-    let dev = device(device_spec)?;
-    let kernels = kernels.unwrap_or_else(|| Kernels::default_for(&dev));
-    kernels.check_device(&dev)?;
-    Ok((dev, kernels))
 }
 
 /// Where and how a command that trains runs the model: `--device` and `--kernels`.
@@ -86,8 +55,10 @@ pub struct DeviceArgs {
 }
 
 impl DeviceArgs {
+    /// The device and the kernels (the precision of a training run is resolved with its other options).
     pub fn resolve(&self) -> anyhow::Result<(candle_core::Device, Kernels)> {
-        compute(&self.device, self.kernels)
+        let c = resolve_compute(&self.device, self.kernels, PrecisionRequest::Fp32)?;
+        Ok((c.device, c.kernels))
     }
 }
 
@@ -105,19 +76,16 @@ pub struct ComputeArgs {
 }
 
 impl ComputeArgs {
-    /// The device and model options, `--precision` defaulting to auto (eval, track, profile).
-    pub fn resolve(&self) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
+    /// Where and how the model computes, `--precision` defaulting to auto (eval, track, profile).
+    pub fn resolve(&self) -> anyhow::Result<Compute> {
         self.resolve_or(PrecisionRequest::Auto)
     }
 
     /// [`Self::resolve`] with `default` where `--precision` is not given (`forward` passes fp32: it compares
     /// against the reference, whose tolerances are fp32's).
-    pub fn resolve_or(
-        &self,
-        default: PrecisionRequest,
-    ) -> anyhow::Result<(candle_core::Device, ModelOptions)> {
+    pub fn resolve_or(&self, default: PrecisionRequest) -> anyhow::Result<Compute> {
         let precision = self.precision.unwrap_or(default);
-        model_options(&self.device.device, self.device.kernels, precision)
+        resolve_compute(&self.device.device, self.device.kernels, precision)
     }
 
     /// The `--device` as given (for messages and manifests).

@@ -122,8 +122,8 @@ pub(super) fn load_tracker(
     compute: &super::common::ComputeArgs,
 ) -> anyhow::Result<Tracker<DcptPredictor>> {
     let cfg = load_config(config)?;
-    let (dev, options) = compute.resolve()?;
-    let predictor = DcptPredictor::load(&cfg, weights, &dev, options)
+    let compute = compute.resolve()?;
+    let predictor = DcptPredictor::load(&cfg, weights, &compute.device, compute.options())
         .with_context(|| format!("loading weights {}", weights.display()))?;
     let model = predictor.model();
     eprintln!(
@@ -253,12 +253,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
-    let (_, options) = args.compute.resolve()?;
+    let compute = args.compute.resolve()?;
     let manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
         serde_json::json!({ "model": cfg.model, "tracker": cfg.tracker }),
-        options.precision.name(),
+        compute.precision.name(),
         args.compute.device_spec(),
         &args.data_root,
     )?;
@@ -387,11 +387,14 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         bail!("--runs must be at least 1");
     }
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, options) = args.compute.resolve()?;
+    let compute = args.compute.resolve()?;
+    let dev = compute.device.clone();
     let model = match &args.weights {
-        Some(w) => dcpt_model::load_model_with_options(&cfg.model, w, &dev, options)
+        Some(w) => dcpt_model::load_model_on(&cfg.model, w, &compute)
             .with_context(|| format!("loading {}", w.display()))?,
-        None => dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0, options)?,
+        None => {
+            dcpt_model::checkpoint::fresh_inference_model(&cfg.model, &dev, 0, compute.options())?
+        }
     };
     let counts = dcpt_model::params::count_parameters(&dcpt_model::checkpoint::expected_tensors(
         &cfg.model,

@@ -6,9 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::Tensor;
 use clap::Args;
-use dcpt_model::checkpoint::{
-    convert_to_safetensors, expected_tensors, load_model, load_model_with_options, read_tensors,
-};
+use dcpt_model::checkpoint::{convert_to_safetensors, expected_tensors, load_model, read_tensors};
 use dcpt_model::params::{count_parameters, forward_cost};
 use dcpt_model::ForwardOptions;
 
@@ -139,10 +137,11 @@ pub struct ForwardArgs {
 
 pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
-    let (dev, options) = args
+    let compute = args
         .compute
         .resolve_or(dcpt_model::PrecisionRequest::Fp32)?;
-    let model = load_model_with_options(&cfg.model, &args.weights, &dev, options)?;
+    let dev = compute.device.clone();
+    let model = dcpt_model::load_model_on(&cfg.model, &args.weights, &compute)?;
     eprintln!(
         "model on {} kernels, {}",
         model.kernels(),
