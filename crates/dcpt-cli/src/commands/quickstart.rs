@@ -17,17 +17,18 @@ const PAPER_UAVDARK135: [(&str, f64, f64); 2] = [("Base", 55.07, 66.23), ("DCPT"
 /// The paper's ablation (SPEC §9): success on UAVDark135 and DarkTrack2021.
 const PAPER_ABLATION_BASE: (f64, f64) = (55.07, 49.05);
 
-/// A prompted tracker of the quickstart: the prompt stage trained with some of the paper's switches on.
+/// A prompted tracker of the quickstart: the prompt stage trained with one of the configs of the paper's
+/// ablation (`configs/ablation/`), which differ from `configs/tiny.toml` only in their prompt switches.
 struct Variant {
     name: &'static str,
     /// The ablation table's row label.
     row: &'static str,
-    /// Config file (under `<out>/configs/`) and run folder (under `<out>/runs/`).
+    /// The config's file name (written under `<out>/configs/`) and its text, embedded so the quickstart runs
+    /// from any folder.
     config_file: &'static str,
+    config: &'static str,
+    /// Run folder under `<out>/runs/`.
     run_dir: &'static str,
-    dcp: bool,
-    gfa_pp: bool,
-    gfa_pb: bool,
     paper_success: (f64, f64),
 }
 
@@ -38,52 +39,28 @@ const VARIANTS: [Variant; 3] = [
         name: "DCPT",
         row: "+DCP +GFA_pp +GFA_pb (DCPT)",
         config_file: "tiny.toml",
+        config: TINY_CONFIG,
         run_dir: "prompt",
-        dcp: true,
-        gfa_pp: true,
-        gfa_pb: true,
         paper_success: (57.74, 53.98),
     },
     Variant {
         name: "Base+DCP",
         row: "+DCP",
         config_file: "tiny-dcp.toml",
+        config: include_str!("../../../../configs/ablation/tiny-dcp.toml"),
         run_dir: "prompt-dcp",
-        dcp: true,
-        gfa_pp: false,
-        gfa_pb: false,
         paper_success: (57.02, 52.02),
     },
     Variant {
         name: "Base+DCP+GFA_pp",
         row: "+DCP +GFA_pp",
         config_file: "tiny-dcp-gfapp.toml",
+        config: include_str!("../../../../configs/ablation/tiny-dcp-gfapp.toml"),
         run_dir: "prompt-dcp-gfapp",
-        dcp: true,
-        gfa_pp: true,
-        gfa_pb: false,
         paper_success: (57.51, 53.44),
     },
 ];
 const ABLATION_ORDER: [usize; 3] = [1, 2, 0];
-
-/// The prompt table of the embedded tiny config, replaced by each variant's switches.
-const TINY_PROMPT_TABLE: &str = "[model.prompt]\ndcp = true\ngfa_pp = true\ngfa_pb = true\n";
-
-/// The tiny config with `v`'s prompt switches.
-fn variant_config(v: &Variant) -> anyhow::Result<String> {
-    anyhow::ensure!(
-        TINY_CONFIG.contains(TINY_PROMPT_TABLE),
-        "configs/tiny.toml no longer has the prompt table the quickstart edits for its ablation rows"
-    );
-    Ok(TINY_CONFIG.replace(
-        TINY_PROMPT_TABLE,
-        &format!(
-            "[model.prompt]\ndcp = {}\ngfa_pp = {}\ngfa_pb = {}\n",
-            v.dcp, v.gfa_pp, v.gfa_pb
-        ),
-    ))
-}
 
 #[derive(Args)]
 pub struct QuickstartArgs {
@@ -229,7 +206,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     };
     for v in &variants {
         let path = out.join("configs").join(v.config_file);
-        dcpt_io::write_atomic(&path, variant_config(v)?.as_bytes())
+        dcpt_io::write_atomic(&path, v.config.as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
     }
     let config = out.join("configs/tiny.toml");
@@ -588,21 +565,48 @@ fn train_step<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dcpt_model::{DcptConfig, PromptConfig};
+
+    fn parse(text: &str, origin: &str) -> DcptConfig {
+        DcptConfig::from_toml_str(text, Path::new(origin)).unwrap()
+    }
+
+    /// Each ablation config is its base config with the row's prompt switches, and nothing else changed: the
+    /// rows differ only in what the paper's ablation varies.
+    #[test]
+    fn ablation_configs_differ_from_their_base_only_in_the_row_switches() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let rows = [("dcp", false, false), ("dcp-gfapp", true, false)];
+        for base in ["tiny", "dcpt-vitb-256"] {
+            let base_cfg = parse(
+                &std::fs::read_to_string(root.join(format!("{base}.toml"))).unwrap(),
+                base,
+            );
+            for (suffix, gfa_pp, gfa_pb) in rows {
+                let file = root.join(format!("ablation/{base}-{suffix}.toml"));
+                let cfg = parse(&std::fs::read_to_string(&file).unwrap(), suffix);
+                let prompt = PromptConfig {
+                    dcp: true,
+                    gfa_pp,
+                    gfa_pb,
+                };
+                assert_eq!(cfg.model.prompt, prompt, "{}", file.display());
+                let mut expected = base_cfg.clone();
+                expected.model.prompt = prompt;
+                assert_eq!(cfg, expected, "{}", file.display());
+            }
+        }
+    }
 
     #[test]
-    fn each_variant_config_parses_with_its_switches() {
-        for v in &VARIANTS {
-            let text = variant_config(v).unwrap();
-            let cfg =
-                dcpt_model::DcptConfig::from_toml_str(&text, Path::new(v.config_file)).unwrap();
-            let p = &cfg.model.prompt;
-            assert_eq!(
-                (p.dcp, p.gfa_pp, p.gfa_pb),
-                (v.dcp, v.gfa_pp, v.gfa_pb),
-                "{}",
-                v.name
-            );
-        }
-        assert_eq!(variant_config(&VARIANTS[0]).unwrap(), TINY_CONFIG);
+    fn the_quickstart_variants_are_the_ablation_files() {
+        let switches = |v: &Variant| {
+            let p = parse(v.config, v.config_file).model.prompt;
+            (p.dcp, p.gfa_pp, p.gfa_pb)
+        };
+        assert_eq!(VARIANTS[0].config, TINY_CONFIG);
+        assert_eq!(switches(&VARIANTS[0]), (true, true, true));
+        assert_eq!(switches(&VARIANTS[1]), (true, false, false));
+        assert_eq!(switches(&VARIANTS[2]), (true, true, false));
     }
 }
