@@ -338,7 +338,7 @@ fn train_precision_is_recorded_and_kept_by_resume() {
     assert!(!refused.join("run.json").exists());
 
     // No --precision: auto, bf16 where AMX runs, fp32 elsewhere; recorded in run.json and kept by --resume.
-    let expect = if dcpt_model::cpu::amx::available() {
+    let expect = if dcpt_kernels::cpu::detect::available() {
         "bf16"
     } else {
         "fp32"

@@ -374,7 +374,7 @@ fn every_model_command_honours_kernels_candle() {
     // bf16 says why.
     let auto = profile(&["--precision", "auto"]);
     let default = profile(&[]);
-    match dcpt_model::cpu::amx::unavailable_reason() {
+    match dcpt_kernels::cpu::detect::unavailable_reason() {
         None => {
             assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
             assert!(
@@ -409,7 +409,7 @@ fn every_model_command_honours_kernels_candle() {
     // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to fp32, bf16 is refused.
     let no_amx = |extra: &[&str]| {
         run(dcpt()
-            .env(dcpt_model::cpu::amx::DISABLE_ENV, "1")
+            .env(dcpt_kernels::cpu::detect::DISABLE_ENV, "1")
             .args(["profile", "--runs", "2", "--warmup", "1", "--config"])
             .arg(&config)
             .args(extra))

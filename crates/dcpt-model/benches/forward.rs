@@ -247,7 +247,7 @@ fn main() {
     println!(
         "threads {}, GEMM {}, kernels {}, precision {}",
         candle_core::utils::get_num_threads(),
-        dcpt_model::cpu::gemm::backend(),
+        dcpt_kernels::cpu::gemm::backend(),
         args.kernels,
         precision
     );
@@ -349,7 +349,7 @@ fn compare_precision(
     runs: usize,
     gflop: f64,
 ) {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!("no bf16 comparison: {reason}");
         return;
     }

@@ -5,10 +5,11 @@ use candle_nn::VarBuilder;
 
 use crate::config::{ModelConfig, PromptConfig};
 use crate::dcp::DcpBlock;
-use crate::fused::{self, Kernels, ModelOptions};
 use crate::gates::{PromptFeatureGate, PromptGate};
 use crate::ops::LayerNorm;
 use crate::vit::{Block, DropPathScales, PatchEmbed, LAYER_NORM_EPS};
+use dcpt_kernels::ops as fused;
+use dcpt_kernels::{Kernels, ModelOptions};
 
 /// The per-layer prompt machinery: DCP blocks, their input norms and the two kinds of gates.
 #[derive(Debug, Clone)]

@@ -12,8 +12,8 @@ use candle_nn::{VarBuilder, VarMap};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::fused::{Kernels, ModelOptions};
 use crate::model::Dcpt;
+use dcpt_kernels::{Kernels, ModelOptions};
 
 /// What kind of tensor a checkpoint entry is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

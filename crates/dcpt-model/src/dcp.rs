@@ -3,10 +3,12 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::cpu::amx::Backend;
-use crate::cpu::nhwc::{self, Act, Map};
-use crate::fused::{self, Kernels, ModelOptions, Precision};
 use crate::ops::{sigmoid, Conv2d};
+use dcpt_kernels::cpu::nhwc::{self, Map};
+use dcpt_kernels::ops as fused;
+use dcpt_kernels::ops::Activation;
+use dcpt_kernels::Backend;
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 /// Convolution followed by a PReLU whose single slope is shared by all channels (`act.weight`, init 0.25).
 #[derive(Debug, Clone)]
@@ -222,7 +224,7 @@ impl DcpBlock {
             packed: None,
         };
         if kernels == Kernels::Fused && options.precision == Precision::Bf16 && !block.trainable() {
-            block.packed = Some(std::sync::Arc::new(block.pack(Backend::AmxBf16)?));
+            block.packed = Some(std::sync::Arc::new(block.pack(options.backend())?));
         }
         Ok(block)
     }
@@ -307,7 +309,7 @@ impl PackedConvBlock {
         let (oh, ow) = self.conv.out_size(x.h, x.w);
         let mut out = vec![0f32; x.batch * oh * ow * self.conv.out_channels()];
         self.conv
-            .forward(x, &mut out, Act::PRelu(self.slope))
+            .forward(x, &mut out, Activation::PRelu(self.slope))
             .map_err(candle_core::Error::wrap)?;
         Ok(out)
     }
@@ -385,7 +387,7 @@ impl PackedDcp {
             .forward(
                 Map::new(tokens, (b, h, w, self.embed_dim)),
                 &mut x,
-                Act::None,
+                Activation::None,
             )
             .map_err(wrap)?;
         self.excite_channels(&mut x, h * w);
@@ -405,7 +407,7 @@ impl PackedDcp {
         out.iter_mut().zip(&clue).for_each(|(o, v)| *o += v);
         let mut tokens = vec![0f32; b * h * w * self.embed_dim];
         self.conv4
-            .forward(map(&out, dims, c), &mut tokens, Act::None)
+            .forward(map(&out, dims, c), &mut tokens, Activation::None)
             .map_err(wrap)?;
         Ok(tokens)
     }

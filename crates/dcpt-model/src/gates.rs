@@ -3,8 +3,9 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::fused::{self, Kernels};
 use crate::ops::sigmoid;
+use dcpt_kernels::ops as fused;
+use dcpt_kernels::Kernels;
 
 /// Initial logits of a fresh model: prompt↔prompt gates start closed (g ≈ 0, the new prompt is used as is),
 /// prompt↔base gates start open (≈ 1, the prompt is added in full).

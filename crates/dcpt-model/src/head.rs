@@ -3,10 +3,12 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::cpu::amx::Backend;
-use crate::cpu::nhwc::{self, Act, Map};
-use crate::fused::{self, BatchNormInput, ChannelStats, Kernels, ModelOptions, Precision};
-use crate::ops::{softmax_last_dim, tokens_to_map, Conv2d};
+use crate::ops::{softmax_last_dim, Conv2d};
+use dcpt_kernels::cpu::nhwc::{self, Map};
+use dcpt_kernels::ops::Activation;
+use dcpt_kernels::ops::{self as fused, BatchNormInput, ChannelStats};
+use dcpt_kernels::Backend;
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
 pub const BATCH_NORM_MOMENTUM: f64 = 0.1;
@@ -70,18 +72,13 @@ impl BatchNorm2d {
             fused::values(&self.running_mean)?,
             fused::values(&self.running_var)?,
         );
-        let scale: Vec<f32> = w
-            .iter()
-            .zip(&var)
-            .map(|(w, v)| w / (v + BATCH_NORM_EPS as f32).sqrt())
-            .collect();
-        let shift = b
-            .iter()
-            .zip(&mean)
-            .zip(&scale)
-            .map(|((b, m), k)| b - m * k)
-            .collect();
-        Ok((scale, shift))
+        Ok(fused::fold_batch_norm(
+            &w,
+            &b,
+            &mean,
+            &var,
+            BATCH_NORM_EPS as f32,
+        ))
     }
 
     fn trainable(&self) -> bool {
@@ -323,7 +320,7 @@ impl CornerHead {
             packed: None,
         };
         if kernels == Kernels::Fused && options.precision == Precision::Bf16 && !head.trainable() {
-            head.packed = Some(std::sync::Arc::new(head.pack(Backend::AmxBf16)?));
+            head.packed = Some(std::sync::Arc::new(head.pack(options.backend())?));
         }
         Ok(head)
     }
@@ -391,7 +388,7 @@ impl CornerHead {
                 return self.predict(tl, br, Vec::new());
             }
         }
-        self.forward(&tokens_to_map(tokens)?.contiguous()?, mode)
+        self.forward(&fused::tokens_to_map(tokens)?.contiguous()?, mode)
     }
 
     fn soft_argmax(&self, scores: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -467,7 +464,7 @@ impl PackedTower {
             let (oh, ow) = layer.out_size(x.h, x.w);
             let mut out = vec![0f32; b * oh * ow * layer.out_channels()];
             layer
-                .forward(x, &mut out, Act::Relu)
+                .forward(x, &mut out, Activation::Relu)
                 .map_err(candle_core::Error::wrap)?;
             current = Some((out, (oh, ow, layer.out_channels())));
         }
@@ -521,7 +518,7 @@ impl PackedHead {
         let mut first = vec![0f32; b * oh * ow * both];
         fused::with(tokens, |x| {
             self.first
-                .forward(Map::new(x, (b, s, s, d)), &mut first, Act::Relu)
+                .forward(Map::new(x, (b, s, s, d)), &mut first, Activation::Relu)
         })?
         .map_err(candle_core::Error::wrap)?;
         let half = both / 2;

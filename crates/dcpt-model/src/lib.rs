@@ -5,12 +5,9 @@
 
 pub mod backbone;
 pub mod checkpoint;
-pub mod compute;
 pub mod config;
-pub mod cpu;
 pub mod dcp;
 pub mod error;
-pub mod fused;
 pub mod gates;
 pub mod head;
 pub mod init;
@@ -24,10 +21,11 @@ pub mod vit;
 pub use checkpoint::{
     load_model, load_model_on, load_model_with_kernels, load_model_with_options, MissingKeys,
 };
-pub use compute::{parse_device, Compute, ComputeRequest};
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
+pub use dcpt_kernels::{
+    parse_device, Compute, ComputeRequest, Kernels, ModelOptions, Precision, PrecisionRequest,
+};
 pub use error::{ModelError, Result};
-pub use fused::{Kernels, ModelOptions, Precision, PrecisionRequest};
 pub use head::BatchNormMode;
 pub use model::{Dcpt, DcptOutput, ForwardOptions};
 pub use params::Stage;

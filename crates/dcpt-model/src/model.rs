@@ -5,9 +5,9 @@ use candle_nn::VarBuilder;
 
 use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
-use crate::fused::{Kernels, ModelOptions, Precision};
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
 use crate::vit::DropPathScales;
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 /// Options of one forward pass. The default is inference: BN running statistics, no stochastic depth.
 #[derive(Debug, Clone, Default)]

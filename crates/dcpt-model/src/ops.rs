@@ -1,16 +1,15 @@
 //! The layers shared by the modules. Each holds its two implementations side by side — the fused op of
-//! [`crate::fused`] and the composed candle form (the reference, and what non-CPU devices run) — and branches
+//! [`dcpt_kernels::ops`] and the composed candle form (the reference, and what non-CPU devices run) — and branches
 //! on the [`Kernels`] it was built with, in one place per layer.
 
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::cpu::amx::Backend;
-use crate::cpu::nhwc;
+use dcpt_kernels::cpu::nhwc;
+use dcpt_kernels::Backend;
 
-use crate::fused::{
-    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision, TokenSide,
-};
+use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight, TokenSide};
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 /// A linear layer, `weight` (out, in) and `bias` (out,).
 ///
@@ -18,7 +17,7 @@ use crate::fused::{
 /// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
 /// A weight that tracks a gradient changes at every optimiser step, so it is read where it is. In bf16 such a
 /// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]), and a weight that
-/// trains is packed from its f32 master in every call ([`LinearWeight::Bf16`]: mixed-precision training).
+/// trains is packed from its f32 master in every call ([`LinearWeight::Repacked`]: mixed-precision training).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
@@ -39,13 +38,13 @@ impl Linear {
         let kernels = options.kernels;
         let frozen = kernels == Kernels::Fused && !weight.track_op();
         let packed = if frozen && options.precision == Precision::Bf16 {
-            Some(PackedWeight::new(&weight)?)
+            Some(PackedWeight::new(options.backend(), &weight)?)
         } else {
             None
         };
         let weight_t = if frozen && packed.is_none() {
             let (n, k) = weight.dims2()?;
-            let t = fused::with(&weight, |w| crate::cpu::transpose(w, n, k))?;
+            let t = fused::with(&weight, |w| dcpt_kernels::cpu::transpose(w, n, k))?;
             Some(Tensor::from_vec(t, (k, n), weight.device())?)
         } else {
             None
@@ -82,7 +81,9 @@ impl Linear {
             (Some(p), _) => LinearWeight::Packed(p),
             (None, Some(t)) => LinearWeight::Transposed(t),
             // A weight that trains, in bf16: packed from its f32 master in every call (mixed precision).
-            (None, None) if self.precision == Precision::Bf16 => LinearWeight::Bf16(&self.weight),
+            (None, None) if self.precision == Precision::Bf16 => {
+                LinearWeight::Repacked(&self.weight, self.precision.backend())
+            }
             (None, None) => LinearWeight::Stored(&self.weight),
         }
     }
@@ -188,28 +189,6 @@ pub fn sigmoid(xs: &Tensor) -> Result<Tensor> {
     candle_nn::ops::sigmoid(xs)
 }
 
-/// `t2f`: tokens (B, N, C) → map (B, C, s, s) with `map[b, c, r, col] = tokens[b, r·s + col, c]`.
-pub fn tokens_to_map(tokens: &Tensor) -> Result<Tensor> {
-    let (b, n, c) = tokens.dims3()?;
-    let s = (n as f64).sqrt().round() as usize;
-    if s * s != n {
-        candle_core::bail!("t2f needs a square token count, got {n}");
-    }
-    tokens.transpose(1, 2)?.reshape((b, c, s, s))
-}
-
-/// `f2t`: the inverse of [`tokens_to_map`].
-pub fn map_to_tokens(map: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = map.dims4()?;
-    map.reshape((b, c, h * w))?.transpose(1, 2)
-}
-
-/// PReLU with one shared slope, composed: `max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)`.
-pub fn prelu_composed(ys: &Tensor, slope: &Tensor) -> Result<Tensor> {
-    let negative = ys.neg()?.relu()?.broadcast_mul(slope)?;
-    ys.relu()? - negative
-}
-
 /// A convolution with bias whose weights are read under `<prefix>.weight` / `<prefix>.bias`.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -288,7 +267,7 @@ impl Conv2d {
                 .matmul(&flat)?
                 .reshape((b, out_c, h, w))?
         } else if self.stride == 1 && fused::gradient_flows(&[xs, &self.weight]) {
-            conv2d_unfolded(xs, &self.weight, self.padding)?
+            fused::conv2d_unfolded(xs, &self.weight, self.padding)?
         } else {
             xs.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         };
@@ -306,7 +285,7 @@ impl Conv2d {
                 self.stride,
                 self.padding,
             ),
-            Kernels::Candle => prelu_composed(&self.forward_composed(xs)?, slope),
+            Kernels::Candle => fused::prelu_composed(&self.forward_composed(xs)?, slope),
         }
     }
 
@@ -336,7 +315,7 @@ impl Conv2d {
         if self.kernels == Kernels::Fused && self.is_pointwise() {
             return fused::pointwise_tokens(tokens, &self.weight, &self.bias, TokenSide::Input);
         }
-        self.forward(&tokens_to_map(tokens)?)
+        self.forward(&fused::tokens_to_map(tokens)?)
     }
 
     /// `f2t(conv(map))` → (B, s·s, O) for a 1×1 convolution.
@@ -344,7 +323,7 @@ impl Conv2d {
         if self.kernels == Kernels::Fused && self.is_pointwise() {
             return fused::pointwise_tokens(map, &self.weight, &self.bias, TokenSide::Output);
         }
-        map_to_tokens(&self.forward(map)?)
+        fused::map_to_tokens(&self.forward(map)?)
     }
 }
 
@@ -354,61 +333,5 @@ pub fn to_f32(t: &Tensor) -> Result<Tensor> {
         Ok(t.clone())
     } else {
         t.to_dtype(DType::F32)
-    }
-}
-
-/// A stride-1 k×k convolution as shifted views + one matmul, for the composed path when gradients flow:
-/// every piece (pad, narrow, stack, matmul) has a GEMM-speed backward, whereas candle's conv2d backward
-/// computes the input gradient with a direct transposed-convolution loop that dominates a training step.
-pub fn conv2d_unfolded(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
-    let (b, c, h, w) = xs.dims4()?;
-    let (o, _, k, _) = weight.dims4()?;
-    let (out_h, out_w) = (h + 2 * padding + 1 - k, w + 2 * padding + 1 - k);
-    let padded = xs
-        .pad_with_zeros(2, padding, padding)?
-        .pad_with_zeros(3, padding, padding)?;
-    let mut shifted = Vec::with_capacity(k * k);
-    for dy in 0..k {
-        for dx in 0..k {
-            shifted.push(padded.narrow(2, dy, out_h)?.narrow(3, dx, out_w)?);
-        }
-    }
-    // (B, C, k·k, oh, ow): the column index c·k·k + dy·k + dx matches the kernel's (C, k, k) layout.
-    let columns = Tensor::stack(&shifted, 2)?.reshape((b, c * k * k, out_h * out_w))?;
-    weight
-        .reshape((o, c * k * k))?
-        .broadcast_left(b)?
-        .matmul(&columns)?
-        .reshape((b, o, out_h, out_w))
-}
-#[cfg(test)]
-mod conv_tests {
-    use super::*;
-    use candle_core::{Device, Var};
-
-    #[test]
-    fn unfolded_convolution_matches_candle_and_its_gradients() {
-        let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 5, 7, 6), &dev).unwrap()).unwrap();
-        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 5, 3, 3), &dev).unwrap()).unwrap();
-        let ours = conv2d_unfolded(&x, &w, 1).unwrap();
-        let theirs = x.conv2d(&w, 1, 1, 1, 1).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        assert!(diff(&ours, &theirs) < 1e-4);
-        let g1 = ours.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = theirs.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(diff(g1.get(&x).unwrap(), g2.get(&x).unwrap()) < 1e-3);
-        assert!(diff(g1.get(&w).unwrap(), g2.get(&w).unwrap()) < 1e-3);
     }
 }

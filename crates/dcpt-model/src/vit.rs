@@ -4,10 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::fused::{
-    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision,
-};
 use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
+use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
 
@@ -47,7 +46,10 @@ impl PatchEmbed {
             && options.precision == Precision::Bf16
             && !weight.track_op()
         {
-            Some(PackedWeight::new(&weight.reshape((d, 3 * p * p))?)?)
+            Some(PackedWeight::new(
+                options.backend(),
+                &weight.reshape((d, 3 * p * p))?,
+            )?)
         } else {
             None
         };

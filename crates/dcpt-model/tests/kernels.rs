@@ -8,9 +8,9 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use common::{config, max_abs, max_abs_diff, randn};
+use dcpt_kernels::ops::{self as fused, Activation, BatchNormInput, LinearWeight, TokenSide};
+use dcpt_kernels::ops::{map_to_tokens, tokens_to_map};
 use dcpt_model::checkpoint::fresh_varmap_model_seeded;
-use dcpt_model::fused::{self, Activation, BatchNormInput, LinearWeight, TokenSide};
-use dcpt_model::ops::{map_to_tokens, tokens_to_map};
 use dcpt_model::{Dcpt, Kernels};
 
 fn close(name: &str, ours: &Tensor, theirs: &Tensor, rel: f32) {
@@ -319,7 +319,7 @@ fn precision_requests_resolve_as_documented() {
 #[test]
 fn bf16_forward_stays_close_to_fp32() {
     use dcpt_model::{ModelOptions, Precision};
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         eprintln!("skipped bf16_forward_stays_close_to_fp32: {reason}");
         return;
     }

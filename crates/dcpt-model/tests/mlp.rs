@@ -6,7 +6,7 @@
 //! `tests/amx.rs`), so twice that bound.
 
 use candle_core::{Device, Tensor};
-use dcpt_model::fused::{self, Activation};
+use dcpt_kernels::ops::{self as fused, Activation};
 use dcpt_model::ops::Linear;
 use dcpt_model::{Kernels, ModelOptions, Precision};
 use rand::{Rng, SeedableRng};
@@ -24,7 +24,7 @@ fn values(t: &Tensor) -> Vec<f32> {
 
 #[test]
 fn packed_mlp_equals_the_composed_packed_linears() {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!("packed_mlp_equals_the_composed_packed_linears: skipped, {reason}");
         return;
     }
@@ -97,7 +97,7 @@ fn packed_mlp_equals_the_composed_packed_linears() {
 
 #[test]
 fn packed_mlp_says_which_shapes_disagree() {
-    if dcpt_model::cpu::amx::unavailable_reason().is_some() {
+    if dcpt_kernels::cpu::detect::unavailable_reason().is_some() {
         return;
     }
     let bf16 = ModelOptions {
@@ -142,7 +142,7 @@ fn packed_mlp_says_which_shapes_disagree() {
 /// packed linear: exactly equal, for the paper's shape and an awkward one.
 #[test]
 fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!("packed_norm_linear_equals_layer_norm_then_the_packed_linear: skipped, {reason}");
         return;
     }

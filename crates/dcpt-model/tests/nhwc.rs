@@ -19,8 +19,10 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use dcpt_model::cpu::amx::{self, Backend};
-use dcpt_model::cpu::nhwc::{Act, Conv, Map};
+use dcpt_kernels::cpu::activation::Activation;
+use dcpt_kernels::cpu::nhwc::{Conv, Map};
+use dcpt_kernels::cpu::{amx, detect};
+use dcpt_kernels::Backend;
 use dcpt_model::dcp::DcpBlock;
 use dcpt_model::head::{BatchNormMode, CornerHead};
 use dcpt_model::{Kernels, ModelOptions, Precision};
@@ -31,12 +33,12 @@ const U_BF16: f64 = 1.0 / 256.0;
 const U_F32: f64 = 1.0 / 16_777_216.0;
 
 fn amx_or_skip(test: &str) -> bool {
-    if amx::available() {
+    if detect::available() {
         return true;
     }
     println!(
         "{test}: skipped, AMX not available ({})",
-        amx::unavailable_reason().unwrap_or("unknown")
+        detect::unavailable_reason().unwrap_or("unknown")
     );
     false
 }
@@ -114,7 +116,7 @@ impl Problem {
         .unwrap()
     }
 
-    fn run(&self, conv: &Conv, act: Act) -> Vec<f32> {
+    fn run(&self, conv: &Conv, act: Activation) -> Vec<f32> {
         let (b, _, _, _) = self.dims;
         let (oh, ow) = self.out_size();
         let mut out = vec![f32::NAN; b * oh * ow * self.o];
@@ -123,7 +125,7 @@ impl Problem {
     }
 
     /// (act(scale·(conv + b) + shift) in f64, S = Σ|scale·w·x|, |b'|), position-major.
-    fn reference(&self, affine: bool, act: Act) -> Vec<(f64, f64, f64)> {
+    fn reference(&self, affine: bool, act: Activation) -> Vec<(f64, f64, f64)> {
         let (b, h, w, c) = self.dims;
         let (oh, ow) = self.out_size();
         let mut out = Vec::with_capacity(b * oh * ow * self.o);
@@ -156,15 +158,16 @@ impl Problem {
                         let bias = s * self.bias[j] as f64 + t;
                         let y = dot + bias;
                         let y = match act {
-                            Act::None => y,
-                            Act::Relu => y.max(0.0),
-                            Act::PRelu(a) => {
+                            Activation::None => y,
+                            Activation::Relu => y.max(0.0),
+                            Activation::PRelu(a) => {
                                 if y < 0.0 {
                                     a as f64 * y
                                 } else {
                                     y
                                 }
                             }
+                            Activation::Gelu => unreachable!("the convolutions here have no GELU"),
                         };
                         out.push((y, abs, bias.abs()));
                     }
@@ -176,7 +179,7 @@ impl Problem {
 
     /// Checks `got` element by element against the f64 reference with the bound of the module comment, `u`
     /// the relative rounding of the GEMM inputs (bf16, or 0 for fp32). Returns the largest error.
-    fn check(&self, name: &str, got: &[f32], affine: bool, act: Act, u: f64) -> f64 {
+    fn check(&self, name: &str, got: &[f32], affine: bool, act: Activation, u: f64) -> f64 {
         let (_, _, _, c) = self.dims;
         let k = (c * self.k * self.k) as f64;
         let reference = self.reference(affine, act);
@@ -220,9 +223,9 @@ fn amx_conv_matches_f64_within_the_bf16_bound() {
     for (n, &(dims, o, k, pad)) in SHAPES.iter().enumerate() {
         let p = Problem::random(dims, o, k, pad, 100 + n as u64);
         for (affine, act) in [
-            (false, Act::None),
-            (true, Act::Relu),
-            (false, Act::PRelu(0.25)),
+            (false, Activation::None),
+            (true, Activation::Relu),
+            (false, Activation::PRelu(0.25)),
         ] {
             let conv = p.conv(Backend::AmxBf16, affine);
             assert_eq!(conv.backend(), Backend::AmxBf16);
@@ -243,9 +246,9 @@ fn fp32_fallback_conv_matches_f64() {
     for (n, &(dims, o, k, pad)) in SHAPES.iter().enumerate() {
         let p = Problem::random(dims, o, k, pad, 200 + n as u64);
         for (affine, act) in [
-            (false, Act::None),
-            (true, Act::Relu),
-            (true, Act::PRelu(0.5)),
+            (false, Activation::None),
+            (true, Activation::Relu),
+            (true, Activation::PRelu(0.5)),
         ] {
             let conv = p.conv(Backend::Fp32, affine);
             assert_eq!(conv.backend(), Backend::Fp32);
@@ -261,14 +264,14 @@ fn conv_shape_errors_say_what_was_expected() {
     let conv = p.conv(Backend::Fp32, false);
     let mut short = vec![0f32; 3];
     let e = conv
-        .forward(p.map(), &mut short, Act::None)
+        .forward(p.map(), &mut short, Activation::None)
         .unwrap_err()
         .to_string();
     assert!(e.contains("16 positions × 4 channels"), "{e}");
     let wrong = Map::new(&p.x, (1, 4, 4, 7));
     let mut out = vec![0f32; 64];
     let e = conv
-        .forward(wrong, &mut out, Act::None)
+        .forward(wrong, &mut out, Activation::None)
         .unwrap_err()
         .to_string();
     assert!(e.contains("7 channels"), "{e}");
@@ -494,7 +497,7 @@ fn packed_head_matches_the_per_layer_ops() {
 /// error that names the rule, on both backends, and a piece that ends at K may be short.
 #[test]
 fn row_segments_must_start_and_end_on_tiles() {
-    let backends: &[Backend] = if amx::available() {
+    let backends: &[Backend] = if detect::available() {
         &[Backend::AmxBf16, Backend::Fp32]
     } else {
         &[Backend::Fp32]

@@ -27,8 +27,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
+use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::Backend;
 use dcpt_model::checkpoint::fresh_varmap_model_seeded;
-use dcpt_model::fused::{self, Activation, LinearWeight, PackedWeight};
 use dcpt_model::{DcptConfig, Kernels, ModelConfig, ModelOptions, Precision, Stage};
 use dcpt_train::actor::{apply_running_stats, draw_drop_path, drop_path_rates};
 use dcpt_train::optim::{clip_coefficient, AdamW, AdamWConfig};
@@ -344,7 +345,7 @@ fn parts(cfg: &ModelConfig, a: &Args) {
         time_pair(
             &format!("linear {name} ({m}×{k}·{k}×{n}), W trains"),
             Box::new(move || step(LinearWeight::Stored(&w1), &b1, &x1, &r1)),
-            Box::new(move || step(LinearWeight::Bf16(&w2), &b2, &x2, &r2)),
+            Box::new(move || step(LinearWeight::Repacked(&w2, Backend::AmxBf16), &b2, &x2, &r2)),
         );
         // Prompt stage: W frozen, only dX (f32 reads the transposed copy it keeps for frozen weights).
         let frozen = w.as_tensor().detach();
@@ -352,7 +353,7 @@ fn parts(cfg: &ModelConfig, a: &Args) {
         let (nn, kk) = frozen.dims2().unwrap();
         let transposed = frozen.t().unwrap().contiguous().unwrap();
         assert_eq!(transposed.dims(), [kk, nn]);
-        let packed = PackedWeight::new(&frozen).unwrap();
+        let packed = PackedWeight::new(Backend::AmxBf16, &frozen).unwrap();
         packed.transposed().unwrap();
         let (x1, b1, r1) = (x.clone(), bias_f.clone(), r.clone());
         let (x2, b2, r2) = (x.clone(), bias_f, r.clone());
@@ -389,7 +390,7 @@ fn main() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     let a = args();
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!(
             "train_step: bf16 needs AMX, which cannot run here ({reason}); nothing to compare"
         );

@@ -79,7 +79,7 @@ fn both_stages_train_alike_on_both_kernel_sets() {
 
 #[test]
 fn both_stages_train_alike_in_bf16_and_fp32() {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         eprintln!(
             "both_stages_train_alike_in_bf16_and_fp32: skipped, AMX not available ({reason})"
         );

@@ -5,10 +5,12 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{slice, tensor, with, Precision};
+use super::{amx_err, slice, tensor, with};
+use crate::compute::Precision;
 use crate::cpu::amx;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
-use crate::cpu::{simd, SendPtr};
+use crate::cpu::scratch::SendPtr;
+use crate::cpu::simd;
 
 struct AttentionOp {
     heads: usize,
@@ -179,7 +181,7 @@ pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
 }
 
 /// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32); where a gradient
-/// flows, as an op whose backward is on the tiles too ([`super::mixed`]).
+/// flows, as an op whose backward is on the tiles too ([`MixedAttentionOp`]).
 pub fn attention_with(
     qkv: &Tensor,
     heads: usize,
@@ -193,7 +195,7 @@ pub fn attention_with(
         HeadLayout::new(qkv.shape(), heads)?;
         return qkv
             .contiguous()?
-            .apply_op1(super::mixed::MixedAttentionOp::new(heads, scale));
+            .apply_op1(MixedAttentionOp::new(heads, scale));
     }
     let (b, hl) = HeadLayout::new(qkv.shape(), heads)?;
     let mut out = vec![0f32; b * hl.n * hl.d];
@@ -202,4 +204,97 @@ pub fn attention_with(
     })?
     .map_err(candle_core::Error::wrap)?;
     tensor(out, (b, hl.n, hl.d))
+}
+
+/// Attention in bf16 with a backward: [`amx::attention_train`] forward, [`amx::attention_backward`] backward.
+struct MixedAttentionOp {
+    heads: usize,
+    scale: f32,
+    /// The forward's softmax probabilities, for the backward (candle keeps the op until the graph is dropped;
+    /// a second backward over the same graph reads them again).
+    probs: std::sync::Mutex<Vec<f32>>,
+}
+
+impl MixedAttentionOp {
+    fn new(heads: usize, scale: f32) -> Self {
+        Self {
+            heads,
+            scale,
+            probs: Default::default(),
+        }
+    }
+}
+
+impl MixedAttentionOp {
+    /// (batch, tokens, width) of a (B, N, 3·D) qkv.
+    fn dims(&self, shape: &Shape) -> Result<(usize, usize, usize)> {
+        let (b, n, d3) = shape.dims3()?;
+        let d = d3 / 3;
+        if d * 3 != d3 || self.heads == 0 || d % self.heads != 0 {
+            candle_core::bail!(
+                "attention: qkv width {d3} does not split into 3 × {} heads",
+                self.heads
+            )
+        }
+        Ok((b, n, d))
+    }
+}
+
+impl CustomOp1 for MixedAttentionOp {
+    fn name(&self) -> &'static str {
+        "dcpt-attention-bf16"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = slice(s, l)?;
+        let (b, n, d) = self.dims(l.shape())?;
+        let mut out = vec![0f32; b * n * d];
+        let mut probs = vec![0f32; b * self.heads * n * n];
+        amx::attention_train(
+            b,
+            n,
+            self.heads,
+            d / self.heads,
+            self.scale,
+            src,
+            &mut out,
+            &mut probs,
+        )
+        .map_err(amx_err)?;
+        *self
+            .probs
+            .lock()
+            .map_err(|_| candle_core::Error::msg("attention: poisoned lock"))? = probs;
+        Ok((CpuStorage::F32(out), Shape::from((b, n, d))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        if !qkv.track_op() {
+            return Ok(None);
+        }
+        let (b, n, d) = self.dims(qkv.shape())?;
+        let probs = self
+            .probs
+            .lock()
+            .map_err(|_| candle_core::Error::msg("attention: poisoned lock"))?;
+        let dqkv = with(grad, |g| {
+            with(qkv, |src| {
+                let mut dqkv = vec![0f32; src.len()];
+                amx::attention_backward(
+                    b,
+                    n,
+                    self.heads,
+                    d / self.heads,
+                    src,
+                    &probs,
+                    self.scale,
+                    g,
+                    &mut dqkv,
+                )
+                .map_err(amx_err)?;
+                Ok::<_, candle_core::Error>(dqkv)
+            })
+        })???;
+        Ok(Some(tensor(dqkv, qkv.shape())?))
+    }
 }

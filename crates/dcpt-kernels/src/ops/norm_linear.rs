@@ -7,13 +7,12 @@
 //! rounded to bf16 as the next GEMM packs them. The values multiplied are the same bf16 numbers either way,
 //! so the result equals the composition exactly (`tests/mlp.rs`).
 
-use std::cell::Cell;
-
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 use super::{tensor, with, PackedWeight};
-use crate::cpu::amx::{self, Backend, Epilogue, PackedA};
+use crate::cpu::amx::{self, Epilogue, PackedA};
+use crate::cpu::scratch::{with_packed_scratch, ScratchSlot};
 use crate::cpu::simd;
 
 /// A LayerNorm's weight, bias and eps.
@@ -56,19 +55,24 @@ pub fn packed_mlp_residual(
             with(ln_b, |b| {
                 with(b1, |b1| {
                     with(b2, |b2| {
-                        with_scratch(|a, h| -> Result<()> {
-                            a.reshape(m, d);
-                            normalise_into(x, (w, b, eps as f32), a)?;
-                            h.reshape(m, hidden);
-                            amx::gemm_packed_into(a, &fc1.packed, h, Epilogue::BiasGelu(b1))
-                                .map_err(wrap)?;
-                            let epilogue = Epilogue::BiasResidual {
-                                bias: b2,
-                                residual: x,
-                                ld: n,
-                            };
-                            amx::gemm_packed(h, &fc2.packed, &mut out, n, epilogue).map_err(wrap)
-                        })
+                        with_packed_scratch(
+                            fc1.packed.backend(),
+                            [ScratchSlot::NormedRows, ScratchSlot::Hidden],
+                            |[a, h]| -> Result<()> {
+                                a.reshape(m, d);
+                                normalise_into(x, (w, b, eps as f32), a)?;
+                                h.reshape(m, hidden);
+                                amx::gemm_packed_into(a, &fc1.packed, h, Epilogue::BiasGelu(b1))
+                                    .map_err(wrap)?;
+                                let epilogue = Epilogue::BiasResidual {
+                                    bias: b2,
+                                    residual: x,
+                                    ld: n,
+                                };
+                                amx::gemm_packed(h, &fc2.packed, &mut out, n, epilogue)
+                                    .map_err(wrap)
+                            },
+                        )
                     })
                 })
             })
@@ -107,12 +111,16 @@ pub fn packed_norm_linear(
         with(ln_w, |w| {
             with(ln_b, |b| {
                 with(bias, |bias| {
-                    with_scratch(|a, _| -> Result<()> {
-                        a.reshape(m, d);
-                        normalise_into(x, (w, b, eps as f32), a)?;
-                        amx::gemm_packed(a, &weight.packed, &mut out, n, Epilogue::Bias(bias))
-                            .map_err(wrap)
-                    })
+                    with_packed_scratch(
+                        weight.packed.backend(),
+                        [ScratchSlot::NormedRows],
+                        |[a]| -> Result<()> {
+                            a.reshape(m, d);
+                            normalise_into(x, (w, b, eps as f32), a)?;
+                            amx::gemm_packed(a, &weight.packed, &mut out, n, Epilogue::Bias(bias))
+                                .map_err(wrap)
+                        },
+                    )
                 })
             })
         })
@@ -135,23 +143,4 @@ fn normalise_into(x: &[f32], (w, b, eps): (&[f32], &[f32], f32), a: &mut PackedA
             }
             Ok(())
         })
-}
-
-/// This thread's two AMX operands (fc1's input, fc2's input), kept across calls: each is fully written by its
-/// producer before it is read, so reusing them saves allocating and zeroing 2.3 MiB a block. Taken out of
-/// their cell while in use (a call re-entered on this thread gets fresh ones).
-fn with_scratch<T>(f: impl FnOnce(&mut PackedA, &mut PackedA) -> Result<T>) -> Result<T> {
-    thread_local! {
-        static SCRATCH: Cell<Option<(PackedA, PackedA)>> = const { Cell::new(None) };
-    }
-    let (mut a, mut h) = match SCRATCH.with(Cell::take) {
-        Some(pair) => pair,
-        None => {
-            let empty = || PackedA::new(Backend::AmxBf16, 0, 0).map_err(candle_core::Error::wrap);
-            (empty()?, empty()?)
-        }
-    };
-    let result = f(&mut a, &mut h);
-    SCRATCH.with(|s| s.set(Some((a, h))));
-    result
 }

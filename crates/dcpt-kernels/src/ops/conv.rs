@@ -4,10 +4,10 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::norm::{batch_norm_relu, channel_stats, ChannelStats};
+use super::batch_norm::{batch_norm_relu, channel_stats, fold_batch_norm, ChannelStats};
 use super::{gradient_flows, slice, tensor, values, with, Activation};
-use crate::cpu::conv::{col2im, im2col, ConvGeometry};
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+use crate::cpu::im2col::{col2im, im2col, ConvGeometry};
 use crate::cpu::{sum_partials, threads};
 
 struct Conv2dOp {
@@ -288,17 +288,7 @@ pub fn conv2d_bn_relu(
     if !bn.batch_stats && !gradient_flows(&[xs, weight, bias, bn.weight, bn.bias]) {
         let (w, b) = (values(bn.weight)?, values(bn.bias)?);
         let (mean, var) = (values(bn.running_mean)?, values(bn.running_var)?);
-        let scale: Vec<f32> = w
-            .iter()
-            .zip(&var)
-            .map(|(w, v)| w / (v + bn.eps as f32).sqrt())
-            .collect();
-        let shift = b
-            .iter()
-            .zip(&mean)
-            .zip(&scale)
-            .map(|((b, m), k)| b - m * k)
-            .collect();
+        let (scale, shift) = fold_batch_norm(&w, &b, &mean, &var, bn.eps as f32);
         let op = Conv2dOp {
             stride,
             padding,
@@ -319,4 +309,61 @@ pub fn conv2d_bn_relu(
     };
     let out = batch_norm_relu(&ys, bn.weight, bn.bias, stats.clone(), bn.eps, batch)?;
     Ok((out, batch.then_some(stats)))
+}
+
+/// A stride-1 k×k convolution as shifted views + one matmul, for the composed path when gradients flow:
+/// every piece (pad, narrow, stack, matmul) has a GEMM-speed backward, whereas candle's conv2d backward
+/// computes the input gradient with a direct transposed-convolution loop that dominates a training step.
+pub fn conv2d_unfolded(xs: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
+    let (b, c, h, w) = xs.dims4()?;
+    let (o, _, k, _) = weight.dims4()?;
+    let (out_h, out_w) = (h + 2 * padding + 1 - k, w + 2 * padding + 1 - k);
+    let padded = xs
+        .pad_with_zeros(2, padding, padding)?
+        .pad_with_zeros(3, padding, padding)?;
+    let mut shifted = Vec::with_capacity(k * k);
+    for dy in 0..k {
+        for dx in 0..k {
+            shifted.push(padded.narrow(2, dy, out_h)?.narrow(3, dx, out_w)?);
+        }
+    }
+    // (B, C, k·k, oh, ow): the column index c·k·k + dy·k + dx matches the kernel's (C, k, k) layout.
+    let columns = Tensor::stack(&shifted, 2)?.reshape((b, c * k * k, out_h * out_w))?;
+    weight
+        .reshape((o, c * k * k))?
+        .broadcast_left(b)?
+        .matmul(&columns)?
+        .reshape((b, o, out_h, out_w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn unfolded_convolution_matches_candle_and_its_gradients() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 5, 7, 6), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 5, 3, 3), &dev).unwrap()).unwrap();
+        let ours = conv2d_unfolded(&x, &w, 1).unwrap();
+        let theirs = x.conv2d(&w, 1, 1, 1, 1).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(diff(&ours, &theirs) < 1e-4);
+        let g1 = ours.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = theirs.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(diff(g1.get(&x).unwrap(), g2.get(&x).unwrap()) < 1e-3);
+        assert!(diff(g1.get(&w).unwrap(), g2.get(&w).unwrap()) < 1e-3);
+    }
 }

@@ -8,39 +8,16 @@
 //! NCHW im2col + fp32 GEMMs were overhead- and fp32-bound); with [`Backend::Fp32`] the same code runs in f32,
 //! which is how the fallback is tested.
 
-use std::cell::Cell;
-
 use rayon::prelude::*;
 
-use super::amx::{self, AmxError, Backend, Epilogue, PackedA, PackedB, RowBlock};
+use super::activation::Activation;
+use super::amx::{self, AmxError, Backend, Epilogue, PackedB, RowBlock};
+use super::scratch::{with_packed_scratch, ScratchSlot};
 
 type Result<T> = std::result::Result<T, AmxError>;
 
 /// Below this many A values (64 Ki) the patches are gathered on one thread: waking the pool costs more.
 const PARALLEL_MIN_VALUES: usize = 1 << 16;
-
-/// What follows the bias (and folded BatchNorm) of a convolution.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Act {
-    None,
-    Relu,
-    /// PReLU with one shared slope.
-    PRelu(f32),
-}
-
-impl Act {
-    pub fn apply(self, xs: &mut [f32]) {
-        match self {
-            Act::None => {}
-            Act::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
-            Act::PRelu(a) => xs.iter_mut().for_each(|x| {
-                if *x < 0.0 {
-                    *x *= a
-                }
-            }),
-        }
-    }
-}
 
 /// A position-major map: `batch` images of `h` × `w` positions, position `p` (counted over the whole batch)
 /// holding its `c` channels at `data[p·ld..p·ld + c]`. A stride `ld` > `c` reads some of the channels of a
@@ -191,7 +168,7 @@ impl Conv {
     }
 
     /// `out` (output positions × O, row-major) ← `act(conv(x) + bias)`.
-    pub fn forward(&self, x: Map, out: &mut [f32], act: Act) -> Result<()> {
+    pub fn forward(&self, x: Map, out: &mut [f32], act: Activation) -> Result<()> {
         x.check()?;
         let (oh, ow) = self.out_size(x.h, x.w);
         if x.c != self.c || x.h + 2 * self.padding < self.kh || x.w + 2 * self.padding < self.kw {
@@ -212,7 +189,7 @@ impl Conv {
         if self.pointwise() {
             amx::gemm(m, x.data, x.ld, &self.weight, out, self.o, epilogue)?;
         } else {
-            with_scratch(self.backend(), |a| {
+            with_packed_scratch(self.backend(), [ScratchSlot::Patches], |[a]| {
                 a.reshape(m, self.weight.k());
                 self.im2row(x, (oh, ow), a.row_blocks_mut())?;
                 amx::gemm_packed(a, &self.weight, out, self.o, epilogue)
@@ -298,27 +275,6 @@ impl Conv {
     }
 }
 
-/// Runs `f` on this thread's A scratch for `backend`, kept across calls so that the patch matrix (up to a few
-/// MiB for the head's first layer) is not allocated and faulted in at every convolution. Taken out of its
-/// cell while in use: a call re-entered on this thread (a rayon task stolen while a GEMM waits) gets a fresh
-/// one.
-fn with_scratch<T>(backend: Backend, f: impl FnOnce(&mut PackedA) -> Result<T>) -> Result<T> {
-    thread_local! {
-        static SCRATCH: [Cell<Option<PackedA>>; 2] = const { [Cell::new(None), Cell::new(None)] };
-    }
-    let slot = match backend {
-        Backend::AmxBf16 => 0,
-        Backend::Fp32 => 1,
-    };
-    let mut a = match SCRATCH.with(|s| s[slot].take()) {
-        Some(a) => a,
-        None => PackedA::new(backend, 0, 0)?,
-    };
-    let result = f(&mut a);
-    SCRATCH.with(|s| s[slot].set(Some(a)));
-    result
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -337,7 +293,7 @@ mod tests {
         let bias: Vec<f32> = (0..o).map(|j| j as f32).collect();
         let conv = Conv::new(Backend::Fp32, &wt, (o, c, k, k), &bias, pad, None).unwrap();
         let mut out = vec![0f32; b * h * w * o];
-        conv.forward(Map::new(&x, (b, h, w, c)), &mut out, Act::None)
+        conv.forward(Map::new(&x, (b, h, w, c)), &mut out, Activation::None)
             .unwrap();
         for bi in 0..b {
             for y in 0..h {

@@ -9,13 +9,14 @@
 //! Times include packing A (f32 → bf16 tiles) and the epilogue; the weights are packed once, outside the
 //! timing, as a model does when it is built. The two backends run in alternating rounds so that both see the
 //! same machine load. Each line gives best and median over the runs. Last, the attention core of one ViT-B
-//! block (12 heads × 320 tokens × 64): `amx::attention` against the fp32 `fused::attention`.
+//! block (12 heads × 320 tokens × 64): `amx::attention` against the fp32 `ops::attention`.
 
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use dcpt_model::cpu::amx::{self, Backend, Epilogue, PackedB};
-use dcpt_model::fused;
+use dcpt_kernels::cpu::amx::{self, Backend, Epilogue, PackedB};
+use dcpt_kernels::cpu::detect;
+use dcpt_kernels::ops;
 use rand::{Rng, SeedableRng};
 
 /// (M, N, K) of the ViT-B block linears at 320 tokens: qkv, fc1, fc2, proj.
@@ -121,10 +122,10 @@ fn report(label: &str, threads: usize, amx_t: Vec<f64>, fp32_t: Vec<f64>, flop: 
 
 fn main() {
     let args = parse_args();
-    if !amx::available() {
+    if !detect::available() {
         println!(
             "AMX bf16 not available ({}): nothing to compare",
-            amx::unavailable_reason().unwrap_or("unknown")
+            detect::unavailable_reason().unwrap_or("unknown")
         );
         return;
     }
@@ -187,7 +188,7 @@ fn main() {
     let qkv_tensor = Tensor::from_slice(&qkv, (1, tokens, 3 * d), &Device::Cpu).expect("tensor");
     let scale = 1.0 / (head_dim as f32).sqrt();
     let flop = 4.0 * (tokens * tokens * head_dim * heads) as f64;
-    println!("attention, {heads} heads × {tokens} tokens × {head_dim} (fp32: fused::attention):");
+    println!("attention, {heads} heads × {tokens} tokens × {head_dim} (fp32: ops::attention):");
     for threads in [1, 2] {
         let mut out = vec![0f32; tokens * d];
         let (amx_t, f32_t) = race(
@@ -198,7 +199,7 @@ fn main() {
                     .expect("attention")
             },
             || {
-                fused::attention(&qkv_tensor, heads, scale).expect("attention");
+                ops::attention(&qkv_tensor, heads, scale).expect("attention");
             },
         );
         report("attention", threads, amx_t, f32_t, flop);

@@ -4,12 +4,12 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{gradient_flows, slice, tensor, with, with_features, Activation};
-use crate::cpu::amx::{self, PackedB};
+use super::{amx_err, gradient_flows, slice, tensor, with, with_features, Activation};
+use crate::cpu::amx::{self, Backend, Epilogue, PackedA, PackedB};
 use crate::cpu::column_sums;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 
-/// A frozen weight converted to bf16 and packed once for the AMX tiles, with the f32 weight it came from.
+/// A frozen weight packed once for its backend (bf16 VNNI tiles on AMX), with the f32 weight it came from.
 /// When a gradient flows through the layer (bf16 training of the prompt stage, where the frozen foundation
 /// passes gradients on to the prompts), dX = dY·W reads the transpose, packed on first use and kept: the
 /// weight is frozen, so it never changes.
@@ -22,16 +22,21 @@ pub struct PackedWeight {
 
 impl std::fmt::Debug for PackedWeight {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PackedWeight(bf16, {:?})", self.stored.dims())
+        write!(
+            f,
+            "PackedWeight({}, {:?})",
+            self.packed.backend().name(),
+            self.stored.dims()
+        )
     }
 }
 
 impl PackedWeight {
-    /// Packs a (N, K) weight for the AMX bf16 backend.
-    pub fn new(weight: &Tensor) -> Result<Self> {
+    /// Packs a (N, K) weight for `backend`.
+    pub fn new(backend: Backend, weight: &Tensor) -> Result<Self> {
         let (n, k) = weight.dims2()?;
-        let packed = with(weight, |w| PackedB::new(amx::Backend::AmxBf16, n, k, w))?
-            .map_err(candle_core::Error::wrap)?;
+        let packed =
+            with(weight, |w| PackedB::new(backend, n, k, w))?.map_err(candle_core::Error::wrap)?;
         Ok(Self {
             packed: std::sync::Arc::new(packed),
             stored: weight.clone(),
@@ -45,8 +50,9 @@ impl PackedWeight {
             return Ok(t.clone());
         }
         let (n, k) = self.stored.dims2()?;
+        let backend = self.packed.backend();
         let t = with(&self.stored, |w| {
-            PackedB::from_transposed(amx::Backend::AmxBf16, k, n, w, k)
+            PackedB::from_transposed(backend, k, n, w, k)
         })?
         .map_err(candle_core::Error::wrap)?;
         // Two threads racing here pack the same values; whichever copy lands first is kept.
@@ -65,15 +71,17 @@ pub enum LinearWeight<'a> {
     /// (K, N) = wᵀ contiguous: the GEMM then reads its right-hand side row by row, which for the ViT's
     /// (320 × 3072 · 3072 × 768) `fc2` is 1.8× faster than reading w (N, K) by strides.
     Transposed(&'a Tensor),
-    /// (N, K), a weight that trains, multiplied in bf16 (mixed precision): packed from its current values on
-    /// every call, forward and backward ([`super::mixed`]).
-    Bf16(&'a Tensor),
+    /// (N, K), a weight that trains, packed for the backend (bf16 on AMX: mixed precision) from its current
+    /// values on every call, forward and backward ([`MixedLinearOp`]).
+    Repacked(&'a Tensor, Backend),
 }
 
 impl LinearWeight<'_> {
     fn tensor(&self) -> &Tensor {
         match self {
-            LinearWeight::Stored(t) | LinearWeight::Transposed(t) | LinearWeight::Bf16(t) => t,
+            LinearWeight::Stored(t)
+            | LinearWeight::Transposed(t)
+            | LinearWeight::Repacked(t, _) => t,
             LinearWeight::Packed(p) => &p.stored,
         }
     }
@@ -241,14 +249,15 @@ pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation)
     // where none does.
     match (weight, grad) {
         (LinearWeight::Packed(p), false) => return packed_linear(xs, p, bias, act, None),
-        (LinearWeight::Bf16(w), false) => {
-            return packed_linear(xs, &PackedWeight::new(w)?, bias, act, None)
+        (LinearWeight::Repacked(w, backend), false) => {
+            return packed_linear(xs, &PackedWeight::new(backend, w)?, bias, act, None)
         }
         (LinearWeight::Packed(p), true) => {
-            return activation(super::mixed::linear(xs, &p.stored, bias, Some(p))?, act)
+            let backend = p.packed.backend();
+            return activation(mixed_linear(xs, &p.stored, bias, backend, Some(p))?, act);
         }
-        (LinearWeight::Bf16(w), true) => {
-            return activation(super::mixed::linear(xs, w, bias, None)?, act)
+        (LinearWeight::Repacked(w, backend), true) => {
+            return activation(mixed_linear(xs, w, bias, backend, None)?, act)
         }
         _ => {}
     }
@@ -300,8 +309,8 @@ pub fn linear_residual(
         LinearWeight::Packed(p) => {
             return packed_linear(xs, p, bias, Activation::None, Some(residual))
         }
-        LinearWeight::Bf16(w) => {
-            let p = PackedWeight::new(w)?;
+        LinearWeight::Repacked(w, backend) => {
+            let p = PackedWeight::new(backend, w)?;
             return packed_linear(xs, &p, bias, Activation::None, Some(residual));
         }
         _ => {}
@@ -355,6 +364,146 @@ fn packed_linear(
     let mut shape = xs.dims().to_vec();
     *shape.last_mut().expect("rank checked") = n;
     tensor(out, shape)
+}
+
+// bf16 mixed-precision training of the linear layer.
+// bf16 mixed-precision training: the differentiable forms of the AMX linear layer and attention. The f32
+// values stay the masters (weights, activations, gradients, the optimiser's state); only GEMM inputs are
+// rounded to bf16, as they are packed, and every product accumulates in f32. Bias, softmax and their
+// gradients, and the column sums of db, are f32.
+//
+// A weight that trains is packed from its current values in every call, forward and backward, so that an
+// optimiser step can never leave a stale bf16 copy behind (packing is O(N·K), the GEMMs O(M·N·K)). A frozen
+// weight ([`PackedWeight`], packed when the model is built) brings its forward pack, and packs its transpose
+// for dX once, on the first backward: frozen tensors are never written (see the crate's notes).
+
+/// `x·wᵀ + b` in bf16 with a backward: dX = dY·W and dW = dYᵀ·X on the AMX tiles too.
+struct MixedLinearOp {
+    /// What the per-call packs are made for (bf16 tiles on AMX).
+    backend: Backend,
+    /// The frozen weight's packs; `None` for a weight that trains (packed per call).
+    frozen: Option<PackedWeight>,
+}
+
+impl CustomOp3 for MixedLinearOp {
+    fn name(&self) -> &'static str {
+        "dcpt-linear-bf16"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (slice(xs, xl)?, slice(ws, wl)?, slice(bs, bl)?);
+        let (n, k) = wl.shape().dims2()?;
+        let m = x.len() / k;
+        let fresh;
+        let packed = match &self.frozen {
+            Some(p) => &*p.packed,
+            None => {
+                fresh = PackedB::from_rows(self.backend, n, k, w, k).map_err(amx_err)?;
+                &fresh
+            }
+        };
+        let mut out = vec![0f32; m * n];
+        amx::gemm(m, x, k, packed, &mut out, n, Epilogue::Bias(b)).map_err(amx_err)?;
+        Ok((CpuStorage::F32(out), with_features(xl.shape(), n)))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        ws: &Tensor,
+        bs: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, k) = ws.dims2()?;
+        let backend = self.backend;
+        let (gx, gw, gb) = with(grad, |g| {
+            let m = g.len() / n;
+            let gx = if xs.track_op() {
+                // dx (m, k) = g (m, n) · w (n, k): the right-hand side "out × in" is wᵀ (k, n).
+                let mut dx = vec![0f32; m * k];
+                match &self.frozen {
+                    Some(p) => {
+                        let wt = p.transposed()?;
+                        amx::gemm(m, g, n, &wt, &mut dx, k, Epilogue::None)
+                    }
+                    None => with(ws, |w| {
+                        let wt = PackedB::from_transposed(backend, k, n, w, k)?;
+                        amx::gemm(m, g, n, &wt, &mut dx, k, Epilogue::None)
+                    })?,
+                }
+                .map_err(amx_err)?;
+                Some(dx)
+            } else {
+                None
+            };
+            let gw = if ws.track_op() {
+                // dw (n, k) = gᵀ (n, m) · x (m, k): A = gᵀ, and the right-hand side (k, m) is xᵀ.
+                let dw = with(xs, |x| {
+                    let a = PackedA::from_transposed(backend, n, m, g, n)?;
+                    let b = PackedB::from_transposed(backend, k, m, x, k)?;
+                    let mut dw = vec![0f32; n * k];
+                    amx::gemm_packed(&a, &b, &mut dw, k, Epilogue::None)?;
+                    Ok::<_, amx::AmxError>(dw)
+                })?
+                .map_err(amx_err)?;
+                Some(dw)
+            } else {
+                None
+            };
+            let gb = bs.track_op().then(|| column_sums(g, n));
+            Ok::<_, candle_core::Error>((gx, gw, gb))
+        })??;
+        Ok((
+            gx.map(|v| tensor(v, xs.shape())).transpose()?,
+            gw.map(|v| tensor(v, ws.shape())).transpose()?,
+            gb.map(|v| tensor(v, bs.shape())).transpose()?,
+        ))
+    }
+}
+
+/// [`MixedLinearOp`] on contiguous operands (shapes checked by the caller).
+fn mixed_linear(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    backend: Backend,
+    frozen: Option<&PackedWeight>,
+) -> Result<Tensor> {
+    xs.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        MixedLinearOp {
+            backend,
+            frozen: frozen.cloned(),
+        },
+    )
+}
+
+// The composed forms of the token ↔ map layouts that `pointwise_tokens` folds into its GEMM.
+
+/// `t2f`: tokens (B, N, C) → map (B, C, s, s) with `map[b, c, r, col] = tokens[b, r·s + col, c]`.
+pub fn tokens_to_map(tokens: &Tensor) -> Result<Tensor> {
+    let (b, n, c) = tokens.dims3()?;
+    let s = (n as f64).sqrt().round() as usize;
+    if s * s != n {
+        candle_core::bail!("t2f needs a square token count, got {n}");
+    }
+    tokens.transpose(1, 2)?.reshape((b, c, s, s))
+}
+
+/// `f2t`: the inverse of [`tokens_to_map`].
+pub fn map_to_tokens(map: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = map.dims4()?;
+    map.reshape((b, c, h * w))?.transpose(1, 2)
 }
 
 /// Layout of the tokens side of a 1×1 convolution between a token sequence and a square map.

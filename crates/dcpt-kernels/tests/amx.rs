@@ -10,9 +10,10 @@
 //!
 //! Tests that need AMX print why they skip on CPUs without it; the fp32 ones run everywhere.
 
-use dcpt_model::cpu::amx::{
-    self, bf16_bits, bf16_to_f32, to_bf16, AmxError, Backend, Epilogue, PackedA, PackedB,
-};
+use dcpt_kernels::cpu::amx::{self, AmxError, Backend, Epilogue, PackedA, PackedB};
+use dcpt_kernels::cpu::bf16::{bf16_bits, bf16_to_f32, to_bf16};
+use dcpt_kernels::cpu::detect;
+use dcpt_kernels::{Kernels, PrecisionRequest};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -21,12 +22,12 @@ const U_BF16: f64 = 1.0 / 256.0;
 const U_F32: f64 = 1.0 / 16_777_216.0;
 
 fn amx_or_skip(test: &str) -> bool {
-    if amx::available() {
+    if detect::available() {
         return true;
     }
     println!(
         "{test}: skipped, AMX not available ({})",
-        amx::unavailable_reason().unwrap_or("unknown")
+        detect::unavailable_reason().unwrap_or("unknown")
     );
     false
 }
@@ -259,7 +260,7 @@ fn fp32_fallback_matches_f64() {
 
 #[test]
 fn every_epilogue_on_both_backends() {
-    let backends: Vec<Backend> = if amx::available() {
+    let backends: Vec<Backend> = if detect::available() {
         vec![Backend::AmxBf16, Backend::Fp32]
     } else {
         amx_or_skip("every_epilogue_on_both_backends (AMX part)");
@@ -489,17 +490,19 @@ fn bf16_slice_conversion_matches_scalar() {
 
 #[test]
 fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
-    assert_eq!(Backend::resolve(false), Backend::Fp32);
-    let preferred = Backend::resolve(true);
-    assert_eq!(preferred == Backend::AmxBf16, amx::available());
+    let resolve =
+        |request: PrecisionRequest| request.resolve_here(Kernels::Fused).unwrap().backend();
+    assert_eq!(resolve(PrecisionRequest::Fp32), Backend::Fp32);
+    let preferred = resolve(PrecisionRequest::Auto);
+    assert_eq!(preferred == Backend::AmxBf16, detect::available());
     let w = vec![0.5f32; 4 * 8];
     match PackedB::new(Backend::AmxBf16, 4, 8, &w) {
         Ok(p) => {
-            assert!(amx::available());
+            assert!(detect::available());
             assert_eq!(p.backend(), Backend::AmxBf16);
         }
         Err(e) => {
-            assert!(!amx::available());
+            assert!(!detect::available());
             assert!(matches!(e, AmxError::Unavailable(_)), "{e}");
             println!("AMX refused as expected: {e}");
         }
@@ -508,7 +511,10 @@ fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
 
 #[test]
 fn bad_shapes_are_errors_that_say_what_was_expected() {
-    let backend = Backend::resolve(true);
+    let backend = PrecisionRequest::Auto
+        .resolve_here(Kernels::Fused)
+        .unwrap()
+        .backend();
     let err = PackedB::new(backend, 4, 8, &[0.0; 31])
         .err()
         .unwrap()

@@ -5,6 +5,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::{rows_per_task, slice, tensor, values, with};
+use crate::cpu::activation::{prelu as prelu_one, Activation};
 use crate::cpu::simd;
 
 struct GeluOp;
@@ -59,10 +60,7 @@ impl CustomOp2 for PReluOp {
         al: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let a = slice(a_s, al)?[0];
-        let out = slice(xs, xl)?
-            .iter()
-            .map(|&v| if v < 0.0 { a * v } else { v })
-            .collect();
+        let out = slice(xs, xl)?.iter().map(|&v| prelu_one(v, a)).collect();
         Ok((CpuStorage::F32(out), xl.shape().clone()))
     }
 
@@ -104,6 +102,24 @@ pub fn prelu(xs: &Tensor, slope: &Tensor) -> Result<Tensor> {
         candle_core::bail!("prelu: expected one shared slope, got {:?}", slope.dims())
     }
     xs.contiguous()?.apply_op2(&slope.contiguous()?, PReluOp)
+}
+
+/// PReLU with one shared slope, composed: `max(0, y) + a·min(0, y) = relu(y) − a·relu(−y)`.
+pub fn prelu_composed(ys: &Tensor, slope: &Tensor) -> Result<Tensor> {
+    let negative = ys.neg()?.relu()?.broadcast_mul(slope)?;
+    ys.relu()? - negative
+}
+
+impl Activation {
+    /// On a tensor with candle's differentiable ops (the composed path).
+    pub fn apply_composed(self, ys: Tensor) -> Result<Tensor> {
+        match self {
+            Activation::None => Ok(ys),
+            Activation::Gelu => ys.gelu_erf(),
+            Activation::Relu => ys.relu(),
+            Activation::PRelu(a) => prelu_composed(&ys, &Tensor::new(&[a], ys.device())?),
+        }
+    }
 }
 
 /// `x + s[b]·y` with one factor per sample (stochastic depth), or `x + y`.

@@ -13,11 +13,11 @@ use rayon::prelude::*;
 
 use super::{
     check_matrix, interleave_bf16, pack_vnni_columns, pack_vnni_rows, shape_error, Backend,
-    Epilogue, PackedA, PackedB, Result, Rows, Shared, Weights, TILE_COLS, TILE_K, TILE_LEN,
-    TILE_ROWS,
+    Epilogue, PackedA, PackedB, Result, Rows, Weights, TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS,
 };
 #[cfg(target_arch = "x86_64")]
 use super::{has_avx512_bf16, lane_mask};
+use crate::cpu::scratch::SendPtr;
 
 /// Below this many values a pack runs on the calling thread (waking the pool costs more).
 const PARALLEL_PACK_MIN: usize = 1 << 16;
@@ -412,7 +412,7 @@ pub fn attention_train(
     if rows == 0 || d == 0 {
         return Ok(());
     }
-    let out = Shared(out.as_mut_ptr());
+    let out = SendPtr(out.as_mut_ptr());
     probs.par_chunks_mut(n * n).enumerate().try_for_each_init(
         || {
             (
@@ -498,7 +498,7 @@ pub fn attention_backward(
     if rows == 0 || d == 0 {
         return Ok(());
     }
-    let out = Shared(dqkv.as_mut_ptr());
+    let out = SendPtr(dqkv.as_mut_ptr());
     (0..batch * heads).into_par_iter().try_for_each_init(
         || {
             (

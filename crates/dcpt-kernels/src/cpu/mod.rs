@@ -1,31 +1,23 @@
-//! The slice-level CPU routines every fused operation is built from, each written once: the GEMM with its
-//! operand layouts ([`gemm`]), the AMX bf16 GEMM and attention backend ([`amx`]), im2col and its adjoint
-//! ([`conv`]), position-major convolutions on the AMX backend ([`nhwc`]), and vectorised element-wise maths ([`simd`]). Nothing here knows about candle tensors; [`crate::fused`] wraps these routines into candle ops.
+//! The slice-level CPU routines every operation in [`crate::ops`] is built from, each written once and split by
+//! concern: what the machine can run ([`detect`]), f32 → bf16 conversion ([`bf16`]), the f32 GEMM with its
+//! operand views ([`gemm`]), the packed-operand GEMM and attention of the AMX bf16 backend with its fp32
+//! twin ([`amx`]: tiles, packing, the driver, attention, the training packers), im2col and its adjoint
+//! ([`im2col`]), position-major convolutions on the packed backend ([`nhwc`]), vectorised element-wise maths
+//! ([`simd`]) and the memory that threads share ([`scratch`]). Nothing here knows about candle tensors.
 
+pub mod activation;
 pub mod amx;
-pub mod conv;
+pub mod bf16;
+pub mod detect;
 pub mod gemm;
+pub mod im2col;
 pub mod nhwc;
+pub(crate) mod scratch;
 pub mod simd;
 
 /// Threads the multi-threaded routines split their work over (rayon's pool, as candle sizes it).
 pub fn threads() -> usize {
     candle_core::utils::get_num_threads().max(1)
-}
-
-/// A raw pointer that rayon tasks may share, for outputs that tasks write in disjoint, interleaved parts (the
-/// heads of an attention write alternating column blocks of one row-major buffer).
-#[derive(Clone, Copy)]
-pub(crate) struct SendPtr(pub(crate) *mut f32);
-// SAFETY: users guarantee that concurrent tasks write disjoint elements.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// Through a method so that closures capture the wrapper, not the bare pointer field.
-    pub(crate) fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// The transpose of a row-major (rows, cols) matrix, row-major (cols, rows), copied in 32 × 32 tiles so that

@@ -1,12 +1,12 @@
-//! Each fused op of `dcpt_model::fused` against candle's composed ops while gradients flow: the forward
+//! Each fused op of `dcpt_kernels::ops` against candle's composed ops while gradients flow: the forward
 //! values and the gradient of `Σ out·R` (R random) with respect to every input.
 
 mod common;
 
 use candle_core::{Device, Tensor, Var, D};
 use common::{max_abs, max_abs_diff, randn};
-use dcpt_model::fused::{self, Activation, BatchNormInput, LinearWeight, TokenSide};
-use dcpt_model::ops::{map_to_tokens, tokens_to_map};
+use dcpt_kernels::ops::{self, Activation, BatchNormInput, LinearWeight, TokenSide};
+use dcpt_kernels::ops::{map_to_tokens, tokens_to_map};
 
 fn var(shape: &[usize], seed: u64) -> Var {
     Var::from_tensor(&randn(shape, seed)).unwrap()
@@ -45,7 +45,7 @@ fn check(name: &str, ours: &Tensor, theirs: &Tensor, vars: &[&Var], rel: f32) {
 #[test]
 fn linear_matches_candle() {
     let (x, w, b) = (var(&[3, 37, 29], 1), var(&[45, 29], 2), var(&[45], 3));
-    let ours = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
+    let ours = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
     let theirs = x
         .broadcast_matmul(&w.t().unwrap())
         .unwrap()
@@ -59,7 +59,7 @@ fn frozen_inputs_get_no_gradient() {
     let x = var(&[2, 5, 7], 1);
     let w = randn(&[4, 7], 2);
     let b = randn(&[4], 3);
-    let grads = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None)
+    let grads = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::None)
         .unwrap()
         .sum_all()
         .unwrap()
@@ -79,7 +79,7 @@ fn layer_norm_matches_candle() {
     )
     .unwrap();
     let (w, b) = (var(&[70], 5), var(&[70], 6));
-    let ours = fused::layer_norm(&x, &w, &b, 1e-6).unwrap();
+    let ours = ops::layer_norm(&x, &w, &b, 1e-6).unwrap();
     let theirs = candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-6).unwrap();
     check("layer_norm", &ours, &theirs, &[&x, &w, &b], 1e-4);
 }
@@ -90,7 +90,7 @@ fn attention_matches_candle() {
     let d = heads * hd;
     let qkv = Var::from_tensor(&(randn(&[b, n, 3 * d], 7) * 2.0).unwrap()).unwrap();
     let scale = (hd as f64).powf(-0.5);
-    let ours = fused::attention(&qkv, heads, scale as f32).unwrap();
+    let ours = ops::attention(&qkv, heads, scale as f32).unwrap();
     let t = qkv
         .reshape((b, n, 3, heads, hd))
         .unwrap()
@@ -115,7 +115,7 @@ fn gelu_and_prelu_match_candle() {
     let x = Var::from_tensor(&(randn(&[4, 1000], 8) * 6.0).unwrap()).unwrap();
     check(
         "gelu",
-        &fused::gelu(&x).unwrap(),
+        &ops::gelu(&x).unwrap(),
         &x.gelu_erf().unwrap(),
         &[&x],
         1e-5,
@@ -125,7 +125,7 @@ fn gelu_and_prelu_match_candle() {
         (x.relu().unwrap() - x.neg().unwrap().relu().unwrap().broadcast_mul(&a).unwrap()).unwrap();
     check(
         "prelu",
-        &fused::prelu(&x, &a).unwrap(),
+        &ops::prelu(&x, &a).unwrap(),
         &theirs,
         &[&x, &a],
         1e-5,
@@ -142,7 +142,7 @@ fn residual_add_matches_candle() {
     let theirs = (x.as_tensor() + y.broadcast_mul(&s).unwrap()).unwrap();
     check(
         "scaled add",
-        &fused::residual_add(&x, &y, Some(&s)).unwrap(),
+        &ops::residual_add(&x, &y, Some(&s)).unwrap(),
         &theirs,
         &[&x, &y],
         1e-6,
@@ -150,7 +150,7 @@ fn residual_add_matches_candle() {
     let theirs = (x.as_tensor() + y.as_tensor()).unwrap();
     check(
         "add",
-        &fused::residual_add(&x, &y, None).unwrap(),
+        &ops::residual_add(&x, &y, None).unwrap(),
         &theirs,
         &[&x, &y],
         1e-6,
@@ -164,7 +164,7 @@ fn conv2d_matches_candle() {
         let x = var(&[3, 5, 9 - stride + 1, 8], seed);
         let w = var(&[6, 5, k, k], seed + 100);
         let b = var(&[6], seed + 200);
-        let ours = fused::conv2d(&x, &w, &b, stride, padding).unwrap();
+        let ours = ops::conv2d(&x, &w, &b, stride, padding).unwrap();
         let theirs = x
             .conv2d(&w, padding, stride, 1, 1)
             .unwrap()
@@ -225,8 +225,8 @@ fn batch_norm_relu_matches_candle_in_both_modes() {
         .unwrap()
         .flatten_all()
         .unwrap();
-    let stats = fused::channel_stats(&x).unwrap();
-    let ours = fused::batch_norm_relu(&x, &w, &b, stats, eps, true).unwrap();
+    let stats = ops::channel_stats(&x).unwrap();
+    let ours = ops::batch_norm_relu(&x, &w, &b, stats, eps, true).unwrap();
     check(
         "bn train",
         &ours,
@@ -237,11 +237,11 @@ fn batch_norm_relu_matches_candle_in_both_modes() {
     // Fixed (running) statistics.
     let rm = Tensor::new(&[0.1f32, -0.2, 0.3, 0.0], &Device::Cpu).unwrap();
     let rv = Tensor::new(&[1.5f32, 0.5, 2.0, 1.0], &Device::Cpu).unwrap();
-    let stats = fused::ChannelStats {
+    let stats = ops::ChannelStats {
         mean: rm.to_vec1().unwrap(),
         var: rv.to_vec1().unwrap(),
     };
-    let ours = fused::batch_norm_relu(&x, &w, &b, stats, eps, false).unwrap();
+    let ours = ops::batch_norm_relu(&x, &w, &b, stats, eps, false).unwrap();
     check("bn eval", &ours, &composed(&rm, &rv), &[&x, &w, &b], 1e-4);
 }
 
@@ -254,7 +254,7 @@ fn linear_epilogues_and_transposed_weights_keep_their_gradients() {
         .broadcast_add(&b)
         .unwrap();
     // GELU asked for while gradients flow: the op runs plain and a differentiable GELU follows.
-    let ours = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
+    let ours = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
     check(
         "linear+gelu",
         &ours,
@@ -263,12 +263,12 @@ fn linear_epilogues_and_transposed_weights_keep_their_gradients() {
         1e-5,
     );
     let r = var(&[2, 9, 11], 24);
-    let ours = fused::linear_residual(&x, LinearWeight::Stored(&w), &b, &r).unwrap();
+    let ours = ops::linear_residual(&x, LinearWeight::Stored(&w), &b, &r).unwrap();
     let theirs = (r.as_tensor() + &reference).unwrap();
     check("linear+residual", &ours, &theirs, &[&x, &w, &b, &r], 1e-5);
     // A frozen weight given transposed: the input gradient still flows.
     let wt = w.as_tensor().t().unwrap().contiguous().unwrap().detach();
-    let ours = fused::linear(&x, LinearWeight::Transposed(&wt), &b, Activation::None).unwrap();
+    let ours = ops::linear(&x, LinearWeight::Transposed(&wt), &b, Activation::None).unwrap();
     let theirs = x
         .broadcast_matmul(&w.as_tensor().detach().t().unwrap())
         .unwrap()
@@ -288,10 +288,10 @@ fn pointwise_tokens_match_candle_on_both_sides() {
             .broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap())
             .unwrap()
     };
-    let ours = fused::pointwise_tokens(&tokens, &w, &b, TokenSide::Input).unwrap();
+    let ours = ops::pointwise_tokens(&tokens, &w, &b, TokenSide::Input).unwrap();
     let theirs = conv(&tokens_to_map(&tokens).unwrap().contiguous().unwrap());
     check("t2f+conv1x1", &ours, &theirs, &[&tokens, &w, &b], 1e-5);
-    let ours = fused::pointwise_tokens(&map, &w, &b, TokenSide::Output).unwrap();
+    let ours = ops::pointwise_tokens(&map, &w, &b, TokenSide::Output).unwrap();
     let theirs = map_to_tokens(&conv(&map)).unwrap();
     check("conv1x1+f2t", &ours, &theirs, &[&map, &w, &b], 1e-5);
 }
@@ -315,7 +315,7 @@ fn conv_compositions_match_candle_while_training() {
             .broadcast_mul(&slope)
             .unwrap())
     .unwrap();
-    let ours = fused::conv2d_prelu(&x, &w, &b, &slope, 1, 1).unwrap();
+    let ours = ops::conv2d_prelu(&x, &w, &b, &slope, 1, 1).unwrap();
     check("conv+prelu", &ours, &prelu, &[&x, &w, &b, &slope], 1e-4);
     // Running statistics with a gradient flowing: not folded, the differentiable BatchNorm+ReLU follows.
     let (g, beta) = (var(&[5], 44), var(&[5], 45));
@@ -329,7 +329,7 @@ fn conv_compositions_match_candle_while_training() {
         eps: 1e-5,
         batch_stats: false,
     };
-    let (ours, stats) = fused::conv2d_bn_relu(&x, &w, &b, 1, 1, bn).unwrap();
+    let (ours, stats) = ops::conv2d_bn_relu(&x, &w, &b, 1, 1, bn).unwrap();
     assert!(
         stats.is_none(),
         "running statistics are not batch statistics"
@@ -362,7 +362,7 @@ fn gfa_mix_and_injection_match_candle() {
     let theirs = (p.broadcast_mul(&g.affine(-1.0, 1.0).unwrap()).unwrap()
         + q.broadcast_mul(&g).unwrap())
     .unwrap();
-    let ours = fused::mix_prompts(&p, &q, &logit).unwrap();
+    let ours = ops::mix_prompts(&p, &q, &logit).unwrap();
     check("prompt mix", &ours, &theirs, &[&p, &q, &logit], 1e-5);
 
     let h = var(&[b, lz + lx, d], 53);
@@ -376,8 +376,8 @@ fn gfa_mix_and_injection_match_candle() {
         .reshape((1, lx, 1))
         .unwrap();
     let theirs = inject(&p.broadcast_mul(&f).unwrap());
-    let ours = fused::inject_prompt(&h, lz, &p, Some(&gate)).unwrap();
+    let ours = ops::inject_prompt(&h, lz, &p, Some(&gate)).unwrap();
     check("gated injection", &ours, &theirs, &[&h, &p, &gate], 1e-5);
-    let ours = fused::inject_prompt(&h, lz, &p, None).unwrap();
+    let ours = ops::inject_prompt(&h, lz, &p, None).unwrap();
     check("injection", &ours, &inject(p.as_tensor()), &[&h, &p], 1e-5);
 }

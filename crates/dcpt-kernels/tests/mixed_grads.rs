@@ -18,18 +18,20 @@ mod common;
 
 use candle_core::{Tensor, Var};
 use common::randn;
-use dcpt_model::cpu::amx::{self, Backend, Epilogue, PackedA, PackedB};
-use dcpt_model::fused::{self, Activation, LinearWeight, PackedWeight, Precision};
+use dcpt_kernels::cpu::amx::{self, Backend, Epilogue, PackedA, PackedB};
+use dcpt_kernels::cpu::detect;
+use dcpt_kernels::ops::{self, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::Precision;
 
 const U: f64 = 1.0 / 256.0;
 
 fn amx_or_skip(test: &str) -> bool {
-    if amx::available() {
+    if detect::available() {
         return true;
     }
     eprintln!(
         "{test}: skipped, AMX not available ({})",
-        amx::unavailable_reason().unwrap_or("unknown")
+        detect::unavailable_reason().unwrap_or("unknown")
     );
     false
 }
@@ -98,8 +100,14 @@ fn trained_linear_in_bf16_is_within_the_rounding_bound() {
     // Odd sizes: partial tiles on every axis, and M spread over two leading dimensions.
     let (m0, m1, k, n) = (3, 37, 70, 45);
     let (x, w, b) = (var(&[m0, m1, k], 1), var(&[n, k], 2), var(&[n], 3));
-    let ours = fused::linear(&x, LinearWeight::Bf16(&w), &b, Activation::None).unwrap();
-    let theirs = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
+    let ours = ops::linear(
+        &x,
+        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        &b,
+        Activation::None,
+    )
+    .unwrap();
+    let theirs = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
     let (xa, wa, r) = (x.abs().unwrap(), w.abs().unwrap(), randn(&[m0, m1, n], 9));
     let ra = r.abs().unwrap();
     let fwd_sums = xa.broadcast_matmul(&wa.t().unwrap()).unwrap();
@@ -140,9 +148,9 @@ fn frozen_linear_in_bf16_passes_gradients_to_its_input_only() {
     let (m, k, n) = (50, 96, 40);
     let x = var(&[m, k], 4);
     let (w, b) = (randn(&[n, k], 5), randn(&[n], 6));
-    let packed = PackedWeight::new(&w).unwrap();
-    let ours = fused::linear(&x, LinearWeight::Packed(&packed), &b, Activation::Gelu).unwrap();
-    let theirs = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
+    let packed = PackedWeight::new(Backend::AmxBf16, &w).unwrap();
+    let ours = ops::linear(&x, LinearWeight::Packed(&packed), &b, Activation::Gelu).unwrap();
+    let theirs = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
     // GELU is 1-Lipschitz within a factor 1.13, so the forward stays within 1.13× the pre-activation bound.
     let sums = (x
         .abs()
@@ -154,8 +162,8 @@ fn frozen_linear_in_bf16_passes_gradients_to_its_input_only() {
     within_gemm_bound("frozen linear+gelu forward", &ours, &theirs, &sums, k);
     // Linear alone, so that the bound for dX is exact: dX = R·W.
     let r = randn(&[m, n], 7);
-    let ours = fused::linear(&x, LinearWeight::Packed(&packed), &b, Activation::None).unwrap();
-    let theirs = fused::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
+    let ours = ops::linear(&x, LinearWeight::Packed(&packed), &b, Activation::None).unwrap();
+    let theirs = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::None).unwrap();
     let gx = grads(&ours, &r, &[&x])[0].clone().expect("input gradient");
     let rx = grads(&theirs, &r, &[&x])[0]
         .clone()
@@ -177,9 +185,21 @@ fn trained_weight_is_repacked_after_an_update() {
     }
     // An optimiser step writes the Var in place; the next bf16 forward must see the new values.
     let (x, w, b) = (randn(&[20, 32], 1), var(&[16, 32], 2), randn(&[16], 3));
-    let before = fused::linear(&x, LinearWeight::Bf16(&w), &b, Activation::None).unwrap();
+    let before = ops::linear(
+        &x,
+        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        &b,
+        Activation::None,
+    )
+    .unwrap();
     w.set(&(w.as_tensor() * 2.0).unwrap()).unwrap();
-    let after = fused::linear(&x, LinearWeight::Bf16(&w), &b, Activation::None).unwrap();
+    let after = ops::linear(
+        &x,
+        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        &b,
+        Activation::None,
+    )
+    .unwrap();
     // Doubling is exact in bf16, so the product part doubles exactly.
     let expect = ((&before - b.broadcast_as(before.shape()).unwrap()).unwrap() * 2.0)
         .unwrap()
@@ -200,8 +220,8 @@ fn attention_case(b: usize, n: usize, heads: usize, hd: usize, seed: u64) {
     let d = heads * hd;
     let qkv = Var::from_tensor(&(randn(&[b, n, 3 * d], seed) * 1.5).unwrap()).unwrap();
     let scale = (hd as f32).powf(-0.5);
-    let ours = fused::attention_with(&qkv, heads, scale, Precision::Bf16).unwrap();
-    let theirs = fused::attention_with(&qkv, heads, scale, Precision::Fp32).unwrap();
+    let ours = ops::attention_with(&qkv, heads, scale, Precision::Bf16).unwrap();
+    let theirs = ops::attention_with(&qkv, heads, scale, Precision::Fp32).unwrap();
     let r = randn(&[b, n, d], seed + 1);
     let g = grads(&ours, &r, &[&qkv])[0].clone().expect("bf16 gradient");
     let rg = grads(&theirs, &r, &[&qkv])[0]
@@ -253,8 +273,8 @@ fn transposed_packers_match_explicit_transposes() {
     let w = common::randn(&[n, k], 22);
     let a_v: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
     let w_v: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
-    let at = dcpt_model::cpu::transpose(&a_v, m, k);
-    let wt = dcpt_model::cpu::transpose(&w_v, n, k);
+    let at = dcpt_kernels::cpu::transpose(&a_v, m, k);
+    let wt = dcpt_kernels::cpu::transpose(&w_v, n, k);
     let mut backends = vec![Backend::Fp32];
     if amx_or_skip("transposed_packers_match_explicit_transposes (AMX half)") {
         backends.push(Backend::AmxBf16);
@@ -289,21 +309,27 @@ fn transposed_packers_match_explicit_transposes() {
 /// the choice of format is `PrecisionRequest::resolve`'s, before a model is built.
 #[test]
 fn bf16_training_kernels_refuse_to_run_without_amx() {
-    if amx::available() {
+    if detect::available() {
         // The refusal path is the `Backend::check` of every AMX entry point; where AMX runs, check the
         // resolution that keeps training off it instead.
-        let forced = dcpt_model::PrecisionRequest::Auto
-            .resolve(fused::Kernels::Fused, Err("forced: no AMX"))
+        let forced = dcpt_kernels::PrecisionRequest::Auto
+            .resolve(dcpt_kernels::Kernels::Fused, Err("forced: no AMX"))
             .unwrap();
         assert_eq!(forced, Precision::Fp32);
-        let err = dcpt_model::PrecisionRequest::Bf16
-            .resolve(fused::Kernels::Fused, Err("forced: no AMX"))
+        let err = dcpt_kernels::PrecisionRequest::Bf16
+            .resolve(dcpt_kernels::Kernels::Fused, Err("forced: no AMX"))
             .unwrap_err();
         assert!(err.to_string().contains("forced: no AMX"), "{err}");
         return;
     }
     let x = var(&[4, 8], 1);
     let (w, b) = (var(&[3, 8], 2), var(&[3], 3));
-    let err = fused::linear(&x, LinearWeight::Bf16(&w), &b, Activation::None).unwrap_err();
+    let err = ops::linear(
+        &x,
+        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        &b,
+        Activation::None,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("AMX"), "{err}");
 }

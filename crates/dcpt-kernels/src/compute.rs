@@ -1,0 +1,349 @@
+//! Where and how the model computes — the device, the implementation of its operations and the number
+//! format of its matrix products — resolved once, from what the caller asked for and what this machine can
+//! run. A program that embeds the crates builds a [`Compute`] with [`Compute::resolve`] and passes it to the
+//! model; nothing below it asks the machine again.
+
+use candle_core::{Device, Result};
+
+use crate::cpu::detect::Backend;
+
+/// Which implementation of the model's operations runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// This crate's fused CPU ops ([`crate::ops`]): one pass per operation, hand-written backward.
+    Fused,
+    /// candle's composed ops: the reference implementation, and the one that runs on CUDA.
+    Candle,
+}
+
+impl Kernels {
+    /// Fused on the CPU, candle's ops elsewhere.
+    pub fn default_for(device: &Device) -> Self {
+        if device.is_cpu() {
+            Kernels::Fused
+        } else {
+            Kernels::Candle
+        }
+    }
+
+    /// The fused ops are CPU kernels: refuse them for another device before a model is built.
+    pub fn check_device(self, device: &Device) -> Result<()> {
+        if self == Kernels::Fused && !device.is_cpu() {
+            candle_core::bail!(
+                "the fused kernels run on the CPU only; use `--kernels candle` on {device:?}"
+            )
+        }
+        Ok(())
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Fused => "fused",
+            Kernels::Candle => "candle",
+        }
+    }
+}
+
+impl std::fmt::Display for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Kernels {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "fused" => Ok(Kernels::Fused),
+            "candle" => Ok(Kernels::Candle),
+            other => Err(format!(
+                "unknown kernels `{other}`: expected fused or candle"
+            )),
+        }
+    }
+}
+
+/// The number format of the model's GEMMs on the fused kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 throughout (the parity path).
+    Fp32,
+    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
+    /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
+    /// convolutions (`cpu::nhwc`) at inference. Frozen weights are converted and packed once, when the model is
+    /// built. Where a gradient flows (training), the block linears and attention run as differentiable bf16 ops
+    /// ([`crate::ops::linear`], [`crate::ops::attention`]: forward, dX, dW and attention's backward on AMX; weights that train packed from their f32
+    /// masters in every call): mixed-precision training; the other layers then run in f32.
+    Bf16,
+}
+
+/// `--precision fp32|bf16|auto` as asked, before it meets the machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PrecisionRequest {
+    Fp32,
+    Bf16,
+    /// bf16 where this CPU and process can run AMX and the fused kernels are used, fp32 otherwise.
+    Auto,
+}
+
+impl std::str::FromStr for PrecisionRequest {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "fp32" => Ok(PrecisionRequest::Fp32),
+            "bf16" => Ok(PrecisionRequest::Bf16),
+            "auto" => Ok(PrecisionRequest::Auto),
+            other => Err(format!(
+                "unknown precision `{other}`: expected fp32, bf16 or auto"
+            )),
+        }
+    }
+}
+
+impl PrecisionRequest {
+    /// The precision to build with. `amx` is whether AMX can run here ([`crate::cpu::detect::available`], or
+    /// `Err(reason)`); passed in so that the choice on a CPU without AMX is testable on one with it.
+    pub fn resolve(
+        self,
+        kernels: Kernels,
+        amx: std::result::Result<(), &str>,
+    ) -> Result<Precision> {
+        match (self, kernels, amx) {
+            (PrecisionRequest::Fp32, _, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Auto, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
+            (PrecisionRequest::Auto, _, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Bf16, Kernels::Candle, _) => candle_core::bail!(
+                "--precision bf16 runs on the fused kernels' AMX backend; it cannot be combined with --kernels candle"
+            ),
+            (PrecisionRequest::Bf16, Kernels::Fused, Err(reason)) => {
+                candle_core::bail!("--precision bf16 needs AMX, which cannot run here: {reason}")
+            }
+            (PrecisionRequest::Bf16, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
+        }
+    }
+
+    /// [`Self::resolve`] on this machine.
+    pub fn resolve_here(self, kernels: Kernels) -> Result<Precision> {
+        let amx = match crate::cpu::detect::unavailable_reason() {
+            None => Ok(()),
+            Some(reason) => Err(reason),
+        };
+        self.resolve(kernels, amx)
+    }
+}
+
+impl Precision {
+    /// The engine that runs the GEMMs in this precision: bf16 on the AMX tiles, f32 through the `gemm` crate.
+    /// The one mapping from the resolved choice to the kernels; a precision that names bf16 has been checked
+    /// against the machine by [`PrecisionRequest::resolve`].
+    pub fn backend(self) -> Backend {
+        match self {
+            Precision::Fp32 => Backend::Fp32,
+            Precision::Bf16 => Backend::AmxBf16,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How the model's layers compute: the implementation and, on the fused one, the GEMMs' number format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelOptions {
+    pub kernels: Kernels,
+    pub precision: Precision,
+}
+
+impl From<Kernels> for ModelOptions {
+    /// `kernels` in f32.
+    fn from(kernels: Kernels) -> Self {
+        Self::fp32(kernels)
+    }
+}
+
+impl From<Precision> for PrecisionRequest {
+    /// The request that resolves to `precision` where it can run (and fails where bf16 cannot).
+    fn from(precision: Precision) -> Self {
+        match precision {
+            Precision::Fp32 => PrecisionRequest::Fp32,
+            Precision::Bf16 => PrecisionRequest::Bf16,
+        }
+    }
+}
+
+impl ModelOptions {
+    /// `kernels` in f32.
+    pub fn fp32(kernels: Kernels) -> Self {
+        Self {
+            kernels,
+            precision: Precision::Fp32,
+        }
+    }
+
+    /// The engine the packed GEMMs of these options run on.
+    pub fn backend(self) -> Backend {
+        self.precision.backend()
+    }
+
+    pub fn check_device(self, device: &Device) -> Result<()> {
+        self.kernels.check_device(device)?;
+        if self.precision == Precision::Bf16 && self.kernels != Kernels::Fused {
+            candle_core::bail!("bf16 precision needs the fused kernels")
+        }
+        Ok(())
+    }
+}
+
+/// What the caller asked for, before it meets the machine (`--device`, `--kernels`, `--precision`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ComputeRequest {
+    /// `cpu`, `cuda` or `cuda:N`.
+    pub device: String,
+    /// `None`: fused on the CPU, candle's ops elsewhere.
+    pub kernels: Option<Kernels>,
+    pub precision: PrecisionRequest,
+}
+
+impl Default for ComputeRequest {
+    /// The CPU, its default kernels, `auto` precision.
+    fn default() -> Self {
+        Self {
+            device: "cpu".into(),
+            kernels: None,
+            precision: PrecisionRequest::Auto,
+        }
+    }
+}
+
+/// The resolved choice: the device, and the kernels and precision the model is built with.
+#[derive(Debug, Clone)]
+pub struct Compute {
+    pub device: Device,
+    pub kernels: Kernels,
+    pub precision: Precision,
+}
+
+impl Compute {
+    /// Resolves `request` on this machine: the device must exist in this build, the fused kernels run on the
+    /// CPU only, and `auto` precision is bf16 where AMX runs the fused kernels (fp32 otherwise). An impossible
+    /// request is an error that says why.
+    pub fn resolve(request: &ComputeRequest) -> Result<Self> {
+        let device = parse_device(&request.device)?;
+        let kernels = request
+            .kernels
+            .unwrap_or_else(|| Kernels::default_for(&device));
+        kernels.check_device(&device)?;
+        let precision = request.precision.resolve_here(kernels)?;
+        Ok(Self {
+            device,
+            kernels,
+            precision,
+        })
+    }
+
+    /// The parity path: the CPU, the fused kernels, f32.
+    pub fn cpu_fp32() -> Self {
+        Self {
+            device: Device::Cpu,
+            kernels: Kernels::Fused,
+            precision: Precision::Fp32,
+        }
+    }
+
+    /// How the model's layers compute (the part a layer is built with).
+    pub fn options(&self) -> ModelOptions {
+        ModelOptions {
+            kernels: self.kernels,
+            precision: self.precision,
+        }
+    }
+
+    /// `cpu, fused kernels, bf16`: for messages and result manifests.
+    pub fn describe(&self) -> String {
+        let device = if self.device.is_cpu() {
+            "cpu".to_string()
+        } else {
+            format!("{:?}", self.device.location())
+        };
+        format!(
+            "{device}, {} kernels, {}",
+            self.kernels.name(),
+            self.precision.name()
+        )
+    }
+}
+
+/// The device named by `spec`: `cpu`, `cuda` or `cuda:N`. CUDA in a build without it is an error that says
+/// how to rebuild.
+pub fn parse_device(spec: &str) -> Result<Device> {
+    let spec = spec.trim();
+    if spec == "cpu" {
+        return Ok(Device::Cpu);
+    }
+    let bad =
+        || candle_core::Error::Msg(format!("bad device `{spec}`: expected cpu, cuda or cuda:N"));
+    let ordinal = match spec.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => rest
+            .strip_prefix(':')
+            .and_then(|n| n.parse().ok())
+            .ok_or_else(bad)?,
+        None => return Err(bad()),
+    };
+    if !candle_core::utils::cuda_is_available() {
+        candle_core::bail!(
+            "device `{spec}` asked for, but this binary was built without CUDA: rebuild with `--features cuda`"
+        );
+    }
+    Device::new_cuda(ordinal)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_parse_or_say_why_not() {
+        assert!(parse_device(" cpu ").unwrap().is_cpu());
+        let e = parse_device("gpu").unwrap_err().to_string();
+        assert!(e.contains("expected cpu, cuda or cuda:N"), "{e}");
+        let e = parse_device("cuda:x").unwrap_err().to_string();
+        assert!(e.contains("bad device `cuda:x`"), "{e}");
+        if !candle_core::utils::cuda_is_available() {
+            let e = parse_device("cuda:1").unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_cpu_resolves_to_fused_and_fp32_is_kept() {
+        let c = Compute::resolve(&ComputeRequest {
+            precision: PrecisionRequest::Fp32,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!((c.kernels, c.precision), (Kernels::Fused, Precision::Fp32));
+        assert_eq!(c.describe(), "cpu, fused kernels, fp32");
+        let c = Compute::resolve(&ComputeRequest {
+            kernels: Some(Kernels::Candle),
+            ..Default::default()
+        })
+        .unwrap();
+        // auto on candle's kernels is fp32 whatever the CPU.
+        assert_eq!((c.kernels, c.precision), (Kernels::Candle, Precision::Fp32));
+    }
+}

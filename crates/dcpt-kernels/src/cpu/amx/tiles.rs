@@ -1,0 +1,160 @@
+//! The AMX tile registers: their configuration, the per-thread guard that loads and releases it, and the
+//! micro-kernel that multiplies one 32 × 32 output block.
+
+use super::*;
+
+/// Palette 1 with all eight tiles at 16 rows × 64 bytes.
+#[repr(C, align(64))]
+pub(super) struct TileConfig([u8; 64]);
+
+pub(super) const fn tile_config() -> TileConfig {
+    let mut bytes = [0u8; 64];
+    bytes[0] = 1;
+    let mut i = 0;
+    while i < 8 {
+        bytes[16 + 2 * i] = 64; // bytes per row (u16, little-endian)
+        bytes[48 + i] = TILE_ROWS as u8;
+        i += 1;
+    }
+    TileConfig(bytes)
+}
+
+pub(super) static TILE_CONFIG: TileConfig = tile_config();
+
+/// The tile configuration loaded on this thread for as long as the guard lives. Tile state is per thread:
+/// every thread that runs tile instructions (rayon workers included) takes one, and dropping it releases the
+/// tiles so that the thread stops carrying 8 KiB of extra XSAVE state.
+pub(super) struct Tiles(std::marker::PhantomData<*const ()>);
+
+impl Tiles {
+    /// # Safety
+    /// [`available`] must have returned true (the process holds the tile permission).
+    #[cfg(target_arch = "x86_64")]
+    pub(super) unsafe fn configure() -> Self {
+        std::arch::asm!(
+            "ldtilecfg [{cfg}]",
+            cfg = in(reg) &TILE_CONFIG as *const TileConfig,
+            options(nostack, readonly)
+        );
+        Tiles(std::marker::PhantomData)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Drop for Tiles {
+    fn drop(&mut self) {
+        // SAFETY: the tiles were configured by `configure`.
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) }
+    }
+}
+
+/// One output block of `MT` × `NT` accumulator tiles (up to 32 × 32): `acc = A·B` over `k_tiles` steps of 32.
+/// `a` and `b` point at the first tile of the block's first row and column panels; the second row (column)
+/// panel starts `panel` elements later; within a panel the k steps are consecutive tiles. `acc` is a 32 × 32
+/// f32 block with rows `acc_ld` floats apart.
+///
+/// # Safety
+/// Tiles configured on this thread; the pointers cover what they address.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(super) unsafe fn tile_block<const MT: usize, const NT: usize>(
+    a: *const u16,
+    b: *const u16,
+    panel: usize,
+    k_tiles: usize,
+    acc: *mut f32,
+    acc_ld: usize,
+) {
+    use std::arch::asm;
+    // tmm0..3: accumulators (row block, column block) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
+    asm!("tilezero tmm0", options(nostack, nomem));
+    if NT == 2 {
+        asm!("tilezero tmm1", options(nostack, nomem));
+    }
+    if MT == 2 {
+        asm!("tilezero tmm2", options(nostack, nomem));
+    }
+    if MT == 2 && NT == 2 {
+        asm!("tilezero tmm3", options(nostack, nomem));
+    }
+    let stride = 2 * TILE_K; // bytes per tile row, A and B alike
+    for step in 0..k_tiles {
+        let a0 = a.add(step * TILE_LEN);
+        let b0 = b.add(step * TILE_LEN);
+        if step + PREFETCH_STEPS < k_tiles {
+            prefetch_tile(a0.add(PREFETCH_STEPS * TILE_LEN));
+            if MT == 2 {
+                prefetch_tile(a0.add(panel + PREFETCH_STEPS * TILE_LEN));
+            }
+        }
+        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) stride, options(nostack, readonly));
+        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) stride, options(nostack, readonly));
+        asm!("tdpbf16ps tmm0, tmm4, tmm6", options(nostack, nomem));
+        if NT == 2 {
+            let b1 = b0.add(panel);
+            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) b1, s = in(reg) stride, options(nostack, readonly));
+            asm!("tdpbf16ps tmm1, tmm4, tmm7", options(nostack, nomem));
+        }
+        if MT == 2 {
+            let a1 = a0.add(panel);
+            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) a1, s = in(reg) stride, options(nostack, readonly));
+            asm!("tdpbf16ps tmm2, tmm5, tmm6", options(nostack, nomem));
+            if NT == 2 {
+                asm!("tdpbf16ps tmm3, tmm5, tmm7", options(nostack, nomem));
+            }
+        }
+    }
+    let ld = acc_ld * 4;
+    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) acc, s = in(reg) ld, options(nostack));
+    if NT == 2 {
+        let p = acc.add(TILE_COLS);
+        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 {
+        let p = acc.add(TILE_ROWS * acc_ld);
+        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 && NT == 2 {
+        let p = acc.add(TILE_ROWS * acc_ld + TILE_COLS);
+        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+}
+
+/// How many k steps ahead [`tile_block`] asks for its A tiles. A streams from L2 while the weight panel stays
+/// closer; the hardware's next-line prefetch does not run far enough ahead for 1 KiB tile loads.
+pub(super) const PREFETCH_STEPS: usize = 4;
+
+/// Asks for the 16 cache lines of a tile to be brought into L1.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(super) unsafe fn prefetch_tile(tile: *const u16) {
+    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    for line in 0..TILE_ROWS {
+        _mm_prefetch::<_MM_HINT_T0>(tile.add(line * TILE_K).cast());
+    }
+}
+
+/// [`tile_block`] for an `mt` × `nt` block (1 or 2 tiles each way).
+///
+/// # Safety
+/// As for [`tile_block`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn block_product(
+    mt: usize,
+    nt: usize,
+    a: *const u16,
+    b: *const u16,
+    panel: usize,
+    k_tiles: usize,
+    acc: *mut f32,
+    acc_ld: usize,
+) {
+    match (mt, nt) {
+        (2, 2) => tile_block::<2, 2>(a, b, panel, k_tiles, acc, acc_ld),
+        (2, _) => tile_block::<2, 1>(a, b, panel, k_tiles, acc, acc_ld),
+        (_, 2) => tile_block::<1, 2>(a, b, panel, k_tiles, acc, acc_ld),
+        _ => tile_block::<1, 1>(a, b, panel, k_tiles, acc, acc_ld),
+    }
+}
