@@ -362,7 +362,7 @@ fn gfa_mix_and_injection_match_candle() {
     let theirs = (p.broadcast_mul(&g.affine(-1.0, 1.0).unwrap()).unwrap()
         + q.broadcast_mul(&g).unwrap())
     .unwrap();
-    let ours = ops::mix_prompts(&p, &q, &logit).unwrap();
+    let ours = ops::sigmoid_mix(&p, &q, &logit).unwrap();
     check("prompt mix", &ours, &theirs, &[&p, &q, &logit], 1e-5);
 
     let h = var(&[b, lz + lx, d], 53);
@@ -376,8 +376,8 @@ fn gfa_mix_and_injection_match_candle() {
         .reshape((1, lx, 1))
         .unwrap();
     let theirs = inject(&p.broadcast_mul(&f).unwrap());
-    let ours = ops::inject_prompt(&h, lz, &p, Some(&gate)).unwrap();
+    let ours = ops::add_gated_tokens(&h, lz, &p, Some(&gate)).unwrap();
     check("gated injection", &ours, &theirs, &[&h, &p, &gate], 1e-5);
-    let ours = ops::inject_prompt(&h, lz, &p, None).unwrap();
+    let ours = ops::add_gated_tokens(&h, lz, &p, None).unwrap();
     check("injection", &ours, &inject(p.as_tensor()), &[&h, &p], 1e-5);
 }

@@ -74,7 +74,7 @@ impl Prompter {
         let gate = &self.feature_gates[layer];
         match self.kernels {
             Kernels::Fused => {
-                fused::inject_prompt(h, lz, prompt, self.switches.gfa_pb.then(|| gate.logit()))
+                fused::add_gated_tokens(h, lz, prompt, self.switches.gfa_pb.then(|| gate.logit()))
             }
             Kernels::Candle => {
                 let n = h.dim(1)?;

@@ -13,35 +13,8 @@ use candle_nn::{VarBuilder, VarMap};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::model::Dcpt;
+pub use crate::tensors::{TensorKind, TensorSpec};
 use dcpt_kernels::{Kernels, ModelOptions};
-
-/// What kind of tensor a checkpoint entry is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TensorKind {
-    /// A learnable parameter (PyTorch `nn.Parameter`).
-    Parameter,
-    /// A BatchNorm buffer (`running_mean`, `running_var`, `num_batches_tracked`).
-    Buffer,
-}
-
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorSpec {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub dtype: DType,
-    pub kind: TensorKind,
-}
-
-fn kind_of(name: &str) -> TensorKind {
-    if name.ends_with(".running_mean")
-        || name.ends_with(".running_var")
-        || name.ends_with(".num_batches_tracked")
-    {
-        TensorKind::Buffer
-    } else {
-        TensorKind::Parameter
-    }
-}
 
 /// A backend that records what the model asks for and hands out zero-cost broadcast zeros, so the paper-size
 /// key set and parameter counts are known without allocating 94M floats.
@@ -66,7 +39,7 @@ impl SimpleBackend for Recorder {
                 name: name.to_string(),
                 shape: s.dims().to_vec(),
                 dtype,
-                kind: kind_of(name),
+                kind: TensorKind::of(name),
             };
             specs.push((spec, init));
         }

@@ -34,7 +34,7 @@ impl PromptGate {
     /// `(1 − g)·prompt + g·previous`.
     pub fn mix(&self, prompt: &Tensor, previous: &Tensor) -> Result<Tensor> {
         if self.kernels == Kernels::Fused {
-            return fused::mix_prompts(prompt, previous, &self.logit);
+            return fused::sigmoid_mix(prompt, previous, &self.logit);
         }
         let g = sigmoid(&self.logit)?;
         let one_minus_g = g.affine(-1.0, 1.0)?;

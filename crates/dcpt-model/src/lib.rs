@@ -2,6 +2,39 @@
 //! head, darkness clue prompter blocks at every layer and the two gated-feature-aggregation gates, under the
 //! official parameter names so that the authors' checkpoints load directly. See `docs/SPEC.md` §1–§4 (every
 //! `SPEC §N` in this workspace's comments is a section of `docs/SPEC.md`).
+//!
+//! The layers (candle-transformers style: `Layer::new(cfg, vb)`, then `forward`) know no kernels: each takes
+//! the [`ModelOptions`] of a resolved [`Compute`] and makes one branch, the fused op of `dcpt-kernels` or its
+//! composed candle form. Which implementation runs is chosen once, by [`Compute::resolve`] (re-exported from
+//! `dcpt-kernels`, where it lives), and a model is built with it ([`load_model_on`]).
+//!
+//! * [`model`]: [`Dcpt`], the whole network; [`backbone`], [`vit`], [`dcp`], [`gates`] and [`head`] its parts,
+//!   [`ops`] the shared layers (linear, LayerNorm, convolution).
+//! * [`checkpoint`]: reading, checking and converting weights; [`tensors`] and [`params`] what the tensors are.
+//! * [`config`]: the TOML configuration.
+//!
+//! ```
+//! use std::path::Path;
+//!
+//! use candle_core::{DType, Tensor};
+//! use dcpt_model::checkpoint::fresh_inference_model;
+//! use dcpt_model::{Compute, ComputeRequest, DcptConfig, PrecisionRequest};
+//!
+//! let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml"));
+//! let cfg = DcptConfig::from_toml_file(path)?.model;
+//! // The CPU in f32, on any machine (`PrecisionRequest::Auto` takes bf16 where AMX runs).
+//! let compute = Compute::resolve(&ComputeRequest {
+//!     precision: PrecisionRequest::Fp32,
+//!     ..Default::default()
+//! })?;
+//! // Random weights here; `dcpt_model::load_model_on(&cfg, weights, &compute)` reads a checkpoint.
+//! let model = fresh_inference_model(&cfg, &compute.device, 0, compute.options())?;
+//! let template = Tensor::zeros((1, 3, cfg.template_size, cfg.template_size), DType::F32, &compute.device)?;
+//! let search = Tensor::zeros((1, 3, cfg.search_size, cfg.search_size), DType::F32, &compute.device)?;
+//! let out = model.forward(&template, &search)?;
+//! assert_eq!(out.pred_boxes.dims(), &[1, 1, 4]);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 pub mod backbone;
 pub mod checkpoint;
@@ -16,6 +49,7 @@ pub mod ops;
 pub mod params;
 pub mod pos_embed;
 pub mod reference;
+pub mod tensors;
 pub mod vit;
 
 pub use checkpoint::{

@@ -2,8 +2,8 @@
 
 use std::collections::BTreeMap;
 
-use crate::checkpoint::{TensorKind, TensorSpec};
 use crate::config::ModelConfig;
+use crate::tensors::{TensorKind, TensorSpec};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -62,14 +62,8 @@ pub fn is_unused_parameter(name: &str) -> bool {
         || name.starts_with("backbone.patch_embed_prompt.")
 }
 
-fn is_buffer(name: &str) -> bool {
-    name.ends_with(".running_mean")
-        || name.ends_with(".running_var")
-        || name.ends_with(".num_batches_tracked")
-}
-
 pub fn is_trainable(stage: Stage, name: &str) -> bool {
-    if is_buffer(name) || is_unused_parameter(name) {
+    if TensorKind::of(name) == TensorKind::Buffer || is_unused_parameter(name) {
         return false;
     }
     match stage {

@@ -127,7 +127,7 @@ impl Attention {
     fn heads_normed(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
         if let (Some(ln), Some(qkv), false) = (norm.fused_parts(), self.qkv.packed(), xs.track_op())
         {
-            let qkv = fused::packed_norm_linear(xs, ln, qkv)?;
+            let qkv = fused::layer_norm_linear(xs, ln, qkv)?;
             return self.heads_of(&qkv, xs.dims3()?);
         }
         self.heads(&norm.forward(xs)?)
@@ -193,7 +193,7 @@ impl Mlp {
             (norm.fused_parts(), self.fc1.packed(), self.fc2.packed())
         {
             if !xs.track_op() {
-                return fused::packed_mlp_residual(xs, ln, fc1, fc2);
+                return fused::layer_norm_mlp_residual(xs, ln, fc1, fc2);
             }
         }
         self.fc2

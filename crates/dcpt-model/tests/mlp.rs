@@ -1,4 +1,4 @@
-//! The packed MLP branch (`fused::packed_mlp_residual`: the LayerNorm written straight into fc1's bf16 tiles,
+//! The packed MLP branch (`fused::layer_norm_mlp_residual`: the LayerNorm written straight into fc1's bf16 tiles,
 //! fc1's GELU output straight into fc2's) against the composition of the LayerNorm and the two packed
 //! linears, which rounds the same f32 values to bf16 when each GEMM packs its input: the two must agree
 //! exactly. Against the f32 composition it must stay within bf16's
@@ -52,7 +52,7 @@ fn packed_mlp_equals_the_composed_packed_linears() {
         );
         let fc1 = Linear::with_options(w1.clone(), b1.clone(), bf16).unwrap();
         let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16).unwrap();
-        let fused_out = fused::packed_mlp_residual(
+        let fused_out = fused::layer_norm_mlp_residual(
             &x,
             (&ln_w, &ln_b, eps),
             fc1.packed().expect("fc1 packed"),
@@ -119,7 +119,7 @@ fn packed_mlp_says_which_shapes_disagree() {
     .unwrap();
     let x = uniform(&mut rng, &[1, 5, 32], 1.0);
     let (w, b) = (uniform(&mut rng, &[31], 1.0), uniform(&mut rng, &[32], 1.0));
-    let e = fused::packed_mlp_residual(
+    let e = fused::layer_norm_mlp_residual(
         &x,
         (&w, &b, 1e-6),
         fc1.packed().unwrap(),
@@ -138,7 +138,7 @@ fn packed_mlp_says_which_shapes_disagree() {
     assert!(plain.packed().is_none());
 }
 
-/// The LayerNorm-fed projection (`fused::packed_norm_linear`, the block's `qkv`) against LayerNorm then the
+/// The LayerNorm-fed projection (`fused::layer_norm_linear`, the block's `qkv`) against LayerNorm then the
 /// packed linear: exactly equal, for the paper's shape and an awkward one.
 #[test]
 fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
@@ -164,7 +164,7 @@ fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
         )
         .unwrap();
         let ours =
-            fused::packed_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();
+            fused::layer_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();
         let normed = fused::layer_norm(&x, &ln_w, &ln_b, 1e-6).unwrap();
         let theirs = lin.forward(&normed).unwrap();
         assert_eq!(ours.dims(), &[b, m, n]);

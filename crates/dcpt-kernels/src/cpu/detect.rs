@@ -74,7 +74,8 @@ fn probe() -> std::result::Result<(), String> {
     Err("AMX tiles are only used on x86-64 Linux".into())
 }
 
-/// Which engine runs the GEMMs. Resolve it once and pack weights and activations with it.
+/// Which engine runs the GEMMs. It follows from the resolved precision ([`crate::Precision::backend`]), so it
+/// is chosen once, with the rest of the [`crate::Compute`]; weights and activations are packed with it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
     /// bf16 inputs, f32 accumulation, on AMX tiles.
@@ -84,15 +85,6 @@ pub enum Backend {
 }
 
 impl Backend {
-    /// AMX bf16 where it is wanted and this process can run it, fp32 otherwise.
-    pub fn resolve(prefer_amx: bool) -> Self {
-        if prefer_amx && available() {
-            Backend::AmxBf16
-        } else {
-            Backend::Fp32
-        }
-    }
-
     pub fn name(self) -> &'static str {
         match self {
             Backend::AmxBf16 => "amx-bf16",

@@ -1,17 +1,18 @@
-//! The two GFA steps of SPEC §2 on the token sequence, each one pass: mixing a layer's prompt with the
-//! previous layer's through the prompt↔prompt gate, and injecting it into the search tokens through the
-//! per-token prompt↔base gate.
+//! Sigmoid-gated element-wise ops, each one pass with its backward: the interpolation of two tensors by one
+//! gate, `(1 − σ(l))·a + σ(l)·b`, and the addition of a token sequence into a range of another, each token
+//! weighed by its own gate. (The model's GFA steps of SPEC §2 are these two: the prompt↔prompt mix and the
+//! per-token prompt↔base injection.)
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::{sigmoid, slice, tensor, with};
 
-/// `q = (1 − g)·p + g·p_prev` with `g = σ(logit)`, one scalar logit.
-struct PromptMixOp;
+/// `(1 − g)·a + g·b` with `g = σ(logit)`, one scalar logit.
+struct SigmoidMixOp;
 
-impl CustomOp3 for PromptMixOp {
+impl CustomOp3 for SigmoidMixOp {
     fn name(&self) -> &'static str {
-        "dcpt-prompt-mix"
+        "dcpt-sigmoid-mix"
     }
 
     fn cpu_fwd(
@@ -73,11 +74,11 @@ impl CustomOp3 for PromptMixOp {
     }
 }
 
-/// `(1 − σ(logit))·prompt + σ(logit)·previous` for same-shaped prompts and a one-element logit.
-pub fn mix_prompts(prompt: &Tensor, previous: &Tensor, logit: &Tensor) -> Result<Tensor> {
+/// `(1 − σ(logit))·prompt + σ(logit)·previous` for same-shaped tensors and a one-element logit.
+pub fn sigmoid_mix(prompt: &Tensor, previous: &Tensor, logit: &Tensor) -> Result<Tensor> {
     if prompt.dims() != previous.dims() || logit.elem_count() != 1 {
         candle_core::bail!(
-            "mix_prompts: prompt {:?}, previous {:?}, logit {:?}",
+            "sigmoid_mix: prompt {:?}, previous {:?}, logit {:?}",
             prompt.dims(),
             previous.dims(),
             logit.dims()
@@ -85,15 +86,15 @@ pub fn mix_prompts(prompt: &Tensor, previous: &Tensor, logit: &Tensor) -> Result
     }
     prompt
         .contiguous()?
-        .apply_op3(&previous.contiguous()?, &logit.contiguous()?, PromptMixOp)
+        .apply_op3(&previous.contiguous()?, &logit.contiguous()?, SigmoidMixOp)
 }
 
-/// `h[:, Lz + t] += f_t · prompt[:, t]` on (B, Lz + Lx, D) tokens, `f_t = σ(logit_t)` (gated) or 1.
-struct InjectOp {
+/// `h[:, Lz + t] += f_t · x[:, t]` on (B, Lz + Lx, D) tokens, `f_t = σ(logit_t)` (gated) or 1.
+struct GatedAddOp {
     lz: usize,
 }
 
-impl InjectOp {
+impl GatedAddOp {
     fn forward(
         &self,
         h: &[f32],
@@ -175,9 +176,9 @@ impl InjectOp {
     }
 }
 
-impl CustomOp2 for InjectOp {
+impl CustomOp2 for GatedAddOp {
     fn name(&self) -> &'static str {
-        "dcpt-inject-prompt"
+        "dcpt-add-tokens"
     }
 
     fn cpu_fwd(
@@ -202,9 +203,9 @@ impl CustomOp2 for InjectOp {
     }
 }
 
-impl CustomOp3 for InjectOp {
+impl CustomOp3 for GatedAddOp {
     fn name(&self) -> &'static str {
-        "dcpt-inject-gated-prompt"
+        "dcpt-add-gated-tokens"
     }
 
     fn cpu_fwd(
@@ -231,9 +232,9 @@ impl CustomOp3 for InjectOp {
     }
 }
 
-/// Adds a prompt (B, Lx, D) to the search part of the tokens h (B, Lz + Lx, D), each token's prompt weighed by
+/// Adds `prompt` (B, Lx, D) to the tokens of h (B, Lz + Lx, D) after the first `lz`, token t weighed by
 /// `σ(logit_t)` when `gate_logits` (Lx,) are given.
-pub fn inject_prompt(
+pub fn add_gated_tokens(
     h: &Tensor,
     lz: usize,
     prompt: &Tensor,
@@ -243,14 +244,14 @@ pub fn inject_prompt(
     let lx = n.saturating_sub(lz);
     if prompt.dims() != [b, lx, d] || gate_logits.is_some_and(|l| l.elem_count() != lx) {
         candle_core::bail!(
-            "inject_prompt: tokens {:?} (template {lz}) vs prompt {:?}, gate {:?}",
+            "add_gated_tokens: tokens {:?} (template {lz}) vs prompt {:?}, gate {:?}",
             h.dims(),
             prompt.dims(),
             gate_logits.map(|l| l.dims().to_vec())
         )
     }
     let (h, prompt) = (h.contiguous()?, prompt.contiguous()?);
-    let op = InjectOp { lz };
+    let op = GatedAddOp { lz };
     match gate_logits {
         Some(l) => h.apply_op3(&prompt, &l.contiguous()?, op),
         None => h.apply_op2(&prompt, op),

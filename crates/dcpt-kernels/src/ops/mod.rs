@@ -1,6 +1,6 @@
 //! The fused operations: one candle custom op per operation (linear, LayerNorm, attention, convolution,
-//! BatchNorm+ReLU, GELU, PReLU, residual add, the GFA prompt mix and injection), built on the slice routines
-//! of [`crate::cpu`]. Candle records an op's backward only when one of its inputs tracks a gradient, so the
+//! BatchNorm+ReLU, GELU, PReLU, residual add, the sigmoid-gated mix and token add, the LayerNorm-fed GEMMs),
+//! built on the slice routines of [`crate::cpu`]. Candle records an op's backward only when one of its inputs tracks a gradient, so the
 //! same op serves inference and training: `cpu_fwd` is the fast kernel, `bwd` the hand-written gradient, and
 //! a parameter that tracks no gradient (a frozen tensor) gets none computed.
 //!
@@ -26,13 +26,13 @@ pub use attention::{attention, attention_with};
 pub use batch_norm::{batch_norm_relu, channel_stats, fold_batch_norm, ChannelStats};
 pub use conv::{conv2d, conv2d_bn_relu, conv2d_prelu, conv2d_unfolded, BatchNormInput};
 pub use elementwise::{gelu, prelu, prelu_composed, residual_add};
-pub use gate::{inject_prompt, mix_prompts};
+pub use gate::{add_gated_tokens, sigmoid_mix};
 pub use layer_norm::layer_norm;
 pub use linear::{
     linear, linear_residual, map_to_tokens, pointwise_tokens, tokens_to_map, LinearWeight,
     PackedWeight, TokenSide,
 };
-pub use norm_linear::{packed_mlp_residual, packed_norm_linear, Norm};
+pub use norm_linear::{layer_norm_linear, layer_norm_mlp_residual, Norm};
 
 use candle_core::{CpuStorage, Device, Layout, Result, Shape, Storage, Tensor};
 

@@ -1,4 +1,5 @@
-//! The LayerNorm-fed GEMMs of a pre-norm ViT block at inference on AMX. The MLP branch, `x + fc2(gelu(fc1(LN(x))))`, as one op:
+//! LayerNorm-fed GEMMs on packed weights, at inference: `LN(x)·wᵀ + b`, and the pre-norm MLP with its
+//! residual, `x + fc2(gelu(fc1(LN(x))))`, as one op each:
 //! * the LayerNorm writes its rows straight into fc1's bf16 tile operand (no f32 LayerNorm output);
 //! * fc1's output goes from its GEMM epilogue (bias, GELU, bf16 rounding) straight into fc2's tile operand.
 //!
@@ -20,7 +21,7 @@ pub type Norm<'a> = (&'a Tensor, &'a Tensor, f64);
 
 /// `x + fc2(gelu(fc1(LN(x)) + b1)) + b2` over the last axis, x (…, D) with fc2 back to D outputs. Inference
 /// only: no gradient.
-pub fn packed_mlp_residual(
+pub fn layer_norm_mlp_residual(
     xs: &Tensor,
     (ln_w, ln_b, eps): Norm,
     (fc1, b1): (&PackedWeight, &Tensor),
@@ -84,7 +85,7 @@ pub fn packed_mlp_residual(
 /// `LN(x)·wᵀ + b` over the last axis, the LayerNorm writing its rows straight into the GEMM's bf16 tile
 /// operand: the block's `qkv` projection of its first LayerNorm. Inference only: no gradient. Equal to the
 /// composition of the LayerNorm and the packed linear (`tests/mlp.rs`).
-pub fn packed_norm_linear(
+pub fn layer_norm_linear(
     xs: &Tensor,
     (ln_w, ln_b, eps): Norm,
     (weight, bias): (&PackedWeight, &Tensor),

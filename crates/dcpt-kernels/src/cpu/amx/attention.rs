@@ -8,7 +8,7 @@ use crate::cpu::scratch::SendPtr;
 /// token laid out as (3, heads, head_dim)) and the heads written side by side into `out`
 /// (`[batch·tokens, heads·head_dim]`). q, k, the probabilities and v are bf16; scores, softmax and
 /// accumulation are f32. Heads run in parallel, each on one thread. AMX only: the fp32 path is
-/// `fused::attention`.
+/// `ops::attention`.
 #[allow(clippy::too_many_arguments)]
 pub fn attention(
     batch: usize,

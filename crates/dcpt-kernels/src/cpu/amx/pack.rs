@@ -72,7 +72,7 @@ pub(super) enum Weights {
     /// `[N/16][K/32][16 k-pairs][16 n][2]` bf16 bits, zero beyond N and K.
     Tiles(Vec<u16>),
     /// Wᵀ (K × N) row-major: the fp32 GEMM reads its right-hand side fastest by rows (see
-    /// `fused::LinearWeight::Transposed`).
+    /// `ops::LinearWeight::Transposed`).
     Fp32(Vec<f32>),
 }
 
