@@ -296,7 +296,11 @@ pub fn load_model_with_options(
 }
 
 /// [`load_model`] as `compute` says: on its device, kernels and precision.
-pub fn load_model_on(cfg: &ModelConfig, path: &Path, compute: &crate::Compute) -> Result<Dcpt> {
+pub fn load_model_on(
+    cfg: &ModelConfig,
+    path: &Path,
+    compute: &dcpt_kernels::Compute,
+) -> Result<Dcpt> {
     load_model_with_options(cfg, path, &compute.device, compute.options())
 }
 

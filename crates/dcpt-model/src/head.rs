@@ -3,7 +3,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::ops::{softmax_last_dim, Conv2d};
+use crate::ops::Conv2d;
 use dcpt_kernels::cpu::nhwc::{self, Map};
 use dcpt_kernels::ops::Activation;
 use dcpt_kernels::ops::{self as fused, BatchNormInput, ChannelStats};
@@ -393,7 +393,7 @@ impl CornerHead {
 
     fn soft_argmax(&self, scores: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, _, h, w) = scores.dims4()?;
-        let prob = softmax_last_dim(&scores.reshape((b, h * w))?)?;
+        let prob = dcpt_kernels::ops::softmax_last_dim(&scores.reshape((b, h * w))?)?;
         let x = prob.broadcast_mul(&self.coord_x)?.sum_keepdim(1)?;
         let y = prob.broadcast_mul(&self.coord_y)?.sum_keepdim(1)?;
         Ok(((x / self.image_size)?, (y / self.image_size)?))

@@ -2,7 +2,7 @@
 //! [`dcpt_kernels::ops`] and the composed candle form (the reference, and what non-CPU devices run) — and branches
 //! on the [`Kernels`] it was built with, in one place per layer.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use dcpt_kernels::cpu::nhwc;
@@ -97,10 +97,9 @@ impl Linear {
     pub fn forward_act(&self, xs: &Tensor, act: Activation) -> Result<Tensor> {
         match self.kernels {
             Kernels::Fused => fused::linear(xs, self.fused_weight(), &self.bias, act),
-            Kernels::Candle => act.apply_composed(
-                xs.broadcast_matmul(&self.weight.t()?)?
-                    .broadcast_add(&self.bias)?,
-            ),
+            Kernels::Candle => {
+                dcpt_kernels::ops::linear_composed(xs, &self.weight, &self.bias, act)
+            }
         }
     }
 
@@ -172,15 +171,6 @@ impl LayerNorm {
             }
             Kernels::Candle => candle_nn::ops::layer_norm(xs, w, b, eps as f32),
         }
-    }
-}
-
-/// Softmax over the last dimension (candle's fused kernel has no backward).
-pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
-    if xs.track_op() {
-        candle_nn::ops::softmax(xs, D::Minus1)
-    } else {
-        candle_nn::ops::softmax_last_dim(&xs.contiguous()?)
     }
 }
 

@@ -4,7 +4,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
+use crate::ops::{linear, LayerNorm, Linear};
 use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
 use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
@@ -144,17 +144,7 @@ impl Attention {
         if self.kernels == Kernels::Fused {
             return fused::attention_with(qkv, self.num_heads, self.scale as f32, self.precision);
         }
-        let head_dim = d / self.num_heads;
-        // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
-        let qkv = qkv
-            .reshape((b, n, 3, self.num_heads, head_dim))?
-            .permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.get(0)? * self.scale)?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        let scores = q.matmul(&k.t()?)?;
-        let weights = softmax_last_dim(&scores)?;
-        weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
+        dcpt_kernels::ops::attention_composed(qkv, self.num_heads, self.scale, (b, n, d))
     }
 
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {

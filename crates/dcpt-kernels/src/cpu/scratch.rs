@@ -3,7 +3,7 @@
 
 use std::cell::Cell;
 
-use super::amx::PackedA;
+use super::amx::pack::PackedA;
 use super::detect::Backend;
 
 /// A raw pointer that rayon tasks may share, for outputs that tasks write in disjoint, interleaved parts (the

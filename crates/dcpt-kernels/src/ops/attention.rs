@@ -2,10 +2,10 @@
 //! (3, heads, D/heads) per token → softmax(q·kᵀ·scale)·v with heads concatenated, (B, N, D). Heads are read in
 //! place by strides (no permute or contiguous copies); each (sample, head) is one task.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
-use super::{amx_err, slice, tensor, with};
+use super::storage::{amx_err, slice, tensor, with};
 use crate::compute::Precision;
 use crate::cpu::amx;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
@@ -178,6 +178,36 @@ impl CustomOp1 for AttentionOp {
 pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
     HeadLayout::new(qkv.shape(), heads)?;
     qkv.contiguous()?.apply_op1(AttentionOp { heads, scale })
+}
+
+/// Softmax over the last dimension (candle's fused kernel has no backward).
+pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
+    if xs.track_op() {
+        candle_nn::ops::softmax(xs, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&xs.contiguous()?)
+    }
+}
+
+/// [`attention`] composed of candle's differentiable ops: the reference, and what other devices run.
+/// `(b, n, d)` are the tokens' dimensions, qkv (B, N, 3·D).
+pub fn attention_composed(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    (b, n, d): (usize, usize, usize),
+) -> Result<Tensor> {
+    let head_dim = d / heads;
+    // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
+    let qkv = qkv
+        .reshape((b, n, 3, heads, head_dim))?
+        .permute((2, 0, 3, 1, 4))?;
+    let q = (qkv.get(0)? * scale)?.contiguous()?;
+    let k = qkv.get(1)?.contiguous()?;
+    let v = qkv.get(2)?.contiguous()?;
+    let scores = q.matmul(&k.t()?)?;
+    let weights = softmax_last_dim(&scores)?;
+    weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
 }
 
 /// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32); where a gradient

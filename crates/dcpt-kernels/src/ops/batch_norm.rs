@@ -3,7 +3,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{slice, tensor, with};
+use super::storage::{slice, tensor, with};
 
 /// Per-channel statistics a BatchNorm normalises with.
 #[derive(Debug, Clone)]

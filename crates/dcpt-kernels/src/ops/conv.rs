@@ -5,7 +5,9 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::batch_norm::{batch_norm_relu, channel_stats, fold_batch_norm, ChannelStats};
-use super::{gradient_flows, slice, tensor, values, with, Activation};
+use super::elementwise::prelu;
+use super::storage::{gradient_flows, slice, tensor, values, with};
+use crate::cpu::activation::Activation;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 use crate::cpu::im2col::{col2im, im2col, ConvGeometry};
 use crate::cpu::{sum_partials, threads};
@@ -246,7 +248,7 @@ pub fn conv2d_prelu(
 ) -> Result<Tensor> {
     if gradient_flows(&[xs, weight, bias, slope]) {
         let ys = conv2d(xs, weight, bias, stride, padding)?;
-        return super::prelu(&ys, slope);
+        return prelu(&ys, slope);
     }
     let a = match values(slope)?[..] {
         [a] => a,

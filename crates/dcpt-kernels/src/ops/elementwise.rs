@@ -4,7 +4,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{rows_per_task, slice, tensor, values, with};
+use super::storage::{rows_per_task, slice, tensor, values, with};
 use crate::cpu::activation::{prelu as prelu_one, Activation};
 use crate::cpu::simd;
 

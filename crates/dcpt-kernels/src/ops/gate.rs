@@ -5,7 +5,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{sigmoid, slice, tensor, with};
+use super::storage::{sigmoid, slice, tensor, values, with};
 
 /// `(1 − g)·a + g·b` with `g = σ(logit)`, one scalar logit.
 struct SigmoidMixOp;
@@ -42,7 +42,7 @@ impl CustomOp3 for SigmoidMixOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = sigmoid(super::values(logit)?[0]);
+        let g = sigmoid(values(logit)?[0]);
         let (dp, dq, dl) = with(grad, |gr| {
             let dp = prompt
                 .track_op()
@@ -126,7 +126,7 @@ impl GatedAddOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, n, d) = h.dims3()?;
         let lx = n - self.lz;
-        let gate = logits.map(super::values).transpose()?;
+        let gate = logits.map(values).transpose()?;
         let want_l = logits.is_some_and(|l| l.track_op());
         let (dp, dl) = with(grad, |g| {
             let search = |bi: usize, t: usize| &g[(bi * n + self.lz + t) * d..][..d];

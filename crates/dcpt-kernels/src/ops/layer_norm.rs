@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{rows_per_task, slice, tensor, with};
+use super::storage::{rows_per_task, slice, tensor, with};
 use crate::cpu::{simd, sum_partials};
 
 struct LayerNormOp {

@@ -4,7 +4,9 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::{amx_err, gradient_flows, slice, tensor, with, with_features, Activation};
+use super::elementwise::{gelu, prelu, residual_add};
+use super::storage::{amx_err, gradient_flows, slice, tensor, with, with_features};
+use crate::cpu::activation::Activation;
 use crate::cpu::amx::{self, Backend, Epilogue, PackedA, PackedB};
 use crate::cpu::column_sums;
 use crate::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
@@ -275,13 +277,23 @@ pub fn linear(xs: &Tensor, weight: LinearWeight, bias: &Tensor, act: Activation)
     activation(ys, act)
 }
 
+/// [`linear`] composed of candle's differentiable ops: the reference, and what other devices run.
+pub fn linear_composed(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    act: Activation,
+) -> Result<Tensor> {
+    act.apply_composed(xs.broadcast_matmul(&weight.t()?)?.broadcast_add(bias)?)
+}
+
 /// `act(ys)` as a differentiable op of its own (the fused epilogues have no backward).
 fn activation(ys: Tensor, act: Activation) -> Result<Tensor> {
     match act {
         Activation::None => Ok(ys),
-        Activation::Gelu => super::gelu(&ys),
+        Activation::Gelu => gelu(&ys),
         Activation::Relu => ys.relu(),
-        Activation::PRelu(a) => super::prelu(&ys, &Tensor::new(&[a], ys.device())?),
+        Activation::PRelu(a) => prelu(&ys, &Tensor::new(&[a], ys.device())?),
     }
 }
 
@@ -303,7 +315,7 @@ pub fn linear_residual(
     }
     if gradient_flows(&[xs, weight.tensor(), bias, residual]) {
         let ys = linear(xs, weight, bias, Activation::None)?;
-        return super::residual_add(residual, &ys, None);
+        return residual_add(residual, &ys, None);
     }
     match weight {
         LinearWeight::Packed(p) => {

@@ -11,7 +11,8 @@
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use super::{tensor, with, PackedWeight};
+use super::linear::PackedWeight;
+use super::storage::{tensor, with};
 use crate::cpu::amx::{self, Epilogue, PackedA};
 use crate::cpu::scratch::{with_packed_scratch, ScratchSlot};
 use crate::cpu::simd;

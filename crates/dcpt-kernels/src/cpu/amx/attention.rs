@@ -1,7 +1,14 @@
 //! Multi-head self-attention at inference on AMX tiles (bf16 operands, f32 scores and softmax).
 
-use super::*;
+use rayon::prelude::*;
+
+use super::gemm::Block;
+use super::layout::*;
+use super::pack::{pack_vnni_columns, pack_vnni_rows, write_panel_row, zero_panel_row};
+use super::tiles::*;
+use crate::cpu::detect::Backend;
 use crate::cpu::scratch::SendPtr;
+use crate::cpu::simd;
 
 /// Multi-head self-attention core on AMX tiles: for each batch item and head, `softmax(scale·q·kᵀ)·v`, with
 /// q, k and v read strided out of the output of the `qkv` projection (`[batch·tokens, 3·heads·head_dim]`, each

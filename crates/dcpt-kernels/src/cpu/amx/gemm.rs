@@ -3,9 +3,21 @@
 
 use std::ops::Range;
 
-use super::*;
+use rayon::prelude::*;
+
+use super::layout::*;
+use super::pack::{PackedA, PackedB, Rows, Weights};
+use super::tiles::*;
+use crate::cpu::bf16::to_bf16;
 use crate::cpu::gemm::{gemm as sgemm, Mat, MatMut, Store, Threads};
 use crate::cpu::scratch::{with_packed_scratch, ScratchSlot, SendPtr};
+use crate::cpu::simd;
+
+/// Below this many multiply-adds (about 30 µs on one core at 600 GFLOP/s) waking the thread pool costs more
+/// than it saves. An estimate, not tuned by measurement: no shape of the paper's model falls near it.
+const PARALLEL_MIN_MACS: usize = 1 << 23;
+/// Parts of a parallel product per thread.
+const TASKS_PER_THREAD: usize = 4;
 
 /// What is done to each output block (in f32) before it is stored. Bias and residual are indexed by output
 /// column; row `i` of the residual starts at `residual[i·ld]`.
@@ -71,21 +83,6 @@ impl Epilogue<'_> {
             }
         }
     }
-}
-
-/// `m` × `k` values at stride `ld` fit in `len`.
-pub(super) fn check_matrix(what: &str, len: usize, m: usize, k: usize, ld: usize) -> Result<()> {
-    if m == 0 {
-        return Ok(());
-    }
-    if ld < k || len < (m - 1) * ld + k {
-        return Err(shape_error(format!(
-            "{what}: {len} values with row stride {ld} cannot hold {m} × {k} (need stride ≥ {k} and ≥ {} \
-             values)",
-            (m - 1) * ld.max(k) + k
-        )));
-    }
-    Ok(())
 }
 
 pub(super) fn check_operands(m: usize, k: usize, b: &PackedB) -> Result<()> {

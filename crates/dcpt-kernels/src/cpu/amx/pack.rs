@@ -3,7 +3,15 @@
 
 use std::ops::Range;
 
-use super::*;
+use rayon::prelude::*;
+
+use super::layout::*;
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::bf16::lane_mask;
+use crate::cpu::bf16::{bf16_to_f32, interleave_bf16, to_bf16, to_bf16_scalar};
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::detect::has_avx512_bf16;
+use crate::cpu::detect::Backend;
 
 /// Column tile `nt` (outputs 16·nt..) of a B operand in VNNI form, `panel[kt][p][j][t] = W[16·nt + j][32·kt +
 /// 2p + t]`, for W (n × k) given by rows (`row(j)`: the k inputs of output j, as a linear layer stores its

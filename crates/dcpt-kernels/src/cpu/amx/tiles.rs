@@ -1,7 +1,7 @@
 //! The AMX tile registers: their configuration, the per-thread guard that loads and releases it, and the
 //! micro-kernel that multiplies one 32 × 32 output block.
 
-use super::*;
+use super::layout::{TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS};
 
 /// Palette 1 with all eight tiles at 16 rows × 64 bytes.
 #[repr(C, align(64))]

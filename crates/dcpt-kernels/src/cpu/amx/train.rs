@@ -11,13 +11,17 @@
 
 use rayon::prelude::*;
 
-use super::{
-    check_matrix, interleave_bf16, pack_vnni_columns, pack_vnni_rows, shape_error, Backend,
-    Epilogue, PackedA, PackedB, Result, Rows, Weights, TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS,
-};
+use super::gemm::{gemm_packed, Epilogue};
+use super::layout::{check_matrix, shape_error, Result, TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS};
+use super::pack::{pack_vnni_columns, pack_vnni_rows, PackedA, PackedB, Rows, Weights};
+use crate::cpu::bf16::interleave_bf16;
 #[cfg(target_arch = "x86_64")]
-use super::{has_avx512_bf16, lane_mask};
+use crate::cpu::bf16::lane_mask;
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::detect::has_avx512_bf16;
+use crate::cpu::detect::Backend;
 use crate::cpu::scratch::SendPtr;
+use crate::cpu::simd;
 
 /// Below this many values a pack runs on the calling thread (waking the pool costs more).
 const PARALLEL_PACK_MIN: usize = 1 << 16;
@@ -432,15 +436,15 @@ pub fn attention_train(
             // p = softmax(scale·q·kᵀ): A = q (n × hd), B = k (n keys × hd) by rows.
             a.repack(n, head_dim, q, 3 * d)?;
             bm.repack_rows(n, head_dim, k, 3 * d)?;
-            super::gemm_packed(a, bm, p, n, Epilogue::None)?;
+            gemm_packed(a, bm, p, n, Epilogue::None)?;
             for row in p.chunks_exact_mut(n) {
                 row.iter_mut().for_each(|x| *x *= scale);
-                super::simd::softmax(row);
+                simd::softmax(row);
             }
             // out = p·v: B (hd × n keys) given by its transpose v.
             a.repack(n, n, p, n)?;
             bm.repack_transposed(head_dim, n, v, 3 * d)?;
-            super::gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
+            gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
             for (i, r) in part.chunks_exact(head_dim).enumerate() {
                 // SAFETY: row i of this sample, this head's columns: written by this task only.
                 unsafe {
@@ -534,12 +538,12 @@ pub fn attention_backward(
             // dvᵀ (hd × n) = dOᵀ · p: A = dOᵀ from dO, B (n × n keys) with B[j][i] = p[i][j]: p's transpose.
             a.repack_transposed(head_dim, n, go, d)?;
             bm.repack_transposed(n, n, p, n)?;
-            super::gemm_packed(a, bm, part, n, Epilogue::None)?;
+            gemm_packed(a, bm, part, n, Epilogue::None)?;
             store_t(vc, part);
             // dp (n × n) = dO · vᵀ: A = dO by rows, B = v (n keys × hd) by rows.
             a.repack(n, head_dim, go, d)?;
             bm.repack_rows(n, head_dim, v, 3 * d)?;
-            super::gemm_packed(a, bm, dp, n, Epilogue::None)?;
+            gemm_packed(a, bm, dp, n, Epilogue::None)?;
             // ds = scale · p ⊙ (dp − Σⱼ dp·p), in f32, over dp.
             for (dpr, pr) in dp.chunks_exact_mut(n).zip(p.chunks_exact(n)) {
                 let dot: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
@@ -550,14 +554,14 @@ pub fn attention_backward(
             // dq (n × hd) = ds · k: B (hd × n keys) given by its transpose k.
             a.repack(n, n, dp, n)?;
             bm.repack_transposed(head_dim, n, k, 3 * d)?;
-            super::gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
+            gemm_packed(a, bm, part, head_dim, Epilogue::None)?;
             for (i, r) in part.chunks_exact(head_dim).enumerate() {
                 row_out(i, qc).copy_from_slice(r);
             }
             // dkᵀ (hd × n) = qᵀ · ds: A = qᵀ from q, B (n × n) with B[j][i] = ds[i][j]: ds's transpose.
             a.repack_transposed(head_dim, n, q, 3 * d)?;
             bm.repack_transposed(n, n, dp, n)?;
-            super::gemm_packed(a, bm, part, n, Epilogue::None)?;
+            gemm_packed(a, bm, part, n, Epilogue::None)?;
             store_t(kc, part);
             Ok(())
         },
