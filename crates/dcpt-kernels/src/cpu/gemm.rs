@@ -192,7 +192,7 @@ pub fn gemm(c: MatMut, a: Mat, b: Mat, alpha: f32, store: Store, threads_: Threa
     }
 }
 
-/// Which GEMM engine [`gemm`] calls.
+/// Which GEMM engine [`gemm()`] calls.
 pub fn backend() -> &'static str {
     if cfg!(feature = "openblas") {
         "openblas (cblas_sgemm)"

@@ -3,7 +3,7 @@
 //! operand views ([`gemm`]), the packed-operand GEMM and attention of the AMX bf16 backend with its fp32
 //! twin ([`amx`]: tiles, packing, the driver, attention, the training packers), im2col and its adjoint
 //! ([`im2col`]), position-major convolutions on the packed backend ([`nhwc`]), vectorised element-wise maths
-//! ([`simd`]) and the memory that threads share ([`scratch`]). Nothing here knows about candle tensors.
+//! ([`simd`]) and the memory that threads share (`scratch`). Nothing here knows about candle tensors.
 
 pub mod activation;
 pub mod amx;

@@ -211,7 +211,7 @@ pub fn attention_composed(
 }
 
 /// [`attention`] in `precision`: bf16 runs q·kᵀ and p·v on the AMX tiles (softmax in f32); where a gradient
-/// flows, as an op whose backward is on the tiles too ([`MixedAttentionOp`]).
+/// flows, as an op whose backward is on the tiles too (`MixedAttentionOp`).
 pub fn attention_with(
     qkv: &Tensor,
     heads: usize,

@@ -74,7 +74,7 @@ pub enum LinearWeight<'a> {
     /// (320 × 3072 · 3072 × 768) `fc2` is 1.8× faster than reading w (N, K) by strides.
     Transposed(&'a Tensor),
     /// (N, K), a weight that trains, packed for the backend (bf16 on AMX: mixed precision) from its current
-    /// values on every call, forward and backward ([`MixedLinearOp`]).
+    /// values on every call, forward and backward (`MixedLinearOp`).
     Repacked(&'a Tensor, Backend),
 }
 
@@ -378,15 +378,14 @@ fn packed_linear(
     tensor(out, shape)
 }
 
-// bf16 mixed-precision training of the linear layer.
-// bf16 mixed-precision training: the differentiable forms of the AMX linear layer and attention. The f32
-// values stay the masters (weights, activations, gradients, the optimiser's state); only GEMM inputs are
+// bf16 mixed-precision training: the differentiable form of the AMX linear layer (attention's is in
+// `attention.rs`). The f32 values stay the masters (weights, activations, gradients, the optimiser's state); only GEMM inputs are
 // rounded to bf16, as they are packed, and every product accumulates in f32. Bias, softmax and their
 // gradients, and the column sums of db, are f32.
 //
 // A weight that trains is packed from its current values in every call, forward and backward, so that an
 // optimiser step can never leave a stale bf16 copy behind (packing is O(N·K), the GEMMs O(M·N·K)). A frozen
-// weight ([`PackedWeight`], packed when the model is built) brings its forward pack, and packs its transpose
+// weight (`PackedWeight`, packed when the model is built) brings its forward pack, and packs its transpose
 // for dX once, on the first backward: frozen tensors are never written (see the crate's notes).
 
 /// `x·wᵀ + b` in bf16 with a backward: dX = dY·W and dW = dYᵀ·X on the AMX tiles too.

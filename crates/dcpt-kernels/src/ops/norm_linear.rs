@@ -6,7 +6,7 @@
 //! Composed of LayerNorm and two packed linears, the normalised rows (M × D) and the hidden activations
 //! (M × 4D, 3.75 MiB at 320 tokens, the largest of the block) would each be written as f32, read back and
 //! rounded to bf16 as the next GEMM packs them. The values multiplied are the same bf16 numbers either way,
-//! so the result equals the composition exactly (`tests/mlp.rs`).
+//! so the result equals the composition exactly (`dcpt-model/tests/mlp.rs`).
 
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
@@ -85,7 +85,7 @@ pub fn layer_norm_mlp_residual(
 
 /// `LN(x)·wᵀ + b` over the last axis, the LayerNorm writing its rows straight into the GEMM's bf16 tile
 /// operand: the block's `qkv` projection of its first LayerNorm. Inference only: no gradient. Equal to the
-/// composition of the LayerNorm and the packed linear (`tests/mlp.rs`).
+/// composition of the LayerNorm and the packed linear (`dcpt-model/tests/mlp.rs`).
 pub fn layer_norm_linear(
     xs: &Tensor,
     (ln_w, ln_b, eps): Norm,

@@ -138,7 +138,7 @@ pub fn gemm(
     }
 }
 
-/// [`gemm`] on an A that a producer has already packed (bf16 on AMX).
+/// [`gemm()`] on an A that a producer has already packed (bf16 on AMX).
 pub fn gemm_packed(
     a: &PackedA,
     b: &PackedB,

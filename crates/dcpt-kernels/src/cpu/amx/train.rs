@@ -153,7 +153,7 @@ impl PackedA {
 
     /// A (M × K) given by its transpose: `A[i][p] = at[p·ld + i]` (e.g. dYᵀ of dW = dYᵀ·X from dY, M tokens ×
     /// N outputs). On AMX each pair of source rows is converted and interleaved once (the VNNI pairs of
-    /// [`pack_vnni_columns`]) and its 16 pairs are scattered into the 16 tile rows.
+    /// `pack_vnni_columns`) and its 16 pairs are scattered into the 16 tile rows.
     pub fn from_transposed(
         backend: Backend,
         m: usize,
