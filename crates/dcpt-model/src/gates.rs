@@ -3,8 +3,9 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::fused::{self, Kernels};
 use crate::ops::sigmoid;
+use dcpt_kernels::ops as fused;
+use dcpt_kernels::Kernels;
 
 /// Initial logits of a fresh model: prompt↔prompt gates start closed (g ≈ 0, the new prompt is used as is),
 /// prompt↔base gates start open (≈ 1, the prompt is added in full).
@@ -33,7 +34,7 @@ impl PromptGate {
     /// `(1 − g)·prompt + g·previous`.
     pub fn mix(&self, prompt: &Tensor, previous: &Tensor) -> Result<Tensor> {
         if self.kernels == Kernels::Fused {
-            return fused::mix_prompts(prompt, previous, &self.logit);
+            return fused::sigmoid_mix(prompt, previous, &self.logit);
         }
         let g = sigmoid(&self.logit)?;
         let one_minus_g = g.affine(-1.0, 1.0)?;

@@ -4,10 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::fused::{
-    self, Activation, Kernels, LinearWeight, ModelOptions, PackedWeight, Precision,
-};
-use crate::ops::{linear, softmax_last_dim, LayerNorm, Linear};
+use crate::ops::{linear, LayerNorm, Linear};
+use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
 
@@ -47,7 +46,10 @@ impl PatchEmbed {
             && options.precision == Precision::Bf16
             && !weight.track_op()
         {
-            Some(PackedWeight::new(&weight.reshape((d, 3 * p * p))?)?)
+            Some(PackedWeight::new(
+                options.backend(),
+                &weight.reshape((d, 3 * p * p))?,
+            )?)
         } else {
             None
         };
@@ -125,7 +127,7 @@ impl Attention {
     fn heads_normed(&self, norm: &LayerNorm, xs: &Tensor) -> Result<Tensor> {
         if let (Some(ln), Some(qkv), false) = (norm.fused_parts(), self.qkv.packed(), xs.track_op())
         {
-            let qkv = fused::packed_norm_linear(xs, ln, qkv)?;
+            let qkv = fused::layer_norm_linear(xs, ln, qkv)?;
             return self.heads_of(&qkv, xs.dims3()?);
         }
         self.heads(&norm.forward(xs)?)
@@ -142,17 +144,7 @@ impl Attention {
         if self.kernels == Kernels::Fused {
             return fused::attention_with(qkv, self.num_heads, self.scale as f32, self.precision);
         }
-        let head_dim = d / self.num_heads;
-        // (B, N, 3, heads, hd) → (3, B, heads, N, hd)
-        let qkv = qkv
-            .reshape((b, n, 3, self.num_heads, head_dim))?
-            .permute((2, 0, 3, 1, 4))?;
-        let q = (qkv.get(0)? * self.scale)?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        let scores = q.matmul(&k.t()?)?;
-        let weights = softmax_last_dim(&scores)?;
-        weights.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
+        dcpt_kernels::ops::attention_composed(qkv, self.num_heads, self.scale, (b, n, d))
     }
 
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
@@ -191,7 +183,7 @@ impl Mlp {
             (norm.fused_parts(), self.fc1.packed(), self.fc2.packed())
         {
             if !xs.track_op() {
-                return fused::packed_mlp_residual(xs, ln, fc1, fc2);
+                return fused::layer_norm_mlp_residual(xs, ln, fc1, fc2);
             }
         }
         self.fc2

@@ -1,4 +1,4 @@
-//! The packed MLP branch (`fused::packed_mlp_residual`: the LayerNorm written straight into fc1's bf16 tiles,
+//! The packed MLP branch (`fused::layer_norm_mlp_residual`: the LayerNorm written straight into fc1's bf16 tiles,
 //! fc1's GELU output straight into fc2's) against the composition of the LayerNorm and the two packed
 //! linears, which rounds the same f32 values to bf16 when each GEMM packs its input: the two must agree
 //! exactly. Against the f32 composition it must stay within bf16's
@@ -6,7 +6,7 @@
 //! `tests/amx.rs`), so twice that bound.
 
 use candle_core::{Device, Tensor};
-use dcpt_model::fused::{self, Activation};
+use dcpt_kernels::ops::{self as fused, Activation};
 use dcpt_model::ops::Linear;
 use dcpt_model::{Kernels, ModelOptions, Precision};
 use rand::{Rng, SeedableRng};
@@ -24,7 +24,7 @@ fn values(t: &Tensor) -> Vec<f32> {
 
 #[test]
 fn packed_mlp_equals_the_composed_packed_linears() {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!("packed_mlp_equals_the_composed_packed_linears: skipped, {reason}");
         return;
     }
@@ -52,7 +52,7 @@ fn packed_mlp_equals_the_composed_packed_linears() {
         );
         let fc1 = Linear::with_options(w1.clone(), b1.clone(), bf16).unwrap();
         let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16).unwrap();
-        let fused_out = fused::packed_mlp_residual(
+        let fused_out = fused::layer_norm_mlp_residual(
             &x,
             (&ln_w, &ln_b, eps),
             fc1.packed().expect("fc1 packed"),
@@ -97,7 +97,7 @@ fn packed_mlp_equals_the_composed_packed_linears() {
 
 #[test]
 fn packed_mlp_says_which_shapes_disagree() {
-    if dcpt_model::cpu::amx::unavailable_reason().is_some() {
+    if dcpt_kernels::cpu::detect::unavailable_reason().is_some() {
         return;
     }
     let bf16 = ModelOptions {
@@ -119,7 +119,7 @@ fn packed_mlp_says_which_shapes_disagree() {
     .unwrap();
     let x = uniform(&mut rng, &[1, 5, 32], 1.0);
     let (w, b) = (uniform(&mut rng, &[31], 1.0), uniform(&mut rng, &[32], 1.0));
-    let e = fused::packed_mlp_residual(
+    let e = fused::layer_norm_mlp_residual(
         &x,
         (&w, &b, 1e-6),
         fc1.packed().unwrap(),
@@ -138,11 +138,11 @@ fn packed_mlp_says_which_shapes_disagree() {
     assert!(plain.packed().is_none());
 }
 
-/// The LayerNorm-fed projection (`fused::packed_norm_linear`, the block's `qkv`) against LayerNorm then the
+/// The LayerNorm-fed projection (`fused::layer_norm_linear`, the block's `qkv`) against LayerNorm then the
 /// packed linear: exactly equal, for the paper's shape and an awkward one.
 #[test]
 fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
-    if let Some(reason) = dcpt_model::cpu::amx::unavailable_reason() {
+    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         println!("packed_norm_linear_equals_layer_norm_then_the_packed_linear: skipped, {reason}");
         return;
     }
@@ -164,7 +164,7 @@ fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
         )
         .unwrap();
         let ours =
-            fused::packed_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();
+            fused::layer_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();
         let normed = fused::layer_norm(&x, &ln_w, &ln_b, 1e-6).unwrap();
         let theirs = lin.forward(&normed).unwrap();
         assert_eq!(ours.dims(), &[b, m, n]);

@@ -1,19 +1,20 @@
-//! The LayerNorm-fed GEMMs of a pre-norm ViT block at inference on AMX. The MLP branch, `x + fc2(gelu(fc1(LN(x))))`, as one op:
+//! LayerNorm-fed GEMMs on packed weights, at inference: `LN(x)·wᵀ + b`, and the pre-norm MLP with its
+//! residual, `x + fc2(gelu(fc1(LN(x))))`, as one op each:
 //! * the LayerNorm writes its rows straight into fc1's bf16 tile operand (no f32 LayerNorm output);
 //! * fc1's output goes from its GEMM epilogue (bias, GELU, bf16 rounding) straight into fc2's tile operand.
 //!
 //! Composed of LayerNorm and two packed linears, the normalised rows (M × D) and the hidden activations
 //! (M × 4D, 3.75 MiB at 320 tokens, the largest of the block) would each be written as f32, read back and
 //! rounded to bf16 as the next GEMM packs them. The values multiplied are the same bf16 numbers either way,
-//! so the result equals the composition exactly (`tests/mlp.rs`).
-
-use std::cell::Cell;
+//! so the result equals the composition exactly (`dcpt-model/tests/mlp.rs`).
 
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use super::{tensor, with, PackedWeight};
-use crate::cpu::amx::{self, Backend, Epilogue, PackedA};
+use super::linear::PackedWeight;
+use super::storage::{tensor, with};
+use crate::cpu::amx::{self, Epilogue, PackedA};
+use crate::cpu::scratch::{with_packed_scratch, ScratchSlot};
 use crate::cpu::simd;
 
 /// A LayerNorm's weight, bias and eps.
@@ -21,7 +22,7 @@ pub type Norm<'a> = (&'a Tensor, &'a Tensor, f64);
 
 /// `x + fc2(gelu(fc1(LN(x)) + b1)) + b2` over the last axis, x (…, D) with fc2 back to D outputs. Inference
 /// only: no gradient.
-pub fn packed_mlp_residual(
+pub fn layer_norm_mlp_residual(
     xs: &Tensor,
     (ln_w, ln_b, eps): Norm,
     (fc1, b1): (&PackedWeight, &Tensor),
@@ -56,19 +57,24 @@ pub fn packed_mlp_residual(
             with(ln_b, |b| {
                 with(b1, |b1| {
                     with(b2, |b2| {
-                        with_scratch(|a, h| -> Result<()> {
-                            a.reshape(m, d);
-                            normalise_into(x, (w, b, eps as f32), a)?;
-                            h.reshape(m, hidden);
-                            amx::gemm_packed_into(a, &fc1.packed, h, Epilogue::BiasGelu(b1))
-                                .map_err(wrap)?;
-                            let epilogue = Epilogue::BiasResidual {
-                                bias: b2,
-                                residual: x,
-                                ld: n,
-                            };
-                            amx::gemm_packed(h, &fc2.packed, &mut out, n, epilogue).map_err(wrap)
-                        })
+                        with_packed_scratch(
+                            fc1.packed.backend(),
+                            [ScratchSlot::NormedRows, ScratchSlot::Hidden],
+                            |[a, h]| -> Result<()> {
+                                a.reshape(m, d);
+                                normalise_into(x, (w, b, eps as f32), a)?;
+                                h.reshape(m, hidden);
+                                amx::gemm_packed_into(a, &fc1.packed, h, Epilogue::BiasGelu(b1))
+                                    .map_err(wrap)?;
+                                let epilogue = Epilogue::BiasResidual {
+                                    bias: b2,
+                                    residual: x,
+                                    ld: n,
+                                };
+                                amx::gemm_packed(h, &fc2.packed, &mut out, n, epilogue)
+                                    .map_err(wrap)
+                            },
+                        )
                     })
                 })
             })
@@ -79,8 +85,8 @@ pub fn packed_mlp_residual(
 
 /// `LN(x)·wᵀ + b` over the last axis, the LayerNorm writing its rows straight into the GEMM's bf16 tile
 /// operand: the block's `qkv` projection of its first LayerNorm. Inference only: no gradient. Equal to the
-/// composition of the LayerNorm and the packed linear (`tests/mlp.rs`).
-pub fn packed_norm_linear(
+/// composition of the LayerNorm and the packed linear (`dcpt-model/tests/mlp.rs`).
+pub fn layer_norm_linear(
     xs: &Tensor,
     (ln_w, ln_b, eps): Norm,
     (weight, bias): (&PackedWeight, &Tensor),
@@ -107,12 +113,16 @@ pub fn packed_norm_linear(
         with(ln_w, |w| {
             with(ln_b, |b| {
                 with(bias, |bias| {
-                    with_scratch(|a, _| -> Result<()> {
-                        a.reshape(m, d);
-                        normalise_into(x, (w, b, eps as f32), a)?;
-                        amx::gemm_packed(a, &weight.packed, &mut out, n, Epilogue::Bias(bias))
-                            .map_err(wrap)
-                    })
+                    with_packed_scratch(
+                        weight.packed.backend(),
+                        [ScratchSlot::NormedRows],
+                        |[a]| -> Result<()> {
+                            a.reshape(m, d);
+                            normalise_into(x, (w, b, eps as f32), a)?;
+                            amx::gemm_packed(a, &weight.packed, &mut out, n, Epilogue::Bias(bias))
+                                .map_err(wrap)
+                        },
+                    )
                 })
             })
         })
@@ -135,23 +145,4 @@ fn normalise_into(x: &[f32], (w, b, eps): (&[f32], &[f32], f32), a: &mut PackedA
             }
             Ok(())
         })
-}
-
-/// This thread's two AMX operands (fc1's input, fc2's input), kept across calls: each is fully written by its
-/// producer before it is read, so reusing them saves allocating and zeroing 2.3 MiB a block. Taken out of
-/// their cell while in use (a call re-entered on this thread gets fresh ones).
-fn with_scratch<T>(f: impl FnOnce(&mut PackedA, &mut PackedA) -> Result<T>) -> Result<T> {
-    thread_local! {
-        static SCRATCH: Cell<Option<(PackedA, PackedA)>> = const { Cell::new(None) };
-    }
-    let (mut a, mut h) = match SCRATCH.with(Cell::take) {
-        Some(pair) => pair,
-        None => {
-            let empty = || PackedA::new(Backend::AmxBf16, 0, 0).map_err(candle_core::Error::wrap);
-            (empty()?, empty()?)
-        }
-    };
-    let result = f(&mut a, &mut h);
-    SCRATCH.with(|s| s.set(Some((a, h))));
-    result
 }

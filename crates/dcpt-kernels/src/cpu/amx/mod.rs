@@ -1,0 +1,30 @@
+//! bf16 GEMM on Intel AMX tiles for the linear layers: `C = epilogue(A·Wᵀ)`, with W (N × K, `out × in`, as a
+//! linear layer stores it) converted to bf16 and packed once into the tile layout, and A (M × K) converted to
+//! bf16 as it is packed. Products accumulate in f32 tiles; the epilogue (bias, GELU, residual add) runs in f32
+//! on each 32 × 32 output block while it is still in L1.
+//!
+//! Callers get a [`Backend`] from the resolved choice ([`crate::Precision::backend`]) and pack their weights with it. Where AMX is
+//! absent, or not wanted, the same types run today's fp32 path (the `gemm` crate through `cpu::gemm`), so
+//! a model never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
+//!
+//! Layouts (bf16 as raw `u16` bits):
+//! * A, [`PackedA`]: `[M/16][K/32][16 rows][32 k]`, one contiguous 1 KiB tile per (row block, k step);
+//! * W, [`PackedB`]: `[N/16][K/32][16 k-pairs][16 n][2]`, the "VNNI" form `tdpbf16ps` reads as its B operand;
+//! * both zero-padded to whole tiles, so any M, N and K work; padded rows and columns are never written out.
+
+// One file per concern: the tile geometry and checks, the tile registers and their micro-kernel, the operand
+// layouts and packers, the GEMM driver with its epilogues, attention, and the transposed packers and kernels
+// of bf16 training. This module only names them.
+mod attention;
+mod gemm;
+mod layout;
+pub(crate) mod pack;
+mod tiles;
+mod train;
+
+pub use crate::cpu::detect::Backend;
+pub use attention::attention;
+pub use gemm::{gemm, gemm_packed, gemm_packed_into, Epilogue};
+pub use layout::AmxError;
+pub use pack::{PackedA, PackedB, RowBlock};
+pub use train::{attention_backward, attention_train};
