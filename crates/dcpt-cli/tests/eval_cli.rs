@@ -106,7 +106,8 @@ fn write_benchmark(root: &Path) {
                     Rgb([(px % 17) as u8 + 5, (py % 13) as u8 + 5, 12])
                 }
             });
-            dcpt_eval::render::write_png(&img, &frames.join(format!("{:05}.png", t + 1))).unwrap();
+            dcpt_data::image_io::write_png(&img, &frames.join(format!("{:05}.png", t + 1)))
+                .unwrap();
             anno.push_str(&format!("{x},{y},{w},{h}\n"));
         }
         std::fs::create_dir_all(root.join("anno")).unwrap();

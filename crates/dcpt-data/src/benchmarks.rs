@@ -8,11 +8,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use crate::datasets::read_box_rows;
+use crate::bbox::{self, BoxXywh};
+use crate::box_rows::read_box_rows;
 use crate::error::{DataError, Result};
-
-/// An axis-aligned box `[x, y, w, h]` in pixels, top-left corner first.
-pub type BoxXywh = [f64; 4];
 
 /// The benchmarks `dcpt eval` and `dcpt score` know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -531,7 +529,7 @@ impl Benchmark {
     pub fn annotation(&self, seq: &SequenceInfo) -> Result<Vec<BoxXywh>> {
         let anno = read_box_rows(&seq.anno_path)?;
         let first = anno[0];
-        if !(first[2] > 0.0 && first[3] > 0.0) {
+        if !bbox::has_positive_size(&first) {
             return Err(DataError::parse(
                 &seq.anno_path,
                 1,

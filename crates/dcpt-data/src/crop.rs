@@ -76,12 +76,12 @@ pub fn crop_window(
     height: u32,
 ) -> Result<CropWindow> {
     let [x, y, w, h] = bbox_xywh;
-    if !bbox_xywh.iter().all(|v| v.is_finite()) || !factor.is_finite() {
+    if !crate::bbox::is_finite(&bbox_xywh) || !factor.is_finite() {
         return Err(DataError::Crop(format!(
             "box {bbox_xywh:?} or factor {factor} is not finite"
         )));
     }
-    if w <= 0.0 || h <= 0.0 {
+    if !crate::bbox::has_positive_size(&bbox_xywh) {
         return Err(DataError::Crop(format!(
             "box {bbox_xywh:?} has a non-positive size"
         )));

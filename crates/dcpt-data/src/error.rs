@@ -24,6 +24,11 @@ pub enum DataError {
     Format { path: PathBuf, message: String },
     #[error("{path}: cannot decode image: {message}")]
     Image { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Encode {
+        path: PathBuf,
+        source: image::ImageError,
+    },
     #[error("invalid crop: {0}")]
     Crop(String),
     #[error("invalid configuration: {0}")]

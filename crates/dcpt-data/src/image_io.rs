@@ -1,5 +1,6 @@
 //! The one image reader of the workspace (`dcpt data check`, training, `dcpt eval`, `dcpt track`): JPEG and PNG
-//! decoded strictly.
+//! decoded strictly; and the one PNG writer (plots, rendered frames, stills), atomic so no half-written file is
+//! left behind.
 //!
 //! A truncated JPEG decodes without an error in the `image` crate: the missing part of the scan comes out grey.
 //! A tracker fed such a frame loses its target with nothing said, so the file is checked for completeness before
@@ -74,6 +75,17 @@ pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage> {
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
     decode_rgb(&bytes, path)
+}
+
+/// Encode `img` as PNG and write it atomically.
+pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut bytes, image::ImageFormat::Png)
+        .map_err(|source| DataError::Encode {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    dcpt_io::write_atomic(path, bytes.get_ref()).map_err(|e| DataError::io(path, e))
 }
 
 #[cfg(test)]

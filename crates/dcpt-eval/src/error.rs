@@ -24,10 +24,17 @@ pub enum EvalError {
     #[error("{0}")]
     Invalid(String),
 
-    #[error("{}: {source}", path.display())]
-    Image {
+    #[error("reading {}", path.display())]
+    ReadDir {
         path: PathBuf,
-        source: image::ImageError,
+        source: std::io::Error,
+    },
+
+    /// A checkpoint that did not load into the config's model.
+    #[error("loading weights {}", path.display())]
+    Weights {
+        path: PathBuf,
+        source: Box<EvalError>,
     },
 
     #[error("plot {}: {message}", path.display())]

@@ -6,8 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// An axis-aligned box `[x, y, w, h]` in pixels, top-left corner first.
-pub type BoxXywh = [f64; 4];
+pub use dcpt_data::bbox::BoxXywh;
 
 /// How invalid frames (an annotation row that is NaN or has w or h ≤ 0) count, as in pytracking's analysis.
 /// In both kinds such a frame has IoU −1 (a miss in every success threshold) and normalised error −1.
@@ -157,7 +156,7 @@ pub fn sequence_errors(
         DatasetKind::Other => f64::INFINITY,
     };
     for (row, (p, a)) in pred.iter().zip(anno).enumerate() {
-        let valid = a[2] > 0.0 && a[3] > 0.0;
+        let valid = dcpt_data::bbox::has_positive_size(a);
         errors.valid.push(valid);
         if valid {
             let o = iou(p, a);

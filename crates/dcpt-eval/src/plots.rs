@@ -2,7 +2,6 @@
 //! the legend ranked by each tracker's score, PNG and SVG.
 
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -10,24 +9,12 @@ use plotters::prelude::*;
 use crate::analysis::Report;
 use crate::benchmarks::Attributes;
 use crate::error::{EvalError, Result};
+use crate::font::{register_font, FONT_FAMILY};
 use crate::measures::{
     center_norm_thresholds, center_thresholds, overlap_thresholds, Curves, NORM_PRECISION_AT,
     PRECISION_AT,
 };
 use crate::results::write_atomic;
-
-/// DejaVu Sans (Bitstream Vera licence, see assets/DejaVuSans-LICENSE.txt): embedded so PNG text renders on
-/// machines without system fonts.
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-pub(crate) const FONT_FAMILY: &str = "sans-serif";
-static REGISTER_FONT: Once = Once::new();
-
-pub(crate) fn register_font() {
-    REGISTER_FONT.call_once(|| {
-        // The embedded font is a valid TTF; a failure here would show up as missing text, caught by the tests.
-        let _ = plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT);
-    });
-}
 
 const WIDTH: u32 = 800;
 const HEIGHT: u32 = 640;
@@ -364,7 +351,7 @@ pub fn write_center_error_plot(
         path: png_path.clone(),
         message: "pixel buffer size".into(),
     })?;
-    crate::render::write_png(&img, &png_path)?;
+    dcpt_data::image_io::write_png(&img, &png_path)?;
     let mut svg = String::new();
     {
         let area = SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area();

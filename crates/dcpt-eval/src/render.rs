@@ -1,19 +1,15 @@
 //! Drawing tracked boxes onto frames so a person can check a run by eye.
 
-use std::path::Path;
-
 pub use image::{Rgb, RgbImage};
 
-use crate::error::{EvalError, Result};
-use crate::results::write_atomic;
-
+use crate::font::{register_font, FONT_FAMILY};
 use crate::measures::BoxXywh;
-use crate::plots::{register_font, FONT_FAMILY};
 
 /// Draw the outline of `b` (`thickness` pixels, growing inwards), clipped to the image.
 pub fn draw_box(img: &mut RgbImage, b: BoxXywh, color: Rgb<u8>, thickness: u32) {
     let (w, h) = img.dimensions();
-    if w == 0 || h == 0 || !b.iter().all(|v| v.is_finite()) {
+    // Any finite box is drawn, clipped; a degenerate size still marks where a tracker put it.
+    if w == 0 || h == 0 || !dcpt_data::bbox::is_finite(&b) {
         return;
     }
     let clamp_x = |v: f64| v.round().clamp(0.0, (w - 1) as f64) as u32;
@@ -32,17 +28,6 @@ pub fn draw_box(img: &mut RgbImage, b: BoxXywh, color: Rgb<u8>, thickness: u32) 
             img.put_pixel(right, y, color);
         }
     }
-}
-
-/// Encode `img` as PNG and write it atomically.
-pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
-    let mut bytes = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut bytes, image::ImageFormat::Png)
-        .map_err(|source| EvalError::Image {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    write_atomic(path, bytes.get_ref())
 }
 
 /// Write `text` in white on a dark band at the top-left corner, `size` pixels high (the embedded DejaVu font).
@@ -70,6 +55,22 @@ pub fn draw_label(img: &mut RgbImage, text: &str, size: u32) {
         style,
     ));
     let _ = area.present();
+}
+
+/// Colour of the tracked box in `dcpt track`'s renders.
+pub const TRACKED_COLOR: Rgb<u8> = Rgb([0, 255, 0]);
+
+/// Mark a tracked frame for a person to look at: the box, and a label with the frame's index in the source and,
+/// when known, the tracking rate so far. Line and text scale with the frame.
+pub fn annotate_tracked_frame(image: &mut RgbImage, index: usize, b: BoxXywh, fps: Option<f64>) {
+    let thickness = (image.width().min(image.height()) / 200).max(2);
+    draw_box(image, b, TRACKED_COLOR, thickness);
+    let label = match fps {
+        Some(f) => format!("frame {index}  {f:.1} fps"),
+        None => format!("frame {index}"),
+    };
+    let size = (image.height() / 24).clamp(12, 48);
+    draw_label(image, &label, size);
 }
 
 /// Colours of the trackers' boxes in comparison renders, in the order the trackers are given; the ground truth

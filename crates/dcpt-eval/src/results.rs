@@ -7,15 +7,15 @@ use crate::error::{EvalError, Result};
 use crate::measures::BoxXywh;
 
 /// Parse `x,y,w,h` rows separated by commas, semicolons, tabs or spaces (any mix); blank lines are skipped, `nan`
-/// is read as NaN, an empty file is an error. The one box parser ([`dcpt_data::datasets::parse_box_rows`]);
+/// is read as NaN, an empty file is an error. The one box parser ([`dcpt_data::box_rows::parse_box_rows`]);
 /// `path` is only used in error messages.
 pub fn parse_boxes(text: &str, path: &Path) -> Result<Vec<BoxXywh>> {
-    Ok(dcpt_data::datasets::parse_box_rows(text, path)?)
+    Ok(dcpt_data::box_rows::parse_box_rows(text, path)?)
 }
 
 /// Read a box file; an empty file (no rows) is an error.
 pub fn read_boxes(path: &Path) -> Result<Vec<BoxXywh>> {
-    Ok(dcpt_data::datasets::read_box_rows(path)?)
+    Ok(dcpt_data::box_rows::read_box_rows(path)?)
 }
 
 /// Read a per-frame time file (one number of seconds a line).

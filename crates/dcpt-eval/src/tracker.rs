@@ -110,7 +110,7 @@ impl<P: BoxPredictor> Tracker<P> {
 
     /// Cut the template around the initial box of the first frame.
     pub fn initialize(&mut self, frame: &RgbImage, init: BoxXywh) -> Result<()> {
-        if !(init.iter().all(|v| v.is_finite()) && init[2] > 0.0 && init[3] > 0.0) {
+        if !dcpt_data::bbox::is_valid(&init) {
             return Err(EvalError::Invalid(format!(
                 "initial box {init:?} needs finite values and a positive size"
             )));

@@ -1,6 +1,18 @@
 //! Writing files so that nothing is lost on a crash: atomic writes ([`write_atomic`]) and named tensors saved
 //! as safetensors through them ([`save_safetensors`]). One implementation, used by the model, training and
 //! evaluation crates and the CLI.
+//!
+//! It knows no model, dataset or benchmark: every other crate may depend on it, it depends on none of them.
+//!
+//! ```
+//! let dir = tempfile::tempdir()?;
+//! let path = dir.path().join("boxes.txt");
+//! dcpt_io::write_atomic(&path, b"1,2,3,4\n")?;
+//! // A reader sees the old file or the whole new one, never a part.
+//! dcpt_io::write_atomic(&path, b"5,6,7,8\n")?;
+//! assert_eq!(std::fs::read_to_string(&path)?, "5,6,7,8\n");
+//! # Ok::<(), std::io::Error>(())
+//! ```
 
 mod atomic;
 

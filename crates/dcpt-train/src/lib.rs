@@ -5,6 +5,20 @@
 //! The split follows pytracking/OSTrack: `loss` is the objective, `actor` runs the network and the objective on
 //! one batch, `optim` holds the optimiser, gradient clipping and the learning-rate schedule, `trainer` owns the
 //! loop, the run directory and its checkpoints; `memory` sets how the training process keeps freed memory.
+//!
+//! It knows the model, the data crate and `dcpt-io`; nothing of evaluation, video or the command line.
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use dcpt_train::{box_loss, LossWeights};
+//!
+//! // A predicted box (centre/size, normalised) equal to the ground truth (corner/size): both terms vanish.
+//! let pred = Tensor::new(&[[0.5f32, 0.5, 0.2, 0.2]], &Device::Cpu)?;
+//! let gt = Tensor::new(&[[0.4f32, 0.4, 0.2, 0.2]], &Device::Cpu)?;
+//! let loss = box_loss(&pred, &gt, LossWeights::default())?.values()?;
+//! assert!(loss.total.abs() < 1e-5 && (loss.mean_iou - 1.0).abs() < 1e-5);
+//! # Ok::<(), dcpt_train::TrainError>(())
+//! ```
 
 pub mod actor;
 pub mod config;

@@ -48,15 +48,89 @@ pub enum VideoError {
 
     #[error("{0}")]
     Invalid(String),
+
+    #[error("listing frames in {}", dir.display())]
+    ListFrames {
+        dir: PathBuf,
+        source: Box<dcpt_data::DataError>,
+    },
+
+    #[error("no .jpg/.jpeg/.png frames in {}", dir.display())]
+    NoFrames { dir: PathBuf },
+
+    /// The source ended before the first selected frame.
+    #[error("{source_name} has only {frames} frames, fewer than the start frame {start}")]
+    StartBeyondEnd {
+        source_name: String,
+        start: usize,
+        frames: usize,
+    },
+
+    /// A frame file that does not read (the strict reader of `dcpt_data::image_io`), or a PNG that does not
+    /// write.
+    #[error(transparent)]
+    Data(Box<dcpt_data::DataError>),
+
+    #[error("{} is a folder; a file name is expected", path.display())]
+    NotAFile { path: PathBuf },
+
+    /// An output that cannot be made: `action` says what was tried ("cannot write", "creating", ...).
+    #[error("{action} {}", path.display())]
+    Output {
+        action: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+
+    #[error("{}: .{ext} is not written; give OUT.mp4 (H.264 video), OUT.gif or a folder DIR/ (PNG frames)", path.display())]
+    UnknownRenderFormat { path: PathBuf, ext: String },
+
+    #[error("writing {}", path.display())]
+    Gif {
+        path: PathBuf,
+        source: Box<gif::EncodingError>,
+    },
+
+    #[error("renaming {} to {}", from.display(), to.display())]
+    Rename {
+        from: PathBuf,
+        to: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, VideoError>;
+
+impl From<dcpt_data::DataError> for VideoError {
+    fn from(e: dcpt_data::DataError) -> Self {
+        Self::Data(Box::new(e))
+    }
+}
 
 impl VideoError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
             source,
+        }
+    }
+
+    pub(crate) fn output(
+        action: &'static str,
+        path: &std::path::Path,
+        source: std::io::Error,
+    ) -> Self {
+        Self::Output {
+            action,
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn gif(path: &std::path::Path, source: gif::EncodingError) -> Self {
+        Self::Gif {
+            path: path.to_path_buf(),
+            source: Box::new(source),
         }
     }
 

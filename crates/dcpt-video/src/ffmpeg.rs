@@ -11,7 +11,7 @@ use image::RgbImage;
 
 use crate::error::{Result, VideoError};
 use crate::image_stream::ImageStream;
-use crate::{VideoFrames, VideoInfo};
+use crate::video::{VideoFrames, VideoInfo};
 
 /// Environment variable naming the ffmpeg executable to use instead of the one on PATH.
 pub const FFMPEG_ENV: &str = "DCPT_FFMPEG";

@@ -14,7 +14,7 @@ use openh264::OpenH264API;
 use crate::color::{ColorSpace, YuvToRgb};
 use crate::error::{Result, VideoError};
 use crate::sps::parse_sps_signal_type;
-use crate::{VideoFrames, VideoInfo};
+use crate::video::{VideoFrames, VideoInfo};
 
 const START_CODE: [u8; 4] = [0, 0, 0, 1];
 

@@ -6,14 +6,14 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use dcpt_eval::manifest::MANIFEST_FILE;
 use dcpt_eval::plots::write_plots;
 use dcpt_eval::results::{write_atomic, ResultDir};
 use dcpt_eval::tracker::{run_benchmark, Progress};
 use dcpt_eval::{
-    score_trackers, tracker_params, Benchmark, BenchmarkKind, DcptPredictor, EvalManifest,
-    FolderState, Report, Tracker,
+    default_tracker_name, discover_trackers, score_trackers, tracker_params, Benchmark,
+    BenchmarkKind, DcptPredictor, EvalManifest, Preparation, Report, Tracker,
 };
+use dcpt_model::{Compute, DcptConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::common::load_config;
@@ -116,22 +116,20 @@ pub(super) fn frame_bar(quiet: bool, len: usize, message: String) -> ProgressBar
     bar
 }
 
-pub(super) fn load_tracker(
-    config: Option<&Path>,
+/// The tracker of `--config` and `--weights`, computing as `compute` says; says which kernels and precision run.
+fn load_tracker(
+    cfg: &DcptConfig,
     weights: &Path,
-    compute: &super::common::ComputeArgs,
+    compute: &Compute,
 ) -> anyhow::Result<Tracker<DcptPredictor>> {
-    let cfg = load_config(config)?;
-    let compute = compute.resolve()?;
-    let predictor = DcptPredictor::load(&cfg, weights, &compute.device, compute.options())
-        .with_context(|| format!("loading weights {}", weights.display()))?;
-    let model = predictor.model();
+    let tracker = dcpt_eval::load_tracker(cfg, weights, compute)?;
+    let model = tracker.predictor().model();
     eprintln!(
         "model on {} kernels, {}",
         model.kernels(),
         model.precision()
     );
-    Ok(Tracker::new(predictor, tracker_params(&cfg)))
+    Ok(tracker)
 }
 
 fn print_and_write_report(
@@ -159,71 +157,27 @@ fn print_and_write_report(
     Ok(())
 }
 
-/// The default tracker name for a weights file: its stem, except for the generic `weights.safetensors` that every
-/// training run writes, where the run folder names the tracker (`runs/prompt/weights.safetensors` → `prompt`,
-/// `runs/prompt/checkpoints/step-00000468/weights.safetensors` → `prompt-step-00000468`).
-pub fn default_tracker_name(weights: &Path) -> Option<String> {
-    let stem = weights
-        .file_stem()?
-        .to_string_lossy()
-        .trim_end_matches(".pth")
-        .to_string();
-    if stem != "weights" {
-        return Some(stem);
-    }
-    let dir = weights.parent().filter(|p| !p.as_os_str().is_empty())?;
-    let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
-    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned());
-    let folder = name(&dir)?;
-    let run = dir
-        .parent()
-        .filter(|checkpoints| name(checkpoints).as_deref() == Some("checkpoints"))
-        .and_then(|checkpoints| checkpoints.parent())
-        .and_then(name);
-    Some(match run {
-        Some(run) if folder.starts_with("step-") => format!("{run}-{folder}"),
-        _ => folder,
-    })
-}
-
-/// Decide whether `out` may be written by the run `manifest` describes: resume a match, start an empty folder,
-/// refuse (or with `retrack`, clear) a folder of other results.
+/// Resume, start or clear `out` for this run (the decision is the library's); refuse in this command's words.
 fn prepare_result_dir(
     out: &ResultDir,
     manifest: &EvalManifest,
     retrack: bool,
 ) -> anyhow::Result<()> {
-    let refuse = |what: String| -> anyhow::Result<()> {
-        bail!(
-            "{} holds {what}; its results would be mixed with this run's. Evaluate under another --name (or \
-             --out), or pass --retrack to delete those results and track again",
-            out.dir.display()
-        )
-    };
-    match out.folder_state(manifest)? {
-        FolderState::Empty => {}
-        FolderState::Matches => return Ok(()),
-        FolderState::Differs(diff) if !retrack => {
-            return refuse(format!(
-                "results of another run (differs in: {})",
-                diff.join("; ")
-            ))
-        }
-        FolderState::Unknown { result_files } if !retrack => {
-            return refuse(format!(
-            "{result_files} result files without a {MANIFEST_FILE}, so nothing says what made them"
-        ))
-        }
-        FolderState::Differs(_) | FolderState::Unknown { .. } => {
-            let removed = out.clear_results()?;
+    match dcpt_eval::prepare_result_dir(out, manifest, retrack)? {
+        Preparation::Resumed | Preparation::Started => Ok(()),
+        Preparation::Cleared { removed } => {
             eprintln!(
                 "--retrack: removed {removed} files of another run from {}",
                 out.dir.display()
             );
+            Ok(())
         }
+        Preparation::Refused { holds } => bail!(
+            "{} holds {holds}; its results would be mixed with this run's. Evaluate under another --name (or \
+             --out), or pass --retrack to delete those results and track again",
+            out.dir.display()
+        ),
     }
-    out.write_manifest(manifest)?;
-    Ok(())
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
@@ -263,7 +217,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         &args.data_root,
     )?;
     prepare_result_dir(&out, &manifest, args.retrack)?;
-    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.compute)?;
+    let mut tracker = load_tracker(&cfg, &args.weights, &compute)?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
         kind.title(),
@@ -312,35 +266,6 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         Some(&out.dir.join("scores.md")),
         Some(&out.dir.join("plots")),
     )
-}
-
-/// Sub-folders of `results` that hold at least one `.txt` file, sorted.
-fn discover_trackers(results: &Path) -> anyhow::Result<Vec<String>> {
-    let mut names = Vec::new();
-    let entries =
-        std::fs::read_dir(results).with_context(|| format!("reading {}", results.display()))?;
-    for entry in entries {
-        let path = entry?.path();
-        if !path.is_dir() {
-            continue;
-        }
-        let has_txt = std::fs::read_dir(&path)?
-            .flatten()
-            .any(|e| e.path().extension().and_then(|x| x.to_str()) == Some("txt"));
-        if has_txt {
-            if let Some(n) = path.file_name().and_then(|n| n.to_str()) {
-                names.push(n.to_string());
-            }
-        }
-    }
-    names.sort();
-    if names.is_empty() {
-        bail!(
-            "no tracker result folders (<tracker>/<seq>.txt) in {}",
-            results.display()
-        );
-    }
-    Ok(names)
 }
 
 pub fn score(args: ScoreArgs) -> anyhow::Result<()> {

@@ -7,7 +7,6 @@ pub mod model;
 pub mod quickstart;
 pub mod render;
 pub mod track;
-pub mod track_io;
 pub mod train;
 
 /// A command stopped by Ctrl-C after saving its state: `dcpt` prints the message and exits with 130, the status a

@@ -6,13 +6,14 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
+use dcpt_data::image_io::write_png;
 use dcpt_eval::measures::{iou, BoxXywh};
-use dcpt_eval::render::{side_by_side, write_png, Panel, TRACKER_COLORS};
+use dcpt_eval::render::{side_by_side, Panel, TRACKER_COLORS};
 use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::load_frame;
 use dcpt_eval::{Benchmark, BenchmarkKind};
 
-use super::track_io::{check_writable_file, RenderTarget, Renderer};
+use dcpt_video::{check_writable_file, RenderTarget, Renderer};
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
@@ -45,16 +46,13 @@ pub struct RenderArgs {
     pub fps: f64,
 }
 
-/// Whether an annotation row marks the target as present (NaN or empty rows mean hidden).
-fn annotated(b: &BoxXywh) -> bool {
-    b.iter().all(|v| v.is_finite()) && b[2] > 0.0 && b[3] > 0.0
-}
-
 /// Per-frame IoU of each tracker on the annotated frames (`None` where the target is not annotated).
 fn frame_ious(anno: &[BoxXywh], tracks: &[Vec<BoxXywh>]) -> Vec<Option<Vec<f64>>> {
     anno.iter()
         .enumerate()
-        .map(|(f, gt)| annotated(gt).then(|| tracks.iter().map(|t| iou(&t[f], gt)).collect()))
+        .map(|(f, gt)| {
+            dcpt_data::bbox::is_valid(gt).then(|| tracks.iter().map(|t| iou(&t[f], gt)).collect())
+        })
         .collect()
 }
 
@@ -117,7 +115,7 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
     if !(args.fps > 0.0 && args.fps.is_finite()) {
         bail!("--fps must be a positive number, got {}", args.fps);
     }
-    let target = RenderTarget::parse(&args.out)?;
+    let target = RenderTarget::parse(&args.out).map_err(|e| anyhow::anyhow!("--render {e}"))?;
     target.check_writable()?;
     if let Some(still) = &args.still {
         if still.extension().and_then(|e| e.to_str()) != Some("png") {
@@ -216,7 +214,7 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
                 bbox: track[f],
             })
             .collect();
-        let gt = annotated(&run.anno[f]).then_some(run.anno[f]);
+        let gt = dcpt_data::bbox::is_valid(&run.anno[f]).then_some(run.anno[f]);
         let image = side_by_side(&frame, f, gt, &panels);
         if f == still_frame {
             if let Some(still) = &args.still {

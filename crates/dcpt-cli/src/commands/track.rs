@@ -2,23 +2,25 @@
 //! an initial box; write the boxes, optionally an annotated video or frames, and with ground truth the per-frame
 //! centre location error plot and the sequence's success and precision.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::{anyhow, bail, Context};
 use clap::Args;
-use dcpt_eval::measures::{center_error, sequence_errors, BoxXywh, Curves, DatasetKind};
+use dcpt::{
+    check_writable_dir, check_writable_file, init_outside_detail, track_stream, BoxLines, BoxXywh,
+    FrameSource, RenderSink, RenderTarget, Selection, SinkError, StreamError, StreamOptions,
+    StreamRun, TrackSink, TrackedFrame, Tracker, VideoError,
+};
+use dcpt_eval::measures::DatasetKind;
 use dcpt_eval::plots::write_center_error_plot;
 use dcpt_eval::results::{format_boxes, format_times, read_boxes, write_atomic};
+use dcpt_eval::score_tracked_frames;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::eval::{frame_bar, load_tracker};
-use super::track_io::{
-    check_writable_dir, check_writable_file, FrameSource, RenderTarget, Renderer,
-};
+use super::common::load_config;
+use super::eval::frame_bar;
 
 #[derive(Args, Debug)]
 pub struct TrackArgs {
@@ -83,35 +85,16 @@ pub fn parse_init(text: &str) -> anyhow::Result<BoxXywh> {
         .collect::<Result<_, _>>()
         .with_context(|| format!("--init {text:?}: expected four numbers x,y,w,h"))?;
     match values.as_slice() {
-        [x, y, w, h] if values.iter().any(|v| !v.is_finite()) => {
+        &[x, y, w, h] if !dcpt_data::bbox::is_finite(&[x, y, w, h]) => {
             bail!("--init {text:?}: values must be finite, got {x},{y},{w},{h}")
         }
-        [x, y, w, h] if *w > 0.0 && *h > 0.0 => Ok([*x, *y, *w, *h]),
+        &[x, y, w, h] if dcpt_data::bbox::has_positive_size(&[x, y, w, h]) => Ok([x, y, w, h]),
         [_, _, _, _] => bail!("--init {text:?}: width and height must be positive"),
         _ => bail!(
             "--init {text:?}: expected four numbers x,y,w,h, got {}",
             values.len()
         ),
     }
-}
-
-/// The initial box must lie inside the first frame: the template is cut around it.
-pub fn check_init_inside(init: BoxXywh, width: u32, height: u32) -> anyhow::Result<()> {
-    let [x, y, w, h] = init;
-    let (fw, fh) = (width as f64, height as f64);
-    if x < 0.0 || y < 0.0 || x + w > fw || y + h > fh {
-        let x1 = x.clamp(0.0, fw);
-        let y1 = y.clamp(0.0, fh);
-        let x2 = (x + w).clamp(0.0, fw);
-        let y2 = (y + h).clamp(0.0, fh);
-        let hint = if x2 > x1 && y2 > y1 {
-            format!("; the part inside is {x1},{y1},{},{}", x2 - x1, y2 - y1)
-        } else {
-            " and does not overlap it".to_string()
-        };
-        bail!("--init {x},{y},{w},{h} lies outside the first frame ({width}x{height}){hint}");
-    }
-    Ok(())
 }
 
 /// Ctrl-C: the first press stops after the current frame and writes what was tracked; a second ends at once.
@@ -149,25 +132,53 @@ fn progress(quiet: bool, total: Option<usize>) -> ProgressBar {
     }
 }
 
-/// How many frames are tracked when the source has `len` of them.
-fn tracked_count(len: usize, start: usize, every: usize, max: Option<usize>) -> usize {
-    let n = if len > start {
-        (len - start).div_ceil(every)
-    } else {
-        0
-    };
-    max.map_or(n, |m| n.min(m))
+/// Everything `dcpt track` does per frame as it is tracked: print the box (`--out -`), draw the frame
+/// (`--render`), count it on the progress bar.
+struct CliSink {
+    stdout: Option<BoxLines<std::io::StdoutLock<'static>>>,
+    render: Option<RenderSink>,
+    bar: ProgressBar,
 }
 
-/// What tracking produced, whole or up to an interruption or an error.
-struct TrackRun {
-    /// Source index of each tracked frame.
-    indices: Vec<usize>,
-    boxes: Vec<BoxXywh>,
-    /// Tracker step seconds, or arrival-to-box latency for stdin.
-    times: Vec<f64>,
-    /// Size of the first frame.
-    size: (u32, u32),
+impl TrackSink for CliSink {
+    fn frame(&mut self, frame: TrackedFrame) -> Result<(), SinkError> {
+        if let Some(out) = self.stdout.as_mut() {
+            out.write_box(frame.bbox)?;
+        }
+        if let Some(r) = self.render.as_mut() {
+            r.frame(frame)?;
+        }
+        self.bar.inc(1);
+        Ok(())
+    }
+}
+
+/// The library's errors in the words of this command's options.
+fn in_flag_terms(e: StreamError) -> anyhow::Error {
+    match e {
+        StreamError::Source(VideoError::StartBeyondEnd {
+            source_name,
+            start,
+            frames,
+        }) => anyhow!("--start {start}: {source_name} has only {frames} frames"),
+        StreamError::InitOutside {
+            init,
+            width,
+            height,
+        } => anyhow!("--init {}", init_outside_detail(init, width, height)),
+        StreamError::SizeChanged {
+            frame,
+            width,
+            height,
+            first_width,
+            first_height,
+        } => anyhow!(
+            "{frame} is {width}x{height} but the first tracked frame was {first_width}x{first_height}: all frames \
+             of a run must have one size (tracking stops at the first frame of another size; resize the frames, \
+             or track the parts separately with --start/--max-frames)"
+        ),
+        other => other.into(),
+    }
 }
 
 pub fn track(args: TrackArgs) -> anyhow::Result<()> {
@@ -192,7 +203,7 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     let render = args
         .render
         .as_deref()
-        .map(RenderTarget::parse)
+        .map(|p| RenderTarget::parse(p).map_err(|e| anyhow!("--render {e}")))
         .transpose()?;
     if let Some(r) = &render {
         r.check_writable()?;
@@ -218,125 +229,49 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         None => None,
     };
 
-    let mut source = match (&args.frames, &args.video) {
+    let source = match (&args.frames, &args.video) {
         (_, Some(video)) => FrameSource::video(video)?,
         (Some(dir), None) => FrameSource::folder_or_stdin(dir)?,
         (None, None) => bail!("pass --frames DIR, --frames - or --video FILE"),
     };
+    let mut source = source.select(Selection::new(args.start, args.every, args.max_frames)?);
     if let Some(d) = source.decoder() {
         eprintln!("{}: {d}", source.name);
     }
-    let mut tracker = load_tracker(args.config.as_deref(), &args.weights, &args.compute)?;
+    let cfg = load_config(args.config.as_deref())?;
+    let mut tracker = Tracker::from_config(&cfg, &args.weights, &args.compute.resolve()?)?;
+    eprintln!(
+        "model on {} kernels, {}",
+        tracker.kernels(),
+        tracker.precision()
+    );
     let stop = install_interrupt();
 
-    let mut run = TrackRun {
-        indices: Vec::new(),
-        boxes: Vec::new(),
-        times: Vec::new(),
-        size: (0, 0),
+    let fps = args
+        .fps
+        .or_else(|| source.fps().map(|f| f / args.every as f64))
+        .unwrap_or(30.0);
+    let mut sink = CliSink {
+        stdout: to_stdout.then(|| BoxLines::new(std::io::stdout().lock())),
+        render: render.map(|target| RenderSink::new(target, fps)),
+        bar: progress(args.quiet, source.selected_len()),
     };
-    let mut renderer: Option<Renderer> = None;
-    let total = source
-        .len()
-        .map(|n| tracked_count(n, args.start, args.every, args.max_frames));
-    let bar = progress(args.quiet, total);
-    let started = Instant::now();
-    let mut stdout = std::io::stdout().lock();
-    let outcome: anyhow::Result<()> = (|| {
-        for skipped in 0..args.start {
-            if !source.skip()? {
-                bail!(
-                    "--start {}: {} has only {skipped} frames",
-                    args.start,
-                    source.name
-                );
-            }
-        }
-        let Some(first) = source.next_frame()? else {
-            bail!(
-                "{}: no frames{}",
-                source.name,
-                if live { " arrived on stdin" } else { "" }
-            );
-        };
-        let (w, h) = first.image.dimensions();
-        check_init_inside(init, w, h)?;
-        run.size = (w, h);
-        tracker.initialize(&first.image, init)?;
-        let elapsed = first.arrived.elapsed().as_secs_f64();
-        run.indices.push(first.index);
-        run.boxes.push(init);
-        run.times.push(elapsed);
-        if to_stdout {
-            stdout.write_all(format_boxes(&[init]).as_bytes())?;
-            stdout.flush()?;
-        }
-        if let Some(target) = render.clone() {
-            let fps = args
-                .fps
-                .or_else(|| source.fps().map(|f| f / args.every as f64))
-                .unwrap_or(30.0);
-            let mut r = Renderer::open(target, w, h, fps)?;
-            r.write(first.image, first.index, init, None)?;
-            renderer = Some(r);
-        }
-        bar.inc(1);
-        loop {
-            if stop.load(Ordering::SeqCst) || args.max_frames.is_some_and(|m| run.boxes.len() >= m)
-            {
-                return Ok(());
-            }
-            for _ in 1..args.every {
-                if !source.skip()? {
-                    return Ok(());
-                }
-            }
-            let Some(frame) = source.next_frame()? else {
-                return Ok(());
-            };
-            if frame.image.dimensions() != run.size {
-                let (fw, fh) = frame.image.dimensions();
-                bail!(
-                    "{} is {fw}x{fh} but the first tracked frame was {w}x{h}: all frames of a run must have \
-                     one size (tracking stops at the first frame of another size; resize the frames, or track \
-                     the parts separately with --start/--max-frames)",
-                    source.frame_name(frame.index)
-                );
-            }
-            let t = Instant::now();
-            let b = tracker
-                .track(&frame.image)
-                .with_context(|| format!("tracking {}", source.frame_name(frame.index)))?;
-            let step = t.elapsed().as_secs_f64();
-            if to_stdout {
-                stdout.write_all(format_boxes(&[b]).as_bytes())?;
-                stdout.flush()?;
-            }
-            // From stdin the time that matters is the latency from the image's arrival to its box.
-            run.times.push(if live {
-                frame.arrived.elapsed().as_secs_f64()
-            } else {
-                step
-            });
-            run.indices.push(frame.index);
-            run.boxes.push(b);
-            if let Some(r) = renderer.as_mut() {
-                let fps = run.times.len() as f64 / started.elapsed().as_secs_f64();
-                r.write(frame.image, frame.index, b, Some(fps))?;
-            }
-            bar.inc(1);
-        }
-    })();
-    bar.finish_and_clear();
-    drop(stdout);
+    let options = StreamOptions {
+        init,
+        stop: Some(stop.clone()),
+    };
+    let mut run = track_stream(&mut tracker, &mut source, &mut sink, &options);
+    sink.bar.finish_and_clear();
+    drop(sink.stdout.take());
     let interrupted = stop.load(Ordering::SeqCst);
+    let outcome = std::mem::replace(&mut run.outcome, Ok(())).map_err(in_flag_terms);
 
     // What was tracked is written whether the run finished, was interrupted or hit an error.
     if !run.boxes.is_empty() {
         write_outputs(
             &args,
             &run,
-            renderer,
+            sink.render.take(),
             gt.as_deref(),
             &plots_dir,
             live,
@@ -364,8 +299,8 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn write_outputs(
     args: &TrackArgs,
-    run: &TrackRun,
-    renderer: Option<Renderer>,
+    run: &StreamRun,
+    render: Option<RenderSink>,
     gt: Option<&[BoxXywh]>,
     plots_dir: &Path,
     live: bool,
@@ -405,9 +340,7 @@ fn write_outputs(
         write_atomic(t, format_times(&run.times).as_bytes())?;
         eprintln!("per-frame seconds: {}", t.display());
     }
-    if let Some(r) = renderer {
-        let frames = r.frames;
-        let target = r.finish()?;
+    if let Some((target, frames)) = render.map(RenderSink::finish).transpose()?.flatten() {
         eprintln!("rendered {frames} frames: {}", target.path().display());
     }
     if let Some(gt) = gt {
@@ -419,21 +352,24 @@ fn write_outputs(
 /// Per-frame CLE plot and the sequence's scores against ground truth rows picked at the tracked frame indices.
 fn write_gt_report(
     args: &TrackArgs,
-    run: &TrackRun,
+    run: &StreamRun,
     gt: &[BoxXywh],
     dir: &Path,
     source_name: &str,
 ) -> anyhow::Result<()> {
     let gt_path = args.gt.as_deref().unwrap_or(Path::new("gt"));
-    let covered = run.indices.iter().take_while(|&&i| i < gt.len()).count();
-    if covered == 0 {
+    // UAV rule (the DCPT benchmarks'): frames without a valid annotation count as hits in precision.
+    let Some(scored) = score_tracked_frames(&run.indices, &run.boxes, gt, DatasetKind::Uav)
+        .with_context(|| format!("scoring against {}", gt_path.display()))?
+    else {
         bail!(
             "{}: {} rows, none for the tracked frames (first tracked frame is {})",
             gt_path.display(),
             gt.len(),
             run.indices[0]
         );
-    }
+    };
+    let covered = scored.scored;
     if covered < run.indices.len() {
         eprintln!(
             "note: {} has {} rows; scoring the {covered} of {} tracked frames it covers",
@@ -442,18 +378,7 @@ fn write_gt_report(
             run.indices.len()
         );
     }
-    let pred = &run.boxes[..covered];
-    let anno: Vec<BoxXywh> = run.indices[..covered].iter().map(|&i| gt[i]).collect();
-    // UAV rule (the DCPT benchmarks'): frames without a valid annotation count as hits in precision.
-    let errors = sequence_errors(pred, &anno, DatasetKind::Uav)
-        .with_context(|| format!("scoring against {}", gt_path.display()))?;
-    let scores = Curves::from_errors(&errors).scores();
-    let cle: Vec<Option<f64>> = pred
-        .iter()
-        .zip(&anno)
-        .zip(&errors.valid)
-        .map(|((p, a), &valid)| valid.then(|| center_error(p, a)))
-        .collect();
+    let (scores, cle) = (&scored.scores, &scored.center_error);
     let title = format!(
         "Centre location error: {}",
         Path::new(source_name)
@@ -463,18 +388,14 @@ fn write_gt_report(
     );
     let files = write_center_error_plot(
         &run.indices[..covered],
-        &cle,
+        cle,
         CLE_THRESHOLD,
         &title,
         dir,
         "cle",
     )?;
-    let within = cle
-        .iter()
-        .flatten()
-        .filter(|&&e| e <= CLE_THRESHOLD)
-        .count();
-    let valid = cle.iter().flatten().count();
+    let within = scored.within(CLE_THRESHOLD);
+    let valid = scored.annotated();
     let json = serde_json::json!({
         "source": source_name,
         "weights": args.weights.display().to_string(),
@@ -516,36 +437,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn init_box_must_be_inside_the_frame() {
-        assert!(check_init_inside([0.0, 0.0, 320.0, 180.0], 320, 180).is_ok());
-        let err = check_init_inside([300.0, 10.0, 40.0, 20.0], 320, 180)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("outside") && err.contains("300,10,20,20"),
-            "{err}"
-        );
-        let err = check_init_inside([400.0, 10.0, 40.0, 20.0], 320, 180)
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("does not overlap"), "{err}");
-        assert!(check_init_inside([-1.0, 0.0, 10.0, 10.0], 320, 180).is_err());
-    }
-
-    #[test]
     fn init_parsing() {
         assert_eq!(parse_init("1, 2,3,4").unwrap(), [1.0, 2.0, 3.0, 4.0]);
         assert!(parse_init("1,2,3").is_err());
         assert!(parse_init("1,2,0,4").is_err());
         assert!(parse_init("nan,2,3,4").is_err());
         assert!(parse_init("a,b,c,d").is_err());
-    }
-
-    #[test]
-    fn counts_tracked_frames() {
-        assert_eq!(tracked_count(30, 0, 1, None), 30);
-        assert_eq!(tracked_count(30, 5, 2, None), 13);
-        assert_eq!(tracked_count(30, 5, 2, Some(4)), 4);
-        assert_eq!(tracked_count(3, 5, 1, None), 0);
     }
 }

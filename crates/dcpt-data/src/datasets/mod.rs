@@ -21,6 +21,9 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
+use crate::bbox::{self, BoxXywh};
+use crate::box_rows::parse_box;
+pub(crate) use crate::box_rows::{fields, read_text};
 use crate::error::{DataError, Result};
 
 pub use bdd100k::load_bdd100k_night;
@@ -87,7 +90,7 @@ pub struct Sequence {
     pub name: String,
     pub frames: Frames,
     /// `x, y, w, h` in pixels, one per frame.
-    pub boxes: Vec<[f64; 4]>,
+    pub boxes: Vec<BoxXywh>,
     /// The dataset marks the target visible and the box has `w, h > 0` (SPEC §6).
     pub visible: Vec<bool>,
 }
@@ -273,10 +276,6 @@ pub(crate) fn load_rgb(path: &Path) -> Result<RgbImage> {
     crate::image_io::read_rgb(path)
 }
 
-pub(crate) fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
-}
-
 pub(crate) fn require_dir(path: &Path, what: &str) -> Result<()> {
     if path.is_dir() {
         Ok(())
@@ -288,61 +287,9 @@ pub(crate) fn require_dir(path: &Path, what: &str) -> Result<()> {
     }
 }
 
-/// Splits one annotation row on commas, semicolons, tabs or spaces (any mix).
-pub(crate) fn fields(line: &str) -> impl Iterator<Item = &str> {
-    line.split(|c: char| c == ',' || c == ';' || c.is_whitespace())
-        .filter(|s| !s.is_empty())
-}
-
-/// One `x,y,w,h` row (the one box parser of the workspace: annotations and tracker results); `nan` reads as NaN.
-/// `Err` carries what is wrong with it.
-pub fn parse_box(line: &str) -> std::result::Result<[f64; 4], String> {
-    let vals: Vec<&str> = fields(line).collect();
-    if vals.len() != 4 {
-        return Err(format!(
-            "expected 4 numbers x,y,w,h, found {:?}",
-            line.trim()
-        ));
-    }
-    let mut b = [0.0; 4];
-    for (k, v) in vals.iter().enumerate() {
-        b[k] = v
-            .parse::<f64>()
-            .map_err(|_| format!("{v:?} is not a number in {:?}", line.trim()))?;
-    }
-    Ok(b)
-}
-
-/// Whether a parsed box is usable as a visible target.
-pub(crate) fn box_is_valid(b: &[f64; 4]) -> bool {
-    b.iter().all(|v| v.is_finite()) && b[2] > 0.0 && b[3] > 0.0
-}
-
-/// Parses a whole box file strictly: every non-blank line must be a row (error with file and line otherwise);
-/// NaN rows are kept as NaN. An empty file is an error. `path` only names the file in errors.
-pub fn parse_box_rows(text: &str, path: &Path) -> Result<Vec<[f64; 4]>> {
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut boxes = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        boxes.push(parse_box(line).map_err(|m| DataError::parse(path, i + 1, m))?);
-    }
-    if boxes.is_empty() {
-        return Err(DataError::format(path, "no boxes in file (empty)"));
-    }
-    Ok(boxes)
-}
-
-/// [`parse_box_rows`] on a file.
-pub fn read_box_rows(path: &Path) -> Result<Vec<[f64; 4]>> {
-    parse_box_rows(&read_text(path)?, path)
-}
-
 /// Reads a per-frame box file of a training dataset. Rows that do not parse, and rows with NaN or non-positive
 /// sizes, become invisible frames, counted as skips (except `0,0,0,0`-style absent markers); trailing empty lines are ignored. `None` marks a row left out.
-pub(crate) fn read_box_file(path: &Path, report: &mut LoadReport) -> Result<Vec<Option<[f64; 4]>>> {
+pub(crate) fn read_box_file(path: &Path, report: &mut LoadReport) -> Result<Vec<Option<BoxXywh>>> {
     let text = read_text(path)?;
     let mut lines: Vec<&str> = text.lines().collect();
     while lines.last().is_some_and(|l| l.trim().is_empty()) {
@@ -351,11 +298,11 @@ pub(crate) fn read_box_file(path: &Path, report: &mut LoadReport) -> Result<Vec<
     let mut out = Vec::with_capacity(lines.len());
     for (i, line) in lines.iter().enumerate() {
         match parse_box(line) {
-            Ok(b) if box_is_valid(&b) => out.push(Some(b)),
+            Ok(b) if bbox::is_valid(&b) => out.push(Some(b)),
             Ok(b) => {
                 // A 0×0 box is how these formats mark an absent target; anything else invalid (NaN, negative) is
                 // a damaged row.
-                let absent_marker = b.iter().all(|v| v.is_finite()) && b[2] == 0.0 && b[3] == 0.0;
+                let absent_marker = bbox::is_finite(&b) && b[2] == 0.0 && b[3] == 0.0;
                 if !absent_marker {
                     report.skip("NaN or negative box", || {
                         format!("{}:{}: {b:?}", path.display(), i + 1)
@@ -429,7 +376,7 @@ pub(crate) fn sub_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
 pub(crate) fn video_sequence(
     name: String,
     frames: Frames,
-    boxes: Vec<Option<[f64; 4]>>,
+    boxes: Vec<Option<BoxXywh>>,
     dataset_visible: impl Fn(usize) -> bool,
     report: &mut LoadReport,
 ) -> Result<Sequence> {
@@ -491,7 +438,7 @@ pub(crate) fn collect_sequences(
 }
 
 /// One single-image sequence per box (image datasets).
-pub(crate) fn image_sample(name: String, image: Arc<PathBuf>, bbox: [f64; 4]) -> Sequence {
+pub(crate) fn image_sample(name: String, image: Arc<PathBuf>, bbox: BoxXywh) -> Sequence {
     Sequence {
         name,
         frames: Frames::Single(image),
@@ -503,15 +450,6 @@ pub(crate) fn image_sample(name: String, image: Arc<PathBuf>, bbox: [f64; 4]) ->
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn parse_box_accepts_separators_and_rejects_garbage() {
-        assert_eq!(parse_box("1,2,3,4").unwrap(), [1.0, 2.0, 3.0, 4.0]);
-        assert_eq!(parse_box("1\t2 3  4.5").unwrap(), [1.0, 2.0, 3.0, 4.5]);
-        assert!(parse_box("1,2,3").is_err());
-        assert!(parse_box("1,2,x,4").is_err());
-        assert!(parse_box("NaN,NaN,NaN,NaN").unwrap()[0].is_nan());
-    }
 
     #[test]
     fn numbered_frame_names() {

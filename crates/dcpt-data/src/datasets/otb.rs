@@ -54,7 +54,7 @@ fn load_sequence(bench: &Benchmark, seq: &SequenceInfo) -> Result<(Sequence, Loa
     if let Some(note) = note {
         report.skip("frames beyond the annotation", || note);
     }
-    let visible = boxes.iter().map(super::box_is_valid).collect();
+    let visible = boxes.iter().map(crate::bbox::is_valid).collect();
     let seq = Sequence {
         name: seq.name.clone(),
         frames: Frames::Listed(frames),

@@ -1,0 +1,74 @@
+//! Per-frame box files, the text form of annotations and tracker results: one `x,y,w,h` row per frame, fields
+//! split on commas, semicolons, tabs or spaces. Both the benchmark reader and the training loaders parse rows here,
+//! so a file reads the same everywhere.
+
+use std::path::Path;
+
+use crate::bbox::BoxXywh;
+use crate::error::{DataError, Result};
+
+/// The whole of a text file, the error naming it.
+pub(crate) fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Splits one annotation row on commas, semicolons, tabs or spaces (any mix).
+pub(crate) fn fields(line: &str) -> impl Iterator<Item = &str> {
+    line.split(|c: char| c == ',' || c == ';' || c.is_whitespace())
+        .filter(|s| !s.is_empty())
+}
+
+/// One `x,y,w,h` row (the one box parser of the workspace: annotations and tracker results); `nan` reads as NaN.
+/// `Err` carries what is wrong with it.
+pub fn parse_box(line: &str) -> std::result::Result<BoxXywh, String> {
+    let vals: Vec<&str> = fields(line).collect();
+    if vals.len() != 4 {
+        return Err(format!(
+            "expected 4 numbers x,y,w,h, found {:?}",
+            line.trim()
+        ));
+    }
+    let mut b = [0.0; 4];
+    for (k, v) in vals.iter().enumerate() {
+        b[k] = v
+            .parse::<f64>()
+            .map_err(|_| format!("{v:?} is not a number in {:?}", line.trim()))?;
+    }
+    Ok(b)
+}
+
+/// Parses a whole box file strictly: every non-blank line must be a row (error with file and line otherwise);
+/// NaN rows are kept as NaN. An empty file is an error. `path` only names the file in errors.
+pub fn parse_box_rows(text: &str, path: &Path) -> Result<Vec<BoxXywh>> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut boxes = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        boxes.push(parse_box(line).map_err(|m| DataError::parse(path, i + 1, m))?);
+    }
+    if boxes.is_empty() {
+        return Err(DataError::format(path, "no boxes in file (empty)"));
+    }
+    Ok(boxes)
+}
+
+/// [`parse_box_rows`] on a file.
+pub fn read_box_rows(path: &Path) -> Result<Vec<BoxXywh>> {
+    parse_box_rows(&read_text(path)?, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_box_accepts_separators_and_rejects_garbage() {
+        assert_eq!(parse_box("1,2,3,4").unwrap(), [1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(parse_box("1\t2 3  4.5").unwrap(), [1.0, 2.0, 3.0, 4.5]);
+        assert!(parse_box("1,2,3").is_err());
+        assert!(parse_box("1,2,x,4").is_err());
+        assert!(parse_box("NaN,NaN,NaN,NaN").unwrap()[0].is_nan());
+    }
+}
