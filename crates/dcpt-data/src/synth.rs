@@ -651,7 +651,11 @@ fn write_lasot(cfg: &SynthConfig) -> Result<SynthSummary> {
                     ));
                 }
                 occ.push(if hidden { "1" } else { "0" });
-                oov.push(if b[2] <= 0.0 || b[3] <= 0.0 { "1" } else { "0" });
+                oov.push(if crate::bbox::has_positive_size(&b) {
+                    "0"
+                } else {
+                    "1"
+                });
             }
             write_file(&dir.join("groundtruth.txt"), gt.as_bytes())?;
             write_file(&dir.join("full_occlusion.txt"), occ.join(",").as_bytes())?;
@@ -721,7 +725,7 @@ fn write_bdd(cfg: &SynthConfig) -> Result<SynthSummary> {
                 let mut labels = Vec::new();
                 let mut id = 0;
                 let mut push_box = |b: &[f64; 4], category: &str| {
-                    if b[2] > 0.0 && b[3] > 0.0 {
+                    if crate::bbox::has_positive_size(b) {
                         labels.push(serde_json::json!({
                             "id": id, "category": category,
                             "attributes": {"occluded": false, "truncated": false},
