@@ -95,7 +95,7 @@ impl<W: Write + Seek> Mp4Writer<W> {
         (self.width, self.height)
     }
 
-    /// Encode one frame; it must have the size given to [`Mp4Writer::create`].
+    /// Encode one frame; it must have the size given to [`Mp4Writer::new`].
     pub fn write_frame(&mut self, img: &RgbImage) -> Result<()> {
         let (iw, ih) = img.dimensions();
         if iw & !1 != self.width || ih & !1 != self.height {
