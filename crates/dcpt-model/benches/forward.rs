@@ -165,9 +165,9 @@ fn training_model(
             (k.clone(), t)
         })
         .collect();
-    Dcpt::with_kernels(
+    Dcpt::for_training(
         m,
-        kernels,
+        ModelOptions::fp32(kernels),
         VarBuilder::from_tensors(tensors, DType::F32, device),
     )
     .expect("model")
@@ -204,7 +204,9 @@ fn main() {
     };
     let build = |options| {
         let vb = VarBuilder::from_tensors(inference_tensors(&varmap), DType::F32, &device);
-        Dcpt::with_options(m, options, vb).expect("model")
+        Dcpt::with_options(m, options, vb)
+            .and_then(|model| model.freeze())
+            .expect("model")
     };
     let model = build(options);
     let template =
@@ -456,6 +458,7 @@ fn breakdown(
             w(&format!("{key}.bias")),
             options,
         )
+        .and_then(|lin| lin.freeze())
         .unwrap();
         let x = Tensor::randn(0f32, 1.0, (1, rows, inp), device).unwrap();
         let t = time(1, runs, || {
@@ -474,6 +477,7 @@ fn breakdown(
             options,
             vb.pp("backbone.prompt_blocks.0"),
         )
+        .and_then(|dcp| dcp.freeze())
         .unwrap();
         // On tokens, as the backbone runs it.
         let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
@@ -494,6 +498,7 @@ fn breakdown(
         options,
         vb.pp("box_head"),
     )
+    .and_then(|head| head.freeze())
     .unwrap();
     // On tokens, as the model runs it.
     let tokens = Tensor::randn(0f32, 1.0, (1, s * s, d), device).unwrap();
@@ -502,6 +507,7 @@ fn breakdown(
     });
     line("corner head", t, Some(2.0 * cost.head as f64 / 1e9));
     let pe = dcpt_model::vit::PatchEmbed::with_options(m, options, vb.pp("backbone.patch_embed"))
+        .and_then(|pe| pe.freeze(options.precision))
         .unwrap();
     let img = Tensor::randn(0f32, 1.0, (1, 3, m.search_size, m.search_size), device).unwrap();
     let t = time(1, runs, || {

@@ -9,7 +9,7 @@ use crate::gates::{PromptFeatureGate, PromptGate};
 use crate::ops::LayerNorm;
 use crate::vit::{Block, DropPathScales, PatchEmbed, LAYER_NORM_EPS};
 use dcpt_kernels::ops as fused;
-use dcpt_kernels::{Kernels, ModelOptions};
+use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 /// The per-layer prompt machinery: DCP blocks, their input norms and the two kinds of gates.
 #[derive(Debug, Clone)]
@@ -49,6 +49,19 @@ impl Prompter {
             feature_gates,
             switches: cfg.prompt,
             kernels,
+        })
+    }
+
+    /// The DCP blocks and the prompt norms frozen ([`DcpBlock::freeze`], [`LayerNorm::freeze`]).
+    pub fn freeze(&self) -> Result<Self> {
+        Ok(Self {
+            blocks: self
+                .blocks
+                .iter()
+                .map(DcpBlock::freeze)
+                .collect::<Result<_>>()?,
+            norms: self.norms.iter().map(LayerNorm::freeze).collect(),
+            ..self.clone()
         })
     }
 
@@ -109,20 +122,9 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// The backbone; `options.precision` applies to the patch embedding, the ViT blocks and the DCP blocks
-    /// (the prompt norms and gates run in f32).
+    /// The plain backbone; `options.precision` applies to the patch embedding, the ViT blocks and the DCP
+    /// blocks (the prompt norms and gates run in f32). [`Self::freeze`] makes its inference form.
     pub fn new(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
-        Self::with_patch_options(cfg, options, options, vb)
-    }
-
-    /// [`Backbone::new`] with the patch embedding on `patch_options` (training keeps it in f32, see
-    /// [`crate::Dcpt::for_training`]).
-    pub fn with_patch_options(
-        cfg: &ModelConfig,
-        options: ModelOptions,
-        patch_options: ModelOptions,
-        vb: VarBuilder,
-    ) -> Result<Self> {
         let kernels = options.kernels;
         let d = cfg.embed_dim;
         let pos_init = candle_nn::Init::Randn {
@@ -145,7 +147,7 @@ impl Backbone {
             None
         };
         Ok(Self {
-            patch_embed: PatchEmbed::with_options(cfg, patch_options, vb.pp("patch_embed"))?,
+            patch_embed: PatchEmbed::with_options(cfg, options, vb.pp("patch_embed"))?,
             pos_embed_z: vb.get_with_hints(
                 (1, cfg.template_tokens(), d),
                 "pos_embed_z",
@@ -158,6 +160,22 @@ impl Backbone {
             norm: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm"))?,
             prompter,
             template_tokens: cfg.template_tokens(),
+        })
+    }
+
+    /// Every layer frozen ([`crate::Dcpt::freeze`]), the patch embedding in `patch_precision` (training
+    /// keeps it in f32, see [`crate::Dcpt::for_training`]).
+    pub fn freeze(&self, patch_precision: Precision) -> Result<Self> {
+        Ok(Self {
+            patch_embed: self.patch_embed.freeze(patch_precision)?,
+            blocks: self
+                .blocks
+                .iter()
+                .map(Block::freeze)
+                .collect::<Result<_>>()?,
+            norm: self.norm.freeze(),
+            prompter: self.prompter.as_ref().map(Prompter::freeze).transpose()?,
+            ..self.clone()
         })
     }
 

@@ -280,7 +280,8 @@ pub fn load_model_with_kernels(
     load_model_with_options(cfg, path, device, ModelOptions::fp32(kernels))
 }
 
-/// [`load_model`] on the given kernels and precision.
+/// [`load_model`] on the given kernels and precision: the network built from the checkpoint, then frozen
+/// ([`Dcpt::freeze`]).
 pub fn load_model_with_options(
     cfg: &ModelConfig,
     path: &Path,
@@ -288,11 +289,12 @@ pub fn load_model_with_options(
     options: ModelOptions,
 ) -> Result<Dcpt> {
     let tensors = read_checked(cfg, path, MissingKeys::Error, device)?;
-    Ok(Dcpt::with_options(
+    let model = Dcpt::with_options(
         cfg,
         options,
         VarBuilder::from_tensors(tensors, DType::F32, device),
-    )?)
+    )?;
+    Ok(model.freeze()?)
 }
 
 /// [`load_model`] as `compute` says: on its device, kernels and precision.
@@ -357,9 +359,8 @@ pub fn fresh_varmap_model_seeded(
     Ok((varmap, model))
 }
 
-/// A freshly initialised model on plain tensors (no `Var`s), as inference sees a loaded checkpoint: for timing
-/// and memory measurements without weights. Plain weights are what the fused linear layers keep a transposed
-/// copy of, so this is the inference model's speed and memory.
+/// A freshly initialised model on plain tensors (no `Var`s), frozen ([`Dcpt::freeze`]) as a loaded checkpoint
+/// is: for timing and memory measurements without weights, at the inference model's speed and memory.
 pub fn fresh_inference_model(
     cfg: &ModelConfig,
     device: &Device,
@@ -374,11 +375,12 @@ pub fn fresh_inference_model(
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    Ok(Dcpt::with_options(
+    let model = Dcpt::with_options(
         cfg,
         options,
         VarBuilder::from_tensors(tensors, DType::F32, device),
-    )?)
+    )?;
+    Ok(model.freeze()?)
 }
 
 /// Overwrites the variables of `varmap` with the checkpoint's values (in place, so a model built on the

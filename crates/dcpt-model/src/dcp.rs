@@ -3,10 +3,9 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::frozen::{DcpForm, PackedClue, PackedConvBlock, PackedDcp};
 use crate::ops::{sigmoid, Conv2d};
-use dcpt_kernels::cpu::nhwc::{self, Map};
 use dcpt_kernels::ops as fused;
-use dcpt_kernels::ops::Activation;
 use dcpt_kernels::Backend;
 use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
@@ -185,8 +184,9 @@ pub struct DcpBlock {
     beta: ConvBlock,
     emphasise_residual: DarknessClue,
     conv4: Conv2d,
-    /// The bf16 inference path: frozen weights packed once (see [`PackedDcp`]).
-    packed: Option<std::sync::Arc<PackedDcp>>,
+    options: ModelOptions,
+    /// The per-layer ops, or, frozen in bf16 ([`Self::freeze`]), the whole block position-major.
+    form: DcpForm,
 }
 
 impl DcpBlock {
@@ -200,8 +200,7 @@ impl DcpBlock {
         Self::with_options(embed_dim, channels, ModelOptions::fp32(kernels), vb)
     }
 
-    /// In bf16 on the fused kernels, a block whose parameters are all frozen also packs them for
-    /// [`PackedDcp`]; any other block runs the per-layer ops.
+    /// The plain block on `options.kernels`, running its per-layer ops; [`Self::freeze`] packs it.
     pub fn with_options(
         embed_dim: usize,
         channels: usize,
@@ -212,7 +211,7 @@ impl DcpBlock {
         let clue =
             |direction, name: &str| DarknessClue::new(channels, direction, kernels, vb.pp(name));
         let local = |name: &str| ConvBlock::new(channels, channels, 1, kernels, vb.pp(name));
-        let mut block = Self {
+        Ok(Self {
             conv0: Conv2d::new(embed_dim, channels, 1, (1, 0), kernels, vb.pp("conv0"))?,
             fusion: Fusion::new(channels, kernels, vb.pp("fusion"))?,
             emphasise_in: clue(ClueDirection::Emphasise, "conv1_1")?,
@@ -221,12 +220,27 @@ impl DcpBlock {
             beta: local("local_weight2_1")?,
             emphasise_residual: clue(ClueDirection::Emphasise, "conv3")?,
             conv4: Conv2d::new(channels, embed_dim, 1, (1, 0), kernels, vb.pp("conv4"))?,
-            packed: None,
+            options,
+            form: DcpForm::Layers,
+        })
+    }
+
+    /// The block frozen: in bf16 on the fused kernels, a block whose parameters are all frozen packs them
+    /// once and runs position-major ([`PackedDcp`]); any other block keeps its per-layer ops.
+    pub fn freeze(&self) -> Result<Self> {
+        let options = self.options;
+        let form = if options.kernels == Kernels::Fused
+            && options.precision == Precision::Bf16
+            && !self.trainable()
+        {
+            DcpForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
+        } else {
+            self.form.clone()
         };
-        if kernels == Kernels::Fused && options.precision == Precision::Bf16 && !block.trainable() {
-            block.packed = Some(std::sync::Arc::new(block.pack(options.backend())?));
-        }
-        Ok(block)
+        Ok(Self {
+            form,
+            ..self.clone()
+        })
     }
 
     fn trainable(&self) -> bool {
@@ -280,184 +294,20 @@ impl DcpBlock {
     /// `f2t(DCP(t2f(tokens)))` for (B, s·s, D) tokens; on the inference path the two layout changes are
     /// folded into the first and last (1×1) convolutions.
     pub fn forward_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
-        // One visible branch: the packed position-major path where nothing needs a gradient, the per-layer
-        // ops (the reference) otherwise.
-        if let Some(packed) = &self.packed {
-            if !tokens.track_op() {
-                return packed.forward_tokens(tokens);
+        // One branch: the frozen position-major form where nothing needs a gradient, the per-layer ops (the
+        // reference) otherwise.
+        match &self.form {
+            DcpForm::PositionMajor(packed) if !tokens.track_op() => packed.forward_tokens(tokens),
+            _ => {
+                let ys = self.core(&self.conv0.forward_from_tokens(tokens)?)?;
+                self.conv4.forward_to_tokens(&ys)
             }
         }
-        let ys = self.core(&self.conv0.forward_from_tokens(tokens)?)?;
-        self.conv4.forward_to_tokens(&ys)
     }
 }
 
 impl Module for DcpBlock {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.conv4.forward(&self.core(&self.conv0.forward(xs)?)?)
-    }
-}
-
-/// A ConvBlock packed for position-major maps.
-struct PackedConvBlock {
-    conv: nhwc::Conv,
-    slope: f32,
-}
-
-impl PackedConvBlock {
-    fn forward(&self, x: Map) -> Result<Vec<f32>> {
-        let (oh, ow) = self.conv.out_size(x.h, x.w);
-        let mut out = vec![0f32; x.batch * oh * ow * self.conv.out_channels()];
-        self.conv
-            .forward(x, &mut out, Activation::PRelu(self.slope))
-            .map_err(candle_core::Error::wrap)?;
-        Ok(out)
-    }
-}
-
-struct PackedClue {
-    encoder: PackedConvBlock,
-    offset: PackedConvBlock,
-    decoder: PackedConvBlock,
-    direction: ClueDirection,
-}
-
-impl PackedClue {
-    fn forward(&self, x: Map) -> Result<Vec<f32>> {
-        let dims = (x.batch, x.h, x.w);
-        let mut code = self.encoder.forward(x)?;
-        let half = self.encoder.conv.out_channels();
-        let offset = self.offset.forward(map(&code, dims, half))?;
-        match self.direction {
-            ClueDirection::Emphasise => code.iter_mut().zip(&offset).for_each(|(c, o)| *c += o),
-            ClueDirection::Undermine => code.iter_mut().zip(&offset).for_each(|(c, o)| *c -= o),
-        }
-        self.decoder.forward(map(&code, dims, half))
-    }
-}
-
-fn map(data: &[f32], (b, h, w): (usize, usize, usize), c: usize) -> Map<'_> {
-    Map::new(data, (b, h, w, c))
-}
-
-/// A whole DCP block for inference on tokens (B, s·s, D), which are already a position-major map: every
-/// convolution an im2row GEMM on the AMX tiles (bf16 inputs, f32 accumulation) with weights packed once, the
-/// squeeze-excitation, PReLUs and adds in f32 on the (s·s × c) maps between them. Computes what
-/// [`DcpBlock::forward_tokens`] computes through candle ops, without the NCHW im2col copies, the per-op
-/// tensors and thread wake-ups that made the 64-channel block overhead-bound; independent branches run side
-/// by side on the two halves of the pool.
-pub struct PackedDcp {
-    embed_dim: usize,
-    channels: usize,
-    reduced: usize,
-    conv0: nhwc::Conv,
-    squeeze: Vec<f32>,
-    excite: Vec<f32>,
-    fusion_out: PackedConvBlock,
-    emphasise_in: PackedClue,
-    undermine: PackedClue,
-    alpha: PackedConvBlock,
-    beta: PackedConvBlock,
-    emphasise_residual: PackedClue,
-    conv4: nhwc::Conv,
-}
-
-impl PackedDcp {
-    /// `f2t(DCP(t2f(tokens)))` for (B, s·s, D) tokens.
-    pub fn forward_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = tokens.dims3()?;
-        let s = (l as f64).sqrt().round() as usize;
-        if s * s != l || d != self.embed_dim {
-            candle_core::bail!(
-                "dcp: expected (B, s·s, {}) tokens, got {:?}",
-                self.embed_dim,
-                tokens.dims()
-            )
-        }
-        let out = fused::with(tokens, |x| self.forward(x, (b, s, s)))??;
-        Tensor::from_vec(out, (b, l, d), tokens.device())
-    }
-
-    fn forward(&self, tokens: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
-        let (b, h, w) = dims;
-        let c = self.channels;
-        let wrap = candle_core::Error::wrap;
-        let mut x = vec![0f32; b * h * w * c];
-        self.conv0
-            .forward(
-                Map::new(tokens, (b, h, w, self.embed_dim)),
-                &mut x,
-                Activation::None,
-            )
-            .map_err(wrap)?;
-        self.excite_channels(&mut x, h * w);
-        let xs = self.fusion_out.forward(map(&x, dims, c))?;
-        let xs = map(&xs, dims, c);
-        let (emphasised, alpha) =
-            rayon::join(|| self.emphasise_in.forward(xs), || self.alpha.forward(xs));
-        let (emphasised, mut residual) = (emphasised?, alpha?);
-        let e = map(&emphasised, dims, c);
-        let (undermined, out) = rayon::join(|| self.undermine.forward(e), || self.beta.forward(e));
-        residual
-            .iter_mut()
-            .zip(&undermined?)
-            .for_each(|(r, u)| *r -= u);
-        let clue = self.emphasise_residual.forward(map(&residual, dims, c))?;
-        let mut out = out?;
-        out.iter_mut().zip(&clue).for_each(|(o, v)| *o += v);
-        let mut tokens = vec![0f32; b * h * w * self.embed_dim];
-        self.conv4
-            .forward(map(&out, dims, c), &mut tokens, Activation::None)
-            .map_err(wrap)?;
-        Ok(tokens)
-    }
-
-    /// The squeeze-excitation of [`Fusion`] in place on each image's `positions` × c map:
-    /// `x ← x·σ(E·relu(S·mean(x))) + x`.
-    fn excite_channels(&self, x: &mut [f32], positions: usize) {
-        let (c, r) = (self.channels, self.reduced);
-        for image in x.chunks_exact_mut(positions * c) {
-            let mut pooled = vec![0f32; c];
-            for row in image.chunks_exact(c) {
-                pooled.iter_mut().zip(row).for_each(|(p, v)| *p += v);
-            }
-            pooled.iter_mut().for_each(|p| *p /= positions as f32);
-            let hidden: Vec<f32> = self
-                .squeeze
-                .chunks_exact(c)
-                .map(|w| {
-                    w.iter()
-                        .zip(&pooled)
-                        .map(|(a, b)| a * b)
-                        .sum::<f32>()
-                        .max(0.0)
-                })
-                .collect();
-            let weights: Vec<f32> = self
-                .excite
-                .chunks_exact(r)
-                .map(|w| {
-                    let z: f32 = w.iter().zip(&hidden).map(|(a, b)| a * b).sum();
-                    fused::sigmoid(z)
-                })
-                .collect();
-            for row in image.chunks_exact_mut(c) {
-                row.iter_mut()
-                    .zip(&weights)
-                    .for_each(|(v, k)| *v = *v * k + *v);
-            }
-        }
-    }
-}
-
-impl std::fmt::Debug for PackedDcp {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "PackedDcp({}, {} → {} channels)",
-            self.conv0.backend().name(),
-            self.embed_dim,
-            self.channels
-        )
     }
 }

@@ -3,9 +3,9 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::frozen::{HeadForm, PackedHead, PackedTower};
 use crate::ops::Conv2d;
-use dcpt_kernels::cpu::nhwc::{self, Map};
-use dcpt_kernels::ops::Activation;
+use dcpt_kernels::cpu::nhwc;
 use dcpt_kernels::ops::{self as fused, BatchNormInput, ChannelStats};
 use dcpt_kernels::Backend;
 use dcpt_kernels::{Kernels, ModelOptions, Precision};
@@ -273,9 +273,10 @@ pub struct CornerHead {
     coord_x: Tensor,
     coord_y: Tensor,
     image_size: f64,
-    kernels: Kernels,
-    /// The bf16 inference path: frozen weights with their BatchNorms folded in, packed once.
-    packed: Option<std::sync::Arc<PackedHead>>,
+    options: ModelOptions,
+    /// In [`BatchNormMode::Eval`]: the per-layer ops, or, frozen in bf16 ([`Self::freeze`]), both towers
+    /// position-major with the BatchNorms folded in.
+    form: HeadForm,
 }
 
 impl CornerHead {
@@ -292,8 +293,7 @@ impl CornerHead {
         Self::with_options(embed_dim, channels, grid, image_size, options, vb)
     }
 
-    /// In bf16 on the fused kernels, a head whose parameters are all frozen also packs them for
-    /// [`PackedHead`] (used in [`BatchNormMode::Eval`]); any other head runs the per-layer ops.
+    /// The plain head on `options.kernels`, running its per-layer ops; [`Self::freeze`] packs it.
     pub fn with_options(
         embed_dim: usize,
         channels: usize,
@@ -310,19 +310,34 @@ impl CornerHead {
         let ys: Vec<f32> = (0..grid * grid)
             .map(|k| (k / grid) as f32 * stride)
             .collect();
-        let mut head = Self {
+        Ok(Self {
             top_left: CornerTower::new(embed_dim, channels, "tl", kernels, vb.clone())?,
             bottom_right: CornerTower::new(embed_dim, channels, "br", kernels, vb.clone())?,
             coord_x: Tensor::from_vec(xs, grid * grid, vb.device())?,
             coord_y: Tensor::from_vec(ys, grid * grid, vb.device())?,
             image_size: image_size as f64,
-            kernels,
-            packed: None,
+            options,
+            form: HeadForm::Layers,
+        })
+    }
+
+    /// The head frozen: in bf16 on the fused kernels, a head whose parameters are all frozen folds its
+    /// BatchNorms (running statistics) in and packs once, for [`BatchNormMode::Eval`] ([`PackedHead`]); any
+    /// other head keeps its per-layer ops.
+    pub fn freeze(&self) -> Result<Self> {
+        let options = self.options;
+        let form = if options.kernels == Kernels::Fused
+            && options.precision == Precision::Bf16
+            && !self.trainable()
+        {
+            HeadForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
+        } else {
+            self.form.clone()
         };
-        if kernels == Kernels::Fused && options.precision == Precision::Bf16 && !head.trainable() {
-            head.packed = Some(std::sync::Arc::new(head.pack(options.backend())?));
-        }
-        Ok(head)
+        Ok(Self {
+            form,
+            ..self.clone()
+        })
     }
 
     fn trainable(&self) -> bool {
@@ -382,13 +397,15 @@ impl CornerHead {
     /// [`Self::forward`] on the search tokens (B, s·s, D): the packed position-major path where it applies
     /// (bf16, running statistics, nothing needs a gradient), the per-layer ops on `t2f(tokens)` otherwise.
     pub fn forward_tokens(&self, tokens: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
-        if let Some(packed) = &self.packed {
-            if mode == BatchNormMode::Eval && !tokens.track_op() {
+        match &self.form {
+            HeadForm::PositionMajor(packed)
+                if mode == BatchNormMode::Eval && !tokens.track_op() =>
+            {
                 let (tl, br) = packed.score_maps(tokens)?;
-                return self.predict(tl, br, Vec::new());
+                self.predict(tl, br, Vec::new())
             }
+            _ => self.forward(&fused::tokens_to_map(tokens)?.contiguous()?, mode),
         }
-        self.forward(&fused::tokens_to_map(tokens)?.contiguous()?, mode)
     }
 
     fn soft_argmax(&self, scores: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -403,7 +420,7 @@ impl CornerHead {
     pub fn forward(&self, search_map: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
         let mut running_stats = Vec::new();
         let (score_map_tl, score_map_br) =
-            if mode == BatchNormMode::Eval && self.kernels == Kernels::Fused {
+            if mode == BatchNormMode::Eval && self.options.kernels == Kernels::Fused {
                 // Inference: the two towers are independent; running them side by side keeps both cores busy
                 // through their small late layers, which one thread computes faster than two share.
                 let (tl, br) = rayon::join(
@@ -439,104 +456,6 @@ impl CornerHead {
             corners,
             running_stats,
         })
-    }
-}
-
-struct PackedTower {
-    /// conv2..conv4 with their BatchNorms folded in.
-    layers: Vec<nhwc::Conv>,
-    /// The 1×1 score layer's weights (one output): a dot product per position, in f32.
-    score: Vec<f32>,
-    score_bias: f32,
-}
-
-impl PackedTower {
-    /// The (B·h·w) scores and their (h, w), from this tower's half of the shared first layer's output.
-    fn forward(&self, first: Map) -> Result<(Vec<f32>, (usize, usize))> {
-        let b = first.batch;
-        // The previous layer's output (positions × channels) and its (h, w, c).
-        let mut current: Option<(Vec<f32>, (usize, usize, usize))> = None;
-        for layer in &self.layers {
-            let x = match &current {
-                Some((v, (h, w, c))) => Map::new(v, (b, *h, *w, *c)),
-                None => first,
-            };
-            let (oh, ow) = layer.out_size(x.h, x.w);
-            let mut out = vec![0f32; b * oh * ow * layer.out_channels()];
-            layer
-                .forward(x, &mut out, Activation::Relu)
-                .map_err(candle_core::Error::wrap)?;
-            current = Some((out, (oh, ow, layer.out_channels())));
-        }
-        let x = match &current {
-            Some((v, (h, w, c))) => Map::new(v, (b, *h, *w, *c)),
-            None => first,
-        };
-        if x.c != self.score.len() {
-            candle_core::bail!(
-                "corner head: score layer of {} inputs on {} channels",
-                self.score.len(),
-                x.c
-            )
-        }
-        let scores = (0..x.positions())
-            .map(|p| {
-                let row = &x.data[p * x.ld..p * x.ld + x.c];
-                self.score_bias + row.iter().zip(&self.score).map(|(a, w)| a * w).sum::<f32>()
-            })
-            .collect();
-        Ok((scores, (x.h, x.w)))
-    }
-}
-
-/// The corner head for inference on the search tokens (B, s·s, D), which are already a position-major map:
-/// each conv + BatchNorm + ReLU an im2row GEMM on the AMX tiles (bf16 inputs, f32 accumulation) with the
-/// BatchNorm folded into weights and bias, the two towers' first layers one GEMM over patches gathered once,
-/// then the towers side by side. The same computation as the per-layer ops in [`BatchNormMode::Eval`],
-/// without the transposes and the NCHW im2col in f32.
-pub struct PackedHead {
-    embed_dim: usize,
-    /// Both towers' first layers: outputs 0..C top-left, C..2C bottom-right.
-    first: nhwc::Conv,
-    towers: [PackedTower; 2],
-}
-
-impl PackedHead {
-    /// The top-left and bottom-right score maps (B, 1, s, s) for (B, s·s, D) tokens.
-    pub fn score_maps(&self, tokens: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (b, l, d) = tokens.dims3()?;
-        let s = (l as f64).sqrt().round() as usize;
-        if s * s != l || d != self.embed_dim {
-            candle_core::bail!(
-                "corner head: expected (B, s·s, {}) tokens, got {:?}",
-                self.embed_dim,
-                tokens.dims()
-            )
-        }
-        let both = self.first.out_channels();
-        let (oh, ow) = self.first.out_size(s, s);
-        let mut first = vec![0f32; b * oh * ow * both];
-        fused::with(tokens, |x| {
-            self.first
-                .forward(Map::new(x, (b, s, s, d)), &mut first, Activation::Relu)
-        })?
-        .map_err(candle_core::Error::wrap)?;
-        let half = both / 2;
-        let tower = |t: usize| {
-            let x = Map::strided(&first[t * half..], (b, oh, ow, half), both);
-            self.towers[t].forward(x)
-        };
-        let (tl, br) = rayon::join(|| tower(0), || tower(1));
-        let map = |(v, (h, w)): (Vec<f32>, (usize, usize))| {
-            Tensor::from_vec(v, (b, 1, h, w), tokens.device())
-        };
-        Ok((map(tl?)?, map(br?)?))
-    }
-}
-
-impl std::fmt::Debug for PackedHead {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PackedHead({})", self.first.backend().name())
     }
 }
 

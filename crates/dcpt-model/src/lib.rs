@@ -8,8 +8,14 @@
 //! composed candle form. Which implementation runs is chosen once, by [`Compute::resolve`] (re-exported from
 //! `dcpt-kernels`, where it lives), and a model is built with it ([`load_model_on`]).
 //!
+//! Building makes the plain network; its inference form is one explicit step, [`Dcpt::freeze`]: the weights
+//! that track no gradient transposed (f32) or packed for the AMX tiles (bf16) once, and in bf16 the DCP blocks
+//! and the corner head packed position-major with the BatchNorms folded in ([`frozen`]). Loading a checkpoint
+//! ([`load_model_on`]) builds and freezes; [`Dcpt::for_training`] freezes the frozen part of a training model
+//! the same way.
+//!
 //! * [`model`]: [`Dcpt`], the whole network; [`backbone`], [`vit`], [`dcp`], [`gates`] and [`head`] its parts,
-//!   [`ops`] the shared layers (linear, LayerNorm, convolution).
+//!   [`ops`] the shared layers (linear, LayerNorm, convolution), [`frozen`] their frozen forms.
 //! * [`checkpoint`]: reading, checking and converting weights; [`tensors`] and [`params`] what the tensors are.
 //! * [`config`]: the TOML configuration.
 //!
@@ -41,6 +47,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dcp;
 pub mod error;
+pub mod frozen;
 pub mod gates;
 pub mod head;
 pub mod init;

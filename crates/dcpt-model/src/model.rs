@@ -54,32 +54,14 @@ impl Dcpt {
         Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
     }
 
-    /// The model on `options.kernels`, its matrix products (patch embedding, ViT blocks, DCP and head
-    /// convolutions) in `options.precision`.
+    /// The plain model on `options.kernels`, its matrix products (patch embedding, ViT blocks, DCP and head
+    /// convolutions) in `options.precision`: every layer as built from `vb`, nothing packed. For inference
+    /// follow it with [`Self::freeze`] (the checkpoint loaders do).
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
-        Self::build(cfg, options, options, vb)
-    }
-
-    /// The model for training on `options`: as [`Self::with_options`], but the patch embedding stays f32. In
-    /// the prompt stage it is frozen, so bf16 would run it (inference-style, packed once); but its output
-    /// feeds the layer-0 prompt block directly, and its rounding tripled the prompt gradients' error in the
-    /// one-step reference (8% → 25% relative), for about 1 ms of a 2 s step. The layers a gradient flows
-    /// through choose their training form themselves.
-    pub fn for_training(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
-        Self::build(cfg, options, ModelOptions::fp32(options.kernels), vb)
-    }
-
-    fn build(
-        cfg: &ModelConfig,
-        options: ModelOptions,
-        patch_options: ModelOptions,
-        vb: VarBuilder,
-    ) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
         options.check_device(vb.device())?;
-        let kernels = options.kernels;
         Ok(Self {
-            backbone: Backbone::with_patch_options(cfg, options, patch_options, vb.pp("backbone"))?,
+            backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
             box_head: CornerHead::with_options(
                 cfg.embed_dim,
                 cfg.head_channels,
@@ -89,8 +71,35 @@ impl Dcpt {
                 vb.pp("box_head"),
             )?,
             cfg: cfg.clone(),
-            kernels,
+            kernels: options.kernels,
             precision: options.precision,
+        })
+    }
+
+    /// The inference form of the network, made once from the trained one: every parameter that tracks no
+    /// gradient gets its frozen form for the kernels and precision the model was built with — on the fused
+    /// kernels a linear weight transposed once (f32) or packed once for the AMX tiles (bf16), the LayerNorms
+    /// offered to the ops that normalise their own input, and in bf16 the patch embedding packed and each
+    /// fully frozen DCP block and the corner head (BatchNorms folded in) packed position-major
+    /// ([`crate::frozen`]). Parameters that track a gradient keep their training form.
+    pub fn freeze(&self) -> Result<Self> {
+        self.freeze_with(self.precision)
+    }
+
+    /// The model for training on `options`: as [`Self::with_options`], then frozen ([`Self::freeze`]: the
+    /// parameters that train keep their training form, the frozen foundation of the prompt stage gets its
+    /// inference form), but the patch embedding stays f32. In the prompt stage it is frozen, so bf16 would
+    /// pack it; but its output feeds the layer-0 prompt block directly, and its rounding tripled the prompt
+    /// gradients' error in the one-step reference (8% → 25% relative), for about 1 ms of a 2 s step.
+    pub fn for_training(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, options, vb)?.freeze_with(Precision::Fp32)
+    }
+
+    fn freeze_with(&self, patch_precision: Precision) -> Result<Self> {
+        Ok(Self {
+            backbone: self.backbone.freeze(patch_precision)?,
+            box_head: self.box_head.freeze()?,
+            ..self.clone()
         })
     }
 

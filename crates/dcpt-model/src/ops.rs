@@ -8,24 +8,23 @@ use candle_nn::VarBuilder;
 use dcpt_kernels::cpu::nhwc;
 use dcpt_kernels::Backend;
 
-use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight, TokenSide};
-use dcpt_kernels::{Kernels, ModelOptions, Precision};
+use crate::frozen::LinearForm;
+use dcpt_kernels::ops::{self as fused, Activation, PackedWeight, TokenSide};
+use dcpt_kernels::{Kernels, ModelOptions};
 
 /// A linear layer, `weight` (out, in) and `bias` (out,).
 ///
-/// The fused path reads a weight that tracks no gradient (a checkpoint's tensor, a frozen parameter) from a
-/// transposed copy made when the layer is built: such a weight cannot change, and the GEMM reads wᵀ faster.
-/// A weight that tracks a gradient changes at every optimiser step, so it is read where it is. In bf16 such a
-/// frozen weight is instead converted and packed for the AMX tiles ([`PackedWeight`]), and a weight that
-/// trains is packed from its f32 master in every call ([`LinearWeight::Repacked`]: mixed-precision training).
+/// Built plain: the fused op reads the weight as stored in f32 and, in bf16, packs it from its f32 master in
+/// every call (mixed-precision training, [`LinearForm::Repacked`]). [`Self::freeze`] gives a layer whose
+/// weight and bias track no gradient (a checkpoint's tensors, a frozen parameter) its frozen form once: in
+/// f32 a transposed copy (such a weight cannot change, and the GEMM reads wᵀ faster), in bf16 the weight
+/// converted and packed for the AMX tiles ([`LinearForm::Packed`]).
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
-    weight_t: Option<Tensor>,
-    packed: Option<PackedWeight>,
-    kernels: Kernels,
-    precision: Precision,
+    form: LinearForm,
+    options: ModelOptions,
 }
 
 impl Linear {
@@ -35,27 +34,27 @@ impl Linear {
     }
 
     pub fn with_options(weight: Tensor, bias: Tensor, options: ModelOptions) -> Result<Self> {
-        let kernels = options.kernels;
-        let frozen = kernels == Kernels::Fused && !weight.track_op();
-        let packed = if frozen && options.precision == Precision::Bf16 {
-            Some(PackedWeight::new(options.backend(), &weight)?)
-        } else {
-            None
-        };
-        let weight_t = if frozen && packed.is_none() {
-            let (n, k) = weight.dims2()?;
-            let t = fused::with(&weight, |w| dcpt_kernels::cpu::transpose(w, n, k))?;
-            Some(Tensor::from_vec(t, (k, n), weight.device())?)
-        } else {
-            None
-        };
         Ok(Self {
             weight,
             bias,
-            weight_t,
-            packed,
-            kernels,
-            precision: options.precision,
+            form: LinearForm::built(options.precision),
+            options,
+        })
+    }
+
+    /// The layer in its frozen form where neither its weight nor its bias tracks a gradient (on the fused
+    /// kernels; the candle kernels read the weight as stored); unchanged otherwise.
+    pub fn freeze(&self) -> Result<Self> {
+        let frozen = self.options.kernels == Kernels::Fused
+            && !fused::gradient_flows(&[&self.weight, &self.bias]);
+        let form = if frozen {
+            LinearForm::frozen(&self.weight, self.options.precision)?
+        } else {
+            self.form.clone()
+        };
+        Ok(Self {
+            form,
+            ..self.clone()
         })
     }
 
@@ -67,25 +66,10 @@ impl Linear {
         &self.bias
     }
 
-    /// The weight packed for AMX (bf16, frozen), with the bias, where a packed op may use it: neither the
-    /// weight nor the bias tracks a gradient.
+    /// The weight packed for AMX (bf16, frozen), with the bias, where a packed op may use it: the layer was
+    /// frozen in bf16.
     pub fn packed(&self) -> Option<(&PackedWeight, &Tensor)> {
-        match (&self.packed, self.kernels, self.bias.track_op()) {
-            (Some(p), Kernels::Fused, false) => Some((p, &self.bias)),
-            _ => None,
-        }
-    }
-
-    fn fused_weight(&self) -> LinearWeight<'_> {
-        match (&self.packed, &self.weight_t) {
-            (Some(p), _) => LinearWeight::Packed(p),
-            (None, Some(t)) => LinearWeight::Transposed(t),
-            // A weight that trains, in bf16: packed from its f32 master in every call (mixed precision).
-            (None, None) if self.precision == Precision::Bf16 => {
-                LinearWeight::Repacked(&self.weight, self.precision.backend())
-            }
-            (None, None) => LinearWeight::Stored(&self.weight),
-        }
+        self.form.packed().map(|p| (p, &self.bias))
     }
 
     /// `x·wᵀ + b` over the last axis.
@@ -95,8 +79,8 @@ impl Linear {
 
     /// `act(x·wᵀ + b)`.
     pub fn forward_act(&self, xs: &Tensor, act: Activation) -> Result<Tensor> {
-        match self.kernels {
-            Kernels::Fused => fused::linear(xs, self.fused_weight(), &self.bias, act),
+        match self.options.kernels {
+            Kernels::Fused => fused::linear(xs, self.form.view(&self.weight), &self.bias, act),
             Kernels::Candle => {
                 dcpt_kernels::ops::linear_composed(xs, &self.weight, &self.bias, act)
             }
@@ -105,8 +89,10 @@ impl Linear {
 
     /// `residual + x·wᵀ + b`.
     pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        match self.kernels {
-            Kernels::Fused => fused::linear_residual(xs, self.fused_weight(), &self.bias, residual),
+        match self.options.kernels {
+            Kernels::Fused => {
+                fused::linear_residual(xs, self.form.view(&self.weight), &self.bias, residual)
+            }
             Kernels::Candle => residual + self.forward(xs)?,
         }
     }
@@ -140,6 +126,9 @@ pub struct LayerNorm {
     bias: Tensor,
     eps: f64,
     kernels: Kernels,
+    /// Set by [`Self::freeze`] on the fused kernels where neither weight nor bias tracks a gradient: the
+    /// packed ops that normalise their own input may then take the parameters.
+    frozen: bool,
 }
 
 impl LayerNorm {
@@ -151,14 +140,25 @@ impl LayerNorm {
             bias,
             eps,
             kernels,
+            frozen: false,
         })
     }
 
-    /// Weight, bias and eps for a fused op that normalises its own input: on the fused kernels, where no
-    /// gradient reaches them.
+    /// The layer frozen: on the fused kernels, where no gradient reaches its parameters, it offers them to
+    /// the fused ops that normalise their own input ([`Self::fused_parts`]).
+    pub fn freeze(&self) -> Self {
+        let frozen =
+            self.kernels == Kernels::Fused && !fused::gradient_flows(&[&self.weight, &self.bias]);
+        Self {
+            frozen,
+            ..self.clone()
+        }
+    }
+
+    /// Weight, bias and eps for a fused op that normalises its own input: after [`Self::freeze`], on the
+    /// fused kernels, where no gradient reaches them.
     pub fn fused_parts(&self) -> Option<fused::Norm<'_>> {
-        let frozen = !fused::gradient_flows(&[&self.weight, &self.bias]);
-        (self.kernels == Kernels::Fused && frozen).then_some((&self.weight, &self.bias, self.eps))
+        self.frozen.then_some((&self.weight, &self.bias, self.eps))
     }
 
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
@@ -323,5 +323,40 @@ pub fn to_f32(t: &Tensor) -> Result<Tensor> {
         Ok(t.clone())
     } else {
         t.to_dtype(DType::F32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn weights() -> (Tensor, Tensor) {
+        let w = Tensor::arange(0f32, 12.0, &Device::Cpu)
+            .and_then(|t| t.reshape((3, 4)))
+            .unwrap();
+        (w, Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap())
+    }
+
+    /// Building reads the weight as stored; the freeze step transposes a frozen f32 weight once and leaves a
+    /// weight that trains, and every weight on the candle kernels, as it is.
+    #[test]
+    fn freeze_gives_a_frozen_weight_its_form_once() {
+        let (w, b) = weights();
+        let built = Linear::new(w.clone(), b.clone(), Kernels::Fused).unwrap();
+        assert!(matches!(built.form, LinearForm::Stored));
+        let frozen = built.freeze().unwrap();
+        let LinearForm::Transposed(t) = &frozen.form else {
+            panic!("a frozen f32 weight was not transposed: {:?}", frozen.form)
+        };
+        assert_eq!(
+            t.to_vec2::<f32>().unwrap(),
+            w.t().unwrap().to_vec2::<f32>().unwrap()
+        );
+        let var = Var::from_tensor(&w).unwrap();
+        let trains = Linear::new(var.as_tensor().clone(), b.clone(), Kernels::Fused).unwrap();
+        assert!(matches!(trains.freeze().unwrap().form, LinearForm::Stored));
+        let candle = Linear::new(w, b, Kernels::Candle).unwrap();
+        assert!(matches!(candle.freeze().unwrap().form, LinearForm::Stored));
     }
 }

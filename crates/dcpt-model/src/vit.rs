@@ -4,8 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
+use crate::frozen::LinearForm;
 use crate::ops::{linear, LayerNorm, Linear};
-use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::ops::{self as fused, Activation, PackedWeight};
 use dcpt_kernels::{Kernels, ModelOptions, Precision};
 
 pub const LAYER_NORM_EPS: f64 = 1e-6;
@@ -22,8 +23,9 @@ pub struct PatchEmbed {
     bias: Tensor,
     patch: usize,
     kernels: Kernels,
-    /// In bf16, a frozen weight as (D, 3·p·p) packed once for the AMX tiles.
-    packed: Option<PackedWeight>,
+    /// How the fused op reads the weight as (D, 3·p·p): as stored, or, frozen in bf16, packed once for the
+    /// AMX tiles ([`Self::freeze`]).
+    form: LinearForm,
 }
 
 impl PatchEmbed {
@@ -32,8 +34,8 @@ impl PatchEmbed {
         Self::with_options(cfg, ModelOptions::fp32(kernels), vb)
     }
 
+    /// The plain layer on `options.kernels`; the precision matters only to [`Self::freeze`].
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
-        let kernels = options.kernels;
         let (p, d) = (cfg.patch_size, cfg.embed_dim);
         let bound = 1.0 / ((3 * p * p) as f64).sqrt();
         let init = candle_nn::Init::Uniform {
@@ -41,24 +43,34 @@ impl PatchEmbed {
             up: bound,
         };
         let vb = vb.pp("proj");
-        let weight = vb.get_with_hints((d, 3, p, p), "weight", init)?;
-        let packed = if kernels == Kernels::Fused
-            && options.precision == Precision::Bf16
-            && !weight.track_op()
-        {
-            Some(PackedWeight::new(
-                options.backend(),
-                &weight.reshape((d, 3 * p * p))?,
-            )?)
-        } else {
-            None
-        };
         Ok(Self {
-            weight,
+            weight: vb.get_with_hints((d, 3, p, p), "weight", init)?,
             bias: vb.get_with_hints(d, "bias", init)?,
             patch: p,
-            kernels,
-            packed,
+            kernels: options.kernels,
+            form: LinearForm::Stored,
+        })
+    }
+
+    /// The layer frozen for `precision`: in bf16 on the fused kernels, a weight that tracks no gradient
+    /// packed once for the AMX tiles; otherwise unchanged (the f32 patch embedding reads its weight as
+    /// stored, frozen or not).
+    pub fn freeze(&self, precision: Precision) -> Result<Self> {
+        let form = if self.kernels == Kernels::Fused
+            && precision == Precision::Bf16
+            && !self.weight.track_op()
+        {
+            let (d, c, p, q) = self.weight.dims4()?;
+            LinearForm::Packed(PackedWeight::new(
+                precision.backend(),
+                &self.weight.reshape((d, c * p * q))?,
+            )?)
+        } else {
+            self.form.clone()
+        };
+        Ok(Self {
+            form,
+            ..self.clone()
         })
     }
 
@@ -75,19 +87,12 @@ impl PatchEmbed {
             .contiguous()?
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
-        // bf16: the packed weight (`fused::linear` falls back to its f32 copy where a gradient flows).
-        if let (Kernels::Fused, Some(packed)) = (self.kernels, &self.packed) {
-            return fused::linear(
-                &patches,
-                LinearWeight::Packed(packed),
-                &self.bias,
-                Activation::None,
-            );
-        }
         match self.kernels {
+            // bf16 frozen: the packed weight (`fused::linear` falls back to its f32 copy where a gradient
+            // flows).
             Kernels::Fused => fused::linear(
                 &patches,
-                LinearWeight::Stored(&weight),
+                self.form.view(&weight),
                 &self.bias,
                 Activation::None,
             ),
@@ -150,6 +155,15 @@ impl Attention {
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.proj.forward(&self.heads(xs)?)
     }
+
+    /// Both projections frozen ([`Linear::freeze`]).
+    pub fn freeze(&self) -> Result<Self> {
+        Ok(Self {
+            qkv: self.qkv.freeze()?,
+            proj: self.proj.freeze()?,
+            ..self.clone()
+        })
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -165,6 +179,14 @@ impl Mlp {
         Ok(Self {
             fc1: linear(d, h, options, vb.pp("fc1"))?,
             fc2: linear(h, d, options, vb.pp("fc2"))?,
+        })
+    }
+
+    /// Both layers frozen ([`Linear::freeze`]).
+    pub fn freeze(&self) -> Result<Self> {
+        Ok(Self {
+            fc1: self.fc1.freeze()?,
+            fc2: self.fc2.freeze()?,
         })
     }
 
@@ -218,6 +240,17 @@ impl Block {
             norm2: LayerNorm::new(d, LAYER_NORM_EPS, kernels, vb.pp("norm2"))?,
             mlp: Mlp::new(cfg, options, vb.pp("mlp"))?,
             kernels,
+        })
+    }
+
+    /// The block frozen: its norms and linear layers ([`LayerNorm::freeze`], [`Linear::freeze`]).
+    pub fn freeze(&self) -> Result<Self> {
+        Ok(Self {
+            norm1: self.norm1.freeze(),
+            attn: self.attn.freeze()?,
+            norm2: self.norm2.freeze(),
+            mlp: self.mlp.freeze()?,
+            kernels: self.kernels,
         })
     }
 

@@ -200,7 +200,7 @@ fn inference_epilogues_match_candle() {
     close("conv+bn+relu folded", &ours, &expect, 1e-5);
 }
 
-/// A builder of models on the same seeded weights, as plain tensors (as a loaded checkpoint gives them).
+/// A builder of models on the same seeded weights, as plain tensors, frozen (as a loaded checkpoint is).
 fn same_weights(
     name: &str,
 ) -> (
@@ -220,7 +220,10 @@ fn same_weights(
     let model_cfg = cfg.clone();
     let build = move |options| {
         let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &dev);
-        Dcpt::with_options(&model_cfg, options, vb).unwrap()
+        Dcpt::with_options(&model_cfg, options, vb)
+            .unwrap()
+            .freeze()
+            .unwrap()
     };
     (build, cfg)
 }

@@ -50,8 +50,14 @@ fn packed_mlp_equals_the_composed_packed_linears() {
             uniform(&mut rng, &[d, h], 1.0 / (h as f32).sqrt()),
             uniform(&mut rng, &[d], 0.5),
         );
-        let fc1 = Linear::with_options(w1.clone(), b1.clone(), bf16).unwrap();
-        let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16).unwrap();
+        let fc1 = Linear::with_options(w1.clone(), b1.clone(), bf16)
+            .unwrap()
+            .freeze()
+            .unwrap();
+        let fc2 = Linear::with_options(w2.clone(), b2.clone(), bf16)
+            .unwrap()
+            .freeze()
+            .unwrap();
         let fused_out = fused::layer_norm_mlp_residual(
             &x,
             (&ln_w, &ln_b, eps),
@@ -74,8 +80,14 @@ fn packed_mlp_equals_the_composed_packed_linears() {
 
         // Against f32: the branch (output minus residual) within twice one GEMM's bf16 bound.
         let f32_opts = ModelOptions::fp32(Kernels::Fused);
-        let fc1 = Linear::with_options(w1, b1, f32_opts).unwrap();
-        let fc2 = Linear::with_options(w2, b2, f32_opts).unwrap();
+        let fc1 = Linear::with_options(w1, b1, f32_opts)
+            .unwrap()
+            .freeze()
+            .unwrap();
+        let fc2 = Linear::with_options(w2, b2, f32_opts)
+            .unwrap()
+            .freeze()
+            .unwrap();
         let branch = fc2
             .forward(&fc1.forward_act(&normed, Activation::Gelu).unwrap())
             .unwrap();
@@ -110,12 +122,16 @@ fn packed_mlp_says_which_shapes_disagree() {
         uniform(&mut rng, &[64], 0.1),
         bf16,
     )
+    .unwrap()
+    .freeze()
     .unwrap();
     let fc2 = Linear::with_options(
         uniform(&mut rng, &[32, 64], 0.1),
         uniform(&mut rng, &[32], 0.1),
         bf16,
     )
+    .unwrap()
+    .freeze()
     .unwrap();
     let x = uniform(&mut rng, &[1, 5, 32], 1.0);
     let (w, b) = (uniform(&mut rng, &[31], 1.0), uniform(&mut rng, &[32], 1.0));
@@ -128,7 +144,7 @@ fn packed_mlp_says_which_shapes_disagree() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("norm [31] and [32]"), "{e}");
-    // An f32 layer has no packed weight to offer.
+    // An f32 layer, frozen or not, has no packed weight to offer; nor has a bf16 layer before its freeze.
     let plain = Linear::new(
         uniform(&mut rng, &[4, 4], 0.1),
         uniform(&mut rng, &[4], 0.1),
@@ -136,6 +152,14 @@ fn packed_mlp_says_which_shapes_disagree() {
     )
     .unwrap();
     assert!(plain.packed().is_none());
+    assert!(plain.freeze().unwrap().packed().is_none());
+    let unfrozen = Linear::with_options(
+        uniform(&mut rng, &[4, 4], 0.1),
+        uniform(&mut rng, &[4], 0.1),
+        bf16,
+    )
+    .unwrap();
+    assert!(unfrozen.packed().is_none());
 }
 
 /// The LayerNorm-fed projection (`fused::layer_norm_linear`, the block's `qkv`) against LayerNorm then the
@@ -162,6 +186,8 @@ fn packed_norm_linear_equals_layer_norm_then_the_packed_linear() {
             uniform(&mut rng, &[n], 0.5),
             bf16,
         )
+        .unwrap()
+        .freeze()
         .unwrap();
         let ours =
             fused::layer_norm_linear(&x, (&ln_w, &ln_b, 1e-6), lin.packed().unwrap()).unwrap();

@@ -409,12 +409,15 @@ fn packed_dcp_block_matches_the_per_layer_ops() {
         "bf16 packed DCP: Frobenius {frob:.2e} ≥ {bound:.2e}"
     );
     assert!(frob > 1e-5, "bf16 packed DCP: no bf16 rounding visible");
-    // The model's bf16 block packs itself and takes the packed path; a gradient-tracking input does not.
+    // The model's bf16 block, frozen, takes the packed path; a gradient-tracking input does not.
     let options = ModelOptions {
         kernels: Kernels::Fused,
         precision: Precision::Bf16,
     };
-    let built = DcpBlock::with_options(d, c, options, vb(&weights)).unwrap();
+    let built = DcpBlock::with_options(d, c, options, vb(&weights))
+        .unwrap()
+        .freeze()
+        .unwrap();
     let ys = built.forward_tokens(&x).unwrap();
     assert_eq!(
         errors(&ys, &bf16).0,
@@ -471,12 +474,15 @@ fn packed_head_matches_the_per_layer_ops() {
     let bound = HEAD_CHAIN * (2.0f64 / 3.0).sqrt() * U_BF16;
     let packed = head.pack(Backend::AmxBf16).unwrap();
     check("bf16", packed.score_maps(&x).unwrap(), 1.0, bound);
-    // The bf16 head takes the packed path in Eval mode only.
+    // The bf16 head, frozen, takes the packed path in Eval mode only.
     let options = ModelOptions {
         kernels: Kernels::Fused,
         precision: Precision::Bf16,
     };
-    let built = CornerHead::with_options(d, c, s, image, options, vb(&weights)).unwrap();
+    let built = CornerHead::with_options(d, c, s, image, options, vb(&weights))
+        .unwrap()
+        .freeze()
+        .unwrap();
     let ours = built.forward_tokens(&x, BatchNormMode::Eval).unwrap();
     let (tl, _) = packed.score_maps(&x).unwrap();
     assert_eq!(
