@@ -385,3 +385,42 @@ fn bad_input_is_a_clear_error() {
     );
     assert!(err.contains(".avi is not written"), "{err}");
 }
+
+/// `DCPT_CPU` caps the tier: every tier this CPU has tracks the clip to the same boxes in fp32 (the
+/// fallback is exact), the AMX tiles are off below `amx`, and a value that is not a tier is refused by name.
+#[test]
+fn every_cpu_tier_tracks_the_same_boxes() {
+    use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli_track_tiers");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = tiny_weights(&dir);
+    let run_tier = |tier: Option<Isa>| {
+        let mut c = track(&weights);
+        c.args(["--precision", "fp32", "--out", "-", "--video"])
+            .arg(data().join("clip.mp4"));
+        if let Some(t) = tier {
+            c.env(CPU_CAP_ENV, t.name());
+        }
+        let (ok, stdout, stderr) = run(&mut c);
+        assert!(ok, "{CPU_CAP_ENV}={tier:?}: {stderr}");
+        boxes(&stdout)
+    };
+    let uncapped = run_tier(None);
+    assert!(uncapped.len() > 1);
+    for tier in Isa::ALL.into_iter().filter(|&t| t <= cpu_isa()) {
+        assert_eq!(run_tier(Some(tier)), uncapped, "{CPU_CAP_ENV}={tier}");
+    }
+    let mut c = track(&weights);
+    c.args(["--precision", "bf16", "--out", "-", "--video"])
+        .arg(data().join("clip.mp4"))
+        .env(CPU_CAP_ENV, "avx512");
+    let err = run_err(&mut c);
+    assert!(err.contains("DCPT_CPU=avx512"), "{err}");
+    let mut c = track(&weights);
+    c.args(["--out", "-", "--video"])
+        .arg(data().join("clip.mp4"))
+        .env(CPU_CAP_ENV, "sse9");
+    let err = run_err(&mut c);
+    assert!(err.contains("DCPT_CPU=`sse9` is not a tier"), "{err}");
+}

@@ -242,6 +242,7 @@ impl Compute {
     /// CPU only, and `auto` precision is bf16 where AMX runs the fused kernels (fp32 otherwise). An impossible
     /// request is an error that says why.
     pub fn resolve(request: &ComputeRequest) -> Result<Self> {
+        crate::cpu::detect::check_cpu_cap().map_err(candle_core::Error::Msg)?;
         let device = parse_device(&request.device)?;
         let kernels = request
             .kernels

@@ -1,4 +1,5 @@
-//! What this CPU and process can run, probed once: AMX tiles (with the `DCPT_NO_AMX` cap and the Linux tile
+//! What this CPU and process can run, probed once: the instruction-set tier of our own SIMD routines
+//! ([`isa`], with the `DCPT_CPU` cap), AMX tiles (with the `DCPT_NO_AMX` cap and the Linux tile
 //! permission), the AVX-512 BF16 converter, and the [`Backend`] that the GEMMs run on. Nothing else in the
 //! crate asks the machine; [`crate::compute::Compute::resolve`] turns these answers into the one choice a
 //! model is built with.
@@ -30,6 +31,14 @@ pub fn unavailable_reason() -> Option<&'static str> {
 fn probe() -> std::result::Result<(), String> {
     if std::env::var_os(DISABLE_ENV).is_some_and(|v| v != "0") {
         return Err(format!("{DISABLE_ENV} is set"));
+    }
+    if let Ok(Some(cap)) = cpu_cap() {
+        if cap < Isa::Amx {
+            return Err(format!(
+                "{CPU_CAP_ENV}={} caps this process below AMX",
+                cap.name()
+            ));
+        }
     }
     #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
     {
@@ -98,8 +107,119 @@ impl Backend {
 pub(crate) fn has_avx512_bf16() -> bool {
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| {
-        std::arch::is_x86_feature_detected!("avx512bf16")
+        isa() >= Isa::Avx512
+            && std::arch::is_x86_feature_detected!("avx512bf16")
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vl")
     })
+}
+
+/// Caps the instruction-set tier this process uses (`portable`, `avx2`, `avx512` or `amx`): a developer on an
+/// AMX machine runs and times the AVX2 tier with `DCPT_CPU=avx2`, and the tests cover every tier the machine
+/// has. A cap above what the CPU has changes nothing. It caps our own routines and the AMX tiles; the f32
+/// GEMMs run on the `gemm` crate, which (like candle's own kernels) detects for itself.
+pub const CPU_CAP_ENV: &str = "DCPT_CPU";
+
+/// The instruction-set tiers of our CPU routines, in order: each includes the ones before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    /// What the compiler targets by default (SSE2 on x86-64): no run-time features.
+    Portable,
+    /// AVX2 with FMA (Intel Haswell and later, AMD Zen).
+    Avx2,
+    /// AVX-512 F/BW/VL (Skylake-SP and later, Zen 4).
+    Avx512,
+    /// AVX-512 plus AMX tiles (Sapphire Rapids and later); whether the tiles may run is [`available`].
+    Amx,
+}
+
+impl Isa {
+    pub const ALL: [Isa; 4] = [Isa::Portable, Isa::Avx2, Isa::Avx512, Isa::Amx];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+            Isa::Amx => "amx",
+        }
+    }
+
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|isa| isa.name() == s)
+            .ok_or_else(|| {
+                format!("{CPU_CAP_ENV}=`{s}` is not a tier: expected portable, avx2, avx512 or amx")
+            })
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The cap [`CPU_CAP_ENV`] sets (`None` when unset or empty), or why its value is not a tier.
+pub fn cpu_cap() -> std::result::Result<Option<Isa>, String> {
+    match std::env::var(CPU_CAP_ENV) {
+        Err(std::env::VarError::NotPresent) => Ok(None),
+        Err(std::env::VarError::NotUnicode(v)) => Err(format!(
+            "{CPU_CAP_ENV}={v:?} is not a tier: expected portable, avx2, avx512 or amx"
+        )),
+        Ok(v) if v.trim().is_empty() => Ok(None),
+        Ok(v) => Isa::parse(v.trim()).map(Some),
+    }
+}
+
+/// The highest tier the CPU itself has, ignoring the cap.
+pub fn cpu_isa() -> Isa {
+    static HAS: OnceLock<Isa> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f")
+                && has!("avx512bw")
+                && has!("avx512vl")
+                && has!("avx2")
+                && has!("fma")
+            {
+                // AMX's own probe (tile permission included) decides whether the tiles run; the tier only says
+                // whether the CPU has them.
+                #[cfg(target_os = "linux")]
+                {
+                    use std::arch::x86_64::{__cpuid, __cpuid_count};
+                    #[allow(unused_unsafe)]
+                    let amx = unsafe { __cpuid(0) }.eax >= 7
+                        && unsafe { __cpuid_count(7, 0) }.edx & (1 << 24 | 1 << 22)
+                            == (1 << 24 | 1 << 22);
+                    if amx {
+                        return Isa::Amx;
+                    }
+                }
+                return Isa::Avx512;
+            }
+            if has!("avx2") && has!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    })
+}
+
+/// The tier this process runs at: what the CPU has ([`cpu_isa`]), capped by [`CPU_CAP_ENV`]. An invalid cap is
+/// ignored here and refused by [`check_cpu_cap`], which [`crate::Compute::resolve`] calls.
+pub fn isa() -> Isa {
+    static ISA: OnceLock<Isa> = OnceLock::new();
+    *ISA.get_or_init(|| match cpu_cap() {
+        Ok(Some(cap)) => cap.min(cpu_isa()),
+        _ => cpu_isa(),
+    })
+}
+
+/// Whether [`CPU_CAP_ENV`] holds a tier (or nothing); the error names the variable and the tiers.
+pub fn check_cpu_cap() -> std::result::Result<(), String> {
+    cpu_cap().map(|_| ())
 }

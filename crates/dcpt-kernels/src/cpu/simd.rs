@@ -1,5 +1,9 @@
 //! Element-wise maths written so that the compiler vectorises it, compiled for AVX-512 / AVX2 and picked at
-//! run time.
+//! run time by the process's tier ([`isa`]). The forms differ only in the instructions the compiler may use:
+//! none of them fuses a multiply and an add that the portable form rounds twice, so every tier gives the same
+//! bits (`every_tier_gives_the_same_bits`).
+
+use super::detect::{isa, Isa};
 
 const LANES: usize = 16;
 
@@ -80,15 +84,30 @@ fn gelu_backward_impl(x: &[f32], g: &mut [f32]) {
 
 /// `g ← g · GELU'(x)`.
 pub fn gelu_backward(x: &[f32], g: &mut [f32]) {
+    gelu_backward_at(isa(), x, g)
+}
+
+fn gelu_backward_at(tier: Isa, x: &[f32], g: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    {
         #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
         unsafe fn avx512(x: &[f32], g: &mut [f32]) {
             gelu_backward_impl(x, g)
         }
-        // SAFETY: the CPU has the features the function was compiled for.
-        return unsafe { avx512(x, g) };
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(x: &[f32], g: &mut [f32]) {
+            gelu_backward_impl(x, g)
+        }
+        if tier >= Isa::Avx512 {
+            // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
+            return unsafe { avx512(x, g) };
+        }
+        if tier >= Isa::Avx2 {
+            // SAFETY: as above.
+            return unsafe { avx2(x, g) };
+        }
     }
+    let _ = tier;
     gelu_backward_impl(x, g)
 }
 
@@ -134,18 +153,22 @@ fn softmax_impl(row: &mut [f32]) {
 /// p·v by the sum instead (head_dim divisions a row instead of one per key), and the scaling rides in the max
 /// and exp passes instead of a pass of its own.
 pub fn softmax_numerators(row: &mut [f32], scale: f32) -> f32 {
+    softmax_numerators_at(isa(), row, scale)
+}
+
+fn softmax_numerators_at(tier: Isa, row: &mut [f32], scale: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the features the function was compiled for.
+        if tier >= Isa::Avx512 {
+            // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
             return unsafe { softmax_numerators_avx512(row, scale) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if tier >= Isa::Avx2 {
             // SAFETY: as above.
             return unsafe { softmax_numerators_avx2(row, scale) };
         }
     }
+    let _ = tier;
     softmax_numerators_impl::<false>(row, scale)
 }
 
@@ -227,55 +250,136 @@ fn layer_norm_impl(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     }
 }
 
+/// `out = (x − mean) / √(var + eps) · w + b` over one row.
 pub fn layer_norm_row(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    layer_norm_row_at(isa(), x, w, b, eps, out)
+}
+
+fn layer_norm_row_at(tier: Isa, x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    {
         #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
         unsafe fn avx512(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
             layer_norm_impl(x, w, b, eps, out)
         }
-        // SAFETY: the CPU has the features the function was compiled for.
-        return unsafe { avx512(x, w, b, eps, out) };
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+            layer_norm_impl(x, w, b, eps, out)
+        }
+        if tier >= Isa::Avx512 {
+            // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
+            return unsafe { avx512(x, w, b, eps, out) };
+        }
+        if tier >= Isa::Avx2 {
+            // SAFETY: as above.
+            return unsafe { avx2(x, w, b, eps, out) };
+        }
     }
+    let _ = tier;
     layer_norm_impl(x, w, b, eps, out)
 }
 
 macro_rules! dispatch {
-    ($name:ident, $imp:ident, $avx512:ident, $avx2:ident) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
-        unsafe fn $avx512(xs: &mut [f32]) {
-            $imp(xs)
-        }
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn $avx2(xs: &mut [f32]) {
-            $imp(xs)
-        }
+    ($name:ident, $at:ident, $imp:ident) => {
         pub fn $name(xs: &mut [f32]) {
+            $at(isa(), xs)
+        }
+
+        fn $at(tier: Isa, xs: &mut [f32]) {
             #[cfg(target_arch = "x86_64")]
             {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the features the function was compiled for.
-                    return unsafe { $avx512(xs) };
+                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+                unsafe fn avx512(xs: &mut [f32]) {
+                    $imp(xs)
                 }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    return unsafe { $avx2(xs) };
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2(xs: &mut [f32]) {
+                    $imp(xs)
+                }
+                if tier >= Isa::Avx512 {
+                    // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
+                    return unsafe { avx512(xs) };
+                }
+                if tier >= Isa::Avx2 {
+                    // SAFETY: as above.
+                    return unsafe { avx2(xs) };
                 }
             }
+            let _ = tier;
             $imp(xs)
         }
     };
 }
 
-dispatch!(gelu, gelu_impl, gelu_avx512, gelu_avx2);
-dispatch!(softmax, softmax_impl, softmax_avx512, softmax_avx2);
+dispatch!(gelu, gelu_at, gelu_impl);
+dispatch!(softmax, softmax_at, softmax_impl);
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The tiers up to what this CPU has (the others cannot run here).
+    fn tiers_here() -> Vec<Isa> {
+        Isa::ALL
+            .into_iter()
+            .filter(|&t| t <= crate::cpu::detect::cpu_isa())
+            .collect()
+    }
+
+    /// The fallback stays exact: each routine gives the portable form's bits on every tier this CPU has.
+    #[test]
+    fn every_tier_gives_the_same_bits() {
+        let xs: Vec<f32> = (0..1000)
+            .map(|i| ((i * 7919) % 1013) as f32 * 0.013 - 6.5)
+            .collect();
+        let w: Vec<f32> = (0..1000).map(|i| 1.0 + (i % 7) as f32 * 0.1).collect();
+        let b: Vec<f32> = (0..1000).map(|i| (i % 5) as f32 * 0.01).collect();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let run = |tier: Isa| {
+            let mut g = xs.clone();
+            gelu_at(tier, &mut g);
+            let mut s = xs[..333].to_vec();
+            softmax_at(tier, &mut s);
+            let mut gb = vec![0.7f32; xs.len()];
+            gelu_backward_at(tier, &xs, &mut gb);
+            let mut ln = vec![0f32; 997];
+            layer_norm_row_at(tier, &xs[..997], &w[..997], &b[..997], 1e-5, &mut ln);
+            // The numerators are only defined per FMA class (the portable form has no FMA).
+            [bits(&g), bits(&s), bits(&gb), bits(&ln)]
+        };
+        let portable = run(Isa::Portable);
+        for tier in tiers_here() {
+            assert_eq!(run(tier), portable, "tier {tier}");
+        }
+    }
+
+    #[test]
+    fn softmax_numerators_agree_on_every_tier() {
+        let row: Vec<f32> = (0..300)
+            .map(|i| ((i * 31) % 97) as f32 * 0.2 - 9.0)
+            .collect();
+        let mut base = row.clone();
+        let base_sum = softmax_numerators_at(Isa::Portable, &mut base, 0.125);
+        for tier in tiers_here() {
+            let mut r = row.clone();
+            let sum = softmax_numerators_at(tier, &mut r, 0.125);
+            assert!((sum - base_sum).abs() <= 1e-5 * base_sum, "tier {tier}");
+            for (a, b) in r.iter().zip(&base) {
+                assert!((a - b).abs() <= 1e-6, "tier {tier}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn tiers_parse_and_order() {
+        for t in Isa::ALL {
+            assert_eq!(Isa::parse(t.name()).unwrap(), t);
+        }
+        assert!(Isa::Portable < Isa::Avx2 && Isa::Avx2 < Isa::Avx512 && Isa::Avx512 < Isa::Amx);
+        let e = Isa::parse("sse4").unwrap_err();
+        assert!(e.contains("DCPT_CPU") && e.contains("avx2"), "{e}");
+        assert!(crate::cpu::detect::isa() <= crate::cpu::detect::cpu_isa());
+    }
 
     #[test]
     fn exp_matches_std() {
