@@ -14,14 +14,22 @@ With --ours, our binary runs beside this script in `--serve` mode (model built o
 interleaved one by one (PyTorch fp32, PyTorch bf16, ours, ...) so that every contender sees the same machine
 load; each time is the median over all its runs. Our binary is the executable that
 `cargo bench -p dcpt-model --bench forward --no-run` prints (add `--features openblas` for that build).
+
+With --onnx, the same model is exported to ONNX (opset 17, the TorchScript exporter) and also timed in the
+engines users deploy with, in the same rounds (pip install onnx onnxruntime openvino):
+  * ONNX Runtime fp32, and int8 dynamic (MatMul weights int8 per channel, activations quantised per run),
+  * OpenVINO fp32 (INFERENCE_PRECISION_HINT f32), and bf16 where the CPU has AMX (the hint bf16).
+An engine whose package is missing is skipped with a note.
 """
 
 import argparse
 import math
+import os
 import re
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import torch
@@ -233,6 +241,61 @@ class Ours:
         self.proc.wait()
 
 
+def cpu_flags():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def onnx_engines(model, z, x, threads, workdir):
+    """Name -> zero-argument function running the exported model once, for each engine that is installed."""
+    path = os.path.join(workdir, "dcpt_like.onnx")
+    with torch.inference_mode():
+        torch.onnx.export(model, (z, x), path, input_names=["template", "search"], output_names=["pred_boxes"],
+                          opset_version=17, dynamo=False)
+    feeds = {"template": z.numpy(), "search": x.numpy()}
+    engines = {}
+    try:
+        import onnxruntime as ort
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        int8_path = os.path.join(workdir, "dcpt_like.int8.onnx")
+        quantize_dynamic(path, int8_path, op_types_to_quantize=["MatMul"], per_channel=True,
+                         weight_type=QuantType.QInt8)
+        for name, p in [(f"onnxruntime {ort.__version__} fp32", path),
+                        (f"onnxruntime {ort.__version__} int8 dynamic", int8_path)]:
+            sess = ort.InferenceSession(p, opts, providers=["CPUExecutionProvider"])
+            engines[name] = (lambda sess=sess: sess.run(None, feeds))
+    except ImportError:
+        print("onnxruntime not installed: skipped (pip install onnxruntime)")
+    try:
+        import openvino as ov
+
+        core = ov.Core()
+        hints = [("fp32", "f32")]
+        if "amx_bf16" in cpu_flags():
+            hints.append(("bf16", "bf16"))
+        for label, hint in hints:
+            config = {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY"}
+            if threads:
+                config["INFERENCE_NUM_THREADS"] = threads
+            compiled = core.compile_model(path, "CPU", config)
+            request = compiled.create_infer_request()
+            engines[f"openvino {ov.__version__.split('-')[0]} {label}"] = (
+                lambda request=request: request.infer(feeds))
+    except ImportError:
+        print("openvino not installed: skipped (pip install openvino)")
+    return engines
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
@@ -242,6 +305,9 @@ def main():
                     help="our forward bench binary, with its flags if any (\"BIN --precision bf16\"), timed in the "
                          "same rounds (repeat to compare builds or settings)")
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
+    ap.add_argument("--onnx", action="store_true",
+                    help="also time the model exported to ONNX in ONNX Runtime (fp32, int8 dynamic) and OpenVINO "
+                         "(fp32, bf16 on AMX CPUs)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -261,6 +327,9 @@ def main():
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"{sum(p.numel() for p in model.parameters()):,} parameters")
     modes = {"pytorch fp32": fp32} if args.no_bf16 else {"pytorch fp32": fp32, "pytorch bf16 autocast": bf16}
+    workdir = tempfile.TemporaryDirectory()
+    if args.onnx:
+        modes.update(onnx_engines(model, z, x, args.threads, workdir.name))
     for fn in modes.values():
         time_runs(fn, 2)  # warm-up: allocator, oneDNN primitive caches
     samples = {name: [] for name in modes}
@@ -283,7 +352,7 @@ def main():
         proc.close()
     med = {n: statistics.median(s) for n, s in samples.items()}
     for name, m in med.items():
-        print(f"{name:24s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
+        print(f"{name:32s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
     for o in ours:
         for name in modes:
             print(f"ratio {o} / {name}: {med[o] / med[name]:.3f}")
