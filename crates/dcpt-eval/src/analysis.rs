@@ -21,11 +21,21 @@ pub struct TrackerReport {
     pub fps: Option<f64>,
     /// Sequences without a `<seq>_time.txt`, left out of `fps`.
     pub missing_times: Vec<String>,
+    /// Sequences whose `<seq>_time.txt` has not one time per result row (a cut-short or foreign file), left
+    /// out of `fps`: its frames per second would be of other frames than those scored.
+    pub unmatched_times: Vec<String>,
     /// Per-sequence curves (fractions), in the benchmark's sequence order.
     pub sequence_curves: BTreeMap<String, Curves>,
     /// What scoring did to a sequence beyond the plain measures (results padded or cut to the annotation's
     /// length, invalid annotation rows), in the benchmark's sequence order.
     pub notes: Vec<SequenceNote>,
+}
+
+impl TrackerReport {
+    /// Whether some sequences were left out of `fps` (no time file, or one that does not fit the results).
+    pub fn fps_is_partial(&self) -> bool {
+        !self.missing_times.is_empty() || !self.unmatched_times.is_empty()
+    }
 }
 
 /// A per-sequence remark of the scoring, for the user to see next to the scores.
@@ -125,6 +135,7 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
         let mut ordered = Vec::with_capacity(annos.len());
         let (mut frames, mut seconds) = (0usize, 0.0f64);
         let mut missing_times = Vec::new();
+        let mut unmatched_times = Vec::new();
         let mut notes = Vec::new();
         for (name, anno_path, anno) in &annos {
             let pred_path = tracker.boxes_path(name);
@@ -164,9 +175,18 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
                 ));
             }
             match tracker.read_times(name)? {
-                Some(times) => {
+                Some(times) if times.len() == pred.len() => {
                     frames += times.len();
                     seconds += times.iter().sum::<f64>();
+                }
+                Some(times) => {
+                    note(format!(
+                        "{} has {} times for {} result rows: left out of FPS",
+                        tracker.times_path(name).display(),
+                        times.len(),
+                        pred.len()
+                    ));
+                    unmatched_times.push(name.clone());
                 }
                 None => missing_times.push(name.clone()),
             }
@@ -180,6 +200,7 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
             scores,
             fps,
             missing_times,
+            unmatched_times,
             sequence_curves,
             notes,
         });
@@ -221,6 +242,7 @@ impl Report {
                 m.insert("norm_precision_curve".into(), json!(pct.norm_precision));
                 m.insert("fps".into(), json!(t.fps));
                 m.insert("fps_missing_time_files".into(), json!(t.missing_times));
+                m.insert("fps_unmatched_time_files".into(), json!(t.unmatched_times));
                 let notes: Vec<Value> = t
                     .notes
                     .iter()
@@ -268,9 +290,9 @@ impl Report {
                     format!("{:.2}", t.scores.success_auc),
                     format!("{:.2}", t.scores.precision_20px),
                     format!("{:.2}", t.scores.norm_precision_02),
-                    match (t.fps, t.missing_times.is_empty()) {
-                        (Some(f), true) => format!("{f:.1}"),
-                        (Some(f), false) => format!("{f:.1}*"),
+                    match (t.fps, t.fps_is_partial()) {
+                        (Some(f), false) => format!("{f:.1}"),
+                        (Some(f), true) => format!("{f:.1}*"),
                         (None, _) => "—".into(),
                     },
                 ]
@@ -328,20 +350,26 @@ impl Report {
         let mut out = String::new();
         let n = self.sequences.len();
         for t in &self.trackers {
-            if t.missing_times.is_empty() {
+            if !t.fps_is_partial() {
                 continue;
             }
-            let with = n - t.missing_times.len();
+            let with = n - t.missing_times.len() - t.unmatched_times.len();
             let what = if with == 0 {
                 "FPS unknown".to_string()
             } else {
                 format!("* FPS over {with} of {n} sequences")
             };
-            out += &format!(
-                "\n{}: {what}; no _time.txt for {}\n",
-                t.name,
-                list_some(&t.missing_times)
-            );
+            let mut why = Vec::new();
+            if !t.missing_times.is_empty() {
+                why.push(format!("no _time.txt for {}", list_some(&t.missing_times)));
+            }
+            if !t.unmatched_times.is_empty() {
+                why.push(format!(
+                    "a _time.txt whose length differs from the results for {}",
+                    list_some(&t.unmatched_times)
+                ));
+            }
+            out += &format!("\n{}: {what}; {}\n", t.name, why.join("; "));
         }
         for t in &self.trackers {
             for note in &t.notes {

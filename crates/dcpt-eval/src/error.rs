@@ -37,6 +37,14 @@ pub enum EvalError {
         source: Box<EvalError>,
     },
 
+    /// Another live run holds the results folder's lock (`pid` as it recorded it, when readable).
+    #[error(
+        "{} is held by another run ({}); wait for it to finish or stop it",
+        lock.display(),
+        pid.map_or_else(|| "pid unknown".to_string(), |p| format!("process {p}"))
+    )]
+    Locked { lock: PathBuf, pid: Option<u32> },
+
     #[error("plot {}: {message}", path.display())]
     Plot { path: PathBuf, message: String },
 

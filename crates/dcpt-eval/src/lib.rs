@@ -39,10 +39,11 @@ pub use analysis::{score_trackers, Report, SequenceNote, TrackerReport};
 pub use benchmarks::{Benchmark, BenchmarkKind, SequenceInfo};
 pub use error::{EvalError, Result};
 pub use eval_run::{
-    default_tracker_name, discover_trackers, load_tracker, prepare_result_dir, Preparation,
+    check_tracker_name, default_tracker_name, discover_trackers, load_tracker, plan_result_dir,
+    prepare_result_dir, tracker_names, Preparation,
 };
 pub use frame_scores::{score_tracked_frames, TrackedFrameScores};
-pub use manifest::{EvalManifest, FolderState};
+pub use manifest::{benchmark_data, EvalManifest, FolderState, SequenceData, SequenceRecord};
 pub use measures::{BoxXywh, Curves, DatasetKind, Scores};
 pub use model_predictor::{tracker_params, DcptPredictor};
 pub use results::ResultDir;

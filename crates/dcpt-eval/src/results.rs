@@ -95,6 +95,14 @@ impl ResultDir {
         self.dir.join(format!("{seq}_time.txt"))
     }
 
+    /// The names (in the folder) of the files [`Self::write_sequence`] writes for `seq`.
+    pub fn sequence_files(&self, seq: &str) -> Vec<String> {
+        [self.boxes_path(seq), self.times_path(seq)]
+            .iter()
+            .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .collect()
+    }
+
     /// A sequence is done when its boxes file exists: it is written last and atomically, so its presence means
     /// the run of that sequence finished.
     pub fn is_done(&self, seq: &str) -> bool {

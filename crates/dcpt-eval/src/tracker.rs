@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::benchmarks::Benchmark;
 use crate::error::{EvalError, Result};
+use crate::manifest::{EvalManifest, SequenceData, SequenceRecord};
 use crate::measures::BoxXywh;
 use crate::results::ResultDir;
 
@@ -236,25 +237,43 @@ pub struct RunSummary {
     pub skipped: Vec<String>,
 }
 
-/// Track every sequence of `bench` whose results are not yet in `out`, writing each one's files atomically as it
-/// finishes, so an interrupted run resumes where it stopped.
+/// Track every sequence of `bench` whose complete results from the same data are not yet in `out` (see
+/// [`EvalManifest::has_complete`]), writing each one's files atomically as it finishes and then recording it in
+/// `manifest` (written to `out`), so an interrupted run resumes where it stopped and a resume never keeps a
+/// result made from other data. `manifest` is the one [`crate::eval_run::prepare_result_dir`] prepared.
 pub fn run_benchmark<P: BoxPredictor>(
     tracker: &mut Tracker<P>,
     bench: &Benchmark,
     out: &ResultDir,
+    manifest: &mut EvalManifest,
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
     for seq in &bench.sequences {
-        if out.is_done(&seq.name) {
+        let anno = bench.annotation(seq)?;
+        let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+        let data = SequenceData::of_files(&seq.anno_path, &frames)?;
+        if manifest.has_complete(out, &seq.name, &data) {
             progress(Progress::Skipped {
                 sequence: &seq.name,
             });
             summary.skipped.push(seq.name.clone());
             continue;
         }
-        let anno = bench.annotation(seq)?;
-        let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+        if let Some(record) = manifest.sequences.get(&seq.name) {
+            if record.data == data && out.is_done(&seq.name) {
+                let rows = out.read_boxes(&seq.name).map_or(0, |b| b.len());
+                let message = format!(
+                    "{} holds {rows} of the {} rows this run wrote (cut short or edited since): tracked again",
+                    out.boxes_path(&seq.name).display(),
+                    record.data.frames
+                );
+                progress(Progress::Note {
+                    sequence: &seq.name,
+                    message: &message,
+                });
+            }
+        }
         if let Some(message) = &note {
             progress(Progress::Note {
                 sequence: &seq.name,
@@ -269,6 +288,14 @@ pub fn run_benchmark<P: BoxPredictor>(
             progress(Progress::Frame { index })
         })?;
         out.write_sequence(&seq.name, &run.boxes, &run.times)?;
+        manifest.sequences.insert(
+            seq.name.clone(),
+            SequenceRecord {
+                data,
+                files: out.sequence_files(&seq.name),
+            },
+        );
+        out.write_manifest(manifest)?;
         progress(Progress::Finished {
             sequence: &seq.name,
             fps: run.fps(),

@@ -102,7 +102,18 @@ fn missing_frames_are_reported_with_the_folder() {
     let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
     let out = ResultDir::new(root.join("results/t"));
-    let msg = run_benchmark(&mut tracker, &bench, &out, |_| {})
+    let weights = root.join("weights.bin");
+    std::fs::write(&weights, b"w").unwrap();
+    let mut manifest = dcpt_eval::EvalManifest::new(
+        "uavdark135",
+        &weights,
+        serde_json::Value::Null,
+        "fp32",
+        "cpu",
+        &root,
+    )
+    .unwrap();
+    let msg = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {})
         .expect_err("missing frame")
         .to_string();
     assert!(

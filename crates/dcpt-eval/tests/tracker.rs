@@ -112,7 +112,8 @@ fn resumes_only_missing_sequences() {
     let out = ResultDir::new(root.join("results/fake"));
 
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
-    let first = run_benchmark(&mut tracker, &bench, &out, |_| {}).expect("run");
+    let mut manifest = prepared_manifest(&root, &bench, &out, b"w");
+    let first = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {}).expect("run");
     assert_eq!(first.tracked, names);
     assert!(first.skipped.is_empty());
     for n in &names {
@@ -120,13 +121,14 @@ fn resumes_only_missing_sequences() {
         assert_eq!(out.read_times(n).expect("times").map(|t| t.len()), Some(5));
     }
 
-    let second = run_benchmark(&mut tracker, &bench, &out, |_| {}).expect("rerun");
+    let second = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {}).expect("rerun");
     assert!(second.tracked.is_empty());
     assert_eq!(second.skipped, names);
 
     std::fs::remove_file(out.boxes_path(&names[1])).unwrap();
     let mut fresh = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
-    let third = run_benchmark(&mut fresh, &bench, &out, |_| {}).expect("resume");
+    let mut manifest = prepared_manifest(&root, &bench, &out, b"w");
+    let third = run_benchmark(&mut fresh, &bench, &out, &mut manifest, |_| {}).expect("resume");
     assert_eq!(third.tracked, vec![names[1].clone()]);
     assert_eq!(third.skipped, vec![names[0].clone(), names[2].clone()]);
     assert_eq!(fresh.predictor().templates_set, 1);

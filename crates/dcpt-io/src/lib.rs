@@ -1,6 +1,6 @@
 //! Writing files so that nothing is lost on a crash: atomic writes ([`write_atomic`]) and named tensors saved
-//! as safetensors through them ([`save_safetensors`]). One implementation, used by the model, training and
-//! evaluation crates and the CLI.
+//! as safetensors through them ([`save_safetensors`]); and the lock that keeps two processes out of one folder
+//! ([`DirLock`]). One implementation, used by the model, training and evaluation crates and the CLI.
 //!
 //! It knows no model, dataset or benchmark: every other crate may depend on it, it depends on none of them.
 //!
@@ -15,11 +15,13 @@
 //! ```
 
 mod atomic;
+mod lock;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub use atomic::{temp_sibling, write_atomic};
+pub use lock::{DirLock, LockError};
 use candle_core::{Device, Tensor};
 
 #[derive(Debug, thiserror::Error)]

@@ -98,42 +98,26 @@ fn fp32() -> Precision {
     Precision::Fp32
 }
 
-/// The run folder's lock: an exclusive `flock` on `RUN_DIR/lock`, held while the trainer lives. The kernel drops
+/// The run folder's lock: [`dcpt_io::DirLock`] on `RUN_DIR/lock`, held while the trainer lives. The kernel drops
 /// it when the process ends in any way (kill -9 included), so a dead run never blocks its folder.
 #[derive(Debug)]
 pub struct RunLock {
-    _file: std::fs::File,
+    _lock: dcpt_io::DirLock,
 }
 
 impl RunLock {
     pub fn acquire(run_dir: &Path) -> Result<Self> {
-        let path = run_dir.join("lock");
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .map_err(|e| TrainError::io(&path, e))?;
-        #[cfg(unix)]
-        {
-            use std::os::unix::io::AsRawFd;
-            // SAFETY: flock on a descriptor this function owns; no memory is shared with the call.
-            let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-            if rc != 0 {
-                let err = std::io::Error::last_os_error();
-                return Err(if err.kind() == std::io::ErrorKind::WouldBlock {
-                    TrainError::Usage(format!(
-                        "{} is in use by another `dcpt train` (it holds {}); wait for it to finish or stop it, \
-                         or choose another --out",
-                        run_dir.display(),
-                        path.display()
-                    ))
-                } else {
-                    TrainError::io(&path, err)
-                });
-            }
+        match dcpt_io::DirLock::acquire(run_dir, "lock") {
+            Ok(lock) => Ok(Self { _lock: lock }),
+            Err(dcpt_io::LockError::Held { lock, pid }) => Err(TrainError::Usage(format!(
+                "{} is in use by another `dcpt train` ({} holds {}); wait for it to finish or stop it, or \
+                 choose another --out",
+                run_dir.display(),
+                pid.map_or_else(|| "a process".to_string(), |p| format!("process {p}")),
+                lock.display()
+            ))),
+            Err(dcpt_io::LockError::Io { path, source }) => Err(TrainError::io(path, source)),
         }
-        Ok(Self { _file: file })
     }
 }
 

@@ -10,8 +10,9 @@ use dcpt_eval::plots::write_plots;
 use dcpt_eval::results::{write_atomic, ResultDir};
 use dcpt_eval::tracker::{run_benchmark, Progress};
 use dcpt_eval::{
-    default_tracker_name, discover_trackers, score_trackers, tracker_params, Benchmark,
-    BenchmarkKind, DcptPredictor, EvalManifest, Preparation, Report, Tracker,
+    benchmark_data, check_tracker_name, default_tracker_name, discover_trackers, plan_result_dir,
+    prepare_result_dir, score_trackers, tracker_names, tracker_params, Benchmark, BenchmarkKind,
+    DcptPredictor, EvalManifest, Preparation, Report, Tracker,
 };
 use dcpt_model::{Compute, DcptConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -157,13 +158,10 @@ fn print_and_write_report(
     Ok(())
 }
 
-/// Resume, start or clear `out` for this run (the decision is the library's); refuse in this command's words.
-fn prepare_result_dir(
-    out: &ResultDir,
-    manifest: &EvalManifest,
-    retrack: bool,
-) -> anyhow::Result<()> {
-    match dcpt_eval::prepare_result_dir(out, manifest, retrack)? {
+/// Resume, start or clear `out` for this run (the decision is the library's: [`dcpt_eval::plan_result_dir`]
+/// only reads, [`dcpt_eval::prepare_result_dir`] acts); refuse in this command's words.
+fn check_preparation(out: &ResultDir, prepared: Preparation) -> anyhow::Result<()> {
+    match prepared {
         Preparation::Resumed | Preparation::Started => Ok(()),
         Preparation::Cleared { removed } => {
             eprintln!(
@@ -172,9 +170,20 @@ fn prepare_result_dir(
             );
             Ok(())
         }
-        Preparation::Refused { holds } => bail!(
+        Preparation::Refused {
+            holds,
+            replaceable: true,
+        } => bail!(
             "{} holds {holds}; its results would be mixed with this run's. Evaluate under another --name (or \
              --out), or pass --retrack to delete those results and track again",
+            out.dir.display()
+        ),
+        Preparation::Refused {
+            holds,
+            replaceable: false,
+        } => bail!(
+            "{} holds {holds}. Evaluate under another --name (or --out), or move those files away (--retrack \
+             deletes only files a manifest.json lists)",
             out.dir.display()
         ),
     }
@@ -182,6 +191,18 @@ fn prepare_result_dir(
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let kind: BenchmarkKind = args.bench.parse()?;
+    let name = match &args.name {
+        Some(n) => n.clone(),
+        None => default_tracker_name(&args.weights)
+            .context("--weights has no file name; pass --name")?,
+    };
+    check_tracker_name(&name).with_context(|| {
+        if args.name.is_some() {
+            "--name".to_string()
+        } else {
+            format!("the name taken from --weights {}; pass --name", args.weights.display())
+        }
+    })?;
     let mut bench = Benchmark::open(kind, &args.data_root, true)?;
     if !args.sequences.is_empty() {
         bench.select(&args.sequences)?;
@@ -199,16 +220,11 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             bench.unannotated.join(", ")
         );
     }
-    let name = match &args.name {
-        Some(n) => n.clone(),
-        None => default_tracker_name(&args.weights)
-            .context("--weights has no file name; pass --name")?,
-    };
     let cfg = load_config(args.config.as_deref())?;
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
     let compute = args.compute.resolve()?;
-    let manifest = EvalManifest::new(
+    let mut manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
         serde_json::json!({ "model": cfg.model, "tracker": cfg.tracker }),
@@ -216,8 +232,23 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         args.compute.device_spec(),
         &args.data_root,
     )?;
-    prepare_result_dir(&out, &manifest, args.retrack)?;
+    // What each sequence would be tracked on: a resume keeps only results made from the same files.
+    let data = benchmark_data(&bench)?;
+    // Nothing is written before the model has loaded: a refused folder is refused first (reading only), then
+    // the model loads, then the folder is locked and prepared, so a run that cannot start leaves no trace.
+    check_preparation(
+        &out,
+        plan_result_dir(&out, &manifest, &bench, &data, args.retrack)?,
+    )?;
     let mut tracker = load_tracker(&cfg, &args.weights, &compute)?;
+    let _lock = out
+        .lock()
+        .with_context(|| format!("{} is in use by another `dcpt eval`", out.dir.display()))?;
+    // Again under the lock: another run may have written there meanwhile.
+    check_preparation(
+        &out,
+        prepare_result_dir(&out, &mut manifest, &bench, &data, args.retrack)?,
+    )?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
         kind.title(),
@@ -228,10 +259,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
     let quiet = args.quiet;
     let mut bar: Option<ProgressBar> = None;
-    let summary = run_benchmark(&mut tracker, &bench, &out, |event| match event {
+    let summary = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |event| match event {
         Progress::Skipped { sequence } => {
             if !quiet {
-                eprintln!("{sequence:>14} done already (same weights and config), skipped");
+                eprintln!("{sequence:>14} done already (same weights, config and data), skipped");
             }
         }
         Progress::Note { sequence, message } => eprintln!("{sequence:>14} note: {message}"),
@@ -277,7 +308,7 @@ pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
     let names = if args.trackers.is_empty() {
         discover_trackers(&args.results)?
     } else {
-        args.trackers.clone()
+        tracker_names(&args.trackers).context("--trackers")?
     };
     let mut dirs = Vec::with_capacity(names.len());
     for n in &names {

@@ -11,7 +11,7 @@ use dcpt_eval::measures::{iou, BoxXywh};
 use dcpt_eval::render::{side_by_side, Panel, TRACKER_COLORS};
 use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::load_frame;
-use dcpt_eval::{Benchmark, BenchmarkKind};
+use dcpt_eval::{tracker_names, Benchmark, BenchmarkKind};
 
 use dcpt_video::{check_writable_file, RenderTarget, Renderer};
 
@@ -104,7 +104,8 @@ fn read_sequence(
     })
 }
 
-pub fn render(args: RenderArgs) -> anyhow::Result<()> {
+pub fn render(mut args: RenderArgs) -> anyhow::Result<()> {
+    args.trackers = tracker_names(&args.trackers).context("--trackers")?;
     if args.trackers.len() > TRACKER_COLORS.len() {
         bail!(
             "--trackers: {} given, at most {} panels are drawn",

@@ -142,3 +142,29 @@ pub fn tempdir() -> tempfile::TempDir {
 pub fn path_of(dir: &tempfile::TempDir) -> PathBuf {
     dir.path().to_path_buf()
 }
+
+/// The manifest of a run with the fake predictor (its "weights" a small file under `root`), prepared for `out`
+/// on `bench` the way `dcpt eval` prepares it; panics when the folder is refused.
+pub fn prepared_manifest(
+    root: &Path,
+    bench: &dcpt_eval::Benchmark,
+    out: &dcpt_eval::ResultDir,
+    weights_bytes: &[u8],
+) -> dcpt_eval::EvalManifest {
+    let weights = root.join(format!("weights-{}.bin", weights_bytes.len()));
+    std::fs::write(&weights, weights_bytes).unwrap();
+    let mut manifest = dcpt_eval::EvalManifest::new(
+        bench.kind.id(),
+        &weights,
+        serde_json::Value::Null,
+        "fp32",
+        "cpu",
+        &bench.root,
+    )
+    .unwrap();
+    let data = dcpt_eval::benchmark_data(bench).unwrap();
+    match dcpt_eval::prepare_result_dir(out, &mut manifest, bench, &data, false).unwrap() {
+        dcpt_eval::Preparation::Refused { holds, .. } => panic!("refused: {holds}"),
+        _ => manifest,
+    }
+}
