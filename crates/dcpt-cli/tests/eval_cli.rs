@@ -560,3 +560,170 @@ fn a_misspelt_kernels_value_is_refused() {
     assert!(!ok);
     assert!(text.contains("expected fused or candle"), "{text}");
 }
+
+/// `dcpt eval` with the test benchmark of `dir` and the tiny config's weights, into `results`.
+fn eval_cmd(dir: &Path, config: &Path, weights: &Path, results: &Path, extra: &[&str]) -> Command {
+    let mut cmd = dcpt();
+    cmd.args(["eval", "--bench", "uavdark135", "--quiet", "--data-root"])
+        .arg(dir)
+        .arg("--weights")
+        .arg(weights)
+        .arg("--config")
+        .arg(config)
+        .arg("--out")
+        .arg(results)
+        .args(extra);
+    cmd
+}
+
+/// A failed start (a config the weights do not fit) writes nothing, so the corrected command then runs; a
+/// second `dcpt eval` into a folder another one holds is refused naming the lock and its pid, and a lock
+/// file left by a dead run does not block.
+#[test]
+fn eval_writes_nothing_before_it_can_start_and_one_run_holds_a_folder() {
+    let dir = workdir("start_and_lock");
+    write_benchmark(&dir.join("UAVDark135"));
+    let (config, weights) = tiny_weights(&dir);
+    let results = dir.join("results");
+    let wrong = dir.join("deeper.toml");
+    std::fs::write(
+        &wrong,
+        std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("depth = 4", "depth = 5"),
+    )
+    .unwrap();
+    let (ok, msg) = run(&mut eval_cmd(
+        &dir,
+        &wrong,
+        &weights,
+        &results,
+        &["--name", "t"],
+    ));
+    assert!(!ok, "{msg}");
+    assert!(
+        !results.join("t").exists(),
+        "a run that could not start left {:?}",
+        std::fs::read_dir(results.join("t")).map(|d| d.count())
+    );
+    let (ok, msg) = run(&mut eval_cmd(
+        &dir,
+        &config,
+        &weights,
+        &results,
+        &["--name", "t"],
+    ));
+    assert!(
+        ok && msg.contains("tracked 2 sequences, 0 already done"),
+        "{msg}"
+    );
+
+    // Another run holds the folder (this test process, through the same lock).
+    let folder = dcpt_eval::ResultDir::new(results.join("u"));
+    let held = folder.lock().unwrap();
+    let (ok, msg) = run(&mut eval_cmd(
+        &dir,
+        &config,
+        &weights,
+        &results,
+        &["--name", "u"],
+    ));
+    assert!(!ok, "{msg}");
+    assert!(
+        msg.contains(&folder.lock_path().display().to_string())
+            && msg.contains(&format!("process {}", std::process::id())),
+        "{msg}"
+    );
+    assert!(!folder.manifest_path().exists(), "{msg}");
+    drop(held);
+    // What a killed run leaves: the lock file with its pid, no lock held.
+    std::fs::write(folder.lock_path(), "4194303999\n").unwrap();
+    let (ok, msg) = run(&mut eval_cmd(
+        &dir,
+        &config,
+        &weights,
+        &results,
+        &["--name", "u"],
+    ));
+    assert!(ok && msg.contains("tracked 2 sequences"), "{msg}");
+}
+
+/// A name is one folder name (`--name ..` is refused and deletes nothing), and `--retrack` never deletes
+/// files no manifest lists: pointed at a benchmark's annotation folder it refuses.
+#[test]
+fn eval_names_stay_inside_out_and_retrack_deletes_only_its_own_files() {
+    let dir = workdir("names");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let (config, weights) = tiny_weights(&dir);
+    let results = dir.join("results");
+    std::fs::create_dir_all(&results).unwrap();
+    std::fs::write(dir.join("victim.txt"), "keep\n").unwrap();
+    for name in ["..", ".", "", "a/../.."] {
+        let (ok, msg) = run(&mut eval_cmd(
+            &dir,
+            &config,
+            &weights,
+            &results,
+            &["--name", name, "--retrack"],
+        ));
+        assert!(
+            !ok && msg.contains("--name") && msg.contains("tracker name"),
+            "{name}: {msg}"
+        );
+    }
+    assert!(dir.join("victim.txt").is_file());
+    let (ok, msg) = run(&mut eval_cmd(
+        &dir,
+        &config,
+        &weights,
+        &bench,
+        &["--name", "anno", "--retrack"],
+    ));
+    assert!(!ok && msg.contains("neither used nor deleted"), "{msg}");
+    for seq in ["night01", "night02"] {
+        assert_eq!(
+            std::fs::read_to_string(bench.join(format!("anno/{seq}.txt")))
+                .unwrap()
+                .lines()
+                .count(),
+            4
+        );
+    }
+}
+
+/// `--trackers a,a` scores `a` once; `render --trackers ""` says the list is empty.
+#[test]
+fn tracker_lists_are_deduplicated_and_an_empty_one_is_refused() {
+    let dir = workdir("tracker_lists");
+    std::fs::create_dir_all(dir.join("anno")).unwrap();
+    std::fs::create_dir_all(dir.join("results/t")).unwrap();
+    std::fs::write(dir.join("anno/a.txt"), "1,2,3,4\n1,2,3,4\n").unwrap();
+    std::fs::write(dir.join("results/t/a.txt"), "1,2,3,4\n1,2,3,4\n").unwrap();
+    let text = run_ok(
+        dcpt()
+            .args([
+                "score",
+                "--bench",
+                "otb",
+                "--trackers",
+                "t,t",
+                "--data-root",
+            ])
+            .arg(&dir)
+            .arg("--results")
+            .arg(dir.join("results")),
+    );
+    assert_eq!(text.matches("| t ").count(), 1, "{text}");
+    let (ok, msg) = run(dcpt()
+        .args(["render", "--bench", "otb", "--trackers", "", "--data-root"])
+        .arg(&dir)
+        .arg("--results")
+        .arg(dir.join("results"))
+        .arg("--out")
+        .arg(dir.join("r.gif")));
+    assert!(
+        !ok && msg.contains("--trackers") && msg.contains("list of trackers is empty"),
+        "{msg}"
+    );
+}

@@ -146,10 +146,10 @@ impl SequenceData {
                 self.annotation_fnv1a64
             ));
         }
-        let frames_dir = seq
-            .frames_dir
-            .as_deref()
-            .map_or_else(|| "its frame folder".to_string(), |d| d.display().to_string());
+        let frames_dir = seq.frames_dir.as_deref().map_or_else(
+            || "its frame folder".to_string(),
+            |d| d.display().to_string(),
+        );
         if self.frames != tracked.frames {
             out.push(format!(
                 "sequence {}: {} frames in {frames_dir}, {} tracked",
@@ -382,7 +382,8 @@ impl ResultDir {
             ));
         }
         for seq in &bench.sequences {
-            if let (Some(record), Some(now)) = (found.sequences.get(&seq.name), data.get(&seq.name)) {
+            if let (Some(record), Some(now)) = (found.sequences.get(&seq.name), data.get(&seq.name))
+            {
                 if self.is_done(&seq.name) {
                     diff.extend(now.differences(&record.data, seq));
                 }

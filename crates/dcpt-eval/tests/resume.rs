@@ -52,7 +52,14 @@ fn manifest_for(root: &Path, bench: &Benchmark, weights_bytes: &[u8]) -> EvalMan
 
 fn plan(root: &Path, bench: &Benchmark, out: &ResultDir, replace: bool) -> Preparation {
     let manifest = manifest_for(root, bench, b"w");
-    plan_result_dir(out, &manifest, bench, &benchmark_data(bench).unwrap(), replace).unwrap()
+    plan_result_dir(
+        out,
+        &manifest,
+        bench,
+        &benchmark_data(bench).unwrap(),
+        replace,
+    )
+    .unwrap()
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -79,7 +86,10 @@ fn a_resume_on_other_data_under_the_same_names_is_refused_and_a_moved_copy_resum
     // The same files elsewhere (copied: new modification times): resumed.
     let moved = root.join("moved");
     copy_dir(&night, &moved);
-    assert_eq!(plan(&root, &open(&moved), &out, false), Preparation::Resumed);
+    assert_eq!(
+        plan(&root, &open(&moved), &out, false),
+        Preparation::Resumed
+    );
 
     // Another benchmark with the same sequence names: seq01's ground truth and seq02's frames differ.
     let day = root.join("day");
@@ -147,7 +157,8 @@ fn a_cut_short_result_is_tracked_again() {
     let out = ResultDir::new(root.join("results/t"));
     track_all(&root, &bench, &out);
     let boxes = out.read_boxes("seq01").unwrap();
-    out.write_sequence("seq01", &boxes[..2], &[0.1, 0.1]).unwrap();
+    out.write_sequence("seq01", &boxes[..2], &[0.1, 0.1])
+        .unwrap();
     let (tracked, notes) = track_all(&root, &bench, &out);
     assert_eq!(tracked, vec!["seq01".to_string()]);
     assert!(
@@ -196,7 +207,10 @@ fn replace_deletes_only_the_files_a_manifest_lists() {
     let anno = ResultDir::new(root.join("b/anno"));
     match plan(&root, &bench, &anno, true) {
         Preparation::Refused { holds, replaceable } => {
-            assert!(!replaceable && holds.contains("neither used nor deleted"), "{holds}")
+            assert!(
+                !replaceable && holds.contains("neither used nor deleted"),
+                "{holds}"
+            )
         }
         other => panic!("expected a refusal, got {other:?}"),
     }

@@ -21,8 +21,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub use atomic::{temp_sibling, write_atomic};
-pub use lock::{DirLock, LockError};
 use candle_core::{Device, Tensor};
+pub use lock::{DirLock, LockError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SaveError {

@@ -92,7 +92,9 @@ mod tests {
             }
             other => panic!("expected Held, got {other:?}"),
         }
-        let msg = DirLock::acquire(dir.path(), "lock").unwrap_err().to_string();
+        let msg = DirLock::acquire(dir.path(), "lock")
+            .unwrap_err()
+            .to_string();
         assert!(
             msg.contains("lock") && msg.contains(&std::process::id().to_string()),
             "{msg}"

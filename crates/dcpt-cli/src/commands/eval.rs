@@ -200,7 +200,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         if args.name.is_some() {
             "--name".to_string()
         } else {
-            format!("the name taken from --weights {}; pass --name", args.weights.display())
+            format!(
+                "the name taken from --weights {}; pass --name",
+                args.weights.display()
+            )
         }
     })?;
     let mut bench = Benchmark::open(kind, &args.data_root, true)?;
@@ -259,30 +262,38 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
     let quiet = args.quiet;
     let mut bar: Option<ProgressBar> = None;
-    let summary = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |event| match event {
-        Progress::Skipped { sequence } => {
-            if !quiet {
-                eprintln!("{sequence:>14} done already (same weights, config and data), skipped");
+    let summary = run_benchmark(
+        &mut tracker,
+        &bench,
+        &out,
+        &mut manifest,
+        |event| match event {
+            Progress::Skipped { sequence } => {
+                if !quiet {
+                    eprintln!(
+                        "{sequence:>14} done already (same weights, config and data), skipped"
+                    );
+                }
             }
-        }
-        Progress::Note { sequence, message } => eprintln!("{sequence:>14} note: {message}"),
-        Progress::Started { sequence, frames } => {
-            bar = Some(frame_bar(quiet, frames, sequence.to_string()))
-        }
-        Progress::Frame { .. } => {
-            if let Some(b) = &bar {
-                b.inc(1);
+            Progress::Note { sequence, message } => eprintln!("{sequence:>14} note: {message}"),
+            Progress::Started { sequence, frames } => {
+                bar = Some(frame_bar(quiet, frames, sequence.to_string()))
             }
-        }
-        Progress::Finished { sequence, fps } => {
-            if let Some(b) = bar.take() {
-                b.finish_and_clear();
+            Progress::Frame { .. } => {
+                if let Some(b) = &bar {
+                    b.inc(1);
+                }
             }
-            if !quiet {
-                eprintln!("{sequence:>14} {fps:.1} fps");
+            Progress::Finished { sequence, fps } => {
+                if let Some(b) = bar.take() {
+                    b.finish_and_clear();
+                }
+                if !quiet {
+                    eprintln!("{sequence:>14} {fps:.1} fps");
+                }
             }
-        }
-    })?;
+        },
+    )?;
     eprintln!(
         "tracked {} sequences, {} already done",
         summary.tracked.len(),
