@@ -34,11 +34,11 @@ pub struct EvalArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Tracker name: the results sub-folder and the name in tables and plots (default: the weights file stem, or
-    /// the run folder's name for a run's `weights.safetensors`).
+    /// the run folder's name for a run's `weights.safetensors`). One folder name: no `/`, not `.` or `..`.
     #[arg(long)]
     pub name: Option<String>,
-    /// When <out>/<name> holds results of other weights, configuration, benchmark or precision, delete them and
-    /// track again (without it, such a folder is refused).
+    /// When <out>/<name> holds results of other weights, configuration, benchmark data or precision, delete them
+    /// (the files its manifest.json lists, nothing else) and track again (without it, such a folder is refused).
     #[arg(long)]
     pub retrack: bool,
     /// Results folder; this run writes <out>/<name>/<seq>.txt and <seq>_time.txt.
@@ -64,7 +64,7 @@ pub struct ScoreArgs {
     /// Folder of tracker result folders: <results>/<tracker>/<seq>.txt.
     #[arg(long)]
     pub results: PathBuf,
-    /// Trackers to score (comma separated; default: every sub-folder holding .txt files).
+    /// Trackers to score (comma separated, a repeat counts once; default: every sub-folder holding .txt files).
     #[arg(long, value_delimiter = ',')]
     pub trackers: Vec<String>,
     /// Only these sequences (comma separated).

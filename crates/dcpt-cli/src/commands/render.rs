@@ -26,7 +26,7 @@ pub struct RenderArgs {
     /// Folder of tracker result folders: <results>/<tracker>/<seq>.txt.
     #[arg(long)]
     pub results: PathBuf,
-    /// Trackers to draw, one panel each, left to right (comma separated; at most 6).
+    /// Trackers to draw, one panel each, left to right (comma separated, a repeat counts once; at most 6).
     #[arg(long, value_delimiter = ',', required = true)]
     pub trackers: Vec<String>,
     /// The sequence to draw (default: the one where the trackers' mean IoUs differ most; printed).
