@@ -11,7 +11,7 @@ use dcpt_eval::measures::{iou, BoxXywh};
 use dcpt_eval::render::{side_by_side, Panel, TRACKER_COLORS};
 use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::load_frame;
-use dcpt_eval::{Benchmark, BenchmarkKind};
+use dcpt_eval::{tracker_names, Benchmark, BenchmarkKind};
 
 use dcpt_video::{check_writable_file, RenderTarget, Renderer};
 
@@ -26,7 +26,7 @@ pub struct RenderArgs {
     /// Folder of tracker result folders: <results>/<tracker>/<seq>.txt.
     #[arg(long)]
     pub results: PathBuf,
-    /// Trackers to draw, one panel each, left to right (comma separated; at most 6).
+    /// Trackers to draw, one panel each, left to right (comma separated, a repeat counts once; at most 6).
     #[arg(long, value_delimiter = ',', required = true)]
     pub trackers: Vec<String>,
     /// The sequence to draw (default: the one where the trackers' mean IoUs differ most; printed).
@@ -104,7 +104,8 @@ fn read_sequence(
     })
 }
 
-pub fn render(args: RenderArgs) -> anyhow::Result<()> {
+pub fn render(mut args: RenderArgs) -> anyhow::Result<()> {
+    args.trackers = tracker_names(&args.trackers).context("--trackers")?;
     if args.trackers.len() > TRACKER_COLORS.len() {
         bail!(
             "--trackers: {} given, at most {} panels are drawn",
