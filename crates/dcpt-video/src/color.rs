@@ -143,6 +143,19 @@ impl YuvToRgb {
         }
         RgbImage::from_raw(width, height, out).expect("buffer sized width × height × 3")
     }
+
+    /// Convert a monochrome (4:0:0) luma plane: chroma is neutral (128), as ffmpeg fills it.
+    pub fn convert_luma(&self, luma: &[u8], stride: usize, width: u32, height: u32) -> RgbImage {
+        let w = width as usize;
+        let mut out = vec![0u8; w * height as usize * 3];
+        for (row, line) in out.chunks_exact_mut(w * 3).enumerate() {
+            let y_row = &luma[row * stride..][..w];
+            for (px, &y) in line.chunks_exact_mut(3).zip(y_row) {
+                px.copy_from_slice(&self.pixel(y, 128, 128));
+            }
+        }
+        RgbImage::from_raw(width, height, out).expect("buffer sized width × height × 3")
+    }
 }
 
 #[cfg(test)]

@@ -15,8 +15,13 @@ pub enum VideoError {
     BadFile { path: PathBuf, message: String },
 
     /// A format that is not decoded in-process and no `ffmpeg` to hand it to.
-    #[error("{}: {what} is not decoded in-process (only H.264 in MP4/MOV is) and no `ffmpeg` was found on PATH; install ffmpeg (e.g. `apt install ffmpeg`, `brew install ffmpeg`, or `pip install imageio-ffmpeg` and put its binary on PATH), or convert the video to H.264 MP4", path.display())]
+    #[error("{}: {what} is not decoded in-process (only 8-bit 4:2:0 progressive H.264 in MP4/MOV is) and no `ffmpeg` was found ({}); install ffmpeg (e.g. `apt install ffmpeg`, `brew install ffmpeg`, or `pip install imageio-ffmpeg`) and put it on PATH or set DCPT_FFMPEG=/path/to/ffmpeg, or convert the video elsewhere with `ffmpeg -i IN -c:v libx264 -pix_fmt yuv420p OUT.mp4`", path.display(), crate::ffmpeg::where_looked())]
     NeedsFfmpeg { path: PathBuf, what: String },
+
+    /// An H.264 MP4/MOV the in-process decoder does not take (see [`crate::sps::Sps::not_in_process`], or a
+    /// display matrix that is not a quarter turn); [`crate::open_video`] hands it to ffmpeg.
+    #[error("{}: {what} is not decoded in-process", path.display())]
+    NotInProcess { path: PathBuf, what: String },
 
     /// A frame that could not be decoded; `frame` is 0-based in display order where known, else decode order.
     #[error("{}: frame {frame}: {message}", path.display())]
@@ -58,8 +63,8 @@ pub enum VideoError {
     #[error("no .jpg/.jpeg/.png frames in {}", dir.display())]
     NoFrames { dir: PathBuf },
 
-    /// The source ended before the first selected frame.
-    #[error("{source_name} has only {frames} frames, fewer than the start frame {start}")]
+    /// The source ended before the first selected frame (`start` ≥ `frames`).
+    #[error("the start frame {start} is past the end: {source_name} has {frames} frames (0 to {})", frames.saturating_sub(1))]
     StartBeyondEnd {
         source_name: String,
         start: usize,

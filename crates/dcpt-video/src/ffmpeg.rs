@@ -1,6 +1,7 @@
 //! Codecs and containers that are not decoded in-process (H.265, AV1, VP9, MJPEG, MKV, AVI, ...) through an
 //! `ffmpeg` executable: it decodes to RGB PNG frames on a pipe, which [`ImageStream`] splits. ffmpeg applies the
-//! stream's own colour matrix and range, so frames match what `ffmpeg -i V frames/%06d.png` writes.
+//! stream's own colour matrix and range, and turns the picture as the container's display matrix says
+//! (autorotate), so frames match what `ffmpeg -i V frames/%06d.png` writes.
 
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -32,6 +33,17 @@ pub fn find_ffmpeg() -> Option<PathBuf> {
             })
         })
         .find(|p| p.is_file())
+}
+
+/// Where [`find_ffmpeg`] looked, for a message saying it found none.
+pub fn where_looked() -> String {
+    match std::env::var_os(FFMPEG_ENV) {
+        Some(p) => format!(
+            "{FFMPEG_ENV}={} is not a file",
+            std::path::Path::new(&p).display()
+        ),
+        None => format!("not on PATH, and {FFMPEG_ENV} is not set"),
+    }
 }
 
 /// Frames decoded by an ffmpeg child process.
@@ -95,6 +107,7 @@ impl FfmpegReader {
                 fps: None,
                 codec: format!("decoded by {}", ffmpeg.display()),
                 color: None,
+                rotation: 0,
             },
         })
     }

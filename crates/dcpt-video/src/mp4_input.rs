@@ -1,6 +1,9 @@
 //! H.264 in MP4/MOV, decoded in-process: samples are read with `mp4` in decode order and turned from
 //! length-prefixed NAL units into an Annex B stream for OpenH264, which returns pictures in display order (its
-//! reorder buffer holds B-frames' references back); they are converted to RGB with the declared colour space.
+//! reorder buffer holds B-frames' references back); they are converted to RGB with the declared colour space
+//! (luma only for monochrome streams) and turned as the track's display matrix says, as ffmpeg's autorotate does.
+//! Streams OpenH264 does not decode (more than 8 bits, 4:2:2, 4:4:4, field coding) and display matrices other
+//! than a quarter turn are refused with [`VideoError::NotInProcess`] before any frame, for ffmpeg to take.
 
 use std::fs::File;
 use std::io::BufReader;
@@ -13,7 +16,7 @@ use openh264::OpenH264API;
 
 use crate::color::{ColorSpace, YuvToRgb};
 use crate::error::{Result, VideoError};
-use crate::sps::parse_sps_signal_type;
+use crate::sps::{parse_sps, Sps};
 use crate::video::{VideoFrames, VideoInfo};
 
 const START_CODE: [u8; 4] = [0, 0, 0, 1];
@@ -54,15 +57,99 @@ fn split_length_prefixed(sample: &[u8], length_size: usize) -> Option<Vec<&[u8]>
     Some(nals)
 }
 
-fn to_rgb(convert: &YuvToRgb, yuv: &impl YUVSource) -> RgbImage {
-    let (w, h) = yuv.dimensions();
-    let (sy, su, sv) = yuv.strides();
-    convert.convert_420(
-        [yuv.y(), yuv.u(), yuv.v()],
-        [sy, su, sv],
-        w as u32,
-        h as u32,
-    )
+/// An OpenH264 error without the crate's "Backtraces enabled." tail (its `Display` carries no backtrace, only
+/// that line, which reads like a crash dump in a user's message).
+fn decoder_message(e: &openh264::Error) -> String {
+    let text = e.to_string();
+    let text = text
+        .trim_start_matches("OpenH264 encountered an error. ")
+        .trim_end_matches(". Backtraces enabled.")
+        .trim_end_matches(". User Message:None");
+    format!("OpenH264 error ({text})")
+}
+
+/// A picture turn given by a track's display matrix, as ffmpeg's autorotate applies it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Turn {
+    None,
+    /// 90° clockwise (`-display_rotation 270`, matrix b = 1, c = −1).
+    Clockwise90,
+    Half,
+    /// 90° counter-clockwise (`-display_rotation 90`, matrix b = −1, c = 1).
+    CounterClockwise90,
+}
+
+impl Turn {
+    /// The turn of a `tkhd` matrix (16.16 fixed point a, b, c, d; scaling ignored, as ffmpeg ignores it), or
+    /// `None` for a mirror or an angle that is not a multiple of 90°.
+    pub fn from_matrix(a: i32, b: i32, c: i32, d: i32) -> Option<Self> {
+        match (a.signum(), b.signum(), c.signum(), d.signum()) {
+            (1, 0, 0, 1) => Some(Self::None),
+            (-1, 0, 0, -1) => Some(Self::Half),
+            (0, -1, 1, 0) => Some(Self::CounterClockwise90),
+            (0, 1, -1, 0) => Some(Self::Clockwise90),
+            _ => None,
+        }
+    }
+
+    /// Degrees clockwise.
+    pub fn degrees(self) -> u32 {
+        match self {
+            Self::None => 0,
+            Self::Clockwise90 => 90,
+            Self::Half => 180,
+            Self::CounterClockwise90 => 270,
+        }
+    }
+
+    fn apply(self, image: RgbImage) -> RgbImage {
+        match self {
+            Self::None => image,
+            Self::Clockwise90 => image::imageops::rotate90(&image),
+            Self::Half => image::imageops::rotate180(&image),
+            Self::CounterClockwise90 => image::imageops::rotate270(&image),
+        }
+    }
+
+    fn swaps_sides(self) -> bool {
+        matches!(self, Self::Clockwise90 | Self::CounterClockwise90)
+    }
+}
+
+/// How decoded pictures become RGB frames: colour conversion, chroma or not, and the display turn.
+struct Conversion {
+    convert: YuvToRgb,
+    color: ColorSpace,
+    monochrome: bool,
+    turn: Turn,
+}
+
+impl Conversion {
+    fn to_rgb(&self, yuv: &impl YUVSource) -> RgbImage {
+        let (w, h) = yuv.dimensions();
+        let (sy, su, sv) = yuv.strides();
+        let image = if self.monochrome {
+            self.convert.convert_luma(yuv.y(), sy, w as u32, h as u32)
+        } else {
+            self.convert.convert_420(
+                [yuv.y(), yuv.u(), yuv.v()],
+                [sy, su, sv],
+                w as u32,
+                h as u32,
+            )
+        };
+        self.turn.apply(image)
+    }
+
+    /// Follow an SPS (in the header or inside the stream).
+    fn follow(&mut self, sps: &Sps) {
+        let color = sps.signal.color_space();
+        if color != self.color {
+            self.color = color;
+            self.convert = YuvToRgb::new(color);
+        }
+        self.monochrome = sps.is_monochrome();
+    }
 }
 
 /// Decoded frames of an H.264 track in display order.
@@ -74,8 +161,7 @@ pub struct Mp4H264Reader {
     /// Next sample to feed (1-based, as `mp4` counts).
     next_sample: u32,
     decoder: Decoder,
-    convert: YuvToRgb,
-    color: ColorSpace,
+    conversion: Conversion,
     /// Pictures decoded ahead of the caller (OpenH264 returns them in display order, reordering B-frames).
     ready: std::collections::VecDeque<RgbImage>,
     flushed: bool,
@@ -124,13 +210,36 @@ impl Mp4H264Reader {
         let frames = track.sample_count() as usize;
         let secs = track.duration().as_secs_f64();
         let fps = (secs > 0.0 && frames > 0).then(|| frames as f64 / secs);
-        let (width, height) = (track.width() as u32, track.height() as u32);
+        let m = &track.trak.tkhd.matrix;
+        let turn = Turn::from_matrix(m.a, m.b, m.c, m.d).ok_or_else(|| VideoError::NotInProcess {
+            path: path.to_path_buf(),
+            what: format!(
+                "a display matrix that mirrors the picture or turns it by other than a multiple of 90° \
+                 (a {} b {} c {} d {})",
+                m.a, m.b, m.c, m.d
+            ),
+        })?;
+        let (mut width, mut height) = (track.width() as u32, track.height() as u32);
+        if turn.swaps_sides() {
+            (width, height) = (height, width);
+        }
 
-        let mut color = ColorSpace::default();
+        let mut conversion = Conversion {
+            convert: YuvToRgb::new(ColorSpace::default()),
+            color: ColorSpace::default(),
+            monochrome: false,
+            turn,
+        };
         let mut header = Vec::new();
         for sps in &avcc.sequence_parameter_sets {
-            if let Some(signal) = parse_sps_signal_type(&sps.bytes) {
-                color = signal.color_space();
+            if let Some(sps) = parse_sps(&sps.bytes) {
+                if let Some(what) = sps.not_in_process() {
+                    return Err(VideoError::NotInProcess {
+                        path: path.to_path_buf(),
+                        what,
+                    });
+                }
+                conversion.follow(&sps);
             }
             header.extend_from_slice(&START_CODE);
             header.extend_from_slice(&sps.bytes);
@@ -142,11 +251,22 @@ impl Mp4H264Reader {
         // No flush after each packet: flushing while B-frames wait for their later reference breaks the
         // reorder buffer. The remaining pictures are flushed once after the last sample.
         let config = DecoderConfig::new().flush_after_decode(Flush::NoFlush);
-        let mut decoder = Decoder::with_api_config(OpenH264API::from_source(), config)
-            .map_err(|e| VideoError::bad_file(path, format!("starting the H.264 decoder: {e}")))?;
+        let mut decoder =
+            Decoder::with_api_config(OpenH264API::from_source(), config).map_err(|e| {
+                VideoError::bad_file(
+                    path,
+                    format!("starting the H.264 decoder: {}", decoder_message(&e)),
+                )
+            })?;
         if !header.is_empty() {
             decoder.decode(&header).map_err(|e| {
-                VideoError::bad_file(path, format!("the stream's SPS/PPS do not decode: {e}"))
+                VideoError::bad_file(
+                    path,
+                    format!(
+                        "the stream's SPS/PPS do not decode: {}",
+                        decoder_message(&e)
+                    ),
+                )
             })?;
         }
         let info = VideoInfo {
@@ -155,7 +275,8 @@ impl Mp4H264Reader {
             frames: Some(frames),
             fps,
             codec: "H.264 (in-process, OpenH264)".into(),
-            color: Some(color),
+            color: Some(conversion.color),
+            rotation: turn.degrees(),
         };
         Ok(Self {
             path: path.to_path_buf(),
@@ -164,8 +285,7 @@ impl Mp4H264Reader {
             length_size,
             next_sample: 1,
             decoder,
-            convert: YuvToRgb::new(color),
-            color,
+            conversion,
             ready: Default::default(),
             flushed: false,
             returned: 0,
@@ -203,14 +323,16 @@ impl Mp4H264Reader {
         })?;
         let mut annex_b = Vec::with_capacity(sample.bytes.len() + 4 * nals.len());
         for nal in nals {
-            // An SPS inside the stream may change the colour description.
+            // An SPS inside the stream may change the colour description or the format.
             if nal.first().is_some_and(|b| b & 0x1f == 7) {
-                if let Some(signal) = parse_sps_signal_type(nal) {
-                    let color = signal.color_space();
-                    if color != self.color {
-                        self.color = color;
-                        self.convert = YuvToRgb::new(color);
+                if let Some(sps) = parse_sps(nal) {
+                    if let Some(what) = sps.not_in_process() {
+                        return Err(self.frame_error(format!(
+                            "sample {id}: the stream switches to {what}, which is not decoded in-process; \
+                             convert it with ffmpeg (e.g. `ffmpeg -i IN -c:v libx264 -pix_fmt yuv420p OUT.mp4`)"
+                        )));
                     }
+                    self.conversion.follow(&sps);
                 }
             }
             annex_b.extend_from_slice(&START_CODE);
@@ -224,10 +346,13 @@ impl Mp4H264Reader {
             .map_err(|e| VideoError::Decode {
                 path: path.clone(),
                 frame,
-                message: format!("H.264 decoding failed at sample {id}: {e}"),
+                message: format!(
+                    "H.264 decoding failed at sample {id}: {}",
+                    decoder_message(&e)
+                ),
             })?;
         if let Some(yuv) = decoded {
-            self.ready.push_back(to_rgb(&self.convert, &yuv));
+            self.ready.push_back(self.conversion.to_rgb(&yuv));
         }
         Ok(true)
     }
@@ -240,10 +365,10 @@ impl Mp4H264Reader {
             .map_err(|e| VideoError::Decode {
                 path: self.path.clone(),
                 frame: self.returned,
-                message: format!("H.264 decoder flush failed: {e}"),
+                message: format!("H.264 decoder flush failed: {}", decoder_message(&e)),
             })?
             .iter()
-            .map(|yuv| to_rgb(&self.convert, yuv))
+            .map(|yuv| self.conversion.to_rgb(yuv))
             .collect::<Vec<_>>();
         self.ready.extend(frames);
         Ok(())

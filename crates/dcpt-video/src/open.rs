@@ -7,15 +7,19 @@ use crate::error::{Result, VideoError};
 use crate::video::VideoFrames;
 use crate::{ffmpeg, mp4_input};
 
-/// Open a video file: H.264 in MP4/MOV in-process, anything else through ffmpeg (see [`ffmpeg::find_ffmpeg`]).
+/// Open a video file: 8-bit 4:2:0 (or monochrome) progressive H.264 in MP4/MOV in-process, anything else
+/// (other codecs and containers, H.264 High 10, 4:2:2, 4:4:4, interlaced, a mirroring display matrix) through
+/// ffmpeg (see [`ffmpeg::find_ffmpeg`]).
 pub fn open_video(path: &Path) -> Result<Box<dyn VideoFrames>> {
     let container = container::probe(path)?;
     let not_in_process = match &container {
         Container::Mp4 {
             video: Some([b'a', b'v', b'c', b'1']),
-        } => {
-            return Ok(Box::new(mp4_input::Mp4H264Reader::open(path)?));
-        }
+        } => match mp4_input::Mp4H264Reader::open(path) {
+            Ok(reader) => return Ok(Box::new(reader)),
+            Err(VideoError::NotInProcess { what, .. }) => what,
+            Err(e) => return Err(e),
+        },
         Container::Mp4 { video: Some(code) } => format!("{} in MP4/MOV", container::codec_name(code)),
         Container::Mp4 { video: None } => {
             return Err(VideoError::BadFile {

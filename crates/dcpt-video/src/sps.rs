@@ -1,6 +1,7 @@
-//! The colour description of an H.264 stream: the `video_signal_type` of the sequence parameter set's VUI
-//! (H.264 §7.3.2.1.1 and Annex E.1.1). OpenH264 decodes pictures but does not report it, and the YUV → RGB
-//! conversion depends on it, so the SPS is read here up to that field. Nothing else of the SPS is interpreted.
+//! What an H.264 stream's sequence parameter set (H.264 §7.3.2.1.1 and Annex E.1.1) says about its pictures:
+//! profile, chroma format, bit depth, frame or field coding, and the VUI's colour description. OpenH264 reports
+//! none of it, yet it decodes only 8-bit 4:2:0 (and 4:0:0) progressive streams and the YUV → RGB conversion
+//! depends on the declared matrix and range, so the SPS is read here up to the VUI's `video_signal_type`.
 
 use crate::color::{ColorSpace, Matrix};
 
@@ -109,9 +110,67 @@ impl SignalType {
     }
 }
 
+/// The fields of a sequence parameter set that decide how (and whether) it is decoded in-process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sps {
+    pub profile_idc: u8,
+    /// 0 monochrome (4:0:0), 1 4:2:0, 2 4:2:2, 3 4:4:4 (1 where the profile has no such field).
+    pub chroma_format_idc: u32,
+    pub bit_depth_luma: u32,
+    pub bit_depth_chroma: u32,
+    /// False for field (interlaced, PAFF/MBAFF) coding.
+    pub frame_mbs_only: bool,
+    pub signal: SignalType,
+}
+
+impl Sps {
+    /// The profile's name as ffmpeg prints it (for messages).
+    pub fn profile_name(&self) -> String {
+        match self.profile_idc {
+            66 => "Baseline".into(),
+            77 => "Main".into(),
+            88 => "Extended".into(),
+            100 => "High".into(),
+            110 => "High 10".into(),
+            122 => "High 4:2:2".into(),
+            244 => "High 4:4:4 Predictive".into(),
+            44 => "CAVLC 4:4:4 Intra".into(),
+            other => format!("profile_idc {other}"),
+        }
+    }
+
+    /// Why OpenH264 cannot decode this stream (it decodes 8-bit 4:2:0 and 4:0:0 progressive pictures only, and
+    /// fails on the rest with a bare error code), or `None` when it can.
+    pub fn not_in_process(&self) -> Option<String> {
+        let mut why = Vec::new();
+        if self.bit_depth_luma != 8 || self.bit_depth_chroma != 8 {
+            why.push(format!(
+                "{}-bit samples",
+                self.bit_depth_luma.max(self.bit_depth_chroma)
+            ));
+        }
+        match self.chroma_format_idc {
+            0 | 1 => {}
+            2 => why.push("4:2:2 chroma".into()),
+            3 => why.push("4:4:4 chroma".into()),
+            other => why.push(format!("chroma_format_idc {other}")),
+        }
+        if !self.frame_mbs_only {
+            why.push("interlaced (field-coded) pictures".into());
+        }
+        (!why.is_empty())
+            .then(|| format!("H.264 {} with {}", self.profile_name(), why.join(" and ")))
+    }
+
+    /// Monochrome (4:0:0): the decoder's chroma planes hold nothing and must not be read.
+    pub fn is_monochrome(&self) -> bool {
+        self.chroma_format_idc == 0
+    }
+}
+
 /// Parse a sequence parameter set NAL unit (header byte included) up to the VUI's video signal type. `None` when
 /// the unit is not an SPS or is cut short.
-pub fn parse_sps_signal_type(nal: &[u8]) -> Option<SignalType> {
+pub fn parse_sps(nal: &[u8]) -> Option<Sps> {
     if nal.first()? & 0x1f != 7 {
         return None;
     }
@@ -120,16 +179,25 @@ pub fn parse_sps_signal_type(nal: &[u8]) -> Option<SignalType> {
     let profile_idc = r.bits(8)?;
     r.bits(16)?; // constraint flags, level_idc
     r.ue()?; // seq_parameter_set_id
+    let mut sps = Sps {
+        profile_idc: profile_idc as u8,
+        chroma_format_idc: 1,
+        bit_depth_luma: 8,
+        bit_depth_chroma: 8,
+        frame_mbs_only: true,
+        signal: SignalType::default(),
+    };
     if matches!(
         profile_idc,
         100 | 110 | 122 | 244 | 44 | 83 | 86 | 118 | 128 | 138 | 139 | 134 | 135
     ) {
         let chroma_format_idc = r.ue()?;
+        sps.chroma_format_idc = chroma_format_idc;
         if chroma_format_idc == 3 {
             r.bit()?; // separate_colour_plane_flag
         }
-        r.ue()?; // bit_depth_luma_minus8
-        r.ue()?; // bit_depth_chroma_minus8
+        sps.bit_depth_luma = 8 + r.ue()?;
+        sps.bit_depth_chroma = 8 + r.ue()?;
         r.bit()?; // qpprime_y_zero_transform_bypass_flag
         if r.bit()? == 1 {
             let lists = if chroma_format_idc != 3 { 8 } else { 12 };
@@ -159,7 +227,8 @@ pub fn parse_sps_signal_type(nal: &[u8]) -> Option<SignalType> {
     r.bit()?; // gaps_in_frame_num_value_allowed_flag
     r.ue()?; // pic_width_in_mbs_minus1
     r.ue()?; // pic_height_in_map_units_minus1
-    if r.bit()? == 0 {
+    sps.frame_mbs_only = r.bit()? == 1;
+    if !sps.frame_mbs_only {
         r.bit()?; // mb_adaptive_frame_field_flag
     }
     r.bit()?; // direct_8x8_inference_flag
@@ -168,9 +237,9 @@ pub fn parse_sps_signal_type(nal: &[u8]) -> Option<SignalType> {
             r.ue()?; // frame_crop_{left,right,top,bottom}_offset
         }
     }
-    let mut signal = SignalType::default();
+    let signal = &mut sps.signal;
     if r.bit()? == 0 {
-        return Some(signal); // no VUI
+        return Some(sps); // no VUI
     }
     if r.bit()? == 1 && r.bits(8)? == 255 {
         r.bits(32)?; // sar_width, sar_height
@@ -186,7 +255,7 @@ pub fn parse_sps_signal_type(nal: &[u8]) -> Option<SignalType> {
             signal.matrix_coefficients = Some(r.bits(8)? as u8);
         }
     }
-    Some(signal)
+    Some(sps)
 }
 
 #[cfg(test)]
@@ -306,7 +375,17 @@ mod tests {
             w.bits(1, 8); // BT.709
         };
         for (scaling, poc) in [(false, 0), (true, 1), (true, 2)] {
-            let s = parse_sps_signal_type(&high_sps(vui, scaling, poc)).unwrap();
+            let sps = parse_sps(&high_sps(vui, scaling, poc)).unwrap();
+            assert_eq!(
+                (
+                    sps.chroma_format_idc,
+                    sps.bit_depth_luma,
+                    sps.frame_mbs_only
+                ),
+                (1, 8, true)
+            );
+            assert_eq!(sps.not_in_process(), None);
+            let s = sps.signal;
             assert_eq!(
                 s.matrix_coefficients,
                 Some(1),
@@ -326,7 +405,7 @@ mod tests {
     #[test]
     fn defaults_to_bt601_limited_without_a_description() {
         let none = |w: &mut BitWriter| w.bit(0);
-        let s = parse_sps_signal_type(&high_sps(none, false, 0)).unwrap();
+        let s = parse_sps(&high_sps(none, false, 0)).unwrap().signal;
         assert_eq!(s, SignalType::default());
         assert_eq!(
             s.color_space(),
@@ -345,17 +424,17 @@ mod tests {
             w.bit(0);
             w.bit(0);
         };
-        let s = parse_sps_signal_type(&high_sps(range_only, false, 0)).unwrap();
+        let s = parse_sps(&high_sps(range_only, false, 0)).unwrap().signal;
         assert_eq!(s.full_range, Some(false));
         assert_eq!(s.matrix_coefficients, None);
     }
 
     #[test]
     fn rejects_non_sps_and_truncated_units() {
-        assert_eq!(parse_sps_signal_type(&[0x68, 0xee, 0x3c, 0x80]), None);
-        assert_eq!(parse_sps_signal_type(&[]), None);
+        assert_eq!(parse_sps(&[0x68, 0xee, 0x3c, 0x80]), None);
+        assert_eq!(parse_sps(&[]), None);
         let full = high_sps(|w| w.bit(0), false, 0);
-        assert_eq!(parse_sps_signal_type(&full[..4]), None);
+        assert_eq!(parse_sps(&full[..4]), None);
     }
 
     #[test]

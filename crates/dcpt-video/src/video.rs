@@ -18,6 +18,9 @@ pub struct VideoInfo {
     pub codec: String,
     /// The YUV → RGB conversion applied, when done in-process.
     pub color: Option<ColorSpace>,
+    /// Degrees clockwise the in-process decoder turns each picture by, from the track's display matrix (0 for
+    /// ffmpeg, which applies the matrix itself).
+    pub rotation: u32,
 }
 
 /// Frames of a video, decoded one at a time in display order.

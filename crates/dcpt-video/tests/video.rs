@@ -228,3 +228,79 @@ fn a_video_without_frames_yields_none() {
     assert_eq!(video.info().frames, Some(0));
     assert!(video.next_frame().unwrap().is_none());
 }
+
+#[test]
+fn monochrome_h264_decodes_grey_like_ffmpeg() {
+    // OpenH264 leaves a 4:0:0 stream's chroma planes unset (green frames after the first); ffmpeg fills them
+    // with 128, so its frames are grey.
+    let mut video = open_video(&data().join("gray.mp4")).unwrap();
+    let ours = all_frames(video.as_mut());
+    let theirs = ffmpeg_frames("gray_ffmpeg");
+    assert_eq!(ours.len(), theirs.len());
+    for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+        assert!(
+            a.pixels().all(|p| p[0] == p[1] && p[1] == p[2]),
+            "frame {i} is not grey"
+        );
+        let (max, mean) = diff(a, b);
+        eprintln!("gray frame {i}: max {max} mean {mean:.4}");
+        assert!(max <= 1, "frame {i}: max {max} mean {mean}");
+    }
+}
+
+#[test]
+fn display_matrix_turns_frames_as_ffmpeg_does() {
+    for (deg, clockwise, size) in [
+        (90, 270, (64, 96)),
+        (180, 180, (96, 64)),
+        (270, 90, (64, 96)),
+    ] {
+        let mut video = open_video(&data().join(format!("rot{deg}.mp4"))).unwrap();
+        let info = video.info().clone();
+        assert_eq!(info.rotation, clockwise, "rot{deg}");
+        assert_eq!((info.width, info.height), size, "rot{deg}");
+        let ours = all_frames(video.as_mut());
+        let theirs = ffmpeg_frames(&format!("rot{deg}_ffmpeg"));
+        for (i, theirs) in [0, 7].into_iter().zip(&theirs) {
+            let (max, mean) = diff(&ours[i], theirs);
+            eprintln!("rot{deg} frame {i}: max {max} mean {mean:.4}");
+            // ffmpeg's swscale lands about a level lower (see the clip's test); a wrong turn is tens of levels off.
+            assert!(
+                max <= 3 && mean <= 1.5,
+                "rot{deg} frame {i}: max {max} mean {mean}"
+            );
+            let opposite = image::imageops::rotate180(&ours[i]);
+            assert!(
+                diff(&opposite, theirs).1 > 10.0,
+                "rot{deg} frame {i} is symmetric"
+            );
+        }
+    }
+}
+
+#[test]
+fn h264_openh264_cannot_decode_is_handed_on_with_what_to_do() {
+    // No ffmpeg here (the same value as the other test that sets it): the message says what the stream is
+    // and how to get it decoded, with no OpenH264 dump.
+    std::env::set_var(dcpt_video::ffmpeg::FFMPEG_ENV, "/nonexistent/ffmpeg");
+    for (file, what) in [
+        ("high10.mp4", "H.264 High 10 with 10-bit samples"),
+        ("yuv422.mp4", "4:2:2 chroma"),
+        ("yuv444.mp4", "4:4:4 chroma"),
+        ("interlaced.mp4", "interlaced"),
+    ] {
+        let err = open_video(&data().join(file))
+            .err()
+            .expect(file)
+            .to_string();
+        assert!(err.contains(what), "{file}: {err}");
+        assert!(
+            err.contains("DCPT_FFMPEG") && err.contains("-pix_fmt yuv420p"),
+            "{file}: {err}"
+        );
+        assert!(
+            !err.contains("Backtraces") && !err.contains("Native:"),
+            "{file}: {err}"
+        );
+    }
+}
