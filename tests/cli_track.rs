@@ -66,9 +66,13 @@ fn tiny_weights(dir: &Path) -> PathBuf {
 }
 
 fn track(weights: &Path) -> Command {
+    track_from(weights, INIT)
+}
+
+fn track_from(weights: &Path, init: &str) -> Command {
     let mut c = dcpt();
     c.arg("track")
-        .args(["--init", INIT, "--weights"])
+        .args(["--init", init, "--weights"])
         .arg(weights)
         .arg("--config")
         .arg(repo().join("configs/tiny.toml"))
@@ -290,7 +294,42 @@ fn bad_input_is_a_clear_error() {
             .args(["--start", "40", "--out"])
             .arg(&out),
     );
-    assert!(err.contains("has only 30 frames"), "{err}");
+    assert!(
+        err.contains("past the end") && err.contains("has 30 frames"),
+        "{err}"
+    );
+    // A start equal to the frame count is past the end too (it said "no frames").
+    let err = run_err(
+        track(&w)
+            .arg("--video")
+            .arg(data().join("clip.mp4"))
+            .args(["--start", "30", "--out"])
+            .arg(&out),
+    );
+    assert!(
+        err.contains("--start 30 is past the end")
+            && err.contains("has 30 frames (--start 0 to 29)"),
+        "{err}"
+    );
+    // A render rate out of range is refused with the range, before the model loads.
+    let err = run_err(
+        dcpt()
+            .arg("track")
+            .arg("--video")
+            .arg(data().join("clip.mp4"))
+            .args([
+                "--init",
+                INIT,
+                "--weights",
+                "/nonexistent/w.safetensors",
+                "--fps",
+                "1e9",
+            ]),
+    );
+    assert!(
+        err.contains("--fps 1000000000: must be a number from 0.1 to 240"),
+        "{err}"
+    );
 
     // Truncated and garbage stdin.
     let png = std::fs::read(data().join("clip_ffmpeg/000000.png")).unwrap();
@@ -384,4 +423,267 @@ fn bad_input_is_a_clear_error() {
             .arg(t.path().join("x.avi")),
     );
     assert!(err.contains(".avi is not written"), "{err}");
+}
+
+/// Bytes of every file under `dir`, by name.
+fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn outputs_that_are_inputs_are_refused_before_anything_is_written() {
+    let t = tempfile::tempdir().unwrap();
+    let w = tiny_weights(t.path());
+    let inputs = t.path().join("in");
+    std::fs::create_dir(&inputs).unwrap();
+    let video = inputs.join("v.mp4");
+    std::fs::copy(data().join("clip.mp4"), &video).unwrap();
+    let gt = inputs.join("gt.txt");
+    std::fs::copy(data().join("groundtruth.txt"), &gt).unwrap();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(&video, inputs.join("link.mp4")).unwrap();
+    let frames = inputs.join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    for i in 0..3 {
+        std::fs::copy(
+            data().join(format!("clip_ffmpeg/{i:06}.png")),
+            frames.join(format!("{i:06}.png")),
+        )
+        .unwrap();
+    }
+    let before = (snapshot(&inputs), snapshot(&frames));
+    let boxes = t.path().join("boxes.txt");
+    let cases: Vec<(Vec<std::ffi::OsString>, &str)> = vec![
+        (
+            vec![
+                "--video".into(),
+                video.clone().into(),
+                "--out".into(),
+                video.clone().into(),
+            ],
+            "is the --video input",
+        ),
+        (
+            vec![
+                "--video".into(),
+                video.clone().into(),
+                "--out".into(),
+                boxes.clone().into(),
+                "--render".into(),
+                video.clone().into(),
+            ],
+            "is the --video input",
+        ),
+        #[cfg(unix)]
+        (
+            vec![
+                "--video".into(),
+                video.clone().into(),
+                "--out".into(),
+                inputs.join("link.mp4").into(),
+            ],
+            "is the --video input",
+        ),
+        (
+            vec![
+                "--video".into(),
+                video.clone().into(),
+                "--out".into(),
+                gt.clone().into(),
+                "--gt".into(),
+                gt.clone().into(),
+            ],
+            "is the --gt input",
+        ),
+        (
+            vec![
+                "--video".into(),
+                video.clone().into(),
+                "--out".into(),
+                boxes.clone().into(),
+                "--times".into(),
+                boxes.clone().into(),
+            ],
+            "are the same file",
+        ),
+        (
+            vec![
+                "--frames".into(),
+                frames.clone().into(),
+                "--out".into(),
+                boxes.clone().into(),
+                "--render".into(),
+                format!("{}/", frames.display()).into(),
+            ],
+            "is or holds the --frames folder",
+        ),
+        (
+            vec![
+                "--frames".into(),
+                frames.clone().into(),
+                "--out".into(),
+                boxes.clone().into(),
+                "--render".into(),
+                inputs.clone().into(),
+            ],
+            "is or holds the --frames folder",
+        ),
+        (
+            vec![
+                "--frames".into(),
+                frames.clone().into(),
+                "--out".into(),
+                frames.join("boxes.txt").into(),
+                "--gt".into(),
+                gt.clone().into(),
+            ],
+            "would be read as a frame",
+        ),
+        (
+            vec![
+                "--frames".into(),
+                frames.clone().into(),
+                "--out".into(),
+                boxes.clone().into(),
+                "--times".into(),
+                frames.join("t.png").into(),
+            ],
+            "would be read as a frame",
+        ),
+    ];
+    for (args, expected) in cases {
+        let err = run_err(track(&w).args(&args));
+        assert!(err.contains(expected), "{args:?}: {err}");
+        assert_eq!(
+            (snapshot(&inputs), snapshot(&frames)),
+            before,
+            "{args:?} changed an input"
+        );
+        assert!(!boxes.exists(), "{args:?} wrote --out");
+    }
+    // The weights and config are inputs too.
+    let err = run_err(track(&w).arg("--video").arg(&video).arg("--out").arg(&w));
+    assert!(err.contains("is the --weights input"), "{err}");
+}
+
+#[test]
+fn a_killed_run_keeps_the_boxes_it_tracked_and_its_render_temp_file_is_cleaned_up() {
+    let t = tempfile::tempdir().unwrap();
+    let w = tiny_weights(t.path());
+    let out = t.path().join("boxes.txt");
+    let render = t.path().join("r.mp4");
+    // Three images on stdin, which stays open: the run waits for the fourth, and is killed there.
+    let mut child = track(&w)
+        .args(["--frames", "-", "--out"])
+        .arg(&out)
+        .arg("--times")
+        .arg(t.path().join("times.txt"))
+        .arg("--render")
+        .arg(&render)
+        .stdin(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    for i in 0..3 {
+        stdin
+            .write_all(&std::fs::read(data().join(format!("clip_ffmpeg/{i:06}.png"))).unwrap())
+            .unwrap();
+    }
+    stdin.flush().unwrap();
+    let started = std::time::Instant::now();
+    let lines = |p: &Path| {
+        std::fs::read_to_string(p)
+            .map(|s| s.lines().count())
+            .unwrap_or(0)
+    };
+    while lines(&out) < 3 {
+        assert!(
+            started.elapsed().as_secs() < 300 && child.try_wait().unwrap().is_none(),
+            "--out did not receive the three boxes while the run went on"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    drop(stdin);
+    assert_eq!(read_boxes(&out).len(), 3);
+    assert_eq!(read_boxes(&out)[0], [40.0, 50.0, 48.0, 40.0]);
+    assert_eq!(lines(&t.path().join("times.txt")), 3);
+    let temp_files = || {
+        std::fs::read_dir(t.path())
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with(".r.mp4.")
+            })
+            .count()
+    };
+    assert_eq!(temp_files(), 1, "the killed run's render temp file");
+    // The next run into the same render removes it (its process is gone) and leaves none of its own.
+    run_ok(
+        track(&w)
+            .arg("--frames")
+            .arg(data().join("clip_ffmpeg"))
+            .args(["--max-frames", "2", "--out"])
+            .arg(&out)
+            .arg("--render")
+            .arg(&render),
+    );
+    assert_eq!(temp_files(), 0);
+    assert_eq!(read_boxes(&out).len(), 2);
+}
+
+#[test]
+fn h264_streams_openh264_cannot_decode_go_to_ffmpeg() {
+    let t = tempfile::tempdir().unwrap();
+    let w = tiny_weights(t.path());
+    let out = t.path().join("boxes.txt");
+    // Without ffmpeg: what the stream is and what to do, no decoder dump.
+    let err = run_err(
+        track_from(&w, "10,8,24,20")
+            .arg("--video")
+            .arg(data().join("high10.mp4"))
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        err.contains("H.264 High 10 with 10-bit samples") && err.contains("DCPT_FFMPEG"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("Backtraces") && !err.contains("Native:"),
+        "{err}"
+    );
+    let Some(ffmpeg) = dcpt_video::ffmpeg::find_ffmpeg() else {
+        eprintln!("skipped the ffmpeg half: no ffmpeg on PATH or in DCPT_FFMPEG");
+        return;
+    };
+    for clip in ["high10.mp4", "yuv422.mp4", "yuv444.mp4", "interlaced.mp4"] {
+        let log = run_ok(
+            track_from(&w, "10,8,24,20")
+                .env(dcpt_video::ffmpeg::FFMPEG_ENV, &ffmpeg)
+                .arg("--video")
+                .arg(data().join(clip))
+                .arg("--out")
+                .arg(&out),
+        );
+        assert!(log.contains("decoded by"), "{clip}: {log}");
+        assert_eq!(read_boxes(&out).len(), 8, "{clip}");
+    }
 }

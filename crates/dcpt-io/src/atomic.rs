@@ -20,6 +20,41 @@ pub fn temp_sibling(path: &Path) -> PathBuf {
     parent_dir(path).join(format!(".{name}.{}.tmp", std::process::id()))
 }
 
+/// Remove the temporary siblings of `path` (see [`temp_sibling`]) left by processes that no longer run (a
+/// `kill -9`, a power cut), so a later write to the same name cleans up after them. A file whose process still
+/// runs is left alone, and so is every file where liveness cannot be told (no `/proc`: not Linux). Returns how
+/// many were removed.
+pub fn remove_stale_temp_siblings(path: &Path) -> usize {
+    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return 0;
+    };
+    let proc = Path::new("/proc/self");
+    if !proc.exists() {
+        return 0;
+    }
+    let prefix = format!(".{name}.");
+    let Ok(entries) = std::fs::read_dir(parent_dir(path)) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let Some(pid) = file
+            .to_str()
+            .and_then(|f| f.strip_prefix(&prefix))
+            .and_then(|f| f.strip_suffix(".tmp"))
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        let alive = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
+        if !alive && std::fs::remove_file(entry.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 /// Writes `bytes` to `path` atomically, creating the parent directory. On failure the temporary file is
 /// removed and the target is untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
@@ -52,6 +87,25 @@ mod tests {
             std::fs::read_dir(dir.path().join("sub")).unwrap().count(),
             1
         );
+    }
+
+    #[test]
+    fn stale_temp_files_of_dead_processes_are_removed() {
+        if !Path::new("/proc/self").exists() {
+            eprintln!("skipped: no /proc to tell which processes run");
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("render.mp4");
+        // A pid above the kernel's limit (2^22) never runs.
+        let dead = dir.path().join(".render.mp4.4999999.tmp");
+        let mine = temp_sibling(&p);
+        let other = dir.path().join(".other.mp4.4999999.tmp");
+        for f in [&dead, &mine, &other] {
+            std::fs::write(f, b"half").unwrap();
+        }
+        assert_eq!(remove_stale_temp_siblings(&p), 1);
+        assert!(!dead.exists() && mine.exists() && other.exists());
     }
 
     #[test]

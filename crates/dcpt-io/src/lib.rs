@@ -15,11 +15,12 @@
 //! ```
 
 mod atomic;
+pub mod paths;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-pub use atomic::{temp_sibling, write_atomic};
+pub use atomic::{remove_stale_temp_siblings, temp_sibling, write_atomic};
 use candle_core::{Device, Tensor};
 
 #[derive(Debug, thiserror::Error)]

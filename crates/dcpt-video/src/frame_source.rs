@@ -204,8 +204,17 @@ impl FrameSource {
             }
         }
         let frame = self.read()?;
-        if frame.is_some() {
-            self.given += 1;
+        match &frame {
+            Some(_) => self.given += 1,
+            // The source holds exactly `start` frames: the start is past its end, as when it holds fewer.
+            None if self.given == 0 && s.start > 0 => {
+                return Err(VideoError::StartBeyondEnd {
+                    source_name: self.name.clone(),
+                    start: s.start,
+                    frames: s.start,
+                })
+            }
+            None => {}
         }
         Ok(frame)
     }

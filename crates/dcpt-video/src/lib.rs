@@ -59,6 +59,6 @@ pub use frame_source::{FrameSource, Selection, SourceFrame};
 pub use image_stream::ImageStream;
 pub use mp4_output::Mp4Writer;
 pub use open::open_video;
-pub use render::{RenderTarget, Renderer};
+pub use render::{RenderTarget, Renderer, RENDER_FPS};
 pub use video::{VideoFrames, VideoInfo};
 pub use writable::{check_writable_dir, check_writable_file};

@@ -5,7 +5,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use dcpt_io::temp_sibling;
+use dcpt_io::{remove_stale_temp_siblings, temp_sibling};
 use image::RgbImage;
 
 use crate::error::{Result, VideoError};
@@ -59,6 +59,10 @@ impl RenderTarget {
     }
 }
 
+/// Frame rates a render is written at (frames per second, inclusive). OpenH264 codes 1 to 60 fps and GIF delays
+/// are whole hundredths of a second (at most 50 fps shown); the MP4's timestamps carry the rate given.
+pub const RENDER_FPS: (f64, f64) = (0.1, 240.0);
+
 /// A GIF is a quick look: frames are scaled down to at most this width (two 320-pixel panels side by side fit).
 const GIF_MAX_WIDTH: u32 = 648;
 
@@ -81,6 +85,18 @@ pub struct Renderer {
 impl Renderer {
     /// Open the target for frames of `width × height` shown at `fps`.
     pub fn open(target: RenderTarget, width: u32, height: u32, fps: f64) -> Result<Self> {
+        let (low, high) = RENDER_FPS;
+        if !(fps.is_finite() && (low..=high).contains(&fps)) {
+            return Err(VideoError::Invalid(format!(
+                "{}: frame rate {fps} is outside {low} to {high} frames per second",
+                target.path().display()
+            )));
+        }
+        if let RenderTarget::Mp4(p) | RenderTarget::Gif(p) = &target {
+            // A run killed while rendering (kill -9, power cut) leaves its temporary file: removed here when its
+            // process is gone.
+            remove_stale_temp_siblings(p);
+        }
         let (sink, tmp) = match &target {
             RenderTarget::Mp4(p) => {
                 let tmp = temp_sibling(p);

@@ -47,7 +47,7 @@ pub use dcpt_data::BoxXywh;
 pub use dcpt_model::{Compute, ComputeRequest, DcptConfig, Kernels, Precision, PrecisionRequest};
 pub use dcpt_video::{
     check_writable_dir, check_writable_file, FrameSource, RenderTarget, Renderer, Selection,
-    SourceFrame, VideoError,
+    SourceFrame, VideoError, RENDER_FPS,
 };
 pub use error::{Error, Result};
 pub use image::{Rgb, RgbImage};

@@ -2,6 +2,8 @@
 //! an initial box; write the boxes, optionally an annotated video or frames, and with ground truth the per-frame
 //! centre location error plot and the sequence's success and precision.
 
+use std::fs::File;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -11,12 +13,13 @@ use clap::Args;
 use dcpt::{
     check_writable_dir, check_writable_file, init_outside_detail, track_stream, BoxLines, BoxXywh,
     FrameSource, RenderSink, RenderTarget, Selection, SinkError, StreamError, StreamOptions,
-    StreamRun, TrackSink, TrackedFrame, Tracker, VideoError,
+    StreamRun, TrackSink, TrackedFrame, Tracker, VideoError, RENDER_FPS,
 };
 use dcpt_eval::measures::DatasetKind;
 use dcpt_eval::plots::write_center_error_plot;
 use dcpt_eval::results::{format_boxes, format_times, read_boxes, write_atomic};
 use dcpt_eval::score_tracked_frames;
+use dcpt_io::paths::{contains, resolve, same_file};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::common::load_config;
@@ -39,14 +42,17 @@ pub struct TrackArgs {
     pub weights: PathBuf,
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// One x,y,w,h line per tracked frame; `-` prints each box to stdout as soon as it is known.
+    /// One x,y,w,h line per tracked frame, written and flushed as each box is known: a run that is killed
+    /// leaves the boxes of the frames it tracked (line i is frame --start + i·--every), a finished run says so
+    /// on stderr; `-` prints each box to stdout instead.
     #[arg(long, default_value = "boxes.txt")]
     pub out: PathBuf,
     /// Annotated output (box, frame index, fps): OUT.mp4 (H.264), OUT.gif (at most 648 px wide) or a folder
     /// DIR/ of PNG frames named by frame index.
     #[arg(long)]
     pub render: Option<PathBuf>,
-    /// Frame rate of the rendered video (default: the video's, divided by --every; 30 for folders and stdin).
+    /// Frame rate of the rendered video, 0.1 to 240 (default: the video's, divided by --every, within that
+    /// range; 30 for folders and stdin).
     #[arg(long)]
     pub fps: Option<f64>,
     /// First frame to track (0-based index in the source); --init is a box in this frame.
@@ -65,8 +71,8 @@ pub struct TrackArgs {
     /// Folder for the --gt plot and scores (default: the folder of --out; the current folder with --out -).
     #[arg(long)]
     pub plots: Option<PathBuf>,
-    /// Per-frame seconds, one line per tracked frame: the tracker step, or with --frames - the latency from the
-    /// image's arrival to its box.
+    /// Per-frame seconds, one line per tracked frame (written as --out is): the tracker step, or with --frames -
+    /// the latency from the image's arrival to its box.
     #[arg(long)]
     pub times: Option<PathBuf>,
     #[command(flatten)]
@@ -132,10 +138,40 @@ fn progress(quiet: bool, total: Option<usize>) -> ProgressBar {
     }
 }
 
-/// Everything `dcpt track` does per frame as it is tracked: print the box (`--out -`), draw the frame
-/// (`--render`), count it on the progress bar.
+/// A file written one flushed line at a time, created (replacing an older one) at the first line, so that a
+/// run that fails before its first frame leaves an older file alone and a run that is killed keeps every line.
+struct LineFile {
+    path: PathBuf,
+    file: Option<File>,
+}
+
+impl LineFile {
+    fn new(path: &Path) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            file: None,
+        }
+    }
+
+    fn write_line(&mut self, line: &str) -> Result<(), SinkError> {
+        let path = &self.path;
+        let context =
+            |e: std::io::Error| -> SinkError { format!("writing {}: {e}", path.display()).into() };
+        let file = match self.file.as_mut() {
+            Some(f) => f,
+            None => self.file.insert(File::create(path).map_err(context)?),
+        };
+        file.write_all(line.as_bytes()).map_err(context)?;
+        file.flush().map_err(context)
+    }
+}
+
+/// Everything `dcpt track` does per frame as it is tracked: write the box (`--out`, on stdout for `--out -`)
+/// and the time (`--times`), draw the frame (`--render`), count it on the progress bar.
 struct CliSink {
     stdout: Option<BoxLines<std::io::StdoutLock<'static>>>,
+    boxes: Option<LineFile>,
+    times: Option<LineFile>,
     render: Option<RenderSink>,
     bar: ProgressBar,
 }
@@ -144,6 +180,12 @@ impl TrackSink for CliSink {
     fn frame(&mut self, frame: TrackedFrame) -> Result<(), SinkError> {
         if let Some(out) = self.stdout.as_mut() {
             out.write_box(frame.bbox)?;
+        }
+        if let Some(out) = self.boxes.as_mut() {
+            out.write_line(&format_boxes(&[frame.bbox]))?;
+        }
+        if let Some(times) = self.times.as_mut() {
+            times.write_line(&format_times(&[frame.seconds]))?;
         }
         if let Some(r) = self.render.as_mut() {
             r.frame(frame)?;
@@ -160,7 +202,10 @@ fn in_flag_terms(e: StreamError) -> anyhow::Error {
             source_name,
             start,
             frames,
-        }) => anyhow!("--start {start}: {source_name} has only {frames} frames"),
+        }) => anyhow!(
+            "--start {start} is past the end: {source_name} has {frames} frames (--start 0 to {})",
+            frames.saturating_sub(1)
+        ),
         StreamError::InitOutside {
             init,
             width,
@@ -190,27 +235,18 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         bail!("--max-frames must be at least 1");
     }
     if let Some(f) = args.fps {
-        if !(f.is_finite() && f > 0.0) {
-            bail!("--fps {f}: must be a positive number");
+        let (low, high) = RENDER_FPS;
+        if !(f.is_finite() && (low..=high).contains(&f)) {
+            bail!("--fps {f}: must be a number from {low} to {high}");
         }
     }
     let to_stdout = args.out.as_os_str() == "-";
     let live = args.frames.as_deref().is_some_and(|f| f.as_os_str() == "-");
-    // Every output is checked before the model loads and the first frame is read.
-    if !to_stdout {
-        check_writable_file(&args.out)?;
-    }
     let render = args
         .render
         .as_deref()
         .map(|p| RenderTarget::parse(p).map_err(|e| anyhow!("--render {e}")))
         .transpose()?;
-    if let Some(r) = &render {
-        r.check_writable()?;
-    }
-    if let Some(t) = &args.times {
-        check_writable_file(t)?;
-    }
     let plots_dir = args.plots.clone().unwrap_or_else(|| {
         match args
             .out
@@ -221,6 +257,18 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
             None => PathBuf::from("."),
         }
     });
+    // Before anything is written: no output may be an input. Then every output is checked writable before the
+    // model loads and the first frame is read.
+    refuse_outputs_over_inputs(&args, render.as_ref(), &plots_dir, to_stdout)?;
+    if !to_stdout {
+        check_writable_file(&args.out)?;
+    }
+    if let Some(r) = &render {
+        r.check_writable()?;
+    }
+    if let Some(t) = &args.times {
+        check_writable_file(t)?;
+    }
     let gt = match &args.gt {
         Some(path) => {
             check_writable_dir(&plots_dir)?;
@@ -249,10 +297,16 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
 
     let fps = args
         .fps
-        .or_else(|| source.fps().map(|f| f / args.every as f64))
+        .or_else(|| {
+            source
+                .fps()
+                .map(|f| (f / args.every as f64).clamp(RENDER_FPS.0, RENDER_FPS.1))
+        })
         .unwrap_or(30.0);
     let mut sink = CliSink {
         stdout: to_stdout.then(|| BoxLines::new(std::io::stdout().lock())),
+        boxes: (!to_stdout).then(|| LineFile::new(&args.out)),
+        times: args.times.as_deref().map(LineFile::new),
         render: render.map(|target| RenderSink::new(target, fps)),
         bar: progress(args.quiet, source.selected_len()),
     };
@@ -263,10 +317,13 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     let mut run = track_stream(&mut tracker, &mut source, &mut sink, &options);
     sink.bar.finish_and_clear();
     drop(sink.stdout.take());
+    // Closes --out and --times, complete up to the last tracked frame.
+    drop((sink.boxes.take(), sink.times.take()));
     let interrupted = stop.load(Ordering::SeqCst);
     let outcome = std::mem::replace(&mut run.outcome, Ok(())).map_err(in_flag_terms);
 
-    // What was tracked is written whether the run finished, was interrupted or hit an error.
+    // What was tracked is in --out and --times already (line by line); the summary, the render and the scores
+    // are written whether the run finished, was interrupted or hit an error.
     if !run.boxes.is_empty() {
         write_outputs(
             &args,
@@ -310,9 +367,6 @@ fn write_outputs(
     let n = run.boxes.len();
     let steps = &run.times[1.min(n - 1)..];
     let fps = steps.len() as f64 / steps.iter().sum::<f64>().max(f64::MIN_POSITIVE);
-    if !to_stdout {
-        write_atomic(&args.out, format_boxes(&run.boxes).as_bytes())?;
-    }
     let out_name = if to_stdout {
         "stdout".to_string()
     } else {
@@ -337,7 +391,6 @@ fn write_outputs(
         }
     }
     if let Some(t) = &args.times {
-        write_atomic(t, format_times(&run.times).as_bytes())?;
         eprintln!("per-frame seconds: {}", t.display());
     }
     if let Some((target, frames)) = render.map(RenderSink::finish).transpose()?.flatten() {
@@ -345,6 +398,100 @@ fn write_outputs(
     }
     if let Some(gt) = gt {
         write_gt_report(args, run, gt, plots_dir, source_name)?;
+    }
+    Ok(())
+}
+
+/// Files the plots of --gt write into the --plots folder.
+const GT_REPORT_FILES: [&str; 3] = ["cle.png", "cle.svg", "scores.json"];
+
+/// Refuse, before anything is written, any output that is one of the run's inputs (the same file after
+/// resolving links), two outputs that are one file, a PNG render folder that is or holds the input frames, and
+/// an image output or the plots folder inside the frames folder (where the next run would read it as a frame).
+fn refuse_outputs_over_inputs(
+    args: &TrackArgs,
+    render: Option<&RenderTarget>,
+    plots_dir: &Path,
+    to_stdout: bool,
+) -> anyhow::Result<()> {
+    let mut inputs: Vec<(&str, &Path)> = vec![("--weights", &args.weights)];
+    for (flag, path) in [
+        ("--video", &args.video),
+        ("--config", &args.config),
+        ("--gt", &args.gt),
+    ] {
+        if let Some(p) = path {
+            inputs.push((flag, p));
+        }
+    }
+    let frames_dir = args.frames.as_deref().filter(|f| f.as_os_str() != "-");
+    let mut outputs: Vec<(String, PathBuf)> = Vec::new();
+    if !to_stdout {
+        outputs.push(("--out".into(), args.out.clone()));
+    }
+    if let Some(t) = &args.times {
+        outputs.push(("--times".into(), t.clone()));
+    }
+    match render {
+        Some(RenderTarget::Mp4(p) | RenderTarget::Gif(p)) => {
+            outputs.push(("--render".into(), p.clone()))
+        }
+        Some(RenderTarget::PngDir(d)) => {
+            if let Some(frames) = frames_dir.filter(|f| contains(d, f)) {
+                bail!(
+                    "--render {} is or holds the --frames folder {}: its PNGs would be written among the input \
+                     frames; give another folder",
+                    d.display(),
+                    frames.display()
+                );
+            }
+        }
+        None => {}
+    }
+    if args.gt.is_some() {
+        for name in GT_REPORT_FILES {
+            outputs.push((format!("--plots (--gt's {name})"), plots_dir.join(name)));
+        }
+        if let Some(frames) = frames_dir.filter(|f| resolve(plots_dir) == resolve(f)) {
+            bail!(
+                "the --gt plots would go into the --frames folder {} (the folder of --out unless --plots is given), \
+                 where cle.png would be read as a frame; give --plots another folder",
+                frames.display()
+            );
+        }
+    }
+    for (i, (flag, out)) in outputs.iter().enumerate() {
+        for (input_flag, input) in &inputs {
+            if same_file(out, input) {
+                bail!(
+                    "{flag} {} is the {input_flag} input{}: refusing to write over it; give another name",
+                    out.display(),
+                    if out == input { String::new() } else { format!(" {}", input.display()) }
+                );
+            }
+        }
+        for (other_flag, other) in &outputs[..i] {
+            if resolve(out) == resolve(other) {
+                bail!(
+                    "{flag} and {other_flag} are the same file {}; give each its own",
+                    out.display()
+                );
+            }
+        }
+        let is_image = out
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str()));
+        if let Some(frames) = frames_dir {
+            let in_frames = resolve(out).parent().is_some_and(|p| p == resolve(frames));
+            if is_image && in_frames {
+                bail!(
+                    "{flag} {} is inside the --frames folder {}, where it would be read as a frame; write it elsewhere",
+                    out.display(),
+                    frames.display()
+                );
+            }
+        }
     }
     Ok(())
 }
