@@ -560,3 +560,76 @@ fn a_misspelt_kernels_value_is_refused() {
     assert!(!ok);
     assert!(text.contains("expected fused or candle"), "{text}");
 }
+
+/// Outputs are refused, before anything is written, where they would land in an input: `eval` results inside
+/// the benchmark, a `render` inside the benchmark or over the result folders, `convert --out` over its input.
+#[test]
+fn outputs_inside_or_over_inputs_are_refused() {
+    let dir = workdir("outputs_over_inputs");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let (config, weights) = tiny_weights(&dir);
+    let listing = |p: &Path| {
+        let mut v: Vec<PathBuf> = walk(p);
+        v.sort();
+        v
+    };
+    let before = listing(&bench);
+    let (ok, text) = run(dcpt()
+        .args(["eval", "--bench", "uavdark135", "--data-root"])
+        .arg(&bench)
+        .arg("--weights")
+        .arg(&weights)
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(bench.join("data_seq"))
+        .args(["--name", "T", "--quiet"]));
+    assert!(
+        !ok && text.contains("is inside the benchmark's frames folder"),
+        "{text}"
+    );
+    let results = dir.join("results");
+    std::fs::create_dir_all(results.join("T")).unwrap();
+    for (out, expected) in [
+        (
+            bench.join("data_seq/night01/"),
+            "is inside the benchmark's frames folder",
+        ),
+        (
+            bench.join("anno/render.mp4"),
+            "is inside the benchmark's annotation folder",
+        ),
+        (results.join("T/"), "is inside the --results folder"),
+    ] {
+        let (ok, text) = run(dcpt()
+            .args(["render", "--bench", "uavdark135", "--data-root"])
+            .arg(&bench)
+            .arg("--results")
+            .arg(&results)
+            .args(["--trackers", "T", "--out"])
+            .arg(&out));
+        assert!(!ok && text.contains(expected), "{}: {text}", out.display());
+    }
+    assert_eq!(listing(&bench), before, "an input changed");
+    let copy = dir.join("copy.safetensors");
+    std::fs::copy(&weights, &copy).unwrap();
+    let bytes = std::fs::read(&copy).unwrap();
+    let (ok, text) = run(dcpt()
+        .args(["convert", "--weights"])
+        .arg(&copy)
+        .arg("--out")
+        .arg(&copy));
+    assert!(!ok && text.contains("is the --weights input"), "{text}");
+    assert_eq!(std::fs::read(&copy).unwrap(), bytes);
+}
+
+fn walk(p: &Path) -> Vec<PathBuf> {
+    let mut out = vec![p.to_path_buf()];
+    if p.is_dir() {
+        for e in std::fs::read_dir(p).unwrap() {
+            out.extend(walk(&e.unwrap().path()));
+        }
+    }
+    out
+}

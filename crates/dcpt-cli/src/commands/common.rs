@@ -1,4 +1,5 @@
-//! Pieces every command family shares: configuration and device resolution.
+//! Pieces every command family shares: configuration and device resolution, and the check that no output is
+//! one of the command's inputs.
 
 use std::path::Path;
 
@@ -6,6 +7,62 @@ use clap::Args;
 
 use anyhow::Context;
 use dcpt_model::{Compute, ComputeRequest, DcptConfig, Kernels, PrecisionRequest};
+
+/// Refuse `out` (given as `out_flag`) when it is one of `inputs` (flag, path): the same file after resolving
+/// links (hard links too), checked before anything is written.
+pub fn refuse_output_over_inputs(
+    out_flag: &str,
+    out: &Path,
+    inputs: &[(&str, &Path)],
+) -> anyhow::Result<()> {
+    for (input_flag, input) in inputs {
+        if dcpt_io::paths::same_file(out, input) {
+            let named = if out == *input {
+                String::new()
+            } else {
+                format!(" {}", input.display())
+            };
+            anyhow::bail!(
+                "{out_flag} {} is the {input_flag} input{named}: refusing to write over it; give another name",
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Refuse an output folder (or file) `out` that lies inside the input folder `input` or holds it, where writing
+/// would mix results into the input (or a later read of the input would take them for data).
+pub fn refuse_output_in_input_folder(
+    out_flag: &str,
+    out: &Path,
+    input_flag: &str,
+    input: &Path,
+) -> anyhow::Result<()> {
+    use dcpt_io::paths::contains;
+    if contains(input, out) || contains(out, input) {
+        anyhow::bail!(
+            "{out_flag} {} {} the {input_flag} folder {}: outputs go outside the input; give another folder",
+            out.display(),
+            if contains(input, out) { "is inside" } else { "holds" },
+            input.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuse an output inside (or holding) the folders a benchmark is read from: its annotations and its frames.
+pub fn refuse_output_in_benchmark(
+    out_flag: &str,
+    out: &Path,
+    bench: &dcpt_eval::Benchmark,
+) -> anyhow::Result<()> {
+    refuse_output_in_input_folder(out_flag, out, "benchmark's annotation", &bench.anno_dir)?;
+    if let Some(frames) = &bench.frames_parent {
+        refuse_output_in_input_folder(out_flag, out, "benchmark's frames", frames)?;
+    }
+    Ok(())
+}
 
 /// The configuration at `path`, or the paper's DCPT-B/256 when none is given.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {

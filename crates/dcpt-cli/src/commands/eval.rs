@@ -205,6 +205,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .context("--weights has no file name; pass --name")?,
     };
     let cfg = load_config(args.config.as_deref())?;
+    // The benchmark is read only: a result folder inside it (or holding it) would write box files among its
+    // frames and annotations.
+    super::common::refuse_output_in_benchmark("--out/--name", &args.out.join(&name), &bench)?;
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
     let compute = args.compute.resolve()?;

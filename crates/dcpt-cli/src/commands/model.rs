@@ -238,6 +238,11 @@ pub struct ConvertArgs {
 pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
     // Every check runs on the input before anything is written, and the write itself is atomic: a failed
     // conversion leaves no output file behind.
+    let mut inputs = vec![("--weights", args.weights.as_path())];
+    if let Some(c) = &args.config {
+        inputs.push(("--config", c.as_path()));
+    }
+    super::common::refuse_output_over_inputs("--out", &args.out, &inputs)?;
     if let Some(c) = &args.config {
         let cfg = load_config(Some(c))?;
         load_model(&cfg.model, &args.weights, &candle_core::Device::Cpu)?;

@@ -13,7 +13,9 @@ use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::load_frame;
 use dcpt_eval::{Benchmark, BenchmarkKind};
 
-use dcpt_video::{check_writable_file, RenderTarget, Renderer};
+use dcpt_video::{check_writable_file, RenderTarget, Renderer, RENDER_FPS};
+
+use super::common::{refuse_output_in_benchmark, refuse_output_in_input_folder};
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
@@ -112,10 +114,21 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
             TRACKER_COLORS.len()
         );
     }
-    if !(args.fps > 0.0 && args.fps.is_finite()) {
-        bail!("--fps must be a positive number, got {}", args.fps);
+    let (low, high) = RENDER_FPS;
+    if !(args.fps.is_finite() && (low..=high).contains(&args.fps)) {
+        bail!("--fps {}: must be a number from {low} to {high}", args.fps);
     }
-    let target = RenderTarget::parse(&args.out).map_err(|e| anyhow::anyhow!("--render {e}"))?;
+    let target = RenderTarget::parse(&args.out).map_err(|e| anyhow::anyhow!("--out {e}"))?;
+    let kind: BenchmarkKind = args.bench.parse()?;
+    let mut bench = Benchmark::open(kind, &args.data_root, true)?;
+    // Before anything is written: the benchmark and the result files are inputs only.
+    refuse_output_in_benchmark("--out", &args.out, &bench)?;
+    if let RenderTarget::PngDir(dir) = &target {
+        refuse_output_in_input_folder("--out", dir, "--results", &args.results)?;
+    }
+    if let Some(still) = &args.still {
+        refuse_output_in_benchmark("--still", still, &bench)?;
+    }
     target.check_writable()?;
     if let Some(still) = &args.still {
         if still.extension().and_then(|e| e.to_str()) != Some("png") {
@@ -123,8 +136,6 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
         }
         check_writable_file(still)?;
     }
-    let kind: BenchmarkKind = args.bench.parse()?;
-    let mut bench = Benchmark::open(kind, &args.data_root, true)?;
     if let Some(name) = &args.sequence {
         bench.select(std::slice::from_ref(name))?;
     }

@@ -19,10 +19,10 @@ use dcpt_eval::measures::DatasetKind;
 use dcpt_eval::plots::write_center_error_plot;
 use dcpt_eval::results::{format_boxes, format_times, read_boxes, write_atomic};
 use dcpt_eval::score_tracked_frames;
-use dcpt_io::paths::{contains, resolve, same_file};
+use dcpt_io::paths::{contains, resolve};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::common::load_config;
+use super::common::{load_config, refuse_output_over_inputs};
 use super::eval::frame_bar;
 
 #[derive(Args, Debug)]
@@ -461,15 +461,7 @@ fn refuse_outputs_over_inputs(
         }
     }
     for (i, (flag, out)) in outputs.iter().enumerate() {
-        for (input_flag, input) in &inputs {
-            if same_file(out, input) {
-                bail!(
-                    "{flag} {} is the {input_flag} input{}: refusing to write over it; give another name",
-                    out.display(),
-                    if out == input { String::new() } else { format!(" {}", input.display()) }
-                );
-            }
-        }
+        refuse_output_over_inputs(flag, out, &inputs)?;
         for (other_flag, other) in &outputs[..i] {
             if resolve(out) == resolve(other) {
                 bail!(
