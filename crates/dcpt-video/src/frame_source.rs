@@ -170,10 +170,17 @@ impl FrameSource {
         match &self.frames {
             Frames::Video(v) => {
                 let info = v.info();
-                Some(match info.color {
+                let mut line = match info.color {
                     Some(cs) => format!("{}, {cs}", info.codec),
                     None => info.codec.clone(),
-                })
+                };
+                if info.rotation != 0 {
+                    line += &format!(
+                        ", turned {}° clockwise as the display matrix says",
+                        info.rotation
+                    );
+                }
+                Some(line)
             }
             _ => None,
         }
