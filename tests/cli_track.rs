@@ -683,7 +683,10 @@ fn h264_streams_openh264_cannot_decode_go_to_ffmpeg() {
                 .arg("--out")
                 .arg(&out),
         );
-        assert!(log.contains("decoded by"), "{clip}: {log}");
+        assert!(
+            log.contains("is not decoded in-process: decoded by"),
+            "{clip}: {log}"
+        );
         assert_eq!(read_boxes(&out).len(), 8, "{clip}");
     }
 }

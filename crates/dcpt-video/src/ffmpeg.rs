@@ -112,6 +112,12 @@ impl FfmpegReader {
         })
     }
 
+    /// Say in [`VideoInfo::codec`] why the video went to ffmpeg (for the log line).
+    pub fn because(mut self, why: &str) -> Self {
+        self.info.codec = format!("{why}: {}", self.info.codec);
+        self
+    }
+
     fn finish(&mut self) -> Result<()> {
         self.finished = true;
         let status = self

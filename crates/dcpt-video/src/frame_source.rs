@@ -174,11 +174,14 @@ impl FrameSource {
                     Some(cs) => format!("{}, {cs}", info.codec),
                     None => info.codec.clone(),
                 };
-                if info.rotation != 0 {
-                    line += &format!(
-                        ", turned {}° clockwise as the display matrix says",
-                        info.rotation
-                    );
+                let turn = match info.rotation {
+                    90 => "90° clockwise",
+                    180 => "by 180°",
+                    270 => "90° counter-clockwise",
+                    _ => "",
+                };
+                if !turn.is_empty() {
+                    line += &format!(", turned {turn} as the display matrix says");
                 }
                 Some(line)
             }

@@ -41,7 +41,13 @@ pub fn open_video(path: &Path) -> Result<Box<dyn VideoFrames>> {
         },
     };
     match ffmpeg::find_ffmpeg() {
-        Some(exe) => Ok(Box::new(ffmpeg::FfmpegReader::open(&exe, path)?)),
+        Some(exe) if not_in_process.is_empty() => {
+            Ok(Box::new(ffmpeg::FfmpegReader::open(&exe, path)?))
+        }
+        Some(exe) => Ok(Box::new(
+            ffmpeg::FfmpegReader::open(&exe, path)?
+                .because(&format!("{not_in_process} is not decoded in-process")),
+        )),
         None => Err(VideoError::NeedsFfmpeg {
             path: path.to_path_buf(),
             what: not_in_process,

@@ -109,14 +109,17 @@ fn install_interrupt() -> Arc<AtomicBool> {
     let seen = flag.clone();
     let installed = ctrlc::set_handler(move || {
         if seen.swap(true, Ordering::SeqCst) {
-            eprintln!("\ninterrupted again: exiting without writing results");
+            eprintln!(
+                "\ninterrupted again: exiting now (--out and --times hold the frames tracked so far; the render \
+                 and the --gt scores are not written)"
+            );
             std::process::exit(130);
         }
-        eprintln!("\ninterrupt: stopping after this frame and writing what was tracked (Ctrl-C again to quit)");
+        eprintln!("\ninterrupt: stopping after this frame and finishing the outputs (Ctrl-C again to quit)");
     });
     if let Err(e) = installed {
         eprintln!(
-            "warning: no Ctrl-C handler ({e}); Ctrl-C will end tracking without writing results"
+            "warning: no Ctrl-C handler ({e}); Ctrl-C will end tracking at once (--out keeps the boxes so far)"
         );
     }
     flag
