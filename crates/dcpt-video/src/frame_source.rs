@@ -170,10 +170,20 @@ impl FrameSource {
         match &self.frames {
             Frames::Video(v) => {
                 let info = v.info();
-                Some(match info.color {
+                let mut line = match info.color {
                     Some(cs) => format!("{}, {cs}", info.codec),
                     None => info.codec.clone(),
-                })
+                };
+                let turn = match info.rotation {
+                    90 => "90° clockwise",
+                    180 => "by 180°",
+                    270 => "90° counter-clockwise",
+                    _ => "",
+                };
+                if !turn.is_empty() {
+                    line += &format!(", turned {turn} as the display matrix says");
+                }
+                Some(line)
             }
             _ => None,
         }
@@ -204,8 +214,17 @@ impl FrameSource {
             }
         }
         let frame = self.read()?;
-        if frame.is_some() {
-            self.given += 1;
+        match &frame {
+            Some(_) => self.given += 1,
+            // The source holds exactly `start` frames: the start is past its end, as when it holds fewer.
+            None if self.given == 0 && s.start > 0 => {
+                return Err(VideoError::StartBeyondEnd {
+                    source_name: self.name.clone(),
+                    start: s.start,
+                    frames: s.start,
+                })
+            }
+            None => {}
         }
         Ok(frame)
     }
