@@ -11,6 +11,8 @@ use std::str::FromStr;
 use crate::bbox::{self, BoxXywh};
 use crate::box_rows::read_box_rows;
 use crate::error::{DataError, Result};
+use crate::listing::{entries, is_image, split_by_name, sub_dirs};
+pub use crate::listing::list_frames;
 
 /// The benchmarks `dcpt eval` and `dcpt score` know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -154,56 +156,19 @@ pub struct Benchmark {
     pub sequences: Vec<SequenceInfo>,
     /// Folders of frames beside the sequences that have no annotation file: not evaluated, and reported.
     pub unannotated: Vec<String>,
+    /// Annotation files and frame folders whose name is not UTF-8: a sequence is named by text (result files,
+    /// tables, JSON), so these are left out, and reported.
+    pub not_utf8: Vec<PathBuf>,
     pub attributes: Option<Attributes>,
 }
 
-fn is_image(p: &Path) -> bool {
-    matches!(
-        p.extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase())
-            .as_deref(),
-        Some("jpg" | "jpeg" | "png")
-    )
-}
-
-/// Image files of a folder in frame order: numeric names by value (so `2.jpg` precedes `10.jpg`), others by name.
-pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
-    let entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
-    let mut frames = Vec::new();
-    for entry in entries {
-        let path = entry.map_err(|e| DataError::io(dir, e))?.path();
-        if path.is_file() && is_image(&path) {
-            frames.push(path);
-        }
-    }
-    frames.sort_by_cached_key(|p| {
-        let stem = p
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let number = if !stem.is_empty() && stem.bytes().all(|b| b.is_ascii_digit()) {
-            stem.parse::<u128>().unwrap_or(u128::MAX)
-        } else {
-            u128::MAX
-        };
-        (number, p.file_name().map(|n| n.to_os_string()))
-    });
-    Ok(frames)
-}
-
-fn annotation_files(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
-        let path = entry.map_err(|e| DataError::io(dir, e))?.path();
-        if path.is_file() && path.extension().and_then(|e| e.to_str()) == Some("txt") {
-            if let Some(stem) = path.file_stem().and_then(|s| s.to_str()) {
-                out.push((stem.to_string(), path.clone()));
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
+/// The `<seq>.txt` files of an annotation folder by sequence name, sorted; those whose name is not UTF-8 apart.
+fn annotation_files(dir: &Path) -> Result<(Vec<(String, PathBuf)>, Vec<PathBuf>)> {
+    let files = entries(dir, |p| {
+        p.is_file() && p.extension().and_then(|e| e.to_str()) == Some("txt")
+    })?;
+    let named = split_by_name(files, Path::file_stem);
+    Ok((named.named, named.not_utf8))
 }
 
 /// The frame folder of a sequence: `<parent>/<seq>/img/` (OTB) or `<parent>/<seq>/`.
@@ -219,26 +184,25 @@ fn sequence_frame_dir(parent: &Path, seq: &str) -> Option<PathBuf> {
     }
 }
 
-/// Sub-folders of `parent` that hold frames (directly or in `img/`) but are no annotated sequence, sorted.
-fn unannotated_frame_folders(parent: &Path, sequences: &[SequenceInfo]) -> Vec<String> {
-    let has_frames = |dir: &Path| {
-        std::fs::read_dir(dir).is_ok_and(|rd| rd.flatten().any(|e| is_image(&e.path())))
-    };
-    let Ok(entries) = std::fs::read_dir(parent) else {
-        return Vec::new();
-    };
-    let mut out: Vec<String> = entries
-        .flatten()
-        .filter(|e| e.path().is_dir())
-        .filter_map(|e| e.file_name().to_str().map(str::to_string))
+/// Sub-folders of `parent` that hold frames (directly or in `img/`) but are no annotated sequence, sorted; and
+/// those of them whose name is not UTF-8 (no annotation file can name them).
+fn unannotated_frame_folders(
+    parent: &Path,
+    sequences: &[SequenceInfo],
+) -> (Vec<String>, Vec<PathBuf>) {
+    let has_frames = |dir: &Path| entries(dir, is_image).is_ok_and(|frames| !frames.is_empty());
+    let folders = sub_dirs(parent)
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|dir| has_frames(dir) || has_frames(&dir.join("img")));
+    let named = split_by_name(folders, Path::file_name);
+    let unannotated = named
+        .named
+        .into_iter()
+        .map(|(name, _)| name)
         .filter(|name| !sequences.iter().any(|s| &s.name == name))
-        .filter(|name| {
-            let dir = parent.join(name);
-            has_frames(&dir) || has_frames(&dir.join("img"))
-        })
         .collect();
-    out.sort();
-    out
+    (unannotated, named.not_utf8)
 }
 
 /// UAV123 sub-sequences: name → (frame folder, first frame, last frame), 1-based inclusive.
@@ -318,18 +282,24 @@ impl Benchmark {
         for base in &bases {
             for anno_rel in kind.anno_dirs() {
                 let anno_dir = base.join(anno_rel);
-                let annos = if anno_dir.is_dir() {
+                let (annos, annos_not_utf8) = if anno_dir.is_dir() {
                     annotation_files(&anno_dir)?
                 } else {
-                    Vec::new()
+                    Default::default()
                 };
-                if annos.is_empty() {
+                if annos.is_empty() && annos_not_utf8.is_empty() {
                     looked_for.push(format!("{}/<seq>.txt", anno_dir.display()));
                     continue;
                 }
                 if !need_frames {
                     return Ok(Self::assemble(
-                        kind, root, base, anno_dir, None, annos, None,
+                        kind,
+                        root,
+                        base,
+                        anno_dir,
+                        None,
+                        (annos, annos_not_utf8),
+                        None,
                     ));
                 }
                 for frames_rel in kind.frame_dirs() {
@@ -347,14 +317,18 @@ impl Benchmark {
                     } else {
                         None
                     };
-                    if found > 0 || (ranges.is_some() && parent.is_dir()) {
+                    let found_not_utf8 = annos_not_utf8
+                        .iter()
+                        .filter_map(|a| a.file_stem())
+                        .any(|stem| parent.join(stem).is_dir());
+                    if found > 0 || found_not_utf8 || (ranges.is_some() && parent.is_dir()) {
                         return Ok(Self::assemble(
                             kind,
                             root,
                             base,
                             anno_dir,
                             Some(parent),
-                            annos,
+                            (annos, annos_not_utf8),
                             ranges,
                         ));
                     }
@@ -390,7 +364,7 @@ impl Benchmark {
         base: &Path,
         anno_dir: PathBuf,
         frames_parent: Option<PathBuf>,
-        annos: Vec<(String, PathBuf)>,
+        (annos, mut not_utf8): (Vec<(String, PathBuf)>, Vec<PathBuf>),
         ranges: Option<Uav123Ranges>,
     ) -> Self {
         let sequences: Vec<SequenceInfo> = annos
@@ -414,7 +388,21 @@ impl Benchmark {
             })
             .collect();
         let unannotated = match (&frames_parent, &ranges) {
-            (Some(parent), None) => unannotated_frame_folders(parent, &sequences),
+            (Some(parent), None) => {
+                let (unannotated, folders_not_utf8) = unannotated_frame_folders(parent, &sequences);
+                // A folder named like an annotation file that is itself reported stands for the same sequence.
+                let reported = |folder: &PathBuf| {
+                    not_utf8
+                        .iter()
+                        .any(|anno| anno.file_stem() == folder.file_name())
+                };
+                let extra: Vec<PathBuf> = folders_not_utf8
+                    .into_iter()
+                    .filter(|folder| !reported(folder))
+                    .collect();
+                not_utf8.extend(extra);
+                unannotated
+            }
             _ => Vec::new(),
         };
         let attributes = Self::find_attributes(kind, base, &anno_dir);
@@ -426,6 +414,7 @@ impl Benchmark {
             frames_parent,
             sequences,
             unannotated,
+            not_utf8,
             attributes,
         }
     }
@@ -452,9 +441,8 @@ impl Benchmark {
             Vec::new()
         };
         let mut flags = BTreeMap::new();
-        let entries = std::fs::read_dir(&dir).ok()?;
-        for entry in entries.flatten() {
-            let p = entry.path();
+        // A flag file whose name is not UTF-8 names no sequence a benchmark can hold (see `not_utf8`).
+        for p in entries(&dir, Path::is_file).ok()? {
             let Some(stem) = p.file_stem().and_then(|s| s.to_str()) else {
                 continue;
             };
@@ -539,14 +527,16 @@ impl Benchmark {
         Ok(anno)
     }
 
-    /// The frames of a sequence, one per annotation row; fewer frames than rows is an error.
+    /// The frames of a sequence, one per annotation row, in frame order ([`list_frames`]); fewer frames than rows,
+    /// and frames of more than one size, are errors.
     pub fn frames(&self, seq: &SequenceInfo, anno_len: usize) -> Result<Vec<PathBuf>> {
         self.frames_with_note(seq, anno_len)
             .map(|(frames, _)| frames)
     }
 
     /// [`Self::frames`], and when the folder holds more frames than the annotation has rows (those frames are not
-    /// tracked), a note saying so for the user.
+    /// tracked), a note saying so for the user. Frames of more than one size are refused
+    /// ([`crate::image_io::check_one_size`]: boxes are pixel positions, so a sequence is tracked at one size).
     pub fn frames_with_note(
         &self,
         seq: &SequenceInfo,
@@ -600,6 +590,7 @@ impl Benchmark {
             )
         });
         frames.truncate(anno_len);
+        crate::image_io::check_one_size(&frames)?;
         Ok((frames, note))
     }
 }

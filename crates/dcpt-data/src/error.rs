@@ -45,6 +45,19 @@ pub enum DataError {
         root: PathBuf,
         looked_for: Vec<String>,
     },
+    /// A frame of a tracked sequence whose size is not the size of the sequence's first frame.
+    #[error(
+        "{}: {}x{} pixels, but the first frame of its sequence, {}, is {}x{}: a tracked sequence needs one frame \
+         size (its boxes and the tracker's state are pixel positions, which mean another place in a frame of \
+         another size)",
+        frame.display(), size.0, size.1, first.display(), first_size.0, first_size.1
+    )]
+    MixedFrameSizes {
+        frame: PathBuf,
+        size: (u32, u32),
+        first: PathBuf,
+        first_size: (u32, u32),
+    },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

@@ -7,7 +7,7 @@
 //! it is decoded: a JPEG must end its last scan with an end-of-image marker, a PNG must reach its `IEND` chunk.
 //! Every failure names the file.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
@@ -77,6 +77,52 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     decode_rgb(&bytes, path)
 }
 
+/// The width and height an image file declares in its header, without decoding it.
+pub fn image_size(path: &Path) -> Result<(u32, u32)> {
+    let image_error = |message: String| DataError::Image {
+        path: path.to_path_buf(),
+        message,
+    };
+    image::ImageReader::open(path)
+        .map_err(|e| DataError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| DataError::io(path, e))?
+        .into_dimensions()
+        .map_err(|e| image_error(e.to_string()))
+}
+
+/// The error for a frame whose size differs from the first frame of its sequence, or `Ok` when they agree.
+pub fn check_same_size(
+    first: &Path,
+    first_size: (u32, u32),
+    frame: &Path,
+    size: (u32, u32),
+) -> Result<()> {
+    if size == first_size {
+        return Ok(());
+    }
+    Err(DataError::MixedFrameSizes {
+        frame: frame.to_path_buf(),
+        size,
+        first: first.to_path_buf(),
+        first_size,
+    })
+}
+
+/// The one size all `frames` share (read from their headers), `None` for no frames. A tracked sequence needs one
+/// size: its boxes and the tracker's state are pixel positions, which mean another place in a frame of another
+/// size, so a sequence mixing sizes is refused (the first differing frame is named), never tracked or scored.
+pub fn check_one_size(frames: &[PathBuf]) -> Result<Option<(u32, u32)>> {
+    let Some(first) = frames.first() else {
+        return Ok(None);
+    };
+    let first_size = image_size(first)?;
+    for frame in &frames[1..] {
+        check_same_size(first, first_size, frame, image_size(frame)?)?;
+    }
+    Ok(Some(first_size))
+}
+
 /// Encode `img` as PNG and write it atomically.
 pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
     let mut bytes = std::io::Cursor::new(Vec::new());
@@ -129,6 +175,25 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn one_size_is_read_from_headers_and_a_second_size_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = |name: &str, w: u32, h: u32| {
+            let p = dir.path().join(name);
+            write_png(&RgbImage::new(w, h), &p).unwrap();
+            p
+        };
+        let same = [frame("1.png", 40, 30), frame("2.png", 40, 30)];
+        assert_eq!(check_one_size(&same).unwrap(), Some((40, 30)));
+        assert_eq!(check_one_size(&[]).unwrap(), None);
+        let mixed = [same[0].clone(), same[1].clone(), frame("3.png", 30, 40)];
+        let msg = check_one_size(&mixed).unwrap_err().to_string();
+        assert!(
+            msg.contains("3.png") && msg.contains("30x40") && msg.contains("1.png") && msg.contains("40x30"),
+            "{msg}"
+        );
     }
 
     #[test]

@@ -5,8 +5,8 @@
 //! [`processing`] turns a pair into jittered, augmented crops, [`loader`] batches them on worker threads. [`crop`]
 //! is the crop of SPEC §5 shared with the tracker, [`tensor`] the image normalisation of SPEC §2, [`synth`] writes
 //! generated datasets in the real formats. Below them all: [`bbox`], the workspace's one box type and its validity
-//! rule, [`box_rows`], the one parser of box text files, and [`image_io`], the strict image reader and the PNG
-//! writer.
+//! rule, [`box_rows`], the one parser of box text files, [`image_io`], the strict image reader and the PNG
+//! writer, and [`listing`], the directory listings of frames (in natural order) and sequences.
 //!
 //! It knows no model: it depends on `dcpt-io` only, and `dcpt-eval`, `dcpt-train`, `dcpt-video` build on it.
 //!
@@ -32,6 +32,7 @@ pub mod crop;
 pub mod datasets;
 pub mod error;
 pub mod image_io;
+pub mod listing;
 pub mod loader;
 pub mod processing;
 pub mod sampler;

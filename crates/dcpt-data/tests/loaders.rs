@@ -314,3 +314,156 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
     assert_eq!(sh.num_sequences(), 1);
     assert_eq!(sh.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
 }
+
+/// A generated UAVDark135 benchmark with `seqs` sequences of `frames` frames (`synth001`, ...).
+fn uavdark(dir: &std::path::Path, seqs: usize, frames: usize) -> std::path::PathBuf {
+    let root = dir.join("uavdark");
+    common::synth("uavdark135", &root, seqs, frames, true, 3);
+    root
+}
+
+fn file_names(paths: &[std::path::PathBuf]) -> Vec<String> {
+    paths
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect()
+}
+
+#[test]
+fn unpadded_frame_names_are_in_frame_order_in_folders_and_benchmarks() {
+    use dcpt_data::benchmarks::{list_frames, Benchmark, BenchmarkKind};
+    let dir = tempfile::tempdir().unwrap();
+    let root = uavdark(dir.path(), 1, 12);
+    // What `ffmpeg -i v.mp4 frame_%d.jpg` writes: frame_1 … frame_12, unpadded.
+    let seq = root.join("data_seq/synth001");
+    for t in 1..=12 {
+        fs::rename(
+            seq.join(format!("{t:05}.jpg")),
+            seq.join(format!("frame_{t}.jpg")),
+        )
+        .unwrap();
+    }
+    let want: Vec<String> = (1..=12).map(|t| format!("frame_{t}.jpg")).collect();
+    assert_eq!(file_names(&list_frames(&seq).unwrap()), want);
+
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).unwrap();
+    assert_eq!(
+        file_names(&bench.frames(&bench.sequences[0], 12).unwrap()),
+        want
+    );
+    let ds = load_otb_benchmark(&root, BenchmarkKind::UavDark135).unwrap();
+    let listed: Vec<_> = (0..12).map(|i| ds.frame_path(0, i)).collect();
+    assert_eq!(file_names(&listed), want);
+
+    // `img1 … img20`.
+    let imgs = dir.path().join("imgs");
+    fs::create_dir_all(&imgs).unwrap();
+    for t in (1..=20).rev() {
+        fs::write(imgs.join(format!("img{t}.png")), b"x").unwrap();
+    }
+    let want: Vec<String> = (1..=20).map(|t| format!("img{t}.png")).collect();
+    assert_eq!(file_names(&list_frames(&imgs).unwrap()), want);
+}
+
+#[test]
+fn zero_padded_frame_names_keep_their_order() {
+    use dcpt_data::benchmarks::list_frames;
+    let dir = tempfile::tempdir().unwrap();
+    let widths: [fn(u32) -> String; 3] = [
+        |t| format!("{t:05}.jpg"),
+        |t| format!("{t:08}.png"),
+        |t| format!("img{t:04}.jpg"),
+    ];
+    for (k, name) in widths.into_iter().enumerate() {
+        let folder = dir.path().join(k.to_string());
+        fs::create_dir_all(&folder).unwrap();
+        let mut names: Vec<String> = (1..=150).map(name).collect();
+        for n in &names {
+            fs::write(folder.join(n), b"x").unwrap();
+        }
+        names.sort();
+        assert_eq!(file_names(&list_frames(&folder).unwrap()), names);
+    }
+}
+
+#[test]
+fn a_benchmark_sequence_of_mixed_frame_sizes_is_refused_and_counted() {
+    use dcpt_data::benchmarks::{Benchmark, BenchmarkKind};
+    let dir = tempfile::tempdir().unwrap();
+    let root = uavdark(dir.path(), 2, 10);
+    let odd = root.join("data_seq/synth002/00007.jpg");
+    let img = image::RgbImage::from_pixel(120, 160, image::Rgb([20, 20, 20]));
+    img.save_with_format(&odd, image::ImageFormat::Jpeg).unwrap();
+
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).unwrap();
+    let err = bench.frames(&bench.sequences[1], 10).unwrap_err();
+    assert!(matches!(err, DataError::MixedFrameSizes { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("00007.jpg") && msg.contains("120x160") && msg.contains("00001.jpg"),
+        "{msg}"
+    );
+    assert!(bench.frames(&bench.sequences[0], 10).is_ok());
+
+    let ds = load_otb_benchmark(&root, BenchmarkKind::UavDark135).unwrap();
+    assert_eq!(ds.sequences.len(), 1);
+    assert_eq!(ds.report.skips["sequence with frames of mixed sizes"], 1);
+    assert_eq!(ds.report.problems(), 1);
+}
+
+#[cfg(unix)]
+#[test]
+fn sequences_named_in_non_utf8_are_counted_not_dropped() {
+    use dcpt_data::benchmarks::{Benchmark, BenchmarkKind};
+    use std::ffi::OsStr;
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let root = uavdark(dir.path(), 3, 6);
+    let bad = OsStr::from_bytes(b"synth\xff02");
+    fs::rename(root.join("data_seq/synth002"), root.join("data_seq").join(bad)).unwrap();
+    let mut anno = bad.to_os_string();
+    anno.push(".txt");
+    fs::rename(root.join("anno/synth002.txt"), root.join("anno").join(&anno)).unwrap();
+    // A frame file whose name is not UTF-8 is still a frame.
+    let frame = root.join("data_seq/synth003/00006.jpg");
+    let odd_frame = root
+        .join("data_seq/synth003")
+        .join(OsStr::from_bytes(b"00006\xfe.jpg"));
+    fs::rename(&frame, &odd_frame).unwrap();
+
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).unwrap();
+    let names: Vec<&str> = bench.sequences.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["synth001", "synth003"]);
+    assert_eq!(bench.not_utf8, [root.join("anno").join(&anno)]);
+    assert!(bench.unannotated.is_empty());
+    let frames = bench.frames(&bench.sequences[1], 6).unwrap();
+    assert_eq!(frames[5], odd_frame);
+
+    let ds = load_otb_benchmark(&root, BenchmarkKind::UavDark135).unwrap();
+    assert_eq!(ds.sequences.len(), 2);
+    assert_eq!(ds.report.skips[dcpt_data::datasets::NOT_UTF8], 1);
+    assert_eq!(ds.report.problems(), 1);
+    assert!(ds.load_frame(1, 5).is_ok());
+
+    // Scoring reads annotations only: the same sequence is reported there.
+    let scoring = Benchmark::open(BenchmarkKind::UavDark135, &root, false).unwrap();
+    assert_eq!(scoring.sequences.len(), 2);
+    assert_eq!(scoring.not_utf8.len(), 1);
+}
+
+#[cfg(unix)]
+#[test]
+fn training_folders_named_in_non_utf8_are_counted() {
+    use std::ffi::OsStr;
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("lasot");
+    common::synth("lasot", &root, 2, 8, false, 4);
+    let class = dcpt_data::listing::sub_dirs(&root).unwrap()[0].clone();
+    let seq = dcpt_data::listing::sub_dirs(&class).unwrap()[0].clone();
+    let mut odd = seq.file_name().unwrap().to_os_string();
+    odd.push(OsStr::from_bytes(b"\xff"));
+    fs::rename(&seq, class.join(&odd)).unwrap();
+    let ds = load_lasot(&root, None).unwrap();
+    assert_eq!(ds.report.skips[dcpt_data::datasets::NOT_UTF8], 1);
+}

@@ -3,10 +3,11 @@
 //! `ExDark_Ann` is accepted). Each file starts with a `% bbGt` header, then one `<class> left top width height
 //! …` row per object. One single-image sample per box.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use super::{fields, image_sample, read_text, require_dir, sub_dirs, Dataset, LoadReport};
+use crate::listing::entries;
 use crate::error::{DataError, Result};
 
 pub fn load_exdark(root: &Path) -> Result<Dataset> {
@@ -33,14 +34,10 @@ pub fn load_exdark(root: &Path) -> Result<Dataset> {
     let mut sequences = Vec::new();
     let mut ann_files = Vec::new();
     for class_dir in sub_dirs(&ann_root)? {
-        let rd = std::fs::read_dir(&class_dir).map_err(|e| DataError::io(&class_dir, e))?;
-        let mut files: Vec<PathBuf> = rd
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|x| x == "txt"))
-            .collect();
-        files.sort();
-        ann_files.extend(files);
+        // Image samples are named by their path (shown lossily where it is not UTF-8): no name is left out.
+        ann_files.extend(entries(&class_dir, |p| {
+            p.extension().is_some_and(|x| x == "txt")
+        })?);
     }
     for ann in ann_files {
         let Ok(rel) = ann.strip_prefix(&ann_root) else {

@@ -6,9 +6,10 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{
-    collect_sequences, read_box_file, read_flags, read_text, require_dir, sub_dirs, video_sequence,
-    Dataset, Frames, LoadReport, Sequence,
+    collect_sequences, read_box_file, read_flags, read_text, require_dir, skip_not_utf8, sub_dirs,
+    video_sequence, Dataset, Frames, LoadReport, Sequence,
 };
+use crate::listing::split_by_name;
 use crate::error::{DataError, Result};
 
 const TRAIN_SPLIT: &str = include_str!("../../data_specs/lasot_train_split.txt");
@@ -21,14 +22,15 @@ pub fn load_lasot(root: &Path, split: Option<&str>) -> Result<Dataset> {
     let names: Vec<String> = match split {
         None | Some("all") => {
             let mut names = Vec::new();
-            for class_dir in sub_dirs(root)? {
-                for seq_dir in sub_dirs(&class_dir)? {
-                    let class = class_dir.file_name().and_then(|n| n.to_str());
-                    if let Some(n) = seq_dir.file_name().and_then(|n| n.to_str()) {
-                        let named_after_class = n.rsplit_once('-').map(|(c, _)| c) == class;
-                        if named_after_class && seq_dir.join("groundtruth.txt").is_file() {
-                            names.push(n.to_string());
-                        }
+            let classes = split_by_name(sub_dirs(root)?, Path::file_name);
+            skip_not_utf8(&mut report, &classes.not_utf8);
+            for (class, class_dir) in &classes.named {
+                let seqs = split_by_name(sub_dirs(class_dir)?, Path::file_name);
+                skip_not_utf8(&mut report, &seqs.not_utf8);
+                for (n, seq_dir) in seqs.named {
+                    let named_after_class = n.rsplit_once('-').map(|(c, _)| c) == Some(class.as_str());
+                    if named_after_class && seq_dir.join("groundtruth.txt").is_file() {
+                        names.push(n);
                     }
                 }
             }

@@ -347,29 +347,26 @@ pub(crate) fn read_flags(path: &Path) -> Result<Vec<u32>> {
     Ok(out)
 }
 
-/// Names of the files in `dir` (one directory read, to find missing frames without a stat per frame).
+/// Names of the files in `dir` (one directory read, to find missing frames without a stat per frame). Only
+/// UTF-8 names: they are looked up by generated frame names, which are.
 pub(crate) fn file_names(dir: &Path) -> Result<HashSet<String>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
-    let mut out = HashSet::new();
-    for entry in rd.flatten() {
-        if let Some(n) = entry.file_name().to_str() {
-            out.insert(n.to_string());
-        }
-    }
-    Ok(out)
+    Ok(crate::listing::entries(dir, |_| true)?
+        .iter()
+        .filter_map(|p| p.file_name()?.to_str().map(str::to_string))
+        .collect())
 }
 
-/// Sorted sub-directories of `dir`.
-pub(crate) fn sub_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
-    let mut out: Vec<PathBuf> = rd
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    out.sort();
-    Ok(out)
+pub(crate) use crate::listing::sub_dirs;
+
+/// Sequence folders (or files) whose name is not UTF-8 cannot be named by a sequence: counted as left out.
+pub(crate) fn skip_not_utf8(report: &mut LoadReport, paths: &[PathBuf]) {
+    for p in paths {
+        report.skip(NOT_UTF8, || p.display().to_string());
+    }
 }
+
+/// The skip reason for names that are not UTF-8.
+pub const NOT_UTF8: &str = "name not UTF-8 (sequence left out)";
 
 /// Builds a video sequence from per-frame boxes and the dataset's own visibility, checking that the numbered
 /// frames exist. Frames whose image is missing become invisible (counted).
@@ -430,6 +427,9 @@ pub(crate) fn collect_sequences(
                 } else {
                     seqs.push(seq);
                 }
+            }
+            Err(e @ DataError::MixedFrameSizes { .. }) => {
+                report.skip("sequence with frames of mixed sizes", || format!("{name}: {e}"))
             }
             Err(e) => report.skip("unreadable sequence", || format!("{name}: {e}")),
         }

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::{collect_sequences, Dataset, Frames, LoadReport, Sequence};
+use super::{collect_sequences, skip_not_utf8, Dataset, Frames, LoadReport, Sequence};
 use crate::benchmarks::{Benchmark, BenchmarkKind, SequenceInfo};
 use crate::error::Result;
 
@@ -16,6 +16,7 @@ pub fn load_otb_benchmark(root: &Path, kind: BenchmarkKind) -> Result<Dataset> {
             format!("{name}: no {}/{name}.txt", bench.anno_dir.display())
         });
     }
+    skip_not_utf8(&mut report, &bench.not_utf8);
     let results = bench
         .sequences
         .iter()
@@ -35,6 +36,7 @@ fn load_sequence(bench: &Benchmark, seq: &SequenceInfo) -> Result<(Sequence, Loa
     let mut boxes = bench.annotation(seq)?;
     let (frames, note) = match bench.frames_with_note(seq, boxes.len()) {
         Ok(found) => found,
+        Err(e @ crate::error::DataError::MixedFrameSizes { .. }) => return Err(e),
         // Fewer frames than rows: keep the frames there are, and say so.
         Err(e) => {
             let frames = seq
@@ -46,6 +48,7 @@ fn load_sequence(bench: &Benchmark, seq: &SequenceInfo) -> Result<(Sequence, Loa
             if frames.is_empty() || seq.frame_range.is_some() {
                 return Err(e);
             }
+            crate::image_io::check_one_size(&frames)?;
             report.skip("annotation rows without a frame", || e.to_string());
             boxes.truncate(frames.len());
             (frames, None)

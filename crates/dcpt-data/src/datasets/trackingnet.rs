@@ -6,9 +6,10 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{
-    collect_sequences, read_box_file, require_dir, sub_dirs, video_sequence, Dataset, Frames,
-    LoadReport, Sequence,
+    collect_sequences, read_box_file, require_dir, skip_not_utf8, sub_dirs, video_sequence, Dataset,
+    Frames, LoadReport, Sequence,
 };
+use crate::listing::{entries, split_by_name};
 use crate::error::{DataError, Result};
 
 /// Loads TrackingNet; `chunks` is a comma-separated list of chunk numbers (`0,1,2`), `None` for every
@@ -42,18 +43,15 @@ pub fn load_trackingnet(root: &Path, chunks: Option<&str>) -> Result<Dataset> {
     if chunk_dirs.is_empty() {
         return Err(DataError::format(root, "no TRAIN_<k> folder found"));
     }
+    let mut report = LoadReport::default();
     let mut items = Vec::new();
     for chunk in &chunk_dirs {
         let anno = chunk.join("anno");
         require_dir(&anno, "the anno folder of a TrackingNet chunk")?;
-        let rd = std::fs::read_dir(&anno).map_err(|e| crate::error::DataError::io(&anno, e))?;
-        let mut names: Vec<String> = rd
-            .flatten()
-            .filter_map(|e| e.file_name().to_str().map(str::to_string))
-            .filter_map(|n| n.strip_suffix(".txt").map(str::to_string))
-            .collect();
-        names.sort();
-        for n in names {
+        let files = entries(&anno, |p| p.extension().is_some_and(|e| e == "txt"))?;
+        let names = split_by_name(files, Path::file_stem);
+        skip_not_utf8(&mut report, &names.not_utf8);
+        for (n, _) in names.named {
             items.push((chunk.clone(), n));
         }
     }
@@ -61,7 +59,6 @@ pub fn load_trackingnet(root: &Path, chunks: Option<&str>) -> Result<Dataset> {
         .par_iter()
         .map(|(chunk, name)| (name.clone(), load_sequence(chunk, name)))
         .collect();
-    let mut report = LoadReport::default();
     let sequences = collect_sequences(results, &mut report);
     Ok(Dataset {
         name: "trackingnet".into(),
