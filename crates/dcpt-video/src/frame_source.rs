@@ -91,7 +91,8 @@ pub struct FrameSource {
 }
 
 impl FrameSource {
-    /// A folder of JPEG/PNG frames in name order (numeric names by value), or `-` for concatenated JPEG/PNG
+    /// A folder of JPEG/PNG frames in frame order (numbers in names by value: `frame_2` before `frame_10`;
+    /// [`list_frames`]), or `-` for concatenated JPEG/PNG
     /// images on stdin, each taken as it arrives.
     pub fn folder_or_stdin(dir: &Path) -> Result<Self> {
         if dir.as_os_str() == "-" {
@@ -281,5 +282,21 @@ mod tests {
         assert_eq!(s(5, 1, None).count(3), 0);
         assert!(Selection::new(0, 0, None).is_err());
         assert!(Selection::new(0, 1, Some(0)).is_err());
+    }
+
+    #[test]
+    fn a_folder_of_unpadded_frame_names_is_read_in_frame_order() {
+        let dir = tempfile::tempdir().unwrap();
+        for i in 1..=12 {
+            let img = image::RgbImage::from_pixel(8, 8, image::Rgb([i as u8 * 10, 0, 0]));
+            dcpt_data::image_io::write_png(&img, &dir.path().join(format!("frame_{i}.png"))).unwrap();
+        }
+        let mut source = FrameSource::folder_or_stdin(dir.path()).unwrap();
+        let mut reds = Vec::new();
+        while let Some(frame) = source.next_frame().unwrap() {
+            reds.push(frame.image.get_pixel(0, 0)[0]);
+        }
+        let want: Vec<u8> = (1..=12).map(|i| i * 10).collect();
+        assert_eq!(reds, want);
     }
 }
