@@ -24,6 +24,18 @@ pub enum EvalError {
     #[error("{0}")]
     Invalid(String),
 
+    /// Sequences of a benchmark run that cannot be tracked (unreadable annotation, missing frames, frames of
+    /// mixed sizes); nothing was tracked.
+    #[error(
+        "{} of the {of} sequences to track cannot be tracked, so none was:\n  {}",
+        sequences.len(),
+        sequences.iter().map(|(name, e)| format!("{name}: {e}")).collect::<Vec<_>>().join("\n  ")
+    )]
+    Untrackable {
+        of: usize,
+        sequences: Vec<(String, dcpt_data::DataError)>,
+    },
+
     #[error("reading {}", path.display())]
     ReadDir {
         path: PathBuf,

@@ -99,35 +99,31 @@ pub fn prepare_result_dir(
     Ok(prepared)
 }
 
-/// Sub-folders of `results` that hold at least one `.txt` file (a tracker's result folder), sorted.
+/// Sub-folders of `results` that hold at least one `.txt` file (a tracker's result folder), sorted. A result
+/// folder whose name is not UTF-8 cannot name a tracker in a table: an error naming it, never left out unsaid.
 pub fn discover_trackers(results: &Path) -> Result<Vec<String>> {
-    let read_dir = |dir: &Path| {
-        std::fs::read_dir(dir).map_err(|source| EvalError::ReadDir {
-            path: dir.to_path_buf(),
-            source,
-        })
-    };
-    let mut names = Vec::new();
-    for entry in read_dir(results)? {
-        let path = entry
-            .map_err(|source| EvalError::ReadDir {
-                path: results.to_path_buf(),
-                source,
-            })?
-            .path();
-        if !path.is_dir() {
-            continue;
-        }
-        let has_txt = read_dir(&path)?
-            .flatten()
-            .any(|e| e.path().extension().and_then(|x| x.to_str()) == Some("txt"));
-        if has_txt {
-            if let Some(n) = path.file_name().and_then(|n| n.to_str()) {
-                names.push(n.to_string());
-            }
+    use dcpt_data::listing::{entries, split_by_name, sub_dirs};
+    let mut folders = Vec::new();
+    for dir in sub_dirs(results)? {
+        let is_txt = |p: &Path| p.extension().and_then(|x| x.to_str()) == Some("txt");
+        if !entries(&dir, is_txt)?.is_empty() {
+            folders.push(dir);
         }
     }
-    names.sort();
+    let found = split_by_name(folders, Path::file_name);
+    if !found.not_utf8.is_empty() {
+        let paths: Vec<String> = found
+            .not_utf8
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        return Err(EvalError::Invalid(format!(
+            "result folder(s) whose name is not UTF-8 cannot name a tracker: {} (rename them, or name the \
+             trackers to score)",
+            paths.join(", ")
+        )));
+    }
+    let names: Vec<String> = found.named.into_iter().map(|(name, _)| name).collect();
     if names.is_empty() {
         return Err(EvalError::Invalid(format!(
             "no tracker result folders (<tracker>/<seq>.txt) in {}",

@@ -186,6 +186,7 @@ pub fn track_frames<P: BoxPredictor>(
         .first()
         .ok_or_else(|| EvalError::Invalid("no frames to track".into()))?;
     let image = load_frame(first)?;
+    let size = image.dimensions();
     let start = Instant::now();
     tracker.initialize(&image, init)?;
     let mut run = SequenceRun {
@@ -195,6 +196,8 @@ pub fn track_frames<P: BoxPredictor>(
     on_frame(0);
     for (i, path) in frames.iter().enumerate().skip(1) {
         let image = load_frame(path)?;
+        // The state is a pixel position in the previous frame: a frame of another size is refused, not tracked.
+        dcpt_data::image_io::check_same_size(first, size, path, image.dimensions())?;
         let start = Instant::now();
         let b = tracker.track(&image)?;
         run.times.push(start.elapsed().as_secs_f64());
@@ -237,7 +240,9 @@ pub struct RunSummary {
 }
 
 /// Track every sequence of `bench` whose results are not yet in `out`, writing each one's files atomically as it
-/// finishes, so an interrupted run resumes where it stopped.
+/// finishes, so an interrupted run resumes where it stopped. The annotations and frames of every sequence to
+/// track are read first (frame sizes from the headers): when any cannot be tracked, nothing is, and the error
+/// lists them all.
 pub fn run_benchmark<P: BoxPredictor>(
     tracker: &mut Tracker<P>,
     bench: &Benchmark,
@@ -245,16 +250,37 @@ pub fn run_benchmark<P: BoxPredictor>(
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
+    // Per sequence: `None` when its results exist, else its annotation, frames and note.
+    let mut plans = Vec::with_capacity(bench.sequences.len());
+    let mut untrackable = Vec::new();
     for seq in &bench.sequences {
         if out.is_done(&seq.name) {
+            plans.push(None);
+            continue;
+        }
+        let planned = bench.annotation(seq).and_then(|anno| {
+            let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+            Ok((anno, frames, note))
+        });
+        match planned {
+            Ok(plan) => plans.push(Some(plan)),
+            Err(e) => untrackable.push((seq.name.clone(), e)),
+        }
+    }
+    if !untrackable.is_empty() {
+        return Err(EvalError::Untrackable {
+            of: plans.iter().flatten().count() + untrackable.len(),
+            sequences: untrackable,
+        });
+    }
+    for (seq, plan) in bench.sequences.iter().zip(plans) {
+        let Some((anno, frames, note)) = plan else {
             progress(Progress::Skipped {
                 sequence: &seq.name,
             });
             summary.skipped.push(seq.name.clone());
             continue;
-        }
-        let anno = bench.annotation(seq)?;
-        let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+        };
         if let Some(message) = &note {
             progress(Progress::Note {
                 sequence: &seq.name,

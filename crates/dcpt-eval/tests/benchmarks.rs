@@ -100,3 +100,22 @@ fn attribute_files_are_read_with_names() {
     );
     assert_eq!(attrs.flags["seq01"], [true, false]);
 }
+
+#[cfg(unix)]
+#[test]
+fn a_result_folder_named_in_non_utf8_is_named_not_dropped() {
+    use std::ffi::OsStr;
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempdir();
+    let results = path_of(&dir);
+    for name in [OsStr::new("alpha"), OsStr::from_bytes(b"be\xfft")] {
+        std::fs::create_dir_all(results.join(name)).unwrap();
+        std::fs::write(results.join(name).join("seq01.txt"), "1,1,1,1\n").unwrap();
+    }
+    let msg = dcpt_eval::discover_trackers(&results)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("not UTF-8") && msg.contains("be\u{FFFD}t"), "{msg}");
+    std::fs::remove_dir_all(results.join(OsStr::from_bytes(b"be\xfft"))).unwrap();
+    assert_eq!(dcpt_eval::discover_trackers(&results).unwrap(), ["alpha"]);
+}
