@@ -206,3 +206,115 @@ fn ctrl_c_checkpoints_and_exits_130() {
     assert!(msg.contains("--resume"), "{msg}");
     assert!(out.join("checkpoints/latest").is_file(), "{msg}");
 }
+
+fn check_bench(root: &Path) -> Output {
+    dcpt()
+        .args(["data", "check", "--format", "uavdark135", "--root"])
+        .arg(root)
+        .args(["--decode", "100"])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn data_check_reports_mixed_frame_sizes_in_a_benchmark() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("night");
+    let o = dcpt()
+        .args([
+            "data",
+            "synth",
+            "--format",
+            "uavdark135",
+            "--night",
+            "--out",
+        ])
+        .arg(&root)
+        .args([
+            "--sequences",
+            "3",
+            "--frames",
+            "20",
+            "--seed",
+            "2",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let clean = check_bench(&root);
+    assert!(
+        clean.status.success() && text(&clean).contains("skipped      nothing"),
+        "{}",
+        text(&clean)
+    );
+
+    // One frame of another size: the sequence cannot be tracked (boxes are pixel positions), so it is counted.
+    let frame = root.join("data_seq/synth002/00005.jpg");
+    image::RgbImage::from_pixel(200, 100, image::Rgb([30, 30, 30]))
+        .save_with_format(&frame, image::ImageFormat::Jpeg)
+        .unwrap();
+    let mixed = check_bench(&root);
+    let msg = text(&mixed);
+    assert_eq!(mixed.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("1 problems")
+            && msg.contains("sequence with frames of mixed sizes")
+            && msg.contains("synth002/00005.jpg: 200x100")
+            && msg.contains("sequences    2"),
+        "{msg}"
+    );
+}
+
+#[cfg(unix)]
+#[test]
+fn data_check_counts_a_sequence_named_in_non_utf8() {
+    use std::ffi::OsStr;
+    use std::os::unix::ffi::OsStrExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("night");
+    let o = dcpt()
+        .args([
+            "data",
+            "synth",
+            "--format",
+            "uavdark135",
+            "--night",
+            "--out",
+        ])
+        .arg(&root)
+        .args([
+            "--sequences",
+            "3",
+            "--frames",
+            "20",
+            "--seed",
+            "2",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::rename(
+        root.join("data_seq/synth003"),
+        root.join("data_seq")
+            .join(OsStr::from_bytes(b"synth\xff03")),
+    )
+    .unwrap();
+    std::fs::rename(
+        root.join("anno/synth003.txt"),
+        root.join("anno")
+            .join(OsStr::from_bytes(b"synth\xff03.txt")),
+    )
+    .unwrap();
+    let out = check_bench(&root);
+    let msg = text(&out);
+    assert_eq!(out.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("1 problems")
+            && msg.contains("sequences    2")
+            && msg.contains("name not UTF-8 (sequence left out)")
+            && msg.contains("synth\u{FFFD}03.txt"),
+        "{msg}"
+    );
+}

@@ -338,6 +338,85 @@ fn eval_results_are_tied_to_the_weights_that_made_them() {
     assert!(msg.contains("the last 1 frames are not tracked"), "{msg}");
 }
 
+#[test]
+fn eval_refuses_mixed_frame_sizes_and_reports_names_not_utf8() {
+    let dir = workdir("mixed_sizes");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let (config, weights) = tiny_weights(&dir);
+    let results = dir.join("results");
+    let eval = || {
+        run(dcpt()
+            .args(["eval", "--bench", "uavdark135", "--quiet", "--name", "t"])
+            .arg("--data-root")
+            .arg(&dir)
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(&results))
+    };
+    // A frame of another size: the sequence's boxes are pixel positions, so it is refused before anything is
+    // tracked (the other sequence too), naming the frame and both sizes.
+    let frame = bench.join("data_seq/night02/00003.png");
+    let original = std::fs::read(&frame).unwrap();
+    dcpt_data::image_io::write_png(&RgbImage::new(128, 192), &frame).unwrap();
+    let (ok, msg) = eval();
+    assert!(!ok, "{msg}");
+    assert!(
+        msg.contains("1 of the 2 sequences to track cannot be tracked")
+            && msg.contains("night02")
+            && msg.contains("00003.png: 128x192")
+            && msg.contains("is 192x128")
+            && msg.contains("--sequences"),
+        "{msg}"
+    );
+    assert!(!results.join("t/night01.txt").exists(), "{msg}");
+    std::fs::write(&frame, original).unwrap();
+
+    // A sequence whose name is not UTF-8 cannot be named in results: left out, and said so.
+    #[cfg(unix)]
+    {
+        use std::ffi::OsStr;
+        use std::os::unix::ffi::OsStrExt;
+        let odd = OsStr::from_bytes(b"night\xff03");
+        let mut anno = odd.to_os_string();
+        anno.push(".txt");
+        std::fs::create_dir_all(bench.join("data_seq").join(odd)).unwrap();
+        for f in ["00001.png", "00002.png"] {
+            std::fs::copy(
+                bench.join("data_seq/night01").join(f),
+                bench.join("data_seq").join(odd).join(f),
+            )
+            .unwrap();
+        }
+        std::fs::write(bench.join("anno").join(&anno), "60,40,30,22\n61,40,30,22\n").unwrap();
+    }
+    let (ok, msg) = eval();
+    assert!(ok, "{msg}");
+    assert!(msg.contains("tracked 2 sequences"), "{msg}");
+    #[cfg(unix)]
+    assert!(
+        msg.contains("1 sequence file(s)/folder(s) left out")
+            && msg.contains("not UTF-8")
+            && msg.contains("night\u{FFFD}03.txt"),
+        "{msg}"
+    );
+    #[cfg(unix)]
+    {
+        let (ok, msg) = run(dcpt()
+            .args(["score", "--bench", "uavdark135", "--data-root"])
+            .arg(&bench)
+            .arg("--results")
+            .arg(&results));
+        assert!(
+            ok && msg.contains("left out") && msg.contains("not UTF-8"),
+            "{msg}"
+        );
+    }
+}
+
 /// Runs dcpt and returns whether it succeeded, with its stdout and stderr together.
 fn run(cmd: &mut Command) -> (bool, String) {
     let out = cmd.output().expect("run dcpt");

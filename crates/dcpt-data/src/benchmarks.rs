@@ -11,8 +11,8 @@ use std::str::FromStr;
 use crate::bbox::{self, BoxXywh};
 use crate::box_rows::read_box_rows;
 use crate::error::{DataError, Result};
-use crate::listing::{entries, is_image, split_by_name, sub_dirs};
 pub use crate::listing::list_frames;
+use crate::listing::{entries, is_image, split_by_name, sub_dirs};
 
 /// The benchmarks `dcpt eval` and `dcpt score` know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

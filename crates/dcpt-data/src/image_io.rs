@@ -191,7 +191,10 @@ mod tests {
         let mixed = [same[0].clone(), same[1].clone(), frame("3.png", 30, 40)];
         let msg = check_one_size(&mixed).unwrap_err().to_string();
         assert!(
-            msg.contains("3.png") && msg.contains("30x40") && msg.contains("1.png") && msg.contains("40x30"),
+            msg.contains("3.png")
+                && msg.contains("30x40")
+                && msg.contains("1.png")
+                && msg.contains("40x30"),
             "{msg}"
         );
     }

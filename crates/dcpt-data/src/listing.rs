@@ -46,9 +46,7 @@ pub fn natural_cmp(a: &OsStr, b: &OsStr) -> Ordering {
             }
         }
     }
-    (a.len() - i)
-        .cmp(&(b.len() - j))
-        .then_with(|| a.cmp(b))
+    (a.len() - i).cmp(&(b.len() - j)).then_with(|| a.cmp(b))
 }
 
 fn trim_zeros(digits: &[u8]) -> &[u8] {
@@ -151,8 +149,20 @@ mod tests {
         let want: Vec<String> = (1..=12).map(|i| format!("frame_{i}.png")).collect();
         assert_eq!(sorted(&refs), want);
         assert_eq!(
-            sorted(&["img20.jpg", "img2.jpg", "img10.jpg", "img1.jpg", "img11.jpg"]),
-            ["img1.jpg", "img2.jpg", "img10.jpg", "img11.jpg", "img20.jpg"]
+            sorted(&[
+                "img20.jpg",
+                "img2.jpg",
+                "img10.jpg",
+                "img1.jpg",
+                "img11.jpg"
+            ]),
+            [
+                "img1.jpg",
+                "img2.jpg",
+                "img10.jpg",
+                "img11.jpg",
+                "img20.jpg"
+            ]
         );
         assert_eq!(
             sorted(&["10.jpg", "2.jpg", "1.jpg", "3.png"]),
@@ -187,7 +197,10 @@ mod tests {
         assert_eq!(natural_cmp("a".as_ref(), "a1".as_ref()), Ordering::Less);
         assert_eq!(natural_cmp("a1b".as_ref(), "a1b".as_ref()), Ordering::Equal);
         assert_eq!(
-            natural_cmp("x99999999999999999999999".as_ref(), "x100000000000000000000000".as_ref()),
+            natural_cmp(
+                "x99999999999999999999999".as_ref(),
+                "x100000000000000000000000".as_ref()
+            ),
             Ordering::Less
         );
     }
@@ -203,7 +216,11 @@ mod tests {
             dir.path().join(OsStr::from_bytes(&name))
         };
         // Frames: a name that is not UTF-8 is still a frame, in its natural place.
-        for p in [odd(b"f\xff_10"), odd(b"f\xff_9"), dir.path().join("notes.txt")] {
+        for p in [
+            odd(b"f\xff_10"),
+            odd(b"f\xff_9"),
+            dir.path().join("notes.txt"),
+        ] {
             std::fs::write(&p, b"x").unwrap();
         }
         let frames = list_frames(dir.path()).unwrap();

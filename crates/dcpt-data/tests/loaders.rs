@@ -393,7 +393,8 @@ fn a_benchmark_sequence_of_mixed_frame_sizes_is_refused_and_counted() {
     let root = uavdark(dir.path(), 2, 10);
     let odd = root.join("data_seq/synth002/00007.jpg");
     let img = image::RgbImage::from_pixel(120, 160, image::Rgb([20, 20, 20]));
-    img.save_with_format(&odd, image::ImageFormat::Jpeg).unwrap();
+    img.save_with_format(&odd, image::ImageFormat::Jpeg)
+        .unwrap();
 
     let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).unwrap();
     let err = bench.frames(&bench.sequences[1], 10).unwrap_err();
@@ -420,10 +421,18 @@ fn sequences_named_in_non_utf8_are_counted_not_dropped() {
     let dir = tempfile::tempdir().unwrap();
     let root = uavdark(dir.path(), 3, 6);
     let bad = OsStr::from_bytes(b"synth\xff02");
-    fs::rename(root.join("data_seq/synth002"), root.join("data_seq").join(bad)).unwrap();
+    fs::rename(
+        root.join("data_seq/synth002"),
+        root.join("data_seq").join(bad),
+    )
+    .unwrap();
     let mut anno = bad.to_os_string();
     anno.push(".txt");
-    fs::rename(root.join("anno/synth002.txt"), root.join("anno").join(&anno)).unwrap();
+    fs::rename(
+        root.join("anno/synth002.txt"),
+        root.join("anno").join(&anno),
+    )
+    .unwrap();
     // A frame file whose name is not UTF-8 is still a frame.
     let frame = root.join("data_seq/synth003/00006.jpg");
     let odd_frame = root

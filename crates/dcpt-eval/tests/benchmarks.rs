@@ -115,7 +115,10 @@ fn a_result_folder_named_in_non_utf8_is_named_not_dropped() {
     let msg = dcpt_eval::discover_trackers(&results)
         .unwrap_err()
         .to_string();
-    assert!(msg.contains("not UTF-8") && msg.contains("be\u{FFFD}t"), "{msg}");
+    assert!(
+        msg.contains("not UTF-8") && msg.contains("be\u{FFFD}t"),
+        "{msg}"
+    );
     std::fs::remove_dir_all(results.join(OsStr::from_bytes(b"be\xfft"))).unwrap();
     assert_eq!(dcpt_eval::discover_trackers(&results).unwrap(), ["alpha"]);
 }

@@ -289,7 +289,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         for i in 1..=12 {
             let img = image::RgbImage::from_pixel(8, 8, image::Rgb([i as u8 * 10, 0, 0]));
-            dcpt_data::image_io::write_png(&img, &dir.path().join(format!("frame_{i}.png"))).unwrap();
+            dcpt_data::image_io::write_png(&img, &dir.path().join(format!("frame_{i}.png")))
+                .unwrap();
         }
         let mut source = FrameSource::folder_or_stdin(dir.path()).unwrap();
         let mut reds = Vec::new();

@@ -199,6 +199,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             bench.unannotated.join(", ")
         );
     }
+    warn_not_utf8(&bench);
     let name = match &args.name {
         Some(n) => n.clone(),
         None => default_tracker_name(&args.weights)
@@ -251,6 +252,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
                 eprintln!("{sequence:>14} {fps:.1} fps");
             }
         }
+    })
+    .map_err(|e| match e {
+        dcpt_eval::EvalError::Untrackable { .. } => anyhow::anyhow!(
+            "{e}\nrepair those sequences, or leave them out with --sequences (list the others)"
+        ),
+        other => other.into(),
     })?;
     eprintln!(
         "tracked {} sequences, {} already done",
@@ -268,12 +275,31 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     )
 }
 
+/// Sequences named by files or folders whose name is not UTF-8 are not in the benchmark: say so, with the count,
+/// since the scores are then over fewer sequences than the benchmark has.
+fn warn_not_utf8(bench: &Benchmark) {
+    if !bench.not_utf8.is_empty() {
+        let paths: Vec<String> = bench
+            .not_utf8
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        eprintln!(
+            "warning: {} sequence file(s)/folder(s) left out (not evaluated or scored): their names are not UTF-8 \
+             (rename them to evaluate them): {}",
+            paths.len(),
+            paths.join(", ")
+        );
+    }
+}
+
 pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
     let kind: BenchmarkKind = args.bench.parse()?;
     let mut bench = Benchmark::open(kind, &args.data_root, false)?;
     if !args.sequences.is_empty() {
         bench.select(&args.sequences)?;
     }
+    warn_not_utf8(&bench);
     let names = if args.trackers.is_empty() {
         discover_trackers(&args.results)?
     } else {

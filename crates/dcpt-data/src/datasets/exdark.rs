@@ -7,8 +7,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::{fields, image_sample, read_text, require_dir, sub_dirs, Dataset, LoadReport};
-use crate::listing::entries;
 use crate::error::{DataError, Result};
+use crate::listing::entries;
 
 pub fn load_exdark(root: &Path) -> Result<Dataset> {
     require_dir(root, "the ExDark root")?;

@@ -9,8 +9,8 @@ use super::{
     collect_sequences, read_box_file, read_flags, read_text, require_dir, skip_not_utf8, sub_dirs,
     video_sequence, Dataset, Frames, LoadReport, Sequence,
 };
-use crate::listing::split_by_name;
 use crate::error::{DataError, Result};
+use crate::listing::split_by_name;
 
 const TRAIN_SPLIT: &str = include_str!("../../data_specs/lasot_train_split.txt");
 
@@ -28,7 +28,8 @@ pub fn load_lasot(root: &Path, split: Option<&str>) -> Result<Dataset> {
                 let seqs = split_by_name(sub_dirs(class_dir)?, Path::file_name);
                 skip_not_utf8(&mut report, &seqs.not_utf8);
                 for (n, seq_dir) in seqs.named {
-                    let named_after_class = n.rsplit_once('-').map(|(c, _)| c) == Some(class.as_str());
+                    let named_after_class =
+                        n.rsplit_once('-').map(|(c, _)| c) == Some(class.as_str());
                     if named_after_class && seq_dir.join("groundtruth.txt").is_file() {
                         names.push(n);
                     }

@@ -428,9 +428,10 @@ pub(crate) fn collect_sequences(
                     seqs.push(seq);
                 }
             }
-            Err(e @ DataError::MixedFrameSizes { .. }) => {
-                report.skip("sequence with frames of mixed sizes", || format!("{name}: {e}"))
-            }
+            Err(e @ DataError::MixedFrameSizes { .. }) => report
+                .skip("sequence with frames of mixed sizes", || {
+                    format!("{name}: {e}")
+                }),
             Err(e) => report.skip("unreadable sequence", || format!("{name}: {e}")),
         }
     }

@@ -6,11 +6,11 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{
-    collect_sequences, read_box_file, require_dir, skip_not_utf8, sub_dirs, video_sequence, Dataset,
-    Frames, LoadReport, Sequence,
+    collect_sequences, read_box_file, require_dir, skip_not_utf8, sub_dirs, video_sequence,
+    Dataset, Frames, LoadReport, Sequence,
 };
-use crate::listing::{entries, split_by_name};
 use crate::error::{DataError, Result};
+use crate::listing::{entries, split_by_name};
 
 /// Loads TrackingNet; `chunks` is a comma-separated list of chunk numbers (`0,1,2`), `None` for every
 /// `TRAIN_<k>` folder present.
