@@ -12,7 +12,7 @@ use crate::bbox::{self, BoxXywh};
 use crate::box_rows::read_box_rows;
 use crate::error::{DataError, Result};
 pub use crate::listing::list_frames;
-use crate::listing::{entries, is_image, split_by_name, sub_dirs};
+use crate::listing::{entries, is_image, split_by_name, sub_dirs, Named};
 
 /// The benchmarks `dcpt eval` and `dcpt score` know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -163,12 +163,11 @@ pub struct Benchmark {
 }
 
 /// The `<seq>.txt` files of an annotation folder by sequence name, sorted; those whose name is not UTF-8 apart.
-fn annotation_files(dir: &Path) -> Result<(Vec<(String, PathBuf)>, Vec<PathBuf>)> {
+fn annotation_files(dir: &Path) -> Result<Named> {
     let files = entries(dir, |p| {
         p.is_file() && p.extension().and_then(|e| e.to_str()) == Some("txt")
     })?;
-    let named = split_by_name(files, Path::file_stem);
-    Ok((named.named, named.not_utf8))
+    Ok(split_by_name(files, Path::file_stem))
 }
 
 /// The frame folder of a sequence: `<parent>/<seq>/img/` (OTB) or `<parent>/<seq>/`.
@@ -282,11 +281,12 @@ impl Benchmark {
         for base in &bases {
             for anno_rel in kind.anno_dirs() {
                 let anno_dir = base.join(anno_rel);
-                let (annos, annos_not_utf8) = if anno_dir.is_dir() {
+                let found_annos = if anno_dir.is_dir() {
                     annotation_files(&anno_dir)?
                 } else {
-                    Default::default()
+                    Named::default()
                 };
+                let (annos, annos_not_utf8) = (&found_annos.named, &found_annos.not_utf8);
                 if annos.is_empty() && annos_not_utf8.is_empty() {
                     looked_for.push(format!("{}/<seq>.txt", anno_dir.display()));
                     continue;
@@ -298,7 +298,7 @@ impl Benchmark {
                         base,
                         anno_dir,
                         None,
-                        (annos, annos_not_utf8),
+                        found_annos.clone(),
                         None,
                     ));
                 }
@@ -328,7 +328,7 @@ impl Benchmark {
                             base,
                             anno_dir,
                             Some(parent),
-                            (annos, annos_not_utf8),
+                            found_annos.clone(),
                             ranges,
                         ));
                     }
@@ -364,9 +364,13 @@ impl Benchmark {
         base: &Path,
         anno_dir: PathBuf,
         frames_parent: Option<PathBuf>,
-        (annos, mut not_utf8): (Vec<(String, PathBuf)>, Vec<PathBuf>),
+        found: Named,
         ranges: Option<Uav123Ranges>,
     ) -> Self {
+        let Named {
+            named: annos,
+            mut not_utf8,
+        } = found;
         let sequences: Vec<SequenceInfo> = annos
             .into_iter()
             .map(|(name, anno_path)| {
