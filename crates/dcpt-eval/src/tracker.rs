@@ -187,6 +187,7 @@ pub fn track_frames<P: BoxPredictor>(
         .first()
         .ok_or_else(|| EvalError::Invalid("no frames to track".into()))?;
     let image = load_frame(first)?;
+    let size = image.dimensions();
     let start = Instant::now();
     tracker.initialize(&image, init)?;
     let mut run = SequenceRun {
@@ -196,6 +197,8 @@ pub fn track_frames<P: BoxPredictor>(
     on_frame(0);
     for (i, path) in frames.iter().enumerate().skip(1) {
         let image = load_frame(path)?;
+        // The state is a pixel position in the previous frame: a frame of another size is refused, not tracked.
+        dcpt_data::image_io::check_same_size(first, size, path, image.dimensions())?;
         let start = Instant::now();
         let b = tracker.track(&image)?;
         run.times.push(start.elapsed().as_secs_f64());
@@ -240,7 +243,9 @@ pub struct RunSummary {
 /// Track every sequence of `bench` whose complete results from the same data are not yet in `out` (see
 /// [`EvalManifest::has_complete`]), writing each one's files atomically as it finishes and then recording it in
 /// `manifest` (written to `out`), so an interrupted run resumes where it stopped and a resume never keeps a
-/// result made from other data. `manifest` is the one [`crate::eval_run::prepare_result_dir`] prepared.
+/// result made from other data. `manifest` is the one [`crate::eval_run::prepare_result_dir`] prepared. The
+/// annotations and frames of every sequence are read first (frame sizes from the headers): when any cannot be
+/// tracked, nothing is, and the error lists them all.
 pub fn run_benchmark<P: BoxPredictor>(
     tracker: &mut Tracker<P>,
     bench: &Benchmark,
@@ -249,11 +254,31 @@ pub fn run_benchmark<P: BoxPredictor>(
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
+    // Per sequence: its annotation, frames, note and data fingerprint, and whether its results are complete.
+    let mut plans = Vec::with_capacity(bench.sequences.len());
+    let mut untrackable = Vec::new();
     for seq in &bench.sequences {
-        let anno = bench.annotation(seq)?;
-        let (frames, note) = bench.frames_with_note(seq, anno.len())?;
-        let data = SequenceData::of_files(&seq.anno_path, &frames)?;
-        if manifest.has_complete(out, &seq.name, &data) {
+        let planned = bench.annotation(seq).and_then(|anno| {
+            let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+            Ok((anno, frames, note))
+        });
+        match planned {
+            Ok((anno, frames, note)) => {
+                let data = SequenceData::of_files(&seq.anno_path, &frames)?;
+                let complete = manifest.has_complete(out, &seq.name, &data);
+                plans.push((anno, frames, note, data, complete));
+            }
+            Err(e) => untrackable.push((seq.name.clone(), e)),
+        }
+    }
+    if !untrackable.is_empty() {
+        return Err(EvalError::Untrackable {
+            of: plans.len() + untrackable.len(),
+            sequences: untrackable,
+        });
+    }
+    for (seq, (anno, frames, note, data, complete)) in bench.sequences.iter().zip(plans) {
+        if complete {
             progress(Progress::Skipped {
                 sequence: &seq.name,
             });
