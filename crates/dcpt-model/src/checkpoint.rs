@@ -19,7 +19,15 @@ use dcpt_kernels::{Kernels, ModelOptions};
 /// A backend that records what the model asks for and hands out zero-cost broadcast zeros, so the paper-size
 /// key set and parameter counts are known without allocating 94M floats.
 #[derive(Clone, Default)]
-struct Recorder(std::sync::Arc<Mutex<Vec<(TensorSpec, candle_nn::Init)>>>);
+struct Recorder(std::sync::Arc<Mutex<Recorded>>);
+
+/// The tensors asked for, in order, with the set of their names: a model asks for tens of thousands at large
+/// depths, and looking each name up in the list made recording quadratic in the depth.
+#[derive(Default)]
+struct Recorded {
+    specs: Vec<(TensorSpec, candle_nn::Init)>,
+    names: std::collections::HashSet<String>,
+}
 
 impl SimpleBackend for Recorder {
     fn get(
@@ -30,18 +38,18 @@ impl SimpleBackend for Recorder {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let mut specs = self
+        let mut recorded = self
             .0
             .lock()
             .map_err(|_| candle_core::Error::msg("recorder poisoned"))?;
-        if !specs.iter().any(|(t, _)| t.name == name) {
+        if recorded.names.insert(name.to_string()) {
             let spec = TensorSpec {
                 name: name.to_string(),
                 shape: s.dims().to_vec(),
                 dtype,
                 kind: TensorKind::of(name),
             };
-            specs.push((spec, init));
+            recorded.specs.push((spec, init));
         }
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
@@ -70,14 +78,18 @@ pub fn expected_tensors(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
 
 /// Every tensor with the initialisation a fresh model gives it.
 fn recorded_tensors(cfg: &ModelConfig) -> Result<Vec<(TensorSpec, candle_nn::Init)>> {
-    cfg.validate().map_err(|message| ModelError::Config {
+    cfg.validate().map_err(|e| ModelError::Config {
         path: PathBuf::from("<config>"),
-        message,
+        message: format!("[model] {e}"),
     })?;
     let recorder = Recorder::default();
     let vb = VarBuilder::from_backend(Box::new(recorder.clone()), DType::F32, Device::Cpu);
     Dcpt::new(cfg, vb)?;
-    let specs = recorder.0.lock().map(|s| s.clone()).unwrap_or_default();
+    let specs = recorder
+        .0
+        .lock()
+        .map(|r| r.specs.clone())
+        .unwrap_or_default();
     Ok(specs)
 }
 
@@ -213,55 +225,101 @@ pub fn read_checked(
     device: &Device,
 ) -> Result<HashMap<String, Tensor>> {
     let specs = expected_tensors(cfg)?;
-    let stored = read_tensors(path)?;
-    let mut missing_names = Vec::new();
+    let stored = strip_data_parallel_prefix(path, read_tensors(path)?);
+    check_keys(path, &specs, &stored, missing)?;
     let mut out = HashMap::new();
     for spec in &specs {
-        match stored.get(&spec.name) {
-            None => {
-                if !(missing == MissingKeys::AllowPrompt
-                    && crate::params::is_prompt_tensor(&spec.name))
-                {
-                    missing_names.push(spec.name.clone());
-                }
-            }
-            Some(t) => {
-                let found = t.dims().to_vec();
-                // PyTorch stores 0-d scalars; some exporters write them as (1,).
-                let same = found == spec.shape || (spec.shape.is_empty() && t.elem_count() == 1);
-                if !same {
-                    return Err(ModelError::ShapeMismatch {
-                        path: path.into(),
-                        name: spec.name.clone(),
-                        expected: spec.shape.clone(),
-                        found,
-                    });
-                }
-                let t = normalise_dtype(path, &spec.name, t.reshape(spec.shape.as_slice())?)?;
-                let t = if spec.dtype == DType::I64 {
-                    t.to_dtype(DType::I64)?
-                } else {
-                    let t = t.to_dtype(DType::F32)?;
-                    refuse_non_finite(path, &spec.name, &t)?;
-                    t
-                };
-                out.insert(spec.name.clone(), t.to_device(device)?);
-            }
+        let Some(t) = stored.get(&spec.name) else {
+            continue; // a prompt tensor `missing` allows to be absent
+        };
+        let found = t.dims().to_vec();
+        // PyTorch stores 0-d scalars; some exporters write them as (1,).
+        let same = found == spec.shape || (spec.shape.is_empty() && t.elem_count() == 1);
+        if !same {
+            return Err(ModelError::ShapeMismatch {
+                path: path.into(),
+                name: spec.name.clone(),
+                expected: spec.shape.clone(),
+                found,
+            });
         }
-    }
-    let unexpected: Vec<String> = stored
-        .keys()
-        .filter(|k| !specs.iter().any(|s| &s.name == *k))
-        .cloned()
-        .collect();
-    if !missing_names.is_empty() || !unexpected.is_empty() {
-        return Err(ModelError::KeyMismatch {
-            path: path.into(),
-            missing: missing_names,
-            unexpected,
-        });
+        let t = normalise_dtype(path, &spec.name, t.reshape(spec.shape.as_slice())?)?;
+        let t = if spec.dtype == DType::I64 {
+            t.to_dtype(DType::I64)?
+        } else {
+            let t = t.to_dtype(DType::F32)?;
+            refuse_non_finite(path, &spec.name, &t)?;
+            t
+        };
+        out.insert(spec.name.clone(), t.to_device(device)?);
     }
     Ok(out)
+}
+
+/// The prefix `torch.nn.DataParallel` (and DistributedDataParallel) puts before every name of a model it wraps.
+pub const DATA_PARALLEL_PREFIX: &str = "module.";
+
+/// `stored` with the [`DATA_PARALLEL_PREFIX`] removed when every key has it (a checkpoint saved from a
+/// wrapped model), which is said on stderr; unchanged otherwise.
+fn strip_data_parallel_prefix(
+    path: &Path,
+    stored: BTreeMap<String, Tensor>,
+) -> BTreeMap<String, Tensor> {
+    if stored.is_empty() || !stored.keys().all(|k| k.starts_with(DATA_PARALLEL_PREFIX)) {
+        return stored;
+    }
+    eprintln!(
+        "note: {}: every key starts with `{DATA_PARALLEL_PREFIX}` (saved from a DataParallel-wrapped model); \
+         reading the keys without it",
+        path.display()
+    );
+    stored
+        .into_iter()
+        .map(|(k, v)| (k[DATA_PARALLEL_PREFIX.len()..].to_string(), v))
+        .collect()
+}
+
+/// Exactly the expected keys (up to `missing`), or an error that names what differs and, where the difference is
+/// the prompt machinery as a whole, says which kind of checkpoint this is.
+fn check_keys(
+    path: &Path,
+    specs: &[TensorSpec],
+    stored: &BTreeMap<String, Tensor>,
+    missing: MissingKeys,
+) -> Result<()> {
+    use crate::params::is_prompt_tensor;
+    let expected: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+    let missing_names: Vec<String> = specs
+        .iter()
+        .filter(|s| !stored.contains_key(&s.name))
+        .filter(|s| !(missing == MissingKeys::AllowPrompt && is_prompt_tensor(&s.name)))
+        .map(|s| s.name.clone())
+        .collect();
+    let unexpected: Vec<String> = stored
+        .keys()
+        .filter(|k| !expected.contains(k.as_str()))
+        .cloned()
+        .collect();
+    if missing_names.is_empty() && unexpected.is_empty() {
+        return Ok(());
+    }
+    if unexpected.is_empty() && missing_names.iter().all(|k| is_prompt_tensor(k)) {
+        return Err(ModelError::FoundationCheckpoint {
+            path: path.into(),
+            missing: missing_names.len(),
+        });
+    }
+    if missing_names.is_empty() && unexpected.iter().all(|k| is_prompt_tensor(k)) {
+        return Err(ModelError::PromptedCheckpoint {
+            path: path.into(),
+            unexpected: unexpected.len(),
+        });
+    }
+    Err(ModelError::KeyMismatch {
+        path: path.into(),
+        missing: missing_names,
+        unexpected,
+    })
 }
 
 /// Builds an inference model from a checkpoint (safetensors or official `.pth.tar`), on the default kernels
@@ -421,9 +479,15 @@ pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
     Ok(dcpt_io::save_safetensors(path, &tensors, Some(metadata))?)
 }
 
-/// Converts any readable checkpoint to safetensors, keeping names and stored dtypes.
+/// Converts any readable checkpoint to safetensors, keeping names and stored dtypes. A float tensor holding NaN
+/// or ±∞ is refused (naming it) before anything is written: every loader would refuse the result.
 pub fn convert_to_safetensors(input: &Path, output: &Path) -> Result<usize> {
     let tensors = read_tensors(input)?;
+    for (name, t) in &tensors {
+        if t.dtype().is_float() {
+            refuse_non_finite(input, name, &t.to_dtype(DType::F32)?)?;
+        }
+    }
     let n = tensors.len();
     dcpt_io::save_safetensors(output, &tensors.into_iter().collect(), None)?;
     Ok(n)

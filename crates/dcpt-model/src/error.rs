@@ -27,12 +27,38 @@ pub enum ModelError {
         found: Vec<usize>,
     },
 
-    #[error("{path}: checkpoint does not match the model: {missing_count} missing key(s) [{missing}]{unexpected_note}", missing_count = missing.len(), missing = missing.join(", "), unexpected_note = if unexpected.is_empty() { String::new() } else { format!("; {} unexpected key(s) [{}]", unexpected.len(), unexpected.join(", ")) })]
+    #[error(
+        "{path}: checkpoint does not match the model: {} missing key(s){}{}",
+        missing.len(),
+        key_list(missing),
+        if unexpected.is_empty() {
+            String::new()
+        } else {
+            format!("; {} unexpected key(s){}", unexpected.len(), key_list(unexpected))
+        }
+    )]
     KeyMismatch {
         path: PathBuf,
         missing: Vec<String>,
         unexpected: Vec<String>,
     },
+
+    /// A foundation (base tracker) checkpoint loaded under a configuration with the prompt machinery.
+    #[error(
+        "{path}: this is a foundation checkpoint: it has every tensor of the base tracker and none of the {missing} \
+         prompt tensors (DCP blocks, prompt norms and gates) this prompted configuration needs. Load it with a \
+         foundation configuration ([model.prompt] dcp = false), or use it as the starting point of the prompt \
+         stage, which initialises the prompts"
+    )]
+    FoundationCheckpoint { path: PathBuf, missing: usize },
+
+    /// A prompted (DCPT) checkpoint loaded under a foundation configuration.
+    #[error(
+        "{path}: this is a prompted (DCPT) checkpoint: it has the base tracker and {unexpected} prompt tensors that \
+         this foundation configuration ([model.prompt] dcp = false) has no place for. Load it with a prompted \
+         configuration (dcp = true)"
+    )]
+    PromptedCheckpoint { path: PathBuf, unexpected: usize },
 
     #[error(
         "{path}: tensor `{name}` has dtype {dtype:?}, expected a floating-point or integer tensor"
@@ -41,6 +67,16 @@ pub enum ModelError {
         path: PathBuf,
         name: String,
         dtype: candle_core::DType,
+    },
+
+    /// An input image batch of the wrong shape, or an empty one (which the kernels cannot run).
+    #[error(
+        "the {name} batch has shape {found:?}, expected (B, 3, {size}, {size}) with B at least 1"
+    )]
+    InputShape {
+        name: &'static str,
+        found: Vec<usize>,
+        size: usize,
     },
 
     #[error("MAE initialisation: {0}")]
@@ -67,3 +103,18 @@ pub enum ModelError {
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+/// How many names a key-mismatch error lists of each kind; the count says how many there are in all.
+pub const LISTED_KEYS: usize = 8;
+
+/// ` [a, b, … and N more]`: the first [`LISTED_KEYS`] names (a checkpoint of another model differs in hundreds).
+fn key_list(keys: &[String]) -> String {
+    if keys.is_empty() {
+        return String::new();
+    }
+    let shown = keys[..keys.len().min(LISTED_KEYS)].join(", ");
+    match keys.len().saturating_sub(LISTED_KEYS) {
+        0 => format!(" [{shown}]"),
+        more => format!(" [{shown}, … and {more} more]"),
+    }
+}

@@ -5,6 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::backbone::{Backbone, BlockTrace};
 use crate::config::ModelConfig;
+use crate::error::ModelError;
 use crate::head::{BatchNormMode, CornerHead, RunningStatsUpdate};
 use crate::vit::DropPathScales;
 use dcpt_kernels::{Kernels, ModelOptions, Precision};
@@ -58,7 +59,8 @@ impl Dcpt {
     /// convolutions) in `options.precision`: every layer as built from `vb`, nothing packed. For inference
     /// follow it with [`Self::freeze`] (the checkpoint loaders do).
     pub fn with_options(cfg: &ModelConfig, options: ModelOptions, vb: VarBuilder) -> Result<Self> {
-        cfg.validate().map_err(candle_core::Error::msg)?;
+        cfg.validate()
+            .map_err(|e| candle_core::Error::msg(format!("[model] {e}")))?;
         options.check_device(vb.device())?;
         Ok(Self {
             backbone: Backbone::new(cfg, options, vb.pp("backbone"))?,
@@ -115,6 +117,17 @@ impl Dcpt {
         &self.cfg
     }
 
+    /// Whether `template` and `search` are image batches this model can run: (B, 3, H, W) at the configured
+    /// crop sizes, B at least 1. The forward checks the same; this gives the error as our own type.
+    pub fn check_inputs(
+        &self,
+        template: &Tensor,
+        search: &Tensor,
+    ) -> std::result::Result<(), ModelError> {
+        check_image_batch("template", template, self.cfg.template_size)?;
+        check_image_batch("search", search, self.cfg.search_size)
+    }
+
     pub fn backbone(&self) -> &Backbone {
         &self.backbone
     }
@@ -130,6 +143,8 @@ impl Dcpt {
         search: &Tensor,
         options: &ForwardOptions,
     ) -> Result<DcptOutput> {
+        check_image_batch("template", template, self.cfg.template_size)
+            .map_err(candle_core::Error::wrap)?;
         let template_tokens = self.backbone.embed_template(template)?;
         self.forward_embedded(&template_tokens, search, options)
     }
@@ -141,6 +156,8 @@ impl Dcpt {
         search: &Tensor,
         options: &ForwardOptions,
     ) -> Result<DcptOutput> {
+        check_image_batch("search", search, self.cfg.search_size)
+            .map_err(candle_core::Error::wrap)?;
         let mut trace = BlockTrace::default();
         let backbone_out = self.backbone.forward_embedded(
             template_tokens,
@@ -163,6 +180,22 @@ impl Dcpt {
             blocks: trace,
             running_stats: head.running_stats,
         })
+    }
+}
+
+/// `t` is (B, 3, size, size) with B ≥ 1: an empty batch would reach kernels that cannot run on nothing.
+fn check_image_batch(
+    name: &'static str,
+    t: &Tensor,
+    size: usize,
+) -> std::result::Result<(), ModelError> {
+    match t.dims() {
+        [b, 3, h, w] if *b > 0 && *h == size && *w == size => Ok(()),
+        found => Err(ModelError::InputShape {
+            name,
+            found: found.to_vec(),
+            size,
+        }),
     }
 }
 

@@ -344,3 +344,141 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
         "{msg}"
     );
 }
+
+/// Zero tensors under every name a model of `cfg` has.
+fn zero_checkpoint(cfg: &dcpt_model::ModelConfig) -> HashMap<String, Tensor> {
+    expected_tensors(cfg)
+        .unwrap()
+        .into_iter()
+        .map(|s| {
+            let t = Tensor::zeros(s.shape.as_slice(), s.dtype, &Device::Cpu).unwrap();
+            (s.name, t)
+        })
+        .collect()
+}
+
+#[test]
+fn data_parallel_prefix_is_stripped() {
+    let cfg = config("tiny.toml");
+    let tensors: HashMap<String, Tensor> = zero_checkpoint(&cfg.model)
+        .into_iter()
+        .map(|(k, v)| (format!("module.{k}"), v))
+        .collect();
+    let (_d, path) = write(&tensors);
+    load_model(&cfg.model, &path, &Device::Cpu).expect("a DataParallel save loads");
+    // Only when every key has it: one stray `module.` key is an unexpected key like any other.
+    let mut tensors = zero_checkpoint(&cfg.model);
+    tensors.insert(
+        "module.extra".into(),
+        Tensor::zeros(1, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let (_d, path) = write(&tensors);
+    let msg = load_model(&cfg.model, &path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("1 unexpected key(s) [module.extra]"), "{msg}");
+}
+
+#[test]
+fn foundation_and_prompted_checkpoints_are_named_as_such() {
+    let prompted = config("tiny.toml").model;
+    let mut base = prompted.clone();
+    base.prompt.dcp = false;
+    let (_d, foundation) = write(&zero_checkpoint(&base));
+    let err = load_model(&prompted, &foundation, &Device::Cpu).unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        matches!(err, ModelError::FoundationCheckpoint { .. })
+            && msg.contains("this is a foundation checkpoint")
+            && msg.contains("dcp = false")
+            && msg.contains("prompt stage"),
+        "{msg}"
+    );
+    let (_d, dcpt) = write(&zero_checkpoint(&prompted));
+    let err = load_model(&base, &dcpt, &Device::Cpu).unwrap_err();
+    assert!(
+        matches!(err, ModelError::PromptedCheckpoint { .. }),
+        "{err}"
+    );
+}
+
+#[test]
+fn key_mismatch_lists_are_capped_with_counts() {
+    let cfg = config("tiny.toml");
+    let renamed: HashMap<String, Tensor> = zero_checkpoint(&cfg.model)
+        .into_iter()
+        .map(|(k, v)| (format!("net.{k}"), v))
+        .collect();
+    let n = renamed.len();
+    let (_d, path) = write(&renamed);
+    let msg = load_model(&cfg.model, &path, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    let more = n - dcpt_model::error::LISTED_KEYS;
+    assert!(
+        msg.contains(&format!("{n} missing key(s)"))
+            && msg.contains(&format!("{n} unexpected key(s)"))
+            && msg.contains(&format!("… and {more} more"))
+            && msg.len() < 2000,
+        "{} chars: {msg}",
+        msg.len()
+    );
+}
+
+#[test]
+fn empty_or_misshapen_input_batches_are_refused_on_both_kernels() {
+    let cfg = config("tiny.toml").model;
+    let (_d, path) = write(&zero_checkpoint(&cfg));
+    for kernels in [dcpt_model::Kernels::Fused, dcpt_model::Kernels::Candle] {
+        let model =
+            dcpt_model::load_model_with_kernels(&cfg, &path, &Device::Cpu, kernels).unwrap();
+        let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap();
+        for (template, search, name) in [
+            (z(&[0, 3, 64, 64]), z(&[0, 3, 128, 128]), "template"),
+            (z(&[1, 3, 64, 64]), z(&[0, 3, 128, 128]), "search"),
+            (z(&[1, 3, 64, 64]), z(&[1, 3, 128, 0]), "search"),
+            (z(&[1, 3, 64]), z(&[1, 3, 128, 128]), "template"),
+        ] {
+            let err = model.check_inputs(&template, &search).unwrap_err();
+            let msg = err.to_string();
+            assert!(
+                matches!(err, ModelError::InputShape { name: n, .. } if n == name)
+                    && msg.contains(&format!(
+                        "{:?}",
+                        if name == "template" {
+                            template.dims()
+                        } else {
+                            search.dims()
+                        }
+                    )),
+                "{kernels:?}: {msg}"
+            );
+            let msg = model.forward(&template, &search).unwrap_err().to_string();
+            assert!(
+                msg.contains(&format!("the {name} batch has shape")),
+                "{kernels:?}: {msg}"
+            );
+        }
+    }
+}
+
+#[test]
+fn convert_refuses_non_finite_tensors_naming_them() {
+    let cfg = config("tiny.toml");
+    let mut tensors = zero_checkpoint(&cfg.model);
+    let name = "backbone.patch_embed.proj.weight";
+    let shape = tensors[name].dims().to_vec();
+    let mut values = vec![0f32; tensors[name].elem_count()];
+    values[3] = f32::NAN;
+    tensors.insert(
+        name.into(),
+        Tensor::from_vec(values, shape, &Device::Cpu).unwrap(),
+    );
+    let (dir, path) = write(&tensors);
+    let out = dir.path().join("out.safetensors");
+    let msg = dcpt_model::checkpoint::convert_to_safetensors(&path, &out)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains(name) && msg.contains("1 NaN"), "{msg}");
+    assert!(!out.exists(), "nothing is written");
+}

@@ -157,18 +157,15 @@ pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
     };
     let template = get("input.template")?;
     let search = get("input.search")?;
-    let m = &cfg.model;
-    let expect = |t: &Tensor, size: usize, what: &str| -> anyhow::Result<()> {
-        let d = t.dims();
-        anyhow::ensure!(
-            d.len() == 4 && d[1] == 3 && d[2] == size && d[3] == size,
-            "{}: `input.{what}` has shape {d:?}, the config expects (B, 3, {size}, {size})",
-            args.inputs.display()
-        );
-        Ok(())
-    };
-    expect(&template, m.template_size, "template")?;
-    expect(&search, m.search_size, "search")?;
+    // An empty or mis-shaped batch is refused here, naming the file, rather than inside the kernels.
+    model.check_inputs(&template, &search).with_context(|| {
+        format!(
+            "{}: `input.template` {:?} and `input.search` {:?}",
+            args.inputs.display(),
+            template.dims(),
+            search.dims()
+        )
+    })?;
     let options = ForwardOptions {
         record_blocks: true,
         ..Default::default()
