@@ -33,6 +33,9 @@ pub enum DataError {
     Crop(String),
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// A `[data]` setting out of its range: the key and what was expected.
+    #[error("invalid configuration: `{key}` {message}")]
+    ConfigField { key: &'static str, message: String },
     #[error("no usable data: {0}")]
     Empty(String),
     /// A benchmark that cannot be used as asked (unknown name, missing sequence or frames).

@@ -16,7 +16,7 @@ use crate::tensor::{IMAGENET_MEAN, IMAGENET_STD};
 
 /// Sizes, factors, jitter and augmentation of the training pipeline; defaults are the paper's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ProcessingConfig {
     pub template_size: u32,
     pub search_size: u32,
@@ -68,20 +68,88 @@ impl Default for ProcessingConfig {
 }
 
 impl ProcessingConfig {
+    /// Largest centre jitter accepted, in units of the target's size (the paper: 0 and 3).
+    pub const MAX_CENTER_JITTER: f64 = 100.0;
+    /// Largest scale jitter accepted: sizes are scaled by e^(N(0,1)·s); the paper uses 0 and 0.25, and at 10 one
+    /// draw in three already scales by more than e^10.
+    pub const MAX_SCALE_JITTER: f64 = 10.0;
+
+    /// Every field in its range; the error names the field ([`DataError::ConfigField`]).
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(DataError::Config(m.to_string()));
-        if self.template_size == 0 || self.search_size == 0 || self.patch_size == 0 {
-            return bad("crop sizes and patch size must be positive");
+        let bad = |key: &'static str, message: String| Err(DataError::ConfigField { key, message });
+        for (key, v) in [
+            ("template_size", self.template_size),
+            ("search_size", self.search_size),
+            ("patch_size", self.patch_size),
+        ] {
+            if v == 0 {
+                return bad(key, "must be positive".into());
+            }
         }
-        let rem = (self.template_size % self.patch_size) + (self.search_size % self.patch_size);
-        if rem > 0 {
-            return bad("crop sizes must be multiples of the patch size");
+        for (key, v) in [
+            ("template_size", self.template_size),
+            ("search_size", self.search_size),
+        ] {
+            if v % self.patch_size != 0 {
+                return bad(
+                    key,
+                    format!(
+                        "({v}) must be a multiple of the patch size ({})",
+                        self.patch_size
+                    ),
+                );
+            }
         }
-        if !(self.template_factor > 0.0 && self.search_factor > 0.0) {
-            return bad("crop factors must be positive");
+        for (key, v) in [
+            ("template_factor", self.template_factor),
+            ("search_factor", self.search_factor),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(key, format!("is {v}, expected a positive number"));
+            }
         }
-        if self.max_attempts == 0 {
-            return bad("max_attempts must be positive");
+        let ranges = [
+            (
+                "template_center_jitter",
+                self.template_center_jitter,
+                Self::MAX_CENTER_JITTER,
+            ),
+            (
+                "search_center_jitter",
+                self.search_center_jitter,
+                Self::MAX_CENTER_JITTER,
+            ),
+            (
+                "template_scale_jitter",
+                self.template_scale_jitter,
+                Self::MAX_SCALE_JITTER,
+            ),
+            (
+                "search_scale_jitter",
+                self.search_scale_jitter,
+                Self::MAX_SCALE_JITTER,
+            ),
+            ("grayscale_prob", self.grayscale_prob, 1.0),
+            ("flip_prob", self.flip_prob, 1.0),
+            // The brightness factor U(1 − b, 1 + b) must not go negative.
+            ("brightness_jitter", self.brightness_jitter, 1.0),
+        ];
+        for (key, v, max) in ranges {
+            if !(0.0..=max).contains(&v) {
+                return bad(key, format!("is {v}, expected a number from 0 to {max}"));
+            }
+        }
+        let at_least = [
+            // The search frame is drawn after the template, within max_gap (+ the growing increment).
+            ("max_gap", self.max_gap, 1),
+            // A template frame and a later search frame.
+            ("min_sequence_frames", self.min_sequence_frames, 2),
+            ("max_attempts", self.max_attempts, 1),
+        ];
+        for (key, v, min) in at_least {
+            if v < min {
+                return bad(key, format!("is {v}, expected at least {min}"));
+            }
         }
         Ok(())
     }
@@ -228,5 +296,60 @@ pub fn augment_pair(
         search: s,
         template_box: tb,
         search_box: sb,
+    }
+}
+
+#[cfg(test)]
+mod config_tests {
+    use super::*;
+
+    #[test]
+    fn every_field_is_range_checked_naming_it() {
+        ProcessingConfig::default().validate().unwrap();
+        let cases: Vec<(&str, Box<dyn Fn(&mut ProcessingConfig)>)> = vec![
+            ("search_factor", Box::new(|c| c.search_factor = f64::NAN)),
+            ("template_factor", Box::new(|c| c.template_factor = -1.0)),
+            (
+                "search_center_jitter",
+                Box::new(|c| c.search_center_jitter = -0.5),
+            ),
+            (
+                "template_center_jitter",
+                Box::new(|c| c.template_center_jitter = f64::NAN),
+            ),
+            (
+                "search_scale_jitter",
+                Box::new(|c| c.search_scale_jitter = 1e9),
+            ),
+            (
+                "template_scale_jitter",
+                Box::new(|c| c.template_scale_jitter = f64::INFINITY),
+            ),
+            ("grayscale_prob", Box::new(|c| c.grayscale_prob = 1.5)),
+            ("flip_prob", Box::new(|c| c.flip_prob = -0.1)),
+            ("brightness_jitter", Box::new(|c| c.brightness_jitter = 2.0)),
+            ("max_gap", Box::new(|c| c.max_gap = 0)),
+            (
+                "min_sequence_frames",
+                Box::new(|c| c.min_sequence_frames = 1),
+            ),
+            ("max_attempts", Box::new(|c| c.max_attempts = 0)),
+            ("search_size", Box::new(|c| c.search_size = 100)),
+        ];
+        for (key, change) in cases {
+            let mut c = ProcessingConfig::default();
+            change(&mut c);
+            match c.validate() {
+                Err(DataError::ConfigField { key: k, .. }) => assert_eq!(k, key),
+                other => panic!("{key}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        let json = serde_json::json!({ "search_centre_jitter": 2.0 });
+        let err = serde_json::from_value::<ProcessingConfig>(json).unwrap_err();
+        assert!(err.to_string().contains("search_centre_jitter"), "{err}");
     }
 }

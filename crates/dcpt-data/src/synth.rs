@@ -83,6 +83,11 @@ pub struct FrameTruth {
     pub others: Vec<[f64; 4]>,
 }
 
+/// Smallest frame side: the target and its distractors need room to move.
+pub const SYNTH_MIN_SIDE: u32 = 64;
+/// Largest frame side (4K): beyond it a generated frame only costs memory and time.
+pub const SYNTH_MAX_SIDE: u32 = 4096;
+
 pub fn write_dataset(cfg: &SynthConfig) -> Result<SynthSummary> {
     if !SYNTH_FORMATS.contains(&cfg.format.as_str()) {
         return Err(DataError::Config(format!(
@@ -91,10 +96,27 @@ pub fn write_dataset(cfg: &SynthConfig) -> Result<SynthSummary> {
             SYNTH_FORMATS.join(", ")
         )));
     }
-    if cfg.sequences == 0 || cfg.frames < 2 || cfg.width < 64 || cfg.height < 64 {
-        return Err(DataError::Config(
-            "synth needs at least 1 sequence, 2 frames and 64x64 frames".into(),
-        ));
+    let sides = SYNTH_MIN_SIDE..=SYNTH_MAX_SIDE;
+    for (what, value, ok) in [
+        ("sequences", cfg.sequences, cfg.sequences >= 1),
+        ("frames per sequence", cfg.frames, cfg.frames >= 2),
+        (
+            "frame width",
+            cfg.width as usize,
+            sides.contains(&cfg.width),
+        ),
+        (
+            "frame height",
+            cfg.height as usize,
+            sides.contains(&cfg.height),
+        ),
+    ] {
+        if !ok {
+            return Err(DataError::Config(format!(
+                "synth: {what} is {value}; expected at least 1 sequence, at least 2 frames, and frame sides from \
+                 {SYNTH_MIN_SIDE} to {SYNTH_MAX_SIDE} pixels"
+            )));
+        }
     }
     if cfg.out.exists() {
         let non_empty = std::fs::read_dir(&cfg.out)
@@ -815,5 +837,23 @@ mod tests {
             mean(&night),
             mean(&day)
         );
+    }
+
+    #[test]
+    fn out_of_range_sizes_say_the_allowed_range() {
+        let dir = std::env::temp_dir().join(format!("dcpt-synth-range-{}", std::process::id()));
+        for (width, height) in [(100_000, 240), (320, 10), (0, 240)] {
+            let mut cfg = SynthConfig::new("got10k", &dir);
+            cfg.width = width;
+            cfg.height = height;
+            let msg = write_dataset(&cfg).unwrap_err().to_string();
+            assert!(
+                msg.contains("from 64 to 4096 pixels")
+                    && (msg.contains(&format!("width is {width}"))
+                        || msg.contains(&format!("height is {height}"))),
+                "{width}x{height}: {msg}"
+            );
+        }
+        assert!(!dir.exists(), "nothing is written");
     }
 }

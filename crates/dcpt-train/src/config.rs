@@ -10,6 +10,7 @@
 //! ```
 //! Every key is optional; what is not given is the paper's value for that stage.
 
+use dcpt_model::config::InvalidField;
 use dcpt_model::{DcptConfig, Stage};
 use serde::{Deserialize, Serialize};
 
@@ -82,80 +83,179 @@ impl TrainConfig {
         }
     }
 
-    /// The recipe of `stage` from a configuration: paper values, then `[train]`, then `[train.<stage>]`.
+    /// Largest batch (and accumulation count) accepted: the paper's is 32 × 4; one step of the paper's model at
+    /// 4096 pairs would need hundreds of GB, so a larger number is a typo.
+    pub const MAX_BATCH: usize = 4096;
+
+    /// The recipe of `stage` from a configuration: paper values, then `[train]`, then `[train.<stage>]`. Every
+    /// key of `[train]` and of both stage tables is checked (unknown, wrong type, out of range), and an error
+    /// names the file, the line and the key.
     pub fn from_config(cfg: &DcptConfig, stage: Stage, origin: &str) -> Result<Self> {
-        let err = |message: String| TrainError::Config {
+        let err = |path: &[&str], message: String| TrainError::Config {
             origin: origin.to_string(),
-            message,
+            message: format!(
+                "{}[{}] {message}",
+                cfg.line_prefix(path),
+                path[..path.len() - 1].join(".")
+            ),
         };
-        let mut table = match toml::Table::try_from(Self::paper(stage)) {
+        let paper = match toml::Table::try_from(Self::paper(stage)) {
             Ok(t) => t,
-            Err(e) => return Err(err(format!("cannot represent the defaults: {e}"))),
+            Err(e) => {
+                return Err(err(
+                    &["train", ""],
+                    format!("cannot represent the defaults: {e}"),
+                ))
+            }
         };
+        // Every key each stage table may hold (`drop_path_rate` is left out of the defaults when unset).
+        let known = |key: &str| paper.contains_key(key) || key == "drop_path_rate";
+        let check = |table: &toml::Table, at: &[&str]| -> Result<()> {
+            for (key, value) in table {
+                let path: Vec<&str> = at.iter().copied().chain([key.as_str()]).collect();
+                if !known(key) {
+                    let mut expected: Vec<&str> = paper.keys().map(String::as_str).collect();
+                    expected.push("drop_path_rate");
+                    expected.sort_unstable();
+                    return Err(err(
+                        &path,
+                        format!(
+                            "unknown key `{key}`; expected one of {}",
+                            expected.join(", ")
+                        ),
+                    ));
+                }
+                // One key at a time (the defaults fill the rest), so that a type error names its key and line.
+                let mut single = paper.clone();
+                single.insert(key.clone(), value.clone());
+                toml::Value::Table(single)
+                    .try_into::<Self>()
+                    .map_err(|e| err(&path, format!("`{key}`: {}", e.message())))?;
+            }
+            Ok(())
+        };
+        let mut table = paper.clone();
+        let mut origin_of: std::collections::BTreeMap<String, Vec<&str>> = Default::default();
         if let Some(train) = cfg.other.get("train") {
             let train = train
                 .as_table()
-                .ok_or_else(|| err("`train` must be a table".into()))?;
-            for (key, value) in train {
-                match key.as_str() {
-                    "foundation" | "prompt" => {
-                        if !value.is_table() {
-                            return Err(err(format!("`train.{key}` must be a table")));
-                        }
-                    }
-                    _ => {
+                .ok_or_else(|| err(&["train", ""], "`train` must be a table".into()))?;
+            let common: toml::Table = train
+                .iter()
+                .filter(|(k, _)| !matches!(k.as_str(), "foundation" | "prompt"))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            check(&common, &["train"])?;
+            for (key, value) in common {
+                origin_of.insert(key.clone(), vec!["train"]);
+                table.insert(key, value);
+            }
+            for s in [Stage::Foundation, Stage::Prompt] {
+                let name = s.to_string();
+                let Some(value) = train.get(&name) else {
+                    continue;
+                };
+                let stage_table = value.as_table().ok_or_else(|| {
+                    err(
+                        &["train", &name, ""],
+                        format!("`train.{name}` must be a table"),
+                    )
+                })?;
+                // The other stage's table is checked too: a misspelling there would surface only later.
+                let at = ["train", name.as_str()];
+                check(stage_table, &at)?;
+                if s == stage {
+                    for (key, value) in stage_table {
+                        origin_of.insert(key.clone(), vec!["train", stage_name(stage)]);
                         table.insert(key.clone(), value.clone());
                     }
-                }
-            }
-            if let Some(stage_table) = train.get(&stage.to_string()).and_then(|v| v.as_table()) {
-                for (key, value) in stage_table {
-                    table.insert(key.clone(), value.clone());
                 }
             }
         }
         let resolved: Self = toml::Value::Table(table)
             .try_into()
-            .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
-        resolved.validate().map_err(err)?;
+            .map_err(|e: toml::de::Error| err(&["train", ""], e.message().to_string()))?;
+        resolved.validate().map_err(|e| {
+            let mut path = origin_of
+                .get(e.key.split('.').next().unwrap_or_default())
+                .cloned()
+                .unwrap_or_else(|| vec!["train"]);
+            path.extend(e.key.split('.'));
+            err(&path, e.to_string())
+        })?;
         Ok(resolved)
     }
 
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        let positive = [
-            ("epochs", self.epochs),
-            ("samples_per_epoch", self.samples_per_epoch),
-            ("batch_size", self.batch_size),
-            ("grad_accum_steps", self.grad_accum_steps),
-            ("keep_checkpoints", self.keep_checkpoints),
-            ("log_every", self.log_every),
+    /// Every field in its range; the error names the field (`loss_weights.giou` for a nested one).
+    pub fn validate(&self) -> std::result::Result<(), InvalidField> {
+        let bad = |key: &str, message: String| Err(InvalidField::new(key, message));
+        let counts = [
+            ("epochs", self.epochs, usize::MAX),
+            ("samples_per_epoch", self.samples_per_epoch, usize::MAX),
+            ("batch_size", self.batch_size, Self::MAX_BATCH),
+            ("grad_accum_steps", self.grad_accum_steps, Self::MAX_BATCH),
+            ("keep_checkpoints", self.keep_checkpoints, usize::MAX),
+            ("log_every", self.log_every, usize::MAX),
         ];
-        for (name, v) in positive {
+        for (key, v, max) in counts {
             if v == 0 {
-                return Err(format!("`{name}` must be at least 1"));
+                return bad(key, "must be at least 1".into());
+            }
+            if v > max {
+                return bad(
+                    key,
+                    format!("is {v}, expected at most {max} (the paper's batch is 32 pairs × 4 accumulated)"),
+                );
             }
         }
         if self.steps_per_epoch() == 0 {
-            return Err(format!(
-                "samples_per_epoch ({}) is smaller than one optimiser step's batch (batch_size {} × grad_accum_steps {})",
-                self.samples_per_epoch, self.batch_size, self.grad_accum_steps
-            ));
+            return bad(
+                "samples_per_epoch",
+                format!(
+                    "({}) is smaller than one optimiser step's batch (batch_size {} × grad_accum_steps {})",
+                    self.samples_per_epoch, self.batch_size, self.grad_accum_steps
+                ),
+            );
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("`lr` must be positive, got {}", self.lr));
+        let positive = [
+            ("lr", self.lr),
+            ("eps", self.eps),
+            ("lr_gamma", self.lr_gamma),
+        ];
+        for (key, v) in positive {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(key, format!("must be a positive number, got {v}"));
+            }
         }
+        // Clipping at +∞ is no clipping, which is allowed.
         if self.grad_clip_norm.is_nan() || self.grad_clip_norm <= 0.0 {
-            return Err(format!(
-                "`grad_clip_norm` must be positive, got {}",
-                self.grad_clip_norm
-            ));
+            return bad(
+                "grad_clip_norm",
+                format!("must be positive, got {}", self.grad_clip_norm),
+            );
         }
-        if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) {
-            return Err("`beta1` and `beta2` must be in [0, 1)".into());
+        let non_negative = [
+            ("backbone_lr_multiplier", self.backbone_lr_multiplier),
+            ("weight_decay", self.weight_decay),
+            ("loss_weights.giou", self.loss_weights.giou),
+            ("loss_weights.l1", self.loss_weights.l1),
+        ];
+        for (key, v) in non_negative {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, format!("must be a number of at least 0, got {v}"));
+            }
+        }
+        if self.loss_weights.giou + self.loss_weights.l1 == 0.0 {
+            return bad("loss_weights", "are both 0: nothing would be learnt".into());
+        }
+        for (key, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return bad(key, format!("must be in [0, 1), got {v}"));
+            }
         }
         if let Some(r) = self.drop_path_rate {
             if !(0.0..1.0).contains(&r) {
-                return Err(format!("`drop_path_rate` must be in [0, 1), got {r}"));
+                return bad("drop_path_rate", format!("must be in [0, 1), got {r}"));
             }
         }
         Ok(())
@@ -190,6 +290,13 @@ impl TrainConfig {
             drop_epoch: self.lr_drop_epoch,
             gamma: self.lr_gamma,
         }
+    }
+}
+
+fn stage_name(stage: Stage) -> &'static str {
+    match stage {
+        Stage::Foundation => "foundation",
+        Stage::Prompt => "prompt",
     }
 }
 
@@ -245,5 +352,65 @@ mod tests {
         let e = TrainConfig::from_config(&cfg("[train.prompt]\nepochs = 0\n"), Stage::Prompt, "c")
             .unwrap_err();
         assert!(e.to_string().contains("`epochs` must be at least 1"), "{e}");
+    }
+
+    #[test]
+    fn every_train_key_is_checked_with_file_line_and_key() {
+        let err = |text: &str, stage| {
+            TrainConfig::from_config(&cfg(text), stage, "c.toml")
+                .unwrap_err()
+                .to_string()
+        };
+        // Unknown keys, also in the table of the stage not being trained.
+        let msg = err(
+            "[train]\nseed = 1\n[train.foundation]\nepocs = 3\n",
+            Stage::Prompt,
+        );
+        assert!(
+            msg.contains("c.toml: line 4: [train.foundation] unknown key `epocs`; expected one of")
+                && msg.contains("epochs"),
+            "{msg}"
+        );
+        // A wrong type names its key and line.
+        let msg = err("[train]\n\nlr = \"fast\"\n", Stage::Prompt);
+        assert!(msg.contains("line 3: [train] `lr`"), "{msg}");
+        // Ranges, each at the line where the value was given.
+        for (text, line, key) in [
+            ("[train]\nlr = nan\n", 2, "lr"),
+            ("[train]\nlr = -1.0\n", 2, "lr"),
+            ("[train]\neps = 0.0\n", 2, "eps"),
+            ("[train]\nlr_gamma = inf\n", 2, "lr_gamma"),
+            ("[train]\nweight_decay = -0.1\n", 2, "weight_decay"),
+            (
+                "[train]\nbackbone_lr_multiplier = nan\n",
+                2,
+                "backbone_lr_multiplier",
+            ),
+            ("[train]\nbeta2 = 1.0\n", 2, "beta2"),
+            ("[train]\ngrad_clip_norm = nan\n", 2, "grad_clip_norm"),
+            ("[train]\nbatch_size = 100000\n", 2, "batch_size"),
+            (
+                "[train]\nloss_weights = { giou = -1.0, l1 = 5.0 }\n",
+                2,
+                "loss_weights.giou",
+            ),
+            (
+                "[train]\nseed = 1\n[train.prompt]\n\ndrop_path_rate = 1.5\n",
+                5,
+                "drop_path_rate",
+            ),
+            (
+                "[train]\nepochs = 2\n[train.prompt]\nepochs = 0\n",
+                4,
+                "epochs",
+            ),
+        ] {
+            let msg = err(text, Stage::Prompt);
+            assert!(
+                msg.contains(&format!("c.toml: line {line}: [train"))
+                    && msg.contains(&format!("`{key}`")),
+                "{text}: {msg}"
+            );
+        }
     }
 }

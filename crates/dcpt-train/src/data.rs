@@ -70,24 +70,74 @@ impl std::fmt::Display for DataSpec {
     }
 }
 
+/// `[data]` keys that the pipeline takes from another table so that the crops always fit the network.
+const DATA_KEYS_SET_ELSEWHERE: [(&str, &str); 5] = [
+    ("template_size", "model"),
+    ("search_size", "model"),
+    ("patch_size", "model"),
+    ("template_factor", "tracker"),
+    ("search_factor", "tracker"),
+];
+
 /// The pipeline settings: the config's `[data]` table (every key optional, paper defaults), with crop sizes,
-/// factors and the patch size taken from `[model]` and `[tracker]` so the crops always fit the network.
+/// factors and the patch size taken from `[model]` and `[tracker]` so the crops always fit the network. Every
+/// key is checked (unknown, set elsewhere, wrong type, out of range) and an error names the file, the line and
+/// the key.
 pub fn processing_config(cfg: &DcptConfig, origin: &str) -> Result<ProcessingConfig> {
-    let mut p: ProcessingConfig = match cfg.other.get("data") {
-        Some(v) => v
-            .clone()
-            .try_into()
-            .map_err(|e: toml::de::Error| TrainError::Config {
-                origin: origin.into(),
-                message: format!("[data] {}", e.message()),
-            })?,
-        None => ProcessingConfig::default(),
+    let err = |key: &str, message: String| TrainError::Config {
+        origin: origin.into(),
+        message: format!("{}[data] {message}", cfg.line_prefix(&["data", key])),
     };
+    let mut merged = toml::Table::try_from(ProcessingConfig::default())
+        .map_err(|e| err("", format!("cannot represent the defaults: {e}")))?;
+    if let Some(value) = cfg.other.get("data") {
+        let table = value.as_table().ok_or_else(|| TrainError::Config {
+            origin: origin.into(),
+            message: "`data` must be a table".into(),
+        })?;
+        for (key, value) in table {
+            if let Some((_, owner)) = DATA_KEYS_SET_ELSEWHERE.iter().find(|(k, _)| k == key) {
+                return Err(err(
+                    key,
+                    format!("`{key}` is taken from [{owner}] (the crops must fit the network); set it there"),
+                ));
+            }
+            // `merged` holds exactly the known keys: every field is serialised, and only known keys are added.
+            if !merged.contains_key(key) {
+                let expected: Vec<&str> = merged
+                    .keys()
+                    .map(String::as_str)
+                    .filter(|k| !DATA_KEYS_SET_ELSEWHERE.iter().any(|(e, _)| e == k))
+                    .collect();
+                return Err(err(
+                    key,
+                    format!(
+                        "unknown key `{key}`; expected one of {}",
+                        expected.join(", ")
+                    ),
+                ));
+            }
+            // One key at a time (the defaults fill the rest), so that a type error names its key and line.
+            toml::Value::Table(toml::Table::from_iter([(key.clone(), value.clone())]))
+                .try_into::<ProcessingConfig>()
+                .map_err(|e| err(key, format!("`{key}`: {}", e.message())))?;
+            merged.insert(key.clone(), value.clone());
+        }
+    }
+    let mut p: ProcessingConfig = toml::Value::Table(merged)
+        .try_into()
+        .map_err(|e: toml::de::Error| err("", e.message().to_string()))?;
     p.template_size = cfg.model.template_size as u32;
     p.search_size = cfg.model.search_size as u32;
     p.patch_size = cfg.model.patch_size as u32;
     p.template_factor = cfg.tracker.template_factor;
     p.search_factor = cfg.tracker.search_factor;
+    p.validate().map_err(|e| match e {
+        dcpt_data::DataError::ConfigField { key, message } => {
+            err(key, format!("`{key}` {message}"))
+        }
+        other => err("", other.to_string()),
+    })?;
     Ok(p)
 }
 
@@ -260,5 +310,51 @@ mod tests {
             (64, 128, 0.0)
         );
         assert_eq!(p.search_scale_jitter, 0.25);
+    }
+
+    fn data_error(data: &str) -> String {
+        let text = format!("[model]\npatch_size = 16\nembed_dim = 64\ndepth = 1\nnum_heads = 4\nmlp_ratio = 4.0\n\
+             template_size = 64\nsearch_size = 128\nhead_channels = 64\ndcp_channels = 16\nmae_grid = 14\n\
+             drop_path_rate = 0.1\n[data]\n{data}");
+        let cfg = DcptConfig::from_toml_str(&text, std::path::Path::new("t.toml")).unwrap();
+        processing_config(&cfg, "t.toml").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn unknown_data_keys_are_refused_with_file_line_and_key() {
+        let msg = data_error("flip_prob = 0.5\nsearch_centre_jitter = 2.25\n");
+        assert!(
+            msg.contains(
+                "t.toml: line 15: [data] unknown key `search_centre_jitter`; expected one of"
+            ) && msg.contains("search_center_jitter"),
+            "{msg}"
+        );
+        let msg = data_error("search_size = 320\n");
+        assert!(
+            msg.contains("line 14: [data] `search_size` is taken from [model]"),
+            "{msg}"
+        );
+        let msg = data_error("search_factor = 3.0\n");
+        assert!(msg.contains("taken from [tracker]"), "{msg}");
+        let msg = data_error("\nflip_prob = \"often\"\n");
+        assert!(msg.contains("line 15: [data] `flip_prob`"), "{msg}");
+    }
+
+    #[test]
+    fn data_values_are_range_checked_with_line_and_key() {
+        for (data, key) in [
+            ("flip_prob = 1.5\n", "flip_prob"),
+            ("search_center_jitter = nan\n", "search_center_jitter"),
+            ("search_scale_jitter = -0.25\n", "search_scale_jitter"),
+            ("brightness_jitter = 3.0\n", "brightness_jitter"),
+            ("max_attempts = 0\n", "max_attempts"),
+            ("min_sequence_frames = 1\n", "min_sequence_frames"),
+        ] {
+            let msg = data_error(data);
+            assert!(
+                msg.contains(&format!("t.toml: line 14: [data] `{key}`")),
+                "{data}: {msg}"
+            );
+        }
     }
 }

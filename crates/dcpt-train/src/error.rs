@@ -24,7 +24,8 @@ pub enum TrainError {
         source: std::io::Error,
     },
 
-    #[error("config {origin}: [train] {message}")]
+    /// A bad `[train]` or `[data]` setting; the message starts with the line (where known) and the table.
+    #[error("config {origin}: {message}")]
     Config { origin: String, message: String },
 
     #[error("{path}: {message}")]

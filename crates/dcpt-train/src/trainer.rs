@@ -248,9 +248,9 @@ impl Trainer {
     ) -> Result<Self> {
         let options = options.into();
         options.check_device(&device)?;
-        train.validate().map_err(|message| TrainError::Config {
+        train.validate().map_err(|e| TrainError::Config {
             origin: "training options".into(),
-            message,
+            message: format!("[train] {e}"),
         })?;
         let refuse_existing = || -> Result<()> {
             if run_dir.join("run.json").exists() && latest_checkpoint(run_dir)?.is_some() {
