@@ -198,3 +198,96 @@ fn failed_conversions_leave_no_output() {
     );
     assert!(out.exists());
 }
+
+#[test]
+fn empty_batches_absurd_sizes_and_nan_conversions_are_refused_without_a_panic() {
+    use candle_core::{DType, Device, Tensor};
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(tmp.path(), None);
+    let inputs = tmp.path().join("inputs.safetensors");
+    let empty = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap();
+    let tensors = std::collections::HashMap::from([
+        ("input.template".to_string(), empty(&[0, 3, 64, 64])),
+        ("input.search".to_string(), empty(&[0, 3, 128, 128])),
+    ]);
+    candle_core::safetensors::save(&tensors, &inputs).unwrap();
+    let out = tmp.path().join("out.safetensors");
+    for kernels in ["fused", "candle"] {
+        let res = dcpt()
+            .args(["forward", "--config"])
+            .arg(repo().join("configs/tiny.toml"))
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--inputs")
+            .arg(&inputs)
+            .arg("--out")
+            .arg(&out)
+            .args(["--kernels", kernels])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(res.status.code(), Some(1), "{kernels}: {stderr}");
+        assert!(
+            stderr.contains("inputs.safetensors")
+                && stderr.contains("the template batch has shape [0, 3, 64, 64]"),
+            "{kernels}: {stderr}"
+        );
+        assert!(!out.exists());
+    }
+
+    // Sizes far beyond any ViT: a clear error at once, naming the line and key (not a panic, not minutes).
+    let tiny = std::fs::read_to_string(repo().join("configs/tiny.toml")).unwrap();
+    for (from, to, expect) in [
+        (
+            "depth = 4",
+            "depth = 3000",
+            "line 7: [model] `depth` is 3000, expected 1 to 256",
+        ),
+        (
+            "embed_dim = 64",
+            "embed_dim = 4000000000",
+            "[model] `embed_dim` is 4000000000",
+        ),
+        (
+            "embed_dim = 64",
+            "embed_dim = 0",
+            "[model] `embed_dim` is 0",
+        ),
+        (
+            "search_factor = 3.0",
+            "search_factor = -3.0",
+            "[tracker] `search_factor` is -3",
+        ),
+    ] {
+        let config = tmp.path().join("absurd.toml");
+        std::fs::write(&config, tiny.replace(from, to)).unwrap();
+        let res = dcpt()
+            .args(["info", "--config"])
+            .arg(&config)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(res.status.code(), Some(1), "{to}: {stderr}");
+        assert!(
+            stderr.contains("absurd.toml") && stderr.contains(expect),
+            "{to}: {stderr}"
+        );
+    }
+
+    // `convert` without --config checks the values too: a NaN checkpoint is not written.
+    let nan = tiny_checkpoint(tmp.path(), Some("backbone.norm.weight"));
+    let res = dcpt()
+        .args(["convert", "--weights"])
+        .arg(&nan)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("backbone.norm.weight") && stderr.contains("NaN"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+}

@@ -206,3 +206,106 @@ fn ctrl_c_checkpoints_and_exits_130() {
     assert!(msg.contains("--resume"), "{msg}");
     assert!(out.join("checkpoints/latest").is_file(), "{msg}");
 }
+
+#[test]
+fn bad_training_flags_and_data_keys_are_named_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let day = tmp.path().join("day");
+    synth_got10k(&day, "2", "20");
+    let out = tmp.path().join("run");
+    let run = |config: &Path, flags: &[&str]| {
+        let o = dcpt()
+            .args(["train", "--stage", "foundation", "--config"])
+            .arg(config)
+            .arg("--data")
+            .arg(format!("got10k={}", day.display()))
+            .args(["--from-scratch", "--quiet", "--out"])
+            .arg(&out)
+            .args(flags)
+            .output()
+            .unwrap();
+        assert_eq!(
+            o.status.code().map(|c| c != 0),
+            Some(true),
+            "{flags:?}: {}",
+            text(&o)
+        );
+        assert!(!out.exists(), "{flags:?}: {} was created", out.display());
+        text(&o)
+    };
+    let tiny = repo_root().join("configs/tiny.toml");
+    for (flags, expect) in [
+        (&["--grad-accum", "0"][..], "'0' for '--grad-accum"),
+        (&["--batch-size", "0"][..], "'0' for '--batch-size"),
+        (&["--epochs", "0"][..], "'0' for '--epochs"),
+        (&["--lr", "nan"][..], "'nan' for '--lr"),
+        (
+            &["--samples-per-epoch", "4", "--batch-size", "8"][..],
+            "--samples-per-epoch 4: fewer pairs than one optimiser step takes (8 = 8 × 1, from --batch-size 8 and \
+             `grad_accum_steps`",
+        ),
+    ] {
+        let msg = run(&tiny, flags);
+        assert!(msg.contains(expect), "{flags:?}: {msg}");
+    }
+    // A misspelt [data] key stops the run before its folder (and its config.toml) exists.
+    let config = tmp.path().join("misspelt.toml");
+    let text = std::fs::read_to_string(&tiny).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("search_center_jitter", "search_centre_jitter"),
+    )
+    .unwrap();
+    let line = text
+        .lines()
+        .position(|l| l.starts_with("search_center_jitter"))
+        .unwrap()
+        + 1;
+    let msg = run(&config, &["--epochs", "1"]);
+    assert!(
+        msg.contains(&format!(
+            "misspelt.toml: line {line}: [data] unknown key `search_centre_jitter`"
+        )),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_resume_keeps_the_kernels_the_run_recorded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let day = tmp.path().join("day");
+    synth_got10k(&day, "2", "20");
+    let data = format!("got10k={}:1", day.display());
+    let out = tmp.path().join("run");
+    let o = train(&out, &data, &["--epochs", "1", "--kernels", "fused"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["kernels"], "fused", "{info}");
+    let weights = std::fs::read(out.join("weights.safetensors")).unwrap();
+    let o = dcpt()
+        .args([
+            "train",
+            "--quiet",
+            "--epochs",
+            "2",
+            "--kernels",
+            "candle",
+            "--resume",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("trains on the fused kernels (run.json)") && msg.contains("candle"),
+        "{msg}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("weights.safetensors")).unwrap(),
+        weights
+    );
+}

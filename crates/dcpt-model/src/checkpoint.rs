@@ -226,7 +226,6 @@ pub fn read_checked(
 ) -> Result<HashMap<String, Tensor>> {
     let specs = expected_tensors(cfg)?;
     let stored = strip_data_parallel_prefix(path, read_tensors(path)?);
-    check_keys(path, &specs, &stored, missing)?;
     let mut out = HashMap::new();
     for spec in &specs {
         let Some(t) = stored.get(&spec.name) else {
@@ -253,6 +252,8 @@ pub fn read_checked(
         };
         out.insert(spec.name.clone(), t.to_device(device)?);
     }
+    // After the shapes: a shared tensor of another shape says more about a wrong config than the key lists.
+    check_keys(path, &specs, &stored, missing)?;
     Ok(out)
 }
 

@@ -104,17 +104,19 @@ pub enum ModelError {
 
 pub type Result<T> = std::result::Result<T, ModelError>;
 
-/// How many names a key-mismatch error lists of each kind; the count says how many there are in all.
+/// How many names a key-mismatch error lists of each kind before the last; the count says how many there are.
 pub const LISTED_KEYS: usize = 8;
 
-/// ` [a, b, … and N more]`: the first [`LISTED_KEYS`] names (a checkpoint of another model differs in hundreds).
+/// ` [a, b, …, (N more), z]`: the first [`LISTED_KEYS`] names and the last (a checkpoint of another model differs in
+/// hundreds; the last one often tells the depth).
 fn key_list(keys: &[String]) -> String {
-    if keys.is_empty() {
-        return String::new();
-    }
-    let shown = keys[..keys.len().min(LISTED_KEYS)].join(", ");
-    match keys.len().saturating_sub(LISTED_KEYS) {
-        0 => format!(" [{shown}]"),
-        more => format!(" [{shown}, … and {more} more]"),
+    match keys {
+        [] => String::new(),
+        _ if keys.len() <= LISTED_KEYS + 1 => format!(" [{}]", keys.join(", ")),
+        [.., last] => format!(
+            " [{}, … and {} more …, {last}]",
+            keys[..LISTED_KEYS].join(", "),
+            keys.len() - LISTED_KEYS - 1
+        ),
     }
 }

@@ -414,11 +414,11 @@ fn key_mismatch_lists_are_capped_with_counts() {
     let msg = load_model(&cfg.model, &path, &Device::Cpu)
         .unwrap_err()
         .to_string();
-    let more = n - dcpt_model::error::LISTED_KEYS;
+    let more = n - dcpt_model::error::LISTED_KEYS - 1;
     assert!(
         msg.contains(&format!("{n} missing key(s)"))
             && msg.contains(&format!("{n} unexpected key(s)"))
-            && msg.contains(&format!("… and {more} more"))
+            && msg.contains(&format!("… and {more} more …, net.box_head"))
             && msg.len() < 2000,
         "{} chars: {msg}",
         msg.len()

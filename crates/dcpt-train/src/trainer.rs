@@ -88,6 +88,10 @@ pub struct RunInfo {
     /// The number format the run trains in (`resume` keeps it). Runs recorded before it existed are f32.
     #[serde(default = "fp32")]
     pub precision: Precision,
+    /// The kernels the run trains on (`resume` keeps them: fused and candle differ in rounding, so a change
+    /// would not continue the run exactly). `None` for runs recorded before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<Kernels>,
     /// What the data loaders and the sampler left out, as [`crate::data::LoaderSource::data_report`] gives it
     /// (updated when the run stops).
     #[serde(default)]
@@ -312,6 +316,7 @@ impl Trainer {
             init: init.describe(),
             device: device_name(&device),
             precision: options.precision,
+            kernels: Some(options.kernels),
             skipped: serde_json::Value::Null,
         };
         write_json(&run_dir.join("run.json"), &info)?;
@@ -340,14 +345,22 @@ impl Trainer {
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint (or from its start when none was written yet
-    /// and the run has not moved). `epochs` may extend the run. The run keeps the precision `run.json`
-    /// records; a bf16 run cannot continue where bf16 cannot run (no AMX, or `kernels` candle).
+    /// and the run has not moved). `epochs` may extend the run. The run keeps the precision and the kernels
+    /// `run.json` records: other kernels are refused (they round differently, so the run would not continue
+    /// exactly), and a bf16 run cannot continue where bf16 cannot run (no AMX, or `kernels` candle).
     pub fn resume(
         run_dir: &Path,
         (device, kernels): (Device, Kernels),
         epochs: Option<usize>,
     ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
+        if let Some(recorded) = info.kernels.filter(|&k| k != kernels) {
+            return Err(TrainError::Usage(format!(
+                "{} trains on the {recorded} kernels (run.json); continuing it on the {kernels} kernels would not \
+                 resume it exactly (they round differently), so it continues on the {recorded} kernels only",
+                run_dir.display()
+            )));
+        }
         let precision = PrecisionRequest::from(info.precision)
             .resolve_here(kernels)
             .map_err(|e| {

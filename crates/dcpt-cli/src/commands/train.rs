@@ -61,17 +61,17 @@ pub struct TrainArgs {
     /// Continue the run in this directory exactly where its last checkpoint left it.
     #[arg(long, conflicts_with_all = ["stage", "config", "out", "init_from", "from_scratch", "foundation", "precision"])]
     resume: Option<PathBuf>,
-    #[arg(long)]
+    #[arg(long, value_parser = parse_positive)]
     epochs: Option<usize>,
-    #[arg(long)]
+    #[arg(long, value_parser = parse_positive)]
     samples_per_epoch: Option<usize>,
     /// Pairs per forward pass.
-    #[arg(long)]
+    #[arg(long, value_parser = parse_positive)]
     batch_size: Option<usize>,
     /// Forward passes per optimiser step (effective batch = batch size × this).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_positive)]
     grad_accum: Option<usize>,
-    #[arg(long)]
+    #[arg(long, value_parser = parse_learning_rate)]
     lr: Option<f64>,
     #[arg(long)]
     seed: Option<u64>,
@@ -98,7 +98,12 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    let (device, kernels) = a.compute.resolve()?;
+    // A resume without --kernels continues on the kernels its run.json records.
+    let mut compute = a.compute.clone();
+    if let (Some(run_dir), None) = (&a.resume, compute.kernels) {
+        compute.kernels = read_run_info(run_dir)?.kernels;
+    }
+    let (device, kernels) = compute.resolve()?;
     let progress = if a.quiet {
         ProgressMode::Quiet
     } else if a.log_plain {
@@ -178,6 +183,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             if let Some(v) = a.seed {
                 recipe.seed = v;
             }
+            check_recipe_flags(&recipe, &a, &origin)?;
             let init = initialisation(&a, stage)?;
             if a.data.is_empty() {
                 bail!("no training data: pass at least one --data FORMAT=DIR[:RATIO]");
@@ -272,6 +278,56 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// A count flag: at least 1 (clap names the flag and the value given).
+fn parse_positive(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(v) => Ok(v),
+        Err(e) => Err(format!("expected a whole number of at least 1 ({e})")),
+    }
+}
+
+/// `--lr`: a positive finite number.
+fn parse_learning_rate(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
+        Ok(_) => Err("must be a positive number".into()),
+        Err(e) => Err(format!("expected a positive number ({e})")),
+    }
+}
+
+/// The recipe after the flags: a value the library refuses is worded with the flag that set it, or the config.
+fn check_recipe_flags(recipe: &TrainConfig, a: &TrainArgs, origin: &str) -> anyhow::Result<()> {
+    let Err(e) = recipe.validate() else {
+        return Ok(());
+    };
+    let source = |key: &str| -> String {
+        let flag = match key {
+            "epochs" => a.epochs.map(|v| format!("--epochs {v}")),
+            "samples_per_epoch" => a
+                .samples_per_epoch
+                .map(|v| format!("--samples-per-epoch {v}")),
+            "batch_size" => a.batch_size.map(|v| format!("--batch-size {v}")),
+            "grad_accum_steps" => a.grad_accum.map(|v| format!("--grad-accum {v}")),
+            "lr" => a.lr.map(|v| format!("--lr {v}")),
+            _ => None,
+        };
+        flag.unwrap_or_else(|| format!("`{key}` of {origin}"))
+    };
+    if e.key == "samples_per_epoch" {
+        bail!(
+            "{}: fewer pairs than one optimiser step takes ({} = {} × {}, from {} and {})",
+            source("samples_per_epoch"),
+            recipe.effective_batch(),
+            recipe.batch_size,
+            recipe.grad_accum_steps,
+            source("batch_size"),
+            source("grad_accum_steps")
+        );
+    }
+    bail!("{}: {}", source(&e.key), e.message)
 }
 
 fn open_data(
