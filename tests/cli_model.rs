@@ -291,3 +291,33 @@ fn empty_batches_absurd_sizes_and_nan_conversions_are_refused_without_a_panic() 
     );
     assert!(!out.exists());
 }
+
+#[test]
+fn refusals_are_plain_messages_even_with_rust_backtrace_set() {
+    let tmp = tempfile::tempdir().unwrap();
+    let res = dcpt()
+        .env("RUST_BACKTRACE", "1")
+        .args([
+            "forward",
+            "--precision",
+            "bf16",
+            "--kernels",
+            "candle",
+            "--weights",
+        ])
+        .arg(tmp.path().join("w.safetensors"))
+        .arg("--inputs")
+        .arg(tmp.path().join("i.safetensors"))
+        .arg("--out")
+        .arg(tmp.path().join("o.safetensors"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("--precision bf16"), "{stderr}");
+    assert_eq!(
+        stderr.trim().lines().count(),
+        1,
+        "one line, no backtrace: {stderr}"
+    );
+}

@@ -111,28 +111,45 @@ impl PrecisionRequest {
         self,
         kernels: Kernels,
         amx: std::result::Result<(), &str>,
-    ) -> Result<Precision> {
+    ) -> std::result::Result<Precision, ComputeError> {
         match (self, kernels, amx) {
             (PrecisionRequest::Fp32, _, _) => Ok(Precision::Fp32),
             (PrecisionRequest::Auto, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
             (PrecisionRequest::Auto, _, _) => Ok(Precision::Fp32),
-            (PrecisionRequest::Bf16, Kernels::Candle, _) => candle_core::bail!(
+            (PrecisionRequest::Bf16, Kernels::Candle, _) => Err(ComputeError(
                 "--precision bf16 runs on the fused kernels' AMX backend; it cannot be combined with --kernels candle"
-            ),
-            (PrecisionRequest::Bf16, Kernels::Fused, Err(reason)) => {
-                candle_core::bail!("--precision bf16 needs AMX, which cannot run here: {reason}")
-            }
+                    .into(),
+            )),
+            (PrecisionRequest::Bf16, Kernels::Fused, Err(reason)) => Err(ComputeError(format!(
+                "--precision bf16 needs AMX, which cannot run here: {reason}"
+            ))),
             (PrecisionRequest::Bf16, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
         }
     }
 
     /// [`Self::resolve`] on this machine.
-    pub fn resolve_here(self, kernels: Kernels) -> Result<Precision> {
+    pub fn resolve_here(self, kernels: Kernels) -> std::result::Result<Precision, ComputeError> {
         let amx = match crate::cpu::detect::unavailable_reason() {
             None => Ok(()),
             Some(reason) => Err(reason),
         };
         self.resolve(kernels, amx)
+    }
+}
+
+/// A compute request that this machine or build cannot run, with the reason: our own error, so a refusal is one
+/// plain message (a candle error carries a backtrace when `RUST_BACKTRACE` is set).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ComputeError(pub String);
+
+impl From<candle_core::Error> for ComputeError {
+    /// The candle error's message without its backtrace.
+    fn from(e: candle_core::Error) -> Self {
+        match e {
+            candle_core::Error::WithBacktrace { inner, .. } => Self(inner.to_string()),
+            other => Self(other.to_string()),
+        }
     }
 }
 
@@ -241,7 +258,7 @@ impl Compute {
     /// Resolves `request` on this machine: the device must exist in this build, the fused kernels run on the
     /// CPU only, and `auto` precision is bf16 where AMX runs the fused kernels (fp32 otherwise). An impossible
     /// request is an error that says why.
-    pub fn resolve(request: &ComputeRequest) -> Result<Self> {
+    pub fn resolve(request: &ComputeRequest) -> std::result::Result<Self, ComputeError> {
         let device = parse_device(&request.device)?;
         let kernels = request
             .kernels

@@ -28,7 +28,7 @@
 //! let composed = candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-6)?;
 //! let diff = (fused - composed)?.abs()?.max_all()?.to_scalar::<f32>()?;
 //! assert!(diff < 1e-5);
-//! # Ok::<(), candle_core::Error>(())
+//! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
 pub mod compute;
@@ -36,6 +36,7 @@ pub mod cpu;
 pub mod ops;
 
 pub use compute::{
-    parse_device, Compute, ComputeRequest, Kernels, ModelOptions, Precision, PrecisionRequest,
+    parse_device, Compute, ComputeError, ComputeRequest, Kernels, ModelOptions, Precision,
+    PrecisionRequest,
 };
 pub use cpu::detect::Backend;

@@ -64,7 +64,8 @@ pub use checkpoint::{
 };
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
 pub use dcpt_kernels::{
-    parse_device, Compute, ComputeRequest, Kernels, ModelOptions, Precision, PrecisionRequest,
+    parse_device, Compute, ComputeError, ComputeRequest, Kernels, ModelOptions, Precision,
+    PrecisionRequest,
 };
 pub use error::{ModelError, Result};
 pub use head::BatchNormMode;
