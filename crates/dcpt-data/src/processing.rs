@@ -306,35 +306,25 @@ mod config_tests {
     #[test]
     fn every_field_is_range_checked_naming_it() {
         ProcessingConfig::default().validate().unwrap();
-        let cases: Vec<(&str, Box<dyn Fn(&mut ProcessingConfig)>)> = vec![
-            ("search_factor", Box::new(|c| c.search_factor = f64::NAN)),
-            ("template_factor", Box::new(|c| c.template_factor = -1.0)),
-            (
-                "search_center_jitter",
-                Box::new(|c| c.search_center_jitter = -0.5),
-            ),
-            (
-                "template_center_jitter",
-                Box::new(|c| c.template_center_jitter = f64::NAN),
-            ),
-            (
-                "search_scale_jitter",
-                Box::new(|c| c.search_scale_jitter = 1e9),
-            ),
-            (
-                "template_scale_jitter",
-                Box::new(|c| c.template_scale_jitter = f64::INFINITY),
-            ),
-            ("grayscale_prob", Box::new(|c| c.grayscale_prob = 1.5)),
-            ("flip_prob", Box::new(|c| c.flip_prob = -0.1)),
-            ("brightness_jitter", Box::new(|c| c.brightness_jitter = 2.0)),
-            ("max_gap", Box::new(|c| c.max_gap = 0)),
-            (
-                "min_sequence_frames",
-                Box::new(|c| c.min_sequence_frames = 1),
-            ),
-            ("max_attempts", Box::new(|c| c.max_attempts = 0)),
-            ("search_size", Box::new(|c| c.search_size = 100)),
+        type Change = fn(&mut ProcessingConfig);
+        let cases: [(&str, Change); 13] = [
+            ("search_factor", |c| c.search_factor = f64::NAN),
+            ("template_factor", |c| c.template_factor = -1.0),
+            ("search_center_jitter", |c| c.search_center_jitter = -0.5),
+            ("template_center_jitter", |c| {
+                c.template_center_jitter = f64::NAN
+            }),
+            ("search_scale_jitter", |c| c.search_scale_jitter = 1e9),
+            ("template_scale_jitter", |c| {
+                c.template_scale_jitter = f64::INFINITY
+            }),
+            ("grayscale_prob", |c| c.grayscale_prob = 1.5),
+            ("flip_prob", |c| c.flip_prob = -0.1),
+            ("brightness_jitter", |c| c.brightness_jitter = 2.0),
+            ("max_gap", |c| c.max_gap = 0),
+            ("min_sequence_frames", |c| c.min_sequence_frames = 1),
+            ("max_attempts", |c| c.max_attempts = 0),
+            ("search_size", |c| c.search_size = 100),
         ];
         for (key, change) in cases {
             let mut c = ProcessingConfig::default();
