@@ -354,13 +354,6 @@ impl Trainer {
         epochs: Option<usize>,
     ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
-        if let Some(recorded) = info.kernels.filter(|&k| k != kernels) {
-            return Err(TrainError::Usage(format!(
-                "{} trains on the {recorded} kernels (run.json); continuing it on the {kernels} kernels would not \
-                 resume it exactly (they round differently), so it continues on the {recorded} kernels only",
-                run_dir.display()
-            )));
-        }
         let precision = PrecisionRequest::from(info.precision)
             .resolve_here(kernels)
             .map_err(|e| {
@@ -370,6 +363,13 @@ impl Trainer {
                     info.precision
                 ))
             })?;
+        if let Some(recorded) = info.kernels.filter(|&k| k != kernels) {
+            return Err(TrainError::Usage(format!(
+                "{} trains on the {recorded} kernels (run.json); continuing it on the {kernels} kernels would not \
+                 resume it exactly (they round differently), so it continues on the {recorded} kernels only",
+                run_dir.display()
+            )));
+        }
         let options = ModelOptions { kernels, precision };
         options.check_device(&device)?;
         let lock = RunLock::acquire(run_dir)?;
