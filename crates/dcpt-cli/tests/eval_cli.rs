@@ -759,7 +759,12 @@ fn eval_names_stay_inside_out_and_retrack_deletes_only_its_own_files() {
         &bench,
         &["--name", "anno", "--retrack"],
     ));
-    assert!(!ok && msg.contains("neither used nor deleted"), "{msg}");
+    // Refused before anything is deleted: a result folder inside the benchmark is an output over an input (and
+    // `--retrack` deletes only files a manifest lists: `replace_deletes_only_the_files_a_manifest_lists`).
+    assert!(
+        !ok && msg.contains("inside the benchmark's annotation folder"),
+        "{msg}"
+    );
     for seq in ["night01", "night02"] {
         assert_eq!(
             std::fs::read_to_string(bench.join(format!("anno/{seq}.txt")))

@@ -127,13 +127,6 @@ impl SequenceData {
         })
     }
 
-    /// The fingerprint of a benchmark sequence as it would be tracked (its frames cut to the annotation).
-    pub fn of_sequence(bench: &Benchmark, seq: &SequenceInfo) -> Result<Self> {
-        let anno = bench.annotation(seq)?;
-        let frames = bench.frames(seq, anno.len())?;
-        Self::of_files(&seq.anno_path, &frames)
-    }
-
     /// How `self` (the data now) differs from `tracked` (what the results were made from), in words.
     fn differences(&self, tracked: &SequenceData, seq: &SequenceInfo) -> Vec<String> {
         let mut out = Vec::new();
@@ -165,12 +158,19 @@ impl SequenceData {
     }
 }
 
-/// The data of every sequence of `bench`, by name, as the run would track it.
+/// The data of every sequence of `bench`, by name, as the run would track it; when any sequence cannot be
+/// tracked, the error lists them all ([`EvalError::Untrackable`]).
 pub fn benchmark_data(bench: &Benchmark) -> Result<BTreeMap<String, SequenceData>> {
     bench
         .sequences
         .iter()
-        .map(|seq| Ok((seq.name.clone(), SequenceData::of_sequence(bench, seq)?)))
+        .zip(crate::tracker::read_sequences(bench)?)
+        .map(|(seq, read)| {
+            Ok((
+                seq.name.clone(),
+                SequenceData::of_files(&seq.anno_path, &read.frames)?,
+            ))
+        })
         .collect()
 }
 

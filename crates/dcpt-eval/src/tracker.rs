@@ -240,6 +240,39 @@ pub struct RunSummary {
     pub skipped: Vec<String>,
 }
 
+/// A benchmark sequence as it would be tracked: its annotation, its frames (cut to the annotation, one size)
+/// and the note about frames left over.
+pub(crate) struct ReadSequence {
+    pub anno: Vec<BoxXywh>,
+    pub frames: Vec<PathBuf>,
+    pub note: Option<String>,
+}
+
+/// Every sequence of `bench`, read as it would be tracked (frame sizes from the headers), in order; when any
+/// cannot be tracked, the error lists them all, so that nothing is tracked from a benchmark that is half
+/// unusable.
+pub(crate) fn read_sequences(bench: &Benchmark) -> Result<Vec<ReadSequence>> {
+    let mut read = Vec::with_capacity(bench.sequences.len());
+    let mut untrackable = Vec::new();
+    for seq in &bench.sequences {
+        let planned = bench.annotation(seq).and_then(|anno| {
+            let (frames, note) = bench.frames_with_note(seq, anno.len())?;
+            Ok(ReadSequence { anno, frames, note })
+        });
+        match planned {
+            Ok(r) => read.push(r),
+            Err(e) => untrackable.push((seq.name.clone(), e)),
+        }
+    }
+    if !untrackable.is_empty() {
+        return Err(EvalError::Untrackable {
+            of: read.len() + untrackable.len(),
+            sequences: untrackable,
+        });
+    }
+    Ok(read)
+}
+
 /// Track every sequence of `bench` whose complete results from the same data are not yet in `out` (see
 /// [`EvalManifest::has_complete`]), writing each one's files atomically as it finishes and then recording it in
 /// `manifest` (written to `out`), so an interrupted run resumes where it stopped and a resume never keeps a
@@ -254,30 +287,15 @@ pub fn run_benchmark<P: BoxPredictor>(
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
-    // Per sequence: its annotation, frames, note and data fingerprint, and whether its results are complete.
     let mut plans = Vec::with_capacity(bench.sequences.len());
-    let mut untrackable = Vec::new();
-    for seq in &bench.sequences {
-        let planned = bench.annotation(seq).and_then(|anno| {
-            let (frames, note) = bench.frames_with_note(seq, anno.len())?;
-            Ok((anno, frames, note))
-        });
-        match planned {
-            Ok((anno, frames, note)) => {
-                let data = SequenceData::of_files(&seq.anno_path, &frames)?;
-                let complete = manifest.has_complete(out, &seq.name, &data);
-                plans.push((anno, frames, note, data, complete));
-            }
-            Err(e) => untrackable.push((seq.name.clone(), e)),
-        }
+    for (seq, read) in bench.sequences.iter().zip(read_sequences(bench)?) {
+        let data = SequenceData::of_files(&seq.anno_path, &read.frames)?;
+        let complete = manifest.has_complete(out, &seq.name, &data);
+        plans.push((read, data, complete));
     }
-    if !untrackable.is_empty() {
-        return Err(EvalError::Untrackable {
-            of: plans.len() + untrackable.len(),
-            sequences: untrackable,
-        });
-    }
-    for (seq, (anno, frames, note, data, complete)) in bench.sequences.iter().zip(plans) {
+    for (seq, (ReadSequence { anno, frames, note }, data, complete)) in
+        bench.sequences.iter().zip(plans)
+    {
         if complete {
             progress(Progress::Skipped {
                 sequence: &seq.name,

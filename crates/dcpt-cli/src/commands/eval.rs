@@ -240,7 +240,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         &args.data_root,
     )?;
     // What each sequence would be tracked on: a resume keeps only results made from the same files.
-    let data = benchmark_data(&bench)?;
+    let data = benchmark_data(&bench).map_err(with_untrackable_hint)?;
     // Nothing is written before the model has loaded: a refused folder is refused first (reading only), then
     // the model loads, then the folder is locked and prepared, so a run that cannot start leaves no trace.
     check_preparation(
@@ -298,12 +298,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             }
         },
     )
-    .map_err(|e| match e {
-        dcpt_eval::EvalError::Untrackable { .. } => anyhow::anyhow!(
-            "{e}\nrepair those sequences, or leave them out with --sequences (list the others)"
-        ),
-        other => other.into(),
-    })?;
+    .map_err(with_untrackable_hint)?;
     eprintln!(
         "tracked {} sequences, {} already done",
         summary.tracked.len(),
@@ -322,6 +317,16 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
 /// Sequences named by files or folders whose name is not UTF-8 are not in the benchmark: say so, with the count,
 /// since the scores are then over fewer sequences than the benchmark has.
+/// An eval error, with what to do when it lists sequences that cannot be tracked.
+fn with_untrackable_hint(e: dcpt_eval::EvalError) -> anyhow::Error {
+    match e {
+        dcpt_eval::EvalError::Untrackable { .. } => anyhow::anyhow!(
+            "{e}\nrepair those sequences, or leave them out with --sequences (list the others)"
+        ),
+        other => other.into(),
+    }
+}
+
 fn warn_not_utf8(bench: &Benchmark) {
     if !bench.not_utf8.is_empty() {
         let paths: Vec<String> = bench
