@@ -1,5 +1,5 @@
 //! End-to-end: the model commands of the README, run as a user would (`dcpt info`, `dcpt forward`,
-//! `dcpt convert`) on the reference checkpoint.
+//! `dcpt convert`, `dcpt export`) on the reference checkpoint and small generated ones.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -197,4 +197,76 @@ fn failed_conversions_leave_no_output() {
             .arg(repo().join("configs/tiny.toml")),
     );
     assert!(out.exists());
+}
+
+#[test]
+fn export_writes_the_graph_and_refuses_what_info_refuses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tiny_checkpoint(tmp.path(), None);
+    let out = tmp.path().join("tiny.onnx");
+    let export = |config: &str, out: &Path| {
+        dcpt()
+            .args(["export", "--config"])
+            .arg(repo().join(config))
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let ok = export("configs/tiny.toml", &out);
+    let stdout = String::from_utf8_lossy(&ok.stdout);
+    assert!(
+        ok.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(
+        stdout.contains("template [1, 3, 64, 64]")
+            && stdout.contains("pred_boxes [1, 1, 4]")
+            && stdout.contains("score_map_br [1, 1, 8, 8]")
+            && stdout.contains("opset 17"),
+        "{stdout}"
+    );
+    let bytes = std::fs::read(&out).unwrap();
+    assert!(bytes.len() > 4 * 100_000, "{} bytes", bytes.len());
+
+    // Weights that do not fit the config: the error `dcpt info` gives, word for word, and nothing written.
+    let mismatched = tmp.path().join("paper.onnx");
+    let bad = export("configs/dcpt-vitb-256.toml", &mismatched);
+    let info = dcpt()
+        .args(["info", "--config"])
+        .arg(repo().join("configs/dcpt-vitb-256.toml"))
+        .arg("--weights")
+        .arg(&weights)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("has shape"), "{stderr}");
+    assert_eq!(stderr, String::from_utf8_lossy(&info.stderr));
+    assert!(!mismatched.exists());
+
+    // An output that cannot be written (its parent is a file): an error naming it, no file, no temporary.
+    let blocked = tmp.path().join("not-a-dir");
+    std::fs::write(&blocked, b"x").unwrap();
+    let unwritable = blocked.join("model.onnx");
+    let bad = export("configs/tiny.toml", &unwritable);
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("not-a-dir"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    // An existing directory in the way: the rename fails, the temporary file is removed.
+    let dir_in_the_way = tmp.path().join("dir.onnx");
+    std::fs::create_dir(&dir_in_the_way).unwrap();
+    let bad = export("configs/tiny.toml", &dir_in_the_way);
+    assert_eq!(bad.status.code(), Some(1));
+    let left: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "temporary files left: {left:?}");
+    assert!(std::fs::read_dir(&dir_in_the_way).unwrap().next().is_none());
 }

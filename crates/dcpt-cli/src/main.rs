@@ -25,6 +25,8 @@ enum Command {
     Forward(commands::model::ForwardArgs),
     /// Convert an official .pth/.pth.tar checkpoint to safetensors.
     Convert(commands::model::ConvertArgs),
+    /// Write the network as an ONNX graph (opset 17) for ONNX Runtime, OpenVINO and TensorRT.
+    Export(commands::model::ExportArgs),
     /// Track every sequence of a benchmark (resumable), then score it and write scores.json, scores.md, plots.
     Eval(commands::eval::EvalArgs),
     /// Score existing result folders (<results>/<tracker>/<seq>.txt) on a benchmark; no frames needed.
@@ -85,6 +87,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Info(args) => commands::model::info(args),
         Command::Forward(args) => commands::model::forward(args),
         Command::Convert(args) => commands::model::convert(args),
+        Command::Export(args) => commands::model::export(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Score(args) => commands::eval::score(args),
         Command::Track(args) => commands::track::track(args),

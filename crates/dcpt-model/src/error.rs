@@ -43,6 +43,9 @@ pub enum ModelError {
         dtype: candle_core::DType,
     },
 
+    #[error("tensor `{name}` is needed by the network but not among the weights")]
+    MissingTensor { name: String },
+
     #[error("MAE initialisation: {0}")]
     MaeInit(String),
 

@@ -18,6 +18,7 @@
 //!   [`ops`] the shared layers (linear, LayerNorm, convolution), [`frozen`] their frozen forms.
 //! * [`checkpoint`]: reading, checking and converting weights; [`tensors`] and [`params`] what the tensors are.
 //! * [`config`]: the TOML configuration.
+//! * [`onnx`]: the network as an ONNX graph (`dcpt export`).
 //!
 //! ```
 //! use std::path::Path;
@@ -52,6 +53,7 @@ pub mod gates;
 pub mod head;
 pub mod init;
 pub mod model;
+pub mod onnx;
 pub mod ops;
 pub mod params;
 pub mod pos_embed;

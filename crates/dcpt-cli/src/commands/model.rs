@@ -1,4 +1,4 @@
-//! `dcpt info`, `dcpt forward`, `dcpt convert`: the model tools.
+//! `dcpt info`, `dcpt forward`, `dcpt convert`, `dcpt export`: the model tools.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -37,14 +37,18 @@ fn thousands(n: usize) -> String {
     out
 }
 
+/// What a checkpoint that does not fit the config is reported under, by every command that checks one.
+fn loading_context(weights: &std::path::Path) -> String {
+    format!("loading {} into the configured model", weights.display())
+}
+
 pub fn info(args: InfoArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
     let specs = expected_tensors(&cfg.model)?;
     let counts = count_parameters(&specs);
     let cost = forward_cost(&cfg.model);
     if let Some(w) = &args.weights {
-        load_model(&cfg.model, w, &candle_core::Device::Cpu)
-            .with_context(|| format!("loading {} into the configured model", w.display()))?;
+        load_model(&cfg.model, w, &candle_core::Device::Cpu).with_context(|| loading_context(w))?;
     }
     if args.json {
         let value = serde_json::json!({
@@ -255,5 +259,49 @@ pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
     if let Some(c) = &args.config {
         println!("checked: loads into the model of {}", c.display());
     }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Model configuration (TOML); the paper's DCPT-B/256 when omitted. Input and output shapes follow it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Checkpoint: safetensors or the authors' .pth/.pth.tar.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Where to write the ONNX model (atomically: a failed export leaves no file there).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn export(args: ExportArgs) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_deref())?;
+    let export = dcpt_model::onnx::OnnxExport::from_checkpoint(&cfg.model, &args.weights)
+        .with_context(|| loading_context(&args.weights))?;
+    export.write(&args.out)?;
+    let graph = export.graph();
+    let shapes = |values: &[dcpt_model::onnx::ValueSpec]| {
+        values
+            .iter()
+            .map(|v| format!("{} {:?}", v.name, v.shape))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    println!("inputs:  {}", shapes(graph.inputs()));
+    println!("outputs: {}", shapes(graph.outputs()));
+    println!(
+        "opset {}: {} nodes ({}), {} weights ({} values) under their official names",
+        dcpt_model::onnx::OPSET,
+        graph.node_count(),
+        graph.operators().join(", "),
+        export.weights(),
+        thousands(export.weight_values())
+    );
+    println!(
+        "wrote {} ({:.1} MB)",
+        args.out.display(),
+        export.bytes().len() as f64 / 1e6
+    );
     Ok(())
 }
