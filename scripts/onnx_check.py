@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-DTYPES = {"F32": np.float32, "F16": np.float16, "F64": np.float64, "BF16": None, "I64": np.int64}
+DTYPES = {"F32": np.float32, "F16": np.float16, "F64": np.float64, "BF16": None, "I64": np.int64, "U8": np.uint8}
 OUTPUTS = ["pred_boxes", "score_map_tl", "score_map_br"]
 
 
