@@ -82,7 +82,9 @@ fn exported_reference_model_in_tract_matches_the_authors_outputs() {
 
 /// A checkpoint of `cfg` with random weights in which every branch matters: besides the seeded initial values,
 /// the gate logits, PReLU slopes and BatchNorm parameters and statistics drawn at random too (a fresh model's
-/// gates sit at ±10, where a wrong mix or a missing gate would not show).
+/// gates sit at ±10, where a wrong mix or a missing gate would not show), the prompts' output convolutions
+/// and the score convolutions larger than their initialisation (a fresh tiny head scores nearly uniformly, and a
+/// soft-argmax of uniform scores hides any error before it).
 fn random_checkpoint(cfg: &ModelConfig, path: &Path, seed: u64) {
     let (varmap, _) = fresh_varmap_model_seeded(cfg, &Device::Cpu, seed).unwrap();
     let data = varmap.data().lock().unwrap();
@@ -95,6 +97,12 @@ fn random_checkpoint(cfg: &ModelConfig, path: &Path, seed: u64) {
         let batch_norm = name.starts_with("box_head.") && name.contains(".1.");
         let value = if name.ends_with("gate_logit") || name.ends_with(".act.weight") {
             draw()
+        } else if name.starts_with("box_head.conv5_") && name.ends_with(".weight") {
+            (draw() * 2.0).unwrap()
+        } else if name.starts_with("box_head.") && name.ends_with(".0.weight") {
+            (draw() * 0.1).unwrap()
+        } else if name.contains(".conv4.") && name.ends_with(".weight") {
+            (draw() * 0.3).unwrap()
         } else if batch_norm && name.ends_with(".running_var") {
             (draw().abs().unwrap() + 0.5).unwrap()
         } else if batch_norm && (name.ends_with(".weight") || name.ends_with(".running_mean")) {
