@@ -79,6 +79,9 @@ pub enum ModelError {
         size: usize,
     },
 
+    #[error("tensor `{name}` is needed by the network but not among the weights")]
+    MissingTensor { name: String },
+
     #[error("MAE initialisation: {0}")]
     MaeInit(String),
 
