@@ -126,9 +126,9 @@ pub fn export_onnx(cfg: &ModelConfig, weights: &Path, out: &Path) -> Result<Onnx
 /// The graph of the model `cfg` with the given tensors (official names, f32, as
 /// [`crate::checkpoint::read_checked`] gives them).
 pub fn build_graph(cfg: &ModelConfig, tensors: &HashMap<String, Tensor>) -> Result<OnnxGraph> {
-    cfg.validate().map_err(|message| ModelError::Config {
+    cfg.validate().map_err(|e| ModelError::Config {
         path: "<config>".into(),
-        message,
+        message: format!("[model] {e}"),
     })?;
     let mut e = Exporter {
         g: GraphBuilder::default(),
