@@ -112,7 +112,7 @@ pub enum Preparation {
 }
 
 /// What [`prepare_result_dir`] would do with `out`, reading only (no file is written or removed): to refuse a
-/// run before its model is loaded. `data` is [`crate::manifest::benchmark_data`] of `bench`.
+/// run before its model is loaded. `data` is [`crate::manifest::TrackPlan::data`] of `bench`.
 pub fn plan_result_dir(
     out: &ResultDir,
     manifest: &EvalManifest,

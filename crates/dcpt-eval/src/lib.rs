@@ -43,7 +43,7 @@ pub use eval_run::{
     prepare_result_dir, tracker_names, Preparation,
 };
 pub use frame_scores::{score_tracked_frames, TrackedFrameScores};
-pub use manifest::{benchmark_data, EvalManifest, FolderState, SequenceData, SequenceRecord};
+pub use manifest::{EvalManifest, FolderState, SequenceData, SequenceRecord, TrackPlan};
 pub use measures::{BoxXywh, Curves, DatasetKind, Scores};
 pub use model_predictor::{tracker_params, DcptPredictor};
 pub use results::ResultDir;

@@ -158,20 +158,48 @@ impl SequenceData {
     }
 }
 
-/// The data of every sequence of `bench`, by name, as the run would track it; when any sequence cannot be
-/// tracked, the error lists them all ([`EvalError::Untrackable`]).
-pub fn benchmark_data(bench: &Benchmark) -> Result<BTreeMap<String, SequenceData>> {
-    bench
-        .sequences
-        .iter()
-        .zip(crate::tracker::read_sequences(bench)?)
-        .map(|(seq, read)| {
-            Ok((
-                seq.name.clone(),
-                SequenceData::of_files(&seq.anno_path, &read.frames)?,
-            ))
-        })
-        .collect()
+/// Every sequence of a benchmark as the run will track it — annotation, frames (sizes from the headers) and
+/// their [`SequenceData`] — read once: the resume check ([`crate::eval_run::plan_result_dir`]) and the run
+/// ([`crate::tracker::run_benchmark`]) both use it, so a large benchmark's frame headers are read one time.
+pub struct TrackPlan {
+    /// In the benchmark's order: name, what is tracked, its data.
+    pub(crate) sequences: Vec<(String, crate::tracker::ReadSequence, SequenceData)>,
+    /// The same data by name, for the resume check.
+    data: BTreeMap<String, SequenceData>,
+}
+
+impl TrackPlan {
+    /// Reads every sequence of `bench`; when any cannot be tracked, the error lists them all
+    /// ([`EvalError::Untrackable`]).
+    pub fn read(bench: &Benchmark) -> Result<Self> {
+        let mut sequences = Vec::with_capacity(bench.sequences.len());
+        let mut data = BTreeMap::new();
+        for (seq, read) in bench
+            .sequences
+            .iter()
+            .zip(crate::tracker::read_sequences(bench)?)
+        {
+            let of_files = SequenceData::of_files(&seq.anno_path, &read.frames)?;
+            data.insert(seq.name.clone(), of_files.clone());
+            sequences.push((seq.name.clone(), read, of_files));
+        }
+        Ok(Self { sequences, data })
+    }
+
+    /// The data of every sequence, by name.
+    pub fn data(&self) -> &BTreeMap<String, SequenceData> {
+        &self.data
+    }
+
+    /// Whether this plan was read from a benchmark of these sequences, in this order.
+    pub(crate) fn is_of(&self, bench: &Benchmark) -> bool {
+        self.sequences.len() == bench.sequences.len()
+            && self
+                .sequences
+                .iter()
+                .zip(&bench.sequences)
+                .all(|((name, ..), seq)| *name == seq.name)
+    }
 }
 
 impl EvalManifest {

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::benchmarks::Benchmark;
 use crate::error::{EvalError, Result};
-use crate::manifest::{EvalManifest, SequenceData, SequenceRecord};
+use crate::manifest::{EvalManifest, SequenceRecord, TrackPlan};
 use crate::measures::BoxXywh;
 use crate::results::ResultDir;
 
@@ -277,20 +277,26 @@ pub(crate) fn read_sequences(bench: &Benchmark) -> Result<Vec<ReadSequence>> {
 /// [`EvalManifest::has_complete`]), writing each one's files atomically as it finishes and then recording it in
 /// `manifest` (written to `out`), so an interrupted run resumes where it stopped and a resume never keeps a
 /// result made from other data. `manifest` is the one [`crate::eval_run::prepare_result_dir`] prepared. The
-/// annotations and frames of every sequence are read first (frame sizes from the headers): when any cannot be
-/// tracked, nothing is, and the error lists them all.
+/// annotations and frames of every sequence are those of `plan`, read from `bench` before anything ran
+/// ([`TrackPlan::read`]: when any sequence cannot be tracked, nothing is).
 pub fn run_benchmark<P: BoxPredictor>(
     tracker: &mut Tracker<P>,
     bench: &Benchmark,
+    plan: TrackPlan,
     out: &ResultDir,
     manifest: &mut EvalManifest,
     mut progress: impl FnMut(Progress),
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
+    if !plan.is_of(bench) {
+        return Err(EvalError::Invalid(format!(
+            "run_benchmark: the plan was read from other sequences than those of {}",
+            bench.base.display()
+        )));
+    }
     let mut plans = Vec::with_capacity(bench.sequences.len());
-    for (seq, read) in bench.sequences.iter().zip(read_sequences(bench)?) {
-        let data = SequenceData::of_files(&seq.anno_path, &read.frames)?;
-        let complete = manifest.has_complete(out, &seq.name, &data);
+    for (name, read, data) in plan.sequences {
+        let complete = manifest.has_complete(out, &name, &data);
         plans.push((read, data, complete));
     }
     for (seq, (ReadSequence { anno, frames, note }, data, complete)) in

@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use dcpt_eval::results::{read_boxes, ResultDir};
 use dcpt_eval::tracker::run_benchmark;
-use dcpt_eval::{score_trackers, Benchmark, BenchmarkKind, Tracker, TrackerParams};
+use dcpt_eval::{score_trackers, Benchmark, BenchmarkKind, TrackPlan, Tracker, TrackerParams};
 
 #[test]
 fn annotation_line_with_three_fields_names_file_and_line() {
@@ -113,7 +113,8 @@ fn missing_frames_are_reported_with_the_folder() {
         &root,
     )
     .unwrap();
-    let msg = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {})
+    let msg = TrackPlan::read(&bench)
+        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
         .expect_err("missing frame")
         .to_string();
     assert!(

@@ -11,8 +11,8 @@ use common::*;
 use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::{run_benchmark, Progress};
 use dcpt_eval::{
-    benchmark_data, check_tracker_name, plan_result_dir, prepare_result_dir, score_trackers,
-    tracker_names, Benchmark, BenchmarkKind, EvalError, EvalManifest, Preparation, Tracker,
+    check_tracker_name, plan_result_dir, prepare_result_dir, score_trackers, tracker_names,
+    Benchmark, BenchmarkKind, EvalError, EvalManifest, Preparation, TrackPlan, Tracker,
     TrackerParams,
 };
 
@@ -26,11 +26,18 @@ fn track_all(root: &Path, bench: &Benchmark, out: &ResultDir) -> (Vec<String>, V
     let mut manifest = prepared_manifest(root, bench, out, b"w");
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
     let mut notes = Vec::new();
-    let summary = run_benchmark(&mut tracker, bench, out, &mut manifest, |e| {
-        if let Progress::Note { message, .. } = e {
-            notes.push(message.to_string());
-        }
-    })
+    let summary = run_benchmark(
+        &mut tracker,
+        bench,
+        TrackPlan::read(bench).unwrap(),
+        out,
+        &mut manifest,
+        |e| {
+            if let Progress::Note { message, .. } = e {
+                notes.push(message.to_string());
+            }
+        },
+    )
     .expect("run");
     (summary.tracked, notes)
 }
@@ -56,7 +63,7 @@ fn plan(root: &Path, bench: &Benchmark, out: &ResultDir, replace: bool) -> Prepa
         out,
         &manifest,
         bench,
-        &benchmark_data(bench).unwrap(),
+        TrackPlan::read(bench).unwrap().data(),
         replace,
     )
     .unwrap()
@@ -117,12 +124,20 @@ fn a_resume_on_other_data_under_the_same_names_is_refused_and_a_moved_copy_resum
     }
     // Replacing clears the old results; the run then tracks both sequences on the new data.
     let mut manifest = manifest_for(&root, &bench, b"w");
-    let data = benchmark_data(&bench).unwrap();
-    let cleared = prepare_result_dir(&out, &mut manifest, &bench, &data, true).unwrap();
+    let track_plan = TrackPlan::read(&bench).unwrap();
+    let cleared = prepare_result_dir(&out, &mut manifest, &bench, track_plan.data(), true).unwrap();
     // Two result and two time files, and the manifest.
     assert_eq!(cleared, Preparation::Cleared { removed: 5 });
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
-    let summary = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {}).unwrap();
+    let summary = run_benchmark(
+        &mut tracker,
+        &bench,
+        TrackPlan::read(&bench).unwrap(),
+        &out,
+        &mut manifest,
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(summary.tracked.len(), 2);
     assert_eq!(plan(&root, &bench, &out, false), Preparation::Resumed);
 }
@@ -193,8 +208,8 @@ fn replace_deletes_only_the_files_a_manifest_lists() {
     track_all(&root, &bench, &out);
     std::fs::write(out.dir.join("notes.txt"), "mine\n").unwrap();
     let mut other = manifest_for(&root, &bench, b"other weights");
-    let data = benchmark_data(&bench).unwrap();
-    let cleared = prepare_result_dir(&out, &mut other, &bench, &data, true).unwrap();
+    let track_plan = TrackPlan::read(&bench).unwrap();
+    let cleared = prepare_result_dir(&out, &mut other, &bench, track_plan.data(), true).unwrap();
     // seq01.txt, seq01_time.txt and the manifest.
     assert_eq!(cleared, Preparation::Cleared { removed: 3 });
     assert!(!out.boxes_path("seq01").exists() && !out.times_path("seq01").exists());

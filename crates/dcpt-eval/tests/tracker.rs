@@ -7,7 +7,7 @@ use common::*;
 use dcpt_eval::measures::iou;
 use dcpt_eval::results::ResultDir;
 use dcpt_eval::tracker::{clip_box, map_box_back, run_benchmark, track_frames, CLIP_MARGIN};
-use dcpt_eval::{Benchmark, BenchmarkKind, Tracker, TrackerParams};
+use dcpt_eval::{Benchmark, BenchmarkKind, TrackPlan, Tracker, TrackerParams};
 
 fn close(a: [f64; 4], b: [f64; 4]) {
     for i in 0..4 {
@@ -113,7 +113,15 @@ fn resumes_only_missing_sequences() {
 
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
     let mut manifest = prepared_manifest(&root, &bench, &out, b"w");
-    let first = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {}).expect("run");
+    let first = run_benchmark(
+        &mut tracker,
+        &bench,
+        TrackPlan::read(&bench).unwrap(),
+        &out,
+        &mut manifest,
+        |_| {},
+    )
+    .expect("run");
     assert_eq!(first.tracked, names);
     assert!(first.skipped.is_empty());
     for n in &names {
@@ -121,14 +129,30 @@ fn resumes_only_missing_sequences() {
         assert_eq!(out.read_times(n).expect("times").map(|t| t.len()), Some(5));
     }
 
-    let second = run_benchmark(&mut tracker, &bench, &out, &mut manifest, |_| {}).expect("rerun");
+    let second = run_benchmark(
+        &mut tracker,
+        &bench,
+        TrackPlan::read(&bench).unwrap(),
+        &out,
+        &mut manifest,
+        |_| {},
+    )
+    .expect("rerun");
     assert!(second.tracked.is_empty());
     assert_eq!(second.skipped, names);
 
     std::fs::remove_file(out.boxes_path(&names[1])).unwrap();
     let mut fresh = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
     let mut manifest = prepared_manifest(&root, &bench, &out, b"w");
-    let third = run_benchmark(&mut fresh, &bench, &out, &mut manifest, |_| {}).expect("resume");
+    let third = run_benchmark(
+        &mut fresh,
+        &bench,
+        TrackPlan::read(&bench).unwrap(),
+        &out,
+        &mut manifest,
+        |_| {},
+    )
+    .expect("resume");
     assert_eq!(third.tracked, vec![names[1].clone()]);
     assert_eq!(third.skipped, vec![names[0].clone(), names[2].clone()]);
     assert_eq!(fresh.predictor().templates_set, 1);
@@ -157,4 +181,24 @@ fn draw_box_outlines_and_clips() {
     );
     draw_box(&mut img, [15.0, -5.0, 30.0, 30.0], green, 2);
     assert_eq!(*img.get_pixel(19, 9), green, "clipped at the image border");
+}
+
+#[test]
+fn a_plan_read_from_other_sequences_is_refused() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root.join("three"), 3, 4);
+    write_benchmark(&root.join("two"), 2, 4);
+    let three =
+        Benchmark::open(BenchmarkKind::UavDark135, &root.join("three"), true).expect("open");
+    let two = Benchmark::open(BenchmarkKind::UavDark135, &root.join("two"), true).expect("open");
+    let out = ResultDir::new(root.join("results/fake"));
+    let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
+    let mut manifest = prepared_manifest(&root, &two, &out, b"w");
+    let plan = TrackPlan::read(&three).unwrap();
+    let msg = run_benchmark(&mut tracker, &two, plan, &out, &mut manifest, |_| {})
+        .expect_err("plan of another benchmark")
+        .to_string();
+    assert!(msg.contains("other sequences"), "{msg}");
+    assert_eq!(tracker.predictor().templates_set, 0, "nothing was tracked");
 }

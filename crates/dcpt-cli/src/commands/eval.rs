@@ -10,9 +10,9 @@ use dcpt_eval::plots::write_plots;
 use dcpt_eval::results::{write_atomic, ResultDir};
 use dcpt_eval::tracker::{run_benchmark, Progress};
 use dcpt_eval::{
-    benchmark_data, check_tracker_name, default_tracker_name, discover_trackers, plan_result_dir,
+    check_tracker_name, default_tracker_name, discover_trackers, plan_result_dir,
     prepare_result_dir, score_trackers, tracker_names, tracker_params, Benchmark, BenchmarkKind,
-    DcptPredictor, EvalManifest, Preparation, Report, Tracker,
+    DcptPredictor, EvalManifest, Preparation, Report, TrackPlan, Tracker,
 };
 use dcpt_model::{Compute, DcptConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -240,12 +240,13 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         &args.data_root,
     )?;
     // What each sequence would be tracked on: a resume keeps only results made from the same files.
-    let data = benchmark_data(&bench).map_err(with_untrackable_hint)?;
+    let plan = TrackPlan::read(&bench).map_err(with_untrackable_hint)?;
+    let data = plan.data();
     // Nothing is written before the model has loaded: a refused folder is refused first (reading only), then
     // the model loads, then the folder is locked and prepared, so a run that cannot start leaves no trace.
     check_preparation(
         &out,
-        plan_result_dir(&out, &manifest, &bench, &data, args.retrack)?,
+        plan_result_dir(&out, &manifest, &bench, data, args.retrack)?,
     )?;
     let mut tracker = load_tracker(&cfg, &args.weights, &compute)?;
     let _lock = out
@@ -254,7 +255,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     // Again under the lock: another run may have written there meanwhile.
     check_preparation(
         &out,
-        prepare_result_dir(&out, &mut manifest, &bench, &data, args.retrack)?,
+        prepare_result_dir(&out, &mut manifest, &bench, data, args.retrack)?,
     )?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
@@ -269,6 +270,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let summary = run_benchmark(
         &mut tracker,
         &bench,
+        plan,
         &out,
         &mut manifest,
         |event| match event {

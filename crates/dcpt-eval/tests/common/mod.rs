@@ -162,8 +162,8 @@ pub fn prepared_manifest(
         &bench.root,
     )
     .unwrap();
-    let data = dcpt_eval::benchmark_data(bench).unwrap();
-    match dcpt_eval::prepare_result_dir(out, &mut manifest, bench, &data, false).unwrap() {
+    let plan = dcpt_eval::TrackPlan::read(bench).unwrap();
+    match dcpt_eval::prepare_result_dir(out, &mut manifest, bench, plan.data(), false).unwrap() {
         dcpt_eval::Preparation::Refused { holds, .. } => panic!("refused: {holds}"),
         _ => manifest,
     }
