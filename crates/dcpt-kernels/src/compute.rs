@@ -78,13 +78,20 @@ pub enum Precision {
     /// ([`crate::ops::linear`], [`crate::ops::attention`]: forward, dX, dW and attention's backward on AMX; weights that train packed from their f32
     /// masters in every call): mixed-precision training; the other layers then run in f32.
     Bf16,
+    /// Inference only: the ViT blocks' linear layers (qkv, attention projection, fc1, fc2: 54 of the paper
+    /// model's 62 GFLOP) as int8 GEMMs with int32 accumulation ([`crate::cpu::int8`]): weights per output
+    /// channel, symmetric, quantised and packed once when the model is frozen; activations per token, at
+    /// run time; scales, bias, GELU and residual in f32. Everything else (patch embedding, attention's
+    /// softmax(q·kᵀ)·v, LayerNorm, DCP blocks, corner head) runs as in [`Precision::Fp32`]. Needs AVX2.
+    Int8,
 }
 
-/// `--precision fp32|bf16|auto` as asked, before it meets the machine.
+/// `--precision fp32|bf16|int8|auto` as asked, before it meets the machine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PrecisionRequest {
     Fp32,
     Bf16,
+    Int8,
     /// bf16 where this CPU and process can run AMX and the fused kernels are used, fp32 otherwise.
     Auto,
 }
@@ -96,9 +103,10 @@ impl std::str::FromStr for PrecisionRequest {
         match s {
             "fp32" => Ok(PrecisionRequest::Fp32),
             "bf16" => Ok(PrecisionRequest::Bf16),
+            "int8" => Ok(PrecisionRequest::Int8),
             "auto" => Ok(PrecisionRequest::Auto),
             other => Err(format!(
-                "unknown precision `{other}`: expected fp32, bf16 or auto"
+                "unknown precision `{other}`: expected fp32, bf16, int8 or auto"
             )),
         }
     }
@@ -124,16 +132,49 @@ impl PrecisionRequest {
                 "--precision bf16 needs AMX, which cannot run here: {reason}"
             ))),
             (PrecisionRequest::Bf16, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
+            (PrecisionRequest::Int8, _, _) => {
+                Self::resolve_int8(kernels, crate::cpu::detect::isa())
+            }
         }
     }
 
-    /// [`Self::resolve`] on this machine.
+    /// [`Self::resolve`] on this machine (and, for int8, [`Self::resolve_int8`] at this process's tier).
     pub fn resolve_here(self, kernels: Kernels) -> std::result::Result<Precision, ComputeError> {
+        if self == PrecisionRequest::Int8 {
+            return Self::resolve_int8(kernels, crate::cpu::detect::isa());
+        }
         let amx = match crate::cpu::detect::unavailable_reason() {
             None => Ok(()),
             Some(reason) => Err(reason),
         };
         self.resolve(kernels, amx)
+    }
+
+    /// `--precision int8` on `kernels` at the instruction-set tier `tier`: the int8 GEMM is a fused CPU
+    /// kernel with an AVX2 form and none below it (a scalar int8 GEMM would be slower than the f32 path).
+    /// Passed the tier so that the refusal is testable on any machine.
+    pub fn resolve_int8(
+        kernels: Kernels,
+        tier: crate::cpu::detect::Isa,
+    ) -> std::result::Result<Precision, ComputeError> {
+        use crate::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
+        if kernels != Kernels::Fused {
+            return Err(ComputeError(
+                "--precision int8 runs on the fused CPU kernels' int8 GEMM; it cannot be combined with --kernels candle (or a CUDA device)"
+                    .into(),
+            ));
+        }
+        if tier < Isa::Avx2 {
+            let why = if cpu_isa() >= Isa::Avx2 {
+                format!("{CPU_CAP_ENV} caps this process at the {tier} tier")
+            } else {
+                "this CPU has no AVX2 with FMA".to_string()
+            };
+            return Err(ComputeError(format!(
+                "--precision int8 needs AVX2 (its GEMM uses vpmaddubsw), which cannot run here: {why}"
+            )));
+        }
+        Ok(Precision::Int8)
     }
 }
 
@@ -155,12 +196,15 @@ impl From<candle_core::Error> for ComputeError {
 
 impl Precision {
     /// The engine that runs the GEMMs in this precision: bf16 on the AMX tiles, f32 through the `gemm` crate.
+    /// In int8 the layers that are not int8 (everything but the ViT blocks' linears) run in f32, so their
+    /// backend is f32; the int8 linears take their weights from the freeze step, not from a backend.
     /// The one mapping from the resolved choice to the kernels; a precision that names bf16 has been checked
     /// against the machine by [`PrecisionRequest::resolve`].
     pub fn backend(self) -> Backend {
         match self {
             Precision::Fp32 => Backend::Fp32,
             Precision::Bf16 => Backend::AmxBf16,
+            Precision::Int8 => Backend::Fp32,
         }
     }
 
@@ -168,6 +212,7 @@ impl Precision {
         match self {
             Precision::Fp32 => "fp32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 }
@@ -198,6 +243,7 @@ impl From<Precision> for PrecisionRequest {
         match precision {
             Precision::Fp32 => PrecisionRequest::Fp32,
             Precision::Bf16 => PrecisionRequest::Bf16,
+            Precision::Int8 => PrecisionRequest::Int8,
         }
     }
 }
@@ -218,8 +264,8 @@ impl ModelOptions {
 
     pub fn check_device(self, device: &Device) -> Result<()> {
         self.kernels.check_device(device)?;
-        if self.precision == Precision::Bf16 && self.kernels != Kernels::Fused {
-            candle_core::bail!("bf16 precision needs the fused kernels")
+        if self.precision != Precision::Fp32 && self.kernels != Kernels::Fused {
+            candle_core::bail!("{} precision needs the fused kernels", self.precision)
         }
         Ok(())
     }
@@ -363,5 +409,32 @@ mod tests {
         .unwrap();
         // auto on candle's kernels is fp32 whatever the CPU.
         assert_eq!((c.kernels, c.precision), (Kernels::Candle, Precision::Fp32));
+    }
+
+    /// int8 resolves on the fused kernels at AVX2 and above; below (a CPU without it, or `DCPT_CPU=portable`)
+    /// and on candle's kernels it is refused with the reason. `auto` never picks it.
+    #[test]
+    fn int8_needs_avx2_and_the_fused_kernels() {
+        use crate::cpu::detect::Isa;
+        assert_eq!("int8".parse(), Ok(PrecisionRequest::Int8));
+        for tier in [Isa::Avx2, Isa::Avx512, Isa::Amx] {
+            assert_eq!(
+                PrecisionRequest::resolve_int8(Kernels::Fused, tier),
+                Ok(Precision::Int8)
+            );
+        }
+        let e = PrecisionRequest::resolve_int8(Kernels::Fused, Isa::Portable).unwrap_err();
+        assert!(e.0.contains("--precision int8 needs AVX2"), "{e}");
+        assert!(e.0.contains("cannot run here"), "{e}");
+        let e = PrecisionRequest::resolve_int8(Kernels::Candle, Isa::Avx2).unwrap_err();
+        assert!(e.0.contains("--kernels candle"), "{e}");
+        for amx in [Ok(()), Err("no AMX")] {
+            assert_ne!(
+                PrecisionRequest::Auto.resolve(Kernels::Fused, amx),
+                Ok(Precision::Int8)
+            );
+        }
+        assert_eq!(PrecisionRequest::from(Precision::Int8), PrecisionRequest::Int8);
+        assert_eq!(Precision::Int8.backend(), Backend::Fp32);
     }
 }

@@ -2,7 +2,7 @@
 //! concern: what the machine can run ([`detect`]), f32 → bf16 conversion ([`bf16`]), the f32 GEMM with its
 //! operand views ([`gemm`]), the packed-operand GEMM and attention of the AMX bf16 backend with its fp32
 //! twin ([`amx`]: tiles, packing, the driver, attention, the training packers), im2col and its adjoint
-//! ([`im2col`]), position-major convolutions on the packed backend ([`nhwc`]), vectorised element-wise maths
+//! ([`im2col`]), the int8 GEMM of `--precision int8` ([`int8`]), position-major convolutions on the packed backend ([`nhwc`]), vectorised element-wise maths
 //! ([`simd`]) and the memory that threads share (`scratch`). Nothing here knows about candle tensors.
 
 pub mod activation;
@@ -11,6 +11,7 @@ pub mod bf16;
 pub mod detect;
 pub mod gemm;
 pub mod im2col;
+pub mod int8;
 pub mod nhwc;
 pub(crate) mod scratch;
 pub mod simd;

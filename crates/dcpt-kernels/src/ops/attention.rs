@@ -218,7 +218,8 @@ pub fn attention_with(
     scale: f32,
     precision: Precision,
 ) -> Result<Tensor> {
-    if precision == Precision::Fp32 {
+    // int8 keeps attention's products in f32 (`Precision::Int8`).
+    if precision != Precision::Bf16 {
         return attention(qkv, heads, scale);
     }
     if qkv.track_op() {

@@ -17,6 +17,7 @@ mod batch_norm;
 mod conv;
 mod elementwise;
 mod gate;
+mod int8_linear;
 mod layer_norm;
 mod linear;
 mod norm_linear;
@@ -28,6 +29,10 @@ pub use batch_norm::{batch_norm_relu, channel_stats, fold_batch_norm, ChannelSta
 pub use conv::{conv2d, conv2d_bn_relu, conv2d_prelu, conv2d_unfolded, BatchNormInput};
 pub use elementwise::{gelu, prelu, prelu_composed, residual_add};
 pub use gate::{add_gated_tokens, sigmoid_mix};
+pub use int8_linear::{
+    int8_layer_norm_linear, int8_layer_norm_mlp_residual, int8_linear, int8_linear_residual,
+    Int8Weight,
+};
 pub use layer_norm::layer_norm;
 pub use linear::{
     linear, linear_composed, linear_residual, map_to_tokens, pointwise_tokens, tokens_to_map,

@@ -1,0 +1,609 @@
+//! The int8 GEMM of `--precision int8`: `out = epilogue(dequant(Aq · Wqᵀ))` with u8 activations quantised per
+//! row (token) at run time, int8 weights quantised per output channel and packed once, int32 accumulation and
+//! an f32 epilogue (scales, bias, GELU or residual).
+//!
+//! Number formats, and why:
+//! * Activations: asymmetric u8 per row, `x ≈ s·(q − z)` with `q, z ∈ 0..=255`, over the row's range widened to
+//!   hold 0. The u8 side is what `vpmaddubsw` takes; all 8 bits carry the value (a row after GELU, or a
+//!   LayerNorm row with a few large channels, is far from symmetric: a symmetric s8 code would spend a bit on
+//!   the side that has no values).
+//! * Weights: symmetric per output channel, `w ≈ s_j·q` with `|q| ≤ 63` (7 bits). `vpmaddubsw` adds two
+//!   u8 × s8 products into a saturating i16; with `|q| ≤ 63` a pair is at most 2·255·63 = 32130 < 32767, so it
+//!   never saturates and every tier gives the exact integer sum (the same trade as ONNX Runtime's
+//!   `reduce_range`). Full 8-bit weights would need the i16-widened `vpmaddwd` form (half the operand bytes
+//!   per instruction) or VNNI.
+//! * The zero point leaves the integer product as `Σ q_x·q_w − z·Σ q_w`; the weight's column sums are
+//!   computed once, at packing.
+//!
+//! Layout: the weight (N, K) is packed into panels of [`NR`] output channels; within a panel, for each group of
+//! 4 consecutive k, the 4 bytes of each channel side by side (64 bytes a group), K padded with zeros to a
+//! multiple of 4 and N to a multiple of [`NR`]. Activations are row-major u8 with the same padded K and the
+//! rows padded to a multiple of [`MR`] (zero bytes: they meet zero weights or are never stored).
+//!
+//! Tiers: the portable (scalar) micro-kernel is the reference; the AVX2 one (`vpmaddubsw` → `vpmaddwd` by ones
+//! → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers) gives the same int32 sums bit for bit
+//! (`every_tier_gives_the_portable_sums`). The tier comes from [`detect::isa`]. AVX-VNNI / AVX512-VNNI
+//! (`vpdpbusd`) and AMX-INT8 forms are not written: no machine here runs them.
+
+use rayon::prelude::*;
+
+use super::detect::{self, Isa};
+use super::simd;
+
+/// Output channels per packed panel (two 8-lane i32 vectors).
+pub const NR: usize = 16;
+/// Rows per micro-kernel tile.
+pub const MR: usize = 4;
+/// Consecutive k per packed group (the 4 bytes one i32 broadcast carries).
+const KG: usize = 4;
+/// The largest weight code: 7 bits, so that `vpmaddubsw` cannot saturate (module notes).
+pub const WEIGHT_MAX: i32 = 63;
+/// The largest activation code.
+pub const ACTIVATION_MAX: i32 = 255;
+
+/// Activations quantised per row: `x[i][k] ≈ scale[i] · (data[i·kp + k] − zero[i])`.
+#[derive(Debug, Clone, Default)]
+pub struct QuantizedRows {
+    m: usize,
+    k: usize,
+    /// K padded to a multiple of 4.
+    kp: usize,
+    data: Vec<u8>,
+    scale: Vec<f32>,
+    zero: Vec<i32>,
+}
+
+impl QuantizedRows {
+    /// Room for `m` rows of `k` values (the contents are set by [`Self::quantize_row`]).
+    pub fn new(m: usize, k: usize) -> Self {
+        let kp = k.div_ceil(KG) * KG;
+        let mp = m.div_ceil(MR) * MR;
+        Self {
+            m,
+            k,
+            kp,
+            data: vec![0; mp * kp],
+            scale: vec![1.0; m],
+            zero: vec![0; m],
+        }
+    }
+
+    /// `x` (m × k, row-major) quantised row by row, the rows in parallel.
+    pub fn quantize(x: &[f32], m: usize, k: usize) -> Self {
+        assert_eq!(x.len(), m * k, "quantize: {m}×{k} from {} values", x.len());
+        let mut q = Self::new(m, k);
+        q.fill_par(|i, row| row.copy_from_slice(&x[i * k..(i + 1) * k]));
+        q
+    }
+
+    /// Every row `i` quantised from the f32 row that `make(i, row)` writes (a LayerNorm, a copy), the rows in
+    /// parallel, one f32 row buffer per task.
+    pub fn fill_par(&mut self, make: impl Fn(usize, &mut [f32]) + Sync) {
+        let (k, kp, m) = (self.k, self.kp, self.m);
+        let rows_per_task = m.div_ceil(super::threads()).max(1);
+        self.data[..m * kp]
+            .par_chunks_mut(rows_per_task * kp)
+            .zip(self.scale.par_chunks_mut(rows_per_task))
+            .zip(self.zero.par_chunks_mut(rows_per_task))
+            .enumerate()
+            .for_each(|(t, ((data, scale), zero))| {
+                let mut row = vec![0f32; k];
+                for (r, ((q, s), z)) in data
+                    .chunks_exact_mut(kp)
+                    .zip(scale.iter_mut())
+                    .zip(zero.iter_mut())
+                    .enumerate()
+                {
+                    make(t * rows_per_task + r, &mut row);
+                    (*s, *z) = quantize_row_at(detect::isa(), &row, &mut q[..k]);
+                }
+            });
+    }
+
+    pub fn rows(&self) -> usize {
+        self.m
+    }
+
+    pub fn cols(&self) -> usize {
+        self.k
+    }
+
+    /// Row `i`'s codes (k of them), scale and zero point.
+    pub fn row(&self, i: usize) -> (&[u8], f32, i32) {
+        (
+            &self.data[i * self.kp..i * self.kp + self.k],
+            self.scale[i],
+            self.zero[i],
+        )
+    }
+
+    /// The values the codes stand for (m × k).
+    pub fn dequantize(&self) -> Vec<f32> {
+        (0..self.m)
+            .flat_map(|i| {
+                let (q, s, z) = self.row(i);
+                q.iter().map(move |&v| s * (v as i32 - z) as f32)
+            })
+            .collect()
+    }
+}
+
+/// `q ← round(x/s) + z` clamped to 0..=255 over the range [min(x, 0), max(x, 0)]; returns (s, z). A row with
+/// a value that is not finite gets a NaN scale, so that its outputs are NaN as the f32 product's would be.
+#[inline(always)]
+fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
+    let (mut lo, mut hi, mut finite) = (0f32, 0f32, 0f32);
+    for &v in x {
+        lo = lo.min(v);
+        hi = hi.max(v);
+        // 0 for a finite value, NaN for ±inf or NaN.
+        finite += v - v;
+    }
+    if finite.is_nan() {
+        q.fill(0);
+        return (f32::NAN, 0);
+    }
+    let range = hi - lo;
+    let scale = if range > 0.0 {
+        range / ACTIVATION_MAX as f32
+    } else {
+        1.0
+    };
+    let inv = 1.0 / scale;
+    let zero = (-lo * inv).round_ties_even().clamp(0.0, ACTIVATION_MAX as f32);
+    for (q, &v) in q.iter_mut().zip(x) {
+        *q = (v * inv + zero)
+            .round_ties_even()
+            .clamp(0.0, ACTIVATION_MAX as f32) as u8;
+    }
+    (scale, zero as i32)
+}
+
+fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(x: &[f32], q: &mut [u8]) -> (f32, i32) {
+            quantize_row_impl(x, q)
+        }
+        if tier >= Isa::Avx2 {
+            // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
+            return unsafe { avx2(x, q) };
+        }
+    }
+    let _ = tier;
+    quantize_row_impl(x, q)
+}
+
+/// A (N, K) weight quantised per output channel (`w[j][k] ≈ scale[j]·q`, `|q| ≤ 63`) and packed into panels.
+#[derive(Debug, Clone)]
+pub struct PackedI8 {
+    n: usize,
+    k: usize,
+    kp: usize,
+    panels: Vec<i8>,
+    scale: Vec<f32>,
+    /// Σ_k q[j][k]: the zero point's correction.
+    col_sums: Vec<i32>,
+}
+
+impl PackedI8 {
+    /// Quantises and packs the row-major (N, K) weight `w`. A non-finite weight is an error naming its place.
+    pub fn new(n: usize, k: usize, w: &[f32]) -> Result<Self, String> {
+        if w.len() != n * k || n == 0 || k == 0 {
+            return Err(format!(
+                "int8 weight: {n}×{k} from {} values (expected a non-empty N × K)",
+                w.len()
+            ));
+        }
+        if let Some(at) = w.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "int8 weight: value {} at row {}, column {} is not finite",
+                w[at],
+                at / k,
+                at % k
+            ));
+        }
+        let kp = k.div_ceil(KG) * KG;
+        let np = n.div_ceil(NR) * NR;
+        let mut panels = vec![0i8; np * kp];
+        let mut scale = vec![1f32; n];
+        let mut col_sums = vec![0i32; n];
+        for j in 0..n {
+            let row = &w[j * k..(j + 1) * k];
+            let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let s = if max > 0.0 {
+                max / WEIGHT_MAX as f32
+            } else {
+                1.0
+            };
+            let inv = 1.0 / s;
+            let (p, c) = (j / NR, j % NR);
+            let panel = &mut panels[p * kp * NR..(p + 1) * kp * NR];
+            let mut sum = 0i32;
+            for (kk, &v) in row.iter().enumerate() {
+                let q = (v * inv)
+                    .round_ties_even()
+                    .clamp(-WEIGHT_MAX as f32, WEIGHT_MAX as f32) as i32;
+                sum += q;
+                panel[(kk / KG) * KG * NR + c * KG + kk % KG] = q as i8;
+            }
+            scale[j] = s;
+            col_sums[j] = sum;
+        }
+        Ok(Self {
+            n,
+            k,
+            kp,
+            panels,
+            scale,
+            col_sums,
+        })
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Channel `j`'s scale.
+    pub fn scale(&self, j: usize) -> f32 {
+        self.scale[j]
+    }
+
+    /// Weight code (j, k), read back from the panels.
+    pub fn code(&self, j: usize, k: usize) -> i8 {
+        self.panels[(j / NR) * self.kp * NR + (k / KG) * KG * NR + (j % NR) * KG + k % KG]
+    }
+
+    /// The values the codes stand for (N × K, row-major).
+    pub fn dequantize(&self) -> Vec<f32> {
+        (0..self.n)
+            .flat_map(|j| (0..self.k).map(move |k| self.scale[j] * self.code(j, k) as f32))
+            .collect()
+    }
+
+    fn panel(&self, p: usize) -> &[i8] {
+        &self.panels[p * self.kp * NR..(p + 1) * self.kp * NR]
+    }
+
+    fn panels(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+}
+
+/// One tile of integer sums: [`MR`] rows of `a` from `a_off` (stride `lda` bytes) against one panel, over
+/// `groups` groups of 4 k.
+type TileFn = unsafe fn(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR];
+
+/// The reference: exact integer sums.
+fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR] {
+    let mut acc = [[0i32; NR]; MR];
+    for g in 0..groups {
+        let bg = &b[g * KG * NR..(g + 1) * KG * NR];
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let ar = &a[r * lda + g * KG..r * lda + (g + 1) * KG];
+            for (c, acc) in acc.iter_mut().enumerate() {
+                let bc = &bg[c * KG..(c + 1) * KG];
+                *acc += ar
+                    .iter()
+                    .zip(bc)
+                    .map(|(&x, &w)| x as i32 * w as i32)
+                    .sum::<i32>();
+            }
+        }
+    }
+    acc
+}
+
+/// `vpmaddubsw` (u8 × s8 pairs → i16, exact for |w| ≤ 63) → `vpmaddwd` by ones (→ i32 sums of 4) → `vpaddd`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR] {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
+    for g in 0..groups {
+        // SAFETY: the asserts above bound every offset read here.
+        let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
+        let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm256_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
+            let p0 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b0), ones);
+            let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b1), ones);
+            acc[0] = _mm256_add_epi32(acc[0], p0);
+            acc[1] = _mm256_add_epi32(acc[1], p1);
+        }
+    }
+    let mut out = [[0i32; NR]; MR];
+    for (o, acc) in out.iter_mut().zip(&acc) {
+        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
+        _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
+    }
+    out
+}
+
+fn tile_fn(tier: Isa) -> TileFn {
+    #[cfg(target_arch = "x86_64")]
+    if tier >= Isa::Avx2 {
+        return tile_avx2;
+    }
+    let _ = tier;
+    tile_portable
+}
+
+/// The int32 sums `Σ_k a[i][k]·q[j][k]` (m × n, row-major) on `tier`: what the tiers are compared by.
+pub fn gemm_i32_at(tier: Isa, a: &QuantizedRows, b: &PackedI8) -> Vec<i32> {
+    assert_eq!(a.k, b.k, "int8 gemm: K of {} against {}", a.k, b.k);
+    let (m, n) = (a.m, b.n);
+    let tile = tile_fn(tier);
+    let mut out = vec![0i32; m * n];
+    for i0 in (0..m).step_by(MR) {
+        for p in 0..b.panels() {
+            // SAFETY: `tile_fn` hands out the AVX2 form only where the tier (at most the CPU's) has it.
+            let t = unsafe { tile(&a.data[i0 * a.kp..], a.kp, b.panel(p), a.kp / KG) };
+            for (r, t) in t.iter().enumerate().take(m - i0) {
+                let cols = (n - p * NR).min(NR);
+                out[(i0 + r) * n + p * NR..][..cols].copy_from_slice(&t[..cols]);
+            }
+        }
+    }
+    out
+}
+
+/// What is applied to each output element after dequantisation.
+#[derive(Debug, Clone, Copy)]
+pub enum Epilogue<'a> {
+    Bias(&'a [f32]),
+    /// Bias, then exact GELU.
+    BiasGelu(&'a [f32]),
+    /// Bias, then the residual's element (m × n, row-major) added.
+    BiasResidual { bias: &'a [f32], residual: &'a [f32] },
+}
+
+/// `out (m × n) = epilogue(scale_a[i]·scale_b[j]·(Σ a·q − z_i·Σ_k q[j]))`: the rows split over the pool's
+/// threads, each thread walking the weight panel by panel (a panel of K = 768 is 12 KiB: it stays in L1 while
+/// the thread's rows stream past it).
+pub fn linear(a: &QuantizedRows, b: &PackedI8, out: &mut [f32], epilogue: Epilogue) {
+    linear_at(detect::isa(), a, b, out, epilogue)
+}
+
+pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], epilogue: Epilogue) {
+    let (m, n) = (a.m, b.n);
+    assert_eq!(a.k, b.k, "int8 linear: K of {} against {}", a.k, b.k);
+    assert_eq!(out.len(), m * n, "int8 linear: output of {}", out.len());
+    let bias = match epilogue {
+        Epilogue::Bias(b) | Epilogue::BiasGelu(b) | Epilogue::BiasResidual { bias: b, .. } => b,
+    };
+    assert_eq!(bias.len(), n, "int8 linear: {} biases for {n}", bias.len());
+    if let Epilogue::BiasResidual { residual, .. } = epilogue {
+        assert_eq!(residual.len(), m * n, "int8 linear: residual of {}", residual.len());
+    }
+    let tile = tile_fn(tier);
+    let blocks = m.div_ceil(MR);
+    let blocks_per_task = blocks.div_ceil(super::threads()).max(1);
+    out.par_chunks_mut(blocks_per_task * MR * n)
+        .enumerate()
+        .for_each(|(t, out)| {
+            let first = t * blocks_per_task * MR;
+            let rows = out.len() / n;
+            for p in 0..b.panels() {
+                let (c0, cols) = (p * NR, (n - p * NR).min(NR));
+                let panel = b.panel(p);
+                for r0 in (0..rows).step_by(MR) {
+                    let i0 = first + r0;
+                    // SAFETY: as in `gemm_i32_at`.
+                    let sums = unsafe { tile(&a.data[i0 * a.kp..], a.kp, panel, a.kp / KG) };
+                    for (r, sums) in sums.iter().enumerate().take(rows - r0) {
+                        let i = i0 + r;
+                        let (sa, za) = (a.scale[i], a.zero[i]);
+                        let dst = &mut out[(r0 + r) * n + c0..][..cols];
+                        let sums = &sums[..cols];
+                        let (sb, cs, bias) = (
+                            &b.scale[c0..c0 + cols],
+                            &b.col_sums[c0..c0 + cols],
+                            &bias[c0..c0 + cols],
+                        );
+                        for c in 0..cols {
+                            dst[c] = (sums[c] - za * cs[c]) as f32 * (sa * sb[c]) + bias[c];
+                        }
+                        match epilogue {
+                            Epilogue::Bias(_) => {}
+                            Epilogue::BiasGelu(_) => simd::gelu(dst),
+                            Epilogue::BiasResidual { residual, .. } => dst
+                                .iter_mut()
+                                .zip(&residual[i * n + c0..][..cols])
+                                .for_each(|(d, r)| *d += r),
+                        }
+                    }
+                }
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn tiers_here() -> Vec<Isa> {
+        Isa::ALL
+            .into_iter()
+            .filter(|&t| t <= detect::cpu_isa())
+            .collect()
+    }
+
+    fn random(len: usize, seed: u64, scale: f32) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..len)
+            .map(|_| rng.random_range(-1.0f32..1.0) * scale)
+            .collect()
+    }
+
+    /// The exact sums from the dequantised codes, in i64.
+    fn reference_sums(a: &QuantizedRows, b: &PackedI8) -> Vec<i32> {
+        let mut out = vec![0i32; a.m * b.n];
+        for i in 0..a.m {
+            let (q, _, _) = a.row(i);
+            for j in 0..b.n {
+                let s: i64 = (0..a.k).map(|k| q[k] as i64 * b.code(j, k) as i64).sum();
+                out[i * b.n + j] = i32::try_from(s).unwrap();
+            }
+        }
+        out
+    }
+
+    /// The int32 sums of every tier this CPU has equal the portable one's, and the definition's, on odd sizes
+    /// (rows not a multiple of MR, channels not of NR, K not of 4) and on the codes' extremes, where a
+    /// saturating i16 pair would show.
+    #[test]
+    fn every_tier_gives_the_portable_sums() {
+        for (m, n, k, seed) in [
+            (1, 1, 1, 1),
+            (3, 17, 5, 2),
+            (4, 16, 4, 3),
+            (7, 33, 67, 4),
+            (13, 48, 768, 5),
+            (5, 31, 3071, 6),
+        ] {
+            let x = random(m * k, seed, 3.0);
+            let w = random(n * k, seed + 100, 0.2);
+            let a = QuantizedRows::quantize(&x, m, k);
+            let b = PackedI8::new(n, k, &w).unwrap();
+            let portable = gemm_i32_at(Isa::Portable, &a, &b);
+            assert_eq!(portable, reference_sums(&a, &b), "{m}×{n}×{k}");
+            for tier in tiers_here() {
+                assert_eq!(gemm_i32_at(tier, &a, &b), portable, "{tier} at {m}×{n}×{k}");
+            }
+        }
+        // All activations 255 against all weights ±63: the largest pair sums of both signs.
+        let (m, n, k) = (5, 18, 37);
+        let mut a = QuantizedRows::new(m, k);
+        a.fill_par(|i, row| {
+            row.iter_mut()
+                .enumerate()
+                .for_each(|(j, v)| *v = if (i + j) % 7 == 0 { 0.0 } else { 1.0 })
+        });
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| if (i / k) % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
+        let b = PackedI8::new(n, k, &w).unwrap();
+        assert_eq!(b.code(0, 0), 63);
+        assert_eq!(b.code(1, 0), -63);
+        let portable = gemm_i32_at(Isa::Portable, &a, &b);
+        assert_eq!(portable, reference_sums(&a, &b));
+        for tier in tiers_here() {
+            assert_eq!(gemm_i32_at(tier, &a, &b), portable, "{tier} at the extremes");
+        }
+    }
+
+    /// The quantiser's codes are the same bytes on every tier.
+    #[test]
+    fn every_tier_quantises_to_the_same_codes() {
+        let x = random(1000, 9, 5.0);
+        let mut q0 = vec![0u8; x.len()];
+        let s0 = quantize_row_at(Isa::Portable, &x, &mut q0);
+        for tier in tiers_here() {
+            let mut q = vec![0u8; x.len()];
+            assert_eq!(quantize_row_at(tier, &x, &mut q), s0, "{tier}");
+            assert_eq!(q, q0, "{tier}");
+        }
+    }
+
+    /// Round trips: an activation comes back within half a step (s/2) of itself, 0 exactly; a weight within
+    /// half its channel's step; a row of one value and a zero row are kept exactly.
+    #[test]
+    fn quantise_dequantise_round_trips_within_half_a_step() {
+        let (m, k) = (6, 301);
+        let mut x = random(m * k, 11, 4.0);
+        x[k..2 * k].iter_mut().for_each(|v| *v = v.abs() + 0.5); // all positive
+        x[2 * k..3 * k].iter_mut().for_each(|v| *v = -v.abs()); // all negative
+        x[3 * k..4 * k].fill(0.0);
+        x[4 * k..5 * k].fill(2.5);
+        x[5 * k + 7] = 0.0;
+        let a = QuantizedRows::quantize(&x, m, k);
+        let back = a.dequantize();
+        for i in 0..m {
+            let (_, s, _) = a.row(i);
+            for j in 0..k {
+                let (v, r) = (x[i * k + j], back[i * k + j]);
+                assert!((v - r).abs() <= s * 0.5 * (1.0 + 1e-5), "row {i}: {v} → {r} (step {s})");
+                if v == 0.0 {
+                    assert_eq!(r, 0.0, "row {i}: zero must stay zero");
+                }
+            }
+        }
+        assert!(back[4 * k..5 * k].iter().all(|&v| (v - 2.5).abs() < 1e-6));
+        let (n, k) = (21, 77);
+        let w = random(n * k, 12, 0.3);
+        let b = PackedI8::new(n, k, &w).unwrap();
+        let back = b.dequantize();
+        for j in 0..n {
+            let max = w[j * k..(j + 1) * k].iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!((b.scale(j) - max / 63.0).abs() <= 1e-7 * max);
+            for kk in 0..k {
+                let (v, r) = (w[j * k + kk], back[j * k + kk]);
+                assert!((v - r).abs() <= b.scale(j) * 0.5 * (1.0 + 1e-5), "{v} → {r}");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_or_propagate() {
+        let e = PackedI8::new(2, 3, &[0.0; 5]).unwrap_err();
+        assert!(e.contains("2×3 from 5"), "{e}");
+        let e = PackedI8::new(2, 2, &[0.0, 1.0, f32::NAN, 0.0]).unwrap_err();
+        assert!(e.contains("row 1, column 0"), "{e}");
+        // A NaN activation makes its row's outputs NaN, as in f32; the other rows are untouched.
+        let mut x = random(2 * 8, 13, 1.0);
+        x[3] = f32::INFINITY;
+        let a = QuantizedRows::quantize(&x, 2, 8);
+        let b = PackedI8::new(3, 8, &random(24, 14, 1.0)).unwrap();
+        let mut out = vec![0f32; 6];
+        linear(&a, &b, &mut out, Epilogue::Bias(&[0.0; 3]));
+        assert!(out[..3].iter().all(|v| v.is_nan()), "{out:?}");
+        assert!(out[3..].iter().all(|v| v.is_finite()), "{out:?}");
+    }
+
+    /// The dequantised product: the fused epilogue equals scale·(sums − z·colsum) + bias (then GELU or the
+    /// residual) from the portable sums, on every tier.
+    #[test]
+    fn epilogues_apply_scales_bias_gelu_and_residual() {
+        let (m, n, k) = (9, 35, 70);
+        let x = random(m * k, 15, 2.0);
+        let w = random(n * k, 16, 0.1);
+        let bias = random(n, 17, 0.5);
+        let residual = random(m * n, 18, 1.0);
+        let a = QuantizedRows::quantize(&x, m, k);
+        let b = PackedI8::new(n, k, &w).unwrap();
+        let sums = gemm_i32_at(Isa::Portable, &a, &b);
+        let plain: Vec<f32> = (0..m * n)
+            .map(|e| {
+                let (i, j) = (e / n, e % n);
+                let (_, s, z) = a.row(i);
+                (sums[e] - z * b.col_sums[j]) as f32 * (s * b.scale(j)) + bias[j]
+            })
+            .collect();
+        for tier in tiers_here() {
+            let mut out = vec![0f32; m * n];
+            linear_at(tier, &a, &b, &mut out, Epilogue::Bias(&bias));
+            assert_eq!(out, plain, "{tier}");
+            let mut gelu = plain.clone();
+            simd::gelu(&mut gelu);
+            linear_at(tier, &a, &b, &mut out, Epilogue::BiasGelu(&bias));
+            assert_eq!(out, gelu, "{tier}");
+            let with_res: Vec<f32> = plain.iter().zip(&residual).map(|(p, r)| p + r).collect();
+            let epilogue = Epilogue::BiasResidual {
+                bias: &bias,
+                residual: &residual,
+            };
+            linear_at(tier, &a, &b, &mut out, epilogue);
+            assert_eq!(out, with_res, "{tier}");
+        }
+    }
+}
