@@ -4,15 +4,16 @@
 //! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
 //!                                             [--compare] [--breakdown] [--breakdown-only]
 //!                                             [--forward-only] [--kernels fused|candle]
-//!                                             [--precision fp32|bf16|auto] [--compare-precision]]
+//!                                             [--precision fp32|bf16|int8|auto] [--compare-precision]]
 //! ```
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|auto`: the model's matrix products on the fused kernels (auto by default: bf16
-//!   where this CPU has AMX, else fp32);
-//! * `--compare-precision`: the forward in fp32 and in bf16 (same weights, same input), timed in alternating
-//!   rounds, with the largest differences of the boxes and score maps between the two;
+//! * `--precision fp32|bf16|int8|auto`: the model's matrix products on the fused kernels (auto by default:
+//!   bf16 where this CPU has AMX, else fp32; int8: the ViT blocks' linears as int8 GEMMs);
+//! * `--compare-precision`: the forward in fp32 and in bf16 (in int8 with `--precision int8`; same weights,
+//!   same input), timed in alternating rounds, with the largest differences of the boxes and score maps
+//!   between the two;
 //! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating
 //!   rounds so that both see the same machine load;
 //! * `--breakdown`: median time of each piece (patch embedding, one ViT block and its GEMMs, one DCP block,
@@ -113,7 +114,7 @@ fn parse_args() -> Result<Args, String> {
             "--precision" => {
                 args.precision = it
                     .next()
-                    .ok_or("--precision needs fp32, bf16 or auto")?
+                    .ok_or("--precision needs fp32, bf16, int8 or auto")?
                     .parse()?
             }
             "--kernels" => {
@@ -285,7 +286,11 @@ fn main() {
         report("forward batch 1, candle kernels", plain, gflop);
         println!("speed-up of the fused kernels: {:.2}x", plain / fast);
     } else if args.compare_precision {
-        compare_precision(&build, &template, &search, runs, gflop);
+        let other = match precision {
+            Precision::Int8 => Precision::Int8,
+            _ => Precision::Bf16,
+        };
+        compare_precision(&build, other, &template, &search, runs, gflop);
     } else {
         report("forward batch 1", time(2, runs, forward), gflop);
     }
@@ -343,22 +348,26 @@ fn main() {
 }
 
 /// Median time of each piece of the forward at batch 1.
-/// The forward in fp32 and in bf16 on the fused kernels, alternating, and how far bf16's outputs are from fp32's.
+/// The forward in fp32 and in `other` (bf16 or int8) on the fused kernels, alternating, and how far the other's
+/// outputs are from fp32's.
 fn compare_precision(
     build: &dyn Fn(ModelOptions) -> Dcpt,
+    other: Precision,
     template: &Tensor,
     search: &Tensor,
     runs: usize,
     gflop: f64,
 ) {
-    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
-        println!("no bf16 comparison: {reason}");
-        return;
+    if other == Precision::Bf16 {
+        if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
+            println!("no bf16 comparison: {reason}");
+            return;
+        }
     }
     let fp32 = build(ModelOptions::fp32(Kernels::Fused));
     let bf16 = build(ModelOptions {
         kernels: Kernels::Fused,
-        precision: Precision::Bf16,
+        precision: other,
     });
     let a = fp32.forward(template, search).unwrap();
     let b = bf16.forward(template, search).unwrap();
@@ -375,7 +384,7 @@ fn compare_precision(
             .unwrap()
     };
     println!(
-        "bf16 vs fp32, max |diff|: pred_boxes {:.2e} (of the [0, 1] crop), score_map_tl {:.2e}, score_map_br {:.2e}, \
+        "{other} vs fp32, max |diff|: pred_boxes {:.2e} (of the [0, 1] crop), score_map_tl {:.2e}, score_map_br {:.2e}, \
          backbone_out {:.2e}",
         max_diff(&a.pred_boxes, &b.pred_boxes),
         max_diff(&a.score_map_tl, &b.score_map_tl),
@@ -393,8 +402,8 @@ fn compare_precision(
     }
     let (t32, t16) = (median(t32), median(t16));
     for (name, t) in [
-        ("forward batch 1, fp32", t32),
-        ("forward batch 1, bf16", t16),
+        ("forward batch 1, fp32".to_string(), t32),
+        (format!("forward batch 1, {other}"), t16),
     ] {
         println!(
             "{name:44} median {:8.2} ms  ({:6.1} GFLOP/s of {gflop:.2} GFLOP)",
@@ -402,7 +411,7 @@ fn compare_precision(
             gflop / t
         );
     }
-    println!("speed-up of bf16: {:.2}x", t32 / t16);
+    println!("speed-up of {other}: {:.2}x", t32 / t16);
 }
 
 fn breakdown(

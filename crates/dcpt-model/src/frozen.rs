@@ -16,7 +16,7 @@ use candle_core::{Result, Tensor};
 
 use crate::dcp::ClueDirection;
 use dcpt_kernels::cpu::nhwc::{self, Map};
-use dcpt_kernels::ops::{self as fused, Activation, LinearWeight, PackedWeight};
+use dcpt_kernels::ops::{self as fused, Activation, Int8Weight, LinearWeight, PackedWeight};
 use dcpt_kernels::Backend;
 
 /// How the fused linear op reads a layer's weight: chosen when the layer is built ([`Self::Stored`] in f32,
@@ -33,13 +33,15 @@ pub enum LinearForm {
     Transposed(Tensor),
     /// A frozen weight in bf16, converted and packed once for the AMX tiles.
     Packed(PackedWeight),
+    /// A frozen weight in int8, quantised per output channel and packed once ([`fused::int8_linear`]).
+    Int8(Int8Weight),
 }
 
 impl LinearForm {
     /// The form a layer is built with: stored in f32, repacked in every call in bf16.
     pub fn built(precision: dcpt_kernels::Precision) -> Self {
         match precision {
-            dcpt_kernels::Precision::Fp32 => Self::Stored,
+            dcpt_kernels::Precision::Fp32 | dcpt_kernels::Precision::Int8 => Self::Stored,
             dcpt_kernels::Precision::Bf16 => Self::Repacked(precision.backend()),
         }
     }
@@ -51,6 +53,7 @@ impl LinearForm {
             dcpt_kernels::Precision::Bf16 => {
                 Self::Packed(PackedWeight::new(precision.backend(), weight)?)
             }
+            dcpt_kernels::Precision::Int8 => Self::Int8(Int8Weight::new(weight)?),
             dcpt_kernels::Precision::Fp32 => {
                 let (n, k) = weight.dims2()?;
                 let t = fused::with(weight, |w| dcpt_kernels::cpu::transpose(w, n, k))?;
@@ -66,6 +69,16 @@ impl LinearForm {
             Self::Repacked(backend) => LinearWeight::Repacked(weight, *backend),
             Self::Transposed(t) => LinearWeight::Transposed(t),
             Self::Packed(p) => LinearWeight::Packed(p),
+            // The f32 weight, for the f32 op; the int8 op takes [`Self::int8`].
+            Self::Int8(_) => LinearWeight::Stored(weight),
+        }
+    }
+
+    /// The int8 weight, where the layer was frozen in int8.
+    pub fn int8(&self) -> Option<&Int8Weight> {
+        match self {
+            Self::Int8(q) => Some(q),
+            _ => None,
         }
     }
 

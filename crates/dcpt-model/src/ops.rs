@@ -9,7 +9,7 @@ use dcpt_kernels::cpu::nhwc;
 use dcpt_kernels::Backend;
 
 use crate::frozen::LinearForm;
-use dcpt_kernels::ops::{self as fused, Activation, PackedWeight, TokenSide};
+use dcpt_kernels::ops::{self as fused, Activation, Int8Weight, PackedWeight, TokenSide};
 use dcpt_kernels::{Kernels, ModelOptions};
 
 /// A linear layer, `weight` (out, in) and `bias` (out,).
@@ -72,6 +72,11 @@ impl Linear {
         self.form.packed().map(|p| (p, &self.bias))
     }
 
+    /// The int8 weight with the bias, where the layer was frozen in int8.
+    pub fn int8(&self) -> Option<(&Int8Weight, &Tensor)> {
+        self.form.int8().map(|q| (q, &self.bias))
+    }
+
     /// `x·wᵀ + b` over the last axis.
     pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.forward_act(xs, Activation::None)
@@ -80,7 +85,10 @@ impl Linear {
     /// `act(x·wᵀ + b)`.
     pub fn forward_act(&self, xs: &Tensor, act: Activation) -> Result<Tensor> {
         match self.options.kernels {
-            Kernels::Fused => fused::linear(xs, self.form.view(&self.weight), &self.bias, act),
+            Kernels::Fused => match self.form.int8() {
+                Some(q) => fused::int8_linear(xs, q, &self.bias, act),
+                None => fused::linear(xs, self.form.view(&self.weight), &self.bias, act),
+            },
             Kernels::Candle => {
                 dcpt_kernels::ops::linear_composed(xs, &self.weight, &self.bias, act)
             }
@@ -90,9 +98,12 @@ impl Linear {
     /// `residual + x·wᵀ + b`.
     pub fn forward_residual(&self, xs: &Tensor, residual: &Tensor) -> Result<Tensor> {
         match self.options.kernels {
-            Kernels::Fused => {
-                fused::linear_residual(xs, self.form.view(&self.weight), &self.bias, residual)
-            }
+            Kernels::Fused => match self.form.int8() {
+                Some(q) => fused::int8_linear_residual(xs, q, &self.bias, residual),
+                None => {
+                    fused::linear_residual(xs, self.form.view(&self.weight), &self.bias, residual)
+                }
+            },
             Kernels::Candle => residual + self.forward(xs)?,
         }
     }

@@ -135,6 +135,10 @@ impl Attention {
             let qkv = fused::layer_norm_linear(xs, ln, qkv)?;
             return self.heads_of(&qkv, xs.dims3()?);
         }
+        if let (Some(ln), Some(qkv), false) = (norm.fused_parts(), self.qkv.int8(), xs.track_op()) {
+            let qkv = fused::int8_layer_norm_linear(xs, ln, qkv)?;
+            return self.heads_of(&qkv, xs.dims3()?);
+        }
         self.heads(&norm.forward(xs)?)
     }
 
@@ -206,6 +210,13 @@ impl Mlp {
         {
             if !xs.track_op() {
                 return fused::layer_norm_mlp_residual(xs, ln, fc1, fc2);
+            }
+        }
+        if let (Some(ln), Some(fc1), Some(fc2)) =
+            (norm.fused_parts(), self.fc1.int8(), self.fc2.int8())
+        {
+            if !xs.track_op() {
+                return fused::int8_layer_norm_mlp_residual(xs, ln, fc1, fc2);
             }
         }
         self.fc2

@@ -89,7 +89,7 @@ pub fn resolve_compute(
     })?)
 }
 
-/// `--precision fp32|bf16|auto`.
+/// `--precision fp32|bf16|int8|auto`.
 pub fn parse_precision(s: &str) -> Result<PrecisionRequest, String> {
     s.parse()
 }
@@ -126,7 +126,9 @@ pub struct ComputeArgs {
     pub device: DeviceArgs,
     /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles, f32
     /// accumulation: the patch embedding, the ViT blocks' linears and attention, the DCP and corner-head
-    /// convolutions; norms, gates and softmax stay f32) or auto (bf16 where this CPU has AMX, else fp32).
+    /// convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
+    /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; opt-in, it moves the
+    /// tracker's scores: see the README) or auto (bf16 where this CPU has AMX, else fp32).
     /// Default: auto; fp32 for `forward`, the parity tool.
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<dcpt_model::PrecisionRequest>,
