@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Does bf16 shift a tracker's scores, measured on enough sequences to tell? A paired test per sequence.
+"""Does bf16 (or int8) shift a tracker's scores, measured on enough sequences to tell? A paired test per sequence.
 
 Issue 14 gates `--precision auto` on bf16 staying within 0.5 points of fp32 on the quickstart benchmark. On
 its 10 sequences one comparison cannot resolve that (see `precision_sensitivity.py`): a perturbation of bf16
@@ -8,11 +8,12 @@ of the same generator as it takes:
 
   - it generates, per --seed, a night benchmark and the same scenes by day (`dcpt data synth --format
     uavdark135`, the quickstart's frame count, seeds the quickstart does not train on),
-  - tracks each of them with each tracker in fp32 and in bf16 (`dcpt eval --precision`, both at once),
+  - tracks each of them with each tracker in fp32 and in bf16 (`dcpt eval --precision`, both at once; the other
+    format is --precision: bf16 or int8),
   - and prints, per tracker and benchmark, both runs' success and precision and the paired bf16 − fp32
     difference over the sequences of all seeds: its mean, standard error and 95% interval (normal
     approximation: meant for hundreds of sequences or more), and what the interval says
-    of the ±0.5-point criterion: "within" (the whole interval inside), "outside" (the whole interval
+    of the ±--criterion-point criterion (0.5 for bf16, issue 14; issue 22 asks ±1.0 of int8): "within" (the whole interval inside), "outside" (the whole interval
     outside) or "unresolved" (more sequences needed).
 
 Runs resume: a benchmark folder that exists is used as it is, and finished evaluations are reused (`dcpt
@@ -36,7 +37,7 @@ import statistics
 import subprocess
 import sys
 
-CRITERION = 0.5  # points
+CRITERION = 0.5  # points, the default of --criterion
 Z95 = 1.959964
 
 
@@ -64,10 +65,10 @@ def per_sequence(out, name):
     return {seq: (s[name]["success_auc"], s[name]["precision_20px"]) for seq, s in sequences.items()}
 
 
-def verdict(low, high):
-    if -CRITERION <= low and high <= CRITERION:
+def verdict(low, high, criterion):
+    if -criterion <= low and high <= criterion:
         return "within"
-    if high < -CRITERION or low > CRITERION:
+    if high < -criterion or low > criterion:
         return "outside"
     return "unresolved"
 
@@ -85,6 +86,8 @@ def main():
     )
     p.add_argument("--bench", action="append", choices=["night", "day"], help="default: both")
     p.add_argument("--work", default="precision-shift", help="folder for the benchmarks and the results")
+    p.add_argument("--precision", default="bf16", choices=["bf16", "int8"], help="the format compared with fp32")
+    p.add_argument("--criterion", type=float, default=CRITERION, help="points either side of 0 (default 0.5)")
     args = p.parse_args()
     benches = args.bench or ["night", "day"]
     seeds = args.seed or [77004]
@@ -100,21 +103,22 @@ def main():
         weights, _, config = weights.partition(",")
         config = config or args.config
         for bench in benches:
+            other = args.precision
             fp32, bf16 = {}, {}
             for seed in seeds:
                 root = os.path.join(args.work, folder(bench, seed))
                 out = os.path.join(args.work, "results", folder(bench, seed))
                 os.makedirs(out, exist_ok=True)
                 runs = [
-                    start_eval(config, args.dcpt, root, weights, f"{name}-{pr}", out, pr) for pr in ("fp32", "bf16")
+                    start_eval(config, args.dcpt, root, weights, f"{name}-{pr}", out, pr) for pr in ("fp32", other)
                 ]
                 for cmd, proc, log in runs:
                     if proc.wait() != 0:
                         sys.exit(f"{' '.join(cmd)} failed; its output: {log.name}")
                     log.close()
-                seed_fp32, seed_bf16 = per_sequence(out, f"{name}-fp32"), per_sequence(out, f"{name}-bf16")
+                seed_fp32, seed_bf16 = per_sequence(out, f"{name}-fp32"), per_sequence(out, f"{name}-{other}")
                 if seed_fp32.keys() != seed_bf16.keys():
-                    sys.exit(f"{out}: the fp32 and bf16 runs scored different sequences")
+                    sys.exit(f"{out}: the fp32 and {other} runs scored different sequences")
                 fp32.update({(seed, k): v for k, v in seed_fp32.items()})
                 bf16.update({(seed, k): v for k, v in seed_bf16.items()})
             n = len(fp32)
@@ -130,8 +134,9 @@ def main():
                 low, high = mean - Z95 * se, mean + Z95 * se
                 changed = sum(abs(x) > 1e-9 for x in d)
                 print(
-                    f"  {measure:9}: fp32 {mean32:6.2f}, bf16 {mean16:6.2f}; "
-                    f"paired bf16 - fp32 {mean:+.2f} ± {se:.2f} (s.e.), 95% [{low:+.2f}, {high:+.2f}]: {verdict(low, high)} ±{CRITERION}; "
+                    f"  {measure:9}: fp32 {mean32:6.2f}, {other} {mean16:6.2f}; "
+                    f"paired {other} - fp32 {mean:+.2f} ± {se:.2f} (s.e.), 95% [{low:+.2f}, {high:+.2f}]: "
+                    f"{verdict(low, high, args.criterion)} ±{args.criterion}; "
                     f"{changed} of {n} sequences changed, per-sequence sd {statistics.stdev(d):.2f}",
                     flush=True,
                 )

@@ -464,6 +464,45 @@ fn every_cpu_tier_tracks_the_same_boxes() {
     assert!(err.contains("DCPT_CPU=`sse9` is not a tier"), "{err}");
 }
 
+/// `--precision int8` tracks the clip where AVX2 runs (a finite box every frame, not fp32's bits: the int8
+/// GEMMs ran) and, under `DCPT_CPU=portable`, is refused with the reason before anything runs.
+#[test]
+fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
+    use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli_track_int8");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = tiny_weights(&dir);
+    let run_at = |precision: &str, tier: Option<&str>| {
+        let mut c = track(&weights);
+        c.args(["--precision", precision, "--out", "-", "--video"])
+            .arg(data().join("clip.mp4"));
+        if let Some(t) = tier {
+            c.env(CPU_CAP_ENV, t);
+        }
+        c
+    };
+    let mut c = run_at("int8", Some("portable"));
+    let err = run_err(&mut c);
+    assert!(
+        err.contains("--precision int8 needs AVX2") && err.contains("DCPT_CPU caps this process at the portable tier"),
+        "{err}"
+    );
+    if cpu_isa() < Isa::Avx2 {
+        assert!(err.contains("cannot run here"), "{err}");
+        return;
+    }
+    let (ok, fp32, stderr) = run(&mut run_at("fp32", None));
+    assert!(ok, "{stderr}");
+    let (ok, int8, stderr) = run(&mut run_at("int8", None));
+    assert!(ok, "{stderr}");
+    let (fp32, int8) = (boxes(&fp32), boxes(&int8));
+    assert_eq!(fp32.len(), int8.len());
+    assert!(fp32.len() > 1);
+    assert!(int8.iter().flatten().all(|v| v.is_finite()), "{int8:?}");
+    assert_ne!(int8, fp32, "int8 gave fp32's boxes: the int8 GEMMs did not run");
+}
+
 /// Bytes of every file under `dir`, by name.
 fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)

@@ -428,7 +428,10 @@ fn breakdown(
     let s = m.search_grid();
     let hidden = m.mlp_hidden();
     let h = Tensor::randn(0f32, 1.0, (1, n, d), device).unwrap();
-    let block = Block::new(m, options, vb.pp("backbone.blocks.0")).unwrap();
+    // Frozen, as the model runs it (packed or int8 weights, LayerNorm-fed GEMMs).
+    let block = Block::new(m, options, vb.pp("backbone.blocks.0"))
+        .and_then(|block| block.freeze())
+        .unwrap();
     let cost = forward_cost(m);
     let per_block = 2.0 * cost.blocks as f64 / m.depth as f64 / 1e9;
     let line = |name: &str, secs: f64, flop: Option<f64>| match flop {

@@ -314,7 +314,7 @@ fn precision_requests_resolve_as_documented() {
     assert!("fp16"
         .parse::<PrecisionRequest>()
         .unwrap_err()
-        .contains("fp32, bf16 or auto"));
+        .contains("fp32, bf16, int8 or auto"));
 }
 
 /// bf16 (AMX) against fp32 on the same fused model: the boxes agree to a fraction of a pixel of the crop, the
@@ -345,4 +345,38 @@ fn bf16_forward_stays_close_to_fp32() {
         "backbone tokens differ by {tokens} of their scale"
     );
     assert!(boxes > 0.0 || tokens > 0.0, "bf16 ran the fp32 path");
+}
+
+/// int8 (the ViT blocks' linears) against fp32 on the same fused model with random weights: the boxes within a
+/// few thousandths of the crop, the score maps and backbone tokens within a few percent of their scale. Skipped,
+/// with the reason, where int8 cannot run (below AVX2).
+#[test]
+fn int8_forward_stays_close_to_fp32() {
+    use dcpt_model::{ModelOptions, Precision, PrecisionRequest};
+    if let Err(e) = PrecisionRequest::Int8.resolve_here(Kernels::Fused) {
+        eprintln!("skipped int8_forward_stays_close_to_fp32: {e}");
+        return;
+    }
+    let (build, cfg) = same_weights("tiny.toml");
+    let fp32 = build(ModelOptions::fp32(Kernels::Fused));
+    let int8 = build(ModelOptions {
+        kernels: Kernels::Fused,
+        precision: Precision::Int8,
+    });
+    assert_eq!(int8.precision(), Precision::Int8);
+    let z = randn(&[2, 3, cfg.template_size, cfg.template_size], 26);
+    let s = randn(&[2, 3, cfg.search_size, cfg.search_size], 27);
+    let (a, b) = (fp32.forward(&z, &s).unwrap(), int8.forward(&z, &s).unwrap());
+    let boxes = max_abs_diff(&a.pred_boxes, &b.pred_boxes);
+    let tl = max_abs_diff(&a.score_map_tl, &b.score_map_tl) / max_abs(&a.score_map_tl);
+    let br = max_abs_diff(&a.score_map_br, &b.score_map_br) / max_abs(&a.score_map_br);
+    let tokens = max_abs_diff(&a.backbone_out, &b.backbone_out) / max_abs(&a.backbone_out);
+    eprintln!(
+        "int8 vs fp32: pred_boxes {boxes:.2e}, score maps {tl:.2e} and {br:.2e} of their max, \
+         backbone_out {tokens:.2e} of its max"
+    );
+    assert!(boxes < 5e-3, "boxes moved by {boxes} of the crop");
+    assert!(tl < 5e-2 && br < 5e-2, "score maps differ by {tl} and {br} of their scale");
+    assert!(tokens < 5e-2, "backbone tokens differ by {tokens} of their scale");
+    assert!(tokens > 0.0, "int8 ran the fp32 path");
 }

@@ -38,6 +38,9 @@ pub const MR: usize = 4;
 const KG: usize = 4;
 /// The largest weight code: 7 bits, so that `vpmaddubsw` cannot saturate (module notes).
 pub const WEIGHT_MAX: i32 = 63;
+/// Groups of 4 k per K block: a panel's block of K = 1024 is 16 KiB, which stays in L1 while the task's row
+/// blocks stream past it (fc2's whole panel, K = 3072, would not).
+const K_BLOCK_GROUPS: usize = 256;
 /// The largest activation code.
 pub const ACTIVATION_MAX: i32 = 255;
 
@@ -132,29 +135,44 @@ impl QuantizedRows {
 /// a value that is not finite gets a NaN scale, so that its outputs are NaN as the f32 product's would be.
 #[inline(always)]
 fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
-    let (mut lo, mut hi, mut finite) = (0f32, 0f32, 0f32);
-    for &v in x {
-        lo = lo.min(v);
-        hi = hi.max(v);
-        // 0 for a finite value, NaN for ±inf or NaN.
-        finite += v - v;
+    // Range and finiteness lane by lane (one accumulator per lane, so that the compiler vectorises the pass
+    // without reordering any float operation), then across the lanes in a fixed order.
+    const L: usize = 8;
+    let (mut lo, mut hi, mut finite) = ([0f32; L], [0f32; L], [0f32; L]);
+    let chunks = x.chunks_exact(L);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for l in 0..L {
+            lo[l] = lo[l].min(c[l]);
+            hi[l] = hi[l].max(c[l]);
+            // 0 for a finite value, NaN for ±inf or NaN.
+            finite[l] += c[l] - c[l];
+        }
     }
-    if finite.is_nan() {
+    for (l, &v) in tail.iter().enumerate() {
+        lo[l] = lo[l].min(v);
+        hi[l] = hi[l].max(v);
+        finite[l] += v - v;
+    }
+    let lo = lo.iter().fold(0f32, |a, &b| a.min(b));
+    let hi = hi.iter().fold(0f32, |a, &b| a.max(b));
+    if finite.iter().any(|f| f.is_nan()) {
         q.fill(0);
         return (f32::NAN, 0);
     }
-    let range = hi - lo;
-    let scale = if range > 0.0 {
-        range / ACTIVATION_MAX as f32
-    } else {
-        1.0
-    };
+    let mut scale = (hi - lo) / ACTIVATION_MAX as f32;
+    // A zero (or subnormal-sized) range: any scale represents the row; 1 keeps 1/scale finite.
+    if !(scale >= f32::MIN_POSITIVE) {
+        scale = 1.0;
+    }
     let inv = 1.0 / scale;
     let zero = (-lo * inv).round_ties_even().clamp(0.0, ACTIVATION_MAX as f32);
     for (q, &v) in q.iter_mut().zip(x) {
-        *q = (v * inv + zero)
+        let r = (v * inv + zero)
             .round_ties_even()
-            .clamp(0.0, ACTIVATION_MAX as f32) as u8;
+            .clamp(0.0, ACTIVATION_MAX as f32);
+        // SAFETY: `r` is finite (the row is) and within 0..=255 after the clamp.
+        *q = unsafe { r.to_int_unchecked::<i32>() } as u8;
     }
     (scale, zero as i32)
 }
@@ -387,20 +405,38 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     let tile = tile_fn(tier);
     let blocks = m.div_ceil(MR);
     let blocks_per_task = blocks.div_ceil(super::threads()).max(1);
+    let groups = a.kp / KG;
     out.par_chunks_mut(blocks_per_task * MR * n)
         .enumerate()
         .for_each(|(t, out)| {
             let first = t * blocks_per_task * MR;
             let rows = out.len() / n;
+            // The sums of this task's row blocks against one panel, accumulated over the K blocks.
+            let mut sums = vec![[[0i32; NR]; MR]; rows.div_ceil(MR)];
             for p in 0..b.panels() {
                 let (c0, cols) = (p * NR, (n - p * NR).min(NR));
                 let panel = b.panel(p);
-                for r0 in (0..rows).step_by(MR) {
-                    let i0 = first + r0;
-                    // SAFETY: as in `gemm_i32_at`.
-                    let sums = unsafe { tile(&a.data[i0 * a.kp..], a.kp, panel, a.kp / KG) };
-                    for (r, sums) in sums.iter().enumerate().take(rows - r0) {
-                        let i = i0 + r;
+                for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
+                    let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
+                    let part = &panel[g0 * KG * NR..g1 * KG * NR];
+                    for (blk, acc) in sums.iter_mut().enumerate() {
+                        let i0 = first + blk * MR;
+                        let rows_a = &a.data[i0 * a.kp + g0 * KG..];
+                        // SAFETY: as in `gemm_i32_at`.
+                        let s = unsafe { tile(rows_a, a.kp, part, g1 - g0) };
+                        if g0 == 0 {
+                            *acc = s;
+                        } else {
+                            for (acc, s) in acc.iter_mut().zip(&s) {
+                                acc.iter_mut().zip(s).for_each(|(a, v)| *a += v);
+                            }
+                        }
+                    }
+                }
+                for (blk, acc) in sums.iter().enumerate() {
+                    let r0 = blk * MR;
+                    for (r, sums) in acc.iter().enumerate().take(rows - r0) {
+                        let i = first + r0 + r;
                         let (sa, za) = (a.scale[i], a.zero[i]);
                         let dst = &mut out[(r0 + r) * n + c0..][..cols];
                         let sums = &sums[..cols];
@@ -574,7 +610,7 @@ mod tests {
     /// residual) from the portable sums, on every tier.
     #[test]
     fn epilogues_apply_scales_bias_gelu_and_residual() {
-        let (m, n, k) = (9, 35, 70);
+        let (m, n, k) = (9, 35, 1100);
         let x = random(m * k, 15, 2.0);
         let w = random(n * k, 16, 0.1);
         let bias = random(n, 17, 0.5);

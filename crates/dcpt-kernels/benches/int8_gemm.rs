@@ -1,0 +1,100 @@
+//! The int8 GEMM against the f32 one on the ViT-B block linears (M = 320 tokens), on one thread, by thread
+//! CPU time (so that other work on the machine changes the numbers little):
+//!
+//! ```text
+//! cargo bench -p dcpt-kernels --bench int8_gemm [-- --runs N]
+//! ```
+//!
+//! Each line gives the GMAC per CPU-second (best of the runs): the int8 GEMM with its bias epilogue (the
+//! activations quantised outside the timing; the quantisation is its own line) and the f32 `cpu::gemm` (the
+//! `gemm` crate) on the transposed weight, as the f32 model reads it. A MAC is one multiply-add.
+
+use dcpt_kernels::cpu::detect;
+use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+use dcpt_kernels::cpu::int8::{self, PackedI8, QuantizedRows};
+use rand::{Rng, SeedableRng};
+
+/// (M, N, K): qkv, attn.proj, fc1, fc2.
+const SHAPES: [(&str, usize, usize, usize); 4] = [
+    ("qkv", 320, 2304, 768),
+    ("attn.proj", 320, 768, 768),
+    ("fc1", 320, 3072, 768),
+    ("fc2", 320, 768, 3072),
+];
+
+fn thread_cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
+fn best(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    (0..runs)
+        .map(|_| {
+            let t = thread_cpu_seconds();
+            f();
+            thread_cpu_seconds() - t
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn main() {
+    let mut runs = 10;
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--runs" => runs = it.next().and_then(|v| v.parse().ok()).unwrap_or(runs),
+            "--bench" => {}
+            other => {
+                eprintln!("unknown argument {other}: expected --runs N");
+                std::process::exit(2);
+            }
+        }
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    println!("tier {}, one thread, best of {runs}, GMAC per thread CPU-second", detect::isa());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    for (name, m, n, k) in SHAPES {
+        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.1f32..0.1)).collect();
+        let wt = dcpt_kernels::cpu::transpose(&w, n, k);
+        let bias = vec![0.1f32; n];
+        let packed = PackedI8::new(n, k, &w).unwrap();
+        let macs = (m * n * k) as f64 / 1e9;
+        let (t8, tq, t32) = pool.install(|| {
+            let a = QuantizedRows::quantize(&x, m, k);
+            let mut out = vec![0f32; m * n];
+            let t8 = best(runs, || {
+                int8::linear(&a, &packed, &mut out, int8::Epilogue::Bias(&bias))
+            });
+            let tq = best(runs, || {
+                std::hint::black_box(QuantizedRows::quantize(&x, m, k));
+            });
+            let t32 = best(runs, || {
+                gemm(
+                    MatMut::row_major(&mut out, m, n),
+                    Mat::row_major(&x, m, k),
+                    Mat::row_major(&wt, k, n),
+                    1.0,
+                    Store::Overwrite,
+                    Threads::One,
+                )
+            });
+            (t8, tq, t32)
+        });
+        println!(
+            "{name:10} {m}×{k}·{k}×{n}: int8 {:6.1} GMAC/s ({:6.2} ms), quantise {:5.2} ms, f32 {:6.1} GMAC/s ({:6.2} ms): int8 {:.2}× f32",
+            macs / t8,
+            t8 * 1e3,
+            tq * 1e3,
+            macs / t32,
+            t32 * 1e3,
+            t32 / t8
+        );
+    }
+}
