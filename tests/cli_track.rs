@@ -485,7 +485,8 @@ fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
     let mut c = run_at("int8", Some("portable"));
     let err = run_err(&mut c);
     assert!(
-        err.contains("--precision int8 needs AVX2") && err.contains("DCPT_CPU caps this process at the portable tier"),
+        err.contains("--precision int8 needs AVX2")
+            && err.contains("DCPT_CPU caps this process at the portable tier"),
         "{err}"
     );
     if cpu_isa() < Isa::Avx2 {
@@ -500,7 +501,10 @@ fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
     assert_eq!(fp32.len(), int8.len());
     assert!(fp32.len() > 1);
     assert!(int8.iter().flatten().all(|v| v.is_finite()), "{int8:?}");
-    assert_ne!(int8, fp32, "int8 gave fp32's boxes: the int8 GEMMs did not run");
+    assert_ne!(
+        int8, fp32,
+        "int8 gave fp32's boxes: the int8 GEMMs did not run"
+    );
 }
 
 /// Bytes of every file under `dir`, by name.

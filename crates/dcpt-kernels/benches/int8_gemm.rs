@@ -56,8 +56,14 @@ fn main() {
             }
         }
     }
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    println!("tier {}, one thread, best of {runs}, GMAC per thread CPU-second", detect::isa());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    println!(
+        "tier {}, one thread, best of {runs}, GMAC per thread CPU-second",
+        detect::isa()
+    );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {
         let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();

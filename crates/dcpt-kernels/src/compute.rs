@@ -434,7 +434,10 @@ mod tests {
                 Ok(Precision::Int8)
             );
         }
-        assert_eq!(PrecisionRequest::from(Precision::Int8), PrecisionRequest::Int8);
+        assert_eq!(
+            PrecisionRequest::from(Precision::Int8),
+            PrecisionRequest::Int8
+        );
         assert_eq!(Precision::Int8.backend(), Backend::Fp32);
     }
 }

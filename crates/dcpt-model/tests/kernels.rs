@@ -376,7 +376,13 @@ fn int8_forward_stays_close_to_fp32() {
          backbone_out {tokens:.2e} of its max"
     );
     assert!(boxes < 5e-3, "boxes moved by {boxes} of the crop");
-    assert!(tl < 5e-2 && br < 5e-2, "score maps differ by {tl} and {br} of their scale");
-    assert!(tokens < 5e-2, "backbone tokens differ by {tokens} of their scale");
+    assert!(
+        tl < 5e-2 && br < 5e-2,
+        "score maps differ by {tl} and {br} of their scale"
+    );
+    assert!(
+        tokens < 5e-2,
+        "backbone tokens differ by {tokens} of their scale"
+    );
     assert!(tokens > 0.0, "int8 ran the fp32 path");
 }

@@ -41,6 +41,11 @@ pub const WEIGHT_MAX: i32 = 63;
 /// Groups of 4 k per K block: a panel's block of K = 1024 is 16 KiB, which stays in L1 while the task's row
 /// blocks stream past it (fc2's whole panel, K = 3072, would not).
 const K_BLOCK_GROUPS: usize = 256;
+/// Below this many values a quantisation runs on the calling thread: waking the pool costs more (the tiny
+/// model's 80 × 64 rows).
+const PARALLEL_VALUES: usize = 1 << 16;
+/// Below this many multiply-adds a GEMM runs on the calling thread (the tiny model's 80 × 64 · 64 × 256).
+const PARALLEL_MACS: usize = 1 << 22;
 /// The largest activation code.
 pub const ACTIVATION_MAX: i32 = 255;
 
@@ -83,24 +88,36 @@ impl QuantizedRows {
     /// parallel, one f32 row buffer per task.
     pub fn fill_par(&mut self, make: impl Fn(usize, &mut [f32]) + Sync) {
         let (k, kp, m) = (self.k, self.kp, self.m);
-        let rows_per_task = m.div_ceil(super::threads()).max(1);
+        let tasks = if m * k >= PARALLEL_VALUES {
+            super::threads()
+        } else {
+            1
+        };
+        let rows_per_task = m.div_ceil(tasks).max(1);
+        let task = |(t, ((data, scale), zero)): (usize, ((&mut [u8], &mut [f32]), &mut [i32]))| {
+            let mut row = vec![0f32; k];
+            for (r, ((q, s), z)) in data
+                .chunks_exact_mut(kp)
+                .zip(scale.iter_mut())
+                .zip(zero.iter_mut())
+                .enumerate()
+            {
+                make(t * rows_per_task + r, &mut row);
+                (*s, *z) = quantize_row_at(detect::isa(), &row, &mut q[..k]);
+            }
+        };
+        if tasks == 1 {
+            return task((
+                0,
+                ((&mut self.data[..m * kp], &mut self.scale), &mut self.zero),
+            ));
+        }
         self.data[..m * kp]
             .par_chunks_mut(rows_per_task * kp)
             .zip(self.scale.par_chunks_mut(rows_per_task))
             .zip(self.zero.par_chunks_mut(rows_per_task))
             .enumerate()
-            .for_each(|(t, ((data, scale), zero))| {
-                let mut row = vec![0f32; k];
-                for (r, ((q, s), z)) in data
-                    .chunks_exact_mut(kp)
-                    .zip(scale.iter_mut())
-                    .zip(zero.iter_mut())
-                    .enumerate()
-                {
-                    make(t * rows_per_task + r, &mut row);
-                    (*s, *z) = quantize_row_at(detect::isa(), &row, &mut q[..k]);
-                }
-            });
+            .for_each(task);
     }
 
     pub fn rows(&self) -> usize {
@@ -166,7 +183,9 @@ fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
         scale = 1.0;
     }
     let inv = 1.0 / scale;
-    let zero = (-lo * inv).round_ties_even().clamp(0.0, ACTIVATION_MAX as f32);
+    let zero = (-lo * inv)
+        .round_ties_even()
+        .clamp(0.0, ACTIVATION_MAX as f32);
     for (q, &v) in q.iter_mut().zip(x) {
         let r = (v * inv + zero)
             .round_ties_even()
@@ -381,7 +400,10 @@ pub enum Epilogue<'a> {
     /// Bias, then exact GELU.
     BiasGelu(&'a [f32]),
     /// Bias, then the residual's element (m × n, row-major) added.
-    BiasResidual { bias: &'a [f32], residual: &'a [f32] },
+    BiasResidual {
+        bias: &'a [f32],
+        residual: &'a [f32],
+    },
 }
 
 /// `out (m × n) = epilogue(scale_a[i]·scale_b[j]·(Σ a·q − z_i·Σ_k q[j]))`: the rows split over the pool's
@@ -400,66 +422,80 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     };
     assert_eq!(bias.len(), n, "int8 linear: {} biases for {n}", bias.len());
     if let Epilogue::BiasResidual { residual, .. } = epilogue {
-        assert_eq!(residual.len(), m * n, "int8 linear: residual of {}", residual.len());
+        assert_eq!(
+            residual.len(),
+            m * n,
+            "int8 linear: residual of {}",
+            residual.len()
+        );
     }
     let tile = tile_fn(tier);
     let blocks = m.div_ceil(MR);
-    let blocks_per_task = blocks.div_ceil(super::threads()).max(1);
+    let tasks = if m * n * a.k >= PARALLEL_MACS {
+        super::threads()
+    } else {
+        1
+    };
+    let blocks_per_task = blocks.div_ceil(tasks).max(1);
     let groups = a.kp / KG;
-    out.par_chunks_mut(blocks_per_task * MR * n)
-        .enumerate()
-        .for_each(|(t, out)| {
-            let first = t * blocks_per_task * MR;
-            let rows = out.len() / n;
-            // The sums of this task's row blocks against one panel, accumulated over the K blocks.
-            let mut sums = vec![[[0i32; NR]; MR]; rows.div_ceil(MR)];
-            for p in 0..b.panels() {
-                let (c0, cols) = (p * NR, (n - p * NR).min(NR));
-                let panel = b.panel(p);
-                for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
-                    let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
-                    let part = &panel[g0 * KG * NR..g1 * KG * NR];
-                    for (blk, acc) in sums.iter_mut().enumerate() {
-                        let i0 = first + blk * MR;
-                        let rows_a = &a.data[i0 * a.kp + g0 * KG..];
-                        // SAFETY: as in `gemm_i32_at`.
-                        let s = unsafe { tile(rows_a, a.kp, part, g1 - g0) };
-                        if g0 == 0 {
-                            *acc = s;
-                        } else {
-                            for (acc, s) in acc.iter_mut().zip(&s) {
-                                acc.iter_mut().zip(s).for_each(|(a, v)| *a += v);
-                            }
-                        }
-                    }
-                }
-                for (blk, acc) in sums.iter().enumerate() {
-                    let r0 = blk * MR;
-                    for (r, sums) in acc.iter().enumerate().take(rows - r0) {
-                        let i = first + r0 + r;
-                        let (sa, za) = (a.scale[i], a.zero[i]);
-                        let dst = &mut out[(r0 + r) * n + c0..][..cols];
-                        let sums = &sums[..cols];
-                        let (sb, cs, bias) = (
-                            &b.scale[c0..c0 + cols],
-                            &b.col_sums[c0..c0 + cols],
-                            &bias[c0..c0 + cols],
-                        );
-                        for c in 0..cols {
-                            dst[c] = (sums[c] - za * cs[c]) as f32 * (sa * sb[c]) + bias[c];
-                        }
-                        match epilogue {
-                            Epilogue::Bias(_) => {}
-                            Epilogue::BiasGelu(_) => simd::gelu(dst),
-                            Epilogue::BiasResidual { residual, .. } => dst
-                                .iter_mut()
-                                .zip(&residual[i * n + c0..][..cols])
-                                .for_each(|(d, r)| *d += r),
+    let task = |(t, out): (usize, &mut [f32])| {
+        let first = t * blocks_per_task * MR;
+        let rows = out.len() / n;
+        // The sums of this task's row blocks against one panel, accumulated over the K blocks.
+        let mut sums = vec![[[0i32; NR]; MR]; rows.div_ceil(MR)];
+        for p in 0..b.panels() {
+            let (c0, cols) = (p * NR, (n - p * NR).min(NR));
+            let panel = b.panel(p);
+            for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
+                let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
+                let part = &panel[g0 * KG * NR..g1 * KG * NR];
+                for (blk, acc) in sums.iter_mut().enumerate() {
+                    let i0 = first + blk * MR;
+                    let rows_a = &a.data[i0 * a.kp + g0 * KG..];
+                    // SAFETY: as in `gemm_i32_at`.
+                    let s = unsafe { tile(rows_a, a.kp, part, g1 - g0) };
+                    if g0 == 0 {
+                        *acc = s;
+                    } else {
+                        for (acc, s) in acc.iter_mut().zip(&s) {
+                            acc.iter_mut().zip(s).for_each(|(a, v)| *a += v);
                         }
                     }
                 }
             }
-        });
+            for (blk, acc) in sums.iter().enumerate() {
+                let r0 = blk * MR;
+                for (r, sums) in acc.iter().enumerate().take(rows - r0) {
+                    let i = first + r0 + r;
+                    let (sa, za) = (a.scale[i], a.zero[i]);
+                    let dst = &mut out[(r0 + r) * n + c0..][..cols];
+                    let sums = &sums[..cols];
+                    let (sb, cs, bias) = (
+                        &b.scale[c0..c0 + cols],
+                        &b.col_sums[c0..c0 + cols],
+                        &bias[c0..c0 + cols],
+                    );
+                    for c in 0..cols {
+                        dst[c] = (sums[c] - za * cs[c]) as f32 * (sa * sb[c]) + bias[c];
+                    }
+                    match epilogue {
+                        Epilogue::Bias(_) => {}
+                        Epilogue::BiasGelu(_) => simd::gelu(dst),
+                        Epilogue::BiasResidual { residual, .. } => dst
+                            .iter_mut()
+                            .zip(&residual[i * n + c0..][..cols])
+                            .for_each(|(d, r)| *d += r),
+                    }
+                }
+            }
+        }
+    };
+    if tasks == 1 {
+        return task((0, out));
+    }
+    out.par_chunks_mut(blocks_per_task * MR * n)
+        .enumerate()
+        .for_each(task);
 }
 
 #[cfg(test)]
@@ -534,7 +570,11 @@ mod tests {
         let portable = gemm_i32_at(Isa::Portable, &a, &b);
         assert_eq!(portable, reference_sums(&a, &b));
         for tier in tiers_here() {
-            assert_eq!(gemm_i32_at(tier, &a, &b), portable, "{tier} at the extremes");
+            assert_eq!(
+                gemm_i32_at(tier, &a, &b),
+                portable,
+                "{tier} at the extremes"
+            );
         }
     }
 
@@ -568,7 +608,10 @@ mod tests {
             let (_, s, _) = a.row(i);
             for j in 0..k {
                 let (v, r) = (x[i * k + j], back[i * k + j]);
-                assert!((v - r).abs() <= s * 0.5 * (1.0 + 1e-5), "row {i}: {v} → {r} (step {s})");
+                assert!(
+                    (v - r).abs() <= s * 0.5 * (1.0 + 1e-5),
+                    "row {i}: {v} → {r} (step {s})"
+                );
                 if v == 0.0 {
                     assert_eq!(r, 0.0, "row {i}: zero must stay zero");
                 }
@@ -580,11 +623,16 @@ mod tests {
         let b = PackedI8::new(n, k, &w).unwrap();
         let back = b.dequantize();
         for j in 0..n {
-            let max = w[j * k..(j + 1) * k].iter().fold(0f32, |m, v| m.max(v.abs()));
+            let max = w[j * k..(j + 1) * k]
+                .iter()
+                .fold(0f32, |m, v| m.max(v.abs()));
             assert!((b.scale(j) - max / 63.0).abs() <= 1e-7 * max);
             for kk in 0..k {
                 let (v, r) = (w[j * k + kk], back[j * k + kk]);
-                assert!((v - r).abs() <= b.scale(j) * 0.5 * (1.0 + 1e-5), "{v} → {r}");
+                assert!(
+                    (v - r).abs() <= b.scale(j) * 0.5 * (1.0 + 1e-5),
+                    "{v} → {r}"
+                );
             }
         }
     }

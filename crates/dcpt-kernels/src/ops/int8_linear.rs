@@ -57,7 +57,11 @@ fn out_shape(xs: &Tensor, n: usize) -> Vec<usize> {
     shape
 }
 
-fn epilogue<'a>(bias: &'a [f32], act: Activation, residual: Option<&'a [f32]>) -> int8::Epilogue<'a> {
+fn epilogue<'a>(
+    bias: &'a [f32],
+    act: Activation,
+    residual: Option<&'a [f32]>,
+) -> int8::Epilogue<'a> {
     match (residual, act) {
         (Some(residual), _) => int8::Epilogue::BiasResidual { bias, residual },
         (None, Activation::Gelu) => int8::Epilogue::BiasGelu(bias),
@@ -67,7 +71,12 @@ fn epilogue<'a>(bias: &'a [f32], act: Activation, residual: Option<&'a [f32]>) -
 
 /// `act(x·wᵀ + b)` over the last axis, x (…, K) → (…, N), in int8 (f32 on the stored weight where a gradient
 /// flows).
-pub fn int8_linear(xs: &Tensor, weight: &Int8Weight, bias: &Tensor, act: Activation) -> Result<Tensor> {
+pub fn int8_linear(
+    xs: &Tensor,
+    weight: &Int8Weight,
+    bias: &Tensor,
+    act: Activation,
+) -> Result<Tensor> {
     let n = weight.check(xs, bias)?;
     if gradient_flows(&[xs, bias]) {
         return linear(xs, LinearWeight::Stored(&weight.stored), bias, act);
@@ -125,7 +134,11 @@ fn int8_forward(
 }
 
 fn check_norm(xs: &Tensor, (w, b, _): Norm, d: usize) -> Result<()> {
-    if xs.rank() == 0 || xs.dim(candle_core::D::Minus1)? != d || w.elem_count() != d || b.elem_count() != d {
+    if xs.rank() == 0
+        || xs.dim(candle_core::D::Minus1)? != d
+        || w.elem_count() != d
+        || b.elem_count() != d
+    {
         candle_core::bail!(
             "int8 norm + linear: input {:?}, norm {:?} and {:?}, weight K = {d}",
             xs.dims(),
@@ -244,13 +257,20 @@ mod tests {
                 let dw = q.packed.scale(j);
                 let bound: f32 = (0..k)
                     .map(|kk| {
-                        xv[i * k + kk].abs() * dw / 2.0 + wv[j * k + kk].abs() * dx / 2.0 + dx * dw / 4.0
+                        xv[i * k + kk].abs() * dw / 2.0
+                            + wv[j * k + kk].abs() * dx / 2.0
+                            + dx * dw / 4.0
                     })
                     .sum::<f32>()
                     * 1.001
                     + 1e-5;
                 let err = (ours[i * n + j] - f32[i * n + j]).abs();
-                assert!(err <= bound, "({i}, {j}): {} vs {} beyond {bound}", ours[i * n + j], f32[i * n + j]);
+                assert!(
+                    err <= bound,
+                    "({i}, {j}): {} vs {} beyond {bound}",
+                    ours[i * n + j],
+                    f32[i * n + j]
+                );
                 worst = worst.max(err / bound);
             }
         }
