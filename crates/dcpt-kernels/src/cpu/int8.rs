@@ -49,6 +49,9 @@ const PARALLEL_MACS: usize = 1 << 22;
 /// The largest activation code.
 pub const ACTIVATION_MAX: i32 = 255;
 
+/// One task's rows of [`QuantizedRows::fill_par`]: its index, codes, scales and zero points.
+type RowsTask<'a> = (usize, ((&'a mut [u8], &'a mut [f32]), &'a mut [i32]));
+
 /// Activations quantised per row: `x[i][k] ≈ scale[i] · (data[i·kp + k] − zero[i])`.
 #[derive(Debug, Clone, Default)]
 pub struct QuantizedRows {
@@ -94,7 +97,7 @@ impl QuantizedRows {
             1
         };
         let rows_per_task = m.div_ceil(tasks).max(1);
-        let task = |(t, ((data, scale), zero)): (usize, ((&mut [u8], &mut [f32]), &mut [i32]))| {
+        let task = |(t, ((data, scale), zero)): RowsTask| {
             let mut row = vec![0f32; k];
             for (r, ((q, s), z)) in data
                 .chunks_exact_mut(kp)
@@ -163,13 +166,13 @@ fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
             lo[l] = lo[l].min(c[l]);
             hi[l] = hi[l].max(c[l]);
             // 0 for a finite value, NaN for ±inf or NaN.
-            finite[l] += c[l] - c[l];
+            finite[l] += c[l] * 0.0;
         }
     }
     for (l, &v) in tail.iter().enumerate() {
         lo[l] = lo[l].min(v);
         hi[l] = hi[l].max(v);
-        finite[l] += v - v;
+        finite[l] += v * 0.0;
     }
     let lo = lo.iter().fold(0f32, |a, &b| a.min(b));
     let hi = hi.iter().fold(0f32, |a, &b| a.max(b));
@@ -179,7 +182,7 @@ fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
     }
     let mut scale = (hi - lo) / ACTIVATION_MAX as f32;
     // A zero (or subnormal-sized) range: any scale represents the row; 1 keeps 1/scale finite.
-    if !(scale >= f32::MIN_POSITIVE) {
+    if scale < f32::MIN_POSITIVE {
         scale = 1.0;
     }
     let inv = 1.0 / scale;
