@@ -34,6 +34,7 @@ pub mod error;
 pub mod image_io;
 pub mod listing;
 pub mod loader;
+pub mod night;
 pub mod processing;
 pub mod sampler;
 pub mod synth;

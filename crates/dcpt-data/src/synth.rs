@@ -1,11 +1,15 @@
 //! Generated tracking data in the real on-disk formats, for tests, the quickstart and evaluation checks.
 //!
-//! Each sequence is a scene: a textured background seen by a drifting camera, one target (a two-colour
-//! patterned ellipse or rectangle whose pattern scales with it) moving smoothly with changing scale, two
-//! distractors with other patterns, a band that slides across and partly occludes the target, and in some
-//! sequences a wall that hides the target completely for a stretch. The geometry comes only from
-//! `(seed, sequence)`, so `--night` renders exactly the same scenes, then darkens them with a gamma curve, adds a
-//! colour cast, blur and sensor noise.
+//! Each sequence is a scene with the statistics of photographs, seen from a UAV: the ground is a dead-leaves
+//! texture (opaque shapes of power-law sizes hiding each other, the model of natural images' 1/f spectrum and
+//! sharp edges) in everyday colours (earth, foliage, stone, asphalt, water, now and then paint) with 1/f grain;
+//! the camera pans over it, zooms slowly in and out, turns and shakes. One target and two distractors are
+//! objects with their own dead-leaves texture and the shading of a rounded solid under one light, moving smoothly
+//! with changing scale; a pole slides across and partly occludes the target, and in some sequences a wall hides
+//! it completely for a stretch. The geometry comes only from `(seed, sequence)`, so `--night` renders exactly the
+//! same scenes, then sends them through one [`NightCamera`] per sequence (`crate::night`: exposure far below
+//! day in linear light, street lights with their colours, glare, shot and read noise at a sensor gain, partial
+//! white balance, clipped shadows, tone curve, motion blur, JPEG downlink).
 //!
 //! Formats written:
 //! * `got10k`: `train/list.txt`, `train/GOT-10k_Train_NNNNNN/{00000001.jpg…, groundtruth.txt, absence.label,
@@ -29,6 +33,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::error::{DataError, Result};
+use crate::night::{Affine, NightCamera};
 
 const LASOT_TRAIN: &str = include_str!("../data_specs/lasot_train_split.txt");
 
@@ -141,71 +146,255 @@ pub fn write_dataset(cfg: &SynthConfig) -> Result<SynthSummary> {
 
 // ---- scenes ----
 
-#[derive(Debug, Clone, Copy)]
-struct Pattern {
-    a: [f32; 3],
-    b: [f32; 3],
-    periods: (f32, f32),
-    kind: u8,
-    ellipse: bool,
+/// A colour of an everyday surface in sRGB bytes: mostly desaturated earth, foliage, stone, asphalt and water
+/// tones, at a brightness spread like photographs' (log-normal), and now and then a painted, saturated one.
+fn natural_colour(rng: &mut ChaCha8Rng, saturated_share: f64) -> [f32; 3] {
+    const FAMILIES: [[f32; 3]; 7] = [
+        [72.0, 96.0, 46.0],    // foliage
+        [118.0, 88.0, 60.0],   // soil, wood
+        [128.0, 127.0, 122.0], // concrete
+        [62.0, 63.0, 66.0],    // asphalt
+        [186.0, 172.0, 142.0], // sand, stone
+        [82.0, 104.0, 122.0],  // water, glass
+        [150.0, 140.0, 120.0], // roofs, dry grass
+    ];
+    let base = if rng.random_bool(saturated_share) {
+        // Paint: one strong channel, a weaker second.
+        let mut c = [0.0f32; 3];
+        let hi = rng.random_range(0..3);
+        let mid = (hi + rng.random_range(1..3)) % 3;
+        for (k, v) in c.iter_mut().enumerate() {
+            *v = if k == hi {
+                rng.random_range(160.0..240.0)
+            } else if k == mid {
+                rng.random_range(40.0..170.0)
+            } else {
+                rng.random_range(15.0..70.0)
+            };
+        }
+        c
+    } else {
+        FAMILIES[rng.random_range(0..FAMILIES.len())]
+    };
+    let brightness = (0.35 * gaussian(rng)).exp();
+    base.map(|v| (v * brightness * (1.0 + 0.08 * gaussian(rng))).clamp(4.0, 250.0))
 }
 
-impl Pattern {
-    fn random(rng: &mut ChaCha8Rng) -> Self {
-        let a = vivid(rng);
-        let mut b = vivid(rng);
-        // Keep the two colours apart so the pattern is visible after darkening.
-        if (0..3).map(|c| (a[c] - b[c]).abs()).sum::<f32>() < 180.0 {
-            b = [255.0 - a[0], 255.0 - a[1], 255.0 - a[2]];
+/// A texture with the statistics of photographs: a dead-leaves image (opaque ellipses and rotated rectangles
+/// with power-law sizes hiding each other, which gives natural images' 1/f spectrum and their sharp edges),
+/// each leaf a palette colour with a shading gradient, and 1/f grain on top.
+struct Texture {
+    w: usize,
+    h: usize,
+    pixels: Vec<[f32; 3]>,
+}
+
+impl Texture {
+    fn dead_leaves(
+        rng: &mut ChaCha8Rng,
+        w: usize,
+        h: usize,
+        palette: &[[f32; 3]],
+        radii: (f32, f32),
+        grain: f32,
+    ) -> Self {
+        let (r_min, r_max) = radii;
+        let mut pixels = vec![[0.0f32; 3]; w * h];
+        let mut filled = vec![false; w * h];
+        let mut left = w * h;
+        const TILE: usize = 16;
+        let tiles_w = w.div_ceil(TILE);
+        let mut tile_left: Vec<usize> = (0..h.div_ceil(TILE))
+            .flat_map(|ty| {
+                (0..tiles_w).map(move |tx| {
+                    ((tx + 1) * TILE).min(w).saturating_sub(tx * TILE)
+                        * ((ty + 1) * TILE).min(h).saturating_sub(ty * TILE)
+                })
+            })
+            .collect();
+        // Leaves are laid front to back: each one only paints what is still uncovered.
+        let shapes = 60 * w * h / (r_min * r_min * 40.0).max(1.0) as usize;
+        for _ in 0..shapes.max(200) {
+            if left == 0 {
+                break;
+            }
+            // p(r) ∝ r⁻³ between r_min and r_max: as many leaves at every scale per area, scale invariance.
+            let u: f32 = rng.random_range(0.0..1.0);
+            let r = r_min / (1.0 - u * (1.0 - (r_min / r_max).powi(2))).sqrt();
+            let aspect: f32 = rng.random_range(0.4..1.0);
+            let (rx, ry) = (r, r * aspect);
+            let (sa, ca) = rng.random_range(0.0..std::f32::consts::PI).sin_cos();
+            let rect = rng.random_bool(0.4);
+            let (cx, cy) = (rng.random_range(0.0..w as f32), rng.random_range(0.0..h as f32));
+            let colour = palette[rng.random_range(0..palette.len())];
+            // One brightness for the leaf (its light), a little hue jitter per channel.
+            let light = (0.2 * gaussian(rng)).exp();
+            let colour = colour.map(|v| v * light * (1.0 + 0.04 * gaussian(rng)));
+            let (gs, gc) = rng.random_range(0.0..std::f32::consts::TAU).sin_cos();
+            let slope = rng.random_range(0.0..0.35f32);
+            let reach = rx.max(ry).ceil() as i64 + 1;
+            let (x0, x1) = ((cx as i64 - reach).max(0), (cx as i64 + reach).min(w as i64 - 1));
+            let (y0, y1) = ((cy as i64 - reach).max(0), (cy as i64 + reach).min(h as i64 - 1));
+            // Tiles already covered are skipped whole: late leaves only fill the last holes.
+            for ty in (y0 as usize / TILE)..=(y1 as usize / TILE) {
+                for tx in (x0 as usize / TILE)..=(x1 as usize / TILE) {
+                    let tile = ty * tiles_w + tx;
+                    if tile_left[tile] == 0 {
+                        continue;
+                    }
+                    let ys = (ty * TILE).max(y0 as usize)..=((ty * TILE + TILE - 1).min(y1 as usize));
+                    for y in ys {
+                        let xs = (tx * TILE).max(x0 as usize)..=((tx * TILE + TILE - 1).min(x1 as usize));
+                        for x in xs {
+                            let i = y * w + x;
+                            if filled[i] {
+                                continue;
+                            }
+                            let (dx, dy) = (x as f32 + 0.5 - cx, y as f32 + 0.5 - cy);
+                            let (u, v) = ((dx * ca + dy * sa) / rx, (-dx * sa + dy * ca) / ry);
+                            let inside = if rect {
+                                u.abs() <= 1.0 && v.abs() <= 1.0
+                            } else {
+                                u * u + v * v <= 1.0
+                            };
+                            if inside {
+                                let shade = 1.0 + slope * (u * gc + v * gs);
+                                pixels[i] = colour.map(|c| c * shade);
+                                filled[i] = true;
+                                left -= 1;
+                                tile_left[tile] -= 1;
+                            }
+                        }
+                    }
+                }
+            }
         }
+        for (p, f) in pixels.iter_mut().zip(&filled) {
+            if !f {
+                *p = palette[0];
+            }
+        }
+        // Grain: value noise at four octaves, amplitude proportional to the cell (a 1/f amplitude spectrum).
+        for (cell, amp) in [(2usize, 0.25f32), (4, 0.5), (8, 0.75), (16, 1.0)] {
+            let noise = ValueNoise::random(rng, w, h, cell);
+            for y in 0..h {
+                for x in 0..w {
+                    let g = 1.0 + grain * amp * (noise.at(x, y) - 0.5);
+                    let p = &mut pixels[y * w + x];
+                    *p = p.map(|c| c * g);
+                }
+            }
+        }
+        Self { w, h, pixels }
+    }
+
+    /// Bilinear sample at a real position, clamped to the edges.
+    fn at(&self, x: f32, y: f32) -> [f32; 3] {
+        let x = x.clamp(0.0, (self.w - 1) as f32);
+        let y = y.clamp(0.0, (self.h - 1) as f32);
+        let (ix, iy) = (x as usize, y as usize);
+        let (ix1, iy1) = ((ix + 1).min(self.w - 1), (iy + 1).min(self.h - 1));
+        let (tx, ty) = (x - ix as f32, y - iy as f32);
+        let p = |i: usize, j: usize| self.pixels[j * self.w + i];
+        let (a, b, c, d) = (p(ix, iy), p(ix1, iy), p(ix, iy1), p(ix1, iy1));
+        std::array::from_fn(|k| {
+            (a[k] * (1.0 - tx) + b[k] * tx) * (1.0 - ty) + (c[k] * (1.0 - tx) + d[k] * tx) * ty
+        })
+    }
+}
+
+/// Smooth noise in [0, 1): random values on a grid of `cell` pixels, interpolated bilinearly.
+struct ValueNoise {
+    cell: usize,
+    gw: usize,
+    grid: Vec<f32>,
+}
+
+impl ValueNoise {
+    fn random(rng: &mut ChaCha8Rng, w: usize, h: usize, cell: usize) -> Self {
+        let (gw, gh) = (w / cell + 2, h / cell + 2);
         Self {
-            a,
-            b,
-            periods: (rng.random_range(2.0..5.0), rng.random_range(2.0..5.0)),
-            kind: rng.random_range(0..3),
-            ellipse: rng.random_bool(0.5),
+            cell,
+            gw,
+            grid: (0..gw * gh).map(|_| rng.random_range(0.0..1.0)).collect(),
+        }
+    }
+
+    fn at(&self, x: usize, y: usize) -> f32 {
+        let (ix, iy) = (x / self.cell, y / self.cell);
+        let tx = (x % self.cell) as f32 / self.cell as f32;
+        let ty = (y % self.cell) as f32 / self.cell as f32;
+        let g = |i: usize, j: usize| self.grid[j * self.gw + i];
+        g(ix, iy) * (1.0 - tx) * (1.0 - ty)
+            + g(ix + 1, iy) * tx * (1.0 - ty)
+            + g(ix, iy + 1) * (1.0 - tx) * ty
+            + g(ix + 1, iy + 1) * tx * ty
+    }
+}
+
+/// An object seen from above: a textured body (its own dead-leaves texture and colours) with the shading of a
+/// rounded solid under one light, as an ellipse, a rectangle or a rounded box.
+struct Object {
+    texture: Texture,
+    shape: u8,
+    light: (f32, f32),
+    ambient: f32,
+}
+
+const OBJECT_TEXTURE: usize = 48;
+
+impl Object {
+    fn random(rng: &mut ChaCha8Rng) -> Self {
+        let n = rng.random_range(2..4);
+        let palette: Vec<[f32; 3]> = (0..n).map(|_| natural_colour(rng, 0.35)).collect();
+        let grain = rng.random_range(0.1..0.4);
+        let texture = Texture::dead_leaves(
+            rng,
+            OBJECT_TEXTURE,
+            OBJECT_TEXTURE,
+            &palette,
+            (2.0, 24.0),
+            grain,
+        );
+        let angle = rng.random_range(0.0..std::f32::consts::TAU);
+        Self {
+            texture,
+            shape: rng.random_range(0..3),
+            light: (angle.cos() * 0.7, angle.sin() * 0.7),
+            ambient: rng.random_range(0.35..0.6),
         }
     }
 
     /// Colour at normalised position (u, v) in [0,1)², or None outside the shape.
     fn colour(&self, u: f32, v: f32) -> Option<[f32; 3]> {
-        let (du, dv) = (u - 0.5, v - 0.5);
-        if self.ellipse && du * du + dv * dv > 0.25 {
+        let (du, dv) = (2.0 * u - 1.0, 2.0 * v - 1.0);
+        // Distance-like measure to the outline (1 on it) for the shape, and the surface normal from it.
+        let r = match self.shape {
+            0 => (du * du + dv * dv).sqrt(),
+            1 => du.abs().max(dv.abs()),
+            _ => (du.abs().powi(4) + dv.abs().powi(4)).powf(0.25),
+        };
+        if r > 1.0 {
             return None;
         }
-        let edge = if self.ellipse {
-            (du * du + dv * dv) > 0.19
+        // A dome for the ellipse, a bevelled top for the boxes.
+        let (nx, ny) = if self.shape == 0 {
+            (du * 0.8, dv * 0.8)
         } else {
-            du.abs() > 0.42 || dv.abs() > 0.42
+            let bevel = ((r - 0.75) / 0.25).max(0.0);
+            (du.signum() * bevel * (du.abs() >= dv.abs()) as u8 as f32,
+             dv.signum() * bevel * (dv.abs() > du.abs()) as u8 as f32)
         };
-        if edge {
-            return Some([20.0, 20.0, 20.0]);
-        }
-        let (pu, pv) = self.periods;
-        let s = match self.kind {
-            0 => ((u * pu).floor() + (v * pv).floor()) as i32 % 2 == 0,
-            1 => (u * pu * 2.0).floor() as i32 % 2 == 0,
-            _ => ((du * du + dv * dv).sqrt() * pu * 4.0).floor() as i32 % 2 == 0,
-        };
-        Some(if s { self.a } else { self.b })
+        let nz = (1.0 - (nx * nx + ny * ny).min(0.99)).sqrt();
+        let lambert = (nx * self.light.0 + ny * self.light.1 + nz * 0.7).max(0.0);
+        let shade = self.ambient + (1.0 - self.ambient) * lambert;
+        let s = (OBJECT_TEXTURE - 1) as f32;
+        Some(self.texture.at(u * s, v * s).map(|c| c * shade))
     }
-}
-
-fn vivid(rng: &mut ChaCha8Rng) -> [f32; 3] {
-    let mut c = [0.0f32; 3];
-    let hi = rng.random_range(0..3);
-    for (k, v) in c.iter_mut().enumerate() {
-        *v = if k == hi {
-            rng.random_range(200.0..255.0)
-        } else {
-            rng.random_range(0.0..140.0)
-        };
-    }
-    c
 }
 
 struct Mover {
-    pattern: Pattern,
+    object: Object,
     size: (f64, f64),
     pos: (f64, f64),
     vel: (f64, f64),
@@ -219,7 +408,7 @@ impl Mover {
         let base = rng.random_range(0.12..0.22) * h * size_mul;
         let aspect: f64 = rng.random_range(0.6..1.6);
         Self {
-            pattern: Pattern::random(rng),
+            object: Object::random(rng),
             size: (base * aspect.sqrt(), base / aspect.sqrt()),
             pos: (
                 rng.random_range(0.3..0.7) * w,
@@ -249,53 +438,46 @@ impl Mover {
         self.scale_phase += self.scale_speed;
     }
 
-    fn bbox(&self) -> [f64; 4] {
-        let s = 1.0 + self.scale_amp * self.scale_phase.sin();
+    /// The box in the frame: the object's own scale change times the camera's zoom, shifted by its shake.
+    fn bbox(&self, zoom: f64, shake: (f64, f64)) -> [f64; 4] {
+        let s = (1.0 + self.scale_amp * self.scale_phase.sin()) * zoom;
         let (w, h) = (self.size.0 * s, self.size.1 * s);
-        [self.pos.0 - w / 2.0, self.pos.1 - h / 2.0, w, h]
+        [
+            self.pos.0 + shake.0 - w / 2.0,
+            self.pos.1 + shake.1 - h / 2.0,
+            w,
+            h,
+        ]
     }
 }
 
-/// Background texture: smooth value noise in two colours plus a few stripes, on a canvas larger than the view.
-struct Background {
-    w: usize,
-    h: usize,
-    pixels: Vec<[f32; 3]>,
+/// The UAV camera over the ground texture: it pans, zooms slowly in and out, turns slowly, and shakes.
+struct Camera {
+    pos: (f64, f64),
+    vel: (f64, f64),
+    zoom_phase: f64,
+    zoom_speed: f64,
+    zoom_amp: f64,
+    angle: f64,
+    turn: f64,
+    shake: (f64, f64),
+    shake_sigma: f64,
 }
 
-impl Background {
-    fn random(rng: &mut ChaCha8Rng, w: usize, h: usize) -> Self {
-        let cell = 24usize;
-        let (gw, gh) = (w / cell + 2, h / cell + 2);
-        let grid: Vec<f32> = (0..gw * gh).map(|_| rng.random_range(0.0..1.0)).collect();
-        let c0: [f32; 3] = std::array::from_fn(|_| rng.random_range(40.0..150.0));
-        let c1: [f32; 3] = std::array::from_fn(|_| rng.random_range(80.0..210.0));
-        let stripe_angle: f32 = rng.random_range(0.0..std::f32::consts::PI);
-        let stripe_freq: f32 = rng.random_range(0.02..0.08);
-        let (sa, ca) = stripe_angle.sin_cos();
-        let mut pixels = Vec::with_capacity(w * h);
-        for y in 0..h {
-            for x in 0..w {
-                let (fx, fy) = (x as f32 / cell as f32, y as f32 / cell as f32);
-                let (ix, iy) = (fx as usize, fy as usize);
-                let (tx, ty) = (fx - ix as f32, fy - iy as f32);
-                let g = |i: usize, j: usize| grid[j * gw + i];
-                let n = g(ix, iy) * (1.0 - tx) * (1.0 - ty)
-                    + g(ix + 1, iy) * tx * (1.0 - ty)
-                    + g(ix, iy + 1) * (1.0 - tx) * ty
-                    + g(ix + 1, iy + 1) * tx * ty;
-                let stripe = ((x as f32 * ca + y as f32 * sa) * stripe_freq).sin() * 0.15;
-                let t = (n + stripe).clamp(0.0, 1.0);
-                pixels.push(std::array::from_fn(|c| c0[c] * (1.0 - t) + c1[c] * t));
-            }
-        }
-        Self { w, h, pixels }
+impl Camera {
+    fn zoom(&self) -> f64 {
+        1.0 + self.zoom_amp * self.zoom_phase.sin()
     }
 
-    fn at(&self, x: i64, y: i64) -> [f32; 3] {
-        let x = x.clamp(0, self.w as i64 - 1) as usize;
-        let y = y.clamp(0, self.h as i64 - 1) as usize;
-        self.pixels[y * self.w + x]
+    /// Frame pixel → ground texture pixel.
+    fn frame_to_scene(&self, w: f64, h: f64) -> Affine {
+        let (s, c) = self.angle.sin_cos();
+        let z = self.zoom();
+        let (a, b, d, e) = (c / z, -s / z, s / z, c / z);
+        let (cx, cy) = (w / 2.0 + self.shake.0, h / 2.0 + self.shake.1);
+        let tx = self.pos.0 - a * cx - b * cy;
+        let ty = self.pos.1 - d * cx - e * cy;
+        [a, b, tx, d, e, ty].map(|v| v as f32)
     }
 }
 
@@ -303,11 +485,11 @@ impl Background {
 struct Scene {
     width: u32,
     height: u32,
-    background: Background,
-    camera: (f64, f64),
-    camera_vel: (f64, f64),
+    background: Texture,
+    camera: Camera,
     target: Mover,
     distractors: Vec<Mover>,
+    /// An occluding pole or trunk: first frame, width, speed in pixels a frame, colour.
     band: Option<(usize, f64, f64, [f32; 3])>,
     wall: Option<(usize, usize)>,
     rng: ChaCha8Rng,
@@ -324,11 +506,27 @@ fn stream_seed(seed: u64, index: u64, salt: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// Largest zoom-out and turn of the camera: with them the view stays inside a ground twice the frame's size.
+const ZOOM_AMP_MAX: f64 = 0.12;
+const TURN_MAX: f64 = 0.15;
+
 impl Scene {
     fn new(seed: u64, index: usize, width: u32, height: u32, frames: usize, size_mul: f64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, index as u64, 1));
         let (w, h) = (width as f64, height as f64);
-        let background = Background::random(&mut rng, width as usize * 2, height as usize * 2);
+        let palette: Vec<[f32; 3]> = (0..rng.random_range(3..7))
+            .map(|_| natural_colour(&mut rng, 0.1))
+            .collect();
+        let side = (width.min(height) as f32).max(64.0);
+        let grain = rng.random_range(0.1..0.5);
+        let background = Texture::dead_leaves(
+            &mut rng,
+            width as usize * 2,
+            height as usize * 2,
+            &palette,
+            (side * 0.025, side),
+            grain,
+        );
         let target = Mover::random(&mut rng, w, h, size_mul);
         let distractors = (0..2)
             .map(|_| Mover::random(&mut rng, w, h, size_mul))
@@ -337,19 +535,29 @@ impl Scene {
             let start = rng.random_range(0..frames.max(2) / 2);
             let band_w = target.size.0 * rng.random_range(0.3..0.6);
             let speed = rng.random_range(3.0..6.0) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-            (start, band_w, speed, vivid(&mut rng).map(|v| v * 0.5))
+            (start, band_w, speed, natural_colour(&mut rng, 0.2))
         });
         let wall = (frames >= 30 && rng.random_bool(0.5)).then(|| {
             let len = rng.random_range(4..9usize);
             let start = rng.random_range(frames / 3..frames - len - 1);
             (start, len)
         });
+        let camera = Camera {
+            pos: (w, h),
+            vel: (rng.random_range(-1.5..1.5), rng.random_range(-1.0..1.0)),
+            zoom_phase: rng.random_range(0.0..std::f64::consts::TAU),
+            zoom_speed: rng.random_range(0.01..0.04),
+            zoom_amp: rng.random_range(0.0..ZOOM_AMP_MAX),
+            angle: rng.random_range(-0.05..0.05),
+            turn: rng.random_range(-0.003..0.003),
+            shake: (0.0, 0.0),
+            shake_sigma: rng.random_range(0.0..0.8),
+        };
         Self {
             width,
             height,
             background,
-            camera: (w * 0.5, h * 0.5),
-            camera_vel: (rng.random_range(-1.5..1.5), rng.random_range(-1.0..1.0)),
+            camera,
             target,
             distractors,
             band,
@@ -358,24 +566,31 @@ impl Scene {
         }
     }
 
-    /// Renders frame `t` (frames must be rendered in order) and advances the scene.
-    fn render(&mut self, t: usize) -> (RgbImage, FrameTruth) {
+    /// Renders frame `t` (frames must be rendered in order) and advances the scene; also returns where the
+    /// frame lies on the ground, for lights that stay in place as the camera moves.
+    fn render(&mut self, t: usize) -> (RgbImage, FrameTruth, Affine) {
         let (w, h) = (self.width as i64, self.height as i64);
         let mut img = RgbImage::new(self.width, self.height);
-        let (ox, oy) = (self.camera.0 as i64, self.camera.1 as i64);
+        let affine = self.camera.frame_to_scene(w as f64, h as f64);
+        let [a, b, c, d, e, f] = affine;
         for y in 0..h {
             for x in 0..w {
-                let c = self.background.at(x + ox, y + oy);
-                img.put_pixel(x as u32, y as u32, to_rgb(c));
+                let (fx, fy) = (x as f32 + 0.5, y as f32 + 0.5);
+                let col = self
+                    .background
+                    .at(a * fx + b * fy + c, d * fx + e * fy + f);
+                img.put_pixel(x as u32, y as u32, to_rgb(col));
             }
         }
+        let zoom = self.camera.zoom();
+        let shake = self.camera.shake;
         let mut others = Vec::new();
-        for d in &self.distractors {
-            let b = d.bbox();
-            draw_pattern(&mut img, &d.pattern, b, |_, _| false);
-            others.push(clip_box(b, w as f64, h as f64).0);
+        for dm in &self.distractors {
+            let bx = dm.bbox(zoom, shake);
+            draw_object(&mut img, &dm.object, bx, |_, _| false);
+            others.push(clip_box(bx, w as f64, h as f64).0);
         }
-        let tb = self.target.bbox();
+        let tb = self.target.bbox(zoom, shake);
         let band = self.band.and_then(|(start, bw, speed, colour)| {
             (t >= start).then(|| {
                 let x0 = if speed > 0.0 {
@@ -390,12 +605,17 @@ impl Scene {
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden
         };
-        let (total, seen) = draw_pattern(&mut img, &self.target.pattern, tb, occluded);
+        let (total, seen) = draw_object(&mut img, &self.target.object, tb, occluded);
         if let Some((x0, x1, colour)) = band {
+            // A cylinder lit from one side, with the ground's grain on its bark or paint.
             for y in 0..h {
                 for x in (x0.max(0.0) as i64)..(x1.min(w as f64) as i64) {
-                    let stripe = if (y / 6) % 2 == 0 { 1.0 } else { 0.8 };
-                    img.put_pixel(x as u32, y as u32, to_rgb(colour.map(|c| c * stripe)));
+                    let across = ((x as f64 + 0.5 - x0) / (x1 - x0) * 2.0 - 1.0) as f32;
+                    let shade = 0.45 + 0.55 * (1.0 - across * across).sqrt();
+                    let grain = self.background.at(x as f32 * 0.5 + 11.0, y as f32 * 2.0);
+                    let g = (grain[0] + grain[1] + grain[2]) / 384.0;
+                    let col = colour.map(|v| v * shade * (0.6 + 0.4 * g));
+                    img.put_pixel(x as u32, y as u32, to_rgb(col));
                 }
             }
         }
@@ -405,8 +625,10 @@ impl Scene {
             let (x1, y1) = ((tb[0] + tb[2] * 1.4) as i64, (tb[1] + tb[3] * 1.4) as i64);
             for y in y0.max(0)..y1.min(h) {
                 for x in x0.max(0)..x1.min(w) {
-                    let c = self.background.at(x + ox + 37, y + oy + 53);
-                    img.put_pixel(x as u32, y as u32, to_rgb(c.map(|v| v * 0.6)));
+                    let col = self
+                        .background
+                        .at((x + 37) as f32 * 0.7 + c, (y + 53) as f32 * 0.7 + f);
+                    img.put_pixel(x as u32, y as u32, to_rgb(col.map(|v| v * 0.6)));
                 }
             }
         }
@@ -419,13 +641,37 @@ impl Scene {
         // Advance.
         let (fw, fh) = (w as f64, h as f64);
         self.target.step(&mut self.rng, fw, fh);
-        for d in &mut self.distractors {
-            d.step(&mut self.rng, fw, fh);
+        for dm in &mut self.distractors {
+            dm.step(&mut self.rng, fw, fh);
         }
-        self.camera_vel.0 = (self.camera_vel.0 + self.rng.random_range(-0.2..0.2)).clamp(-2.0, 2.0);
-        self.camera_vel.1 = (self.camera_vel.1 + self.rng.random_range(-0.2..0.2)).clamp(-1.5, 1.5);
-        self.camera.0 = (self.camera.0 + self.camera_vel.0).clamp(0.0, fw - 1.0);
-        self.camera.1 = (self.camera.1 + self.camera_vel.1).clamp(0.0, fh - 1.0);
+        let cam = &mut self.camera;
+        cam.vel.0 = (cam.vel.0 + self.rng.random_range(-0.2..0.2)).clamp(-2.0, 2.0);
+        cam.vel.1 = (cam.vel.1 + self.rng.random_range(-0.2..0.2)).clamp(-1.5, 1.5);
+        // The view (at most 1 + ZOOM_AMP_MAX wider than the frame, turned by at most TURN_MAX) stays on the
+        // ground: the camera turns back at the edges.
+        let reach = 1.0 / (1.0 - ZOOM_AMP_MAX);
+        let (sn, cs) = (TURN_MAX.sin(), TURN_MAX.cos());
+        let half_x = (fw / 2.0 * cs + fh / 2.0 * sn) * reach + 2.0;
+        let half_y = (fw / 2.0 * sn + fh / 2.0 * cs) * reach + 2.0;
+        for (p, v, lo, hi) in [
+            (&mut cam.pos.0, &mut cam.vel.0, half_x, 2.0 * fw - half_x),
+            (&mut cam.pos.1, &mut cam.vel.1, half_y, 2.0 * fh - half_y),
+        ] {
+            *p += *v;
+            if *p < lo || *p > hi {
+                *v = -*v;
+                *p = p.clamp(lo, hi.max(lo));
+            }
+        }
+        cam.zoom_phase += cam.zoom_speed;
+        cam.angle = (cam.angle + cam.turn).clamp(-TURN_MAX, TURN_MAX);
+        if cam.angle.abs() >= TURN_MAX {
+            cam.turn = -cam.turn;
+        }
+        cam.shake = (
+            f64::from(gaussian(&mut self.rng)) * cam.shake_sigma,
+            f64::from(gaussian(&mut self.rng)) * cam.shake_sigma,
+        );
         (
             img,
             FrameTruth {
@@ -434,6 +680,7 @@ impl Scene {
                 cut_by_image: cut,
                 others,
             },
+            affine,
         )
     }
 }
@@ -442,10 +689,10 @@ fn to_rgb(c: [f32; 3]) -> Rgb<u8> {
     Rgb(c.map(|v| v.clamp(0.0, 255.0) as u8))
 }
 
-/// Draws the pattern into `b`, skipping occluded pixels; returns (shape pixels, shape pixels drawn).
-fn draw_pattern(
+/// Draws the object into `b`, skipping occluded pixels; returns (shape pixels, shape pixels drawn).
+fn draw_object(
     img: &mut RgbImage,
-    p: &Pattern,
+    o: &Object,
     b: [f64; 4],
     occluded: impl Fn(i64, i64) -> bool,
 ) -> (usize, usize) {
@@ -460,7 +707,7 @@ fn draw_pattern(
             if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
                 continue;
             }
-            if let Some(c) = p.colour(u, v) {
+            if let Some(c) = o.colour(u, v) {
                 total += 1;
                 if x >= 0 && x < w && y >= 0 && y < h && !occluded(x, y) {
                     seen += 1;
@@ -481,64 +728,12 @@ fn clip_box(b: [f64; 4], w: f64, h: f64) -> ([f64; 4], bool) {
     ([x0, y0, (x1 - x0).max(0.0), (y1 - y0).max(0.0)], cut)
 }
 
-/// Night rendering of a day frame: blur, gamma darkening, colour cast, sensor noise.
-pub fn to_night(img: &RgbImage, rng: &mut ChaCha8Rng, cast: [f32; 3]) -> RgbImage {
-    let (w, h) = img.dimensions();
-    let mut out = RgbImage::new(w, h);
-    let gain = 0.28f32;
-    let gamma = 2.2f32;
-    // The blurred value is a weighted sum of 9 bytes with integer weights summing to 12, so the darkening curve
-    // is tabulated over every possible sum (the same f32 arithmetic as per pixel, a `powf` fewer each time).
-    const WEIGHT_SUM: usize = 12;
-    let dark_lut: Vec<[f32; 3]> = (0..=255 * WEIGHT_SUM)
-        .map(|sum| {
-            let v = sum as f32 / WEIGHT_SUM as f32 / 255.0;
-            std::array::from_fn(|c| v.powf(gamma) * gain * cast[c] * 255.0)
-        })
-        .collect();
-    for y in 0..h {
-        for x in 0..w {
-            let mut acc = [0usize; 3];
-            for dy in -1i64..=1 {
-                for dx in -1i64..=1 {
-                    let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as u32;
-                    let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as u32;
-                    let p = img.get_pixel(xx, yy).0;
-                    let wgt = if dx == 0 && dy == 0 { 4 } else { 1 };
-                    for c in 0..3 {
-                        acc[c] += p[c] as usize * wgt;
-                    }
-                }
-            }
-            let mut px = [0u8; 3];
-            for c in 0..3 {
-                let dark = dark_lut[acc[c]][c];
-                // Shot noise grows with the signal, read noise is constant.
-                let sigma = 2.5 + 0.15 * dark;
-                let noise = gaussian(rng) * sigma;
-                px[c] = (dark + noise + 3.0).clamp(0.0, 255.0) as u8;
-            }
-            out.put_pixel(x, y, Rgb(px));
-        }
-    }
-    out
-}
-
 fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
-    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
-    let u2: f32 = rng.random_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    crate::night::gaussian_pair(rng).0
 }
 
-fn night_cast(rng: &mut ChaCha8Rng) -> [f32; 3] {
-    if rng.random_bool(0.5) {
-        [1.25, 0.95, 0.6] // sodium street light
-    } else {
-        [0.75, 0.9, 1.3] // blue moonlight
-    }
-}
-
-/// Renders a whole sequence, returning frames as encoded JPEG bytes and their truth.
+/// Renders a whole sequence, returning frames as encoded JPEG bytes and their truth. Night frames go through
+/// one [`NightCamera`] drawn for the sequence, which also does the downlink's compression.
 fn render_sequence(
     cfg: &SynthConfig,
     index: usize,
@@ -547,13 +742,17 @@ fn render_sequence(
 ) -> Result<Vec<(Vec<u8>, FrameTruth, bool)>> {
     let mut scene = Scene::new(cfg.seed, index, cfg.width, cfg.height, cfg.frames, size_mul);
     let mut noise = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, index as u64, 2));
-    let cast = night_cast(&mut noise);
+    let camera = NightCamera::random(
+        &mut noise,
+        2.0 * cfg.width as f32,
+        2.0 * cfg.height as f32,
+    );
     let mut out = Vec::with_capacity(cfg.frames);
     for t in 0..cfg.frames {
-        let (img, truth) = scene.render(t);
+        let (img, truth, affine) = scene.render(t);
         let night = night_of(t);
         let img = if night {
-            to_night(&img, &mut noise, cast)
+            camera.render(&img, affine, &mut noise)?
         } else {
             img
         };
@@ -562,7 +761,7 @@ fn render_sequence(
     Ok(out)
 }
 
-fn encode_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+pub(crate) fn encode_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     JpegEncoder::new_with_quality(&mut buf, 90)
         .encode_image(img)
@@ -810,10 +1009,10 @@ mod tests {
         let mut a = Scene::new(7, 3, 160, 120, 40, 1.0);
         let mut b = Scene::new(7, 3, 160, 120, 40, 1.0);
         for t in 0..40 {
-            let (ia, ta) = a.render(t);
-            let (ib, tb) = b.render(t);
+            let (ia, ta, fa) = a.render(t);
+            let (ib, tb, fb) = b.render(t);
             assert_eq!(ta.bbox, tb.bbox);
-            assert_eq!(ia, ib);
+            assert_eq!((ia, fa), (ib, fb));
         }
         let mut c = Scene::new(8, 3, 160, 120, 40, 1.0);
         assert_ne!(
@@ -822,21 +1021,70 @@ mod tests {
         );
     }
 
+    /// The same sequence twice gives the same JPEG bytes, day and night; another seed other bytes.
     #[test]
-    fn night_is_darker() {
-        let mut s = Scene::new(1, 0, 160, 120, 10, 1.0);
-        let (day, _) = s.render(0);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let night = to_night(&day, &mut rng, [1.0, 1.0, 1.0]);
-        let mean = |im: &RgbImage| {
-            im.as_raw().iter().map(|&v| v as f64).sum::<f64>() / im.as_raw().len() as f64
+    fn sequences_are_byte_identical_for_a_seed() {
+        let dir = std::env::temp_dir();
+        let mut cfg = SynthConfig::new("uavdark135", &dir);
+        cfg.frames = 6;
+        cfg.width = 96;
+        cfg.height = 72;
+        for night in [false, true] {
+            cfg.night = night;
+            let a = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
+            let b = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
+            assert!(a.iter().zip(&b).all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
+            let mut other = cfg.clone();
+            other.seed = 1;
+            let c = render_sequence(&other, 2, 1.0, |_| night).unwrap();
+            assert_ne!(a[0].0, c[0].0);
+        }
+    }
+
+    /// The camera pans, zooms and turns: the ground under the frame moves and changes scale and angle.
+    #[test]
+    fn the_camera_pans_zooms_and_turns() {
+        let mut s = Scene::new(5, 1, 160, 120, 80, 1.0);
+        s.camera.zoom_amp = 0.1;
+        s.camera.turn = 0.003;
+        let views: Vec<Affine> = (0..60).map(|t| s.render(t).2).collect();
+        let spread = |f: &dyn Fn(&Affine) -> f32| {
+            let v: Vec<f32> = views.iter().map(f).collect();
+            v.iter().cloned().fold(f32::MIN, f32::max) - v.iter().cloned().fold(f32::MAX, f32::min)
         };
-        assert!(
-            mean(&night) < 0.5 * mean(&day),
-            "{} vs {}",
-            mean(&night),
-            mean(&day)
-        );
+        assert!(spread(&|m| m[2]) + spread(&|m| m[5]) > 5.0, "pans");
+        assert!(spread(&|m| (m[0] * m[0] + m[3] * m[3]).sqrt()) > 0.01, "zooms");
+        assert!(spread(&|m| m[3].atan2(m[0])) > 0.05, "turns");
+    }
+
+    /// Backgrounds have photographs' spectra: power falls with frequency roughly as 1/f² (amplitude 1/f),
+    /// measured on a row-wise DFT of the luminance.
+    #[test]
+    fn backgrounds_have_a_falling_power_spectrum() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let palette: Vec<[f32; 3]> = (0..5).map(|_| natural_colour(&mut rng, 0.1)).collect();
+        let t = Texture::dead_leaves(&mut rng, 256, 128, &palette, (3.0, 180.0), 0.3);
+        let power_at = |k: usize| {
+            let mut p = 0.0f64;
+            for y in 0..t.h {
+                let (mut re, mut im) = (0.0f64, 0.0f64);
+                for x in 0..t.w {
+                    let c = t.pixels[y * t.w + x];
+                    let l = (c[0] + c[1] + c[2]) as f64 / 3.0;
+                    let ph = std::f64::consts::TAU * (k * x) as f64 / t.w as f64;
+                    re += l * ph.cos();
+                    im += l * ph.sin();
+                }
+                p += re * re + im * im;
+            }
+            p
+        };
+        let (p4, p16, p64) = (power_at(4), power_at(16), power_at(64));
+        // 1/f² would be ×16 per factor 4; accept a slope between 1/f and 1/f³.
+        for (lo, hi) in [(p4, p16), (p16, p64)] {
+            let ratio = lo / hi;
+            assert!((4.0..64.0).contains(&ratio), "{p4:.3e} {p16:.3e} {p64:.3e}");
+        }
     }
 
     #[test]

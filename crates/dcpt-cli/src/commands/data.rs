@@ -17,6 +17,9 @@ pub struct DataArgs {
 enum DataCommand {
     /// Write a small generated dataset in a real on-disk format (got10k, lasot, bdd100k-night, uavdark135).
     Synth(SynthArgs),
+    /// Render a folder of day frames as one night sequence with the generator's night camera (exposure,
+    /// street lights, sensor noise, white balance, tone curve, motion blur, JPEG downlink).
+    Night(NightArgs),
     /// Load a dataset, print sequences, frames, visible boxes and what was skipped; fail when nothing is usable.
     Check(CheckArgs),
 }
@@ -48,6 +51,22 @@ pub struct SynthArgs {
 }
 
 #[derive(Args)]
+pub struct NightArgs {
+    /// Folder of day frames (JPEG or PNG, one size), rendered in natural order as one sequence.
+    #[arg(long = "in")]
+    input: PathBuf,
+    /// Output folder for the night frames (JPEG, same names); must hold no frames yet.
+    #[arg(long)]
+    out: PathBuf,
+    /// Draws the camera, its lights and its noise: the same seed gives the same bytes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print nothing on success.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Args)]
 pub struct CheckArgs {
     /// Dataset format: got10k, lasot, bdd100k-night, coco, trackingnet, exdark, shift-night, uavdark135,
     /// darktrack2021, nat2021, nat2021l, uav123, otb.
@@ -67,6 +86,7 @@ pub struct CheckArgs {
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
     match args.command {
         DataCommand::Synth(a) => synth(a),
+        DataCommand::Night(a) => night(a),
         DataCommand::Check(a) => check(a),
     }
 }
@@ -103,6 +123,24 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
             summary.images,
             summary.boxes,
             start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+fn night(a: NightArgs) -> anyhow::Result<()> {
+    let frames = dcpt_data::night::render_frame_folder(&a.input, &a.out, a.seed).with_context(|| {
+        format!(
+            "rendering {} as night into {}",
+            a.input.display(),
+            a.out.display()
+        )
+    })?;
+    if !a.quiet {
+        println!(
+            "wrote {frames} night frames to {} (seed {})",
+            a.out.display(),
+            a.seed
         );
     }
     Ok(())

@@ -240,7 +240,8 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         started: Instant::now(),
     };
     eprintln!(
-        "dcpt quickstart in {}: synthetic day and night data, the tiny model ({}), about {:.0} min of training{}",
+        "dcpt quickstart in {}: generated day and night data (photograph-like textured ground and objects under a \
+         moving UAV camera; night through a simulated camera: dim street light, sensor noise, JPEG), the tiny model ({}), about {:.0} min of training{}",
         out.display(),
         s(&config),
         a.minutes * (2.0 + variants.len() as f64) / 3.0,
