@@ -92,7 +92,7 @@ impl NightCamera {
     /// A random night for a scene of `scene_w` × `scene_h` pixels (where its lights are placed).
     pub fn random(rng: &mut ChaCha8Rng, scene_w: f32, scene_h: f32) -> Self {
         let exposure = 0.02 * 15f32.powf(rng.random_range(0.0..1.0)); // 0.02–0.3, log-uniform
-        // Auto-exposure raises the gain to make up for part of the missing light: night frames stay dark.
+                                                                      // Auto-exposure raises the gain to make up for part of the missing light: night frames stay dark.
         let target = rng.random_range(0.03..0.25f32);
         let gain = (target / exposure).clamp(1.0, 16.0);
         let ambient_colour = ILLUMINANTS[rng.random_range(0..ILLUMINANTS.len())];
@@ -168,7 +168,13 @@ impl NightCamera {
             .pixels()
             .map(|p| p.0.map(|v| to_linear[v as usize]))
             .collect();
-        let linear = motion_blur(&linear, w as usize, h as usize, self.blur_length, self.blur_angle);
+        let linear = motion_blur(
+            &linear,
+            w as usize,
+            h as usize,
+            self.blur_length,
+            self.blur_angle,
+        );
         // The encoding curve is tabulated finely over the clipped linear range.
         const STEPS: usize = 4096;
         let encode: Vec<f32> = (0..=STEPS)
@@ -201,8 +207,8 @@ impl NightCamera {
                 for l in &self.lights {
                     let d2 = ((sx - l.x).powi(2) + (sy - l.y).powi(2)) / (l.radius * l.radius);
                     let pool = l.strength / (1.0 + d2);
-                    for ch in 0..3 {
-                        light[ch] += pool * l.colour[ch];
+                    for (v, col) in light.iter_mut().zip(l.colour) {
+                        *v += pool * col;
                     }
                     if l.glare > 0.0 {
                         // A bright core and a wide halo (bloom in the lens and the sensor).
@@ -217,8 +223,7 @@ impl NightCamera {
                 let mut px = [0u8; 3];
                 for ch in 0..3 {
                     // Scene light is normalised so an ambient of 1 with no lamps is the day's exposure.
-                    let signal =
-                        (p[ch] * light[ch] * self.exposure * fall + glare[ch]).max(0.0);
+                    let signal = (p[ch] * light[ch] * self.exposure * fall + glare[ch]).max(0.0);
                     let electrons = signal * self.full_well;
                     let noisy =
                         electrons + electrons.sqrt() * normal() + self.read_noise * normal();
@@ -241,7 +246,10 @@ impl NightCamera {
 pub fn render_frame_folder(input: &Path, output: &Path, seed: u64) -> Result<usize> {
     let frames = crate::listing::list_frames(input)?;
     let Some((w, h)) = crate::image_io::check_one_size(&frames)? else {
-        return Err(DataError::format(input, "no JPEG or PNG frames in this folder"));
+        return Err(DataError::format(
+            input,
+            "no JPEG or PNG frames in this folder",
+        ));
     };
     if crate::listing::list_frames(output).is_ok_and(|f| !f.is_empty()) {
         return Err(DataError::format(
@@ -366,8 +374,8 @@ mod tests {
         let n = (img.width() * img.height()) as f64;
         let mut m = [0.0; 3];
         for p in img.pixels() {
-            for c in 0..3 {
-                m[c] += p.0[c] as f64 / n;
+            for (v, &b) in m.iter_mut().zip(&p.0) {
+                *v += b as f64 / n;
             }
         }
         m
@@ -398,7 +406,10 @@ mod tests {
             let img = plain(exposure, gain).render_raw(&flat, IDENTITY, &mut rng());
             let v: Vec<f64> = img.pixels().map(|p| p.0[1] as f64).collect();
             let m = v.iter().sum::<f64>() / v.len() as f64;
-            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64, m)
+            (
+                v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64,
+                m,
+            )
         };
         let (low_gain, m1) = variance(0.2, 1.0);
         let (high_gain, m2) = variance(0.02, 10.0);
@@ -457,6 +468,39 @@ mod tests {
         assert_eq!(draw(), draw());
         let mut r = ChaCha8Rng::seed_from_u64(12);
         let other = NightCamera::random(&mut r, 96.0, 64.0);
-        assert_ne!(other, NightCamera::random(&mut ChaCha8Rng::seed_from_u64(11), 96.0, 64.0));
+        assert_ne!(
+            other,
+            NightCamera::random(&mut ChaCha8Rng::seed_from_u64(11), 96.0, 64.0)
+        );
+    }
+
+    #[test]
+    fn a_frame_folder_renders_the_same_bytes_for_a_seed() {
+        let dir = tempfile::tempdir().unwrap();
+        let day = dir.path().join("day");
+        std::fs::create_dir_all(&day).unwrap();
+        for k in 1..=3 {
+            crate::image_io::write_png(&frame(), &day.join(format!("{k:05}.png"))).unwrap();
+        }
+        let run = |out: &str, seed: u64| {
+            let out = dir.path().join(out);
+            assert_eq!(render_frame_folder(&day, &out, seed).unwrap(), 3);
+            std::fs::read(out.join("00002.jpg")).unwrap()
+        };
+        assert_eq!(run("a", 5), run("b", 5));
+        assert_ne!(run("c", 5), run("d", 6));
+        let msg = render_frame_folder(&day, &dir.path().join("a"), 5)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("already holds frames"), "{msg}");
+        let empty = dir.path().join("empty");
+        std::fs::create_dir_all(&empty).unwrap();
+        let msg = render_frame_folder(&empty, &dir.path().join("e"), 5)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("empty") && msg.contains("no JPEG or PNG"),
+            "{msg}"
+        );
     }
 }

@@ -225,7 +225,10 @@ impl Texture {
             let (rx, ry) = (r, r * aspect);
             let (sa, ca) = rng.random_range(0.0..std::f32::consts::PI).sin_cos();
             let rect = rng.random_bool(0.4);
-            let (cx, cy) = (rng.random_range(0.0..w as f32), rng.random_range(0.0..h as f32));
+            let (cx, cy) = (
+                rng.random_range(0.0..w as f32),
+                rng.random_range(0.0..h as f32),
+            );
             let colour = palette[rng.random_range(0..palette.len())];
             // One brightness for the leaf (its light), a little hue jitter per channel.
             let light = (0.2 * gaussian(rng)).exp();
@@ -233,8 +236,14 @@ impl Texture {
             let (gs, gc) = rng.random_range(0.0..std::f32::consts::TAU).sin_cos();
             let slope = rng.random_range(0.0..0.35f32);
             let reach = rx.max(ry).ceil() as i64 + 1;
-            let (x0, x1) = ((cx as i64 - reach).max(0), (cx as i64 + reach).min(w as i64 - 1));
-            let (y0, y1) = ((cy as i64 - reach).max(0), (cy as i64 + reach).min(h as i64 - 1));
+            let (x0, x1) = (
+                (cx as i64 - reach).max(0),
+                (cx as i64 + reach).min(w as i64 - 1),
+            );
+            let (y0, y1) = (
+                (cy as i64 - reach).max(0),
+                (cy as i64 + reach).min(h as i64 - 1),
+            );
             // Tiles already covered are skipped whole: late leaves only fill the last holes.
             for ty in (y0 as usize / TILE)..=(y1 as usize / TILE) {
                 for tx in (x0 as usize / TILE)..=(x1 as usize / TILE) {
@@ -242,9 +251,11 @@ impl Texture {
                     if tile_left[tile] == 0 {
                         continue;
                     }
-                    let ys = (ty * TILE).max(y0 as usize)..=((ty * TILE + TILE - 1).min(y1 as usize));
+                    let ys =
+                        (ty * TILE).max(y0 as usize)..=((ty * TILE + TILE - 1).min(y1 as usize));
                     for y in ys {
-                        let xs = (tx * TILE).max(x0 as usize)..=((tx * TILE + TILE - 1).min(x1 as usize));
+                        let xs = (tx * TILE).max(x0 as usize)
+                            ..=((tx * TILE + TILE - 1).min(x1 as usize));
                         for x in xs {
                             let i = y * w + x;
                             if filled[i] {
@@ -382,8 +393,10 @@ impl Object {
             (du * 0.8, dv * 0.8)
         } else {
             let bevel = ((r - 0.75) / 0.25).max(0.0);
-            (du.signum() * bevel * (du.abs() >= dv.abs()) as u8 as f32,
-             dv.signum() * bevel * (dv.abs() > du.abs()) as u8 as f32)
+            (
+                du.signum() * bevel * (du.abs() >= dv.abs()) as u8 as f32,
+                dv.signum() * bevel * (dv.abs() > du.abs()) as u8 as f32,
+            )
         };
         let nz = (1.0 - (nx * nx + ny * ny).min(0.99)).sqrt();
         let lambert = (nx * self.light.0 + ny * self.light.1 + nz * 0.7).max(0.0);
@@ -576,9 +589,7 @@ impl Scene {
         for y in 0..h {
             for x in 0..w {
                 let (fx, fy) = (x as f32 + 0.5, y as f32 + 0.5);
-                let col = self
-                    .background
-                    .at(a * fx + b * fy + c, d * fx + e * fy + f);
+                let col = self.background.at(a * fx + b * fy + c, d * fx + e * fy + f);
                 img.put_pixel(x as u32, y as u32, to_rgb(col));
             }
         }
@@ -742,11 +753,7 @@ fn render_sequence(
 ) -> Result<Vec<(Vec<u8>, FrameTruth, bool)>> {
     let mut scene = Scene::new(cfg.seed, index, cfg.width, cfg.height, cfg.frames, size_mul);
     let mut noise = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, index as u64, 2));
-    let camera = NightCamera::random(
-        &mut noise,
-        2.0 * cfg.width as f32,
-        2.0 * cfg.height as f32,
-    );
+    let camera = NightCamera::random(&mut noise, 2.0 * cfg.width as f32, 2.0 * cfg.height as f32);
     let mut out = Vec::with_capacity(cfg.frames);
     for t in 0..cfg.frames {
         let (img, truth, affine) = scene.render(t);
@@ -1033,7 +1040,10 @@ mod tests {
             cfg.night = night;
             let a = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
             let b = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
-            assert!(a.iter().zip(&b).all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
+            assert!(a
+                .iter()
+                .zip(&b)
+                .all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
             let mut other = cfg.clone();
             other.seed = 1;
             let c = render_sequence(&other, 2, 1.0, |_| night).unwrap();
@@ -1053,7 +1063,10 @@ mod tests {
             v.iter().cloned().fold(f32::MIN, f32::max) - v.iter().cloned().fold(f32::MAX, f32::min)
         };
         assert!(spread(&|m| m[2]) + spread(&|m| m[5]) > 5.0, "pans");
-        assert!(spread(&|m| (m[0] * m[0] + m[3] * m[3]).sqrt()) > 0.01, "zooms");
+        assert!(
+            spread(&|m| (m[0] * m[0] + m[3] * m[3]).sqrt()) > 0.01,
+            "zooms"
+        );
         assert!(spread(&|m| m[3].atan2(m[0])) > 0.05, "turns");
     }
 

@@ -129,13 +129,14 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
 }
 
 fn night(a: NightArgs) -> anyhow::Result<()> {
-    let frames = dcpt_data::night::render_frame_folder(&a.input, &a.out, a.seed).with_context(|| {
-        format!(
-            "rendering {} as night into {}",
-            a.input.display(),
-            a.out.display()
-        )
-    })?;
+    let frames =
+        dcpt_data::night::render_frame_folder(&a.input, &a.out, a.seed).with_context(|| {
+            format!(
+                "rendering {} as night into {}",
+                a.input.display(),
+                a.out.display()
+            )
+        })?;
     if !a.quiet {
         println!(
             "wrote {frames} night frames to {} (seed {})",
