@@ -1,15 +1,23 @@
 //! Generated tracking data in the real on-disk formats, for tests, the quickstart and evaluation checks.
 //!
-//! Each sequence is a scene with the statistics of photographs, seen from a UAV: the ground is a dead-leaves
-//! texture (opaque shapes of power-law sizes hiding each other, the model of natural images' 1/f spectrum and
-//! sharp edges) in everyday colours (earth, foliage, stone, asphalt, water, now and then paint) with 1/f grain;
-//! the camera pans over it, zooms slowly in and out, turns and shakes. One target and two distractors are
-//! objects with their own dead-leaves texture and the shading of a rounded solid under one light, moving smoothly
-//! with changing scale; a pole slides across and partly occludes the target, and in some sequences a wall hides
-//! it completely for a stretch. The geometry comes only from `(seed, sequence)`, so `--night` renders exactly the
-//! same scenes, then sends them through one [`NightCamera`] per sequence (`crate::night`: exposure far below
-//! day in linear light, street lights with their colours, glare, shot and read noise at a sensor gain, partial
-//! white balance, clipped shadows, tone curve, motion blur, JPEG downlink).
+//! Two scene styles ([`Scenes`]) and two night models ([`NightModel`]), chosen per data set:
+//! * [`Scenes::Patterns`] (the default, `patterns`): a textured background seen by a drifting camera, one
+//!   target (a two-colour patterned ellipse or rectangle whose pattern scales with it) moving smoothly with
+//!   changing scale, two distractors with other patterns, a band that slides across and partly occludes the
+//!   target, and in some sequences a wall that hides the target completely for a stretch.
+//! * [`Scenes::PhotoLike`] (`photo-like`): scenes with the statistics of photographs, seen from a UAV: the
+//!   ground is a dead-leaves texture (opaque shapes of power-law sizes hiding each other, the model of natural
+//!   images' 1/f spectrum and sharp edges) in everyday colours (earth, foliage, stone, asphalt, water, now and
+//!   then paint) with 1/f grain; the camera pans over it, zooms slowly in and out, turns and shakes. The target
+//!   and two distractors are objects with their own dead-leaves texture and the shading of a rounded solid under
+//!   one light; a pole and a wall occlude as above.
+//!
+//! The geometry comes only from `(seed, sequence)`, so `--night` renders exactly the same scenes, then
+//! [`NightModel::Simple`] (the default) darkens them with a gamma curve, adds a colour cast, blur and sensor
+//! noise, and [`NightModel::Camera`] sends them through one [`NightCamera`] per sequence (`crate::night`:
+//! exposure far below day in linear light, street lights with their colours, glare, shot and read noise at a
+//! sensor gain, partial white balance, clipped shadows, tone curve, motion blur, JPEG downlink).
+//! `Patterns` with `Simple` writes the same bytes as the generator before the other two existed.
 //!
 //! Formats written:
 //! * `got10k`: `train/list.txt`, `train/GOT-10k_Train_NNNNNN/{00000001.jpg…, groundtruth.txt, absence.label,
@@ -35,16 +43,79 @@ use rayon::prelude::*;
 use crate::error::{DataError, Result};
 use crate::night::{Affine, NightCamera};
 
+mod patterns;
+
 const LASOT_TRAIN: &str = include_str!("../data_specs/lasot_train_split.txt");
 
 /// Output formats of [`write_dataset`].
 pub const SYNTH_FORMATS: &[&str] = &["got10k", "lasot", "bdd100k-night", "uavdark135"];
+
+/// What the generated scenes look like (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Scenes {
+    /// Patterned shapes on a smooth striped background: the quickstart's scenes, on which its table holds.
+    #[default]
+    Patterns,
+    /// Dead-leaves ground and textured, shaded objects under a panning, zooming, turning UAV camera.
+    PhotoLike,
+}
+
+/// How night frames are made from the day rendering of the same scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NightModel {
+    /// Blur, gamma darkening, a sodium or moonlight cast and sensor noise.
+    #[default]
+    Simple,
+    /// A camera at night, drawn per sequence: [`NightCamera`].
+    Camera,
+}
+
+macro_rules! named_choice {
+    ($ty:ident, $what:literal, $($variant:ident => $name:literal),+) => {
+        impl $ty {
+            /// The names accepted by [`FromStr`](std::str::FromStr), as on the command line.
+            pub const NAMES: &'static [&'static str] = &[$($name),+];
+
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(Self::$variant => $name),+
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = DataError;
+
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($name => Ok(Self::$variant),)+
+                    _ => Err(DataError::Config(format!(
+                        concat!("unknown ", $what, " {:?}; expected one of: {}"),
+                        s,
+                        Self::NAMES.join(", ")
+                    ))),
+                }
+            }
+        }
+
+        impl std::fmt::Display for $ty {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
+}
+
+named_choice!(Scenes, "scene style", Patterns => "patterns", PhotoLike => "photo-like");
+named_choice!(NightModel, "night model", Simple => "simple", Camera => "camera");
 
 #[derive(Debug, Clone)]
 pub struct SynthConfig {
     pub format: String,
     pub out: PathBuf,
     pub night: bool,
+    pub scenes: Scenes,
+    pub night_model: NightModel,
     pub sequences: usize,
     pub frames: usize,
     pub seed: u64,
@@ -58,6 +129,8 @@ impl SynthConfig {
             format: format.to_string(),
             out: out.to_path_buf(),
             night: false,
+            scenes: Scenes::default(),
+            night_model: NightModel::default(),
             sequences: 8,
             frames: 60,
             seed: 0,
@@ -598,7 +671,7 @@ impl Scene {
         let mut others = Vec::new();
         for dm in &self.distractors {
             let bx = dm.bbox(zoom, shake);
-            draw_object(&mut img, &dm.object, bx, |_, _| false);
+            draw_shape(&mut img, |u, v| dm.object.colour(u, v), bx, |_, _| false);
             others.push(clip_box(bx, w as f64, h as f64).0);
         }
         let tb = self.target.bbox(zoom, shake);
@@ -616,7 +689,12 @@ impl Scene {
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden
         };
-        let (total, seen) = draw_object(&mut img, &self.target.object, tb, occluded);
+        let (total, seen) = draw_shape(
+            &mut img,
+            |u, v| self.target.object.colour(u, v),
+            tb,
+            occluded,
+        );
         if let Some((x0, x1, colour)) = band {
             // A cylinder lit from one side, with the ground's grain on its bark or paint.
             for y in 0..h {
@@ -700,10 +778,11 @@ fn to_rgb(c: [f32; 3]) -> Rgb<u8> {
     Rgb(c.map(|v| v.clamp(0.0, 255.0) as u8))
 }
 
-/// Draws the object into `b`, skipping occluded pixels; returns (shape pixels, shape pixels drawn).
-fn draw_object(
+/// Draws a shape into `b` (`colour` at normalised (u, v) in [0,1)², None outside the shape), skipping occluded
+/// pixels; returns (shape pixels, shape pixels drawn).
+fn draw_shape(
     img: &mut RgbImage,
-    o: &Object,
+    colour: impl Fn(f32, f32) -> Option<[f32; 3]>,
     b: [f64; 4],
     occluded: impl Fn(i64, i64) -> bool,
 ) -> (usize, usize) {
@@ -718,7 +797,7 @@ fn draw_object(
             if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
                 continue;
             }
-            if let Some(c) = o.colour(u, v) {
+            if let Some(c) = colour(u, v) {
                 total += 1;
                 if x >= 0 && x < w && y >= 0 && y < h && !occluded(x, y) {
                     seen += 1;
@@ -743,25 +822,57 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
     crate::night::gaussian_pair(rng).0
 }
 
+/// One sequence's scene in the configured style.
+enum AnyScene {
+    Patterns(patterns::Scene),
+    PhotoLike(Scene),
+}
+
+impl AnyScene {
+    fn render(&mut self, t: usize) -> (RgbImage, FrameTruth, Affine) {
+        match self {
+            Self::Patterns(s) => s.render(t),
+            Self::PhotoLike(s) => s.render(t),
+        }
+    }
+}
+
 /// Renders a whole sequence, returning frames as encoded JPEG bytes and their truth. Night frames go through
-/// one [`NightCamera`] drawn for the sequence, which also does the downlink's compression.
+/// the configured night model, drawn once for the sequence from its own noise stream.
 fn render_sequence(
     cfg: &SynthConfig,
     index: usize,
     size_mul: f64,
     night_of: impl Fn(usize) -> bool,
 ) -> Result<Vec<(Vec<u8>, FrameTruth, bool)>> {
-    let mut scene = Scene::new(cfg.seed, index, cfg.width, cfg.height, cfg.frames, size_mul);
+    let (seed, w, h, frames) = (cfg.seed, cfg.width, cfg.height, cfg.frames);
+    let mut scene = match cfg.scenes {
+        Scenes::Patterns => {
+            AnyScene::Patterns(patterns::Scene::new(seed, index, w, h, frames, size_mul))
+        }
+        Scenes::PhotoLike => AnyScene::PhotoLike(Scene::new(seed, index, w, h, frames, size_mul)),
+    };
     let mut noise = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, index as u64, 2));
-    let camera = NightCamera::random(&mut noise, 2.0 * cfg.width as f32, 2.0 * cfg.height as f32);
+    enum Darken {
+        Simple([f32; 3]),
+        Camera(Box<NightCamera>),
+    }
+    let darken = match cfg.night_model {
+        NightModel::Simple => Darken::Simple(patterns::night_cast(&mut noise)),
+        NightModel::Camera => Darken::Camera(Box::new(NightCamera::random(
+            &mut noise,
+            2.0 * w as f32,
+            2.0 * h as f32,
+        ))),
+    };
     let mut out = Vec::with_capacity(cfg.frames);
     for t in 0..cfg.frames {
         let (img, truth, affine) = scene.render(t);
         let night = night_of(t);
-        let img = if night {
-            camera.render(&img, affine, &mut noise)?
-        } else {
-            img
+        let img = match (&darken, night) {
+            (_, false) => img,
+            (Darken::Simple(cast), true) => patterns::to_night(&img, &mut noise, *cast),
+            (Darken::Camera(camera), true) => camera.render(&img, affine, &mut noise)?,
         };
         out.push((encode_jpeg(&img)?, truth, night));
     }
@@ -1028,7 +1139,8 @@ mod tests {
         );
     }
 
-    /// The same sequence twice gives the same JPEG bytes, day and night; another seed other bytes.
+    /// The same sequence twice gives the same JPEG bytes, day and night, for every scene style and night model;
+    /// another seed other bytes.
     #[test]
     fn sequences_are_byte_identical_for_a_seed() {
         let dir = std::env::temp_dir();
@@ -1036,18 +1148,138 @@ mod tests {
         cfg.frames = 6;
         cfg.width = 96;
         cfg.height = 72;
-        for night in [false, true] {
+        for (scenes, night_model) in [
+            (Scenes::Patterns, NightModel::Simple),
+            (Scenes::Patterns, NightModel::Camera),
+            (Scenes::PhotoLike, NightModel::Simple),
+            (Scenes::PhotoLike, NightModel::Camera),
+        ] {
+            cfg.scenes = scenes;
+            cfg.night_model = night_model;
+            for night in [false, true] {
+                cfg.night = night;
+                let a = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
+                let b = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
+                assert!(a
+                    .iter()
+                    .zip(&b)
+                    .all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
+                let mut other = cfg.clone();
+                other.seed = 1;
+                let c = render_sequence(&other, 2, 1.0, |_| night).unwrap();
+                assert_ne!(a[0].0, c[0].0, "{scenes} {night_model} night={night}");
+            }
+        }
+    }
+
+    /// The choices take effect: other scenes change the day frames (and the boxes: the scene's draws differ), the
+    /// other night model changes the night frames but not the day frames or the truth.
+    #[test]
+    fn scene_style_and_night_model_change_what_they_should() {
+        let dir = std::env::temp_dir();
+        let mut cfg = SynthConfig::new("uavdark135", &dir);
+        cfg.frames = 4;
+        cfg.width = 96;
+        cfg.height = 72;
+        let render =
+            |cfg: &SynthConfig, night: bool| render_sequence(cfg, 1, 1.0, |_| night).unwrap();
+        let patterns_day = render(&cfg, false);
+        let patterns_night = render(&cfg, true);
+        let mut camera = cfg.clone();
+        camera.night_model = NightModel::Camera;
+        assert_eq!(render(&camera, false)[0].0, patterns_day[0].0);
+        let camera_night = render(&camera, true);
+        assert_ne!(camera_night[0].0, patterns_night[0].0);
+        assert_eq!(camera_night[2].1.bbox, patterns_night[2].1.bbox);
+        let mut photo = cfg.clone();
+        photo.scenes = Scenes::PhotoLike;
+        assert_ne!(render(&photo, false)[0].0, patterns_day[0].0);
+    }
+
+    #[test]
+    fn choices_parse_their_names_and_reject_others_naming_them() {
+        for name in Scenes::NAMES {
+            assert_eq!(name.parse::<Scenes>().unwrap().name(), *name);
+        }
+        for name in NightModel::NAMES {
+            assert_eq!(name.parse::<NightModel>().unwrap().name(), *name);
+        }
+        let e = "photolike".parse::<Scenes>().unwrap_err().to_string();
+        assert!(
+            e.contains("\"photolike\"") && e.contains("patterns, photo-like"),
+            "{e}"
+        );
+        let e = "sodium".parse::<NightModel>().unwrap_err().to_string();
+        assert!(
+            e.contains("night model") && e.contains("simple, camera"),
+            "{e}"
+        );
+    }
+
+    /// FNV-1a (64 bit) over a folder: its files in sorted relative-path order, each as path, a zero byte, the
+    /// length (8 bytes little endian) and the bytes; and the number of files.
+    fn folder_hash(root: &Path) -> (u64, usize) {
+        fn walk(dir: &Path, root: &Path, out: &mut Vec<String>) {
+            for e in std::fs::read_dir(dir).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    walk(&p, root, out);
+                } else {
+                    let rel = p
+                        .strip_prefix(root)
+                        .unwrap()
+                        .to_string_lossy()
+                        .replace('\\', "/");
+                    out.push(rel);
+                }
+            }
+        }
+        let mut files = Vec::new();
+        walk(root, root, &mut files);
+        files.sort();
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        let mut feed = |bytes: &[u8]| {
+            for &b in bytes {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        for rel in &files {
+            let data = std::fs::read(root.join(rel)).unwrap();
+            feed(rel.as_bytes());
+            feed(&[0]);
+            feed(&(data.len() as u64).to_le_bytes());
+            feed(&data);
+        }
+        (h, files.len())
+    }
+
+    /// The default (patterns scenes, simple night) writes exactly main's bytes. The hashes were computed from
+    /// main's own generator, not from this code: main's release binary (commit 0705ea8, synth.rs as of 8b3c363)
+    /// ran `dcpt data synth --format F --out D --sequences 2 --frames 31 --width 96 --height 72 --seed 3
+    /// [--night]` for the three sets below, and `folder_hash`'s FNV-1a, written in Python, hashed D. Float
+    /// results (powf, ln) come from the platform's maths library, so the numbers hold on x86-64 Linux.
+    #[test]
+    #[cfg_attr(
+        not(all(target_arch = "x86_64", target_os = "linux")),
+        ignore = "hashes recorded on x86-64 Linux"
+    )]
+    fn default_scenes_reproduce_mains_bytes() {
+        let tmp = tempfile::tempdir().unwrap();
+        for (format, night, main_hash, files) in [
+            ("uavdark135", false, 0xf129_b2a5_82aa_da0e_u64, 64),
+            ("uavdark135", true, 0x9005_b30d_308f_81eb, 64),
+            ("bdd100k-night", false, 0x06f3_3750_c494_b6f8, 15),
+        ] {
+            let out = tmp.path().join(format!("{format}-{night}"));
+            let mut cfg = SynthConfig::new(format, &out);
+            (cfg.sequences, cfg.frames, cfg.width, cfg.height, cfg.seed) = (2, 31, 96, 72, 3);
             cfg.night = night;
-            let a = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
-            let b = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
-            assert!(a
-                .iter()
-                .zip(&b)
-                .all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
-            let mut other = cfg.clone();
-            other.seed = 1;
-            let c = render_sequence(&other, 2, 1.0, |_| night).unwrap();
-            assert_ne!(a[0].0, c[0].0);
+            write_dataset(&cfg).unwrap();
+            assert_eq!(
+                folder_hash(&out),
+                (main_hash, files),
+                "{format} night={night}: bytes differ from main's generator"
+            );
         }
     }
 

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use dcpt_data::synth::{write_dataset, SynthConfig, SYNTH_FORMATS};
+use dcpt_data::synth::{write_dataset, NightModel, Scenes, SynthConfig, SYNTH_FORMATS};
 use dcpt_data::{dataset_from_spec, dataset_stats, ProcessingConfig};
 
 #[derive(Args)]
@@ -35,6 +35,14 @@ pub struct SynthArgs {
     /// Render the same scenes as night footage.
     #[arg(long)]
     night: bool,
+    /// Scene style: patterns (patterned shapes on a smooth background, the quickstart's default) or photo-like
+    /// (dead-leaves ground, textured shaded objects, a panning, zooming, turning UAV camera).
+    #[arg(long, default_value_t = Scenes::default())]
+    scenes: Scenes,
+    /// How night frames are made: simple (blur, gamma darkening, colour cast, noise) or camera (exposure,
+    /// street lights, sensor noise at a gain, white balance, tone curve, motion blur, JPEG downlink).
+    #[arg(long, default_value_t = NightModel::default())]
+    night_model: NightModel,
     #[arg(long, default_value_t = 8)]
     sequences: usize,
     #[arg(long, default_value_t = 60)]
@@ -101,6 +109,8 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
     }
     let mut cfg = SynthConfig::new(&a.format, &a.out);
     cfg.night = a.night;
+    cfg.scenes = a.scenes;
+    cfg.night_model = a.night_model;
     cfg.sequences = a.sequences;
     cfg.frames = a.frames;
     cfg.seed = a.seed;
@@ -110,9 +120,14 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
     let summary = write_dataset(&cfg).with_context(|| format!("writing {} data", a.format))?;
     if !a.quiet {
         println!(
-            "wrote {} ({}{}) to {}: {} sequences, {} images, {} boxes in {:.1}s",
+            "wrote {} ({} scenes, {}{}) to {}: {} sequences, {} images, {} boxes in {:.1}s",
             a.format,
-            if a.night { "night" } else { "day" },
+            a.scenes,
+            if a.night || a.format == "bdd100k-night" {
+                format!("{} night", a.night_model)
+            } else {
+                "day".to_string()
+            },
             if a.format == "bdd100k-night" {
                 ", night/day tagged per image"
             } else {

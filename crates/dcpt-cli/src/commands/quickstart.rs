@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, Parser};
+use dcpt_data::synth::{NightModel, Scenes};
 
 /// The tiny model of `configs/tiny.toml`, embedded so the quickstart runs from any folder.
 const TINY_CONFIG: &str = include_str!("../../../../configs/tiny.toml");
@@ -77,6 +78,12 @@ pub struct QuickstartArgs {
     /// and print the ablation table beside the paper's; adds about two thirds of the training time again.
     #[arg(long)]
     pub ablation: bool,
+    /// Scene style of all generated sets: patterns or photo-like (see `dcpt data synth --help`).
+    #[arg(long, default_value_t = Scenes::default())]
+    pub scenes: Scenes,
+    /// Night model of all generated night frames: simple or camera (see `dcpt data synth --help`).
+    #[arg(long = "night-model", visible_alias = "night", default_value_t = NightModel::default())]
+    pub night_model: NightModel,
     /// Every step at a few frames and a few training pairs: for tests of the plumbing, not for numbers.
     #[arg(long, hide = true)]
     pub smoke: bool,
@@ -240,9 +247,11 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         started: Instant::now(),
     };
     eprintln!(
-        "dcpt quickstart in {}: generated day and night data (photograph-like textured ground and objects under a \
-         moving UAV camera; night through a simulated camera: dim street light, sensor noise, JPEG), the tiny model ({}), about {:.0} min of training{}",
+        "dcpt quickstart in {}: generated day and night data ({} scenes, {} night), the tiny model ({}), about {:.0} \
+         min of training{}",
         out.display(),
+        a.scenes,
+        a.night_model,
         s(&config),
         a.minutes * (2.0 + variants.len() as f64) / 3.0,
         if a.ablation { " (with the ablation rows)" } else { "" }
@@ -255,6 +264,12 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         if night {
             v.push("--night".into());
         }
+        v.extend(args(&[
+            "--scenes",
+            a.scenes.name(),
+            "--night-model",
+            a.night_model.name(),
+        ]));
         v.extend(args(&[
             "--sequences",
             sequences,
