@@ -421,3 +421,37 @@ fn a_resume_keeps_the_kernels_the_run_recorded() {
         weights
     );
 }
+
+/// `--scenes` and `--night-model` choose the generator; the summary says which; an unknown name is refused
+/// naming the flag and the known names, and writes nothing.
+#[test]
+fn data_synth_takes_scene_style_and_night_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("photo-camera");
+    let o = dcpt()
+        .args(["data", "synth", "--format", "uavdark135", "--out"])
+        .arg(&out)
+        .args(["--sequences", "1", "--frames", "3", "--width", "64"])
+        .args(["--height", "64", "--night", "--scenes", "photo-like"])
+        .args(["--night-model", "camera"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("photo-like scenes, camera night"),
+        "{}",
+        text(&o)
+    );
+    let bad = tmp.path().join("bad");
+    let o = dcpt()
+        .args(["data", "synth", "--format", "uavdark135", "--out"])
+        .arg(&bad)
+        .args(["--scenes", "photos"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    for needle in ["--scenes", "\"photos\"", "patterns, photo-like"] {
+        assert!(text(&o).contains(needle), "{needle}: {}", text(&o));
+    }
+    assert!(!bad.exists());
+}
