@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use dcpt_data::synth::{write_dataset, SynthConfig, SYNTH_FORMATS};
+use dcpt_data::synth::{write_dataset, NightModel, Scenes, SynthConfig, SYNTH_FORMATS};
 use dcpt_data::{dataset_from_spec, dataset_stats, ProcessingConfig};
 
 #[derive(Args)]
@@ -17,6 +17,9 @@ pub struct DataArgs {
 enum DataCommand {
     /// Write a small generated dataset in a real on-disk format (got10k, lasot, bdd100k-night, uavdark135).
     Synth(SynthArgs),
+    /// Render a folder of day frames as one night sequence with the generator's night camera (exposure,
+    /// street lights, sensor noise, white balance, tone curve, motion blur, JPEG downlink).
+    Night(NightArgs),
     /// Load a dataset, print sequences, frames, visible boxes and what was skipped; fail when nothing is usable.
     Check(CheckArgs),
 }
@@ -32,6 +35,14 @@ pub struct SynthArgs {
     /// Render the same scenes as night footage.
     #[arg(long)]
     night: bool,
+    /// Scene style: patterns (patterned shapes on a smooth background, the quickstart's default) or photo-like
+    /// (dead-leaves ground, textured shaded objects, a panning, zooming, turning UAV camera).
+    #[arg(long, default_value_t = Scenes::default())]
+    scenes: Scenes,
+    /// How night frames are made: simple (blur, gamma darkening, colour cast, noise) or camera (exposure,
+    /// street lights, sensor noise at a gain, white balance, tone curve, motion blur, JPEG downlink).
+    #[arg(long, default_value_t = NightModel::default())]
+    night_model: NightModel,
     #[arg(long, default_value_t = 8)]
     sequences: usize,
     #[arg(long, default_value_t = 60)]
@@ -42,6 +53,22 @@ pub struct SynthArgs {
     width: u32,
     #[arg(long, default_value_t = 240)]
     height: u32,
+    /// Print nothing on success.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+pub struct NightArgs {
+    /// Folder of day frames (JPEG or PNG, one size), rendered in natural order as one sequence.
+    #[arg(long = "in")]
+    input: PathBuf,
+    /// Output folder for the night frames (JPEG, same names); must hold no frames yet.
+    #[arg(long)]
+    out: PathBuf,
+    /// Draws the camera, its lights and its noise: the same seed gives the same bytes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// Print nothing on success.
     #[arg(long, short)]
     quiet: bool,
@@ -67,6 +94,7 @@ pub struct CheckArgs {
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
     match args.command {
         DataCommand::Synth(a) => synth(a),
+        DataCommand::Night(a) => night(a),
         DataCommand::Check(a) => check(a),
     }
 }
@@ -81,6 +109,8 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
     }
     let mut cfg = SynthConfig::new(&a.format, &a.out);
     cfg.night = a.night;
+    cfg.scenes = a.scenes;
+    cfg.night_model = a.night_model;
     cfg.sequences = a.sequences;
     cfg.frames = a.frames;
     cfg.seed = a.seed;
@@ -90,9 +120,14 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
     let summary = write_dataset(&cfg).with_context(|| format!("writing {} data", a.format))?;
     if !a.quiet {
         println!(
-            "wrote {} ({}{}) to {}: {} sequences, {} images, {} boxes in {:.1}s",
+            "wrote {} ({} scenes, {}{}) to {}: {} sequences, {} images, {} boxes in {:.1}s",
             a.format,
-            if a.night { "night" } else { "day" },
+            a.scenes,
+            if a.night || a.format == "bdd100k-night" {
+                format!("{} night", a.night_model)
+            } else {
+                "day".to_string()
+            },
             if a.format == "bdd100k-night" {
                 ", night/day tagged per image"
             } else {
@@ -103,6 +138,25 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
             summary.images,
             summary.boxes,
             start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+fn night(a: NightArgs) -> anyhow::Result<()> {
+    let frames =
+        dcpt_data::night::render_frame_folder(&a.input, &a.out, a.seed).with_context(|| {
+            format!(
+                "rendering {} as night into {}",
+                a.input.display(),
+                a.out.display()
+            )
+        })?;
+    if !a.quiet {
+        println!(
+            "wrote {frames} night frames to {} (seed {})",
+            a.out.display(),
+            a.seed
         );
     }
     Ok(())
