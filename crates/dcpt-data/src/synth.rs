@@ -479,8 +479,11 @@ impl Object {
     }
 }
 
-struct Mover {
-    object: Object,
+/// A moving, breathing thing in a scene (the target or a distractor) that looks like `look`: both scene styles
+/// move theirs alike (the patterns' scenes draw the same random numbers in the same order as before the
+/// styles were split, so their bytes are unchanged).
+pub(super) struct Mover<L> {
+    pub(super) look: L,
     size: (f64, f64),
     pos: (f64, f64),
     vel: (f64, f64),
@@ -489,12 +492,19 @@ struct Mover {
     scale_amp: f64,
 }
 
-impl Mover {
-    fn random(rng: &mut ChaCha8Rng, w: f64, h: f64, size_mul: f64) -> Self {
+impl<L> Mover<L> {
+    /// `look` draws the appearance, between the size and the motion.
+    pub(super) fn random(
+        rng: &mut ChaCha8Rng,
+        w: f64,
+        h: f64,
+        size_mul: f64,
+        look: impl FnOnce(&mut ChaCha8Rng) -> L,
+    ) -> Self {
         let base = rng.random_range(0.12..0.22) * h * size_mul;
         let aspect: f64 = rng.random_range(0.6..1.6);
         Self {
-            object: Object::random(rng),
+            look: look(rng),
             size: (base * aspect.sqrt(), base / aspect.sqrt()),
             pos: (
                 rng.random_range(0.3..0.7) * w,
@@ -507,7 +517,7 @@ impl Mover {
         }
     }
 
-    fn step(&mut self, rng: &mut ChaCha8Rng, w: f64, h: f64) {
+    pub(super) fn step(&mut self, rng: &mut ChaCha8Rng, w: f64, h: f64) {
         self.vel.0 = (self.vel.0 + rng.random_range(-0.5..0.5)).clamp(-4.0, 4.0);
         self.vel.1 = (self.vel.1 + rng.random_range(-0.4..0.4)).clamp(-3.0, 3.0);
         self.pos.0 += self.vel.0;
@@ -524,8 +534,9 @@ impl Mover {
         self.scale_phase += self.scale_speed;
     }
 
-    /// The box in the frame: the object's own scale change times the camera's zoom, shifted by its shake.
-    fn bbox(&self, zoom: f64, shake: (f64, f64)) -> [f64; 4] {
+    /// The box in the frame: the object's own scale change times the camera's zoom, shifted by its shake
+    /// (zoom 1 and no shake give the box in scene coordinates exactly).
+    pub(super) fn bbox(&self, zoom: f64, shake: (f64, f64)) -> [f64; 4] {
         let s = (1.0 + self.scale_amp * self.scale_phase.sin()) * zoom;
         let (w, h) = (self.size.0 * s, self.size.1 * s);
         [
@@ -573,8 +584,8 @@ struct Scene {
     height: u32,
     background: Texture,
     camera: Camera,
-    target: Mover,
-    distractors: Vec<Mover>,
+    target: Mover<Object>,
+    distractors: Vec<Mover<Object>>,
     /// An occluding pole or trunk: first frame, width, speed in pixels a frame, colour.
     band: Option<(usize, f64, f64, [f32; 3])>,
     wall: Option<(usize, usize)>,
@@ -613,9 +624,9 @@ impl Scene {
             (side * 0.025, side),
             grain,
         );
-        let target = Mover::random(&mut rng, w, h, size_mul);
+        let target = Mover::random(&mut rng, w, h, size_mul, Object::random);
         let distractors = (0..2)
-            .map(|_| Mover::random(&mut rng, w, h, size_mul))
+            .map(|_| Mover::random(&mut rng, w, h, size_mul, Object::random))
             .collect();
         let band = rng.random_bool(0.7).then(|| {
             let start = rng.random_range(0..frames.max(2) / 2);
@@ -671,7 +682,7 @@ impl Scene {
         let mut others = Vec::new();
         for dm in &self.distractors {
             let bx = dm.bbox(zoom, shake);
-            draw_shape(&mut img, |u, v| dm.object.colour(u, v), bx, |_, _| false);
+            draw_shape(&mut img, |u, v| dm.look.colour(u, v), bx, |_, _| false);
             others.push(clip_box(bx, w as f64, h as f64).0);
         }
         let tb = self.target.bbox(zoom, shake);
@@ -689,12 +700,8 @@ impl Scene {
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden
         };
-        let (total, seen) = draw_shape(
-            &mut img,
-            |u, v| self.target.object.colour(u, v),
-            tb,
-            occluded,
-        );
+        let (total, seen) =
+            draw_shape(&mut img, |u, v| self.target.look.colour(u, v), tb, occluded);
         if let Some((x0, x1, colour)) = band {
             // A cylinder lit from one side, with the ground's grain on its bark or paint.
             for y in 0..h {

@@ -9,7 +9,7 @@ use image::{Rgb, RgbImage};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{clip_box, draw_shape, gaussian, stream_seed, to_rgb, FrameTruth};
+use super::{clip_box, draw_shape, gaussian, stream_seed, to_rgb, FrameTruth, Mover};
 use crate::night::Affine;
 
 #[derive(Debug, Clone, Copy)]
@@ -75,58 +75,6 @@ fn vivid(rng: &mut ChaCha8Rng) -> [f32; 3] {
     c
 }
 
-struct Mover {
-    pattern: Pattern,
-    size: (f64, f64),
-    pos: (f64, f64),
-    vel: (f64, f64),
-    scale_phase: f64,
-    scale_speed: f64,
-    scale_amp: f64,
-}
-
-impl Mover {
-    fn random(rng: &mut ChaCha8Rng, w: f64, h: f64, size_mul: f64) -> Self {
-        let base = rng.random_range(0.12..0.22) * h * size_mul;
-        let aspect: f64 = rng.random_range(0.6..1.6);
-        Self {
-            pattern: Pattern::random(rng),
-            size: (base * aspect.sqrt(), base / aspect.sqrt()),
-            pos: (
-                rng.random_range(0.3..0.7) * w,
-                rng.random_range(0.3..0.7) * h,
-            ),
-            vel: (rng.random_range(-3.0..3.0), rng.random_range(-2.0..2.0)),
-            scale_phase: rng.random_range(0.0..std::f64::consts::TAU),
-            scale_speed: rng.random_range(0.03..0.08),
-            scale_amp: rng.random_range(0.15..0.35),
-        }
-    }
-
-    fn step(&mut self, rng: &mut ChaCha8Rng, w: f64, h: f64) {
-        self.vel.0 = (self.vel.0 + rng.random_range(-0.5..0.5)).clamp(-4.0, 4.0);
-        self.vel.1 = (self.vel.1 + rng.random_range(-0.4..0.4)).clamp(-3.0, 3.0);
-        self.pos.0 += self.vel.0;
-        self.pos.1 += self.vel.1;
-        let (bw, bh) = (self.size.0 * 1.5 / 2.0, self.size.1 * 1.5 / 2.0);
-        if self.pos.0 < bw || self.pos.0 > w - bw {
-            self.vel.0 = -self.vel.0;
-            self.pos.0 = self.pos.0.clamp(bw, (w - bw).max(bw));
-        }
-        if self.pos.1 < bh || self.pos.1 > h - bh {
-            self.vel.1 = -self.vel.1;
-            self.pos.1 = self.pos.1.clamp(bh, (h - bh).max(bh));
-        }
-        self.scale_phase += self.scale_speed;
-    }
-
-    fn bbox(&self) -> [f64; 4] {
-        let s = 1.0 + self.scale_amp * self.scale_phase.sin();
-        let (w, h) = (self.size.0 * s, self.size.1 * s);
-        [self.pos.0 - w / 2.0, self.pos.1 - h / 2.0, w, h]
-    }
-}
-
 /// Background texture: smooth value noise in two colours plus a few stripes, on a canvas larger than the view.
 struct Background {
     w: usize,
@@ -177,8 +125,8 @@ pub(super) struct Scene {
     background: Background,
     camera: (f64, f64),
     camera_vel: (f64, f64),
-    target: Mover,
-    distractors: Vec<Mover>,
+    target: Mover<Pattern>,
+    distractors: Vec<Mover<Pattern>>,
     band: Option<(usize, f64, f64, [f32; 3])>,
     wall: Option<(usize, usize)>,
     rng: ChaCha8Rng,
@@ -196,9 +144,9 @@ impl Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, index as u64, 1));
         let (w, h) = (width as f64, height as f64);
         let background = Background::random(&mut rng, width as usize * 2, height as usize * 2);
-        let target = Mover::random(&mut rng, w, h, size_mul);
+        let target = Mover::random(&mut rng, w, h, size_mul, Pattern::random);
         let distractors = (0..2)
-            .map(|_| Mover::random(&mut rng, w, h, size_mul))
+            .map(|_| Mover::random(&mut rng, w, h, size_mul, Pattern::random))
             .collect();
         let band = rng.random_bool(0.7).then(|| {
             let start = rng.random_range(0..frames.max(2) / 2);
@@ -240,11 +188,11 @@ impl Scene {
         }
         let mut others = Vec::new();
         for d in &self.distractors {
-            let b = d.bbox();
-            draw_shape(&mut img, |u, v| d.pattern.colour(u, v), b, |_, _| false);
+            let b = d.bbox(1.0, (0.0, 0.0));
+            draw_shape(&mut img, |u, v| d.look.colour(u, v), b, |_, _| false);
             others.push(clip_box(b, w as f64, h as f64).0);
         }
-        let tb = self.target.bbox();
+        let tb = self.target.bbox(1.0, (0.0, 0.0));
         let band = self.band.and_then(|(start, bw, speed, colour)| {
             (t >= start).then(|| {
                 let x0 = if speed > 0.0 {
@@ -259,12 +207,8 @@ impl Scene {
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden
         };
-        let (total, seen) = draw_shape(
-            &mut img,
-            |u, v| self.target.pattern.colour(u, v),
-            tb,
-            occluded,
-        );
+        let (total, seen) =
+            draw_shape(&mut img, |u, v| self.target.look.colour(u, v), tb, occluded);
         if let Some((x0, x1, colour)) = band {
             for y in 0..h {
                 for x in (x0.max(0.0) as i64)..(x1.min(w as f64) as i64) {
