@@ -28,6 +28,30 @@ pub fn unavailable_reason() -> Option<&'static str> {
     detect().as_ref().err().map(String::as_str)
 }
 
+/// Whether the CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7), or which of them it lacks. Only the CPU: the
+/// tile permission and the caps are [`probe`]'s.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn cpu_has_amx_bf16() -> std::result::Result<(), String> {
+    use std::arch::x86_64::{__cpuid, __cpuid_count};
+    // `cpuid` is a safe function in current Rust and an unsafe one in older releases.
+    #[allow(unused_unsafe)]
+    let max_leaf = unsafe { __cpuid(0) }.eax;
+    if max_leaf < 7 {
+        return Err(format!(
+            "the CPU has no CPUID leaf 7 (highest leaf {max_leaf}), so no AMX"
+        ));
+    }
+    #[allow(unused_unsafe)]
+    let edx = unsafe { __cpuid_count(7, 0) }.edx;
+    if edx & (1 << 24) == 0 {
+        return Err("the CPU has no AMX-TILE (CPUID.(EAX=7,ECX=0):EDX bit 24)".into());
+    }
+    if edx & (1 << 22) == 0 {
+        return Err("the CPU has no AMX-BF16 (CPUID.(EAX=7,ECX=0):EDX bit 22)".into());
+    }
+    Ok(())
+}
+
 fn probe() -> std::result::Result<(), String> {
     if std::env::var_os(DISABLE_ENV).is_some_and(|v| v != "0") {
         return Err(format!("{DISABLE_ENV} is set"));
@@ -42,23 +66,7 @@ fn probe() -> std::result::Result<(), String> {
     }
     #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
     {
-        use std::arch::x86_64::{__cpuid, __cpuid_count};
-        // `cpuid` is a safe function in current Rust and an unsafe one in older releases.
-        #[allow(unused_unsafe)]
-        let max_leaf = unsafe { __cpuid(0) }.eax;
-        if max_leaf < 7 {
-            return Err(format!(
-                "the CPU has no CPUID leaf 7 (highest leaf {max_leaf}), so no AMX"
-            ));
-        }
-        #[allow(unused_unsafe)]
-        let edx = unsafe { __cpuid_count(7, 0) }.edx;
-        if edx & (1 << 24) == 0 {
-            return Err("the CPU has no AMX-TILE (CPUID.(EAX=7,ECX=0):EDX bit 24)".into());
-        }
-        if edx & (1 << 22) == 0 {
-            return Err("the CPU has no AMX-BF16 (CPUID.(EAX=7,ECX=0):EDX bit 22)".into());
-        }
+        cpu_has_amx_bf16()?;
         // Linux hands out the 8 KiB tile-data state only on request, once per process; without it the first
         // tile instruction dies with SIGILL.
         const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
@@ -189,15 +197,8 @@ pub fn cpu_isa() -> Isa {
                 // AMX's own probe (tile permission included) decides whether the tiles run; the tier only says
                 // whether the CPU has them.
                 #[cfg(target_os = "linux")]
-                {
-                    use std::arch::x86_64::{__cpuid, __cpuid_count};
-                    #[allow(unused_unsafe)]
-                    let amx = unsafe { __cpuid(0) }.eax >= 7
-                        && unsafe { __cpuid_count(7, 0) }.edx & (1 << 24 | 1 << 22)
-                            == (1 << 24 | 1 << 22);
-                    if amx {
-                        return Isa::Amx;
-                    }
+                if cpu_has_amx_bf16().is_ok() {
+                    return Isa::Amx;
                 }
                 return Isa::Avx512;
             }
