@@ -548,6 +548,26 @@ impl<L> Mover<L> {
     }
 }
 
+/// Where a sliding occluding band (`(start frame, width, speed, colour)`) is in frame `t` of a `w`-wide
+/// view: its columns `x0..x1` and colour, from its start on (it enters from the side its speed points away
+/// from). Both scene styles slide theirs alike.
+pub(super) fn band_at(
+    band: Option<(usize, f64, f64, [f32; 3])>,
+    t: usize,
+    w: f64,
+) -> Option<(f64, f64, [f32; 3])> {
+    band.and_then(|(start, bw, speed, colour)| {
+        (t >= start).then(|| {
+            let x0 = if speed > 0.0 {
+                -bw + (t - start) as f64 * speed
+            } else {
+                w + (t - start) as f64 * speed
+            };
+            (x0, x0 + bw, colour)
+        })
+    })
+}
+
 /// The UAV camera over the ground texture: it pans, zooms slowly in and out, turns slowly, and shakes.
 struct Camera {
     pos: (f64, f64),
@@ -686,16 +706,7 @@ impl Scene {
             others.push(clip_box(bx, w as f64, h as f64).0);
         }
         let tb = self.target.bbox(zoom, shake);
-        let band = self.band.and_then(|(start, bw, speed, colour)| {
-            (t >= start).then(|| {
-                let x0 = if speed > 0.0 {
-                    -bw + (t - start) as f64 * speed
-                } else {
-                    w as f64 + (t - start) as f64 * speed
-                };
-                (x0, x0 + bw, colour)
-            })
-        });
+        let band = band_at(self.band, t, w as f64);
         let hidden = self.wall.is_some_and(|(s, l)| t >= s && t < s + l);
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden

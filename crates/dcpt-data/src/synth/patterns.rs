@@ -9,7 +9,7 @@ use image::{Rgb, RgbImage};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{clip_box, draw_shape, gaussian, stream_seed, to_rgb, FrameTruth, Mover};
+use super::{band_at, clip_box, draw_shape, gaussian, stream_seed, to_rgb, FrameTruth, Mover};
 use crate::night::Affine;
 
 #[derive(Debug, Clone, Copy)]
@@ -193,16 +193,7 @@ impl Scene {
             others.push(clip_box(b, w as f64, h as f64).0);
         }
         let tb = self.target.bbox(1.0, (0.0, 0.0));
-        let band = self.band.and_then(|(start, bw, speed, colour)| {
-            (t >= start).then(|| {
-                let x0 = if speed > 0.0 {
-                    -bw + (t - start) as f64 * speed
-                } else {
-                    w as f64 + (t - start) as f64 * speed
-                };
-                (x0, x0 + bw, colour)
-            })
-        });
+        let band = band_at(self.band, t, w as f64);
         let hidden = self.wall.is_some_and(|(s, l)| t >= s && t < s + l);
         let occluded = |x: i64, _y: i64| {
             band.is_some_and(|(x0, x1, _)| (x as f64) >= x0 && (x as f64) < x1) || hidden
