@@ -214,7 +214,14 @@ fn quickstart_smoke_size_runs_every_step() {
         .path()
         .join("qs/results/night/plots/success.png")
         .exists());
-    assert!(tmp.path().join("qs/summary.md").exists());
+    // By default it trains on mixed scenes (patterns and photographs) and benchmarks the patterns scenes.
+    let summary = std::fs::read_to_string(tmp.path().join("qs/summary.md")).unwrap();
+    assert!(
+        summary.contains("unseen patterns scenes")
+            && summary.contains("mixed night")
+            && summary.contains("trained on mixed scenes"),
+        "{summary}"
+    );
     // The side-by-side GIF of a night sequence holds one frame per benchmark frame, two panels wide.
     let gif = std::fs::File::open(tmp.path().join("qs/night-side-by-side.gif")).unwrap();
     let mut decoder = gif::DecodeOptions::new().read_info(gif).unwrap();

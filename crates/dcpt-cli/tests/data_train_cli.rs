@@ -446,11 +446,15 @@ fn data_synth_takes_scene_style_and_night_model() {
     let o = dcpt()
         .args(["data", "synth", "--format", "uavdark135", "--out"])
         .arg(&bad)
-        .args(["--scenes", "photos"])
+        .args(["--scenes", "photographs"])
         .output()
         .unwrap();
     assert!(!o.status.success());
-    for needle in ["--scenes", "\"photos\"", "patterns, photo-like"] {
+    for needle in [
+        "--scenes",
+        "\"photographs\"",
+        "patterns, photo-like, photos, mixed",
+    ] {
         assert!(text(&o).contains(needle), "{needle}: {}", text(&o));
     }
     assert!(!bad.exists());

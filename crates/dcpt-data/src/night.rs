@@ -92,9 +92,10 @@ impl NightCamera {
     /// A random night for a scene of `scene_w` × `scene_h` pixels (where its lights are placed).
     pub fn random(rng: &mut ChaCha8Rng, scene_w: f32, scene_h: f32) -> Self {
         let exposure = 0.02 * 15f32.powf(rng.random_range(0.0..1.0)); // 0.02–0.3, log-uniform
-                                                                      // Auto-exposure raises the gain to make up for part of the missing light: night frames stay dark.
+                                                                      // Auto-exposure raises the gain to make up for part of the missing light, but only up to 2x:
+                                                                      // night frames stay at about 0.02-0.6 of day brightness, with the noise that implies.
         let target = rng.random_range(0.03..0.25f32);
-        let gain = (target / exposure).clamp(1.0, 16.0);
+        let gain = (target / exposure).clamp(1.0, 2.0);
         let ambient_colour = ILLUMINANTS[rng.random_range(0..ILLUMINANTS.len())];
         // Mixed lighting: each lamp its own type, most often the same as the scene's dominant one.
         let dominant = ILLUMINANTS[rng.random_range(0..4)];
@@ -225,8 +226,10 @@ impl NightCamera {
                     // Scene light is normalised so an ambient of 1 with no lamps is the day's exposure.
                     let signal = (p[ch] * light[ch] * self.exposure * fall + glare[ch]).max(0.0);
                     let electrons = signal * self.full_well;
-                    let noisy =
-                        electrons + electrons.sqrt() * normal() + self.read_noise * normal();
+                    // Shot noise (variance = electrons) and read noise are independent Gaussians: one draw
+                    // with their summed variance is the same distribution at half the cost.
+                    let sigma = (electrons + self.read_noise * self.read_noise).sqrt();
+                    let noisy = electrons + sigma * normal();
                     let v = noisy / self.full_well * self.gain * self.white_balance[ch]
                         - self.black_level;
                     let i = (v.clamp(0.0, 1.0) * STEPS as f32) as usize;

@@ -44,6 +44,7 @@ use crate::error::{DataError, Result};
 use crate::night::{Affine, NightCamera};
 
 mod patterns;
+mod photos;
 
 const LASOT_TRAIN: &str = include_str!("../data_specs/lasot_train_split.txt");
 
@@ -51,23 +52,30 @@ const LASOT_TRAIN: &str = include_str!("../data_specs/lasot_train_split.txt");
 pub const SYNTH_FORMATS: &[&str] = &["got10k", "lasot", "bdd100k-night", "uavdark135"];
 
 /// What the generated scenes look like (see the module documentation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Scenes {
     /// Patterned shapes on a smooth striped background: the quickstart's scenes, on which its table holds.
     #[default]
     Patterns,
     /// Dead-leaves ground and textured, shaded objects under a panning, zooming, turning UAV camera.
     PhotoLike,
+    /// The same camera and motion over real photographs: the ground a region of one, the objects cut from
+    /// others (`synth::photos`; the benchmark format draws from photographs no training format uses).
+    Photos,
+    /// Half the sequences in patterns, half over photographs, drawn per sequence.
+    Mixed,
 }
 
 /// How night frames are made from the day rendering of the same scene.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum NightModel {
     /// Blur, gamma darkening, a sodium or moonlight cast and sensor noise.
     #[default]
     Simple,
     /// A camera at night, drawn per sequence: [`NightCamera`].
     Camera,
+    /// Half the sequences one, half the other, drawn per sequence.
+    Mixed,
 }
 
 macro_rules! named_choice {
@@ -106,8 +114,8 @@ macro_rules! named_choice {
     };
 }
 
-named_choice!(Scenes, "scene style", Patterns => "patterns", PhotoLike => "photo-like");
-named_choice!(NightModel, "night model", Simple => "simple", Camera => "camera");
+named_choice!(Scenes, "scene style", Patterns => "patterns", PhotoLike => "photo-like", Photos => "photos", Mixed => "mixed");
+named_choice!(NightModel, "night model", Simple => "simple", Camera => "camera", Mixed => "mixed");
 
 #[derive(Debug, Clone)]
 pub struct SynthConfig {
@@ -440,12 +448,17 @@ impl Object {
             (2.0, 24.0),
             grain,
         );
+        Self::shaded(rng, texture, (0.35, 0.6))
+    }
+
+    /// `texture` on a random shape under a random light, with an ambient share drawn from `ambient`.
+    fn shaded(rng: &mut ChaCha8Rng, texture: Texture, ambient: (f32, f32)) -> Self {
         let angle = rng.random_range(0.0..std::f32::consts::TAU);
         Self {
             texture,
             shape: rng.random_range(0..3),
             light: (angle.cos() * 0.7, angle.sin() * 0.7),
-            ambient: rng.random_range(0.35..0.6),
+            ambient: rng.random_range(ambient.0..ambient.1),
         }
     }
 
@@ -474,8 +487,8 @@ impl Object {
         let nz = (1.0 - (nx * nx + ny * ny).min(0.99)).sqrt();
         let lambert = (nx * self.light.0 + ny * self.light.1 + nz * 0.7).max(0.0);
         let shade = self.ambient + (1.0 - self.ambient) * lambert;
-        let s = (OBJECT_TEXTURE - 1) as f32;
-        Some(self.texture.at(u * s, v * s).map(|c| c * shade))
+        let (sx, sy) = ((self.texture.w - 1) as f32, (self.texture.h - 1) as f32);
+        Some(self.texture.at(u * sx, v * sy).map(|c| c * shade))
     }
 }
 
@@ -628,26 +641,41 @@ const ZOOM_AMP_MAX: f64 = 0.12;
 const TURN_MAX: f64 = 0.15;
 
 impl Scene {
-    fn new(seed: u64, index: usize, width: u32, height: u32, frames: usize, size_mul: f64) -> Self {
+    /// `photos`: draw the ground and the objects from that set of photographs instead of dead leaves.
+    fn new(
+        seed: u64,
+        index: usize,
+        (width, height): (u32, u32),
+        frames: usize,
+        size_mul: f64,
+        photos: Option<photos::PhotoSet>,
+    ) -> Result<Self> {
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, index as u64, 1));
         let (w, h) = (width as f64, height as f64);
-        let palette: Vec<[f32; 3]> = (0..rng.random_range(3..7))
-            .map(|_| natural_colour(&mut rng, 0.1))
-            .collect();
-        let side = (width.min(height) as f32).max(64.0);
-        let grain = rng.random_range(0.1..0.5);
-        let background = Texture::dead_leaves(
-            &mut rng,
-            width as usize * 2,
-            height as usize * 2,
-            &palette,
-            (side * 0.025, side),
-            grain,
-        );
-        let target = Mover::random(&mut rng, w, h, size_mul, Object::random);
-        let distractors = (0..2)
-            .map(|_| Mover::random(&mut rng, w, h, size_mul, Object::random))
-            .collect();
+        let ground = (width as usize * 2, height as usize * 2);
+        let (background, target, distractors) = match photos {
+            Some(set) => photos::ground_and_movers(&mut rng, set, ground, (w, h), size_mul)?,
+            None => {
+                let palette: Vec<[f32; 3]> = (0..rng.random_range(3..7))
+                    .map(|_| natural_colour(&mut rng, 0.1))
+                    .collect();
+                let side = (width.min(height) as f32).max(64.0);
+                let grain = rng.random_range(0.1..0.5);
+                let background = Texture::dead_leaves(
+                    &mut rng,
+                    ground.0,
+                    ground.1,
+                    &palette,
+                    (side * 0.025, side),
+                    grain,
+                );
+                let target = Mover::random(&mut rng, w, h, size_mul, Object::random);
+                let distractors = (0..2)
+                    .map(|_| Mover::random(&mut rng, w, h, size_mul, Object::random))
+                    .collect();
+                (background, target, distractors)
+            }
+        };
         let band = rng.random_bool(0.7).then(|| {
             let start = rng.random_range(0..frames.max(2) / 2);
             let band_w = target.size.0 * rng.random_range(0.3..0.6);
@@ -670,7 +698,7 @@ impl Scene {
             shake: (0.0, 0.0),
             shake_sigma: rng.random_range(0.0..0.8),
         };
-        Self {
+        Ok(Self {
             width,
             height,
             background,
@@ -680,7 +708,7 @@ impl Scene {
             band,
             wall,
             rng,
-        }
+        })
     }
 
     /// Renders frame `t` (frames must be rendered in order) and advances the scene; also returns where the
@@ -857,42 +885,82 @@ impl AnyScene {
 
 /// Renders a whole sequence, returning frames as encoded JPEG bytes and their truth. Night frames go through
 /// the configured night model, drawn once for the sequence from its own noise stream.
+///
+/// Only every `stride`-th frame is wanted (image formats keep one in five): the others are rendered, since the
+/// scene moves on, but come back with no bytes, and the camera night skips them (the simple night still draws
+/// their noise, so its bytes stay those of the generator before the stride existed).
 fn render_sequence(
     cfg: &SynthConfig,
     index: usize,
     size_mul: f64,
+    stride: usize,
     night_of: impl Fn(usize) -> bool,
 ) -> Result<Vec<(Vec<u8>, FrameTruth, bool)>> {
     let (seed, w, h, frames) = (cfg.seed, cfg.width, cfg.height, cfg.frames);
-    let mut scene = match cfg.scenes {
-        Scenes::Patterns => {
+    // The mixed choices come from a stream of their own, so each style's scenes draw what they draw alone.
+    let mut pick = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, index as u64, 3));
+    let scenes = match cfg.scenes {
+        Scenes::Mixed if pick.random_bool(0.5) => Scenes::Photos,
+        Scenes::Mixed => Scenes::Patterns,
+        other => other,
+    };
+    let night_model = match cfg.night_model {
+        NightModel::Mixed if pick.random_bool(0.5) => NightModel::Camera,
+        NightModel::Mixed => NightModel::Simple,
+        other => other,
+    };
+    let mut scene = match scenes {
+        // (`Mixed` was resolved to one of the styles above.)
+        Scenes::Patterns | Scenes::Mixed => {
             AnyScene::Patterns(patterns::Scene::new(seed, index, w, h, frames, size_mul))
         }
-        Scenes::PhotoLike => AnyScene::PhotoLike(Scene::new(seed, index, w, h, frames, size_mul)),
+        Scenes::PhotoLike => {
+            AnyScene::PhotoLike(Scene::new(seed, index, (w, h), frames, size_mul, None)?)
+        }
+        // The benchmark format shows photographs no training format uses.
+        Scenes::Photos => AnyScene::PhotoLike(Scene::new(
+            seed,
+            index,
+            (w, h),
+            frames,
+            size_mul,
+            Some(if cfg.format == "uavdark135" {
+                photos::PhotoSet::HeldOut
+            } else {
+                photos::PhotoSet::Training
+            }),
+        )?),
     };
     let mut noise = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, index as u64, 2));
     enum Darken {
         Simple([f32; 3]),
         Camera(Box<NightCamera>),
     }
-    let darken = match cfg.night_model {
-        NightModel::Simple => Darken::Simple(patterns::night_cast(&mut noise)),
+    let darken = match night_model {
         NightModel::Camera => Darken::Camera(Box::new(NightCamera::random(
             &mut noise,
             2.0 * w as f32,
             2.0 * h as f32,
         ))),
+        _ => Darken::Simple(patterns::night_cast(&mut noise)),
     };
     let mut out = Vec::with_capacity(cfg.frames);
     for t in 0..cfg.frames {
         let (img, truth, affine) = scene.render(t);
         let night = night_of(t);
+        let wanted = t % stride.max(1) == 0;
         let img = match (&darken, night) {
             (_, false) => img,
             (Darken::Simple(cast), true) => patterns::to_night(&img, &mut noise, *cast),
-            (Darken::Camera(camera), true) => camera.render(&img, affine, &mut noise)?,
+            (Darken::Camera(camera), true) if wanted => camera.render(&img, affine, &mut noise)?,
+            (Darken::Camera(_), true) => img,
         };
-        out.push((encode_jpeg(&img)?, truth, night));
+        let bytes = if wanted {
+            encode_jpeg(&img)?
+        } else {
+            Vec::new()
+        };
+        out.push((bytes, truth, night));
     }
     Ok(out)
 }
@@ -930,7 +998,7 @@ fn write_got10k(cfg: &SynthConfig) -> Result<SynthSummary> {
         .map(|(i, name)| -> Result<usize> {
             let dir = train.join(name);
             mkdir(&dir)?;
-            let frames = render_sequence(cfg, i, 1.0, |_| cfg.night)?;
+            let frames = render_sequence(cfg, i, 1.0, 1, |_| cfg.night)?;
             let (mut gt, mut absence, mut cover, mut cut) =
                 (String::new(), String::new(), String::new(), String::new());
             for (t, (jpg, truth, _)) in frames.iter().enumerate() {
@@ -989,7 +1057,7 @@ fn write_lasot(cfg: &SynthConfig) -> Result<SynthSummary> {
             let class = name.rsplit_once('-').map_or(name.as_str(), |(c, _)| c);
             let dir = cfg.out.join(class).join(name);
             mkdir(&dir.join("img"))?;
-            let frames = render_sequence(cfg, i, 1.0, |_| cfg.night)?;
+            let frames = render_sequence(cfg, i, 1.0, 1, |_| cfg.night)?;
             let mut gt = String::new();
             let (mut occ, mut oov) = (Vec::new(), Vec::new());
             for (t, (jpg, truth, _)) in frames.iter().enumerate() {
@@ -1042,7 +1110,7 @@ fn write_uavdark(cfg: &SynthConfig) -> Result<SynthSummary> {
         .map(|(i, name)| -> Result<usize> {
             let dir = cfg.out.join("data_seq").join(name);
             mkdir(&dir)?;
-            let frames = render_sequence(cfg, i, 1.0, |_| cfg.night)?;
+            let frames = render_sequence(cfg, i, 1.0, 1, |_| cfg.night)?;
             let mut anno = String::new();
             for (t, (jpg, truth, _)) in frames.iter().enumerate() {
                 write_file(&dir.join(format!("{:05}.jpg", t + 1)), jpg)?;
@@ -1067,6 +1135,9 @@ fn write_uavdark(cfg: &SynthConfig) -> Result<SynthSummary> {
     })
 }
 
+/// The BDD100K format keeps every fifth frame of a scene as one image.
+const BDD_STRIDE: usize = 5;
+
 fn write_bdd(cfg: &SynthConfig) -> Result<SynthSummary> {
     let img_dir = cfg.out.join("images").join("100k").join("train");
     mkdir(&img_dir)?;
@@ -1074,9 +1145,9 @@ fn write_bdd(cfg: &SynthConfig) -> Result<SynthSummary> {
     let per_seq: Vec<Vec<serde_json::Value>> = (0..cfg.sequences)
         .into_par_iter()
         .map(|i| -> Result<Vec<serde_json::Value>> {
-            let frames = render_sequence(cfg, i, 1.8, |t| (t / 5) % 4 != 3)?;
+            let frames = render_sequence(cfg, i, 1.8, BDD_STRIDE, |t| (t / BDD_STRIDE) % 4 != 3)?;
             let mut entries = Vec::new();
-            for (t, (jpg, truth, night)) in frames.iter().enumerate().step_by(5) {
+            for (t, (jpg, truth, night)) in frames.iter().enumerate().step_by(BDD_STRIDE) {
                 let name = format!("synth{:04}-{:04}.jpg", i + 1, t + 1);
                 write_file(&img_dir.join(&name), jpg)?;
                 let mut labels = Vec::new();
@@ -1142,18 +1213,22 @@ mod tests {
 
     #[test]
     fn same_seed_same_geometry_day_and_night() {
-        let mut a = Scene::new(7, 3, 160, 120, 40, 1.0);
-        let mut b = Scene::new(7, 3, 160, 120, 40, 1.0);
+        let mut a = Scene::new(7, 3, (160, 120), 40, 1.0, None).unwrap();
+        let mut b = Scene::new(7, 3, (160, 120), 40, 1.0, None).unwrap();
         for t in 0..40 {
             let (ia, ta, fa) = a.render(t);
             let (ib, tb, fb) = b.render(t);
             assert_eq!(ta.bbox, tb.bbox);
             assert_eq!((ia, fa), (ib, fb));
         }
-        let mut c = Scene::new(8, 3, 160, 120, 40, 1.0);
+        let mut c = Scene::new(8, 3, (160, 120), 40, 1.0, None).unwrap();
         assert_ne!(
             c.render(0).1.bbox,
-            Scene::new(7, 3, 160, 120, 40, 1.0).render(0).1.bbox
+            Scene::new(7, 3, (160, 120), 40, 1.0, None)
+                .unwrap()
+                .render(0)
+                .1
+                .bbox
         );
     }
 
@@ -1171,20 +1246,22 @@ mod tests {
             (Scenes::Patterns, NightModel::Camera),
             (Scenes::PhotoLike, NightModel::Simple),
             (Scenes::PhotoLike, NightModel::Camera),
+            (Scenes::Photos, NightModel::Simple),
+            (Scenes::Photos, NightModel::Camera),
         ] {
             cfg.scenes = scenes;
             cfg.night_model = night_model;
             for night in [false, true] {
                 cfg.night = night;
-                let a = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
-                let b = render_sequence(&cfg, 2, 1.0, |_| night).unwrap();
+                let a = render_sequence(&cfg, 2, 1.0, 1, |_| night).unwrap();
+                let b = render_sequence(&cfg, 2, 1.0, 1, |_| night).unwrap();
                 assert!(a
                     .iter()
                     .zip(&b)
                     .all(|(x, y)| x.0 == y.0 && x.1.bbox == y.1.bbox));
                 let mut other = cfg.clone();
                 other.seed = 1;
-                let c = render_sequence(&other, 2, 1.0, |_| night).unwrap();
+                let c = render_sequence(&other, 2, 1.0, 1, |_| night).unwrap();
                 assert_ne!(a[0].0, c[0].0, "{scenes} {night_model} night={night}");
             }
         }
@@ -1200,7 +1277,7 @@ mod tests {
         cfg.width = 96;
         cfg.height = 72;
         let render =
-            |cfg: &SynthConfig, night: bool| render_sequence(cfg, 1, 1.0, |_| night).unwrap();
+            |cfg: &SynthConfig, night: bool| render_sequence(cfg, 1, 1.0, 1, |_| night).unwrap();
         let patterns_day = render(&cfg, false);
         let patterns_night = render(&cfg, true);
         let mut camera = cfg.clone();
@@ -1211,7 +1288,43 @@ mod tests {
         assert_eq!(camera_night[2].1.bbox, patterns_night[2].1.bbox);
         let mut photo = cfg.clone();
         photo.scenes = Scenes::PhotoLike;
-        assert_ne!(render(&photo, false)[0].0, patterns_day[0].0);
+        let photo_like_day = render(&photo, false);
+        assert_ne!(photo_like_day[0].0, patterns_day[0].0);
+        photo.scenes = Scenes::Photos;
+        let photos_day = render(&photo, false);
+        assert_ne!(photos_day[0].0, photo_like_day[0].0);
+        // The benchmark format draws other photographs than the training formats for the same scene.
+        photo.format = "got10k".into();
+        assert_ne!(render(&photo, false)[0].0, photos_day[0].0);
+    }
+
+    /// A mixed set's sequence is exactly one of the styles' (and one of the night models') sequence of the same
+    /// index, and over a few sequences both occur.
+    #[test]
+    fn mixed_sets_are_made_of_each_styles_own_sequences() {
+        let dir = std::env::temp_dir();
+        let mut cfg = SynthConfig::new("got10k", &dir);
+        cfg.frames = 2;
+        cfg.width = 96;
+        cfg.height = 72;
+        let first = |cfg: &SynthConfig, scenes, night_model, index| {
+            let mut c = cfg.clone();
+            c.scenes = scenes;
+            c.night_model = night_model;
+            render_sequence(&c, index, 1.0, 1, |_| true).unwrap()[1].0.clone()
+        };
+        let mut seen = std::collections::HashSet::new();
+        for index in 0..12 {
+            let mixed = first(&cfg, Scenes::Mixed, NightModel::Mixed, index);
+            let found: Vec<_> = [Scenes::Patterns, Scenes::Photos]
+                .into_iter()
+                .flat_map(|sc| [NightModel::Simple, NightModel::Camera].map(move |nm| (sc, nm)))
+                .filter(|&(sc, nm)| first(&cfg, sc, nm, index) == mixed)
+                .collect();
+            assert_eq!(found.len(), 1, "sequence {index}: {found:?}");
+            seen.insert(found[0]);
+        }
+        assert_eq!(seen.len(), 4, "{seen:?}");
     }
 
     #[test]
@@ -1304,7 +1417,7 @@ mod tests {
     /// The camera pans, zooms and turns: the ground under the frame moves and changes scale and angle.
     #[test]
     fn the_camera_pans_zooms_and_turns() {
-        let mut s = Scene::new(5, 1, 160, 120, 80, 1.0);
+        let mut s = Scene::new(5, 1, (160, 120), 80, 1.0, None).unwrap();
         s.camera.zoom_amp = 0.1;
         s.camera.turn = 0.003;
         let views: Vec<Affine> = (0..60).map(|t| s.render(t).2).collect();

@@ -35,12 +35,15 @@ pub struct SynthArgs {
     /// Render the same scenes as night footage.
     #[arg(long)]
     night: bool,
-    /// Scene style: patterns (patterned shapes on a smooth background, the quickstart's default) or photo-like
-    /// (dead-leaves ground, textured shaded objects, a panning, zooming, turning UAV camera).
+    /// Scene style: patterns (patterned shapes on a smooth background), photo-like (dead-leaves ground,
+    /// textured shaded objects, a panning, zooming, turning UAV camera), photos (the same camera over real
+    /// photographs built into dcpt: the ground a region of one, the objects cut from others; the uavdark135
+    /// format uses photographs no training format does) or mixed (patterns or photos, drawn per sequence).
     #[arg(long, default_value_t = Scenes::default())]
     scenes: Scenes,
-    /// How night frames are made: simple (blur, gamma darkening, colour cast, noise) or camera (exposure,
-    /// street lights, sensor noise at a gain, white balance, tone curve, motion blur, JPEG downlink).
+    /// How night frames are made: simple (blur, gamma darkening, colour cast, noise), camera (exposure,
+    /// street lights, sensor noise at a gain, white balance, tone curve, motion blur, JPEG downlink) or mixed
+    /// (one or the other, drawn per sequence).
     #[arg(long, default_value_t = NightModel::default())]
     night_model: NightModel,
     #[arg(long, default_value_t = 8)]

@@ -78,11 +78,13 @@ pub struct QuickstartArgs {
     /// and print the ablation table beside the paper's; adds about two thirds of the training time again.
     #[arg(long)]
     pub ablation: bool,
-    /// Scene style of all generated sets: patterns or photo-like (see `dcpt data synth --help`).
-    #[arg(long, default_value_t = Scenes::default())]
+    /// Scene style of the training sets: patterns, photo-like, photos or mixed (see `dcpt data synth --help`).
+    /// The benchmark takes the same style, except that `mixed` is benchmarked on its patterns scenes (the
+    /// photographs' half is checked on real photographs by `scripts/photo_benchmark.py`).
+    #[arg(long, default_value_t = Scenes::Mixed)]
     pub scenes: Scenes,
-    /// Night model of all generated night frames: simple or camera (see `dcpt data synth --help`).
-    #[arg(long = "night-model", visible_alias = "night", default_value_t = NightModel::default())]
+    /// Night model of all generated night frames: simple, camera or mixed (see `dcpt data synth --help`).
+    #[arg(long = "night-model", visible_alias = "night", default_value_t = NightModel::Mixed)]
     pub night_model: NightModel,
     /// Every step at a few frames and a few training pairs: for tests of the plumbing, not for numbers.
     #[arg(long, hide = true)]
@@ -258,15 +260,21 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     );
 
     let exists = |p: &Path| non_empty_dir(p).then_some("already generated");
+    let bench_scenes = benchmark_scenes(a.scenes);
     let synth = |format: &str, dir: &Path, night: bool, sequences: &str, frames: &str, k: u64| {
         let mut v = args(&["data", "synth", "--format", format, "--out"]);
         v.push(s(dir));
         if night {
             v.push("--night".into());
         }
+        let scenes = if format == "uavdark135" {
+            bench_scenes
+        } else {
+            a.scenes
+        };
         v.extend(args(&[
             "--scenes",
-            a.scenes.name(),
+            scenes.name(),
             "--night-model",
             a.night_model.name(),
         ]));
@@ -506,8 +514,12 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     }
     let summary = out.join("summary.md");
     let sizes_note = format!(
-        "{} unseen scenes of {} frames, night and day renderings of the same scenes",
-        sizes.benchmark.0, sizes.benchmark.1
+        "{} unseen {} scenes of {} frames, {} night and day renderings of the same scenes; trained on {} scenes",
+        sizes.benchmark.0,
+        benchmark_scenes(a.scenes),
+        sizes.benchmark.1,
+        a.night_model,
+        a.scenes
     );
     let note = format!(
         "Synthetic benchmark ({sizes_note}), tiny model, {:.0} min of CPU training; the paper's numbers are for \
@@ -538,6 +550,17 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         s(&summary),
     );
     Ok(())
+}
+
+/// The scene style of the benchmark for training scenes of `training`: the same, except that mixed training is
+/// benchmarked on the patterns scenes, the style the quickstart's table has always been measured on (its
+/// photographs' scenes, over held-out photographs, are harder still than real photographs under a moving camera:
+/// NOTES.md).
+fn benchmark_scenes(training: Scenes) -> Scenes {
+    match training {
+        Scenes::Mixed => Scenes::Patterns,
+        other => other,
+    }
 }
 
 /// After a training step: its final weights, or (interrupted with Ctrl-C) a clear stop.
