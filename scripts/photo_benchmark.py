@@ -10,7 +10,8 @@ occludes it, and it leaves the view for a few frames. The night benchmark is the
 generator's own night camera, `dcpt data night` (one seed per sequence), so the check measures what the
 quickstart trains on.
 
-The photographs come from two Debian packages, neither of which the quickstart uses (its data are procedural):
+The photographs come from two Debian packages, neither of which the quickstart uses (its scenes over photographs
+use the ones compiled into dcpt-data, from lomiri-wallpapers: crates/dcpt-data/assets/photos/SOURCES.md):
   mate-backgrounds 1.26.0-1 (usr/share/backgrounds/mate/nature/*.jpg): GPL-2+ (see its copyright file);
   plasma-workspace-wallpapers 4:5.27.5-2 (usr/share/wallpapers/<Name>/contents/images/): the photographs
   listed in PLASMA_PHOTOS, each under the licence in its metadata (LGPL-3 / CC-BY-SA-4.0 family, see the

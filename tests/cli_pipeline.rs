@@ -214,12 +214,13 @@ fn quickstart_smoke_size_runs_every_step() {
         .path()
         .join("qs/results/night/plots/success.png")
         .exists());
-    // By default it trains on mixed scenes (patterns and photographs) and benchmarks the patterns scenes.
+    // By default it trains on mixed scenes (patterns and photographs) and nights (simple and camera) and
+    // benchmarks the patterns scenes under the simple night.
     let summary = std::fs::read_to_string(tmp.path().join("qs/summary.md")).unwrap();
     assert!(
         summary.contains("unseen patterns scenes")
-            && summary.contains("mixed night")
-            && summary.contains("trained on mixed scenes"),
+            && summary.contains("simple night and day")
+            && summary.contains("trained on mixed scenes and mixed nights"),
         "{summary}"
     );
     // The side-by-side GIF of a night sequence holds one frame per benchmark frame, two panels wide.

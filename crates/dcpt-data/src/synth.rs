@@ -949,14 +949,22 @@ fn render_sequence(
         let (img, truth, affine) = scene.render(t);
         let night = night_of(t);
         let wanted = t % stride.max(1) == 0;
-        let img = match (&darken, night) {
-            (_, false) => img,
-            (Darken::Simple(cast), true) => patterns::to_night(&img, &mut noise, *cast),
-            (Darken::Camera(camera), true) if wanted => camera.render(&img, affine, &mut noise)?,
-            (Darken::Camera(_), true) => img,
+        // The camera's frames are stored at its downlink's JPEG quality: the file is the frame as the ground
+        // station receives it, compressed once (`NightCamera::render` compresses and decodes for callers that
+        // want pixels).
+        let (img, quality) = match (&darken, night) {
+            (_, false) => (img, STORED_QUALITY),
+            (Darken::Simple(cast), true) => {
+                (patterns::to_night(&img, &mut noise, *cast), STORED_QUALITY)
+            }
+            (Darken::Camera(camera), true) if wanted => (
+                camera.render_raw(&img, affine, &mut noise),
+                camera.jpeg_quality,
+            ),
+            (Darken::Camera(_), true) => (img, STORED_QUALITY),
         };
         let bytes = if wanted {
-            encode_jpeg(&img)?
+            encode_jpeg_at(&img, quality)?
         } else {
             Vec::new()
         };
@@ -965,9 +973,16 @@ fn render_sequence(
     Ok(out)
 }
 
+/// JPEG quality of generated frames (and of night frames other than the camera's).
+const STORED_QUALITY: u8 = 90;
+
 pub(crate) fn encode_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+    encode_jpeg_at(img, STORED_QUALITY)
+}
+
+fn encode_jpeg_at(img: &RgbImage, quality: u8) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
-    JpegEncoder::new_with_quality(&mut buf, 90)
+    JpegEncoder::new_with_quality(&mut buf, quality.clamp(1, 100))
         .encode_image(img)
         .map_err(|e| DataError::Config(format!("JPEG encoding failed: {e}")))?;
     Ok(buf)
@@ -1311,7 +1326,9 @@ mod tests {
             let mut c = cfg.clone();
             c.scenes = scenes;
             c.night_model = night_model;
-            render_sequence(&c, index, 1.0, 1, |_| true).unwrap()[1].0.clone()
+            render_sequence(&c, index, 1.0, 1, |_| true).unwrap()[1]
+                .0
+                .clone()
         };
         let mut seen = std::collections::HashSet::new();
         for index in 0..12 {

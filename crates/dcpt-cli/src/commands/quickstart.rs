@@ -112,10 +112,11 @@ const SMOKE: DataSizes = DataSizes {
     benchmark: ("2", "10"),
 };
 
-/// Pairs a second the tiny config trains at on two cores (measured in release builds); used to turn the time
-/// budget into a number of pairs, so a slower machine takes longer rather than learning less.
+/// Pairs a second the tiny config trains at on two cores (measured in release builds on an AMD EPYC Zen 3,
+/// 2026-12-17: 147 and, with 32-channel prompt blocks, 105); used to turn the time budget into a number of
+/// pairs, so a slower machine takes longer rather than learning less.
 const FOUNDATION_PAIRS_PER_SECOND: f64 = 150.0;
-const PROMPT_PAIRS_PER_SECOND: f64 = 170.0;
+const PROMPT_PAIRS_PER_SECOND: f64 = 105.0;
 const EPOCHS: usize = 4;
 
 struct Steps {
@@ -260,23 +261,23 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     );
 
     let exists = |p: &Path| non_empty_dir(p).then_some("already generated");
-    let bench_scenes = benchmark_scenes(a.scenes);
+    let (bench_scenes, bench_night_model) = benchmark_style(a.scenes, a.night_model);
     let synth = |format: &str, dir: &Path, night: bool, sequences: &str, frames: &str, k: u64| {
         let mut v = args(&["data", "synth", "--format", format, "--out"]);
         v.push(s(dir));
         if night {
             v.push("--night".into());
         }
-        let scenes = if format == "uavdark135" {
-            bench_scenes
+        let (scenes, night_model) = if format == "uavdark135" {
+            (bench_scenes, bench_night_model)
         } else {
-            a.scenes
+            (a.scenes, a.night_model)
         };
         v.extend(args(&[
             "--scenes",
             scenes.name(),
             "--night-model",
-            a.night_model.name(),
+            night_model.name(),
         ]));
         v.extend(args(&[
             "--sequences",
@@ -514,12 +515,9 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     }
     let summary = out.join("summary.md");
     let sizes_note = format!(
-        "{} unseen {} scenes of {} frames, {} night and day renderings of the same scenes; trained on {} scenes",
-        sizes.benchmark.0,
-        benchmark_scenes(a.scenes),
-        sizes.benchmark.1,
-        a.night_model,
-        a.scenes
+        "{} unseen {bench_scenes} scenes of {} frames, {bench_night_model} night and day renderings of the same \
+         scenes; trained on {} scenes and {} nights",
+        sizes.benchmark.0, sizes.benchmark.1, a.scenes, a.night_model
     );
     let note = format!(
         "Synthetic benchmark ({sizes_note}), tiny model, {:.0} min of CPU training; the paper's numbers are for \
@@ -552,15 +550,22 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The scene style of the benchmark for training scenes of `training`: the same, except that mixed training is
-/// benchmarked on the patterns scenes, the style the quickstart's table has always been measured on (its
-/// photographs' scenes, over held-out photographs, are harder still than real photographs under a moving camera:
-/// NOTES.md).
-fn benchmark_scenes(training: Scenes) -> Scenes {
-    match training {
-        Scenes::Mixed => Scenes::Patterns,
-        other => other,
-    }
+/// The scene style and night model of the benchmark for training data of `scenes` and `night`: the same,
+/// except that a mixed choice is benchmarked on its first part, patterns scenes under the simple night: the
+/// benchmark the quickstart's table has always been measured on, so its numbers stay comparable. (The
+/// photographs' half is measured on real photographs by `scripts/photo_benchmark.py`; the generated scenes over
+/// held-out photographs are harder than those: NOTES.md.)
+fn benchmark_style(scenes: Scenes, night: NightModel) -> (Scenes, NightModel) {
+    (
+        match scenes {
+            Scenes::Mixed => Scenes::Patterns,
+            other => other,
+        },
+        match night {
+            NightModel::Mixed => NightModel::Simple,
+            other => other,
+        },
+    )
 }
 
 /// After a training step: its final weights, or (interrupted with Ctrl-C) a clear stop.

@@ -264,7 +264,7 @@ mod tests {
     }
 
     #[test]
-    fn a_scene_draws_three_different_photographs() {
+    fn a_scene_has_a_ground_of_its_size_and_textured_objects() {
         for seed in 0..20 {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let (ground, target, distractors) =
