@@ -118,6 +118,10 @@ const SMOKE: DataSizes = DataSizes {
 const FOUNDATION_PAIRS_PER_SECOND: f64 = 150.0;
 const PROMPT_PAIRS_PER_SECOND: f64 = 105.0;
 const EPOCHS: usize = 4;
+/// The prompt stage's learning rate, twice the config's: its fresh prompt blocks have only a few hundred steps.
+/// At the same pairs the quickstart's DCPT went from 44.1 to 57.4 success at night on its benchmark (and 38.9
+/// to 39.5 on real photographs at night; NOTES.md, 2026-12-17).
+const PROMPT_LR: &str = "2e-3";
 
 struct Steps {
     total: usize,
@@ -425,6 +429,8 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         ]));
         // The same seed for every variant: the rows differ only in their switches.
         train_p.extend(args(&[
+            "--lr",
+            PROMPT_LR,
             "--seed",
             &seed_str(6),
             "--precision",
