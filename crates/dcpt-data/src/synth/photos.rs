@@ -233,15 +233,18 @@ mod tests {
         let photos = decoded().unwrap();
         let photo = &photos[0];
         let (pw, ph) = (photo.width() as f32, photo.height() as f32);
+        let whole = |mirror| {
+            resample(
+                photo,
+                (0.0, 0.0, pw, ph),
+                pw as usize,
+                ph as usize,
+                mirror,
+                1.0,
+            )
+        };
         // The whole photograph at its own size, unmirrored, gain 1: the pixels themselves.
-        let t = resample(
-            photo,
-            (0.0, 0.0, pw, ph),
-            pw as usize,
-            ph as usize,
-            false,
-            1.0,
-        );
+        let t = whole(false);
         for (x, y) in [
             (0usize, 0usize),
             (17, 301),
@@ -251,14 +254,7 @@ mod tests {
             assert_eq!(t.pixels[y * t.w + x], want, "({x}, {y})");
         }
         // Mirrored: the first column is the photograph's last.
-        let m = resample(
-            photo,
-            (0.0, 0.0, pw, ph),
-            pw as usize,
-            ph as usize,
-            true,
-            1.0,
-        );
+        let m = whole(true);
         let last = photo.get_pixel(pw as u32 - 1, 5).0.map(f32::from);
         assert_eq!(m.pixels[5 * m.w], last);
     }
