@@ -83,7 +83,8 @@ pub struct QuickstartArgs {
     /// photographs' half is checked on real photographs by `scripts/photo_benchmark.py`).
     #[arg(long, default_value_t = Scenes::Mixed)]
     pub scenes: Scenes,
-    /// Night model of all generated night frames: simple, camera or mixed (see `dcpt data synth --help`).
+    /// Night model of the training sets' night frames: simple, camera or mixed (see `dcpt data synth --help`).
+    /// The benchmark takes the same, except that `mixed` is benchmarked under the simple night.
     #[arg(long = "night-model", visible_alias = "night", default_value_t = NightModel::Mixed)]
     pub night_model: NightModel,
     /// Every step at a few frames and a few training pairs: for tests of the plumbing, not for numbers.
