@@ -382,17 +382,32 @@ impl Texture {
 
     /// Bilinear sample at a real position, clamped to the edges.
     fn at(&self, x: f32, y: f32) -> [f32; 3] {
-        let x = x.clamp(0.0, (self.w - 1) as f32);
-        let y = y.clamp(0.0, (self.h - 1) as f32);
-        let (ix, iy) = (x as usize, y as usize);
-        let (ix1, iy1) = ((ix + 1).min(self.w - 1), (iy + 1).min(self.h - 1));
-        let (tx, ty) = (x - ix as f32, y - iy as f32);
-        let p = |i: usize, j: usize| self.pixels[j * self.w + i];
-        let (a, b, c, d) = (p(ix, iy), p(ix1, iy), p(ix, iy1), p(ix1, iy1));
-        std::array::from_fn(|k| {
-            (a[k] * (1.0 - tx) + b[k] * tx) * (1.0 - ty) + (c[k] * (1.0 - tx) + d[k] * tx) * ty
-        })
+        bilinear((self.w, self.h), x, y, |i, j| self.pixels[j * self.w + i])
     }
+}
+
+/// Bilinear sample at a real position of a `w` × `h` image whose pixel (i, j) is `pixel(i, j)`, clamped to the
+/// edges.
+fn bilinear(
+    (w, h): (usize, usize),
+    x: f32,
+    y: f32,
+    pixel: impl Fn(usize, usize) -> [f32; 3],
+) -> [f32; 3] {
+    let x = x.clamp(0.0, (w - 1) as f32);
+    let y = y.clamp(0.0, (h - 1) as f32);
+    let (ix, iy) = (x as usize, y as usize);
+    let (ix1, iy1) = ((ix + 1).min(w - 1), (iy + 1).min(h - 1));
+    let (tx, ty) = (x - ix as f32, y - iy as f32);
+    let (a, b, c, d) = (
+        pixel(ix, iy),
+        pixel(ix1, iy),
+        pixel(ix, iy1),
+        pixel(ix1, iy1),
+    );
+    std::array::from_fn(|k| {
+        (a[k] * (1.0 - tx) + b[k] * tx) * (1.0 - ty) + (c[k] * (1.0 - tx) + d[k] * tx) * ty
+    })
 }
 
 /// Smooth noise in [0, 1): random values on a grid of `cell` pixels, interpolated bilinearly.

@@ -12,7 +12,7 @@ use image::RgbImage;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{gaussian, Mover, Object, Texture};
+use super::{bilinear, gaussian, Mover, Object, Texture};
 use crate::error::{DataError, Result};
 
 macro_rules! photos {
@@ -77,17 +77,9 @@ fn decoded() -> Result<&'static [RgbImage]> {
 
 /// Bilinear sample of a photograph at a real position, clamped to its edges.
 fn sample(photo: &RgbImage, x: f32, y: f32) -> [f32; 3] {
-    let (w, h) = (photo.width() as usize, photo.height() as usize);
-    let x = x.clamp(0.0, (w - 1) as f32);
-    let y = y.clamp(0.0, (h - 1) as f32);
-    let (ix, iy) = (x as usize, y as usize);
-    let (ix1, iy1) = ((ix + 1).min(w - 1), (iy + 1).min(h - 1));
-    let (tx, ty) = (x - ix as f32, y - iy as f32);
-    let raw = photo.as_raw();
-    let p = |i: usize, j: usize, k: usize| f32::from(raw[(j * w + i) * 3 + k]);
-    std::array::from_fn(|k| {
-        (p(ix, iy, k) * (1.0 - tx) + p(ix1, iy, k) * tx) * (1.0 - ty)
-            + (p(ix, iy1, k) * (1.0 - tx) + p(ix1, iy1, k) * tx) * ty
+    let dims = (photo.width() as usize, photo.height() as usize);
+    bilinear(dims, x, y, |i, j| {
+        photo.get_pixel(i as u32, j as u32).0.map(f32::from)
     })
 }
 
