@@ -12,7 +12,10 @@ and the corner head. Weights are random; only the time matters.
 
 With --ours, our binary runs beside this script in `--serve` mode (model built once) and the forwards are
 interleaved one by one (PyTorch fp32, PyTorch bf16, ours, ...) so that every contender sees the same machine
-load; each time is the median over all its runs. Our binary is the executable that
+load; each time is the median over all its runs. Before each timed run the script idles for --settle seconds
+(0.2): the engines' worker threads spin after a run (ONNX Runtime's pool, OpenVINO's, our rayon pool) and
+would otherwise run on the cores during the next contender's timing. Without it (AMD EPYC Zen 3, 2 cores)
+every contender was slower and the one timed after ONNX Runtime int8 (OpenVINO) by 43%. Our binary is the executable that
 `cargo bench -p dcpt-model --bench forward --no-run` prints (add `--features openblas` for that build).
 
 With --onnx, the same model is exported to ONNX (opset 17, the TorchScript exporter) and also timed in the
@@ -304,6 +307,10 @@ def main():
     ap.add_argument("--ours", action="append", default=[],
                     help="our forward bench binary, with its flags if any (\"BIN --precision bf16\"), timed in the "
                          "same rounds (repeat to compare builds or settings)")
+    ap.add_argument("--settle", type=float, default=0.2,
+                    help="seconds of idle before each timed run (default 0.2), so that the previous contender's "
+                         "worker threads, which spin for a while after a run, have gone to sleep; 0 to compare "
+                         "with runs made before this option")
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
     ap.add_argument("--onnx", action="store_true",
                     help="also time the model exported to ONNX in ONNX Runtime (fp32, int8 dynamic) and OpenVINO "
@@ -343,8 +350,10 @@ def main():
         # One run of each in turn, so that every contender sees the same machine load.
         for _ in range(args.runs):
             for name, fn in modes.items():
+                time.sleep(args.settle)
                 samples[name] += time_runs(fn, 1)
             for name, proc in ours.items():
+                time.sleep(args.settle)
                 samples[name] += proc.run(1)
         line = ", ".join(f"{n} {statistics.median(s) * 1e3:.1f} ms" for n, s in samples.items())
         print(f"after round {r + 1}: {line}", flush=True)

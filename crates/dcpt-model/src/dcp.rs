@@ -7,7 +7,7 @@ use crate::frozen::{DcpForm, PackedClue, PackedConvBlock, PackedDcp};
 use crate::ops::{sigmoid, Conv2d};
 use dcpt_kernels::ops as fused;
 use dcpt_kernels::Backend;
-use dcpt_kernels::{Kernels, ModelOptions, Precision};
+use dcpt_kernels::{Kernels, ModelOptions};
 
 /// Convolution followed by a PReLU whose single slope is shared by all channels (`act.weight`, init 0.25).
 #[derive(Debug, Clone)]
@@ -185,7 +185,7 @@ pub struct DcpBlock {
     emphasise_residual: DarknessClue,
     conv4: Conv2d,
     options: ModelOptions,
-    /// The per-layer ops, or, frozen in bf16 ([`Self::freeze`]), the whole block position-major.
+    /// The per-layer ops, or, frozen ([`Self::freeze`]), the whole block position-major.
     form: DcpForm,
 }
 
@@ -225,14 +225,12 @@ impl DcpBlock {
         })
     }
 
-    /// The block frozen: in bf16 on the fused kernels, a block whose parameters are all frozen packs them
-    /// once and runs position-major ([`PackedDcp`]); any other block keeps its per-layer ops.
+    /// The block frozen: on the fused kernels, a block whose parameters are all frozen packs them once and
+    /// runs position-major ([`PackedDcp`]: bf16 on the AMX tiles, f32 otherwise, where it also saves the
+    /// NCHW im2col copies and the per-op tensors); any other block keeps its per-layer ops.
     pub fn freeze(&self) -> Result<Self> {
         let options = self.options;
-        let form = if options.kernels == Kernels::Fused
-            && options.precision == Precision::Bf16
-            && !self.trainable()
-        {
+        let form = if options.kernels == Kernels::Fused && !self.trainable() {
             DcpForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
         } else {
             self.form.clone()

@@ -3,8 +3,8 @@
 //!
 //! * [`LinearForm`]: how a linear layer's op reads its weight (as stored, transposed once, bf16 panels packed
 //!   once, or repacked from the f32 master in every call while it trains in bf16).
-//! * [`DcpForm`] and [`HeadForm`]: a DCP block and the corner head as their per-layer ops, or, frozen in bf16,
-//!   as one position-major computation with the weights packed once ([`PackedDcp`]) and the BatchNorms
+//! * [`DcpForm`] and [`HeadForm`]: a DCP block and the corner head as their per-layer ops, or, frozen (bf16 or
+//!   f32), as one position-major computation with the weights packed once ([`PackedDcp`]) and the BatchNorms
 //!   folded in ([`PackedHead`]).
 //!
 //! Construction never makes these: a layer is built plain from its `VarBuilder`, and only the freeze step
@@ -91,7 +91,7 @@ impl LinearForm {
     }
 }
 
-/// What a DCP block runs: its per-layer ops, or, frozen in bf16, the whole block position-major.
+/// What a DCP block runs: its per-layer ops, or, frozen, the whole block position-major.
 #[derive(Debug, Clone, Default)]
 pub enum DcpForm {
     #[default]
@@ -100,7 +100,7 @@ pub enum DcpForm {
 }
 
 /// What the corner head runs in [`BatchNormMode::Eval`](crate::head::BatchNormMode::Eval): its per-layer
-/// ops, or, frozen in bf16, both towers position-major with the BatchNorms folded in.
+/// ops, or, frozen, both towers position-major with the BatchNorms folded in.
 #[derive(Debug, Clone, Default)]
 pub enum HeadForm {
     #[default]
@@ -151,7 +151,7 @@ fn map(data: &[f32], (b, h, w): (usize, usize, usize), c: usize) -> Map<'_> {
 }
 
 /// A whole DCP block for inference on tokens (B, s·s, D), which are already a position-major map: every
-/// convolution an im2row GEMM on the AMX tiles (bf16 inputs, f32 accumulation) with weights packed once, the
+/// convolution an im2row GEMM with weights packed once (bf16 on the AMX tiles, f32 accumulation; or in f32), the
 /// squeeze-excitation, PReLUs and adds in f32 on the (s·s × c) maps between them. Computes what
 /// [`DcpBlock::forward_tokens`](crate::dcp::DcpBlock::forward_tokens) computes through candle ops, without the NCHW im2col copies, the per-op
 /// tensors and thread wake-ups that made the 64-channel block overhead-bound; independent branches run side
@@ -320,7 +320,7 @@ impl PackedTower {
 }
 
 /// The corner head for inference on the search tokens (B, s·s, D), which are already a position-major map:
-/// each conv + BatchNorm + ReLU an im2row GEMM on the AMX tiles (bf16 inputs, f32 accumulation) with the
+/// each conv + BatchNorm + ReLU an im2row GEMM (bf16 on the AMX tiles, f32 accumulation; or in f32) with the
 /// BatchNorm folded into weights and bias, the two towers' first layers one GEMM over patches gathered once,
 /// then the towers side by side. The same computation as the per-layer ops in [`BatchNormMode::Eval`](crate::head::BatchNormMode::Eval),
 /// without the transposes and the NCHW im2col in f32.

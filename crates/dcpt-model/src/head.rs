@@ -8,7 +8,7 @@ use crate::ops::Conv2d;
 use dcpt_kernels::cpu::nhwc;
 use dcpt_kernels::ops::{self as fused, BatchNormInput, ChannelStats};
 use dcpt_kernels::Backend;
-use dcpt_kernels::{Kernels, ModelOptions, Precision};
+use dcpt_kernels::{Kernels, ModelOptions};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
 pub const BATCH_NORM_MOMENTUM: f64 = 0.1;
@@ -274,7 +274,7 @@ pub struct CornerHead {
     coord_y: Tensor,
     image_size: f64,
     options: ModelOptions,
-    /// In [`BatchNormMode::Eval`]: the per-layer ops, or, frozen in bf16 ([`Self::freeze`]), both towers
+    /// In [`BatchNormMode::Eval`]: the per-layer ops, or, frozen ([`Self::freeze`]), both towers
     /// position-major with the BatchNorms folded in.
     form: HeadForm,
 }
@@ -321,15 +321,12 @@ impl CornerHead {
         })
     }
 
-    /// The head frozen: in bf16 on the fused kernels, a head whose parameters are all frozen folds its
-    /// BatchNorms (running statistics) in and packs once, for [`BatchNormMode::Eval`] ([`PackedHead`]); any
-    /// other head keeps its per-layer ops.
+    /// The head frozen: on the fused kernels, a head whose parameters are all frozen folds its BatchNorms
+    /// (running statistics) in and packs once, for [`BatchNormMode::Eval`] ([`PackedHead`]: bf16 on the AMX
+    /// tiles, f32 otherwise); any other head keeps its per-layer ops.
     pub fn freeze(&self) -> Result<Self> {
         let options = self.options;
-        let form = if options.kernels == Kernels::Fused
-            && options.precision == Precision::Bf16
-            && !self.trainable()
-        {
+        let form = if options.kernels == Kernels::Fused && !self.trainable() {
             HeadForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
         } else {
             self.form.clone()
@@ -395,7 +392,7 @@ impl CornerHead {
     }
 
     /// [`Self::forward`] on the search tokens (B, s·s, D): the packed position-major path where it applies
-    /// (bf16, running statistics, nothing needs a gradient), the per-layer ops on `t2f(tokens)` otherwise.
+    /// (frozen, running statistics, nothing needs a gradient), the per-layer ops on `t2f(tokens)` otherwise.
     pub fn forward_tokens(&self, tokens: &Tensor, mode: BatchNormMode) -> Result<CornerPrediction> {
         match &self.form {
             HeadForm::PositionMajor(packed)

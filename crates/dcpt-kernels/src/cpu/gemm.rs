@@ -192,13 +192,24 @@ pub fn gemm(c: MatMut, a: Mat, b: Mat, alpha: f32, store: Store, threads_: Threa
     }
 }
 
-/// Which GEMM engine [`gemm()`] calls.
+/// Which GEMM engine [`gemm()`] calls, and on x86 which of the `gemm` crate's kernels this CPU gets (the
+/// crate is built with its AVX-512 kernels and picks them from the CPU itself: the `DCPT_CPU` cap does not
+/// reach it).
 pub fn backend() -> &'static str {
     if cfg!(feature = "openblas") {
-        "openblas (cblas_sgemm)"
-    } else {
-        "gemm crate (x86-v4)"
+        return "openblas (cblas_sgemm)";
     }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "gemm crate, AVX-512 kernels";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "gemm crate, AVX2+FMA kernels";
+        }
+    }
+    "gemm crate"
 }
 
 #[cfg(feature = "openblas")]

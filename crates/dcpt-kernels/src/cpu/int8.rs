@@ -154,7 +154,11 @@ impl QuantizedRows {
 /// `q ← round(x/s) + z` clamped to 0..=255 over the range [min(x, 0), max(x, 0)]; returns (s, z). A row with
 /// a value that is not finite gets a NaN scale, so that its outputs are NaN as the f32 product's would be.
 #[inline(always)]
-fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
+fn quantize_row_impl(
+    x: &[f32],
+    q: &mut [u8],
+    encode: impl FnOnce(&[f32], f32, f32, &mut [u8]),
+) -> (f32, i32) {
     // Range and finiteness lane by lane (one accumulator per lane, so that the compiler vectorises the pass
     // without reordering any float operation), then across the lanes in a fixed order.
     const L: usize = 8;
@@ -189,6 +193,14 @@ fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
     let zero = (-lo * inv)
         .round_ties_even()
         .clamp(0.0, ACTIVATION_MAX as f32);
+    encode(x, inv, zero, q);
+    (scale, zero as i32)
+}
+
+/// The codes of a finite row: `q = clamp(round_ties_even(v·inv + zero), 0, 255)` (the product and the sum
+/// rounded separately).
+#[inline(always)]
+fn encode_portable(x: &[f32], inv: f32, zero: f32, q: &mut [u8]) {
     for (q, &v) in q.iter_mut().zip(x) {
         let r = (v * inv + zero)
             .round_ties_even()
@@ -196,7 +208,34 @@ fn quantize_row_impl(x: &[f32], q: &mut [u8]) -> (f32, i32) {
         // SAFETY: `r` is finite (the row is) and within 0..=255 after the clamp.
         *q = unsafe { r.to_int_unchecked::<i32>() } as u8;
     }
-    (scale, zero as i32)
+}
+
+/// [`encode_portable`] 32 values at a time: `vcvtps2dq` rounds half to even (the default MXCSR mode) and the
+/// two saturating packs clamp to 0..=255, so the bytes are the portable form's; `v·inv + zero` stays in
+/// about −1..256 for a row inside its own range, far from where the conversion would overflow.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn encode_avx2(x: &[f32], inv: f32, zero: f32, q: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let len = x.len().min(q.len());
+    let (vi, vz) = (_mm256_set1_ps(inv), _mm256_set1_ps(zero));
+    // packs/packus work within 128-bit lanes: this puts the 8 groups of 4 bytes back in order.
+    let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    let code = |p: *const f32| {
+        // SAFETY: the caller reads 8 values at `p`, inside `x`.
+        let v = unsafe { _mm256_loadu_ps(p) };
+        _mm256_cvtps_epi32(_mm256_add_ps(_mm256_mul_ps(v, vi), vz))
+    };
+    let mut i = 0;
+    while i + 32 <= len {
+        let p = x.as_ptr().add(i);
+        let ab = _mm256_packs_epi32(code(p), code(p.add(8)));
+        let cd = _mm256_packs_epi32(code(p.add(16)), code(p.add(24)));
+        let bytes = _mm256_permutevar8x32_epi32(_mm256_packus_epi16(ab, cd), order);
+        _mm256_storeu_si256(q.as_mut_ptr().add(i) as *mut __m256i, bytes);
+        i += 32;
+    }
+    encode_portable(&x[i..len], inv, zero, &mut q[i..len]);
 }
 
 fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
@@ -204,7 +243,10 @@ fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
     {
         #[target_feature(enable = "avx2,fma")]
         unsafe fn avx2(x: &[f32], q: &mut [u8]) -> (f32, i32) {
-            quantize_row_impl(x, q)
+            // SAFETY: this function runs only where the CPU has AVX2.
+            quantize_row_impl(x, q, |x, inv, zero, q| unsafe {
+                encode_avx2(x, inv, zero, q)
+            })
         }
         if tier >= Isa::Avx2 {
             // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
@@ -212,7 +254,7 @@ fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
         }
     }
     let _ = tier;
-    quantize_row_impl(x, q)
+    quantize_row_impl(x, q, encode_portable)
 }
 
 /// A (N, K) weight quantised per output channel (`w[j][k] ≈ scale[j]·q`, `|q| ≤ 63`) and packed into panels.
@@ -315,13 +357,15 @@ impl PackedI8 {
     }
 }
 
-/// One tile of integer sums: [`MR`] rows of `a` from `a_off` (stride `lda` bytes) against one panel, over
+/// One tile of integer sums added to `acc`: [`MR`] rows of `a` (stride `lda` bytes) against one panel, over
 /// `groups` groups of 4 k.
-type TileFn = unsafe fn(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR];
+type TileFn = unsafe fn(a: &[u8], lda: usize, b: &[i8], groups: usize, acc: &mut Tile);
+
+/// [`MR`] rows × [`NR`] channels of int32 sums.
+type Tile = [[i32; NR]; MR];
 
 /// The reference: exact integer sums.
-fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR] {
-    let mut acc = [[0i32; NR]; MR];
+fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize, acc: &mut Tile) {
     for g in 0..groups {
         let bg = &b[g * KG * NR..(g + 1) * KG * NR];
         for (r, acc) in acc.iter_mut().enumerate() {
@@ -336,17 +380,20 @@ fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; M
             }
         }
     }
-    acc
 }
 
 /// `vpmaddubsw` (u8 × s8 pairs → i16, exact for |w| ≤ 63) → `vpmaddwd` by ones (→ i32 sums of 4) → `vpaddd`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]; MR] {
+unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
     use std::arch::x86_64::*;
     assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
     let ones = _mm256_set1_epi16(1);
     let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+    for (acc, o) in acc.iter_mut().zip(out.iter()) {
+        acc[0] = _mm256_loadu_si256(o.as_ptr() as *const __m256i);
+        acc[1] = _mm256_loadu_si256(o.as_ptr().add(8) as *const __m256i);
+    }
     let (ap, bp) = (a.as_ptr(), b.as_ptr());
     for g in 0..groups {
         // SAFETY: the asserts above bound every offset read here.
@@ -360,12 +407,10 @@ unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize) -> [[i32; NR]
             acc[1] = _mm256_add_epi32(acc[1], p1);
         }
     }
-    let mut out = [[0i32; NR]; MR];
     for (o, acc) in out.iter_mut().zip(&acc) {
         _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
         _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
     }
-    out
 }
 
 fn tile_fn(tier: Isa) -> TileFn {
@@ -385,8 +430,9 @@ pub fn gemm_i32_at(tier: Isa, a: &QuantizedRows, b: &PackedI8) -> Vec<i32> {
     let mut out = vec![0i32; m * n];
     for i0 in (0..m).step_by(MR) {
         for p in 0..b.panels() {
+            let mut t = [[0i32; NR]; MR];
             // SAFETY: `tile_fn` hands out the AVX2 form only where the tier (at most the CPU's) has it.
-            let t = unsafe { tile(&a.data[i0 * a.kp..], a.kp, b.panel(p), a.kp / KG) };
+            unsafe { tile(&a.data[i0 * a.kp..], a.kp, b.panel(p), a.kp / KG, &mut t) };
             for (r, t) in t.iter().enumerate().take(m - i0) {
                 let cols = (n - p * NR).min(NR);
                 out[(i0 + r) * n + p * NR..][..cols].copy_from_slice(&t[..cols]);
@@ -410,11 +456,16 @@ pub enum Epilogue<'a> {
 }
 
 /// `out (m × n) = epilogue(scale_a[i]·scale_b[j]·(Σ a·q − z_i·Σ_k q[j]))`: the rows split over the pool's
-/// threads, each thread walking the weight panel by panel (a panel of K = 768 is 12 KiB: it stays in L1 while
-/// the thread's rows stream past it).
+/// threads, each thread taking its rows [`MC`] at a time and walking the weight panel by panel for them (a
+/// panel's K block stays in L1 while the chunk's tiles pass it, and the chunk's codes stay in L1/L2), then
+/// applying the GELU or the residual to the chunk's whole rows while they are in cache.
 pub fn linear(a: &QuantizedRows, b: &PackedI8, out: &mut [f32], epilogue: Epilogue) {
     linear_at(detect::isa(), a, b, out, epilogue)
 }
+
+/// Rows per chunk of a task (a multiple of [`MR`]): 32 rows of codes are 24 KiB at K = 768, and 32 output
+/// rows of fc1 (N = 3072) are 384 KiB, which stay in L2 for the GELU pass.
+const MC: usize = 32;
 
 pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], epilogue: Epilogue) {
     let (m, n) = (a.m, b.n);
@@ -433,6 +484,7 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
         );
     }
     let tile = tile_fn(tier);
+    let dequant = dequant_fn(tier);
     let blocks = m.div_ceil(MR);
     let tasks = if m * n * a.k >= PARALLEL_MACS {
         super::threads()
@@ -441,14 +493,14 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     };
     let blocks_per_task = blocks.div_ceil(tasks).max(1);
     let groups = a.kp / KG;
-    let task = |(t, out): (usize, &mut [f32])| {
-        let first = t * blocks_per_task * MR;
-        let rows = out.len() / n;
-        // The sums of this task's row blocks against one panel, accumulated over the K blocks.
-        let mut sums = vec![[[0i32; NR]; MR]; rows.div_ceil(MR)];
+    // One chunk of rows from `first` (a multiple of MR): its outputs `chunk` (rows × n).
+    let run_chunk = |first: usize, chunk: &mut [f32], sums: &mut [Tile]| {
+        let rows = chunk.len() / n;
+        let sums = &mut sums[..rows.div_ceil(MR)];
         for p in 0..b.panels() {
             let (c0, cols) = (p * NR, (n - p * NR).min(NR));
             let panel = b.panel(p);
+            sums.iter_mut().for_each(|t| *t = [[0; NR]; MR]);
             for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
                 let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
                 let part = &panel[g0 * KG * NR..g1 * KG * NR];
@@ -456,41 +508,38 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
                     let i0 = first + blk * MR;
                     let rows_a = &a.data[i0 * a.kp + g0 * KG..];
                     // SAFETY: as in `gemm_i32_at`.
-                    let s = unsafe { tile(rows_a, a.kp, part, g1 - g0) };
-                    if g0 == 0 {
-                        *acc = s;
-                    } else {
-                        for (acc, s) in acc.iter_mut().zip(&s) {
-                            acc.iter_mut().zip(s).for_each(|(a, v)| *a += v);
-                        }
-                    }
+                    unsafe { tile(rows_a, a.kp, part, g1 - g0, acc) };
                 }
             }
+            let weights = (
+                &b.scale[c0..c0 + cols],
+                &b.col_sums[c0..c0 + cols],
+                &bias[c0..c0 + cols],
+            );
             for (blk, acc) in sums.iter().enumerate() {
                 let r0 = blk * MR;
                 for (r, sums) in acc.iter().enumerate().take(rows - r0) {
                     let i = first + r0 + r;
-                    let (sa, za) = (a.scale[i], a.zero[i]);
-                    let dst = &mut out[(r0 + r) * n + c0..][..cols];
-                    let sums = &sums[..cols];
-                    let (sb, cs, bias) = (
-                        &b.scale[c0..c0 + cols],
-                        &b.col_sums[c0..c0 + cols],
-                        &bias[c0..c0 + cols],
-                    );
-                    for c in 0..cols {
-                        dst[c] = (sums[c] - za * cs[c]) as f32 * (sa * sb[c]) + bias[c];
-                    }
-                    match epilogue {
-                        Epilogue::Bias(_) => {}
-                        Epilogue::BiasGelu(_) => simd::gelu(dst),
-                        Epilogue::BiasResidual { residual, .. } => dst
-                            .iter_mut()
-                            .zip(&residual[i * n + c0..][..cols])
-                            .for_each(|(d, r)| *d += r),
-                    }
+                    let dst = &mut chunk[(r0 + r) * n + c0..][..cols];
+                    // SAFETY: `dequant_fn` hands out the AVX2 form only where the tier has it.
+                    unsafe { dequant(&sums[..cols], a.zero[i], a.scale[i], weights, dst) };
                 }
             }
+        }
+        match epilogue {
+            Epilogue::Bias(_) => {}
+            Epilogue::BiasGelu(_) => simd::gelu(chunk),
+            Epilogue::BiasResidual { residual, .. } => chunk
+                .iter_mut()
+                .zip(&residual[first * n..][..rows * n])
+                .for_each(|(d, r)| *d += r),
+        }
+    };
+    let task = |(t, out): (usize, &mut [f32])| {
+        let first = t * blocks_per_task * MR;
+        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
+        for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
+            run_chunk(first + c * MC, chunk, &mut sums);
         }
     };
     if tasks == 1 {
@@ -499,6 +548,54 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     out.par_chunks_mut(blocks_per_task * MR * n)
         .enumerate()
         .for_each(task);
+}
+
+/// A panel's scales, column sums and biases (the tile's columns of each).
+type PanelWeights<'a> = (&'a [f32], &'a [i32], &'a [f32]);
+
+/// One tile row dequantised into `dst`: `dst[c] = (sums[c] − z·col_sums[c]) as f32 · (s·scale[c]) + bias[c]`.
+type DequantFn = unsafe fn(sums: &[i32], z: i32, s: f32, w: PanelWeights, dst: &mut [f32]);
+
+/// The reference epilogue (each product and sum rounded on its own, as in the AVX2 form).
+fn dequant_portable(sums: &[i32], z: i32, s: f32, w: PanelWeights, dst: &mut [f32]) {
+    let (scale, col_sums, bias) = w;
+    for (c, d) in dst.iter_mut().enumerate() {
+        *d = sums[c].wrapping_sub(z.wrapping_mul(col_sums[c])) as f32 * (s * scale[c]) + bias[c];
+    }
+}
+
+/// [`dequant_portable`] on a whole panel's 16 columns in two 8-lane steps (a multiply and an add, not fused).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dequant_avx2(sums: &[i32], z: i32, s: f32, w: PanelWeights, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (scale, col_sums, bias) = w;
+    if dst.len() != NR
+        || sums.len() < NR
+        || scale.len() < NR
+        || col_sums.len() < NR
+        || bias.len() < NR
+    {
+        return dequant_portable(sums, z, s, w, dst);
+    }
+    let (vz, vs) = (_mm256_set1_epi32(z), _mm256_set1_ps(s));
+    for h in [0, 8] {
+        let sum = _mm256_loadu_si256(sums.as_ptr().add(h) as *const __m256i);
+        let cs = _mm256_loadu_si256(col_sums.as_ptr().add(h) as *const __m256i);
+        let v = _mm256_cvtepi32_ps(_mm256_sub_epi32(sum, _mm256_mullo_epi32(vz, cs)));
+        let k = _mm256_mul_ps(vs, _mm256_loadu_ps(scale.as_ptr().add(h)));
+        let y = _mm256_add_ps(_mm256_mul_ps(v, k), _mm256_loadu_ps(bias.as_ptr().add(h)));
+        _mm256_storeu_ps(dst.as_mut_ptr().add(h), y);
+    }
+}
+
+fn dequant_fn(tier: Isa) -> DequantFn {
+    #[cfg(target_arch = "x86_64")]
+    if tier >= Isa::Avx2 {
+        return dequant_avx2;
+    }
+    let _ = tier;
+    dequant_portable
 }
 
 #[cfg(test)]
@@ -584,14 +681,22 @@ mod tests {
     /// The quantiser's codes are the same bytes on every tier.
     #[test]
     fn every_tier_quantises_to_the_same_codes() {
-        let x = random(1000, 9, 5.0);
-        let mut q0 = vec![0u8; x.len()];
-        let s0 = quantize_row_at(Isa::Portable, &x, &mut q0);
-        for tier in tiers_here() {
-            let mut q = vec![0u8; x.len()];
-            assert_eq!(quantize_row_at(tier, &x, &mut q), s0, "{tier}");
-            assert_eq!(q, q0, "{tier}");
+        // Random values (31 blocks of 32 and a tail), and 0, 0.5, ..., 255: a scale of exactly 1, so that every
+        // other value is a tie that must round to even.
+        let halves: Vec<f32> = (0..=510).map(|i| i as f32 * 0.5).collect();
+        for x in [random(1000, 9, 5.0), halves] {
+            let mut q0 = vec![0u8; x.len()];
+            let s0 = quantize_row_at(Isa::Portable, &x, &mut q0);
+            for tier in tiers_here() {
+                let mut q = vec![0u8; x.len()];
+                assert_eq!(quantize_row_at(tier, &x, &mut q), s0, "{tier}");
+                assert_eq!(q, q0, "{tier}");
+            }
         }
+        let mut q = vec![0u8; 511];
+        let halves: Vec<f32> = (0..=510).map(|i| i as f32 * 0.5).collect();
+        assert_eq!(quantize_row_at(Isa::Portable, &halves, &mut q), (1.0, 0));
+        assert_eq!((q[1], q[3], q[5]), (0, 2, 2), "0.5 → 0, 1.5 → 2, 2.5 → 2");
     }
 
     /// Round trips: an activation comes back within half a step (s/2) of itself, 0 exactly; a weight within
@@ -661,7 +766,13 @@ mod tests {
     /// residual) from the portable sums, on every tier.
     #[test]
     fn epilogues_apply_scales_bias_gelu_and_residual() {
-        let (m, n, k) = (9, 35, 1100);
+        // One chunk of rows; and two tasks (m·n·k above PARALLEL_MACS) of several chunks, the last one short.
+        for (m, n, k) in [(9, 35, 1100), (2 * MC + 5 * MR + 3, 40, 1200)] {
+            epilogues_match_their_definition(m, n, k);
+        }
+    }
+
+    fn epilogues_match_their_definition(m: usize, n: usize, k: usize) {
         let x = random(m * k, 15, 2.0);
         let w = random(n * k, 16, 0.1);
         let bias = random(n, 17, 0.5);
