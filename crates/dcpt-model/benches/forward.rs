@@ -482,6 +482,18 @@ fn breakdown(
             Some(2.0 * (rows * inp * out) as f64 / 1e9),
         );
     }
+    // Attention on a block's qkv (softmax(q·kᵀ)·v per head), as the block runs it in this precision.
+    let qkv = Tensor::randn(0f32, 1.0, (1, n, 3 * d), device).unwrap();
+    let heads = m.num_heads;
+    let scale = ((d / heads) as f32).powf(-0.5);
+    let t = time(1, runs, || {
+        dcpt_kernels::ops::attention_with(&qkv, heads, scale, options.precision).unwrap();
+    });
+    line(
+        &format!("  attention ({heads} heads, {n} tokens)"),
+        t,
+        Some(4.0 * (n * n * d) as f64 / 1e9),
+    );
     if m.prompt.dcp {
         let dcp = DcpBlock::with_options(
             d,

@@ -483,18 +483,114 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
             residual.len()
         );
     }
-    let tile = tile_fn(tier);
-    let dequant = dequant_fn(tier);
-    let blocks = m.div_ceil(MR);
-    let tasks = if m * n * a.k >= PARALLEL_MACS {
-        super::threads()
-    } else {
-        1
+    let kernel = Kernel::new(tier, a, b, bias);
+    let task = |(t, out): (usize, &mut [f32])| {
+        let first = t * kernel.rows_per_task;
+        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
+        for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
+            let first = first + c * MC;
+            kernel.products(first, chunk, &mut sums);
+            match epilogue {
+                Epilogue::Bias(_) => {}
+                Epilogue::BiasGelu(_) => simd::gelu(chunk),
+                Epilogue::BiasResidual { residual, .. } => chunk
+                    .iter_mut()
+                    .zip(&residual[first * n..])
+                    .for_each(|(d, r)| *d += r),
+            }
+        }
     };
-    let blocks_per_task = blocks.div_ceil(tasks).max(1);
-    let groups = a.kp / KG;
-    // One chunk of rows from `first` (a multiple of MR): its outputs `chunk` (rows × n).
-    let run_chunk = |first: usize, chunk: &mut [f32], sums: &mut [Tile]| {
+    if kernel.tasks == 1 {
+        return task((0, out));
+    }
+    out.par_chunks_mut(kernel.rows_per_task * n)
+        .enumerate()
+        .for_each(task);
+}
+
+/// `gelu(dequant(A·Wᵀ) + bias)` quantised per row for the next int8 GEMM (the MLP's fc1 feeding fc2): each
+/// chunk of [`MC`] rows is finished, passed through the GELU and quantised while it is in L2, so the m × n
+/// f32 activations are never stored. The codes equal [`QuantizedRows::quantize`] of [`linear`]'s output.
+pub fn linear_gelu_quantized(a: &QuantizedRows, b: &PackedI8, bias: &[f32]) -> QuantizedRows {
+    linear_gelu_quantized_at(detect::isa(), a, b, bias)
+}
+
+pub fn linear_gelu_quantized_at(
+    tier: Isa,
+    a: &QuantizedRows,
+    b: &PackedI8,
+    bias: &[f32],
+) -> QuantizedRows {
+    let (m, n) = (a.m, b.n);
+    assert_eq!(a.k, b.k, "int8 linear: K of {} against {}", a.k, b.k);
+    assert_eq!(bias.len(), n, "int8 linear: {} biases for {n}", bias.len());
+    let kernel = Kernel::new(tier, a, b, bias);
+    let mut h = QuantizedRows::new(m, n);
+    let kp = h.kp;
+    let task = |(t, ((data, scale), zero)): RowsTask| {
+        let first = t * kernel.rows_per_task;
+        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
+        let mut chunk = vec![0f32; MC * n];
+        let rows = scale.len();
+        for r0 in (0..rows).step_by(MC) {
+            let chunk = &mut chunk[..MC.min(rows - r0) * n];
+            kernel.products(first + r0, chunk, &mut sums);
+            simd::gelu_at(tier, chunk);
+            for (r, row) in chunk.chunks_exact(n).enumerate() {
+                let i = r0 + r;
+                (scale[i], zero[i]) = quantize_row_at(tier, row, &mut data[i * kp..i * kp + n]);
+            }
+        }
+    };
+    let rows_per_task = kernel.rows_per_task;
+    let (data, scale, zero) = (&mut h.data[..m * kp], &mut h.scale, &mut h.zero);
+    if kernel.tasks == 1 {
+        task((0, ((data, scale), zero)));
+    } else {
+        data.par_chunks_mut(rows_per_task * kp)
+            .zip(scale.par_chunks_mut(rows_per_task))
+            .zip(zero.par_chunks_mut(rows_per_task))
+            .enumerate()
+            .for_each(task);
+    }
+    h
+}
+
+/// The integer products and their dequantisation on one tier, and how the rows are split into tasks.
+struct Kernel<'a> {
+    tile: TileFn,
+    dequant: DequantFn,
+    a: &'a QuantizedRows,
+    b: &'a PackedI8,
+    bias: &'a [f32],
+    tasks: usize,
+    /// Rows per task, a multiple of [`MR`] (so that every chunk starts on a tile).
+    rows_per_task: usize,
+}
+
+impl<'a> Kernel<'a> {
+    fn new(tier: Isa, a: &'a QuantizedRows, b: &'a PackedI8, bias: &'a [f32]) -> Self {
+        let tasks = if a.m * b.n * a.k >= PARALLEL_MACS {
+            super::threads()
+        } else {
+            1
+        };
+        Self {
+            tile: tile_fn(tier),
+            dequant: dequant_fn(tier),
+            a,
+            b,
+            bias,
+            tasks,
+            rows_per_task: a.m.div_ceil(MR).div_ceil(tasks).max(1) * MR,
+        }
+    }
+
+    /// `chunk` (rows × N, rows ≤ [`MC`]) ← `dequant(A·Wᵀ) + bias` for the rows from `first` (a multiple of
+    /// [`MR`]), panel by panel: a panel's K block stays in L1 while the chunk's tiles pass it.
+    fn products(&self, first: usize, chunk: &mut [f32], sums: &mut [Tile]) {
+        let (a, b, n) = (self.a, self.b, self.b.n);
+        let groups = a.kp / KG;
         let rows = chunk.len() / n;
         let sums = &mut sums[..rows.div_ceil(MR)];
         for p in 0..b.panels() {
@@ -508,13 +604,13 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
                     let i0 = first + blk * MR;
                     let rows_a = &a.data[i0 * a.kp + g0 * KG..];
                     // SAFETY: as in `gemm_i32_at`.
-                    unsafe { tile(rows_a, a.kp, part, g1 - g0, acc) };
+                    unsafe { (self.tile)(rows_a, a.kp, part, g1 - g0, acc) };
                 }
             }
             let weights = (
                 &b.scale[c0..c0 + cols],
                 &b.col_sums[c0..c0 + cols],
-                &bias[c0..c0 + cols],
+                &self.bias[c0..c0 + cols],
             );
             for (blk, acc) in sums.iter().enumerate() {
                 let r0 = blk * MR;
@@ -522,32 +618,11 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
                     let i = first + r0 + r;
                     let dst = &mut chunk[(r0 + r) * n + c0..][..cols];
                     // SAFETY: `dequant_fn` hands out the AVX2 form only where the tier has it.
-                    unsafe { dequant(&sums[..cols], a.zero[i], a.scale[i], weights, dst) };
+                    unsafe { (self.dequant)(&sums[..cols], a.zero[i], a.scale[i], weights, dst) };
                 }
             }
         }
-        match epilogue {
-            Epilogue::Bias(_) => {}
-            Epilogue::BiasGelu(_) => simd::gelu(chunk),
-            Epilogue::BiasResidual { residual, .. } => chunk
-                .iter_mut()
-                .zip(&residual[first * n..][..rows * n])
-                .for_each(|(d, r)| *d += r),
-        }
-    };
-    let task = |(t, out): (usize, &mut [f32])| {
-        let first = t * blocks_per_task * MR;
-        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
-        for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
-            run_chunk(first + c * MC, chunk, &mut sums);
-        }
-    };
-    if tasks == 1 {
-        return task((0, out));
     }
-    out.par_chunks_mut(blocks_per_task * MR * n)
-        .enumerate()
-        .for_each(task);
 }
 
 /// A panel's scales, column sums and biases (the tile's columns of each).
@@ -767,8 +842,35 @@ mod tests {
     #[test]
     fn epilogues_apply_scales_bias_gelu_and_residual() {
         // One chunk of rows; and two tasks (m·n·k above PARALLEL_MACS) of several chunks, the last one short.
-        for (m, n, k) in [(9, 35, 1100), (2 * MC + 5 * MR + 3, 40, 1200)] {
+        let two_tasks = (2 * MC + 5 * MR + 3, 40, 1300);
+        assert!(two_tasks.0 * two_tasks.1 * two_tasks.2 >= PARALLEL_MACS);
+        for (m, n, k) in [(9, 35, 1100), two_tasks] {
             epilogues_match_their_definition(m, n, k);
+        }
+    }
+
+    /// fc1 → GELU → codes chunk by chunk gives the codes of the f32 output quantised afterwards, on every
+    /// tier, for one chunk, and for two tasks of several chunks with a short last one.
+    #[test]
+    fn gelu_quantised_output_equals_quantising_the_gelu_output() {
+        let two_tasks = (2 * MC + 5 * MR + 3, 40, 1300);
+        assert!(two_tasks.0 * two_tasks.1 * two_tasks.2 >= PARALLEL_MACS);
+        for (m, n, k, seed) in [
+            (9, 35, 100, 21),
+            (two_tasks.0, two_tasks.1, two_tasks.2, 22),
+        ] {
+            let a = QuantizedRows::quantize(&random(m * k, seed, 2.0), m, k);
+            let b = PackedI8::new(n, k, &random(n * k, seed + 1, 0.1)).unwrap();
+            let bias = random(n, seed + 2, 0.5);
+            for tier in tiers_here() {
+                let mut h = vec![0f32; m * n];
+                linear_at(tier, &a, &b, &mut h, Epilogue::BiasGelu(&bias));
+                let want = QuantizedRows::quantize(&h, m, n);
+                let got = linear_gelu_quantized_at(tier, &a, &b, &bias);
+                assert_eq!(got.data, want.data, "{tier} at {m}×{n}×{k}");
+                assert_eq!(got.scale, want.scale, "{tier} at {m}×{n}×{k}");
+                assert_eq!(got.zero, want.zero, "{tier} at {m}×{n}×{k}");
+            }
         }
     }
 

@@ -285,7 +285,7 @@ macro_rules! dispatch {
             $at(isa(), xs)
         }
 
-        fn $at(tier: Isa, xs: &mut [f32]) {
+        pub(crate) fn $at(tier: Isa, xs: &mut [f32]) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]

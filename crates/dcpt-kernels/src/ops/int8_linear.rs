@@ -211,9 +211,7 @@ pub fn int8_layer_norm_mlp_residual(
                 with(b1, |b1| {
                     with(b2, |b2| {
                         let a = normalised_rows(x, (w, b, eps as f32), m);
-                        let mut h = vec![0f32; m * hidden];
-                        int8::linear(&a, &fc1.packed, &mut h, int8::Epilogue::BiasGelu(b1));
-                        let h = QuantizedRows::quantize(&h, m, hidden);
+                        let h = int8::linear_gelu_quantized(&a, &fc1.packed, b1);
                         let epilogue = int8::Epilogue::BiasResidual {
                             bias: b2,
                             residual: x,
