@@ -61,8 +61,9 @@ fn main() {
         .build()
         .unwrap();
     println!(
-        "tier {}, one thread, best of {runs}, GMAC per thread CPU-second",
-        detect::isa()
+        "tier {}, int8 kernel {}, one thread, best of {runs}, GMAC per thread CPU-second",
+        detect::isa(),
+        int8::Int8Kernel::for_tier(detect::isa())
     );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {

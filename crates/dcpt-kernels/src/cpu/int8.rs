@@ -20,10 +20,13 @@
 //! multiple of 4 and N to a multiple of [`NR`]. Activations are row-major u8 with the same padded K and the
 //! rows padded to a multiple of [`MR`] (zero bytes: they meet zero weights or are never stored).
 //!
-//! Tiers: the portable (scalar) micro-kernel is the reference; the AVX2 one (`vpmaddubsw` → `vpmaddwd` by ones
-//! → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers) gives the same int32 sums bit for bit
-//! (`every_tier_gives_the_portable_sums`). The tier comes from [`detect::isa`]. AVX-VNNI / AVX512-VNNI
-//! (`vpdpbusd`) and AMX-INT8 forms are not written: no machine here runs them.
+//! Kernels ([`Int8Kernel`]): the portable (scalar) micro-kernel is the reference; the AVX2 one (`vpmaddubsw`
+//! → `vpmaddwd` by ones → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers), the AVX-VNNI one
+//! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row) give the same int32
+//! sums bit for bit (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from
+//! the tier ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the
+//! avx2 tier takes AVX-VNNI where the CPU has it. The VNNI forms have not run on this project's machines
+//! (AMD Zen 3 has neither); AMX-INT8 is not written.
 
 use rayon::prelude::*;
 
@@ -413,25 +416,167 @@ unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Til
     }
 }
 
-fn tile_fn(tier: Isa) -> TileFn {
-    #[cfg(target_arch = "x86_64")]
-    if tier >= Isa::Avx2 {
-        return tile_avx2;
+/// `vpdpbusd` (AVX-VNNI, the VEX form: u8 × s8, four products summed into each i32 lane without
+/// intermediate saturation) in the layout of [`tile_avx2`]: one instruction where that form takes three.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avxvnni")]
+unsafe fn tile_avx_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
+    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+    for (acc, o) in acc.iter_mut().zip(out.iter()) {
+        acc[0] = _mm256_loadu_si256(o.as_ptr() as *const __m256i);
+        acc[1] = _mm256_loadu_si256(o.as_ptr().add(8) as *const __m256i);
     }
-    let _ = tier;
-    tile_portable
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
+    for g in 0..groups {
+        // SAFETY: the assert above bounds every offset read here.
+        let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
+        let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm256_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
+            acc[0] = _mm256_dpbusd_avx_epi32(acc[0], av, b0);
+            acc[1] = _mm256_dpbusd_avx_epi32(acc[1], av, b1);
+        }
+    }
+    for (o, acc) in out.iter_mut().zip(&acc) {
+        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
+        _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
+    }
 }
 
-/// The int32 sums `Σ_k a[i][k]·q[j][k]` (m × n, row-major) on `tier`: what the tiers are compared by.
-pub fn gemm_i32_at(tier: Isa, a: &QuantizedRows, b: &PackedI8) -> Vec<i32> {
+/// `vpdpbusd` on 512-bit registers (AVX512-VNNI): a group's 16 channels × 4 k are one register, so one
+/// instruction per row and group.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vnni")]
+unsafe fn tile_avx512_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
+    let mut acc = [_mm512_setzero_si512(); MR];
+    for (acc, o) in acc.iter_mut().zip(out.iter()) {
+        *acc = _mm512_loadu_si512(o.as_ptr() as *const _);
+    }
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
+    for g in 0..groups {
+        // SAFETY: the assert above bounds every offset read here.
+        let bv = _mm512_loadu_si512(bp.add(g * KG * NR) as *const _);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
+            *acc = _mm512_dpbusd_epi32(*acc, av, bv);
+        }
+    }
+    for (o, acc) in out.iter_mut().zip(&acc) {
+        _mm512_storeu_si512(o.as_mut_ptr() as *mut _, *acc);
+    }
+}
+
+/// The forms of the int8 micro-kernel. Each gives the portable form's int32 sums exactly (the products are
+/// exact and `vpmaddubsw` cannot saturate with 7-bit weights), so which one runs changes no output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Int8Kernel {
+    Portable,
+    /// `vpmaddubsw` → `vpmaddwd` → `vpaddd` (AVX2).
+    Avx2,
+    /// `vpdpbusd`, VEX form (AVX-VNNI: Alder Lake and later, Sapphire Rapids, Zen 5).
+    AvxVnni,
+    /// `vpdpbusd`, EVEX form on 512-bit registers (AVX512-VNNI: Cascade Lake and later, Zen 4).
+    Avx512Vnni,
+}
+
+impl Int8Kernel {
+    /// Every form, slowest first.
+    pub const ALL: [Int8Kernel; 4] = [
+        Int8Kernel::Portable,
+        Int8Kernel::Avx2,
+        Int8Kernel::AvxVnni,
+        Int8Kernel::Avx512Vnni,
+    ];
+
+    /// The fastest form at `tier` (the AVX-512 one from the avx512 tier up, AVX-VNNI from avx2), where the CPU
+    /// has its instructions.
+    pub fn for_tier(tier: Isa) -> Self {
+        Self::ALL
+            .into_iter()
+            .rev()
+            .find(|k| k.tier() <= tier && k.cpu_has())
+            .unwrap_or(Int8Kernel::Portable)
+    }
+
+    /// The lowest tier this form runs at.
+    fn tier(self) -> Isa {
+        match self {
+            Int8Kernel::Portable => Isa::Portable,
+            Int8Kernel::Avx2 | Int8Kernel::AvxVnni => Isa::Avx2,
+            Int8Kernel::Avx512Vnni => Isa::Avx512,
+        }
+    }
+
+    /// Whether this process may run it: the CPU has its instructions and the `DCPT_CPU` cap allows its tier.
+    pub fn runs_here(self) -> bool {
+        self.tier() <= detect::isa() && self.cpu_has()
+    }
+
+    fn cpu_has(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            match self {
+                Int8Kernel::Portable => true,
+                Int8Kernel::Avx2 => has!("avx2") && has!("fma"),
+                Int8Kernel::AvxVnni => has!("avx2") && has!("fma") && has!("avxvnni"),
+                Int8Kernel::Avx512Vnni => has!("avx512f") && has!("avx512vnni"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == Int8Kernel::Portable
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Int8Kernel::Portable => "portable",
+            Int8Kernel::Avx2 => "avx2 (vpmaddubsw)",
+            Int8Kernel::AvxVnni => "avx-vnni (vpdpbusd)",
+            Int8Kernel::Avx512Vnni => "avx512-vnni (vpdpbusd)",
+        }
+    }
+
+    fn tile(self) -> TileFn {
+        #[cfg(target_arch = "x86_64")]
+        match self {
+            Int8Kernel::Portable => {}
+            Int8Kernel::Avx2 => return tile_avx2,
+            Int8Kernel::AvxVnni => return tile_avx_vnni,
+            Int8Kernel::Avx512Vnni => return tile_avx512_vnni,
+        }
+        tile_portable
+    }
+}
+
+impl std::fmt::Display for Int8Kernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The int32 sums `Σ_k a[i][k]·q[j][k]` (m × n, row-major) with `kernel`: what the kernels are compared by.
+///
+/// # Panics
+/// Where `kernel` cannot run here ([`Int8Kernel::runs_here`]).
+pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec<i32> {
     assert_eq!(a.k, b.k, "int8 gemm: K of {} against {}", a.k, b.k);
+    assert!(
+        kernel.runs_here(),
+        "int8 gemm: the {kernel} kernel cannot run here"
+    );
     let (m, n) = (a.m, b.n);
-    let tile = tile_fn(tier);
+    let tile = kernel.tile();
     let mut out = vec![0i32; m * n];
     for i0 in (0..m).step_by(MR) {
         for p in 0..b.panels() {
             let mut t = [[0i32; NR]; MR];
-            // SAFETY: `tile_fn` hands out the AVX2 form only where the tier (at most the CPU's) has it.
+            // SAFETY: the kernel runs here (asserted above).
             unsafe { tile(&a.data[i0 * a.kp..], a.kp, b.panel(p), a.kp / KG, &mut t) };
             for (r, t) in t.iter().enumerate().take(m - i0) {
                 let cols = (n - p * NR).min(NR);
@@ -576,7 +721,8 @@ impl<'a> Kernel<'a> {
             1
         };
         Self {
-            tile: tile_fn(tier),
+            // SAFETY (of the calls through it): `for_tier` picks a form the CPU has, at most at `tier`.
+            tile: Int8Kernel::for_tier(tier).tile(),
             dequant: dequant_fn(tier),
             a,
             b,
@@ -678,6 +824,36 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// The micro-kernel forms this process can run (the others are tested where the CPU has them).
+    fn kernels_here() -> Vec<Int8Kernel> {
+        let here: Vec<_> = Int8Kernel::ALL
+            .into_iter()
+            .filter(|k| k.runs_here())
+            .collect();
+        eprintln!(
+            "int8 kernels tested here: {}",
+            here.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
+        );
+        here
+    }
+
+    /// Every tier picks a kernel that runs here, and the best one it may.
+    #[test]
+    fn each_tier_picks_the_best_kernel_it_may_run() {
+        for tier in tiers_here() {
+            let k = Int8Kernel::for_tier(tier);
+            assert!(k.runs_here() && k.tier() <= tier, "{tier}: {k}");
+            // The allowed form latest in `ALL` (which lists them slowest first).
+            let rank = |o: &Int8Kernel| Int8Kernel::ALL.iter().position(|x| x == o);
+            let better = Int8Kernel::ALL
+                .into_iter()
+                .filter(|o| o.tier() <= tier && o.cpu_has())
+                .max_by_key(rank);
+            assert_eq!(Some(k), better, "{tier}");
+        }
+        assert_eq!(Int8Kernel::for_tier(Isa::Portable), Int8Kernel::Portable);
+    }
+
     fn tiers_here() -> Vec<Isa> {
         Isa::ALL
             .into_iter()
@@ -710,6 +886,7 @@ mod tests {
     /// saturating i16 pair would show.
     #[test]
     fn every_tier_gives_the_portable_sums() {
+        let kernels = kernels_here();
         for (m, n, k, seed) in [
             (1, 1, 1, 1),
             (3, 17, 5, 2),
@@ -722,10 +899,14 @@ mod tests {
             let w = random(n * k, seed + 100, 0.2);
             let a = QuantizedRows::quantize(&x, m, k);
             let b = PackedI8::new(n, k, &w).unwrap();
-            let portable = gemm_i32_at(Isa::Portable, &a, &b);
+            let portable = gemm_i32_with(Int8Kernel::Portable, &a, &b);
             assert_eq!(portable, reference_sums(&a, &b), "{m}×{n}×{k}");
-            for tier in tiers_here() {
-                assert_eq!(gemm_i32_at(tier, &a, &b), portable, "{tier} at {m}×{n}×{k}");
+            for kernel in kernels_here() {
+                assert_eq!(
+                    gemm_i32_with(kernel, &a, &b),
+                    portable,
+                    "{kernel} at {m}×{n}×{k}"
+                );
             }
         }
         // All activations 255 against all weights ±63: the largest pair sums of both signs.
@@ -742,13 +923,13 @@ mod tests {
         let b = PackedI8::new(n, k, &w).unwrap();
         assert_eq!(b.code(0, 0), 63);
         assert_eq!(b.code(1, 0), -63);
-        let portable = gemm_i32_at(Isa::Portable, &a, &b);
+        let portable = gemm_i32_with(Int8Kernel::Portable, &a, &b);
         assert_eq!(portable, reference_sums(&a, &b));
-        for tier in tiers_here() {
+        for &kernel in &kernels {
             assert_eq!(
-                gemm_i32_at(tier, &a, &b),
+                gemm_i32_with(kernel, &a, &b),
                 portable,
-                "{tier} at the extremes"
+                "{kernel} at the extremes"
             );
         }
     }
@@ -881,7 +1062,7 @@ mod tests {
         let residual = random(m * n, 18, 1.0);
         let a = QuantizedRows::quantize(&x, m, k);
         let b = PackedI8::new(n, k, &w).unwrap();
-        let sums = gemm_i32_at(Isa::Portable, &a, &b);
+        let sums = gemm_i32_with(Int8Kernel::Portable, &a, &b);
         let plain: Vec<f32> = (0..m * n)
             .map(|e| {
                 let (i, j) = (e / n, e % n);
