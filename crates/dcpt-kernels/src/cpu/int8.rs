@@ -385,65 +385,62 @@ fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize, acc: &mut Tile) 
     }
 }
 
-/// `vpmaddubsw` (u8 × s8 pairs → i16, exact for |w| ≤ 63) → `vpmaddwd` by ones (→ i32 sums of 4) → `vpaddd`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
-    use std::arch::x86_64::*;
-    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
-    let ones = _mm256_set1_epi16(1);
-    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-    for (acc, o) in acc.iter_mut().zip(out.iter()) {
-        acc[0] = _mm256_loadu_si256(o.as_ptr() as *const __m256i);
-        acc[1] = _mm256_loadu_si256(o.as_ptr().add(8) as *const __m256i);
-    }
-    let (ap, bp) = (a.as_ptr(), b.as_ptr());
-    for g in 0..groups {
-        // SAFETY: the asserts above bound every offset read here.
-        let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
-        let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = _mm256_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
-            let p0 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b0), ones);
-            let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b1), ones);
-            acc[0] = _mm256_add_epi32(acc[0], p0);
-            acc[1] = _mm256_add_epi32(acc[1], p1);
+/// A 256-bit tile: [`MR`] rows × 16 channels in two 8-lane i32 accumulators per row, `$dot(acc, a, b)` adding
+/// to each lane the four products of the broadcast activation bytes `a` and its channel's weight bytes in `b`.
+/// The AVX2 and AVX-VNNI forms differ only in that step.
+macro_rules! tile_256 {
+    ($(#[$doc:meta])* $name:ident, $features:literal, |$ones:ident| $dot:expr) => {
+        $(#[$doc])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
+            use std::arch::x86_64::*;
+            assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
+            let $ones = _mm256_set1_epi16(1);
+            let dot = $dot;
+            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+            for (acc, o) in acc.iter_mut().zip(out.iter()) {
+                acc[0] = _mm256_loadu_si256(o.as_ptr() as *const __m256i);
+                acc[1] = _mm256_loadu_si256(o.as_ptr().add(8) as *const __m256i);
+            }
+            let (ap, bp) = (a.as_ptr(), b.as_ptr());
+            for g in 0..groups {
+                // SAFETY: the assert above bounds every offset read here.
+                let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
+                let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let av =
+                        _mm256_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
+                    acc[0] = dot(acc[0], av, b0);
+                    acc[1] = dot(acc[1], av, b1);
+                }
+            }
+            for (o, acc) in out.iter_mut().zip(&acc) {
+                _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
+                _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
+            }
         }
-    }
-    for (o, acc) in out.iter_mut().zip(&acc) {
-        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
-        _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
-    }
+    };
 }
 
-/// `vpdpbusd` (AVX-VNNI, the VEX form: u8 × s8, four products summed into each i32 lane without
-/// intermediate saturation) in the layout of [`tile_avx2`]: one instruction where that form takes three.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma,avxvnni")]
-unsafe fn tile_avx_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
-    use std::arch::x86_64::*;
-    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
-    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-    for (acc, o) in acc.iter_mut().zip(out.iter()) {
-        acc[0] = _mm256_loadu_si256(o.as_ptr() as *const __m256i);
-        acc[1] = _mm256_loadu_si256(o.as_ptr().add(8) as *const __m256i);
+tile_256!(
+    /// `vpmaddubsw` (u8 × s8 pairs → i16, exact for |w| ≤ 63) → `vpmaddwd` by ones (→ i32 sums of 4) →
+    /// `vpaddd`.
+    tile_avx2,
+    "avx2,fma",
+    |ones| |acc, a, b| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, b), ones))
+);
+
+tile_256!(
+    /// `vpdpbusd` (AVX-VNNI, the VEX form: u8 × s8, four products summed into each i32 lane without
+    /// intermediate saturation): one instruction where the AVX2 form takes three.
+    tile_avx_vnni,
+    "avx2,fma,avxvnni",
+    |ones| {
+        let _ = ones;
+        |acc, a, b| _mm256_dpbusd_avx_epi32(acc, a, b)
     }
-    let (ap, bp) = (a.as_ptr(), b.as_ptr());
-    for g in 0..groups {
-        // SAFETY: the assert above bounds every offset read here.
-        let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
-        let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = _mm256_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
-            acc[0] = _mm256_dpbusd_avx_epi32(acc[0], av, b0);
-            acc[1] = _mm256_dpbusd_avx_epi32(acc[1], av, b1);
-        }
-    }
-    for (o, acc) in out.iter_mut().zip(&acc) {
-        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, acc[0]);
-        _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
-    }
-}
+);
 
 /// `vpdpbusd` on 512-bit registers (AVX512-VNNI): a group's 16 channels × 4 k are one register, so one
 /// instruction per row and group.
