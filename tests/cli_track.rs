@@ -465,7 +465,8 @@ fn every_cpu_tier_tracks_the_same_boxes() {
 }
 
 /// `--precision int8` tracks the clip where AVX2 runs (a finite box every frame, not fp32's bits: the int8
-/// GEMMs ran) and, under `DCPT_CPU=portable`, is refused with the reason before anything runs.
+/// GEMMs ran), to the same boxes on every tier from AVX2 up, and, under `DCPT_CPU=portable`, is refused with
+/// the reason before anything runs.
 #[test]
 fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
     use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
@@ -505,6 +506,16 @@ fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
         int8, fp32,
         "int8 gave fp32's boxes: the int8 GEMMs did not run"
     );
+    // Every tier from AVX2 up picks its own int8 micro-kernel (AVX2, AVX-VNNI, AVX512-VNNI where the CPU has
+    // them); all give the same integer sums, so the same boxes.
+    for tier in Isa::ALL
+        .into_iter()
+        .filter(|&t| t >= Isa::Avx2 && t <= cpu_isa())
+    {
+        let (ok, capped, stderr) = run(&mut run_at("int8", Some(tier.name())));
+        assert!(ok, "{CPU_CAP_ENV}={tier}: {stderr}");
+        assert_eq!(boxes(&capped), int8, "{CPU_CAP_ENV}={tier}");
+    }
 }
 
 /// Bytes of every file under `dir`, by name.
