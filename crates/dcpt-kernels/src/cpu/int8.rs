@@ -634,7 +634,7 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
             kernel.products(first, chunk, &mut sums);
             match epilogue {
                 Epilogue::Bias(_) => {}
-                Epilogue::BiasGelu(_) => simd::gelu(chunk),
+                Epilogue::BiasGelu(_) => simd::gelu_at(tier, chunk),
                 Epilogue::BiasResidual { residual, .. } => chunk
                     .iter_mut()
                     .zip(&residual[first * n..])
