@@ -11,7 +11,7 @@
 //!   u8 × s8 products into a saturating i16; with `|q| ≤ 63` a pair is at most 2·255·63 = 32130 < 32767, so it
 //!   never saturates and every tier gives the exact integer sum (the same trade as ONNX Runtime's
 //!   `reduce_range`). Full 8-bit weights would need the i16-widened `vpmaddwd` form (half the operand bytes
-//!   per instruction) or VNNI.
+//!   per instruction) or VNNI; the VNNI forms keep the 7-bit codes, so that every form gives the same sums.
 //! * The zero point leaves the integer product as `Σ q_x·q_w − z·Σ q_w`; the weight's column sums are
 //!   computed once, at packing.
 //!
@@ -25,8 +25,8 @@
 //! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row) give the same int32
 //! sums bit for bit (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from
 //! the tier ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the
-//! avx2 tier takes AVX-VNNI where the CPU has it. The VNNI forms have not run on this project's machines
-//! (AMD Zen 3 has neither); AMX-INT8 is not written.
+//! avx2 tier takes AVX-VNNI where the CPU has it. The VNNI forms have not yet run on a CPU that has them
+//! (they were written on an AMD Zen 3, which has neither); AMX-INT8 is not written.
 
 use rayon::prelude::*;
 
