@@ -122,6 +122,34 @@ pub(crate) fn has_avx512_bf16() -> bool {
     })
 }
 
+/// Whether the CPU has AVX-VNNI (`vpdpbusd` in the VEX encoding: Alder Lake and later, Sapphire Rapids, Zen 5).
+/// Only the CPU: the int8 kernels compare their tier with the capped one themselves.
+pub fn cpu_has_avx_vnni() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            cpu_isa() >= Isa::Avx2 && std::arch::is_x86_feature_detected!("avxvnni")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    })
+}
+
+/// Whether the CPU has AVX512-VNNI (`vpdpbusd` on 512-bit registers: Cascade Lake and later, Zen 4), on top
+/// of the avx512 tier's F/BW/VL.
+pub fn cpu_has_avx512_vnni() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            cpu_isa() >= Isa::Avx512 && std::arch::is_x86_feature_detected!("avx512vnni")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    })
+}
+
 /// Caps the instruction-set tier this process uses (`portable`, `avx2`, `avx512` or `amx`): a developer on an
 /// AMX machine runs and times the AVX2 tier with `DCPT_CPU=avx2`, and the tests cover every tier the machine
 /// has. A cap above what the CPU has changes nothing. It caps our own routines and the AMX tiles; the f32

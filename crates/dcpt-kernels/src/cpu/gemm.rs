@@ -5,6 +5,7 @@
 
 use std::marker::PhantomData;
 
+use super::detect::Isa;
 use super::threads;
 
 /// A read-only matrix in a slice: element (i, j) is `data[i·row_stride + j·col_stride]`.
@@ -199,17 +200,12 @@ pub fn backend() -> &'static str {
     if cfg!(feature = "openblas") {
         return "openblas (cblas_sgemm)";
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "gemm crate, AVX-512 kernels";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "gemm crate, AVX2+FMA kernels";
-        }
+    // What the CPU has, not the capped tier: the crate does not see the cap.
+    match super::detect::cpu_isa() {
+        Isa::Avx512 | Isa::Amx => "gemm crate, AVX-512 kernels",
+        Isa::Avx2 => "gemm crate, AVX2+FMA kernels",
+        Isa::Portable => "gemm crate",
     }
-    "gemm crate"
 }
 
 #[cfg(feature = "openblas")]

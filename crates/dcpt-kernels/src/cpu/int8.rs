@@ -389,14 +389,13 @@ fn tile_portable(a: &[u8], lda: usize, b: &[i8], groups: usize, acc: &mut Tile) 
 /// to each lane the four products of the broadcast activation bytes `a` and its channel's weight bytes in `b`.
 /// The AVX2 and AVX-VNNI forms differ only in that step.
 macro_rules! tile_256 {
-    ($(#[$doc:meta])* $name:ident, $features:literal, |$ones:ident| $dot:expr) => {
+    ($(#[$doc:meta])* $name:ident, $features:literal, $dot:expr) => {
         $(#[$doc])*
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
         unsafe fn $name(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
             use std::arch::x86_64::*;
             assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
-            let $ones = _mm256_set1_epi16(1);
             let dot = $dot;
             let mut acc = [[_mm256_setzero_si256(); 2]; MR];
             for (acc, o) in acc.iter_mut().zip(out.iter()) {
@@ -428,7 +427,10 @@ tile_256!(
     /// `vpaddd`.
     tile_avx2,
     "avx2,fma",
-    |ones| |acc, a, b| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, b), ones))
+    {
+        let ones = _mm256_set1_epi16(1);
+        move |acc, a, b| _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, b), ones))
+    }
 );
 
 tile_256!(
@@ -436,10 +438,7 @@ tile_256!(
     /// intermediate saturation): one instruction where the AVX2 form takes three.
     tile_avx_vnni,
     "avx2,fma,avxvnni",
-    |ones| {
-        let _ = ones;
-        |acc, a, b| _mm256_dpbusd_avx_epi32(acc, a, b)
-    }
+    |acc, a, b| _mm256_dpbusd_avx_epi32(acc, a, b)
 );
 
 /// `vpdpbusd` on 512-bit registers (AVX512-VNNI): a group's 16 channels × 4 k are one register, so one
@@ -513,20 +512,13 @@ impl Int8Kernel {
         self.tier() <= detect::isa() && self.cpu_has()
     }
 
+    /// Whether the CPU (whatever the cap) has its instructions.
     fn cpu_has(self) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::is_x86_feature_detected as has;
-            match self {
-                Int8Kernel::Portable => true,
-                Int8Kernel::Avx2 => has!("avx2") && has!("fma"),
-                Int8Kernel::AvxVnni => has!("avx2") && has!("fma") && has!("avxvnni"),
-                Int8Kernel::Avx512Vnni => has!("avx512f") && has!("avx512vnni"),
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            self == Int8Kernel::Portable
+        match self {
+            Int8Kernel::Portable => true,
+            Int8Kernel::Avx2 => detect::cpu_isa() >= Isa::Avx2,
+            Int8Kernel::AvxVnni => detect::cpu_has_avx_vnni(),
+            Int8Kernel::Avx512Vnni => detect::cpu_has_avx512_vnni(),
         }
     }
 
@@ -625,13 +617,13 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
             residual.len()
         );
     }
-    let kernel = Kernel::new(tier, a, b, bias);
+    let products = Products::new(tier, a, b, bias);
     let task = |(t, out): (usize, &mut [f32])| {
-        let first = t * kernel.rows_per_task;
+        let first = t * products.rows_per_task;
         let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
         for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
             let first = first + c * MC;
-            kernel.products(first, chunk, &mut sums);
+            products.run(first, chunk, &mut sums);
             match epilogue {
                 Epilogue::Bias(_) => {}
                 Epilogue::BiasGelu(_) => simd::gelu_at(tier, chunk),
@@ -642,10 +634,10 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
             }
         }
     };
-    if kernel.tasks == 1 {
+    if products.tasks == 1 {
         return task((0, out));
     }
-    out.par_chunks_mut(kernel.rows_per_task * n)
+    out.par_chunks_mut(products.rows_per_task * n)
         .enumerate()
         .for_each(task);
 }
@@ -666,17 +658,17 @@ pub fn linear_gelu_quantized_at(
     let (m, n) = (a.m, b.n);
     assert_eq!(a.k, b.k, "int8 linear: K of {} against {}", a.k, b.k);
     assert_eq!(bias.len(), n, "int8 linear: {} biases for {n}", bias.len());
-    let kernel = Kernel::new(tier, a, b, bias);
+    let products = Products::new(tier, a, b, bias);
     let mut h = QuantizedRows::new(m, n);
     let kp = h.kp;
     let task = |(t, ((data, scale), zero)): RowsTask| {
-        let first = t * kernel.rows_per_task;
+        let first = t * products.rows_per_task;
         let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
         let mut chunk = vec![0f32; MC * n];
         let rows = scale.len();
         for r0 in (0..rows).step_by(MC) {
             let chunk = &mut chunk[..MC.min(rows - r0) * n];
-            kernel.products(first + r0, chunk, &mut sums);
+            products.run(first + r0, chunk, &mut sums);
             simd::gelu_at(tier, chunk);
             for (r, row) in chunk.chunks_exact(n).enumerate() {
                 let i = r0 + r;
@@ -684,9 +676,9 @@ pub fn linear_gelu_quantized_at(
             }
         }
     };
-    let rows_per_task = kernel.rows_per_task;
+    let rows_per_task = products.rows_per_task;
     let (data, scale, zero) = (&mut h.data[..m * kp], &mut h.scale, &mut h.zero);
-    if kernel.tasks == 1 {
+    if products.tasks == 1 {
         task((0, ((data, scale), zero)));
     } else {
         data.par_chunks_mut(rows_per_task * kp)
@@ -699,7 +691,7 @@ pub fn linear_gelu_quantized_at(
 }
 
 /// The integer products and their dequantisation on one tier, and how the rows are split into tasks.
-struct Kernel<'a> {
+struct Products<'a> {
     tile: TileFn,
     dequant: DequantFn,
     a: &'a QuantizedRows,
@@ -710,7 +702,7 @@ struct Kernel<'a> {
     rows_per_task: usize,
 }
 
-impl<'a> Kernel<'a> {
+impl<'a> Products<'a> {
     fn new(tier: Isa, a: &'a QuantizedRows, b: &'a PackedI8, bias: &'a [f32]) -> Self {
         let tasks = if a.m * b.n * a.k >= PARALLEL_MACS {
             super::threads()
@@ -718,7 +710,6 @@ impl<'a> Kernel<'a> {
             1
         };
         Self {
-            // SAFETY (of the calls through it): `for_tier` picks a form the CPU has, at most at `tier`.
             tile: Int8Kernel::for_tier(tier).tile(),
             dequant: dequant_fn(tier),
             a,
@@ -731,7 +722,7 @@ impl<'a> Kernel<'a> {
 
     /// `chunk` (rows × N, rows ≤ [`MC`]) ← `dequant(A·Wᵀ) + bias` for the rows from `first` (a multiple of
     /// [`MR`]), panel by panel: a panel's K block stays in L1 while the chunk's tiles pass it.
-    fn products(&self, first: usize, chunk: &mut [f32], sums: &mut [Tile]) {
+    fn run(&self, first: usize, chunk: &mut [f32], sums: &mut [Tile]) {
         let (a, b, n) = (self.a, self.b, self.b.n);
         let groups = a.kp / KG;
         let rows = chunk.len() / n;
@@ -746,7 +737,7 @@ impl<'a> Kernel<'a> {
                 for (blk, acc) in sums.iter_mut().enumerate() {
                     let i0 = first + blk * MR;
                     let rows_a = &a.data[i0 * a.kp + g0 * KG..];
-                    // SAFETY: as in `gemm_i32_at`.
+                    // SAFETY: `Products::new` took the tile from `Int8Kernel::for_tier`, a form the CPU has.
                     unsafe { (self.tile)(rows_a, a.kp, part, g1 - g0, acc) };
                 }
             }
@@ -898,7 +889,7 @@ mod tests {
             let b = PackedI8::new(n, k, &w).unwrap();
             let portable = gemm_i32_with(Int8Kernel::Portable, &a, &b);
             assert_eq!(portable, reference_sums(&a, &b), "{m}×{n}×{k}");
-            for kernel in kernels_here() {
+            for &kernel in &kernels {
                 assert_eq!(
                     gemm_i32_with(kernel, &a, &b),
                     portable,
