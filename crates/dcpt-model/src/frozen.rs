@@ -21,7 +21,7 @@ use dcpt_kernels::Backend;
 
 /// How the fused linear op reads a layer's weight: chosen when the layer is built ([`Self::Stored`] in f32,
 /// [`Self::Repacked`] in bf16) and, for a weight that tracks no gradient, replaced once by the freeze step
-/// ([`Self::Transposed`] in f32, [`Self::Packed`] in bf16).
+/// ([`Self::Packed`] in f32 and bf16, [`Self::Int8`] in int8).
 #[derive(Debug, Clone)]
 pub enum LinearForm {
     /// (N, K) as checkpoints store it (f32; and every weight on the candle kernels, which read it so).
@@ -29,9 +29,8 @@ pub enum LinearForm {
     /// A weight that trains in bf16: packed from its f32 master in every call ([`LinearWeight::Repacked`]:
     /// mixed-precision training).
     Repacked(Backend),
-    /// A frozen weight in f32, as wᵀ (K, N) contiguous, made once: the GEMM reads wᵀ faster.
-    Transposed(Tensor),
-    /// A frozen weight in bf16, converted and packed once for the AMX tiles.
+    /// A frozen weight packed once for its backend: bf16 tiles on AMX; in f32, panels for the AVX2 tier's
+    /// GEMM, or wᵀ for the `gemm` crate on the other tiers (`PackedB`).
     Packed(PackedWeight),
     /// A frozen weight in int8, quantised per output channel and packed once ([`fused::int8_linear`]).
     Int8(Int8Weight),
@@ -46,19 +45,14 @@ impl LinearForm {
         }
     }
 
-    /// The frozen form of the (N, K) `weight` (which tracks no gradient) for `precision`: transposed once in
-    /// f32, packed once in bf16.
+    /// The frozen form of the (N, K) `weight` (which tracks no gradient) for `precision`: packed once for
+    /// the precision's backend (f32 or bf16), or quantised once (int8).
     pub fn frozen(weight: &Tensor, precision: dcpt_kernels::Precision) -> Result<Self> {
         Ok(match precision {
-            dcpt_kernels::Precision::Bf16 => {
+            dcpt_kernels::Precision::Bf16 | dcpt_kernels::Precision::Fp32 => {
                 Self::Packed(PackedWeight::new(precision.backend(), weight)?)
             }
             dcpt_kernels::Precision::Int8 => Self::Int8(Int8Weight::new(weight)?),
-            dcpt_kernels::Precision::Fp32 => {
-                let (n, k) = weight.dims2()?;
-                let t = fused::with(weight, |w| dcpt_kernels::cpu::transpose(w, n, k))?;
-                Self::Transposed(Tensor::from_vec(t, (k, n), weight.device())?)
-            }
         })
     }
 
@@ -67,7 +61,6 @@ impl LinearForm {
         match self {
             Self::Stored => LinearWeight::Stored(weight),
             Self::Repacked(backend) => LinearWeight::Repacked(weight, *backend),
-            Self::Transposed(t) => LinearWeight::Transposed(t),
             Self::Packed(p) => LinearWeight::Packed(p),
             // The f32 weight, for the f32 op; the int8 op takes [`Self::int8`].
             Self::Int8(_) => LinearWeight::Stored(weight),

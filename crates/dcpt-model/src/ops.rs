@@ -16,9 +16,9 @@ use dcpt_kernels::{Kernels, ModelOptions};
 ///
 /// Built plain: the fused op reads the weight as stored in f32 and, in bf16, packs it from its f32 master in
 /// every call (mixed-precision training, [`LinearForm::Repacked`]). [`Self::freeze`] gives a layer whose
-/// weight and bias track no gradient (a checkpoint's tensors, a frozen parameter) its frozen form once: in
-/// f32 a transposed copy (such a weight cannot change, and the GEMM reads wᵀ faster), in bf16 the weight
-/// converted and packed for the AMX tiles ([`LinearForm::Packed`]).
+/// weight and bias track no gradient (a checkpoint's tensors, a frozen parameter) its frozen form once, the
+/// weight packed for the backend ([`LinearForm::Packed`]: such a weight cannot change): in f32 the panels of
+/// the AVX2 tier's GEMM (wᵀ for the `gemm` crate on the other tiers), in bf16 the AMX tiles.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
@@ -66,8 +66,8 @@ impl Linear {
         &self.bias
     }
 
-    /// The weight packed for AMX (bf16, frozen), with the bias, where a packed op may use it: the layer was
-    /// frozen in bf16.
+    /// The packed weight with the bias, where a packed op (a LayerNorm or GELU writing the GEMM's operand)
+    /// may use it: the layer was frozen in f32 or bf16.
     pub fn packed(&self) -> Option<(&PackedWeight, &Tensor)> {
         self.form.packed().map(|p| (p, &self.bias))
     }
@@ -349,20 +349,29 @@ mod tests {
         (w, Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap())
     }
 
-    /// Building reads the weight as stored; the freeze step transposes a frozen f32 weight once and leaves a
-    /// weight that trains, and every weight on the candle kernels, as it is.
+    /// Building reads the weight as stored; the freeze step packs a frozen f32 weight once (keeping the
+    /// weight it came from) and leaves a weight that trains, and every weight on the candle kernels, as it is.
     #[test]
     fn freeze_gives_a_frozen_weight_its_form_once() {
         let (w, b) = weights();
         let built = Linear::new(w.clone(), b.clone(), Kernels::Fused).unwrap();
         assert!(matches!(built.form, LinearForm::Stored));
         let frozen = built.freeze().unwrap();
-        let LinearForm::Transposed(t) = &frozen.form else {
-            panic!("a frozen f32 weight was not transposed: {:?}", frozen.form)
+        let LinearForm::Packed(p) = &frozen.form else {
+            panic!("a frozen f32 weight was not packed: {:?}", frozen.form)
         };
+        assert_eq!(p.packed.backend(), Backend::Fp32);
+        assert_eq!((p.packed.n(), p.packed.k()), (3, 4));
         assert_eq!(
-            t.to_vec2::<f32>().unwrap(),
-            w.t().unwrap().to_vec2::<f32>().unwrap()
+            p.stored.to_vec2::<f32>().unwrap(),
+            w.to_vec2::<f32>().unwrap()
+        );
+        let x = Tensor::arange(0f32, 8.0, &Device::Cpu)
+            .and_then(|t| t.reshape((2, 4)))
+            .unwrap();
+        assert_eq!(
+            frozen.forward(&x).unwrap().to_vec2::<f32>().unwrap(),
+            built.forward(&x).unwrap().to_vec2::<f32>().unwrap()
         );
         let var = Var::from_tensor(&w).unwrap();
         let trains = Linear::new(var.as_tensor().clone(), b.clone(), Kernels::Fused).unwrap();

@@ -52,14 +52,11 @@ impl PatchEmbed {
         })
     }
 
-    /// The layer frozen for `precision`: in bf16 on the fused kernels, a weight that tracks no gradient
-    /// packed once for the AMX tiles; otherwise unchanged (the f32 patch embedding reads its weight as
-    /// stored, frozen or not).
+    /// The layer frozen for `precision`: on the fused kernels, a weight that tracks no gradient packed once
+    /// for the precision's backend (the AMX tiles in bf16; in f32 and int8, where the patch embedding stays
+    /// f32, the fp32 backend's layout); otherwise unchanged.
     pub fn freeze(&self, precision: Precision) -> Result<Self> {
-        let form = if self.kernels == Kernels::Fused
-            && precision == Precision::Bf16
-            && !self.weight.track_op()
-        {
+        let form = if self.kernels == Kernels::Fused && !self.weight.track_op() {
             let (d, c, p, q) = self.weight.dims4()?;
             LinearForm::Packed(PackedWeight::new(
                 precision.backend(),
@@ -88,7 +85,7 @@ impl PatchEmbed {
             .reshape((b, gh * gw, c * p * p))?;
         let weight = self.weight.reshape((d, c * p * p))?;
         match self.kernels {
-            // bf16 frozen: the packed weight (`fused::linear` falls back to its f32 copy where a gradient
+            // Frozen: the packed weight (in bf16, `fused::linear` falls back to its f32 copy where a gradient
             // flows).
             Kernels::Fused => fused::linear(
                 &patches,

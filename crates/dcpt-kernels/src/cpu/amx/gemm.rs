@@ -129,6 +129,10 @@ pub fn gemm(
             fp32_gemm(m, a, lda, b.n, b.k, wt, c, ldc, epilogue);
             Ok(())
         }
+        Weights::Panels(panels) => {
+            super::panels::gemm(m, a, lda, (b.n, b.k), panels, c, ldc, epilogue);
+            Ok(())
+        }
         Weights::Tiles(_) => {
             with_packed_scratch(b.backend(), [ScratchSlot::GemmInput], |[packed]| {
                 packed.repack(m, b.k, a, lda)?;
@@ -156,6 +160,9 @@ pub fn gemm_packed(
     match (&a.rows, &b.weights) {
         (Rows::Fp32(rows), Weights::Fp32(wt)) => {
             fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, ldc, epilogue);
+        }
+        (Rows::Fp32(rows), Weights::Panels(panels)) => {
+            super::panels::gemm(a.m, rows, a.k, (b.n, b.k), panels, c, ldc, epilogue);
         }
         (Rows::Tiles(rows), Weights::Tiles(tiles)) => {
             let sink = Sink::F32 {
@@ -199,6 +206,9 @@ pub fn gemm_packed_into(
     match (&a.rows, &b.weights, &mut out.rows) {
         (Rows::Fp32(rows), Weights::Fp32(wt), Rows::Fp32(c)) => {
             fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, b.n, epilogue);
+        }
+        (Rows::Fp32(rows), Weights::Panels(panels), Rows::Fp32(c)) => {
+            super::panels::gemm(a.m, rows, a.k, (b.n, b.k), panels, c, b.n, epilogue);
         }
         (Rows::Tiles(rows), Weights::Tiles(tiles), Rows::Tiles(c)) => {
             let sink = Sink::Tiles {

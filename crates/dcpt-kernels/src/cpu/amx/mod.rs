@@ -19,6 +19,7 @@ mod attention;
 mod gemm;
 mod layout;
 pub(crate) mod pack;
+pub mod panels;
 mod tiles;
 mod train;
 

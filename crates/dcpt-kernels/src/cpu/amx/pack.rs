@@ -79,9 +79,40 @@ pub struct PackedB {
 pub(super) enum Weights {
     /// `[N/16][K/32][16 k-pairs][16 n][2]` bf16 bits, zero beyond N and K.
     Tiles(Vec<u16>),
-    /// Wᵀ (K × N) row-major: the fp32 GEMM reads its right-hand side fastest by rows (see
-    /// `ops::LinearWeight::Transposed`).
+    /// Wᵀ (K × N) row-major, for the `gemm` crate, which reads its right-hand side fastest by rows (see
+    /// `ops::LinearWeight::Transposed`): the fp32 backend on the tiers without a panel kernel.
     Fp32(Vec<f32>),
+    /// Panels of 16 output channels for the fp32 backend's own GEMM ([`super::panels`]), where it runs
+    /// ([`super::panels::runs_at`]).
+    Panels(Vec<f32>),
+}
+
+impl Weights {
+    /// The fp32 backend's weights for this process's tier, from W (N × K) given by rows at stride `ld`.
+    pub(super) fn fp32_rows(n: usize, k: usize, w: &[f32], ld: usize) -> Self {
+        if super::panels::runs_at(crate::cpu::detect::isa()) {
+            return Weights::Panels(super::panels::pack_rows(n, k, w, ld));
+        }
+        let mut wt = vec![0f32; n * k];
+        for j in 0..n {
+            for (p, &v) in w[j * ld..j * ld + k].iter().enumerate() {
+                wt[p * n + j] = v;
+            }
+        }
+        Weights::Fp32(wt)
+    }
+
+    /// The same from Wᵀ (K × N) given by rows at stride `ld`.
+    pub(super) fn fp32_transposed(n: usize, k: usize, wt: &[f32], ld: usize) -> Self {
+        if super::panels::runs_at(crate::cpu::detect::isa()) {
+            return Weights::Panels(super::panels::pack_transposed(n, k, wt, ld));
+        }
+        let mut out = vec![0f32; n * k];
+        for (p, row) in out.chunks_exact_mut(n.max(1)).enumerate().take(k) {
+            row.copy_from_slice(&wt[p * ld..p * ld + n]);
+        }
+        Weights::Fp32(out)
+    }
 }
 
 impl PackedB {
@@ -107,15 +138,7 @@ impl PackedB {
                     });
                 Weights::Tiles(data)
             }
-            Backend::Fp32 => {
-                let mut wt = vec![0f32; n * k];
-                for (j, row) in weight.chunks_exact(k.max(1)).enumerate().take(n) {
-                    for (p, &v) in row.iter().enumerate() {
-                        wt[p * n + j] = v;
-                    }
-                }
-                Weights::Fp32(wt)
-            }
+            Backend::Fp32 => Weights::fp32_rows(n, k, weight, k),
         };
         Ok(Self { n, k, weights })
     }
@@ -123,7 +146,7 @@ impl PackedB {
     pub fn backend(&self) -> Backend {
         match self.weights {
             Weights::Tiles(_) => Backend::AmxBf16,
-            Weights::Fp32(_) => Backend::Fp32,
+            Weights::Fp32(_) | Weights::Panels(_) => Backend::Fp32,
         }
     }
 

@@ -49,14 +49,11 @@ impl PackedB {
                 b.repack_rows(n, k, w, ld)?;
                 Ok(b)
             }
-            Backend::Fp32 => {
-                let wt = transpose_strided(w, n, k, ld);
-                Ok(Self {
-                    n,
-                    k,
-                    weights: Weights::Fp32(wt),
-                })
-            }
+            Backend::Fp32 => Ok(Self {
+                n,
+                k,
+                weights: Weights::fp32_rows(n, k, w, ld),
+            }),
         }
     }
 
@@ -129,17 +126,11 @@ impl PackedB {
                 b.repack_transposed(n, k, bt, ld)?;
                 Ok(b)
             }
-            Backend::Fp32 => {
-                let mut wt = vec![0f32; n * k];
-                for (p, row) in wt.chunks_exact_mut(n.max(1)).enumerate().take(k) {
-                    row.copy_from_slice(&bt[p * ld..p * ld + n]);
-                }
-                Ok(Self {
-                    n,
-                    k,
-                    weights: Weights::Fp32(wt),
-                })
-            }
+            Backend::Fp32 => Ok(Self {
+                n,
+                k,
+                weights: Weights::fp32_transposed(n, k, bt, ld),
+            }),
         }
     }
 }

@@ -1,0 +1,129 @@
+//! The fp32 backend's GEMM on packed weights (`amx::gemm` on a `PackedB` for `Backend::Fp32`: the panel
+//! kernel on the AVX2 tier, the `gemm` crate on the others) against the `gemm` crate on the transposed
+//! weight, on the ViT-B block linears (M = 320 tokens) and the DCP and corner-head convolutions as im2row
+//! products (M = 256 positions):
+//!
+//! ```text
+//! cargo bench -p dcpt-kernels --bench f32_gemm [-- --runs N]
+//! DCPT_CPU=avx512 cargo bench -p dcpt-kernels --bench f32_gemm   # the packed path without the panels
+//! ```
+//!
+//! Each line gives GMAC per thread CPU-second on one thread (best of the runs; other work on the machine
+//! changes it little) and the wall time on every thread (best of the runs), both with the bias epilogue.
+
+use dcpt_kernels::cpu::amx::{self, Backend, Epilogue, PackedB};
+use dcpt_kernels::cpu::detect;
+use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
+use rand::{Rng, SeedableRng};
+
+/// (name, M, N, K).
+const SHAPES: [(&str, usize, usize, usize); 7] = [
+    ("qkv", 320, 2304, 768),
+    ("attn.proj", 320, 768, 768),
+    ("fc1", 320, 3072, 768),
+    ("fc2", 320, 768, 3072),
+    ("dcp 3x3 32", 256, 32, 288),
+    ("dcp 1x1 out", 256, 768, 32),
+    ("head 3x3 256", 256, 128, 2304),
+];
+
+fn thread_cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
+fn best(runs: usize, clock: fn() -> f64, mut f: impl FnMut()) -> f64 {
+    f();
+    (0..runs)
+        .map(|_| {
+            let t = clock();
+            f();
+            clock() - t
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn wall_seconds() -> f64 {
+    use std::sync::OnceLock;
+    static START: OnceLock<std::time::Instant> = OnceLock::new();
+    START
+        .get_or_init(std::time::Instant::now)
+        .elapsed()
+        .as_secs_f64()
+}
+
+fn main() {
+    let mut runs = 10;
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--runs" => runs = it.next().and_then(|v| v.parse().ok()).unwrap_or(runs),
+            "--bench" => {}
+            other => {
+                eprintln!("unknown argument {other}: expected --runs N");
+                std::process::exit(2);
+            }
+        }
+    }
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let tier = detect::isa();
+    println!(
+        "tier {tier}, packed fp32 GEMM: {}; best of {runs}",
+        if amx::panels::runs_at(tier) {
+            "panel kernel"
+        } else {
+            "gemm crate"
+        }
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    for (name, m, n, k) in SHAPES {
+        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.1f32..0.1)).collect();
+        let wt = dcpt_kernels::cpu::transpose(&w, n, k);
+        let bias = vec![0.1f32; n];
+        let packed = PackedB::new(Backend::Fp32, n, k, &w).unwrap();
+        let mut out = vec![0f32; m * n];
+        let packed_run =
+            |out: &mut [f32]| amx::gemm(m, &x, k, &packed, out, n, Epilogue::Bias(&bias)).unwrap();
+        let crate_run = |out: &mut [f32], threads: Threads| {
+            for row in out.chunks_exact_mut(n) {
+                row.copy_from_slice(&bias);
+            }
+            gemm(
+                MatMut::row_major(out, m, n),
+                Mat::row_major(&x, m, k),
+                Mat::row_major(&wt, k, n),
+                1.0,
+                Store::Accumulate,
+                threads,
+            )
+        };
+        let macs = (m * n * k) as f64 / 1e9;
+        let (p1, c1) = one.install(|| {
+            (
+                best(runs, thread_cpu_seconds, || packed_run(&mut out)),
+                best(runs, thread_cpu_seconds, || {
+                    crate_run(&mut out, Threads::One)
+                }),
+            )
+        });
+        let pw = best(runs, wall_seconds, || packed_run(&mut out));
+        let cw = best(runs, wall_seconds, || crate_run(&mut out, Threads::All));
+        println!(
+            "{name:13} {m}×{k}·{k}×{n}: one thread packed {:5.1} vs crate {:5.1} GMAC/s; all threads packed {:6.3} vs crate {:6.3} ms ({:.2}×)",
+            macs / p1,
+            macs / c1,
+            pw * 1e3,
+            cw * 1e3,
+            pw / cw
+        );
+    }
+}
