@@ -57,6 +57,68 @@ fn wall_seconds() -> f64 {
         .as_secs_f64()
 }
 
+/// One attention head's two products on (N, 3·D) qkv rows (N = 320, D = 768, 64 per head), one thread: the
+/// `gemm` crate reading the operands in place by strides, as the fp32 attention op runs them, against a
+/// panel form that packs each right-hand side per call (k as the "weight" of q·kᵀ, v as the transposed one
+/// of p·v). The panel form loses on q·kᵀ (K = 64: the tile goes through memory every 64 multiply-adds) and
+/// ties on p·v (AMD EPYC Zen 3), so attention stays on the crate.
+fn attention_head(runs: usize) {
+    let (n, d, hd) = (320usize, 768usize, 64usize);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let qkv: Vec<f32> = (0..n * 3 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    let mut p = vec![0f32; n * n];
+    let mut o = vec![0f32; n * hd];
+    let ld = 3 * d;
+    let (q, k, v) = (&qkv[..], &qkv[d..], &qkv[2 * d..]);
+    let packed_qk = |p: &mut [f32]| {
+        // q copied out contiguous (its rows 3·D apart read 30% slower in the panel kernel).
+        let mut rows = vec![0f32; n * hd];
+        for (i, row) in rows.chunks_exact_mut(hd).enumerate() {
+            row.copy_from_slice(&q[i * ld..i * ld + hd]);
+        }
+        let keys = PackedB::from_rows(Backend::Fp32, n, hd, k, ld).unwrap();
+        amx::gemm(n, &rows, hd, &keys, p, n, Epilogue::None).unwrap();
+    };
+    let packed_pv = |p: &[f32], o: &mut [f32]| {
+        let values = PackedB::from_transposed(Backend::Fp32, hd, n, v, ld).unwrap();
+        amx::gemm(n, p, n, &values, o, hd, Epilogue::None).unwrap();
+    };
+    let crate_qk = |p: &mut [f32]| {
+        gemm(
+            MatMut::row_major(p, n, n),
+            Mat::strided(q, n, hd, ld, 1),
+            Mat::strided(k, n, hd, ld, 1).t(),
+            1.0,
+            Store::Overwrite,
+            Threads::One,
+        )
+    };
+    let crate_pv = |p: &[f32], o: &mut [f32]| {
+        gemm(
+            MatMut::row_major(o, n, hd),
+            Mat::row_major(p, n, n),
+            Mat::strided(v, n, hd, ld, 1),
+            1.0,
+            Store::Overwrite,
+            Threads::One,
+        )
+    };
+    let macs = (n * n * hd) as f64 / 1e9;
+    let t = [
+        best(runs, thread_cpu_seconds, || packed_qk(&mut p)),
+        best(runs, thread_cpu_seconds, || crate_qk(&mut p)),
+        best(runs, thread_cpu_seconds, || packed_pv(&p, &mut o)),
+        best(runs, thread_cpu_seconds, || crate_pv(&p, &mut o)),
+    ];
+    println!(
+        "attention head q·kᵀ {n}×{hd}·{hd}×{n}: packed {:5.1} vs crate {:5.1} GMAC/s; p·v {n}×{n}·{n}×{hd}: packed {:5.1} vs crate {:5.1} GMAC/s (one thread)",
+        macs / t[0],
+        macs / t[1],
+        macs / t[2],
+        macs / t[3]
+    );
+}
+
 fn main() {
     let mut runs = 10;
     let mut it = std::env::args().skip(1);
@@ -83,6 +145,7 @@ fn main() {
             "gemm crate"
         }
     );
+    one.install(|| attention_head(runs));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {
         let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
