@@ -32,9 +32,11 @@ pub const MR: usize = 6;
 /// Inputs per K block: a panel's block (48 KiB) stays in L2 while the rows stream past it, and a tile's
 /// partial sums go through memory once per block (the ViT's K = 768 is one block, fc2's 3072 four).
 const KC: usize = 768;
-/// Below this many multiply-adds the product runs on the calling thread, as `cpu::gemm` decides for the
-/// crate's kernels: the DCP blocks' convolutions (≤ 2^22) run their branches side by side instead.
-const PARALLEL_MIN_MACS: usize = 1 << 25;
+/// Below this many multiply-adds the product runs on the calling thread. Measured on the DCP blocks (AMD EPYC
+/// Zen 3, `forward --breakdown-only`, three alternations): from 2^22 their 1×1 convolutions in and out
+/// (6.3M) use both cores, and the blocks take 0.8× the time they take from 2^25 (`cpu::gemm`'s threshold for
+/// the crate); from 2^20 the 3×3 ones (2.4M), which mostly run beside another branch, split too and lose it.
+const PARALLEL_MIN_MACS: usize = 1 << 22;
 /// Parts of a parallel product per thread, so that a thread the OS takes away (the machine is shared)
 /// leaves its parts to the others.
 const TASKS_PER_THREAD: usize = 4;
