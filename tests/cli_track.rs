@@ -89,6 +89,25 @@ fn boxes(text: &str) -> Vec<[f64; 4]> {
         .collect()
 }
 
+/// `got` equals `want` frame by frame within the parity tolerance for boxes (1e-4 of the search crop, whose
+/// side is 4·√(w·h) of the target), as two kernel forms of the same f32 arithmetic give them: the AVX2 tier's
+/// own GEMM and the `gemm` crate round their sums in another order.
+fn assert_boxes_close(got: &[[f64; 4]], want: &[[f64; 4]], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: frame count");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let tol = 1e-4 * 4.0 * (w[2] * w[3]).abs().sqrt();
+        let off = g
+            .iter()
+            .zip(w)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            off <= tol,
+            "{what}: frame {i} {g:?} vs {w:?} (off {off:.2e}, tolerance {tol:.2e})"
+        );
+    }
+}
+
 fn read_boxes(p: &Path) -> Vec<[f64; 4]> {
     boxes(&std::fs::read_to_string(p).unwrap())
 }
@@ -425,8 +444,9 @@ fn bad_input_is_a_clear_error() {
     assert!(err.contains(".avi is not written"), "{err}");
 }
 
-/// `DCPT_CPU` caps the tier: every tier this CPU has tracks the clip to the same boxes in fp32 (the
-/// fallback is exact), the AMX tiles are off below `amx`, and a value that is not a tier is refused by name.
+/// `DCPT_CPU` caps the tier: every tier this CPU has tracks the clip to the same boxes in fp32 within the
+/// parity tolerance (the fallback is exact up to the order of the GEMMs' sums), the AMX tiles are off below
+/// `amx`, and a value that is not a tier is refused by name.
 #[test]
 fn every_cpu_tier_tracks_the_same_boxes() {
     use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
@@ -448,7 +468,11 @@ fn every_cpu_tier_tracks_the_same_boxes() {
     let uncapped = run_tier(None);
     assert!(uncapped.len() > 1);
     for tier in Isa::ALL.into_iter().filter(|&t| t <= cpu_isa()) {
-        assert_eq!(run_tier(Some(tier)), uncapped, "{CPU_CAP_ENV}={tier}");
+        assert_boxes_close(
+            &run_tier(Some(tier)),
+            &uncapped,
+            &format!("{CPU_CAP_ENV}={tier}"),
+        );
     }
     let mut c = track(&weights);
     c.args(["--precision", "bf16", "--out", "-", "--video"])
@@ -507,14 +531,15 @@ fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
         "int8 gave fp32's boxes: the int8 GEMMs did not run"
     );
     // Every tier from AVX2 up picks its own int8 micro-kernel (AVX2, AVX-VNNI, AVX512-VNNI where the CPU has
-    // them); all give the same integer sums, so the same boxes.
+    // them); all give the same integer sums, so the same boxes up to the f32 layers' GEMMs (the AVX2 tier's
+    // own, the `gemm` crate's above it).
     for tier in Isa::ALL
         .into_iter()
         .filter(|&t| t >= Isa::Avx2 && t <= cpu_isa())
     {
         let (ok, capped, stderr) = run(&mut run_at("int8", Some(tier.name())));
         assert!(ok, "{CPU_CAP_ENV}={tier}: {stderr}");
-        assert_eq!(boxes(&capped), int8, "{CPU_CAP_ENV}={tier}");
+        assert_boxes_close(&boxes(&capped), &int8, &format!("{CPU_CAP_ENV}={tier}"));
     }
 }
 

@@ -65,7 +65,9 @@ fn wall_seconds() -> f64 {
 fn attention_head(runs: usize) {
     let (n, d, hd) = (320usize, 768usize, 64usize);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-    let qkv: Vec<f32> = (0..n * 3 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    let qkv: Vec<f32> = (0..n * 3 * d)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
     let mut p = vec![0f32; n * n];
     let mut o = vec![0f32; n * hd];
     let ld = 3 * d;
