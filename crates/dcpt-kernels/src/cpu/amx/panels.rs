@@ -455,10 +455,12 @@ mod tests {
 
     #[test]
     fn matches_the_reference_on_every_edge_and_epilogue() {
-        if !runs_at(detect::isa()) {
+        // The kernel needs AVX2 and FMA from the CPU, whatever tier the process runs at (on an AVX-512 machine
+        // the models use the `gemm` crate, and this test still checks the kernel that `DCPT_CPU=avx2` runs).
+        if !cfg!(target_arch = "x86_64") || detect::cpu_isa() < Isa::Avx2 {
             eprintln!(
-                "skipped: the panel GEMM runs at the AVX2 tier, this process is at {}",
-                detect::isa().name()
+                "skipped: the panel GEMM needs AVX2 and FMA, this CPU is at the {} tier",
+                detect::cpu_isa().name()
             );
             return;
         }
