@@ -16,6 +16,9 @@ use dcpt_kernels::cpu::detect;
 use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 use rand::{Rng, SeedableRng};
 
+mod common;
+use common::{best, thread_cpu_seconds, wall_seconds};
+
 /// (name, M, N, K).
 const SHAPES: [(&str, usize, usize, usize); 7] = [
     ("qkv", 320, 2304, 768),
@@ -26,36 +29,6 @@ const SHAPES: [(&str, usize, usize, usize); 7] = [
     ("dcp 1x1 out", 256, 768, 32),
     ("head 3x3 256", 256, 128, 2304),
 ];
-
-fn thread_cpu_seconds() -> f64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
-}
-
-fn best(runs: usize, clock: fn() -> f64, mut f: impl FnMut()) -> f64 {
-    f();
-    (0..runs)
-        .map(|_| {
-            let t = clock();
-            f();
-            clock() - t
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
-fn wall_seconds() -> f64 {
-    use std::sync::OnceLock;
-    static START: OnceLock<std::time::Instant> = OnceLock::new();
-    START
-        .get_or_init(std::time::Instant::now)
-        .elapsed()
-        .as_secs_f64()
-}
 
 /// One attention head's two products on (N, 3·D) qkv rows (N = 320, D = 768, 64 per head), one thread: the
 /// `gemm` crate reading the operands in place by strides, as the fp32 attention op runs them, against a
@@ -122,22 +95,8 @@ fn attention_head(runs: usize) {
 }
 
 fn main() {
-    let mut runs = 10;
-    let mut it = std::env::args().skip(1);
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--runs" => runs = it.next().and_then(|v| v.parse().ok()).unwrap_or(runs),
-            "--bench" => {}
-            other => {
-                eprintln!("unknown argument {other}: expected --runs N");
-                std::process::exit(2);
-            }
-        }
-    }
-    let one = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let runs = common::runs_arg(10);
+    let one = common::one_thread_pool();
     let tier = detect::isa();
     println!(
         "tier {tier}, packed fp32 GEMM: {}; best of {runs}",

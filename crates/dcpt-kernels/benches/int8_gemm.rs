@@ -14,6 +14,9 @@ use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 use dcpt_kernels::cpu::int8::{self, PackedI8, QuantizedRows};
 use rand::{Rng, SeedableRng};
 
+mod common;
+use common::{best, thread_cpu_seconds};
+
 /// (M, N, K): qkv, attn.proj, fc1, fc2.
 const SHAPES: [(&str, usize, usize, usize); 4] = [
     ("qkv", 320, 2304, 768),
@@ -22,44 +25,9 @@ const SHAPES: [(&str, usize, usize, usize); 4] = [
     ("fc2", 320, 768, 3072),
 ];
 
-fn thread_cpu_seconds() -> f64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
-}
-
-fn best(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    (0..runs)
-        .map(|_| {
-            let t = thread_cpu_seconds();
-            f();
-            thread_cpu_seconds() - t
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
 fn main() {
-    let mut runs = 10;
-    let mut it = std::env::args().skip(1);
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--runs" => runs = it.next().and_then(|v| v.parse().ok()).unwrap_or(runs),
-            "--bench" => {}
-            other => {
-                eprintln!("unknown argument {other}: expected --runs N");
-                std::process::exit(2);
-            }
-        }
-    }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let runs = common::runs_arg(10);
+    let pool = common::one_thread_pool();
     println!(
         "tier {}, int8 kernel {}, one thread, best of {runs}, GMAC per thread CPU-second",
         detect::isa(),
@@ -76,13 +44,13 @@ fn main() {
         let (t8, tq, t32) = pool.install(|| {
             let a = QuantizedRows::quantize(&x, m, k);
             let mut out = vec![0f32; m * n];
-            let t8 = best(runs, || {
+            let t8 = best(runs, thread_cpu_seconds, || {
                 int8::linear(&a, &packed, &mut out, int8::Epilogue::Bias(&bias))
             });
-            let tq = best(runs, || {
+            let tq = best(runs, thread_cpu_seconds, || {
                 std::hint::black_box(QuantizedRows::quantize(&x, m, k));
             });
-            let t32 = best(runs, || {
+            let t32 = best(runs, thread_cpu_seconds, || {
                 gemm(
                     MatMut::row_major(&mut out, m, n),
                     Mat::row_major(&x, m, k),

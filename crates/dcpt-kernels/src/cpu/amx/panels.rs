@@ -55,38 +55,38 @@ fn packed_len(n: usize, k: usize) -> usize {
 
 /// W (N × K) given by rows: row `j` (the K inputs of output `j`) at `w[j·ld..]`.
 pub(crate) fn pack_rows(n: usize, k: usize, w: &[f32], ld: usize) -> Vec<f32> {
-    let mut data = vec![0f32; packed_len(n, k)];
-    let fill = |(p, panel): (usize, &mut [f32])| {
+    pack_with(n, k, |p, panel| {
         for j in 0..NR.min(n - p * NR) {
             let row = &w[(p * NR + j) * ld..][..k];
             for (kk, &v) in row.iter().enumerate() {
                 panel[kk * NR + j] = v;
             }
         }
-    };
-    let panel = (k * NR).max(1);
-    if n * k >= PARALLEL_PACK_MIN {
-        data.par_chunks_mut(panel).enumerate().for_each(fill);
-    } else {
-        data.chunks_mut(panel).enumerate().for_each(fill);
-    }
-    data
+    })
 }
 
 /// W (N × K) given by its transpose: input `k`'s N weights are the row `wt[k·ld..k·ld + N]`.
 pub(crate) fn pack_transposed(n: usize, k: usize, wt: &[f32], ld: usize) -> Vec<f32> {
-    let mut data = vec![0f32; packed_len(n, k)];
-    let fill = |(p, panel): (usize, &mut [f32])| {
+    pack_with(n, k, |p, panel| {
         let (j0, cols) = (p * NR, NR.min(n - p * NR));
         for (kk, dst) in panel.chunks_exact_mut(NR).enumerate() {
             dst[..cols].copy_from_slice(&wt[kk * ld + j0..][..cols]);
         }
-    };
+    })
+}
+
+/// The zeroed panels of an (N × K) weight, each filled by `fill(p, panel)` (in parallel for a large weight).
+fn pack_with(n: usize, k: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let mut data = vec![0f32; packed_len(n, k)];
     let panel = (k * NR).max(1);
     if n * k >= PARALLEL_PACK_MIN {
-        data.par_chunks_mut(panel).enumerate().for_each(fill);
+        data.par_chunks_mut(panel)
+            .enumerate()
+            .for_each(|(p, c)| fill(p, c));
     } else {
-        data.chunks_mut(panel).enumerate().for_each(fill);
+        data.chunks_mut(panel)
+            .enumerate()
+            .for_each(|(p, c)| fill(p, c));
     }
     data
 }
