@@ -109,10 +109,7 @@ fn main() {
     one.install(|| attention_head(runs));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {
-        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
-        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.1f32..0.1)).collect();
-        let wt = dcpt_kernels::cpu::transpose(&w, n, k);
-        let bias = vec![0.1f32; n];
+        let (x, w, wt, bias) = common::linear_operands(&mut rng, (m, n, k));
         let packed = PackedB::new(Backend::Fp32, n, k, &w).unwrap();
         let mut out = vec![0f32; m * n];
         let packed_run =

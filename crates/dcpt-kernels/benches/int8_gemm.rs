@@ -12,7 +12,7 @@
 use dcpt_kernels::cpu::detect;
 use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
 use dcpt_kernels::cpu::int8::{self, PackedI8, QuantizedRows};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 
 mod common;
 use common::{best, thread_cpu_seconds};
@@ -35,10 +35,7 @@ fn main() {
     );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {
-        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
-        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.1f32..0.1)).collect();
-        let wt = dcpt_kernels::cpu::transpose(&w, n, k);
-        let bias = vec![0.1f32; n];
+        let (x, w, wt, bias) = common::linear_operands(&mut rng, (m, n, k));
         let packed = PackedI8::new(n, k, &w).unwrap();
         let macs = (m * n * k) as f64 / 1e9;
         let (t8, tq, t32) = pool.install(|| {

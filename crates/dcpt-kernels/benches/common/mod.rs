@@ -59,3 +59,15 @@ pub fn one_thread_pool() -> rayon::ThreadPool {
         .build()
         .expect("a one-thread pool")
 }
+
+/// Random operands of an (M × K) · (N × K)ᵀ linear layer: activations x, weight w, its transpose wᵀ (as the
+/// `gemm` crate reads it) and a bias.
+pub fn linear_operands(
+    rng: &mut impl rand::Rng,
+    (m, n, k): (usize, usize, usize),
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+    let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-0.1f32..0.1)).collect();
+    let wt = dcpt_kernels::cpu::transpose(&w, n, k);
+    (x, w, wt, vec![0.1f32; n])
+}
