@@ -247,10 +247,19 @@ fn main() {
     }
 
     println!("config {}", args.config.display());
+    // Packed weights (frozen linears, the DCP blocks, the head) run on dcpt's panel kernel where the tier
+    // has it; attention's products, and everything on the other tiers, on `cpu::gemm`.
+    let gemm = if dcpt_kernels::cpu::amx::panels::runs_at(dcpt_kernels::cpu::detect::isa()) {
+        format!(
+            "dcpt panels (AVX2+FMA) on packed weights, {} for attention",
+            dcpt_kernels::cpu::gemm::backend()
+        )
+    } else {
+        dcpt_kernels::cpu::gemm::backend().to_string()
+    };
     println!(
-        "threads {}, GEMM {}, kernels {}, precision {}",
+        "threads {}, GEMM {gemm}, kernels {}, precision {}",
         candle_core::utils::get_num_threads(),
-        dcpt_kernels::cpu::gemm::backend(),
         args.kernels,
         precision
     );

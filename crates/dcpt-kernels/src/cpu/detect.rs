@@ -97,7 +97,7 @@ fn probe() -> std::result::Result<(), String> {
 pub enum Backend {
     /// bf16 inputs, f32 accumulation, on AMX tiles.
     AmxBf16,
-    /// f32 throughout, on AVX-512/AVX2 through the `gemm` crate (today's path).
+    /// f32 throughout: dcpt's panel GEMM on the AVX2 tier (`amx::panels`), the `gemm` crate on the others.
     Fp32,
 }
 

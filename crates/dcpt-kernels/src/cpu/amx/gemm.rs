@@ -1,5 +1,6 @@
-//! The GEMM driver `C = epilogue(A·Wᵀ)` on either backend: the AMX block loop, the fp32 path through
-//! `cpu::gemm`, and the epilogues applied to each output block while it is in cache.
+//! The GEMM driver `C = epilogue(A·Wᵀ)` on either backend: the AMX block loop, the fp32 path (the panel GEMM
+//! of [`super::panels`] on the AVX2 tier, `cpu::gemm` on the others), and the epilogues applied to each output
+//! block while it is in cache.
 
 use std::ops::Range;
 
@@ -344,8 +345,8 @@ pub(super) fn amx_gemm(
     }
 }
 
-/// Today's fp32 path for the same operation: C pre-filled with bias (and residual), the `gemm` crate
-/// accumulating into it, GELU as a pass over the rows.
+/// The fp32 path on the tiers without the panel GEMM: C pre-filled with bias (and residual), the `gemm`
+/// crate accumulating into it, GELU as a pass over the rows.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn fp32_gemm(
     m: usize,

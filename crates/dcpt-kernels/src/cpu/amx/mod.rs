@@ -4,8 +4,9 @@
 //! on each 32 × 32 output block while it is still in L1.
 //!
 //! Callers get a [`Backend`] from the resolved choice ([`crate::Precision::backend`]) and pack their weights with it. Where AMX is
-//! absent, or not wanted, the same types run today's fp32 path (the `gemm` crate through `cpu::gemm`), so
-//! a model never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
+//! absent, or not wanted, the same types run the fp32 path (on the AVX2 tier dcpt's own GEMM on weights
+//! packed once into panels, [`panels`]; on the other tiers the `gemm` crate through `cpu::gemm`), so a model
+//! never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
 //!
 //! Layouts (bf16 as raw `u16` bits):
 //! * A, [`PackedA`]: `[M/16][K/32][16 rows][32 k]`, one contiguous 1 KiB tile per (row block, k step);
@@ -13,8 +14,8 @@
 //! * both zero-padded to whole tiles, so any M, N and K work; padded rows and columns are never written out.
 
 // One file per concern: the tile geometry and checks, the tile registers and their micro-kernel, the operand
-// layouts and packers, the GEMM driver with its epilogues, attention, and the transposed packers and kernels
-// of bf16 training. This module only names them.
+// layouts and packers, the GEMM driver with its epilogues, the fp32 backend's panel GEMM, attention, and the
+// transposed packers and kernels of bf16 training. This module only names them.
 mod attention;
 mod gemm;
 mod layout;
