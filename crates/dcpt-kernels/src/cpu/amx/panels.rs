@@ -4,9 +4,10 @@
 //!
 //! Why not the `gemm` crate here: it packs its right-hand side (the weight) on every call, about 6% of the
 //! fp32 forward on an AMD Zen 3, and its epilogues were passes over the whole output (the bias copied into C
-//! first, GELU after the product). Here the weight is packed when the model is frozen, and the bias, residual
-//! and GELU are applied to each 6 × 16 tile while it is in L1. On the ViT-B block shapes one thread runs at
-//! 46–49 GMAC/s against the crate's 43–46 (AMD EPYC Zen 3, `cargo bench -p dcpt-kernels --bench f32_gemm`).
+//! first, GELU after the product). Here the weight is packed when the model is frozen, the bias and residual
+//! are each 6 × 16 tile's starting values, and GELU runs over each parallel part's block of C after its last
+//! K block, while the block is in L2. On the ViT-B block shapes one thread runs at 46.7–49.0 GMAC/s against
+//! the crate's 44.0–47.0 (AMD EPYC Zen 3, `cargo bench -p dcpt-kernels --bench f32_gemm -- --runs 30`).
 //!
 //! Layout: panel `p` holds outputs `16p..16p + 16`; within it, for each input `k`, the 16 outputs' weights
 //! side by side (`panel[k·16 + j] = W[16p + j][k]`), zero beyond N. A row of A meets a panel as a broadcast
@@ -93,7 +94,8 @@ fn pack_with(n: usize, k: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec
 
 /// `C = epilogue(A·Wᵀ)` for A (M × K, row `i` at `a[i·lda..]`), W packed by [`pack_rows`] /
 /// [`pack_transposed`] (N × K) and C (M × N, row `i` at `c[i·ldc..]`). Shapes are the caller's to check
-/// (`amx::gemm` does); only the AVX2 tier calls this ([`runs_at`]).
+/// (`amx::gemm` does, with an error); a mismatch that reaches this function panics. Only the AVX2 tier calls
+/// it ([`runs_at`]).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm(
     m: usize,
