@@ -1,8 +1,8 @@
 //! The frozen forms of the layers: what [`Dcpt::freeze`](crate::Dcpt::freeze) makes from a trained network
 //! for the parameters that track no gradient, once, and what the layers then hand to their ops.
 //!
-//! * [`LinearForm`]: how a linear layer's op reads its weight (as stored, transposed once, bf16 panels packed
-//!   once, or repacked from the f32 master in every call while it trains in bf16).
+//! * [`LinearForm`]: how a linear layer's op reads its weight (as stored, packed once for the backend, int8
+//!   codes quantised once, or repacked from the f32 master in every call while it trains in bf16).
 //! * [`DcpForm`] and [`HeadForm`]: a DCP block and the corner head as their per-layer ops, or, frozen (bf16 or
 //!   f32), as one position-major computation with the weights packed once ([`PackedDcp`]) and the BatchNorms
 //!   folded in ([`PackedHead`]).

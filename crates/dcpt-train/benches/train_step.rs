@@ -347,19 +347,19 @@ fn parts(cfg: &ModelConfig, a: &Args) {
             Box::new(move || step(LinearWeight::Stored(&w1), &b1, &x1, &r1)),
             Box::new(move || step(LinearWeight::Repacked(&w2, Backend::AmxBf16), &b2, &x2, &r2)),
         );
-        // Prompt stage: W frozen, only dX (f32 reads the transposed copy it keeps for frozen weights).
+        // Prompt stage: W frozen, only dX (each precision reads the weight as the freeze step packs it, and
+        // the transpose it packs on the first backward).
         let frozen = w.as_tensor().detach();
         let bias_f = bias.as_tensor().detach();
-        let (nn, kk) = frozen.dims2().unwrap();
-        let transposed = frozen.t().unwrap().contiguous().unwrap();
-        assert_eq!(transposed.dims(), [kk, nn]);
+        let packed_f32 = PackedWeight::new(Backend::Fp32, &frozen).unwrap();
+        packed_f32.transposed().unwrap();
         let packed = PackedWeight::new(Backend::AmxBf16, &frozen).unwrap();
         packed.transposed().unwrap();
         let (x1, b1, r1) = (x.clone(), bias_f.clone(), r.clone());
         let (x2, b2, r2) = (x.clone(), bias_f, r.clone());
         time_pair(
             &format!("linear {name}, W frozen (dX only)"),
-            Box::new(move || step(LinearWeight::Transposed(&transposed), &b1, &x1, &r1)),
+            Box::new(move || step(LinearWeight::Packed(&packed_f32), &b1, &x1, &r1)),
             Box::new(move || step(LinearWeight::Packed(&packed), &b2, &x2, &r2)),
         );
     }
