@@ -126,28 +126,29 @@ pub(crate) fn has_avx512_bf16() -> bool {
 /// Only the CPU: the int8 kernels compare their tier with the capped one themselves.
 pub fn cpu_has_avx_vnni() -> bool {
     static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            cpu_isa() >= Isa::Avx2 && std::arch::is_x86_feature_detected!("avxvnni")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        false
-    })
+    #[cfg(target_arch = "x86_64")]
+    return cpu_has_at(&HAS, Isa::Avx2, || {
+        std::arch::is_x86_feature_detected!("avxvnni")
+    });
+    #[cfg(not(target_arch = "x86_64"))]
+    cpu_has_at(&HAS, Isa::Avx2, || false)
 }
 
 /// Whether the CPU has AVX512-VNNI (`vpdpbusd` on 512-bit registers: Cascade Lake and later, Zen 4), on top
 /// of the avx512 tier's F/BW/VL.
 pub fn cpu_has_avx512_vnni() -> bool {
     static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            cpu_isa() >= Isa::Avx512 && std::arch::is_x86_feature_detected!("avx512vnni")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        false
-    })
+    #[cfg(target_arch = "x86_64")]
+    return cpu_has_at(&HAS, Isa::Avx512, || {
+        std::arch::is_x86_feature_detected!("avx512vnni")
+    });
+    #[cfg(not(target_arch = "x86_64"))]
+    cpu_has_at(&HAS, Isa::Avx512, || false)
+}
+
+/// A CPU feature that needs the CPU's own tier at least `tier`, probed once into `cell`.
+fn cpu_has_at(cell: &OnceLock<bool>, tier: Isa, feature: impl FnOnce() -> bool) -> bool {
+    *cell.get_or_init(|| cpu_isa() >= tier && feature())
 }
 
 /// Caps the instruction-set tier this process uses (`portable`, `avx2`, `avx512` or `amx`): a developer on an

@@ -93,13 +93,7 @@ impl Weights {
         if super::panels::runs_at(crate::cpu::detect::isa()) {
             return Weights::Panels(super::panels::pack_rows(n, k, w, ld));
         }
-        let mut wt = vec![0f32; n * k];
-        for j in 0..n {
-            for (p, &v) in w[j * ld..j * ld + k].iter().enumerate() {
-                wt[p * n + j] = v;
-            }
-        }
-        Weights::Fp32(wt)
+        Weights::Fp32(super::train::transpose_strided(w, n, k, ld))
     }
 
     /// The same from Wᵀ (K × N) given by rows at stride `ld`.

@@ -115,31 +115,6 @@ pub(crate) fn gemm(
         panels.len(),
         c.len()
     );
-    // SAFETY: C was checked above to hold M rows of N at stride `ldc`, and the borrow is exclusive.
-    unsafe { gemm_raw(m, a, lda, (n, k), panels, c.as_mut_ptr(), ldc, epilogue) }
-}
-
-/// [`gemm`] on C as a pointer (its parallel parts write disjoint tiles through it).
-///
-/// # Safety
-/// `c` addresses M rows of N writable values `ldc` apart that no one else reads or writes meanwhile.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_raw(
-    m: usize,
-    a: &[f32],
-    lda: usize,
-    (n, k): (usize, usize),
-    panels: &[f32],
-    c: *mut f32,
-    ldc: usize,
-    epilogue: Epilogue,
-) {
-    assert!(
-        panels.len() == packed_len(n, k) && (m == 0 || a.len() >= (m - 1) * lda + k),
-        "panel gemm: {m} × {k} · ({n} × {k})ᵀ on {} / {} values",
-        a.len(),
-        panels.len()
-    );
     if m == 0 || n == 0 {
         return;
     }
@@ -150,7 +125,7 @@ unsafe fn gemm_raw(
         a,
         lda,
         panels,
-        c: SendPtr(c),
+        c: SendPtr(c.as_mut_ptr()),
         ldc,
         epilogue,
     };
@@ -222,7 +197,7 @@ impl Product<'_> {
                             if first {
                                 self.init(tile, NR, (i0, j0), (rows, cols));
                             } else {
-                                self.copy(
+                                copy_block(
                                     tile,
                                     NR,
                                     self.c.get().add(i0 * self.ldc + j0),
@@ -231,7 +206,7 @@ impl Product<'_> {
                                 );
                             }
                             tile_avx2(rows, kc, a, self.lda, b, tile, NR);
-                            self.copy(
+                            copy_block(
                                 self.c.get().add(i0 * self.ldc + j0),
                                 self.ldc,
                                 tile,
@@ -297,20 +272,21 @@ impl Product<'_> {
             }
         }
     }
+}
 
-    /// # Safety
-    /// `dst` and `src` address `rows` rows of `cols` values at their strides, and do not overlap.
-    unsafe fn copy(
-        &self,
-        dst: *mut f32,
-        ld_dst: usize,
-        src: *const f32,
-        ld_src: usize,
-        (rows, cols): (usize, usize),
-    ) {
-        for r in 0..rows {
-            std::ptr::copy_nonoverlapping(src.add(r * ld_src), dst.add(r * ld_dst), cols);
-        }
+/// Copies a `rows` × `cols` block between two row-strided buffers.
+///
+/// # Safety
+/// `dst` and `src` address `rows` rows of `cols` values at their strides, and do not overlap.
+unsafe fn copy_block(
+    dst: *mut f32,
+    ld_dst: usize,
+    src: *const f32,
+    ld_src: usize,
+    (rows, cols): (usize, usize),
+) {
+    for r in 0..rows {
+        std::ptr::copy_nonoverlapping(src.add(r * ld_src), dst.add(r * ld_dst), cols);
     }
 }
 
@@ -385,17 +361,9 @@ mod tests {
     use crate::cpu::detect;
 
     fn random(len: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..len)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-            })
-            .collect()
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..len).map(|_| rng.random_range(-0.5f32..0.5)).collect()
     }
 
     /// `epilogue(A·Wᵀ)` in f64 sums, rounded once.

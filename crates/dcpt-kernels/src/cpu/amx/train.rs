@@ -28,7 +28,7 @@ const PARALLEL_PACK_MIN: usize = 1 << 16;
 
 /// The transpose (cols × rows, dense) of a rows × cols matrix stored with row stride `ld`: the fp32 fallback's
 /// layout for operands given the other way round.
-fn transpose_strided(src: &[f32], rows: usize, cols: usize, ld: usize) -> Vec<f32> {
+pub(super) fn transpose_strided(src: &[f32], rows: usize, cols: usize, ld: usize) -> Vec<f32> {
     let mut out = vec![0f32; rows * cols];
     for r in 0..rows {
         for (c, &v) in src[r * ld..r * ld + cols].iter().enumerate() {
