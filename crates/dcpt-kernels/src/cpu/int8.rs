@@ -22,11 +22,12 @@
 //!
 //! Kernels ([`Int8Kernel`]): the portable (scalar) micro-kernel is the reference; the AVX2 one (`vpmaddubsw`
 //! → `vpmaddwd` by ones → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers), the AVX-VNNI one
-//! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row) give the same int32
-//! sums bit for bit (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from
-//! the tier ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the
-//! avx2 tier takes AVX-VNNI where the CPU has it. The VNNI forms have not yet run on a CPU that has them
-//! (they were written on an AMD Zen 3, which has neither); AMX-INT8 is not written.
+//! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row, and 16 rows at once
+//! in its wide tile, [`WideTileFn`]) give the same int32 sums bit for bit (`every_tier_gives_the_portable_sums`
+//! runs every form the machine has). The form comes from the tier ([`detect::isa`], with the `DCPT_CPU` cap):
+//! the best one at or below it that the CPU has, so the avx2 tier takes AVX-VNNI where the CPU has it. The
+//! AVX512-VNNI form has run on an Intel Xeon (Ice Lake); the AVX-VNNI form has not yet run on a CPU that has
+//! it; AMX-INT8 is not written.
 
 use rayon::prelude::*;
 
@@ -160,10 +161,31 @@ impl QuantizedRows {
 fn quantize_row_impl(
     x: &[f32],
     q: &mut [u8],
+    range: impl FnOnce(&[f32]) -> Option<(f32, f32)>,
     encode: impl FnOnce(&[f32], f32, f32, &mut [u8]),
 ) -> (f32, i32) {
-    // Range and finiteness lane by lane (one accumulator per lane, so that the compiler vectorises the pass
-    // without reordering any float operation), then across the lanes in a fixed order.
+    let Some((lo, hi)) = range(x) else {
+        q.fill(0);
+        return (f32::NAN, 0);
+    };
+    let mut scale = (hi - lo) / ACTIVATION_MAX as f32;
+    // A zero (or subnormal-sized) range: any scale represents the row; 1 keeps 1/scale finite.
+    if scale < f32::MIN_POSITIVE {
+        scale = 1.0;
+    }
+    let inv = 1.0 / scale;
+    let zero = (-lo * inv)
+        .round_ties_even()
+        .clamp(0.0, ACTIVATION_MAX as f32);
+    encode(x, inv, zero, q);
+    (scale, zero as i32)
+}
+
+/// `(min(x, 0), max(x, 0))` of a row whose values are all finite, `None` otherwise. Over finite values the
+/// minimum and maximum do not depend on the order they are taken in, so every form gives the same pair.
+#[inline(always)]
+fn range_portable(x: &[f32]) -> Option<(f32, f32)> {
+    // One accumulator per lane, then across the lanes.
     const L: usize = 8;
     let (mut lo, mut hi, mut finite) = ([0f32; L], [0f32; L], [0f32; L]);
     let chunks = x.chunks_exact(L);
@@ -181,23 +203,51 @@ fn quantize_row_impl(
         hi[l] = hi[l].max(v);
         finite[l] += v * 0.0;
     }
+    if finite.iter().any(|f| f.is_nan()) {
+        return None;
+    }
     let lo = lo.iter().fold(0f32, |a, &b| a.min(b));
     let hi = hi.iter().fold(0f32, |a, &b| a.max(b));
-    if finite.iter().any(|f| f.is_nan()) {
-        q.fill(0);
-        return (f32::NAN, 0);
+    Some((lo, hi))
+}
+
+/// [`range_portable`] on 8-lane registers, four of each accumulator. `f32::min` (IEEE minNum, which ignores a
+/// NaN) compiles to scalar compare-and-blend chains that took about 3 ns a value; `vminps` differs from it
+/// only where a NaN is involved, and a row with one is rejected by the finiteness sum.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn range_avx2(x: &[f32]) -> Option<(f32, f32)> {
+    use std::arch::x86_64::*;
+    const U: usize = 4;
+    let zero = _mm256_setzero_ps();
+    let (mut lo, mut hi, mut finite) = ([zero; U], [zero; U], [zero; U]);
+    let mut i = 0;
+    while i + 8 * U <= x.len() {
+        for u in 0..U {
+            let v = _mm256_loadu_ps(x.as_ptr().add(i + 8 * u));
+            lo[u] = _mm256_min_ps(lo[u], v);
+            hi[u] = _mm256_max_ps(hi[u], v);
+            finite[u] = _mm256_add_ps(finite[u], _mm256_mul_ps(v, zero));
+        }
+        i += 8 * U;
     }
-    let mut scale = (hi - lo) / ACTIVATION_MAX as f32;
-    // A zero (or subnormal-sized) range: any scale represents the row; 1 keeps 1/scale finite.
-    if scale < f32::MIN_POSITIVE {
-        scale = 1.0;
+    let (mut l, mut h, mut f) = (lo[0], hi[0], finite[0]);
+    for u in 1..U {
+        l = _mm256_min_ps(l, lo[u]);
+        h = _mm256_max_ps(h, hi[u]);
+        f = _mm256_add_ps(f, finite[u]);
     }
-    let inv = 1.0 / scale;
-    let zero = (-lo * inv)
-        .round_ties_even()
-        .clamp(0.0, ACTIVATION_MAX as f32);
-    encode(x, inv, zero, q);
-    (scale, zero as i32)
+    let (mut lv, mut hv, mut fv) = ([0f32; 8], [0f32; 8], [0f32; 8]);
+    _mm256_storeu_ps(lv.as_mut_ptr(), l);
+    _mm256_storeu_ps(hv.as_mut_ptr(), h);
+    _mm256_storeu_ps(fv.as_mut_ptr(), f);
+    let (tail_lo, tail_hi) = range_portable(&x[i..])?;
+    if fv.iter().any(|f| f.is_nan()) {
+        return None;
+    }
+    let lo = lv.iter().fold(tail_lo, |a, &b| a.min(b));
+    let hi = hv.iter().fold(tail_hi, |a, &b| a.max(b));
+    Some((lo, hi))
 }
 
 /// The codes of a finite row: `q = clamp(round_ties_even(v·inv + zero), 0, 255)` (the product and the sum
@@ -247,9 +297,12 @@ fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
         #[target_feature(enable = "avx2,fma")]
         unsafe fn avx2(x: &[f32], q: &mut [u8]) -> (f32, i32) {
             // SAFETY: this function runs only where the CPU has AVX2.
-            quantize_row_impl(x, q, |x, inv, zero, q| unsafe {
-                encode_avx2(x, inv, zero, q)
-            })
+            quantize_row_impl(
+                x,
+                q,
+                |x| unsafe { range_avx2(x) },
+                |x, inv, zero, q| unsafe { encode_avx2(x, inv, zero, q) },
+            )
         }
         if tier >= Isa::Avx2 {
             // SAFETY: the tier is at most what the CPU has, and the CPU has the features.
@@ -257,7 +310,7 @@ fn quantize_row_at(tier: Isa, x: &[f32], q: &mut [u8]) -> (f32, i32) {
         }
     }
     let _ = tier;
-    quantize_row_impl(x, q, encode_portable)
+    quantize_row_impl(x, q, range_portable, encode_portable)
 }
 
 /// A (N, K) weight quantised per output channel (`w[j][k] ≈ scale[j]·q`, `|q| ≤ 63`) and packed into panels.
@@ -466,6 +519,104 @@ unsafe fn tile_avx512_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &
     }
 }
 
+/// Rows of the wide tile ([`WideTileFn`]): four [`MR`]-row tiles at once.
+const WIDE_ROWS: usize = 4 * MR;
+
+/// The int32 sums of [`WIDE_ROWS`] rows against one panel over all of K (`groups` groups of 4 k), from the
+/// rows' codes interleaved by [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so
+/// that the broadcasts come from one stream at fixed offsets; the sums go to `out`.
+type WideTileFn = unsafe fn(a: &[u8], b: &[i8], groups: usize, out: WideOut);
+
+/// Where a wide tile's sums go.
+enum WideOut<'a> {
+    /// Into four [`MR`]-row tiles (what the forms are compared by).
+    Sums(&'a mut [Tile]),
+    /// Dequantised straight from the registers, as [`dequant_portable`] computes them, into `cols` (≤ 16)
+    /// columns of [`WIDE_ROWS`] rows at `dst` (stride `ld`): the rows' zero points and scales, the panel's
+    /// columns.
+    Dequant {
+        zero: &'a [i32],
+        scale: &'a [f32],
+        weights: PanelWeights<'a>,
+        dst: *mut f32,
+        ld: usize,
+        cols: usize,
+    },
+}
+
+/// The AVX512-VNNI form on 16 rows: 16 accumulators, one weight load and 16 broadcasts per group, kept in
+/// registers over the whole of K (the panel streams from L2 at 64 bytes per 16 instructions) and dequantised
+/// from there. With the 4-row tile (4 accumulators) `vpdpbusd`'s latency left the form at 73–87 GMAC/s a
+/// thread on the ViT-B block shapes (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench int8_gemm`).
+///
+/// # Safety
+/// The CPU has AVX-512 F and VNNI; `Dequant`'s `dst` addresses [`WIDE_ROWS`] rows of `cols` writable values
+/// `ld` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vnni")]
+unsafe fn wide_tile_avx512_vnni(a: &[u8], b: &[i8], groups: usize, out: WideOut) {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= groups * KG * WIDE_ROWS && b.len() >= groups * KG * NR);
+    let mut acc = [_mm512_setzero_si512(); WIDE_ROWS];
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
+    for g in 0..groups {
+        // SAFETY: the assert above bounds every offset read here.
+        let bv = _mm512_loadu_si512(bp.add(g * KG * NR) as *const _);
+        let ag = ap.add(g * KG * WIDE_ROWS);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_epi32((ag.add(r * KG) as *const i32).read_unaligned());
+            *acc = _mm512_dpbusd_epi32(*acc, av, bv);
+        }
+    }
+    match out {
+        WideOut::Sums(tiles) => {
+            assert_eq!(tiles.len(), WIDE_ROWS / MR);
+            for (r, acc) in acc.iter().enumerate() {
+                _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, *acc);
+            }
+        }
+        WideOut::Dequant {
+            zero,
+            scale,
+            weights: (w_scale, col_sums, bias),
+            dst,
+            ld,
+            cols,
+        } => {
+            assert!(
+                zero.len() >= WIDE_ROWS
+                    && scale.len() >= WIDE_ROWS
+                    && cols <= NR
+                    && w_scale.len() >= cols
+                    && col_sums.len() >= cols
+                    && bias.len() >= cols
+            );
+            let mask: __mmask16 = ((1u32 << cols) - 1) as u16;
+            let w_scale = _mm512_maskz_loadu_ps(mask, w_scale.as_ptr());
+            let col_sums = _mm512_maskz_loadu_epi32(mask, col_sums.as_ptr());
+            let bias = _mm512_maskz_loadu_ps(mask, bias.as_ptr());
+            for (r, acc) in acc.iter().enumerate() {
+                let z = _mm512_mullo_epi32(_mm512_set1_epi32(zero[r]), col_sums);
+                let v = _mm512_cvtepi32_ps(_mm512_sub_epi32(*acc, z));
+                let k = _mm512_mul_ps(_mm512_set1_ps(scale[r]), w_scale);
+                let y = _mm512_add_ps(_mm512_mul_ps(v, k), bias);
+                _mm512_mask_storeu_ps(dst.add(r * ld), mask, y);
+            }
+        }
+    }
+}
+
+/// `WIDE_ROWS` rows of codes from `rows` (stride `kp` bytes, `kp` a multiple of 4) interleaved group by group
+/// into `out` for a [`WideTileFn`].
+fn interleave_rows(rows: &[u8], kp: usize, out: &mut [u8]) {
+    for r in 0..WIDE_ROWS {
+        let row = &rows[r * kp..(r + 1) * kp];
+        for (g, group) in row.chunks_exact(KG).enumerate() {
+            out[(g * WIDE_ROWS + r) * KG..][..KG].copy_from_slice(group);
+        }
+    }
+}
+
 /// The forms of the int8 micro-kernel. Each gives the portable form's int32 sums exactly (the products are
 /// exact and `vpmaddubsw` cannot saturate with 7-bit weights), so which one runs changes no output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -531,6 +682,16 @@ impl Int8Kernel {
         }
     }
 
+    /// The form's wide tile, where it has one (the VNNI form on 512-bit registers, whose 4-row tile leaves
+    /// most of `vpdpbusd`'s throughput unused).
+    fn wide_tile(self) -> Option<WideTileFn> {
+        #[cfg(target_arch = "x86_64")]
+        if self == Int8Kernel::Avx512Vnni {
+            return Some(wide_tile_avx512_vnni);
+        }
+        None
+    }
+
     fn tile(self) -> TileFn {
         #[cfg(target_arch = "x86_64")]
         match self {
@@ -560,20 +721,122 @@ pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec
         "int8 gemm: the {kernel} kernel cannot run here"
     );
     let (m, n) = (a.m, b.n);
-    let tile = kernel.tile();
+    let sums_of = Sums::new(kernel);
     let mut out = vec![0i32; m * n];
-    for i0 in (0..m).step_by(MR) {
+    let mut scratch = ChunkScratch::new(a.kp);
+    for first in (0..m).step_by(MC) {
+        let rows = MC.min(m - first);
+        scratch.load(&sums_of, a, first, rows);
         for p in 0..b.panels() {
-            let mut t = [[0i32; NR]; MR];
-            // SAFETY: the kernel runs here (asserted above).
-            unsafe { tile(&a.data[i0 * a.kp..], a.kp, b.panel(p), a.kp / KG, &mut t) };
-            for (r, t) in t.iter().enumerate().take(m - i0) {
-                let cols = (n - p * NR).min(NR);
-                out[(i0 + r) * n + p * NR..][..cols].copy_from_slice(&t[..cols]);
+            let sums = &mut scratch.sums[..rows.div_ceil(MR)];
+            sums_of.accumulate(a, b.panel(p), (first, rows), &scratch.interleaved, sums);
+            let cols = (n - p * NR).min(NR);
+            for r in 0..rows {
+                out[(first + r) * n + p * NR..][..cols]
+                    .copy_from_slice(&sums[r / MR][r % MR][..cols]);
             }
         }
     }
     out
+}
+
+/// How one kernel form sums a chunk of rows against a panel: wide tiles while [`WIDE_ROWS`] rows remain (where
+/// the form has them), then [`MR`]-row tiles.
+struct Sums {
+    tile: TileFn,
+    wide: Option<WideTileFn>,
+}
+
+impl Sums {
+    fn new(kernel: Int8Kernel) -> Self {
+        Self {
+            tile: kernel.tile(),
+            wide: kernel.wide_tile(),
+        }
+    }
+
+    /// Rows of a chunk of `rows` that the wide tiles take.
+    fn wide_rows(&self, rows: usize) -> usize {
+        if self.wide.is_some() {
+            rows / WIDE_ROWS * WIDE_ROWS
+        } else {
+            0
+        }
+    }
+
+    /// `sums` (zeroed here; one tile per [`MR`] rows) ← the int32 sums of rows `first..first + rows` of `a`
+    /// against `panel`. `interleaved` holds the wide tiles' rows ([`ChunkScratch::load`]).
+    fn accumulate(
+        &self,
+        a: &QuantizedRows,
+        panel: &[i8],
+        (first, rows): (usize, usize),
+        interleaved: &[u8],
+        sums: &mut [Tile],
+    ) {
+        let wide_tiles = self.wide_rows(rows) / MR;
+        if let Some(wide) = self.wide {
+            for (w, acc) in sums[..wide_tiles]
+                .chunks_exact_mut(WIDE_ROWS / MR)
+                .enumerate()
+            {
+                let rows_a = &interleaved[w * WIDE_ROWS * a.kp..];
+                // SAFETY: `wide_tile` hands out the form of a kernel that runs here.
+                unsafe { wide(rows_a, panel, a.kp / KG, WideOut::Sums(acc)) };
+            }
+        }
+        self.narrow(a, panel, first, &mut sums[wide_tiles..], wide_tiles);
+    }
+
+    /// `sums` (zeroed here) ← the int32 sums of the [`MR`]-row tiles from tile `skip` of the rows from
+    /// `first`, K block by K block: a panel's K block stays in L1 while the chunk's tiles pass it.
+    fn narrow(
+        &self,
+        a: &QuantizedRows,
+        panel: &[i8],
+        first: usize,
+        sums: &mut [Tile],
+        skip: usize,
+    ) {
+        let groups = a.kp / KG;
+        sums.iter_mut().for_each(|t| *t = [[0; NR]; MR]);
+        for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
+            let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
+            let part = &panel[g0 * KG * NR..g1 * KG * NR];
+            for (blk, acc) in sums.iter_mut().enumerate() {
+                let i0 = first + (skip + blk) * MR;
+                let rows_a = &a.data[i0 * a.kp + g0 * KG..];
+                // SAFETY: the tile is the form of a kernel that runs here (`Int8Kernel::for_tier` or the caller's
+                // check).
+                unsafe { (self.tile)(rows_a, a.kp, part, g1 - g0, acc) };
+            }
+        }
+    }
+}
+
+/// A task's buffers for its chunks of up to [`MC`] rows: the tiles of sums and the wide tiles' interleaved
+/// codes.
+struct ChunkScratch {
+    sums: Vec<Tile>,
+    interleaved: Vec<u8>,
+}
+
+impl ChunkScratch {
+    fn new(kp: usize) -> Self {
+        Self {
+            sums: vec![[[0i32; NR]; MR]; MC / MR],
+            interleaved: vec![0u8; MC * kp],
+        }
+    }
+
+    /// Interleaves the chunk's rows that the wide tiles take (once per chunk: every panel reads them).
+    fn load(&mut self, sums_of: &Sums, a: &QuantizedRows, first: usize, rows: usize) {
+        let block = WIDE_ROWS * a.kp;
+        for w in 0..sums_of.wide_rows(rows) / WIDE_ROWS {
+            let src = &a.data[(first + w * WIDE_ROWS) * a.kp..][..block];
+            interleave_rows(src, a.kp, &mut self.interleaved[w * block..(w + 1) * block]);
+        }
+    }
 }
 
 /// What is applied to each output element after dequantisation.
@@ -620,10 +883,10 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     let products = Products::new(tier, a, b, bias);
     let task = |(t, out): (usize, &mut [f32])| {
         let first = t * products.rows_per_task;
-        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
+        let mut scratch = ChunkScratch::new(a.kp);
         for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
             let first = first + c * MC;
-            products.run(first, chunk, &mut sums);
+            products.run(first, chunk, &mut scratch);
             match epilogue {
                 Epilogue::Bias(_) => {}
                 Epilogue::BiasGelu(_) => simd::gelu_at(tier, chunk),
@@ -663,12 +926,12 @@ pub fn linear_gelu_quantized_at(
     let kp = h.kp;
     let task = |(t, ((data, scale), zero)): RowsTask| {
         let first = t * products.rows_per_task;
-        let mut sums = vec![[[0i32; NR]; MR]; MC / MR];
+        let mut scratch = ChunkScratch::new(a.kp);
         let mut chunk = vec![0f32; MC * n];
         let rows = scale.len();
         for r0 in (0..rows).step_by(MC) {
             let chunk = &mut chunk[..MC.min(rows - r0) * n];
-            products.run(first + r0, chunk, &mut sums);
+            products.run(first + r0, chunk, &mut scratch);
             simd::gelu_at(tier, chunk);
             for (r, row) in chunk.chunks_exact(n).enumerate() {
                 let i = r0 + r;
@@ -692,7 +955,7 @@ pub fn linear_gelu_quantized_at(
 
 /// The integer products and their dequantisation on one tier, and how the rows are split into tasks.
 struct Products<'a> {
-    tile: TileFn,
+    sums_of: Sums,
     dequant: DequantFn,
     a: &'a QuantizedRows,
     b: &'a PackedI8,
@@ -710,7 +973,7 @@ impl<'a> Products<'a> {
             1
         };
         Self {
-            tile: Int8Kernel::for_tier(tier).tile(),
+            sums_of: Sums::new(Int8Kernel::for_tier(tier)),
             dequant: dequant_fn(tier),
             a,
             b,
@@ -721,33 +984,42 @@ impl<'a> Products<'a> {
     }
 
     /// `chunk` (rows × N, rows ≤ [`MC`]) ← `dequant(A·Wᵀ) + bias` for the rows from `first` (a multiple of
-    /// [`MR`]), panel by panel: a panel's K block stays in L1 while the chunk's tiles pass it.
-    fn run(&self, first: usize, chunk: &mut [f32], sums: &mut [Tile]) {
+    /// [`MR`]), panel by panel.
+    fn run(&self, first: usize, chunk: &mut [f32], scratch: &mut ChunkScratch) {
         let (a, b, n) = (self.a, self.b, self.b.n);
-        let groups = a.kp / KG;
         let rows = chunk.len() / n;
-        let sums = &mut sums[..rows.div_ceil(MR)];
+        let wide_rows = self.sums_of.wide_rows(rows);
+        scratch.load(&self.sums_of, a, first, rows);
         for p in 0..b.panels() {
             let (c0, cols) = (p * NR, (n - p * NR).min(NR));
             let panel = b.panel(p);
-            sums.iter_mut().for_each(|t| *t = [[0; NR]; MR]);
-            for g0 in (0..groups).step_by(K_BLOCK_GROUPS) {
-                let g1 = (g0 + K_BLOCK_GROUPS).min(groups);
-                let part = &panel[g0 * KG * NR..g1 * KG * NR];
-                for (blk, acc) in sums.iter_mut().enumerate() {
-                    let i0 = first + blk * MR;
-                    let rows_a = &a.data[i0 * a.kp + g0 * KG..];
-                    // SAFETY: `Products::new` took the tile from `Int8Kernel::for_tier`, a form the CPU has.
-                    unsafe { (self.tile)(rows_a, a.kp, part, g1 - g0, acc) };
-                }
-            }
             let weights = (
                 &b.scale[c0..c0 + cols],
                 &b.col_sums[c0..c0 + cols],
                 &self.bias[c0..c0 + cols],
             );
+            if let Some(wide) = self.sums_of.wide {
+                for w in 0..wide_rows / WIDE_ROWS {
+                    let (r0, i0) = (w * WIDE_ROWS, first + w * WIDE_ROWS);
+                    let out = WideOut::Dequant {
+                        zero: &a.zero[i0..i0 + WIDE_ROWS],
+                        scale: &a.scale[i0..i0 + WIDE_ROWS],
+                        weights,
+                        dst: chunk[r0 * n + c0..].as_mut_ptr(),
+                        ld: n,
+                        cols,
+                    };
+                    let rows_a = &scratch.interleaved[w * WIDE_ROWS * a.kp..];
+                    // SAFETY: `wide_tile` hands out the form of a kernel that runs here; the tile's rows and
+                    // columns lie inside the chunk.
+                    unsafe { wide(rows_a, panel, a.kp / KG, out) };
+                }
+            }
+            let skip = wide_rows / MR;
+            let sums = &mut scratch.sums[..rows.div_ceil(MR) - skip];
+            self.sums_of.narrow(a, panel, first, sums, skip);
             for (blk, acc) in sums.iter().enumerate() {
-                let r0 = blk * MR;
+                let r0 = (skip + blk) * MR;
                 for (r, sums) in acc.iter().enumerate().take(rows - r0) {
                     let i = first + r0 + r;
                     let dst = &mut chunk[(r0 + r) * n + c0..][..cols];
@@ -882,6 +1154,9 @@ mod tests {
             (7, 33, 67, 4),
             (13, 48, 768, 5),
             (5, 31, 3071, 6),
+            // Past one chunk of rows, with wide tiles and 4-row ones after them, K over one block.
+            (53, 40, 1100, 7),
+            (32, 16, 64, 8),
         ] {
             let x = random(m * k, seed, 3.0);
             let w = random(n * k, seed + 100, 0.2);
@@ -935,6 +1210,16 @@ mod tests {
                 let mut q = vec![0u8; x.len()];
                 assert_eq!(quantize_row_at(tier, &x, &mut q), s0, "{tier}");
                 assert_eq!(q, q0, "{tier}");
+            }
+        }
+        // A value that is not finite, in the vector body or in the tail: a NaN scale on every tier.
+        for (at, bad) in [(5, f32::NAN), (40, f32::INFINITY), (98, f32::NEG_INFINITY)] {
+            let mut x = random(100, 10, 5.0);
+            x[at] = bad;
+            for tier in tiers_here() {
+                let mut q = vec![7u8; x.len()];
+                let (scale, _) = quantize_row_at(tier, &x, &mut q);
+                assert!(scale.is_nan(), "{tier}: {bad} at {at}");
             }
         }
         let mut q = vec![0u8; 511];
