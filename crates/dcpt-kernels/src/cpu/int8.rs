@@ -1114,10 +1114,11 @@ mod tests {
         assert_eq!(Int8Kernel::for_tier(Isa::Portable), Int8Kernel::Portable);
     }
 
+    /// The tiers this process may run: up to the CPU's, under the `DCPT_CPU` cap.
     fn tiers_here() -> Vec<Isa> {
         Isa::ALL
             .into_iter()
-            .filter(|&t| t <= detect::cpu_isa())
+            .filter(|&t| t <= detect::isa())
             .collect()
     }
 
