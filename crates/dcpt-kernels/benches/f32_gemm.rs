@@ -1,11 +1,11 @@
 //! The fp32 backend's GEMM on packed weights (`amx::gemm` on a `PackedB` for `Backend::Fp32`: the panel
-//! kernel on the AVX2 tier, the `gemm` crate on the others) against the `gemm` crate on the transposed
+//! kernel on the AVX2 and AVX-512 tiers, the `gemm` crate on the portable one) against the `gemm` crate on the transposed
 //! weight, on the ViT-B block linears (M = 320 tokens) and the DCP and corner-head convolutions as im2row
 //! products (M = 256 positions):
 //!
 //! ```text
 //! cargo bench -p dcpt-kernels --bench f32_gemm [-- --runs N]
-//! DCPT_CPU=avx512 cargo bench -p dcpt-kernels --bench f32_gemm   # the packed path without the panels
+//! DCPT_CPU=avx2 cargo bench -p dcpt-kernels --bench f32_gemm     # the AVX2 kernel on an AVX-512 machine
 //! ```
 //!
 //! Each line gives GMAC per thread CPU-second on one thread (best of the runs; other work on the machine

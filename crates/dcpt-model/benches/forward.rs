@@ -251,7 +251,8 @@ fn main() {
     // has it; attention's products, and everything on the other tiers, on `cpu::gemm`.
     let gemm = if dcpt_kernels::cpu::amx::panels::runs_at(dcpt_kernels::cpu::detect::isa()) {
         format!(
-            "dcpt panels (AVX2+FMA) on packed weights, {} for attention",
+            "dcpt panels ({}) on packed weights, {} for attention",
+            dcpt_kernels::cpu::detect::isa(),
             dcpt_kernels::cpu::gemm::backend()
         )
     } else {

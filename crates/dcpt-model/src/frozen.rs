@@ -29,8 +29,8 @@ pub enum LinearForm {
     /// A weight that trains in bf16: packed from its f32 master in every call ([`LinearWeight::Repacked`]:
     /// mixed-precision training).
     Repacked(Backend),
-    /// A frozen weight packed once for its backend: bf16 tiles on AMX; in f32, panels for the AVX2 tier's
-    /// GEMM, or wᵀ for the `gemm` crate on the other tiers (`PackedB`).
+    /// A frozen weight packed once for its backend: bf16 tiles on AMX; in f32, panels for the AVX2 and
+    /// AVX-512 tiers' GEMM, or wᵀ for the `gemm` crate on the portable tier (`PackedB`).
     Packed(PackedWeight),
     /// A frozen weight in int8, quantised per output channel and packed once ([`fused::int8_linear`]).
     Int8(Int8Weight),

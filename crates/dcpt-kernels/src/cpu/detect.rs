@@ -97,7 +97,8 @@ fn probe() -> std::result::Result<(), String> {
 pub enum Backend {
     /// bf16 inputs, f32 accumulation, on AMX tiles.
     AmxBf16,
-    /// f32 throughout: dcpt's panel GEMM on the AVX2 tier (`amx::panels`), the `gemm` crate on the others.
+    /// f32 throughout: dcpt's panel GEMM on the AVX2 and AVX-512 tiers (`amx::panels`), the `gemm`
+    /// crate on the portable one.
     Fp32,
 }
 

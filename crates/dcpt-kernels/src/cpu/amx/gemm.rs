@@ -1,5 +1,5 @@
 //! The GEMM driver `C = epilogue(A·Wᵀ)` on either backend: the AMX block loop, the fp32 path (the panel GEMM
-//! of [`super::panels`] on the AVX2 tier, `cpu::gemm` on the others), and the epilogues applied to each output
+//! of [`super::panels`] on the AVX2 and AVX-512 tiers, `cpu::gemm` on the portable one), and the epilogues applied to each output
 //! block while it is in cache.
 
 use std::ops::Range;
@@ -131,7 +131,7 @@ pub fn gemm(
             Ok(())
         }
         Weights::Panels(panels) => {
-            super::panels::gemm(m, a, lda, (b.n, b.k), panels, c, ldc, epilogue);
+            super::panels::gemm(m, a, lda, panels, c, ldc, epilogue);
             Ok(())
         }
         Weights::Tiles(_) => {
@@ -163,7 +163,7 @@ pub fn gemm_packed(
             fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, ldc, epilogue);
         }
         (Rows::Fp32(rows), Weights::Panels(panels)) => {
-            super::panels::gemm(a.m, rows, a.k, (b.n, b.k), panels, c, ldc, epilogue);
+            super::panels::gemm(a.m, rows, a.k, panels, c, ldc, epilogue);
         }
         (Rows::Tiles(rows), Weights::Tiles(tiles)) => {
             let sink = Sink::F32 {
@@ -209,7 +209,7 @@ pub fn gemm_packed_into(
             fp32_gemm(a.m, rows, a.k, b.n, b.k, wt, c, b.n, epilogue);
         }
         (Rows::Fp32(rows), Weights::Panels(panels), Rows::Fp32(c)) => {
-            super::panels::gemm(a.m, rows, a.k, (b.n, b.k), panels, c, b.n, epilogue);
+            super::panels::gemm(a.m, rows, a.k, panels, c, b.n, epilogue);
         }
         (Rows::Tiles(rows), Weights::Tiles(tiles), Rows::Tiles(c)) => {
             let sink = Sink::Tiles {

@@ -4,8 +4,8 @@
 //! on each 32 × 32 output block while it is still in L1.
 //!
 //! Callers get a [`Backend`] from the resolved choice ([`crate::Precision::backend`]) and pack their weights with it. Where AMX is
-//! absent, or not wanted, the same types run the fp32 path (on the AVX2 tier dcpt's own GEMM on weights
-//! packed once into panels, [`panels`]; on the other tiers the `gemm` crate through `cpu::gemm`), so a model
+//! absent, or not wanted, the same types run the fp32 path (on the AVX2 and AVX-512 tiers dcpt's own GEMM
+//! on weights packed once into panels, [`panels`]; on the portable tier the `gemm` crate through `cpu::gemm`), so a model
 //! never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
 //!
 //! Layouts (bf16 as raw `u16` bits):

@@ -82,24 +82,26 @@ pub(super) enum Weights {
     /// Wᵀ (K × N) row-major, for the `gemm` crate, which reads its right-hand side fastest by rows (see
     /// `ops::LinearWeight::Transposed`): the fp32 backend on the tiers without a panel kernel.
     Fp32(Vec<f32>),
-    /// Panels of 16 output channels for the fp32 backend's own GEMM ([`super::panels`]), where it runs
+    /// Panels of output channels for the fp32 backend's own GEMM ([`super::panels`]), where it runs
     /// ([`super::panels::runs_at`]).
-    Panels(Vec<f32>),
+    Panels(super::panels::Panels),
 }
 
 impl Weights {
     /// The fp32 backend's weights for this process's tier, from W (N × K) given by rows at stride `ld`.
     pub(super) fn fp32_rows(n: usize, k: usize, w: &[f32], ld: usize) -> Self {
-        if super::panels::runs_at(crate::cpu::detect::isa()) {
-            return Weights::Panels(super::panels::pack_rows(n, k, w, ld));
+        let tier = crate::cpu::detect::isa();
+        if super::panels::runs_at(tier) {
+            return Weights::Panels(super::panels::Panels::from_rows(tier, n, k, w, ld));
         }
         Weights::Fp32(super::train::transpose_strided(w, n, k, ld))
     }
 
     /// The same from Wᵀ (K × N) given by rows at stride `ld`.
     pub(super) fn fp32_transposed(n: usize, k: usize, wt: &[f32], ld: usize) -> Self {
-        if super::panels::runs_at(crate::cpu::detect::isa()) {
-            return Weights::Panels(super::panels::pack_transposed(n, k, wt, ld));
+        let tier = crate::cpu::detect::isa();
+        if super::panels::runs_at(tier) {
+            return Weights::Panels(super::panels::Panels::from_transposed(tier, n, k, wt, ld));
         }
         let mut out = vec![0f32; n * k];
         for (p, row) in out.chunks_exact_mut(n.max(1)).enumerate().take(k) {

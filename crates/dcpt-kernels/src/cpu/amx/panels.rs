@@ -1,20 +1,24 @@
-//! The fp32 backend's GEMM on the AVX2 tier: `C = epilogue(A·Wᵀ)` with W (N × K) packed once into panels of
-//! [`NR`] output channels, A read as the caller stores it (row-major at a stride), and a [`MR`] × [`NR`] FMA
-//! micro-kernel whose 12 accumulators stay in registers over a block of K.
+//! The fp32 backend's GEMM on the AVX2 and AVX-512 tiers: `C = epilogue(A·Wᵀ)` with W (N × K) packed once into
+//! panels of output channels, A read as the caller stores it (row-major at a stride), and an FMA micro-kernel
+//! whose accumulators stay in registers over a block of K.
 //!
 //! Why not the `gemm` crate here: it packs its right-hand side (the weight) on every call, about 6% of the
-//! fp32 forward on an AMD Zen 3, and its epilogues were passes over the whole output (the bias copied into C
-//! first, GELU after the product). Here the weight is packed when the model is frozen, the bias and residual
-//! are each 6 × 16 tile's starting values, and GELU runs over each parallel part's block of C after its last
-//! K block, while the block is in L2. On the ViT-B block shapes one thread runs at 46.7–49.0 GMAC/s against
-//! the crate's 44.0–47.0 (AMD EPYC Zen 3, `cargo bench -p dcpt-kernels --bench f32_gemm -- --runs 30`).
+//! fp32 forward on an AMD Zen 3 and 8% on an Intel Ice Lake, and its epilogues were passes over the whole
+//! output (the bias copied into C first, GELU after the product). Here the weight is packed when the model is
+//! frozen, the bias and residual are each tile's starting values, and GELU runs over each parallel part's
+//! block of C after its last K block, while the block is in L2. On the ViT-B block shapes one thread runs at
+//! 46.7–49.0 GMAC/s against the crate's 44.0–47.0 (AMD EPYC Zen 3, AVX2) and at about the crate's speed on
+//! AVX-512 (Intel Xeon, Ice Lake; `cargo bench -p dcpt-kernels --bench f32_gemm`).
 //!
-//! Layout: panel `p` holds outputs `16p..16p + 16`; within it, for each input `k`, the 16 outputs' weights
-//! side by side (`panel[k·16 + j] = W[16p + j][k]`), zero beyond N. A row of A meets a panel as a broadcast
-//! per `k` against two 8-lane loads.
+//! Layout: panel `p` of a tier whose panels are `w` wide ([`Kernel::width`]: 16 on AVX2, 48 on AVX-512) holds
+//! outputs `w·p..w·p + w`; within it, for each input `k`, the `w` outputs' weights side by side
+//! (`panel[k·w + j] = W[w·p + j][k]`), zero beyond N, the whole starting on a 64-byte line. A row of A meets a
+//! panel as one broadcast per `k` against the row's vectors: two 8-lane ones on AVX2 (tiles of 6 rows × 16),
+//! three 16-lane ones on AVX-512 (8 rows × 48).
 //!
-//! Which tier runs it: [`runs_at`]. On the AVX-512 tiers the `gemm` crate's AVX-512 kernels stay (no AVX-512
-//! form of this kernel has been written or measured), and on the portable tier the crate's own dispatch.
+//! Which tier runs it: [`runs_at`] (every x86-64 tier with AVX2; the portable tier keeps the crate's own
+//! dispatch). The tier is the one the weight was packed at ([`Panels`]), so it is chosen once, with the
+//! model.
 
 use std::ops::Range;
 
@@ -25,14 +29,29 @@ use crate::cpu::detect::Isa;
 use crate::cpu::scratch::SendPtr;
 use crate::cpu::simd;
 
-/// Output channels per panel (two 8-lane vectors).
+/// Lanes of the vectors a panel is made of (one 16-lane vector, two 8-lane ones).
 pub const NR: usize = 16;
-/// Rows per micro-kernel tile: 6 rows × 2 vectors = 12 accumulators, with 2 weight vectors and a broadcast
-/// the 15 of AVX2's 16 registers in use.
-pub const MR: usize = 6;
-/// Inputs per K block: a panel's block (48 KiB) stays in L2 while the rows stream past it, and a tile's
-/// partial sums go through memory once per block (the ViT's K = 768 is one block, fc2's 3072 four).
+/// Rows per AVX2 tile (one 16-wide panel): 6 rows × 2 vectors = 12 accumulators, with 2 weight vectors and a
+/// broadcast the 15 of AVX2's 16 registers in use.
+const MR_AVX2: usize = 6;
+/// Rows per AVX-512 tile (one panel of [`VECTORS_512`] vectors): 8 × 3 = 24 of the 32 registers accumulate,
+/// 3 hold the weights and one the broadcast. 6 × 4 ran as fast; 12 × 2 (12 broadcasts to 24 FMAs) slower
+/// (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench f32_gemm`).
+const MR_512: usize = 8;
+/// 16-lane vectors across an AVX-512 panel: panels of 48 output channels.
+const VECTORS_512: usize = 3;
+/// The most rows any tier's tile has (the size of the edge buffer).
+const MR_MAX: usize = MR_512;
+/// The widest panel of any tier, in values.
+const WIDTH_MAX: usize = VECTORS_512 * NR;
+/// Inputs per K block: a panel's block (48 KiB on AVX2, 144 KiB on AVX-512) stays in L2 while the rows stream
+/// past it, and a tile's partial sums go through memory once per block (the ViT's K = 768 is one block,
+/// fc2's 3072 four). On AVX-512, blocks of 128–384 were no faster.
 const KC: usize = 768;
+/// Where each packed weight starts: a 64-byte line, so that no 16-lane load of a panel row straddles two lines.
+/// Unaligned (as `Vec<f32>` is, at 16 bytes), the AVX-512 kernel ran at 0.75–0.85× the `gemm` crate; aligned,
+/// at 0.95–1.1× (Intel Xeon, Ice Lake).
+const ALIGN_VALUES: usize = 16;
 /// Below this many multiply-adds the product runs on the calling thread. Measured on the DCP blocks (AMD EPYC
 /// Zen 3, `forward --breakdown-only`, three alternations): from 2^22 their 1×1 convolutions in and out
 /// (6.3M) use both cores, and the blocks take 0.8× the time they take from 2^25 (`cpu::gemm`'s threshold for
@@ -46,90 +65,155 @@ const PARALLEL_PACK_MIN: usize = 1 << 16;
 
 /// Whether the fp32 backend packs its weights into panels and multiplies with this kernel at `tier`.
 pub fn runs_at(tier: Isa) -> bool {
-    cfg!(target_arch = "x86_64") && tier == Isa::Avx2
+    cfg!(target_arch = "x86_64") && tier >= Isa::Avx2
+}
+
+/// A tier's micro-kernel: how many rows and vectors one tile of C spans (a tile is one panel wide).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Kernel {
+    tier: Isa,
+    rows: usize,
+    vectors: usize,
+}
+
+impl Kernel {
+    fn at(tier: Isa) -> Self {
+        match tier {
+            Isa::Avx512 | Isa::Amx => Self {
+                tier,
+                rows: MR_512,
+                vectors: VECTORS_512,
+            },
+            _ => Self {
+                tier,
+                rows: MR_AVX2,
+                vectors: 1,
+            },
+        }
+    }
+
+    /// Output channels per panel.
+    fn width(self) -> usize {
+        self.vectors * NR
+    }
+}
+
+/// An (N × K) weight in panels, with the tier it was packed at (whose micro-kernel multiplies it): the
+/// values start at `store[offset]`, on a 64-byte line ([`ALIGN_VALUES`]).
+pub struct Panels {
+    store: Vec<f32>,
+    offset: usize,
+    len: usize,
+    n: usize,
+    k: usize,
+    tier: Isa,
 }
 
 /// Values a packed (N × K) weight occupies.
-fn packed_len(n: usize, k: usize) -> usize {
-    n.div_ceil(NR) * k * NR
+fn packed_len(n: usize, k: usize, width: usize) -> usize {
+    n.div_ceil(width) * k * width
 }
 
-/// W (N × K) given by rows: row `j` (the K inputs of output `j`) at `w[j·ld..]`.
-pub(crate) fn pack_rows(n: usize, k: usize, w: &[f32], ld: usize) -> Vec<f32> {
-    pack_with(n, k, |p, panel| {
-        for j in 0..NR.min(n - p * NR) {
-            let row = &w[(p * NR + j) * ld..][..k];
-            for (kk, &v) in row.iter().enumerate() {
-                panel[kk * NR + j] = v;
+impl Panels {
+    /// W (N × K) given by rows: row `j` (the K inputs of output `j`) at `w[j·ld..]`, for `tier` (one that
+    /// [`runs_at`]).
+    pub(crate) fn from_rows(tier: Isa, n: usize, k: usize, w: &[f32], ld: usize) -> Self {
+        let width = Kernel::at(tier).width();
+        Self::pack_with(tier, n, k, |p, panel| {
+            for j in 0..width.min(n - p * width) {
+                let row = &w[(p * width + j) * ld..][..k];
+                for (kk, &v) in row.iter().enumerate() {
+                    panel[kk * width + j] = v;
+                }
             }
-        }
-    })
-}
-
-/// W (N × K) given by its transpose: input `k`'s N weights are the row `wt[k·ld..k·ld + N]`.
-pub(crate) fn pack_transposed(n: usize, k: usize, wt: &[f32], ld: usize) -> Vec<f32> {
-    pack_with(n, k, |p, panel| {
-        let (j0, cols) = (p * NR, NR.min(n - p * NR));
-        for (kk, dst) in panel.chunks_exact_mut(NR).enumerate() {
-            dst[..cols].copy_from_slice(&wt[kk * ld + j0..][..cols]);
-        }
-    })
-}
-
-/// The zeroed panels of an (N × K) weight, each filled by `fill(p, panel)` (in parallel for a large weight).
-fn pack_with(n: usize, k: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
-    let mut data = vec![0f32; packed_len(n, k)];
-    let panel = (k * NR).max(1);
-    if n * k >= PARALLEL_PACK_MIN {
-        data.par_chunks_mut(panel)
-            .enumerate()
-            .for_each(|(p, c)| fill(p, c));
-    } else {
-        data.chunks_mut(panel)
-            .enumerate()
-            .for_each(|(p, c)| fill(p, c));
+        })
     }
-    data
+
+    /// W (N × K) given by its transpose: input `k`'s N weights are the row `wt[k·ld..k·ld + N]`.
+    pub(crate) fn from_transposed(tier: Isa, n: usize, k: usize, wt: &[f32], ld: usize) -> Self {
+        let width = Kernel::at(tier).width();
+        Self::pack_with(tier, n, k, |p, panel| {
+            let (j0, cols) = (p * width, width.min(n - p * width));
+            for (kk, dst) in panel.chunks_exact_mut(width).enumerate() {
+                dst[..cols].copy_from_slice(&wt[kk * ld + j0..][..cols]);
+            }
+        })
+    }
+
+    /// The zeroed panels of an (N × K) weight, each filled by `fill(p, panel)` (in parallel for a large
+    /// weight).
+    fn pack_with(tier: Isa, n: usize, k: usize, fill: impl Fn(usize, &mut [f32]) + Sync) -> Self {
+        assert!(runs_at(tier), "panel gemm packed for the {tier} tier");
+        let width = Kernel::at(tier).width();
+        let len = packed_len(n, k, width);
+        let mut store = vec![0f32; len + ALIGN_VALUES];
+        let misalignment = store.as_ptr() as usize % (ALIGN_VALUES * 4);
+        // `Vec<f32>` is at least 4-byte aligned, so the distance to the next line is whole values.
+        let offset = (ALIGN_VALUES * 4 - misalignment) % (ALIGN_VALUES * 4) / 4;
+        let values = &mut store[offset..offset + len];
+        let panel = (k * width).max(1);
+        if n * k >= PARALLEL_PACK_MIN {
+            values
+                .par_chunks_mut(panel)
+                .enumerate()
+                .for_each(|(p, c)| fill(p, c));
+        } else {
+            values
+                .chunks_mut(panel)
+                .enumerate()
+                .for_each(|(p, c)| fill(p, c));
+        }
+        Self {
+            store,
+            offset,
+            len,
+            n,
+            k,
+            tier,
+        }
+    }
+
+    fn values(&self) -> &[f32] {
+        &self.store[self.offset..self.offset + self.len]
+    }
 }
 
-/// `C = epilogue(A·Wᵀ)` for A (M × K, row `i` at `a[i·lda..]`), W packed by [`pack_rows`] /
-/// [`pack_transposed`] (N × K) and C (M × N, row `i` at `c[i·ldc..]`). Shapes are the caller's to check
-/// (`amx::gemm` does, with an error); a mismatch that reaches this function panics. Only the AVX2 tier calls
-/// it ([`runs_at`]).
-#[allow(clippy::too_many_arguments)]
+/// `C = epilogue(A·Wᵀ)` for A (M × K, row `i` at `a[i·lda..]`), W in `panels` (N × K) and C (M × N, row `i`
+/// at `c[i·ldc..]`), on the micro-kernel of the tier the panels were packed at. Shapes are the caller's to
+/// check (`amx::gemm` does, with an error); a mismatch that reaches this function panics.
 pub(crate) fn gemm(
     m: usize,
     a: &[f32],
     lda: usize,
-    (n, k): (usize, usize),
-    panels: &[f32],
+    panels: &Panels,
     c: &mut [f32],
     ldc: usize,
     epilogue: Epilogue,
 ) {
+    let (n, k) = (panels.n, panels.k);
     assert!(
-        panels.len() == packed_len(n, k)
-            && (m == 0 || (a.len() >= (m - 1) * lda + k && c.len() >= (m - 1) * ldc + n)),
-        "panel gemm: {m} × {k} · ({n} × {k})ᵀ on {} / {} / {} values",
+        m == 0 || (a.len() >= (m - 1) * lda + k && c.len() >= (m - 1) * ldc + n),
+        "panel gemm: {m} × {k} · ({n} × {k})ᵀ on {} / {} values",
         a.len(),
-        panels.len(),
         c.len()
     );
     if m == 0 || n == 0 {
         return;
     }
+    let kernel = Kernel::at(panels.tier);
     let product = Product {
         m,
         n,
         k,
         a,
         lda,
-        panels,
+        panels: panels.values(),
         c: SendPtr(c.as_mut_ptr()),
         ldc,
         epilogue,
+        kernel,
     };
-    let (n_panels, slivers) = (n.div_ceil(NR), m.div_ceil(MR));
+    let (n_panels, slivers) = (n.div_ceil(kernel.width()), m.div_ceil(kernel.rows));
     let threads = rayon::current_num_threads();
     if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
         product.run(0..n_panels, 0..slivers);
@@ -157,24 +241,38 @@ struct Product<'a> {
     c: SendPtr<f32>,
     ldc: usize,
     epilogue: Epilogue<'a>,
+    kernel: Kernel,
 }
 
 impl Product<'_> {
-    /// The tiles of panels `panels` × row slivers `slivers`: K blocks outermost, then a panel's block of K
-    /// against every sliver.
+    /// The tiles of panels `panels` × row slivers `slivers`: K blocks outermost, then a tile's panels' block
+    /// of K against every sliver.
     fn run(&self, panels: Range<usize>, slivers: Range<usize>) {
+        let mr = self.kernel.rows;
+        let pw = self.kernel.width();
         // At least one block, so that K = 0 still writes the epilogue's values.
         let mut k0 = 0;
         loop {
             let kc = KC.min(self.k - k0);
             let first = k0 == 0;
             for p in panels.clone() {
-                let (j0, cols) = (p * NR, NR.min(self.n - p * NR));
-                let b = &self.panels[p * self.k * NR + k0 * NR..][..kc * NR];
+                let (j0, cols) = (p * pw, pw.min(self.n - p * pw));
+                // The last panel may be narrower: its tiles span only the vectors that hold columns.
+                let span = cols.div_ceil(NR);
+                let b = &self.panels[p * self.k * pw + k0 * pw..];
                 for s in slivers.clone() {
-                    let (i0, rows) = (s * MR, MR.min(self.m - s * MR));
+                    let (i0, rows) = (s * mr, mr.min(self.m - s * mr));
                     let a = &self.a[i0 * self.lda + k0..];
-                    if cols == NR {
+                    let operands = Operands {
+                        rows,
+                        span,
+                        kc,
+                        a,
+                        lda: self.lda,
+                        b,
+                        width: pw,
+                    };
+                    if cols == span * NR {
                         // SAFETY: tile (i0, j0) lies inside C (checked in `gemm`) and belongs to this part
                         // only.
                         let tile = unsafe { self.c.get().add(i0 * self.ldc + j0) };
@@ -183,34 +281,34 @@ impl Product<'_> {
                             // SAFETY: as above.
                             unsafe { self.init(tile, ldc, (i0, j0), (rows, cols)) };
                         }
-                        // SAFETY: `a` holds `rows` rows of `kc` values at stride `lda`, `b` a kc × 16 block,
-                        // the tile `rows` rows of 16 at stride `ldc`; the tier is AVX2 ([`runs_at`]).
-                        unsafe { tile_avx2(rows, kc, a, self.lda, b, tile, ldc) };
+                        // SAFETY: the operands lie inside A and the panels (`Operands`), the tile inside C;
+                        // the CPU has the tier the panels were packed at.
+                        unsafe { self.kernel.multiply(&operands, tile, ldc) };
                     } else {
                         // The last panel's columns beyond N have no room in C: the tile goes through a
                         // buffer.
-                        let mut buf = [0f32; MR * NR];
-                        let tile = buf.as_mut_ptr();
-                        // SAFETY: the buffer holds MR rows of NR; C's rows are read and written only up to
-                        // `cols`, inside C.
+                        let mut buf = [0f32; MR_MAX * WIDTH_MAX];
+                        let (tile, ld) = (buf.as_mut_ptr(), span * NR);
+                        // SAFETY: the buffer holds `rows` rows of `ld`; C's rows are read and written only
+                        // up to `cols`, inside C.
                         unsafe {
                             if first {
-                                self.init(tile, NR, (i0, j0), (rows, cols));
+                                self.init(tile, ld, (i0, j0), (rows, cols));
                             } else {
                                 copy_block(
                                     tile,
-                                    NR,
+                                    ld,
                                     self.c.get().add(i0 * self.ldc + j0),
                                     self.ldc,
                                     (rows, cols),
                                 );
                             }
-                            tile_avx2(rows, kc, a, self.lda, b, tile, NR);
+                            self.kernel.multiply(&operands, tile, ld);
                             copy_block(
                                 self.c.get().add(i0 * self.ldc + j0),
                                 self.ldc,
                                 tile,
-                                NR,
+                                ld,
                                 (rows, cols),
                             );
                         }
@@ -261,14 +359,16 @@ impl Product<'_> {
     /// 16-value rows cost twice as much).
     fn finish(&self, panels: Range<usize>, slivers: Range<usize>) {
         if let Epilogue::BiasGelu(_) = self.epilogue {
-            let j0 = panels.start * NR;
-            let j1 = (panels.end * NR).min(self.n);
-            for i in slivers.start * MR..(slivers.end * MR).min(self.m) {
+            let mr = self.kernel.rows;
+            let pw = self.kernel.width();
+            let j0 = panels.start * pw;
+            let j1 = (panels.end * pw).min(self.n);
+            for i in slivers.start * mr..(slivers.end * mr).min(self.m) {
                 // SAFETY: row i's columns j0..j1 lie inside C and belong to this part only.
                 let row = unsafe {
                     std::slice::from_raw_parts_mut(self.c.get().add(i * self.ldc + j0), j1 - j0)
                 };
-                simd::gelu_at(Isa::Avx2, row);
+                simd::gelu_at(self.kernel.tier, row);
             }
         }
     }
@@ -290,7 +390,61 @@ unsafe fn copy_block(
     }
 }
 
-/// `tile += A·B` for `rows` (≤ [`MR`]) rows of A and a kc × 16 block of a panel.
+/// One tile's operands: `rows` rows of A (`kc` values each, `lda` apart) against `span` vectors of a panel's
+/// block of K (row `k` of the block at `b[k·width..]`, `width` the panel's).
+struct Operands<'a> {
+    rows: usize,
+    span: usize,
+    kc: usize,
+    a: &'a [f32],
+    lda: usize,
+    b: &'a [f32],
+    width: usize,
+}
+
+impl Kernel {
+    /// `tile += A·B` on the tier's micro-kernel.
+    ///
+    /// # Safety
+    /// `tile` addresses `o.rows` rows of `16·o.span` writable values at stride `ldc`; the CPU has the
+    /// kernel's tier; `o.rows` ≤ the kernel's rows, `o.span` ≤ its vectors.
+    unsafe fn multiply(&self, o: &Operands, tile: *mut f32, ldc: usize) {
+        debug_assert!(
+            o.rows >= 1
+                && o.rows <= self.rows
+                && o.span >= 1
+                && o.span <= self.vectors
+                && o.width == self.width()
+                && o.a.len() >= (o.rows - 1) * o.lda + o.kc
+                && (o.kc == 0 || o.b.len() >= (o.kc - 1) * o.width + o.span * NR)
+        );
+        let (a, b) = (o.a.as_ptr(), o.b.as_ptr());
+        match self.tier {
+            Isa::Avx512 | Isa::Amx => {
+                tile_avx512(o.rows, o.span, o.kc, a, o.lda, b, o.width, tile, ldc)
+            }
+            _ => tile_avx2(o.rows, o.kc, a, o.lda, b, tile, ldc),
+        }
+    }
+}
+
+/// Calls `$f::<R>($args)` (or `$f::<R, P>`) for the `R` of `$rows`: one of the listed counts, 1 otherwise.
+macro_rules! by_rows {
+    ($rows:expr, $f:ident, $args:tt; $($r:literal)*) => {
+        match $rows {
+            $($r => $f::<$r> $args,)*
+            _ => $f::<1> $args,
+        }
+    };
+    ($rows:expr, $f:ident :: $p:literal, $args:tt; $($r:literal)*) => {
+        match $rows {
+            $($r => $f::<$r, $p> $args,)*
+            _ => $f::<1, $p> $args,
+        }
+    };
+}
+
+/// `tile += A·B` for `rows` (≤ [`MR_AVX2`]) rows of A and a kc × 16 block of a panel.
 ///
 /// # Safety
 /// `a` holds `rows` rows of `kc` values at stride `lda`; `b` holds kc × 16 values; `tile` addresses `rows` rows
@@ -299,31 +453,72 @@ unsafe fn copy_block(
 unsafe fn tile_avx2(
     rows: usize,
     kc: usize,
-    a: &[f32],
+    a: *const f32,
     lda: usize,
-    b: &[f32],
+    b: *const f32,
     tile: *mut f32,
     ldc: usize,
 ) {
-    debug_assert!(rows <= MR && b.len() >= kc * NR && a.len() >= (rows - 1) * lda + kc);
-    let (a, b) = (a.as_ptr(), b.as_ptr());
-    match rows {
-        6 => tile_rows_avx2::<6>(kc, a, lda, b, tile, ldc),
-        5 => tile_rows_avx2::<5>(kc, a, lda, b, tile, ldc),
-        4 => tile_rows_avx2::<4>(kc, a, lda, b, tile, ldc),
-        3 => tile_rows_avx2::<3>(kc, a, lda, b, tile, ldc),
-        2 => tile_rows_avx2::<2>(kc, a, lda, b, tile, ldc),
-        _ => tile_rows_avx2::<1>(kc, a, lda, b, tile, ldc),
+    by_rows!(rows, tile_rows_avx2, (kc, a, lda, b, tile, ldc); 6 5 4 3 2)
+}
+
+/// `tile += A·B` for `rows` (≤ [`MR_512`]) rows of A and the first `span` (≤ [`VECTORS_512`]) vectors of a
+/// panel's kc rows, `width` values apart.
+///
+/// # Safety
+/// As [`tile_avx2`], with `b` holding kc rows of `width` values and a tile `16·span` wide; the CPU has
+/// AVX-512 F.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_avx512(
+    rows: usize,
+    span: usize,
+    kc: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    width: usize,
+    tile: *mut f32,
+    ldc: usize,
+) {
+    match span {
+        3 => by_rows!(rows, tile_rows_avx512::3, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+        2 => by_rows!(rows, tile_rows_avx512::2, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+        _ => by_rows!(rows, tile_rows_avx512::1, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn tile_avx2(_: usize, _: usize, _: &[f32], _: usize, _: &[f32], _: *mut f32, _: usize) {
+unsafe fn tile_avx2(
+    _: usize,
+    _: usize,
+    _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+) {
     unreachable!("the panel GEMM runs only on x86-64 (`runs_at`)")
 }
 
-/// The micro-kernel for `R` rows: the tile's 2·R vectors in registers for the whole block of K, one broadcast of
-/// A and two loads of B per k.
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_avx512(
+    _: usize,
+    _: usize,
+    _: usize,
+    _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: usize,
+    _: *mut f32,
+    _: usize,
+) {
+    unreachable!("the panel GEMM runs only on x86-64 (`runs_at`)")
+}
+
+/// The AVX2 micro-kernel for `R` rows: the tile's 2·R vectors in registers for the whole block of K, one
+/// broadcast of A and two loads of B per k.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_rows_avx2<const R: usize>(
@@ -352,6 +547,45 @@ unsafe fn tile_rows_avx2<const R: usize>(
     for (r, acc) in acc.iter().enumerate() {
         _mm256_storeu_ps(tile.add(r * ldc), acc[0]);
         _mm256_storeu_ps(tile.add(r * ldc + 8), acc[1]);
+    }
+}
+
+/// The AVX-512 micro-kernel for `R` rows and `P` vectors: the tile's R·P vectors in registers for the whole
+/// block of K, one broadcast of A and P loads of B per k.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_rows_avx512<const R: usize, const P: usize>(
+    kc: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    width: usize,
+    tile: *mut f32,
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); P]; R];
+    for (r, acc) in acc.iter_mut().enumerate() {
+        for (q, acc) in acc.iter_mut().enumerate() {
+            *acc = _mm512_loadu_ps(tile.add(r * ldc + q * NR));
+        }
+    }
+    for kk in 0..kc {
+        let mut w = [_mm512_setzero_ps(); P];
+        for (q, w) in w.iter_mut().enumerate() {
+            *w = _mm512_loadu_ps(b.add(kk * width + q * NR));
+        }
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let x = _mm512_set1_ps(*a.add(r * lda + kk));
+            for (acc, w) in acc.iter_mut().zip(&w) {
+                *acc = _mm512_fmadd_ps(x, *w, *acc);
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (q, acc) in acc.iter().enumerate() {
+            _mm512_storeu_ps(tile.add(r * ldc + q * NR), *acc);
+        }
     }
 }
 
@@ -403,21 +637,27 @@ mod tests {
 
     #[test]
     fn packing_places_every_weight_and_zero_pads() {
-        let (n, k) = (37, 5);
+        let (n, k) = (101, 5);
         let w = random(n * k, 1);
         let wt = crate::cpu::transpose(&w, n, k);
-        let rows = pack_rows(n, k, &w, k);
-        assert_eq!(rows, pack_transposed(n, k, &wt, n));
-        for p in 0..n.div_ceil(NR) {
-            for kk in 0..k {
-                for j in 0..NR {
-                    let v = rows[p * k * NR + kk * NR + j];
-                    let want = if p * NR + j < n {
-                        w[(p * NR + j) * k + kk]
-                    } else {
-                        0.0
-                    };
-                    assert_eq!(v, want, "panel {p}, k {kk}, column {j}");
+        // Packing needs no instruction of the tier: both layouts are checked on any CPU.
+        for tier in [Isa::Avx2, Isa::Avx512] {
+            let width = Kernel::at(tier).width();
+            let packed = Panels::from_rows(tier, n, k, &w, k);
+            let rows = packed.values();
+            assert_eq!(rows.as_ptr() as usize % (ALIGN_VALUES * 4), 0, "{tier}");
+            assert_eq!(rows, Panels::from_transposed(tier, n, k, &wt, n).values());
+            for p in 0..n.div_ceil(width) {
+                for kk in 0..k {
+                    for j in 0..width {
+                        let v = rows[p * k * width + kk * width + j];
+                        let want = if p * width + j < n {
+                            w[(p * width + j) * k + kk]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(v, want, "{tier}: panel {p}, k {kk}, column {j}");
+                    }
                 }
             }
         }
@@ -425,17 +665,27 @@ mod tests {
 
     #[test]
     fn matches_the_reference_on_every_edge_and_epilogue() {
-        // The kernel needs AVX2 and FMA from the CPU, whatever tier the process runs at (on an AVX-512 machine
-        // the models use the `gemm` crate, and this test still checks the kernel that `DCPT_CPU=avx2` runs).
-        if !cfg!(target_arch = "x86_64") || detect::cpu_isa() < Isa::Avx2 {
+        // Each micro-kernel the CPU can run, whatever tier the process runs at (so an AVX-512 machine checks
+        // the AVX2 kernel that `DCPT_CPU=avx2` runs, too).
+        let tiers: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|&t| cfg!(target_arch = "x86_64") && detect::cpu_isa() >= t)
+            .collect();
+        if tiers.is_empty() {
             eprintln!(
                 "skipped: the panel GEMM needs AVX2 and FMA, this CPU is at the {} tier",
                 detect::cpu_isa().name()
             );
             return;
         }
-        // Rows not a multiple of 6, columns not of 16, K over one block, strided A and C, on one thread and
-        // split by panels and by rows.
+        for tier in tiers {
+            check_every_edge_and_epilogue(tier);
+        }
+    }
+
+    fn check_every_edge_and_epilogue(tier: Isa) {
+        // Rows not a multiple of the tile's, columns not of 16 (and an odd number of panels), K over one
+        // block, strided A and C, on one thread and split by panels and by rows.
         for &(m, n, k) in &[
             (1, 1, 1),
             (5, 3, 0),
@@ -451,7 +701,7 @@ mod tests {
             let w = random(n * k, 3);
             let bias = random(n, 4);
             let residual = random(m * ldc, 5);
-            let panels = pack_rows(n, k, &w, k);
+            let panels = Panels::from_rows(tier, n, k, &w, k);
             for (name, epilogue) in [
                 ("none", Epilogue::None),
                 ("bias", Epilogue::Bias(&bias)),
@@ -467,20 +717,20 @@ mod tests {
             ] {
                 let want = reference(m, n, k, &a, lda, &w, epilogue);
                 let mut c = vec![f32::NAN; m * ldc];
-                gemm(m, &a, lda, (n, k), &panels, &mut c, ldc, epilogue);
+                gemm(m, &a, lda, &panels, &mut c, ldc, epilogue);
                 let tol = 1e-6 * (k as f32).sqrt() * 4.0 + 1e-6;
                 for i in 0..m {
                     for j in 0..n {
                         let (got, want) = (c[i * ldc + j], want[i * n + j]);
                         assert!(
                             (got - want).abs() <= tol,
-                            "{m}×{n}×{k} {name}: ({i}, {j}) {got} vs {want}"
+                            "{tier} {m}×{n}×{k} {name}: ({i}, {j}) {got} vs {want}"
                         );
                     }
                     // Past N in each row of C: untouched.
                     assert!(
                         c[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan()),
-                        "{m}×{n}×{k} {name}: row {i} written past N"
+                        "{tier} {m}×{n}×{k} {name}: row {i} written past N"
                     );
                 }
             }
