@@ -405,7 +405,12 @@ impl PackedI8 {
     }
 
     fn panel(&self, p: usize) -> &[i8] {
-        &self.panels[p * self.kp * NR..(p + 1) * self.kp * NR]
+        &self.panels[p * self.panel_len()..(p + 1) * self.panel_len()]
+    }
+
+    /// Codes per panel.
+    fn panel_len(&self) -> usize {
+        self.kp * NR
     }
 
     fn panels(&self) -> usize {
@@ -519,21 +524,25 @@ unsafe fn tile_avx512_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &
     }
 }
 
-/// Rows of the wide tile ([`WideTileFn`]): four [`MR`]-row tiles at once.
-const WIDE_ROWS: usize = 4 * MR;
+/// Rows of the wide tile ([`WideTileFn`]): two [`MR`]-row tiles at once.
+const WIDE_ROWS: usize = 2 * MR;
+/// The most neighbouring panels a wide tile spans.
+const WIDE_PANELS: usize = 3;
 
-/// The int32 sums of [`WIDE_ROWS`] rows against one panel over all of K (`groups` groups of 4 k), from the
-/// rows' codes interleaved by [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so
-/// that the broadcasts come from one stream at fixed offsets; the sums go to `out`.
-type WideTileFn = unsafe fn(a: &[u8], b: &[i8], groups: usize, out: WideOut);
+/// The int32 sums of [`WIDE_ROWS`] rows against `span` (≤ [`WIDE_PANELS`]) neighbouring panels over all of K
+/// (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`), from the rows' codes interleaved by
+/// [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so that the broadcasts come from
+/// one stream at fixed offsets; the sums go to `out`.
+type WideTileFn =
+    unsafe fn(a: &[u8], b: &[i8], panel_len: usize, span: usize, groups: usize, out: WideOut);
 
 /// Where a wide tile's sums go.
 enum WideOut<'a> {
-    /// Into four [`MR`]-row tiles (what the forms are compared by).
+    /// Into the [`MR`]-row tiles of a span of one panel (what the forms are compared by).
     Sums(&'a mut [Tile]),
-    /// Dequantised straight from the registers, as [`dequant_portable`] computes them, into `cols` (≤ 16)
-    /// columns of [`WIDE_ROWS`] rows at `dst` (stride `ld`): the rows' zero points and scales, the panel's
-    /// columns.
+    /// Dequantised straight from the registers, as [`dequant_portable`] computes them, into `cols` (≤ 16 ·
+    /// span) columns of [`WIDE_ROWS`] rows at `dst` (stride `ld`): the rows' zero points and scales, the span's
+    /// columns' weights.
     Dequant {
         zero: &'a [i32],
         scale: &'a [f32],
@@ -544,35 +553,69 @@ enum WideOut<'a> {
     },
 }
 
-/// The AVX512-VNNI form on 16 rows: 16 accumulators, one weight load and 16 broadcasts per group, kept in
-/// registers over the whole of K (the panel streams from L2 at 64 bytes per 16 instructions) and dequantised
-/// from there. With the 4-row tile (4 accumulators) `vpdpbusd`'s latency left the form at 73–87 GMAC/s a
-/// thread on the ViT-B block shapes (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench int8_gemm`).
+/// The AVX512-VNNI form on 8 rows and up to three panels: up to 24 accumulators, one weight load per panel
+/// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over the whole of K (the panels
+/// stream from L2) and dequantised from there. With the 4-row tile of one panel (4 accumulators)
+/// `vpdpbusd`'s latency left the form at 73–87 GMAC/s a thread on the ViT-B block shapes (Intel Xeon, Ice
+/// Lake, `cargo bench -p dcpt-kernels --bench int8_gemm`).
 ///
 /// # Safety
 /// The CPU has AVX-512 F and VNNI; `Dequant`'s `dst` addresses [`WIDE_ROWS`] rows of `cols` writable values
 /// `ld` apart.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn wide_tile_avx512_vnni(a: &[u8], b: &[i8], groups: usize, out: WideOut) {
+unsafe fn wide_tile_avx512_vnni(
+    a: &[u8],
+    b: &[i8],
+    panel_len: usize,
+    span: usize,
+    groups: usize,
+    out: WideOut,
+) {
+    match span {
+        3 => wide_tile_avx512_vnni_span::<3>(a, b, panel_len, groups, out),
+        2 => wide_tile_avx512_vnni_span::<2>(a, b, panel_len, groups, out),
+        _ => wide_tile_avx512_vnni_span::<1>(a, b, panel_len, groups, out),
+    }
+}
+
+/// [`wide_tile_avx512_vnni`] on `P` panels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vnni")]
+unsafe fn wide_tile_avx512_vnni_span<const P: usize>(
+    a: &[u8],
+    b: &[i8],
+    panel_len: usize,
+    groups: usize,
+    out: WideOut,
+) {
     use std::arch::x86_64::*;
-    assert!(a.len() >= groups * KG * WIDE_ROWS && b.len() >= groups * KG * NR);
-    let mut acc = [_mm512_setzero_si512(); WIDE_ROWS];
+    assert!(
+        a.len() >= groups * KG * WIDE_ROWS
+            && b.len() >= (P - 1) * panel_len + groups * KG * NR
+            && panel_len >= groups * KG * NR
+    );
+    let mut acc = [[_mm512_setzero_si512(); P]; WIDE_ROWS];
     let (ap, bp) = (a.as_ptr(), b.as_ptr());
     for g in 0..groups {
         // SAFETY: the assert above bounds every offset read here.
-        let bv = _mm512_loadu_si512(bp.add(g * KG * NR) as *const _);
+        let mut w = [_mm512_setzero_si512(); P];
+        for (q, w) in w.iter_mut().enumerate() {
+            *w = _mm512_loadu_si512(bp.add(q * panel_len + g * KG * NR) as *const _);
+        }
         let ag = ap.add(g * KG * WIDE_ROWS);
         for (r, acc) in acc.iter_mut().enumerate() {
             let av = _mm512_set1_epi32((ag.add(r * KG) as *const i32).read_unaligned());
-            *acc = _mm512_dpbusd_epi32(*acc, av, bv);
+            for (acc, w) in acc.iter_mut().zip(&w) {
+                *acc = _mm512_dpbusd_epi32(*acc, av, *w);
+            }
         }
     }
     match out {
         WideOut::Sums(tiles) => {
-            assert_eq!(tiles.len(), WIDE_ROWS / MR);
+            assert!(P == 1 && tiles.len() == WIDE_ROWS / MR);
             for (r, acc) in acc.iter().enumerate() {
-                _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, *acc);
+                _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, acc[0]);
             }
         }
         WideOut::Dequant {
@@ -586,21 +629,26 @@ unsafe fn wide_tile_avx512_vnni(a: &[u8], b: &[i8], groups: usize, out: WideOut)
             assert!(
                 zero.len() >= WIDE_ROWS
                     && scale.len() >= WIDE_ROWS
-                    && cols <= NR
+                    && cols > (P - 1) * NR
+                    && cols <= P * NR
                     && w_scale.len() >= cols
                     && col_sums.len() >= cols
                     && bias.len() >= cols
             );
-            let mask: __mmask16 = ((1u32 << cols) - 1) as u16;
-            let w_scale = _mm512_maskz_loadu_ps(mask, w_scale.as_ptr());
-            let col_sums = _mm512_maskz_loadu_epi32(mask, col_sums.as_ptr());
-            let bias = _mm512_maskz_loadu_ps(mask, bias.as_ptr());
-            for (r, acc) in acc.iter().enumerate() {
-                let z = _mm512_mullo_epi32(_mm512_set1_epi32(zero[r]), col_sums);
-                let v = _mm512_cvtepi32_ps(_mm512_sub_epi32(*acc, z));
-                let k = _mm512_mul_ps(_mm512_set1_ps(scale[r]), w_scale);
-                let y = _mm512_add_ps(_mm512_mul_ps(v, k), bias);
-                _mm512_mask_storeu_ps(dst.add(r * ld), mask, y);
+            for q in 0..P {
+                let c0 = q * NR;
+                let n = (cols - c0).min(NR);
+                let mask: __mmask16 = ((1u32 << n) - 1) as u16;
+                let w_scale = _mm512_maskz_loadu_ps(mask, w_scale.as_ptr().add(c0));
+                let col_sums = _mm512_maskz_loadu_epi32(mask, col_sums.as_ptr().add(c0));
+                let bias = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
+                for (r, acc) in acc.iter().enumerate() {
+                    let z = _mm512_mullo_epi32(_mm512_set1_epi32(zero[r]), col_sums);
+                    let v = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[q], z));
+                    let k = _mm512_mul_ps(_mm512_set1_ps(scale[r]), w_scale);
+                    let y = _mm512_add_ps(_mm512_mul_ps(v, k), bias);
+                    _mm512_mask_storeu_ps(dst.add(r * ld + c0), mask, y);
+                }
             }
         }
     }
@@ -782,7 +830,7 @@ impl Sums {
             {
                 let rows_a = &interleaved[w * WIDE_ROWS * a.kp..];
                 // SAFETY: `wide_tile` hands out the form of a kernel that runs here.
-                unsafe { wide(rows_a, panel, a.kp / KG, WideOut::Sums(acc)) };
+                unsafe { wide(rows_a, panel, panel.len(), 1, a.kp / KG, WideOut::Sums(acc)) };
             }
         }
         self.narrow(a, panel, first, &mut sums[wide_tiles..], wide_tiles);
@@ -990,15 +1038,17 @@ impl<'a> Products<'a> {
         let rows = chunk.len() / n;
         let wide_rows = self.sums_of.wide_rows(rows);
         scratch.load(&self.sums_of, a, first, rows);
-        for p in 0..b.panels() {
-            let (c0, cols) = (p * NR, (n - p * NR).min(NR));
-            let panel = b.panel(p);
-            let weights = (
-                &b.scale[c0..c0 + cols],
-                &b.col_sums[c0..c0 + cols],
-                &self.bias[c0..c0 + cols],
-            );
-            if let Some(wide) = self.sums_of.wide {
+        if let Some(wide) = self.sums_of.wide {
+            // The wide tiles: spans of up to three panels.
+            for p0 in (0..b.panels()).step_by(WIDE_PANELS) {
+                let span = WIDE_PANELS.min(b.panels() - p0);
+                let (c0, cols) = (p0 * NR, (n - p0 * NR).min(span * NR));
+                let weights = (
+                    &b.scale[c0..c0 + cols],
+                    &b.col_sums[c0..c0 + cols],
+                    &self.bias[c0..c0 + cols],
+                );
+                let panels = &b.panels[p0 * b.panel_len()..];
                 for w in 0..wide_rows / WIDE_ROWS {
                     let (r0, i0) = (w * WIDE_ROWS, first + w * WIDE_ROWS);
                     let out = WideOut::Dequant {
@@ -1012,9 +1062,22 @@ impl<'a> Products<'a> {
                     let rows_a = &scratch.interleaved[w * WIDE_ROWS * a.kp..];
                     // SAFETY: `wide_tile` hands out the form of a kernel that runs here; the tile's rows and
                     // columns lie inside the chunk.
-                    unsafe { wide(rows_a, panel, a.kp / KG, out) };
+                    unsafe { wide(rows_a, panels, b.panel_len(), span, a.kp / KG, out) };
                 }
             }
+        }
+        // The rows left to the MR-row tiles, panel by panel.
+        if wide_rows == rows {
+            return;
+        }
+        for p in 0..b.panels() {
+            let (c0, cols) = (p * NR, (n - p * NR).min(NR));
+            let panel = b.panel(p);
+            let weights = (
+                &b.scale[c0..c0 + cols],
+                &b.col_sums[c0..c0 + cols],
+                &self.bias[c0..c0 + cols],
+            );
             let skip = wide_rows / MR;
             let sums = &mut scratch.sums[..rows.div_ceil(MR) - skip];
             self.sums_of.narrow(a, panel, first, sums, skip);
@@ -1299,7 +1362,8 @@ mod tests {
         // One chunk of rows; and two tasks (m·n·k above PARALLEL_MACS) of several chunks, the last one short.
         let two_tasks = (2 * MC + 5 * MR + 3, 40, 1300);
         assert!(two_tasks.0 * two_tasks.1 * two_tasks.2 >= PARALLEL_MACS);
-        for (m, n, k) in [(9, 35, 1100), two_tasks] {
+        // And spans of three, two and one panel for the wide tiles, with a short last panel (n = 100: 3 + 3 + 1).
+        for (m, n, k) in [(9, 35, 1100), two_tasks, (21, 100, 64), (40, 80, 300)] {
             epilogues_match_their_definition(m, n, k);
         }
     }
