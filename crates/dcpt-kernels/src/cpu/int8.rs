@@ -24,10 +24,10 @@
 //! → `vpmaddwd` by ones → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers), the AVX-VNNI one
 //! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row, and on 8 rows × 3
 //! panels at once in its wide tile, [`WideTileFn`]) give the same int32 sums bit for bit
-//! (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from the tier ([`detect::isa`], with the `DCPT_CPU` cap):
-//! the best one at or below it that the CPU has, so the avx2 tier takes AVX-VNNI where the CPU has it. The
-//! AVX512-VNNI form has run on an Intel Xeon (Ice Lake); the AVX-VNNI form has not yet run on a CPU that has
-//! it; AMX-INT8 is not written.
+//! (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from the tier
+//! ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the avx2 tier
+//! takes AVX-VNNI where the CPU has it. The AVX512-VNNI form has run on an Intel Xeon (Ice Lake); the
+//! AVX-VNNI form has not yet run on a CPU that has it; AMX-INT8 is not written.
 
 use rayon::prelude::*;
 
