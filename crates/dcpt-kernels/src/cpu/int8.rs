@@ -555,9 +555,10 @@ enum WideOut<'a> {
 
 /// The AVX512-VNNI form on 8 rows and up to three panels: up to 24 accumulators, one weight load per panel
 /// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over the whole of K (the panels
-/// stream from L2) and dequantised from there. With the 4-row tile of one panel (4 accumulators)
-/// `vpdpbusd`'s latency left the form at 73–87 GMAC/s a thread on the ViT-B block shapes (Intel Xeon, Ice
-/// Lake, `cargo bench -p dcpt-kernels --bench int8_gemm`).
+/// stream from L2) and dequantised from there: 199–250 GMAC/s a thread on the ViT-B block shapes. With the
+/// 4-row tile of one panel (4 accumulators) `vpdpbusd`'s latency left the form at 73–115, and 16 rows of one
+/// panel (17 loads to 16 `vpdpbusd`) at 125–150 (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench
+/// int8_gemm`).
 ///
 /// # Safety
 /// The CPU has AVX-512 F and VNNI; `Dequant`'s `dst` addresses [`WIDE_ROWS`] rows of `cols` writable values
