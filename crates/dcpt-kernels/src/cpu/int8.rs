@@ -772,7 +772,7 @@ pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec
     let (m, n) = (a.m, b.n);
     let sums_of = Sums::new(kernel);
     let mut out = vec![0i32; m * n];
-    let mut scratch = ChunkScratch::new(a.kp);
+    let mut scratch = ChunkScratch::new(&sums_of, a.kp);
     for first in (0..m).step_by(MC) {
         let rows = MC.min(m - first);
         scratch.load(&sums_of, a, first, rows);
@@ -871,10 +871,12 @@ struct ChunkScratch {
 }
 
 impl ChunkScratch {
-    fn new(kp: usize) -> Self {
+    /// For `sums_of`'s form at K padded to `kp` (the interleaved codes only where the form has wide tiles).
+    fn new(sums_of: &Sums, kp: usize) -> Self {
+        let interleaved = if sums_of.wide.is_some() { MC * kp } else { 0 };
         Self {
             sums: vec![[[0i32; NR]; MR]; MC / MR],
-            interleaved: vec![0u8; MC * kp],
+            interleaved: vec![0u8; interleaved],
         }
     }
 
@@ -932,7 +934,7 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     let products = Products::new(tier, a, b, bias);
     let task = |(t, out): (usize, &mut [f32])| {
         let first = t * products.rows_per_task;
-        let mut scratch = ChunkScratch::new(a.kp);
+        let mut scratch = ChunkScratch::new(&products.sums_of, a.kp);
         for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
             let first = first + c * MC;
             products.run(first, chunk, &mut scratch);
@@ -975,7 +977,7 @@ pub fn linear_gelu_quantized_at(
     let kp = h.kp;
     let task = |(t, ((data, scale), zero)): RowsTask| {
         let first = t * products.rows_per_task;
-        let mut scratch = ChunkScratch::new(a.kp);
+        let mut scratch = ChunkScratch::new(&products.sums_of, a.kp);
         let mut chunk = vec![0f32; MC * n];
         let rows = scale.len();
         for r0 in (0..rows).step_by(MC) {

@@ -103,7 +103,6 @@ impl Kernel {
 pub struct Panels {
     store: Vec<f32>,
     offset: usize,
-    len: usize,
     n: usize,
     k: usize,
     tier: Isa,
@@ -166,7 +165,6 @@ impl Panels {
         Self {
             store,
             offset,
-            len,
             n,
             k,
             tier,
@@ -174,7 +172,8 @@ impl Panels {
     }
 
     fn values(&self) -> &[f32] {
-        &self.store[self.offset..self.offset + self.len]
+        let len = packed_len(self.n, self.k, Kernel::at(self.tier).width());
+        &self.store[self.offset..self.offset + len]
     }
 }
 
@@ -270,7 +269,6 @@ impl Product<'_> {
                         a,
                         lda: self.lda,
                         b,
-                        width: pw,
                     };
                     if cols == span * NR {
                         // SAFETY: tile (i0, j0) lies inside C (checked in `gemm`) and belongs to this part
@@ -390,45 +388,8 @@ unsafe fn copy_block(
     }
 }
 
-/// One tile's operands: `rows` rows of A (`kc` values each, `lda` apart) against `span` vectors of a panel's
-/// block of K (row `k` of the block at `b[k·width..]`, `width` the panel's).
-struct Operands<'a> {
-    rows: usize,
-    span: usize,
-    kc: usize,
-    a: &'a [f32],
-    lda: usize,
-    b: &'a [f32],
-    width: usize,
-}
-
-impl Kernel {
-    /// `tile += A·B` on the tier's micro-kernel.
-    ///
-    /// # Safety
-    /// `tile` addresses `o.rows` rows of `16·o.span` writable values at stride `ldc`; the CPU has the
-    /// kernel's tier; `o.rows` ≤ the kernel's rows, `o.span` ≤ its vectors.
-    unsafe fn multiply(&self, o: &Operands, tile: *mut f32, ldc: usize) {
-        debug_assert!(
-            o.rows >= 1
-                && o.rows <= self.rows
-                && o.span >= 1
-                && o.span <= self.vectors
-                && o.width == self.width()
-                && o.a.len() >= (o.rows - 1) * o.lda + o.kc
-                && (o.kc == 0 || o.b.len() >= (o.kc - 1) * o.width + o.span * NR)
-        );
-        let (a, b) = (o.a.as_ptr(), o.b.as_ptr());
-        match self.tier {
-            Isa::Avx512 | Isa::Amx => {
-                tile_avx512(o.rows, o.span, o.kc, a, o.lda, b, o.width, tile, ldc)
-            }
-            _ => tile_avx2(o.rows, o.kc, a, o.lda, b, tile, ldc),
-        }
-    }
-}
-
 /// Calls `$f::<R>($args)` (or `$f::<R, P>`) for the `R` of `$rows`: one of the listed counts, 1 otherwise.
+#[cfg(target_arch = "x86_64")]
 macro_rules! by_rows {
     ($rows:expr, $f:ident, $args:tt; $($r:literal)*) => {
         match $rows {
@@ -444,77 +405,55 @@ macro_rules! by_rows {
     };
 }
 
-/// `tile += A·B` for `rows` (≤ [`MR_AVX2`]) rows of A and a kc × 16 block of a panel.
-///
-/// # Safety
-/// `a` holds `rows` rows of `kc` values at stride `lda`; `b` holds kc × 16 values; `tile` addresses `rows` rows
-/// of 16 writable values at stride `ldc`; the CPU has AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-unsafe fn tile_avx2(
-    rows: usize,
-    kc: usize,
-    a: *const f32,
-    lda: usize,
-    b: *const f32,
-    tile: *mut f32,
-    ldc: usize,
-) {
-    by_rows!(rows, tile_rows_avx2, (kc, a, lda, b, tile, ldc); 6 5 4 3 2)
-}
-
-/// `tile += A·B` for `rows` (≤ [`MR_512`]) rows of A and the first `span` (≤ [`VECTORS_512`]) vectors of a
-/// panel's kc rows, `width` values apart.
-///
-/// # Safety
-/// As [`tile_avx2`], with `b` holding kc rows of `width` values and a tile `16·span` wide; the CPU has
-/// AVX-512 F.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile_avx512(
+/// One tile's operands: `rows` rows of A (`kc` values each, `lda` apart) against `span` vectors of a panel's
+/// block of K (row `k` of the block at `b[k·w..]`, `w` the kernel's panel width).
+struct Operands<'a> {
     rows: usize,
     span: usize,
     kc: usize,
-    a: *const f32,
+    a: &'a [f32],
     lda: usize,
-    b: *const f32,
-    width: usize,
-    tile: *mut f32,
-    ldc: usize,
-) {
-    match span {
-        3 => by_rows!(rows, tile_rows_avx512::3, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
-        2 => by_rows!(rows, tile_rows_avx512::2, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
-        _ => by_rows!(rows, tile_rows_avx512::1, (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+    b: &'a [f32],
+}
+
+impl Kernel {
+    /// `tile += A·B` on the tier's micro-kernel.
+    ///
+    /// # Safety
+    /// `tile` addresses `o.rows` rows of `16·o.span` writable values at stride `ldc`; the CPU has the
+    /// kernel's tier; `o.rows` ≤ the kernel's rows, `o.span` ≤ its vectors.
+    unsafe fn multiply(&self, o: &Operands, tile: *mut f32, ldc: usize) {
+        let width = self.width();
+        debug_assert!(
+            o.rows >= 1
+                && o.rows <= self.rows
+                && o.span >= 1
+                && o.span <= self.vectors
+                && o.a.len() >= (o.rows - 1) * o.lda + o.kc
+                && (o.kc == 0 || o.b.len() >= (o.kc - 1) * width + o.span * NR)
+        );
+        #[cfg(target_arch = "x86_64")]
+        {
+            let (kc, a, lda, b) = (o.kc, o.a.as_ptr(), o.lda, o.b.as_ptr());
+            let wide = matches!(self.tier, Isa::Avx512 | Isa::Amx);
+            match (wide, o.span) {
+                (true, 3) => by_rows!(o.rows, tile_rows_avx512::3,
+                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                (true, 2) => by_rows!(o.rows, tile_rows_avx512::2,
+                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                (true, _) => by_rows!(o.rows, tile_rows_avx512::1,
+                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                (false, _) => {
+                    by_rows!(o.rows, tile_rows_avx2, (kc, a, lda, b, tile, ldc); 6 5 4 3 2)
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (o, tile, ldc, width);
+            unreachable!("the panel GEMM runs only on x86-64 (`runs_at`)")
+        }
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn tile_avx2(
-    _: usize,
-    _: usize,
-    _: *const f32,
-    _: usize,
-    _: *const f32,
-    _: *mut f32,
-    _: usize,
-) {
-    unreachable!("the panel GEMM runs only on x86-64 (`runs_at`)")
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile_avx512(
-    _: usize,
-    _: usize,
-    _: usize,
-    _: *const f32,
-    _: usize,
-    _: *const f32,
-    _: usize,
-    _: *mut f32,
-    _: usize,
-) {
-    unreachable!("the panel GEMM runs only on x86-64 (`runs_at`)")
 }
 
 /// The AVX2 micro-kernel for `R` rows: the tile's 2·R vectors in registers for the whole block of K, one
