@@ -7,7 +7,8 @@
 //!
 //! Each line gives the GMAC per CPU-second (best of the runs): the int8 GEMM with its bias epilogue (the
 //! activations quantised outside the timing; the quantisation is its own line) and the f32 `cpu::gemm` (the
-//! `gemm` crate) on the transposed weight, as the f32 model reads it. A MAC is one multiply-add.
+//! `gemm` crate) on the transposed weight, as the f32 model reads it; then the int8 GEMM's wall time on every
+//! thread of the pool (best of the runs) and its speed-up over one thread. A MAC is one multiply-add.
 
 use dcpt_kernels::cpu::detect;
 use dcpt_kernels::cpu::gemm::{gemm, Mat, MatMut, Store, Threads};
@@ -15,7 +16,7 @@ use dcpt_kernels::cpu::int8::{self, PackedI8, QuantizedRows};
 use rand::SeedableRng;
 
 mod common;
-use common::{best, thread_cpu_seconds};
+use common::{best, thread_cpu_seconds, wall_seconds};
 
 /// (M, N, K): qkv, attn.proj, fc1, fc2.
 const SHAPES: [(&str, usize, usize, usize); 4] = [
@@ -59,14 +60,22 @@ fn main() {
             });
             (t8, tq, t32)
         });
+        // Every thread, wall time: how the split of the rows over the pool scales against one thread.
+        let a = QuantizedRows::quantize(&x, m, k);
+        let mut out = vec![0f32; m * n];
+        let tw = best(runs, wall_seconds, || {
+            int8::linear(&a, &packed, &mut out, int8::Epilogue::Bias(&bias))
+        });
         println!(
-            "{name:10} {m}×{k}·{k}×{n}: int8 {:6.1} GMAC/s ({:6.2} ms), quantise {:5.2} ms, f32 {:6.1} GMAC/s ({:6.2} ms): int8 {:.2}× f32",
+            "{name:10} {m}×{k}·{k}×{n}: int8 {:6.1} GMAC/s ({:6.2} ms), quantise {:5.2} ms, f32 {:6.1} GMAC/s ({:6.2} ms): int8 {:.2}× f32; all threads {:6.1} GMAC/s ({:.2}× one)",
             macs / t8,
             t8 * 1e3,
             tq * 1e3,
             macs / t32,
             t32 * 1e3,
-            t32 / t8
+            t32 / t8,
+            macs / tw,
+            t8 / tw
         );
     }
 }

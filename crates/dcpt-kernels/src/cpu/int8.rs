@@ -528,18 +528,35 @@ unsafe fn tile_avx512_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &
 const WIDE_ROWS: usize = 2 * MR;
 /// The most neighbouring panels a wide tile spans.
 const WIDE_PANELS: usize = 3;
+/// The int32 sums one wide tile carries from a block of K to the next (rows × panels × lanes).
+const WIDE_SUMS: usize = WIDE_ROWS * WIDE_PANELS * NR;
+/// Groups of 4 k per block of K for the wide tiles: a span's block of weights (3 panels × K = 768, 36 KiB)
+/// stays in L1 while the chunk's four wide tiles pass it. Over the whole of fc2's K = 3072 (144 KiB) each
+/// tile streamed the span from L2, and fc2 ran at 199–209 GMAC/s a thread against 222–250 for the
+/// K = 768 shapes (Intel Xeon, Ice Lake).
+const WIDE_K_GROUPS: usize = 192;
 
 /// The int32 sums of [`WIDE_ROWS`] rows against `span` (≤ [`WIDE_PANELS`]) neighbouring panels over all of K
 /// (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`), from the rows' codes interleaved by
 /// [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so that the broadcasts come from
-/// one stream at fixed offsets; the sums go to `out`.
-type WideTileFn =
-    unsafe fn(a: &[u8], b: &[i8], panel_len: usize, span: usize, groups: usize, out: WideOut);
+/// one stream at fixed offsets; the sums start from `carried` (a previous block of K's [`WideOut::Carry`])
+/// or from zero, and go to `out`.
+type WideTileFn = unsafe fn(
+    a: &[u8],
+    b: &[i8],
+    panel_len: usize,
+    span: usize,
+    groups: usize,
+    carried: Option<&[i32]>,
+    out: WideOut,
+);
 
 /// Where a wide tile's sums go.
 enum WideOut<'a> {
     /// Into the [`MR`]-row tiles of a span of one panel (what the forms are compared by).
     Sums(&'a mut [Tile]),
+    /// Kept for the next block of K: [`WIDE_SUMS`] values, row by row, each row's span of panels.
+    Carry(&'a mut [i32]),
     /// Dequantised straight from the registers, as [`dequant_portable`] computes them, into `cols` (≤ 16 ·
     /// span) columns of [`WIDE_ROWS`] rows at `dst` (stride `ld`): the rows' zero points and scales, the span's
     /// columns' weights.
@@ -571,12 +588,13 @@ unsafe fn wide_tile_avx512_vnni(
     panel_len: usize,
     span: usize,
     groups: usize,
+    carried: Option<&[i32]>,
     out: WideOut,
 ) {
     match span {
-        3 => wide_tile_avx512_vnni_span::<3>(a, b, panel_len, groups, out),
-        2 => wide_tile_avx512_vnni_span::<2>(a, b, panel_len, groups, out),
-        _ => wide_tile_avx512_vnni_span::<1>(a, b, panel_len, groups, out),
+        3 => wide_tile_avx512_vnni_span::<3>(a, b, panel_len, groups, carried, out),
+        2 => wide_tile_avx512_vnni_span::<2>(a, b, panel_len, groups, carried, out),
+        _ => wide_tile_avx512_vnni_span::<1>(a, b, panel_len, groups, carried, out),
     }
 }
 
@@ -588,6 +606,7 @@ unsafe fn wide_tile_avx512_vnni_span<const P: usize>(
     b: &[i8],
     panel_len: usize,
     groups: usize,
+    carried: Option<&[i32]>,
     out: WideOut,
 ) {
     use std::arch::x86_64::*;
@@ -595,8 +614,16 @@ unsafe fn wide_tile_avx512_vnni_span<const P: usize>(
         a.len() >= groups * KG * WIDE_ROWS
             && b.len() >= (P - 1) * panel_len + groups * KG * NR
             && panel_len >= groups * KG * NR
+            && carried.is_none_or(|c| c.len() >= WIDE_SUMS)
     );
     let mut acc = [[_mm512_setzero_si512(); P]; WIDE_ROWS];
+    if let Some(c) = carried {
+        for (r, acc) in acc.iter_mut().enumerate() {
+            for (q, acc) in acc.iter_mut().enumerate() {
+                *acc = _mm512_loadu_si512(c.as_ptr().add((r * WIDE_PANELS + q) * NR) as *const _);
+            }
+        }
+    }
     let (ap, bp) = (a.as_ptr(), b.as_ptr());
     for g in 0..groups {
         // SAFETY: the assert above bounds every offset read here.
@@ -617,6 +644,17 @@ unsafe fn wide_tile_avx512_vnni_span<const P: usize>(
             assert!(P == 1 && tiles.len() == WIDE_ROWS / MR);
             for (r, acc) in acc.iter().enumerate() {
                 _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, acc[0]);
+            }
+        }
+        WideOut::Carry(c) => {
+            assert!(c.len() >= WIDE_SUMS);
+            for (r, acc) in acc.iter().enumerate() {
+                for (q, acc) in acc.iter().enumerate() {
+                    _mm512_storeu_si512(
+                        c.as_mut_ptr().add((r * WIDE_PANELS + q) * NR) as *mut _,
+                        *acc,
+                    );
+                }
             }
         }
         WideOut::Dequant {
@@ -831,7 +869,17 @@ impl Sums {
             {
                 let rows_a = &interleaved[w * WIDE_ROWS * a.kp..];
                 // SAFETY: `wide_tile` hands out the form of a kernel that runs here.
-                unsafe { wide(rows_a, panel, panel.len(), 1, a.kp / KG, WideOut::Sums(acc)) };
+                unsafe {
+                    wide(
+                        rows_a,
+                        panel,
+                        panel.len(),
+                        1,
+                        a.kp / KG,
+                        None,
+                        WideOut::Sums(acc),
+                    )
+                };
             }
         }
         self.narrow(a, panel, first, &mut sums[wide_tiles..], wide_tiles);
@@ -868,15 +916,26 @@ impl Sums {
 struct ChunkScratch {
     sums: Vec<Tile>,
     interleaved: Vec<u8>,
+    /// Each wide tile's sums between blocks of K ([`WIDE_K_GROUPS`]), in two halves (read one, write the
+    /// other).
+    carried: Vec<i32>,
 }
 
 impl ChunkScratch {
-    /// For `sums_of`'s form at K padded to `kp` (the interleaved codes only where the form has wide tiles).
+    /// For `sums_of`'s form at K padded to `kp` (the interleaved codes and the carried sums only where the
+    /// form has wide tiles, the latter only where K spans more than one block).
     fn new(sums_of: &Sums, kp: usize) -> Self {
-        let interleaved = if sums_of.wide.is_some() { MC * kp } else { 0 };
+        let wide = sums_of.wide.is_some();
+        let interleaved = if wide { MC * kp } else { 0 };
+        let carried = if wide && kp / KG > WIDE_K_GROUPS {
+            2 * MC / WIDE_ROWS * WIDE_SUMS
+        } else {
+            0
+        };
         Self {
             sums: vec![[[0i32; NR]; MR]; MC / MR],
             interleaved: vec![0u8; interleaved],
+            carried: vec![0i32; carried],
         }
     }
 
@@ -1042,7 +1101,9 @@ impl<'a> Products<'a> {
         let wide_rows = self.sums_of.wide_rows(rows);
         scratch.load(&self.sums_of, a, first, rows);
         if let Some(wide) = self.sums_of.wide {
-            // The wide tiles: spans of up to three panels.
+            // The wide tiles: spans of up to three panels, block of K by block of K, the sums carried in
+            // between and dequantised after the last block.
+            let groups = a.kp / KG;
             for p0 in (0..b.panels()).step_by(WIDE_PANELS) {
                 let span = WIDE_PANELS.min(b.panels() - p0);
                 let (c0, cols) = (p0 * NR, (n - p0 * NR).min(span * NR));
@@ -1051,21 +1112,39 @@ impl<'a> Products<'a> {
                     &b.col_sums[c0..c0 + cols],
                     &self.bias[c0..c0 + cols],
                 );
-                let panels = &b.panels[p0 * b.panel_len()..];
-                for w in 0..wide_rows / WIDE_ROWS {
-                    let (r0, i0) = (w * WIDE_ROWS, first + w * WIDE_ROWS);
-                    let out = WideOut::Dequant {
-                        zero: &a.zero[i0..i0 + WIDE_ROWS],
-                        scale: &a.scale[i0..i0 + WIDE_ROWS],
-                        weights,
-                        dst: chunk[r0 * n + c0..].as_mut_ptr(),
-                        ld: n,
-                        cols,
+                for (block, g0) in (0..groups.max(1)).step_by(WIDE_K_GROUPS).enumerate() {
+                    let g1 = (g0 + WIDE_K_GROUPS).min(groups);
+                    let panels = &b.panels[p0 * b.panel_len() + g0 * KG * NR..];
+                    // The carried sums alternate between two halves: this block reads the previous block's
+                    // half and writes the other.
+                    let half = scratch.carried.len() / 2;
+                    let (even, odd) = scratch.carried.split_at_mut(half);
+                    let (from, to) = if block % 2 == 0 {
+                        (odd, even)
+                    } else {
+                        (even, odd)
                     };
-                    let rows_a = &scratch.interleaved[w * WIDE_ROWS * a.kp..];
-                    // SAFETY: `wide_tile` hands out the form of a kernel that runs here; the tile's rows and
-                    // columns lie inside the chunk.
-                    unsafe { wide(rows_a, panels, b.panel_len(), span, a.kp / KG, out) };
+                    for w in 0..wide_rows / WIDE_ROWS {
+                        let (r0, i0) = (w * WIDE_ROWS, first + w * WIDE_ROWS);
+                        let carried =
+                            (block > 0).then(|| &from[w * WIDE_SUMS..(w + 1) * WIDE_SUMS]);
+                        let out = if g1 < groups {
+                            WideOut::Carry(&mut to[w * WIDE_SUMS..(w + 1) * WIDE_SUMS])
+                        } else {
+                            WideOut::Dequant {
+                                zero: &a.zero[i0..i0 + WIDE_ROWS],
+                                scale: &a.scale[i0..i0 + WIDE_ROWS],
+                                weights,
+                                dst: chunk[r0 * n + c0..].as_mut_ptr(),
+                                ld: n,
+                                cols,
+                            }
+                        };
+                        let rows_a = &scratch.interleaved[(w * a.kp + g0 * KG) * WIDE_ROWS..];
+                        // SAFETY: `wide_tile` hands out the form of a kernel that runs here; the tile's rows
+                        // and columns lie inside the chunk.
+                        unsafe { wide(rows_a, panels, b.panel_len(), span, g1 - g0, carried, out) };
+                    }
                 }
             }
         }
