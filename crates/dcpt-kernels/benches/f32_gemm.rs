@@ -1,7 +1,8 @@
 //! The fp32 backend's GEMM on packed weights (`amx::gemm` on a `PackedB` for `Backend::Fp32`: the panel
 //! kernel on the AVX2 and AVX-512 tiers, the `gemm` crate on the portable one) against the `gemm` crate on the transposed
 //! weight, on the ViT-B block linears (M = 320 tokens) and the DCP and corner-head convolutions as im2row
-//! products (M = 256 positions):
+//! products (M = 256 positions); and those convolutions as the frozen model runs them (`nhwc::Conv`: on the
+//! panel tiers each tap's rows read from the padded map, no patch matrix):
 //!
 //! ```text
 //! cargo bench -p dcpt-kernels --bench f32_gemm [-- --runs N]
@@ -94,6 +95,43 @@ fn attention_head(runs: usize) {
     );
 }
 
+/// The DCP blocks' and the corner head's 3×3 convolutions on a 16 × 16 map, as the frozen fp32 model runs
+/// them (`nhwc::Conv`, bias epilogue): one thread (CPU time) and every thread (wall time).
+fn convolutions(runs: usize, one: &rayon::ThreadPool) {
+    use dcpt_kernels::cpu::activation::Activation;
+    use dcpt_kernels::cpu::nhwc::{Conv, Map};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for (name, c, o) in [
+        ("dcp encoder", 64, 32),
+        ("dcp decoder", 32, 64),
+        ("head first", 768, 512),
+        ("head tower", 256, 128),
+    ] {
+        let (h, w) = (16, 16);
+        let x: Vec<f32> = (0..h * w * c)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        let wt: Vec<f32> = (0..o * c * 9)
+            .map(|_| rng.random_range(-0.1f32..0.1))
+            .collect();
+        let conv = Conv::new(Backend::Fp32, &wt, (o, c, 3, 3), &vec![0.1; o], 1, None).unwrap();
+        let mut out = vec![0f32; h * w * o];
+        let mut run = || {
+            conv.forward(Map::new(&x, (1, h, w, c)), &mut out, Activation::None)
+                .unwrap()
+        };
+        let macs = (h * w * o * c * 9) as f64 / 1e9;
+        let t1 = one.install(|| best(runs, thread_cpu_seconds, &mut run));
+        let tw = best(runs, wall_seconds, &mut run);
+        println!(
+            "conv {name:12} 16×16×{c}→{o} 3×3: one thread {:5.1} GMAC/s ({:.3} ms); all threads {:.3} ms",
+            macs / t1,
+            t1 * 1e3,
+            tw * 1e3
+        );
+    }
+}
+
 fn main() {
     let runs = common::runs_arg(10);
     let one = common::one_thread_pool();
@@ -107,6 +145,7 @@ fn main() {
         }
     );
     one.install(|| attention_head(runs));
+    convolutions(runs, &one);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     for (name, m, n, k) in SHAPES {
         let (x, w, wt, bias) = common::linear_operands(&mut rng, (m, n, k));

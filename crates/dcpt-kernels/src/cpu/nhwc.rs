@@ -8,10 +8,20 @@
 //! NCHW im2col + fp32 GEMMs were overhead- and fp32-bound), and with [`Backend::Fp32`] the same code in f32
 //! (the frozen fp32 and int8 models: DCP blocks x12 43 -> 30 ms against the per-layer ops on an AMD EPYC
 //! Zen 3).
+//!
+//! Where the fp32 weights are the panel GEMM's (the AVX2 and AVX-512 tiers), the patches are not gathered:
+//! the input is zero-padded once and each tile reads its rows of a tap straight from it
+//! ([`amx::panels::conv`], the same sums to the bit). One thread, Intel Xeon (Ice Lake), `cargo bench -p
+//! dcpt-kernels --bench f32_gemm`: the DCP encoder (64 → 32) 0.102 → 0.077 ms, the head's first layer
+//! (768 → 512) 13.0 → 12.3 ms, its second (256 → 128) 1.07 → 0.97 ms; the DCP decoder (32 → 64, K blocks
+//! of 32) the same.
 
 use rayon::prelude::*;
 
 use super::activation::Activation;
+use std::cell::Cell;
+
+use super::amx::panels::PaddedMap;
 use super::amx::{self, AmxError, Backend, Epilogue, PackedB, RowBlock};
 use super::scratch::{with_packed_scratch, ScratchSlot};
 
@@ -189,15 +199,33 @@ impl Conv {
         let epilogue = Epilogue::Bias(&self.bias);
         if self.pointwise() {
             amx::gemm(m, x.data, x.ld, &self.weight, out, self.o, epilogue)?;
+        } else if let Some(panels) = self.weight.panels() {
+            // The panel GEMM reads each tap's rows from the padded map: no patch matrix.
+            with_padded(x, self.padding, |map| {
+                amx::panels::conv(map, (self.kh, self.kw), panels, out, self.o, epilogue)
+            });
         } else {
-            with_packed_scratch(self.backend(), [ScratchSlot::Patches], |[a]| {
-                a.reshape(m, self.weight.k());
-                self.im2row(x, (oh, ow), a.row_blocks_mut())?;
-                amx::gemm_packed(a, &self.weight, out, self.o, epilogue)
-            })?;
+            self.gemm_on_patches(x, (oh, ow), out, epilogue)?;
         }
         act.apply(out);
         Ok(())
+    }
+
+    /// `out ← epilogue(patches(x) · Wᵀ)` through a gathered patch matrix (im2row): the bf16 tiles, and the
+    /// `gemm` crate on the portable tier.
+    fn gemm_on_patches(
+        &self,
+        x: Map,
+        (oh, ow): (usize, usize),
+        out: &mut [f32],
+        epilogue: Epilogue,
+    ) -> Result<()> {
+        let m = x.batch * oh * ow;
+        with_packed_scratch(self.backend(), [ScratchSlot::Patches], |[a]| {
+            a.reshape(m, self.weight.k());
+            self.im2row(x, (oh, ow), a.row_blocks_mut())?;
+            amx::gemm_packed(a, &self.weight, out, self.o, epilogue)
+        })
     }
 
     /// The patches of `x` as rows of A: row `p` (output position `p` over the batch) is, for each tap
@@ -236,6 +264,44 @@ impl Conv {
             blocks.into_iter().try_for_each(fill)
         }
     }
+}
+
+/// Runs `f` on `x` zero-padded by `pad` positions on every side, dense (rows of `x.c` channels), in this
+/// thread's buffer (kept across calls; taken out of its cell while in use, so a re-entered call gets its
+/// own).
+fn with_padded<R>(x: Map, pad: usize, f: impl FnOnce(PaddedMap) -> R) -> R {
+    thread_local! {
+        static PADDED: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    }
+    let (h, w, c) = (x.h + 2 * pad, x.w + 2 * pad, x.c);
+    let mut data = PADDED.with(|p| p.take());
+    data.resize(x.batch * h * w * c, 0.0);
+    for (b, image) in data.chunks_exact_mut(h * w * c).enumerate() {
+        for (y, row) in image.chunks_exact_mut(w * c).enumerate() {
+            let inside = y >= pad && y < pad + x.h;
+            if !inside {
+                row.fill(0.0);
+                continue;
+            }
+            row[..pad * c].fill(0.0);
+            row[(pad + x.w) * c..].fill(0.0);
+            for (xx, dst) in row[pad * c..(pad + x.w) * c]
+                .chunks_exact_mut(c)
+                .enumerate()
+            {
+                dst.copy_from_slice(x.row((b * x.h + y - pad) * x.w + xx));
+            }
+        }
+    }
+    let result = f(PaddedMap {
+        data: &data,
+        batch: x.batch,
+        h,
+        w,
+        c,
+    });
+    PADDED.with(|p| p.set(data));
+    result
 }
 
 impl Conv {
@@ -279,6 +345,56 @@ impl Conv {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Where the weights are panels (the AVX2 and AVX-512 tiers), the convolution that reads the padded map
+    /// tap by tap gives the patch matrix's product to the bit: maps whose width is not a multiple of a tile's
+    /// rows, channels below, at and above one block of K (768), a batch of two, 3×3 and 1×3 kernels with and
+    /// without padding.
+    #[test]
+    fn taps_from_the_padded_map_give_the_patch_products_bits() {
+        if Conv::new(Backend::Fp32, &[0.0; 9], (1, 1, 3, 3), &[0.0], 1, None)
+            .unwrap()
+            .weight
+            .panels()
+            .is_none()
+        {
+            eprintln!(
+                "skipped: no panel GEMM at the {} tier",
+                crate::cpu::detect::isa()
+            );
+            return;
+        }
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for &(b, h, w, c, o, (kh, kw), pad) in &[
+            (1, 16, 16, 64, 32, (3, 3), 1),
+            (2, 5, 11, 3, 50, (3, 3), 1),
+            (1, 7, 9, 800, 20, (3, 3), 1),
+            (1, 4, 13, 40, 100, (1, 3), 0),
+            (2, 3, 3, 8, 5, (3, 3), 0),
+        ] {
+            let x: Vec<f32> = (0..b * h * w * c)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let wt: Vec<f32> = (0..o * c * kh * kw)
+                .map(|_| rng.random_range(-0.2f32..0.2))
+                .collect();
+            let bias: Vec<f32> = (0..o).map(|_| rng.random_range(-0.5f32..0.5)).collect();
+            let conv = Conv::new(Backend::Fp32, &wt, (o, c, kh, kw), &bias, pad, None).unwrap();
+            let map = Map::new(&x, (b, h, w, c));
+            let (oh, ow) = conv.out_size(h, w);
+            let mut direct = vec![f32::NAN; b * oh * ow * o];
+            conv.forward(map, &mut direct, Activation::None).unwrap();
+            let mut patches = vec![f32::NAN; b * oh * ow * o];
+            conv.gemm_on_patches(map, (oh, ow), &mut patches, Epilogue::Bias(&conv.bias))
+                .unwrap();
+            let same = direct
+                .iter()
+                .zip(&patches)
+                .all(|(d, p)| d.to_bits() == p.to_bits());
+            assert!(same, "{b}×{h}×{w}×{c} → {o}, {kh}×{kw} padding {pad}");
+        }
+    }
 
     /// The padding rows past M that `reshape` zeroes are what the GEMM multiplies but never stores; the
     /// fp32 path on a non-multiple-of-16 map checks the row bookkeeping of im2row against a direct sum.

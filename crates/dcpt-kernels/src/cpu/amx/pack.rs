@@ -139,6 +139,14 @@ impl PackedB {
         Ok(Self { n, k, weights })
     }
 
+    /// The panels of the fp32 backend's own GEMM, where the weight was packed into them.
+    pub(crate) fn panels(&self) -> Option<&super::panels::Panels> {
+        match &self.weights {
+            Weights::Panels(p) => Some(p),
+            _ => None,
+        }
+    }
+
     pub fn backend(&self) -> Backend {
         match self.weights {
             Weights::Tiles(_) => Backend::AmxBf16,

@@ -199,43 +199,181 @@ pub(crate) fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    let kernel = Kernel::at(panels.tier);
-    let product = Product {
+    Product {
         m,
         n,
         k,
-        a,
-        lda,
+        lhs: Lhs::Rows { a, lda },
         panels: panels.values(),
         c: SendPtr(c.as_mut_ptr()),
         ldc,
         epilogue,
-        kernel,
-    };
-    let (n_panels, slivers) = (n.div_ceil(kernel.width()), m.div_ceil(kernel.rows));
-    let threads = rayon::current_num_threads();
-    if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
-        product.run(0..n_panels, 0..slivers);
-    } else if n_panels >= 2 * threads {
-        let parts = n_panels.min(TASKS_PER_THREAD * threads);
-        (0..parts)
-            .into_par_iter()
-            .for_each(|p| product.run(split(0..n_panels, parts, p), 0..slivers));
-    } else {
-        let parts = slivers.min(TASKS_PER_THREAD * threads);
-        (0..parts)
-            .into_par_iter()
-            .for_each(|p| product.run(0..n_panels, split(0..slivers, parts, p)));
+        kernel: Kernel::at(panels.tier),
+    }
+    .run_all();
+}
+
+/// A stride-1 convolution's input, zero-padded: `batch` images of `h` × `w` positions (the padding
+/// included) of `c` channels each, position-major and dense, for [`conv`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PaddedMap<'a> {
+    pub(crate) data: &'a [f32],
+    pub(crate) batch: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) c: usize,
+}
+
+/// `C = epilogue(conv(map, W))` for a stride-1 `kh` × `kw` convolution with no padding beyond the map's own,
+/// W (N × kh·kw·C, K ordered (ki, kj, c)) in `panels` and C (output positions × N, row `i` at `c[i·ldc..]`):
+/// the product of the im2row patches with W, with each tile's rows read straight from the map tap by tap
+/// instead of from a gathered patch matrix. The multiply-adds and their order are those of [`gemm`] on the
+/// patches (K blocks also end at tap boundaries, where a block's sums go through C and come back
+/// unchanged), so the result is the same to the bit, without writing and reading the patches (7 MiB for the
+/// corner head's first layer).
+pub(crate) fn conv(
+    map: PaddedMap,
+    (kh, kw): (usize, usize),
+    panels: &Panels,
+    c: &mut [f32],
+    ldc: usize,
+    epilogue: Epilogue,
+) {
+    let (n, k) = (panels.n, panels.k);
+    let (oh, ow) = (
+        (map.h + 1).saturating_sub(kh),
+        (map.w + 1).saturating_sub(kw),
+    );
+    let m = map.batch * oh * ow;
+    assert!(
+        k == kh * kw * map.c
+            && map.data.len() >= map.batch * map.h * map.w * map.c
+            && (m == 0 || c.len() >= (m - 1) * ldc + n),
+        "panel conv: a {kh} × {kw} kernel of {k} inputs on {} × {} × {} × {} ({} values), output of {}",
+        map.batch,
+        map.h,
+        map.w,
+        map.c,
+        map.data.len(),
+        c.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    Product {
+        m,
+        n,
+        k,
+        lhs: Lhs::Taps {
+            map,
+            kw,
+            out: (oh, ow),
+        },
+        panels: panels.values(),
+        c: SendPtr(c.as_mut_ptr()),
+        ldc,
+        epilogue,
+        kernel: Kernel::at(panels.tier),
+    }
+    .run_all();
+}
+
+/// Where a product's A rows come from.
+#[derive(Clone, Copy)]
+enum Lhs<'a> {
+    /// A matrix: row `i` at `a[i·lda..]`.
+    Rows { a: &'a [f32], lda: usize },
+    /// The patches of a convolution over a padded map ([`conv`]): row `i` is output position `i` of the
+    /// (batch, oh, ow) output, its K = (ki, kj, c) read from the map position (y + ki, x + kj). A tile's rows
+    /// stay within one output row, so that they are consecutive map positions.
+    Taps {
+        map: PaddedMap<'a>,
+        kw: usize,
+        out: (usize, usize),
+    },
+}
+
+impl<'a> Product<'a> {
+    /// Slivers (tiles' rows) of the output: runs of up to the kernel's rows (for a convolution, within one
+    /// output row).
+    fn slivers(&self) -> usize {
+        let mr = self.kernel.rows;
+        match self.lhs {
+            Lhs::Rows { .. } => self.m.div_ceil(mr),
+            Lhs::Taps { out: (_, ow), .. } => self.m / ow * ow.div_ceil(mr),
+        }
+    }
+
+    /// Sliver `s`'s first output row and its number of rows.
+    fn sliver(&self, s: usize) -> (usize, usize) {
+        let mr = self.kernel.rows;
+        match self.lhs {
+            Lhs::Rows { .. } => (s * mr, mr.min(self.m - s * mr)),
+            Lhs::Taps { out: (_, ow), .. } => {
+                let per_row = ow.div_ceil(mr);
+                let (row, x0) = (s / per_row, s % per_row * mr);
+                (row * ow + x0, mr.min(ow - x0))
+            }
+        }
+    }
+
+    /// The length of the block of K from `k0`: [`KC`] at most, and for a convolution within one tap.
+    fn block(&self, k0: usize) -> usize {
+        let kc = KC.min(self.k - k0);
+        match self.lhs {
+            Lhs::Rows { .. } => kc,
+            Lhs::Taps { map, .. } => kc.min(map.c - k0 % map.c),
+        }
+    }
+
+    /// The A rows of the sliver from output row `i0` for the block of K from `k0`, and their stride.
+    fn rows_a(&self, i0: usize, k0: usize) -> (&'a [f32], usize) {
+        match self.lhs {
+            Lhs::Rows { a, lda } => (&a[i0 * lda + k0..], lda),
+            Lhs::Taps {
+                map,
+                kw,
+                out: (oh, ow),
+            } => {
+                let (tap, c0) = (k0 / map.c, k0 % map.c);
+                let (ki, kj) = (tap / kw, tap % kw);
+                let (row, x) = (i0 / ow, i0 % ow);
+                let (b, y) = (row / oh, row % oh);
+                let p = (b * map.h + y + ki) * map.w + x + kj;
+                (&map.data[p * map.c + c0..], map.c)
+            }
+        }
+    }
+
+    /// The whole product, split over the pool's threads by panels or by slivers.
+    fn run_all(&self) {
+        let (n, k, m) = (self.n, self.k, self.m);
+        let (n_panels, slivers) = (n.div_ceil(self.kernel.width()), self.slivers());
+        let product = self;
+        let threads = rayon::current_num_threads();
+        if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
+            product.run(0..n_panels, 0..slivers);
+        } else if n_panels >= 2 * threads {
+            let parts = n_panels.min(TASKS_PER_THREAD * threads);
+            (0..parts)
+                .into_par_iter()
+                .for_each(|p| product.run(split(0..n_panels, parts, p), 0..slivers));
+        } else {
+            let parts = slivers.min(TASKS_PER_THREAD * threads);
+            (0..parts)
+                .into_par_iter()
+                .for_each(|p| product.run(0..n_panels, split(0..slivers, parts, p)));
+        }
     }
 }
 
 /// One product's operands, shared by its parallel parts (each writes its own tiles of C).
 struct Product<'a> {
+    /// Rows of C.
     m: usize,
     n: usize,
     k: usize,
-    a: &'a [f32],
-    lda: usize,
+    lhs: Lhs<'a>,
     panels: &'a [f32],
     c: SendPtr<f32>,
     ldc: usize,
@@ -247,12 +385,11 @@ impl Product<'_> {
     /// The tiles of panels `panels` × row slivers `slivers`: K blocks outermost, then a tile's panels' block
     /// of K against every sliver.
     fn run(&self, panels: Range<usize>, slivers: Range<usize>) {
-        let mr = self.kernel.rows;
         let pw = self.kernel.width();
         // At least one block, so that K = 0 still writes the epilogue's values.
         let mut k0 = 0;
         loop {
-            let kc = KC.min(self.k - k0);
+            let kc = self.block(k0);
             let first = k0 == 0;
             for p in panels.clone() {
                 let (j0, cols) = (p * pw, pw.min(self.n - p * pw));
@@ -260,14 +397,14 @@ impl Product<'_> {
                 let span = cols.div_ceil(NR);
                 let b = &self.panels[p * self.k * pw + k0 * pw..];
                 for s in slivers.clone() {
-                    let (i0, rows) = (s * mr, mr.min(self.m - s * mr));
-                    let a = &self.a[i0 * self.lda + k0..];
+                    let (i0, rows) = self.sliver(s);
+                    let (a, lda) = self.rows_a(i0, k0);
                     let operands = Operands {
                         rows,
                         span,
                         kc,
                         a,
-                        lda: self.lda,
+                        lda,
                         b,
                     };
                     if cols == span * NR {
@@ -357,11 +494,14 @@ impl Product<'_> {
     /// 16-value rows cost twice as much).
     fn finish(&self, panels: Range<usize>, slivers: Range<usize>) {
         if let Epilogue::BiasGelu(_) = self.epilogue {
-            let mr = self.kernel.rows;
             let pw = self.kernel.width();
             let j0 = panels.start * pw;
             let j1 = (panels.end * pw).min(self.n);
-            for i in slivers.start * mr..(slivers.end * mr).min(self.m) {
+            let rows = slivers.flat_map(|s| {
+                let (i0, rows) = self.sliver(s);
+                i0..i0 + rows
+            });
+            for i in rows {
                 // SAFETY: row i's columns j0..j1 lie inside C and belong to this part only.
                 let row = unsafe {
                     std::slice::from_raw_parts_mut(self.c.get().add(i * self.ldc + j0), j1 - j0)
