@@ -11,7 +11,7 @@
 //!
 //! Where the fp32 weights are the panel GEMM's (the AVX2 and AVX-512 tiers), the patches are not gathered:
 //! the input is zero-padded once and each tile reads its rows of a tap straight from it
-//! ([`amx::panels::conv`], the same sums to the bit). One thread, Intel Xeon (Ice Lake), `cargo bench -p
+//! (`amx::panels::conv`, the same sums to the bit). One thread, Intel Xeon (Ice Lake), `cargo bench -p
 //! dcpt-kernels --bench f32_gemm`: the DCP encoder (64 → 32) 0.102 → 0.077 ms, the head's first layer
 //! (768 → 512) 13.0 → 12.3 ms, its second (256 → 128) 1.07 → 0.97 ms; the DCP decoder (32 → 64, K blocks
 //! of 32) the same.
