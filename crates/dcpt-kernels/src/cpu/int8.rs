@@ -536,8 +536,8 @@ const WIDE_SUMS: usize = WIDE_ROWS * WIDE_PANELS * NR;
 /// K = 768 shapes (Intel Xeon, Ice Lake).
 const WIDE_K_GROUPS: usize = 192;
 
-/// The int32 sums of [`WIDE_ROWS`] rows against `span` (≤ [`WIDE_PANELS`]) neighbouring panels over all of K
-/// (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`), from the rows' codes interleaved by
+/// The int32 sums of [`WIDE_ROWS`] rows against `span` (≤ [`WIDE_PANELS`]) neighbouring panels over a block
+/// of K (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`), from the rows' codes interleaved by
 /// [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so that the broadcasts come from
 /// one stream at fixed offsets; the sums start from `carried` (a previous block of K's [`WideOut::Carry`])
 /// or from zero, and go to `out`.
@@ -571,8 +571,9 @@ enum WideOut<'a> {
 }
 
 /// The AVX512-VNNI form on 8 rows and up to three panels: up to 24 accumulators, one weight load per panel
-/// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over the whole of K (the panels
-/// stream from L2) and dequantised from there: 199–250 GMAC/s a thread on the ViT-B block shapes. With the
+/// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over a block of K (up to
+/// [`WIDE_K_GROUPS`] groups; the span's block of panels stays in L1 for the chunk's wide tiles) and
+/// dequantised from there after the last block: 199–250 GMAC/s a thread on the ViT-B block shapes. With the
 /// 4-row tile of one panel (4 accumulators) `vpdpbusd`'s latency left the form at 73–115, and 16 rows of one
 /// panel (17 loads to 16 `vpdpbusd`) at 125–150 (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench
 /// int8_gemm`).
