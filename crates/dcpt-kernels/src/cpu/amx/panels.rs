@@ -199,18 +199,7 @@ pub(crate) fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    Product {
-        m,
-        n,
-        k,
-        lhs: Lhs::Rows { a, lda },
-        panels: panels.values(),
-        c: SendPtr(c.as_mut_ptr()),
-        ldc,
-        epilogue,
-        kernel: Kernel::at(panels.tier),
-    }
-    .run_all();
+    Product::new(m, Lhs::Rows { a, lda }, panels, c, ldc, epilogue).run_all();
 }
 
 /// A stride-1 convolution's input, zero-padded: `batch` images of `h` × `w` positions (the padding
@@ -260,22 +249,12 @@ pub(crate) fn conv(
     if m == 0 || n == 0 {
         return;
     }
-    Product {
-        m,
-        n,
-        k,
-        lhs: Lhs::Taps {
-            map,
-            kw,
-            out: (oh, ow),
-        },
-        panels: panels.values(),
-        c: SendPtr(c.as_mut_ptr()),
-        ldc,
-        epilogue,
-        kernel: Kernel::at(panels.tier),
-    }
-    .run_all();
+    let lhs = Lhs::Taps {
+        map,
+        kw,
+        out: (oh, ow),
+    };
+    Product::new(m, lhs, panels, c, ldc, epilogue).run_all();
 }
 
 /// Where a product's A rows come from.
@@ -294,6 +273,29 @@ enum Lhs<'a> {
 }
 
 impl<'a> Product<'a> {
+    /// The product of `m` rows of `lhs` with the weight in `panels` into C (row `i` at `c[i·ldc..]`), on the
+    /// micro-kernel of the tier the panels were packed at.
+    fn new(
+        m: usize,
+        lhs: Lhs<'a>,
+        panels: &'a Panels,
+        c: &mut [f32],
+        ldc: usize,
+        epilogue: Epilogue<'a>,
+    ) -> Self {
+        Product {
+            m,
+            n: panels.n,
+            k: panels.k,
+            lhs,
+            panels: panels.values(),
+            c: SendPtr(c.as_mut_ptr()),
+            ldc,
+            epilogue,
+            kernel: Kernel::at(panels.tier),
+        }
+    }
+
     /// Slivers (tiles' rows) of the output: runs of up to the kernel's rows (for a convolution, within one
     /// output row).
     fn slivers(&self) -> usize {
