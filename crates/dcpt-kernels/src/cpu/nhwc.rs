@@ -16,11 +16,11 @@
 //! (768 → 512) 13.0 → 12.3 ms, its second (256 → 128) 1.07 → 0.97 ms; the DCP decoder (32 → 64, K blocks
 //! of 32) the same.
 
+use std::cell::Cell;
+
 use rayon::prelude::*;
 
 use super::activation::Activation;
-use std::cell::Cell;
-
 use super::amx::panels::PaddedMap;
 use super::amx::{self, AmxError, Backend, Epilogue, PackedB, RowBlock};
 use super::scratch::{with_packed_scratch, ScratchSlot};
