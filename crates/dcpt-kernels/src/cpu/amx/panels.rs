@@ -17,7 +17,7 @@
 //! three 16-lane ones on AVX-512 (8 rows × 48).
 //!
 //! A's rows are a matrix's ([`gemm`]) or, for a stride-1 convolution, a padded map's positions read tap by
-//! tap ([`conv`]): the same products as on the im2row patches, without gathering them.
+//! tap (`conv`): the same products as on the im2row patches, without gathering them.
 //!
 //! Which tier runs it: [`runs_at`] (every x86-64 tier with AVX2; the portable tier keeps the crate's own
 //! dispatch). The tier is the one the weight was packed at ([`Panels`]), so it is chosen once, with the
