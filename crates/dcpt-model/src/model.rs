@@ -81,9 +81,10 @@ impl Dcpt {
     /// The inference form of the network, made once from the trained one: every parameter that tracks no
     /// gradient gets its frozen form for the kernels and precision the model was built with — on the fused
     /// kernels a linear weight packed once for the backend (f32 panels on the AVX2 and AVX-512 tiers, wᵀ for
-    /// the `gemm` crate on the portable one, the AMX tiles in bf16), the LayerNorms offered to the ops that normalise their own
-    /// input, the patch embedding packed, and each fully frozen DCP block and the corner head (BatchNorms folded in) packed position-major
-    /// ([`crate::frozen`]). Parameters that track a gradient keep their training form.
+    /// the `gemm` crate on the portable one, the AMX tiles in bf16), the LayerNorms offered to the ops that
+    /// normalise their own input, the patch embedding packed, and each fully frozen DCP block and the corner
+    /// head (BatchNorms folded in) packed position-major ([`crate::frozen`]). Parameters that track a gradient
+    /// keep their training form.
     pub fn freeze(&self) -> Result<Self> {
         self.freeze_with(self.precision)
     }

@@ -1,6 +1,6 @@
 //! The GEMM driver `C = epilogue(A·Wᵀ)` on either backend: the AMX block loop, the fp32 path (the panel GEMM
-//! of [`super::panels`] on the AVX2 and AVX-512 tiers, `cpu::gemm` on the portable one), and the epilogues applied to each output
-//! block while it is in cache.
+//! of [`super::panels`] on the AVX2 and AVX-512 tiers, `cpu::gemm` on the portable one), and the epilogues
+//! applied to each output block while it is in cache.
 
 use std::ops::Range;
 

@@ -354,20 +354,19 @@ impl<'a> Product<'a> {
     fn run_all(&self) {
         let (n, k, m) = (self.n, self.k, self.m);
         let (n_panels, slivers) = (n.div_ceil(self.kernel.width()), self.slivers());
-        let product = self;
         let threads = rayon::current_num_threads();
         if threads == 1 || m * n * k < PARALLEL_MIN_MACS {
-            product.run(0..n_panels, 0..slivers);
+            self.run(0..n_panels, 0..slivers);
         } else if n_panels >= 2 * threads {
             let parts = n_panels.min(TASKS_PER_THREAD * threads);
             (0..parts)
                 .into_par_iter()
-                .for_each(|p| product.run(split(0..n_panels, parts, p), 0..slivers));
+                .for_each(|p| self.run(split(0..n_panels, parts, p), 0..slivers));
         } else {
             let parts = slivers.min(TASKS_PER_THREAD * threads);
             (0..parts)
                 .into_par_iter()
-                .for_each(|p| product.run(0..n_panels, split(0..slivers, parts, p)));
+                .for_each(|p| self.run(0..n_panels, split(0..slivers, parts, p)));
         }
     }
 }
