@@ -450,10 +450,15 @@ fn every_model_command_honours_kernels_candle() {
     assert!(profile(&["--precision", "fp32"]).contains("kernels: fused, precision: fp32"));
     // candle's ops have no bf16 path: the default (auto) is fp32 there on every CPU.
     assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
-    // bf16 where AMX runs; where it cannot, `auto` (also the default) falls back to fp32 and an explicit
-    // bf16 says why.
+    // bf16 where AMX runs; where it cannot, `auto` (also the default) takes int8 on AVX2 (fp32 below it) and
+    // an explicit bf16 says why.
     let auto = profile(&["--precision", "auto"]);
     let default = profile(&[]);
+    let without_amx = if dcpt_kernels::cpu::detect::isa() >= dcpt_kernels::cpu::detect::Isa::Avx2 {
+        "kernels: fused, precision: int8"
+    } else {
+        "kernels: fused, precision: fp32"
+    };
     match dcpt_kernels::cpu::detect::unavailable_reason() {
         None => {
             assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
@@ -464,11 +469,8 @@ fn every_model_command_honours_kernels_candle() {
             assert!(profile(&["--precision", "bf16"]).contains("precision: bf16"));
         }
         Some(reason) => {
-            assert!(auto.contains("precision: fp32"), "{auto}");
-            assert!(
-                default.contains("kernels: fused, precision: fp32"),
-                "{default}"
-            );
+            assert!(auto.contains(without_amx), "{auto}");
+            assert!(default.contains(without_amx), "{default}");
             let (ok, text) = run(dcpt()
                 .args(["profile", "--precision", "bf16", "--config"])
                 .arg(&config));
@@ -486,7 +488,8 @@ fn every_model_command_honours_kernels_candle() {
         ])
         .arg(&config));
     assert!(!ok && text.contains("--kernels candle"), "{text}");
-    // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to fp32, bf16 is refused.
+    // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to int8 (fp32 below AVX2), bf16
+    // is refused.
     let no_amx = |extra: &[&str]| {
         run(dcpt()
             .env(dcpt_kernels::cpu::detect::DISABLE_ENV, "1")
@@ -495,10 +498,7 @@ fn every_model_command_honours_kernels_candle() {
             .args(extra))
     };
     let (ok, text) = no_amx(&[]);
-    assert!(
-        ok && text.contains("kernels: fused, precision: fp32"),
-        "{text}"
-    );
+    assert!(ok && text.contains(without_amx), "{text}");
     let (ok, text) = no_amx(&["--precision", "bf16"]);
     assert!(!ok && text.contains("DCPT_NO_AMX is set"), "{text}");
 

@@ -92,7 +92,10 @@ pub enum PrecisionRequest {
     Fp32,
     Bf16,
     Int8,
-    /// bf16 where this CPU and process can run AMX and the fused kernels are used, fp32 otherwise.
+    /// The fastest format this machine runs on the fused kernels, among those whose cost in accuracy is
+    /// measured and bounded (README): bf16 where AMX runs; for inference, int8 where the CPU has AVX2 (its
+    /// effect on the tracker's success is within ±1 point, `scripts/precision_shift.py`); fp32 otherwise, on
+    /// candle's kernels, and for training on CPUs without AMX.
     Auto,
 }
 
@@ -112,42 +115,78 @@ impl std::str::FromStr for PrecisionRequest {
     }
 }
 
+/// What a model is resolved for: `auto` picks int8 only where nothing trains (its GEMMs have no backward).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Workload {
+    /// Tracking, evaluation, profiling, export: frozen weights.
+    Inference,
+    /// A training run, or its resumption.
+    Training,
+}
+
+/// What this machine and process let the fused kernels run, as [`PrecisionRequest::resolve`] reads it;
+/// a value rather than a query, so that the choice on every kind of CPU is testable on any one of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Machine<'a> {
+    /// `Ok` where AMX can run ([`crate::cpu::detect::available`]), else the reason it cannot.
+    pub amx: std::result::Result<(), &'a str>,
+    /// The instruction-set tier of dcpt's own routines ([`crate::cpu::detect::isa`], after `DCPT_CPU`).
+    pub tier: crate::cpu::detect::Isa,
+}
+
+impl Machine<'static> {
+    /// This machine and process (the `DCPT_CPU` cap and `DCPT_NO_AMX` included).
+    pub fn here() -> Self {
+        Self {
+            amx: match crate::cpu::detect::unavailable_reason() {
+                None => Ok(()),
+                Some(reason) => Err(reason),
+            },
+            tier: crate::cpu::detect::isa(),
+        }
+    }
+}
+
 impl PrecisionRequest {
-    /// The precision to build with. `amx` is whether AMX can run here ([`crate::cpu::detect::available`], or
-    /// `Err(reason)`); passed in so that the choice on a CPU without AMX is testable on one with it.
+    /// The precision to build with, for `workload` on `kernels` on `machine`. An explicit format that cannot
+    /// run there is an error that says why; `auto` never is.
     pub fn resolve(
         self,
+        workload: Workload,
         kernels: Kernels,
-        amx: std::result::Result<(), &str>,
+        machine: Machine<'_>,
     ) -> std::result::Result<Precision, ComputeError> {
-        match (self, kernels, amx) {
-            (PrecisionRequest::Fp32, _, _) => Ok(Precision::Fp32),
-            (PrecisionRequest::Auto, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
-            (PrecisionRequest::Auto, _, _) => Ok(Precision::Fp32),
-            (PrecisionRequest::Bf16, Kernels::Candle, _) => Err(ComputeError(
+        use crate::cpu::detect::Isa;
+        match (self, kernels) {
+            (PrecisionRequest::Fp32, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Auto, Kernels::Fused) if machine.amx.is_ok() => Ok(Precision::Bf16),
+            (PrecisionRequest::Auto, Kernels::Fused)
+                if workload == Workload::Inference && machine.tier >= Isa::Avx2 =>
+            {
+                Ok(Precision::Int8)
+            }
+            (PrecisionRequest::Auto, _) => Ok(Precision::Fp32),
+            (PrecisionRequest::Bf16, Kernels::Candle) => Err(ComputeError(
                 "--precision bf16 runs on the fused kernels' AMX backend; it cannot be combined with --kernels candle"
                     .into(),
             )),
-            (PrecisionRequest::Bf16, Kernels::Fused, Err(reason)) => Err(ComputeError(format!(
-                "--precision bf16 needs AMX, which cannot run here: {reason}"
-            ))),
-            (PrecisionRequest::Bf16, Kernels::Fused, Ok(())) => Ok(Precision::Bf16),
-            (PrecisionRequest::Int8, _, _) => {
-                Self::resolve_int8(kernels, crate::cpu::detect::isa())
-            }
+            (PrecisionRequest::Bf16, Kernels::Fused) => match machine.amx {
+                Ok(()) => Ok(Precision::Bf16),
+                Err(reason) => Err(ComputeError(format!(
+                    "--precision bf16 needs AMX, which cannot run here: {reason}"
+                ))),
+            },
+            (PrecisionRequest::Int8, _) => Self::resolve_int8(kernels, machine.tier),
         }
     }
 
-    /// [`Self::resolve`] on this machine (and, for int8, [`Self::resolve_int8`] at this process's tier).
-    pub fn resolve_here(self, kernels: Kernels) -> std::result::Result<Precision, ComputeError> {
-        if self == PrecisionRequest::Int8 {
-            return Self::resolve_int8(kernels, crate::cpu::detect::isa());
-        }
-        let amx = match crate::cpu::detect::unavailable_reason() {
-            None => Ok(()),
-            Some(reason) => Err(reason),
-        };
-        self.resolve(kernels, amx)
+    /// [`Self::resolve`] on this machine and process ([`Machine::here`]).
+    pub fn resolve_here(
+        self,
+        workload: Workload,
+        kernels: Kernels,
+    ) -> std::result::Result<Precision, ComputeError> {
+        self.resolve(workload, kernels, Machine::here())
     }
 
     /// `--precision int8` on `kernels` at the instruction-set tier `tier`: the int8 GEMM is a fused CPU
@@ -301,9 +340,10 @@ pub struct Compute {
 }
 
 impl Compute {
-    /// Resolves `request` on this machine: the device must exist in this build, the fused kernels run on the
-    /// CPU only, and `auto` precision is bf16 where AMX runs the fused kernels (fp32 otherwise). An impossible
-    /// request is an error that says why.
+    /// Resolves `request` on this machine for inference (a training run resolves its precision with
+    /// [`Workload::Training`]): the device must exist in this build, the fused kernels run on the CPU only, and
+    /// `auto` precision is bf16 where AMX runs the fused kernels, int8 where the CPU has AVX2, fp32 otherwise
+    /// ([`PrecisionRequest::Auto`]). An impossible request is an error that says why.
     pub fn resolve(request: &ComputeRequest) -> std::result::Result<Self, ComputeError> {
         crate::cpu::detect::check_cpu_cap().map_err(ComputeError)?;
         let device = parse_device(&request.device)?;
@@ -311,7 +351,9 @@ impl Compute {
             .kernels
             .unwrap_or_else(|| Kernels::default_for(&device));
         kernels.check_device(&device)?;
-        let precision = request.precision.resolve_here(kernels)?;
+        let precision = request
+            .precision
+            .resolve_here(Workload::Inference, kernels)?;
         Ok(Self {
             device,
             kernels,
@@ -411,8 +453,94 @@ mod tests {
         assert_eq!((c.kernels, c.precision), (Kernels::Candle, Precision::Fp32));
     }
 
+    /// `auto` on every kind of machine: bf16 where AMX runs; for inference int8 from AVX2 up (without AMX),
+    /// never for training; fp32 below AVX2 and on candle's kernels. Never an error.
+    #[test]
+    fn auto_picks_the_fastest_bounded_format() {
+        use crate::cpu::detect::Isa;
+        use Workload::{Inference, Training};
+        let no_amx = Err("no AMX here");
+        let cases = [
+            (Inference, Kernels::Fused, Ok(()), Isa::Amx, Precision::Bf16),
+            (Training, Kernels::Fused, Ok(()), Isa::Amx, Precision::Bf16),
+            (Inference, Kernels::Fused, no_amx, Isa::Amx, Precision::Int8),
+            (
+                Inference,
+                Kernels::Fused,
+                no_amx,
+                Isa::Avx512,
+                Precision::Int8,
+            ),
+            (
+                Inference,
+                Kernels::Fused,
+                no_amx,
+                Isa::Avx2,
+                Precision::Int8,
+            ),
+            (
+                Inference,
+                Kernels::Fused,
+                no_amx,
+                Isa::Portable,
+                Precision::Fp32,
+            ),
+            (
+                Training,
+                Kernels::Fused,
+                no_amx,
+                Isa::Avx512,
+                Precision::Fp32,
+            ),
+            (Training, Kernels::Fused, no_amx, Isa::Avx2, Precision::Fp32),
+            (
+                Inference,
+                Kernels::Candle,
+                Ok(()),
+                Isa::Amx,
+                Precision::Fp32,
+            ),
+            (
+                Inference,
+                Kernels::Candle,
+                no_amx,
+                Isa::Avx2,
+                Precision::Fp32,
+            ),
+            (
+                Training,
+                Kernels::Candle,
+                no_amx,
+                Isa::Avx2,
+                Precision::Fp32,
+            ),
+        ];
+        for (workload, kernels, amx, tier, expected) in cases {
+            let machine = Machine { amx, tier };
+            assert_eq!(
+                PrecisionRequest::Auto.resolve(workload, kernels, machine),
+                Ok(expected),
+                "{workload:?} on {kernels} with {machine:?}"
+            );
+            // An explicit fp32 is fp32 everywhere.
+            assert_eq!(
+                PrecisionRequest::Fp32.resolve(workload, kernels, machine),
+                Ok(Precision::Fp32)
+            );
+        }
+        // An explicit int8 follows the tier, whatever `auto` would pick.
+        let machine = Machine {
+            amx: Ok(()),
+            tier: Isa::Portable,
+        };
+        let e = PrecisionRequest::Int8
+            .resolve(Inference, Kernels::Fused, machine)
+            .unwrap_err();
+        assert!(e.0.contains("needs AVX2"), "{e}");
+    }
+
     /// int8 resolves on the fused kernels at AVX2 and above; below (a CPU without it, or `DCPT_CPU=portable`)
-    /// and on candle's kernels it is refused with the reason. `auto` never picks it.
+    /// and on candle's kernels it is refused with the reason.
     #[test]
     fn int8_needs_avx2_and_the_fused_kernels() {
         use crate::cpu::detect::Isa;
@@ -428,12 +556,6 @@ mod tests {
         assert!(e.0.contains("cannot run here"), "{e}");
         let e = PrecisionRequest::resolve_int8(Kernels::Candle, Isa::Avx2).unwrap_err();
         assert!(e.0.contains("--kernels candle"), "{e}");
-        for amx in [Ok(()), Err("no AMX")] {
-            assert_ne!(
-                PrecisionRequest::Auto.resolve(Kernels::Fused, amx),
-                Ok(Precision::Int8)
-            );
-        }
         assert_eq!(
             PrecisionRequest::from(Precision::Int8),
             PrecisionRequest::Int8

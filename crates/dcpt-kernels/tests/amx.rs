@@ -13,7 +13,7 @@
 use dcpt_kernels::cpu::amx::{self, AmxError, Backend, Epilogue, PackedA, PackedB};
 use dcpt_kernels::cpu::bf16::{bf16_bits, bf16_to_f32, to_bf16};
 use dcpt_kernels::cpu::detect;
-use dcpt_kernels::{Kernels, PrecisionRequest};
+use dcpt_kernels::{Kernels, PrecisionRequest, Workload};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -490,8 +490,12 @@ fn bf16_slice_conversion_matches_scalar() {
 
 #[test]
 fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
-    let resolve =
-        |request: PrecisionRequest| request.resolve_here(Kernels::Fused).unwrap().backend();
+    let resolve = |request: PrecisionRequest| {
+        request
+            .resolve_here(Workload::Inference, Kernels::Fused)
+            .unwrap()
+            .backend()
+    };
     assert_eq!(resolve(PrecisionRequest::Fp32), Backend::Fp32);
     let preferred = resolve(PrecisionRequest::Auto);
     assert_eq!(preferred == Backend::AmxBf16, detect::available());
@@ -512,7 +516,7 @@ fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
 #[test]
 fn bad_shapes_are_errors_that_say_what_was_expected() {
     let backend = PrecisionRequest::Auto
-        .resolve_here(Kernels::Fused)
+        .resolve_here(Workload::Inference, Kernels::Fused)
         .unwrap()
         .backend();
     let err = PackedB::new(backend, 4, 8, &[0.0; 31])

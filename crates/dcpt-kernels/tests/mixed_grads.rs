@@ -312,12 +312,17 @@ fn bf16_training_kernels_refuse_to_run_without_amx() {
     if detect::available() {
         // The refusal path is the `Backend::check` of every AMX entry point; where AMX runs, check the
         // resolution that keeps training off it instead.
-        let forced = dcpt_kernels::PrecisionRequest::Auto
-            .resolve(dcpt_kernels::Kernels::Fused, Err("forced: no AMX"))
+        let forced = dcpt_kernels::Machine {
+            amx: Err("forced: no AMX"),
+            tier: detect::isa(),
+        };
+        let training = dcpt_kernels::Workload::Training;
+        let auto = dcpt_kernels::PrecisionRequest::Auto
+            .resolve(training, dcpt_kernels::Kernels::Fused, forced)
             .unwrap();
-        assert_eq!(forced, Precision::Fp32);
+        assert_eq!(auto, Precision::Fp32);
         let err = dcpt_kernels::PrecisionRequest::Bf16
-            .resolve(dcpt_kernels::Kernels::Fused, Err("forced: no AMX"))
+            .resolve(training, dcpt_kernels::Kernels::Fused, forced)
             .unwrap_err();
         assert!(err.to_string().contains("forced: no AMX"), "{err}");
         return;

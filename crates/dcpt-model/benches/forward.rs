@@ -38,7 +38,7 @@ use dcpt_model::params::{forward_cost, is_trainable};
 use dcpt_model::vit::Block;
 use dcpt_model::{
     BatchNormMode, Dcpt, DcptConfig, ForwardOptions, Kernels, ModelConfig, ModelOptions, Precision,
-    PrecisionRequest, Stage,
+    PrecisionRequest, Stage, Workload,
 };
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -192,7 +192,10 @@ fn main() {
     let m = &cfg.model;
     let device = Device::Cpu;
     let (varmap, _) = fresh_varmap_model(m, &device).expect("model");
-    let precision = match args.precision.resolve_here(args.kernels) {
+    let precision = match args
+        .precision
+        .resolve_here(Workload::Inference, args.kernels)
+    {
         Ok(p) => p,
         Err(e) => {
             eprintln!("error: {e}");

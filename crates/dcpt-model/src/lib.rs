@@ -29,7 +29,7 @@
 //!
 //! let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml"));
 //! let cfg = DcptConfig::from_toml_file(path)?.model;
-//! // The CPU in f32, on any machine (`PrecisionRequest::Auto` takes bf16 where AMX runs).
+//! // The CPU in f32, on any machine (`PrecisionRequest::Auto` takes bf16 where AMX runs, int8 on AVX2).
 //! let compute = Compute::resolve(&ComputeRequest {
 //!     precision: PrecisionRequest::Fp32,
 //!     ..Default::default()
@@ -66,8 +66,8 @@ pub use checkpoint::{
 };
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
 pub use dcpt_kernels::{
-    parse_device, Compute, ComputeError, ComputeRequest, Kernels, ModelOptions, Precision,
-    PrecisionRequest,
+    parse_device, Compute, ComputeError, ComputeRequest, Kernels, Machine, ModelOptions, Precision,
+    PrecisionRequest, Workload,
 };
 pub use error::{ModelError, Result};
 pub use head::BatchNormMode;

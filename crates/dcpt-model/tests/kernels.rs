@@ -270,46 +270,73 @@ fn the_fused_kernels_refuse_a_device_they_do_not_run_on() {
 
 #[test]
 fn precision_requests_resolve_as_documented() {
-    use dcpt_model::{Precision, PrecisionRequest};
-    let no_amx = Err("no AMX on this CPU");
-    // auto: bf16 only on the fused kernels where AMX runs — the forced fallback is fp32, never an error.
+    use dcpt_kernels::cpu::detect::Isa;
+    use dcpt_model::{Machine, Precision, PrecisionRequest, Workload};
+    let amx = Machine {
+        amx: Ok(()),
+        tier: Isa::Amx,
+    };
+    let avx2 = Machine {
+        amx: Err("no AMX on this CPU"),
+        tier: Isa::Avx2,
+    };
+    let portable = Machine {
+        amx: Err("no AMX on this CPU"),
+        tier: Isa::Portable,
+    };
+    let resolve = |request: PrecisionRequest, workload, kernels, machine| {
+        request.resolve(workload, kernels, machine)
+    };
+    // auto: bf16 on the fused kernels where AMX runs, int8 for inference on AVX2, fp32 for training there and
+    // on candle's kernels; the forced fallback is never an error.
+    for (workload, kernels, machine, expected) in [
+        (Workload::Inference, Kernels::Fused, amx, Precision::Bf16),
+        (Workload::Inference, Kernels::Fused, avx2, Precision::Int8),
+        (Workload::Training, Kernels::Fused, avx2, Precision::Fp32),
+        (
+            Workload::Inference,
+            Kernels::Fused,
+            portable,
+            Precision::Fp32,
+        ),
+        (Workload::Inference, Kernels::Candle, amx, Precision::Fp32),
+    ] {
+        assert_eq!(
+            resolve(PrecisionRequest::Auto, workload, kernels, machine).unwrap(),
+            expected
+        );
+    }
     assert_eq!(
-        PrecisionRequest::Auto
-            .resolve(Kernels::Fused, Ok(()))
-            .unwrap(),
-        Precision::Bf16
-    );
-    assert_eq!(
-        PrecisionRequest::Auto
-            .resolve(Kernels::Fused, no_amx)
-            .unwrap(),
-        Precision::Fp32
-    );
-    assert_eq!(
-        PrecisionRequest::Auto
-            .resolve(Kernels::Candle, Ok(()))
-            .unwrap(),
-        Precision::Fp32
-    );
-    assert_eq!(
-        PrecisionRequest::Fp32
-            .resolve(Kernels::Fused, Ok(()))
-            .unwrap(),
+        resolve(
+            PrecisionRequest::Fp32,
+            Workload::Inference,
+            Kernels::Fused,
+            amx
+        )
+        .unwrap(),
         Precision::Fp32
     );
     // An explicit bf16 that cannot run says why.
-    let e = PrecisionRequest::Bf16
-        .resolve(Kernels::Fused, no_amx)
-        .unwrap_err()
-        .to_string();
+    let e = resolve(
+        PrecisionRequest::Bf16,
+        Workload::Inference,
+        Kernels::Fused,
+        avx2,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(
         e.contains("needs AMX") && e.contains("no AMX on this CPU"),
         "{e}"
     );
-    let e = PrecisionRequest::Bf16
-        .resolve(Kernels::Candle, Ok(()))
-        .unwrap_err()
-        .to_string();
+    let e = resolve(
+        PrecisionRequest::Bf16,
+        Workload::Inference,
+        Kernels::Candle,
+        amx,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("--kernels candle"), "{e}");
     assert!("fp16"
         .parse::<PrecisionRequest>()
@@ -353,7 +380,9 @@ fn bf16_forward_stays_close_to_fp32() {
 #[test]
 fn int8_forward_stays_close_to_fp32() {
     use dcpt_model::{ModelOptions, Precision, PrecisionRequest};
-    if let Err(e) = PrecisionRequest::Int8.resolve_here(Kernels::Fused) {
+    if let Err(e) =
+        PrecisionRequest::Int8.resolve_here(dcpt_model::Workload::Inference, Kernels::Fused)
+    {
         eprintln!("skipped int8_forward_stays_close_to_fp32: {e}");
         return;
     }

@@ -29,7 +29,7 @@ use dcpt_model::checkpoint::{
 };
 use dcpt_model::init::init_backbone_from_mae;
 use dcpt_model::{
-    DcptConfig, Kernels, ModelConfig, ModelOptions, Precision, PrecisionRequest, Stage,
+    DcptConfig, Kernels, ModelConfig, ModelOptions, Precision, PrecisionRequest, Stage, Workload,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -346,7 +346,7 @@ impl Trainer {
     ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
         let precision = PrecisionRequest::from(info.precision)
-            .resolve_here(kernels)
+            .resolve_here(Workload::Training, kernels)
             .map_err(|e| {
                 TrainError::Usage(format!(
                     "{} trains in {} (run.json), which cannot continue here: {e}",

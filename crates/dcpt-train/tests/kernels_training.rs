@@ -4,8 +4,11 @@
 //! cannot run.
 
 use candle_core::{Device, Tensor};
+use dcpt_kernels::cpu::detect::Isa;
 use dcpt_model::checkpoint::fresh_varmap_model_seeded;
-use dcpt_model::{DcptConfig, Kernels, ModelOptions, Precision, PrecisionRequest, Stage};
+use dcpt_model::{
+    DcptConfig, Kernels, Machine, ModelOptions, Precision, PrecisionRequest, Stage, Workload,
+};
 use dcpt_train::actor::apply_running_stats;
 use dcpt_train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use dcpt_train::{build_stage_model, Actor, LossWeights, TrainBatch};
@@ -115,9 +118,13 @@ fn both_stages_train_alike_in_bf16_and_fp32() {
 /// the f32 run — and an explicit bf16 is refused with the reason instead of running anything else.
 #[test]
 fn without_amx_training_falls_back_to_fp32() {
-    let no_amx = Err("forced for this test: no AMX");
+    // An AVX2 machine without AMX, where inference's `auto` is int8: training's is fp32.
+    let no_amx = Machine {
+        amx: Err("forced for this test: no AMX"),
+        tier: Isa::Avx2,
+    };
     let auto = PrecisionRequest::Auto
-        .resolve(Kernels::Fused, no_amx)
+        .resolve(Workload::Training, Kernels::Fused, no_amx)
         .unwrap();
     assert_eq!(auto, Precision::Fp32);
     let options = ModelOptions {
@@ -132,12 +139,16 @@ fn without_amx_training_falls_back_to_fp32() {
         );
     }
     let err = PrecisionRequest::Bf16
-        .resolve(Kernels::Fused, no_amx)
+        .resolve(Workload::Training, Kernels::Fused, no_amx)
         .unwrap_err()
         .to_string();
     assert!(err.contains("forced for this test"), "{err}");
+    let amx = Machine {
+        amx: Ok(()),
+        tier: Isa::Amx,
+    };
     let err = PrecisionRequest::Bf16
-        .resolve(Kernels::Candle, Ok(()))
+        .resolve(Workload::Training, Kernels::Candle, amx)
         .unwrap_err()
         .to_string();
     assert!(err.contains("--kernels candle"), "{err}");

@@ -76,7 +76,7 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
 
 /// The device and how the model computes on it, resolved once by the library ([`Compute::resolve`]):
 /// `--kernels` as given (else fused on the CPU, candle's ops elsewhere), the precision asked for on this
-/// machine (`auto`: bf16 where AMX runs the fused kernels, fp32 otherwise).
+/// machine for inference (`auto`: bf16 where AMX runs the fused kernels, int8 on AVX2, fp32 otherwise).
 pub fn resolve_compute(
     device_spec: &str,
     kernels: Option<Kernels>,
@@ -127,9 +127,10 @@ pub struct ComputeArgs {
     /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles, f32
     /// accumulation: the patch embedding, the ViT blocks' linears and attention, the DCP and corner-head
     /// convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
-    /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; opt-in, it moves the
-    /// tracker's scores: see the README) or auto (bf16 where this CPU has AMX, else fp32).
-    /// Default: auto; fp32 for `forward`, the parity tool.
+    /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; it moves the
+    /// tracker's success within ±1 point in the README's check) or auto (bf16 where this CPU has AMX, else int8
+    /// where it has AVX2, else fp32). Default: auto; fp32 for `forward`, the parity tool. Pass fp32 for the
+    /// authors' boxes.
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<dcpt_model::PrecisionRequest>,
 }

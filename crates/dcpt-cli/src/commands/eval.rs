@@ -229,7 +229,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     // frames and annotations.
     super::common::refuse_output_in_benchmark("--out/--name", &args.out.join(&name), &bench)?;
     let out = ResultDir::new(args.out.join(&name));
-    // Resolved here so that the manifest records the precision the boxes are made in (auto → fp32 or bf16).
+    // Resolved here so that the manifest records the precision the boxes are made in (auto → bf16, int8 or fp32).
     let compute = args.compute.resolve()?;
     let mut manifest = EvalManifest::new(
         kind.id(),
