@@ -493,7 +493,7 @@ fn every_cpu_tier_tracks_the_same_boxes() {
 /// the reason before anything runs.
 #[test]
 fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
-    use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
+    use dcpt_kernels::cpu::detect::{cpu_isa, isa, Isa, CPU_CAP_ENV};
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli_track_int8");
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -514,7 +514,9 @@ fn int8_tracks_where_avx2_runs_and_is_refused_below_it() {
             && err.contains("DCPT_CPU caps this process at the portable tier"),
         "{err}"
     );
-    if cpu_isa() < Isa::Avx2 {
+    // Below AVX2 (the CPU's, or this process's under a `DCPT_CPU` cap, which the commands inherit) int8 runs
+    // nowhere.
+    if isa() < Isa::Avx2 {
         assert!(err.contains("cannot run here"), "{err}");
         return;
     }
