@@ -251,9 +251,10 @@ impl EvalManifest {
             out.push("model/tracker configuration".into());
         }
         if self.precision != other.precision {
+            // `auto` resolves per machine (bf16 on AMX, int8 on other AVX2 CPUs): say how to match the folder.
             out.push(format!(
-                "precision {} vs {}",
-                other.precision, self.precision
+                "precision {} vs {} (--precision {} continues them)",
+                other.precision, self.precision, other.precision
             ));
         }
         out
@@ -462,5 +463,31 @@ mod tests {
         assert_eq!(fnv1a64_file(&p).unwrap(), 0xaf63dc4c8601ec8c);
         std::fs::write(&p, b"foobar").unwrap();
         assert_eq!(fnv1a64_file(&p).unwrap(), 0x85944171f73967e8);
+    }
+
+    /// Results made in another precision (an `auto` that resolved otherwise on another machine) are told
+    /// apart, with the flag that continues them; the same precision is no difference.
+    #[test]
+    fn another_precision_is_a_difference_that_names_the_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        let weights = dir.path().join("w.safetensors");
+        std::fs::write(&weights, b"weights").unwrap();
+        let made = |precision: &str| {
+            EvalManifest::new(
+                "uavdark135",
+                &weights,
+                serde_json::json!({"model": 1}),
+                precision,
+                "cpu",
+                dir.path(),
+            )
+            .unwrap()
+        };
+        let (folder, run) = (made("fp32"), made("int8"));
+        assert_eq!(
+            run.differences(&folder),
+            vec!["precision fp32 vs int8 (--precision fp32 continues them)".to_string()]
+        );
+        assert!(made("int8").differences(&run).is_empty());
     }
 }
