@@ -44,7 +44,9 @@ mod stream;
 mod tracker;
 
 pub use dcpt_data::BoxXywh;
-pub use dcpt_model::{Compute, ComputeRequest, DcptConfig, Kernels, Precision, PrecisionRequest};
+pub use dcpt_model::{
+    Compute, ComputeRequest, DcptConfig, Kernels, Precision, PrecisionRequest, Workload,
+};
 pub use dcpt_video::{
     check_writable_dir, check_writable_file, FrameSource, RenderTarget, Renderer, Selection,
     SourceFrame, VideoError, RENDER_FPS,
