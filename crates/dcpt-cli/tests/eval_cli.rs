@@ -471,6 +471,11 @@ fn every_model_command_honours_kernels_candle() {
         Some(reason) => {
             assert!(auto.contains(without_amx), "{auto}");
             assert!(default.contains(without_amx), "{default}");
+            // Where auto chose int8, the log says so and names the parity path; an explicit choice is not
+            // annotated.
+            let noted = default.contains("auto's choice on this CPU; --precision fp32");
+            assert_eq!(noted, without_amx.ends_with("int8"), "{default}");
+            assert!(!profile(&["--precision", "fp32"]).contains("auto's choice"));
             let (ok, text) = run(dcpt()
                 .args(["profile", "--precision", "bf16", "--config"])
                 .arg(&config));

@@ -148,6 +148,17 @@ impl ComputeArgs {
         resolve_compute(&self.device.device, self.device.kernels, precision)
     }
 
+    /// A note for the log where `--precision` was left to `auto` and it chose another format than fp32 (bf16 on
+    /// AMX, int8 on other AVX2 CPUs): published numbers are fp32's, so say how to get them.
+    pub fn auto_precision_note(&self, resolved: dcpt_model::Precision) -> Option<String> {
+        let asked_auto = matches!(self.precision, None | Some(PrecisionRequest::Auto));
+        (asked_auto && resolved != dcpt_model::Precision::Fp32).then(|| {
+            format!(
+                "precision {resolved}: auto's choice on this CPU; --precision fp32 gives the authors' fp32 boxes"
+            )
+        })
+    }
+
     /// The `--device` as given (for messages and manifests).
     pub fn device_spec(&self) -> &str {
         &self.device.device

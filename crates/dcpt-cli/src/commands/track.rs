@@ -290,7 +290,11 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         eprintln!("{}: {d}", source.name);
     }
     let cfg = load_config(args.config.as_deref())?;
-    let mut tracker = Tracker::from_config(&cfg, &args.weights, &args.compute.resolve()?)?;
+    let compute = args.compute.resolve()?;
+    if let Some(note) = args.compute.auto_precision_note(compute.precision) {
+        eprintln!("{note}");
+    }
+    let mut tracker = Tracker::from_config(&cfg, &args.weights, &compute)?;
     eprintln!(
         "model on {} kernels, {}",
         tracker.kernels(),
