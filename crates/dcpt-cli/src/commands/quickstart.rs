@@ -586,10 +586,11 @@ fn ensure_trained(weights: &Path) -> anyhow::Result<()> {
     )
 }
 
-/// The quickstart trains and tracks in fp32 on every CPU, although `auto` (bf16 on AMX, int8 on AVX2) is the default
-/// elsewhere: the tiny model trains no faster in bf16, its four evaluations take about a minute, and on its
-/// 10 sequences bf16 changes which ones are kept (DCPT night success 49.4 fp32, 65.7 bf16, where thousands of
-/// such scenes show no shift: NOTES.md), so the printed table would depend on the CPU it ran on.
+/// The quickstart trains and tracks in fp32 on every CPU, although `auto` (bf16 on AMX, int8 on other AVX2
+/// CPUs) is the default elsewhere: the tiny model trains no faster in bf16, its four evaluations take about a
+/// minute, and on its 10 sequences bf16 changes which ones are kept (DCPT night success 49.4 fp32, 65.7 bf16,
+/// where thousands of such scenes show no shift: NOTES.md), so the printed table would depend on the CPU it
+/// ran on.
 const PRECISION: &str = "fp32";
 
 /// A training step is skipped when its final weights exist and resumed when its run folder has a checkpoint.
