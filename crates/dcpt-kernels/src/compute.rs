@@ -457,63 +457,23 @@ mod tests {
     /// never for training; fp32 below AVX2 and on candle's kernels. Never an error.
     #[test]
     fn auto_picks_the_fastest_bounded_format() {
-        use crate::cpu::detect::Isa;
+        use crate::cpu::detect::Isa::{Amx, Avx2, Avx512, Portable};
+        use Kernels::{Candle, Fused};
+        use Precision::{Bf16, Fp32, Int8};
         use Workload::{Inference, Training};
         let no_amx = Err("no AMX here");
         let cases = [
-            (Inference, Kernels::Fused, Ok(()), Isa::Amx, Precision::Bf16),
-            (Training, Kernels::Fused, Ok(()), Isa::Amx, Precision::Bf16),
-            (Inference, Kernels::Fused, no_amx, Isa::Amx, Precision::Int8),
-            (
-                Inference,
-                Kernels::Fused,
-                no_amx,
-                Isa::Avx512,
-                Precision::Int8,
-            ),
-            (
-                Inference,
-                Kernels::Fused,
-                no_amx,
-                Isa::Avx2,
-                Precision::Int8,
-            ),
-            (
-                Inference,
-                Kernels::Fused,
-                no_amx,
-                Isa::Portable,
-                Precision::Fp32,
-            ),
-            (
-                Training,
-                Kernels::Fused,
-                no_amx,
-                Isa::Avx512,
-                Precision::Fp32,
-            ),
-            (Training, Kernels::Fused, no_amx, Isa::Avx2, Precision::Fp32),
-            (
-                Inference,
-                Kernels::Candle,
-                Ok(()),
-                Isa::Amx,
-                Precision::Fp32,
-            ),
-            (
-                Inference,
-                Kernels::Candle,
-                no_amx,
-                Isa::Avx2,
-                Precision::Fp32,
-            ),
-            (
-                Training,
-                Kernels::Candle,
-                no_amx,
-                Isa::Avx2,
-                Precision::Fp32,
-            ),
+            (Inference, Fused, Ok(()), Amx, Bf16),
+            (Training, Fused, Ok(()), Amx, Bf16),
+            (Inference, Fused, no_amx, Amx, Int8),
+            (Inference, Fused, no_amx, Avx512, Int8),
+            (Inference, Fused, no_amx, Avx2, Int8),
+            (Inference, Fused, no_amx, Portable, Fp32),
+            (Training, Fused, no_amx, Avx512, Fp32),
+            (Training, Fused, no_amx, Avx2, Fp32),
+            (Inference, Candle, Ok(()), Amx, Fp32),
+            (Inference, Candle, no_amx, Avx2, Fp32),
+            (Training, Candle, no_amx, Avx2, Fp32),
         ];
         for (workload, kernels, amx, tier, expected) in cases {
             let machine = Machine { amx, tier };
@@ -525,16 +485,16 @@ mod tests {
             // An explicit fp32 is fp32 everywhere.
             assert_eq!(
                 PrecisionRequest::Fp32.resolve(workload, kernels, machine),
-                Ok(Precision::Fp32)
+                Ok(Fp32)
             );
         }
         // An explicit int8 follows the tier, whatever `auto` would pick.
         let machine = Machine {
             amx: Ok(()),
-            tier: Isa::Portable,
+            tier: Portable,
         };
         let e = PrecisionRequest::Int8
-            .resolve(Inference, Kernels::Fused, machine)
+            .resolve(Inference, Fused, machine)
             .unwrap_err();
         assert!(e.0.contains("needs AVX2"), "{e}");
     }

@@ -284,9 +284,6 @@ fn precision_requests_resolve_as_documented() {
         amx: Err("no AMX on this CPU"),
         tier: Isa::Portable,
     };
-    let resolve = |request: PrecisionRequest, workload, kernels, machine| {
-        request.resolve(workload, kernels, machine)
-    };
     // auto: bf16 on the fused kernels where AMX runs, int8 for inference on AVX2, fp32 for training there and
     // on candle's kernels; the forced fallback is never an error.
     for (workload, kernels, machine, expected) in [
@@ -302,41 +299,32 @@ fn precision_requests_resolve_as_documented() {
         (Workload::Inference, Kernels::Candle, amx, Precision::Fp32),
     ] {
         assert_eq!(
-            resolve(PrecisionRequest::Auto, workload, kernels, machine).unwrap(),
+            PrecisionRequest::Auto
+                .resolve(workload, kernels, machine)
+                .unwrap(),
             expected
         );
     }
+    let inference = Workload::Inference;
     assert_eq!(
-        resolve(
-            PrecisionRequest::Fp32,
-            Workload::Inference,
-            Kernels::Fused,
-            amx
-        )
-        .unwrap(),
+        PrecisionRequest::Fp32
+            .resolve(inference, Kernels::Fused, amx)
+            .unwrap(),
         Precision::Fp32
     );
     // An explicit bf16 that cannot run says why.
-    let e = resolve(
-        PrecisionRequest::Bf16,
-        Workload::Inference,
-        Kernels::Fused,
-        avx2,
-    )
-    .unwrap_err()
-    .to_string();
+    let e = PrecisionRequest::Bf16
+        .resolve(inference, Kernels::Fused, avx2)
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("needs AMX") && e.contains("no AMX on this CPU"),
         "{e}"
     );
-    let e = resolve(
-        PrecisionRequest::Bf16,
-        Workload::Inference,
-        Kernels::Candle,
-        amx,
-    )
-    .unwrap_err()
-    .to_string();
+    let e = PrecisionRequest::Bf16
+        .resolve(inference, Kernels::Candle, amx)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("--kernels candle"), "{e}");
     assert!("fp16"
         .parse::<PrecisionRequest>()

@@ -136,9 +136,14 @@ pub struct ComputeArgs {
 }
 
 impl ComputeArgs {
-    /// Where and how the model computes, `--precision` defaulting to auto (eval, track, profile).
+    /// Where and how the model computes, `--precision` defaulting to auto (eval, track, profile); where auto
+    /// chose bf16 or int8, says so on stderr ([`Self::auto_precision_note`]).
     pub fn resolve(&self) -> anyhow::Result<Compute> {
-        self.resolve_or(PrecisionRequest::Auto)
+        let compute = self.resolve_or(PrecisionRequest::Auto)?;
+        if let Some(note) = self.auto_precision_note(compute.precision) {
+            eprintln!("{note}");
+        }
+        Ok(compute)
     }
 
     /// [`Self::resolve`] with `default` where `--precision` is not given (`forward` passes fp32: it compares
@@ -150,7 +155,7 @@ impl ComputeArgs {
 
     /// A note for the log where `--precision` was left to `auto` and it chose another format than fp32 (bf16 on
     /// AMX, int8 on other AVX2 CPUs): published numbers are fp32's, so say how to get them.
-    pub fn auto_precision_note(&self, resolved: dcpt_model::Precision) -> Option<String> {
+    fn auto_precision_note(&self, resolved: dcpt_model::Precision) -> Option<String> {
         let asked_auto = matches!(self.precision, None | Some(PrecisionRequest::Auto));
         (asked_auto && resolved != dcpt_model::Precision::Fp32).then(|| {
             format!(

@@ -231,9 +231,6 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → bf16, int8 or fp32).
     let compute = args.compute.resolve()?;
-    if let Some(note) = args.compute.auto_precision_note(compute.precision) {
-        eprintln!("{note}");
-    }
     let mut manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
@@ -394,9 +391,6 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
     }
     let cfg = load_config(args.config.as_deref())?;
     let compute = args.compute.resolve()?;
-    if let Some(note) = args.compute.auto_precision_note(compute.precision) {
-        eprintln!("{note}");
-    }
     let dev = compute.device.clone();
     let model = match &args.weights {
         Some(w) => dcpt_model::load_model_on(&cfg.model, w, &compute)

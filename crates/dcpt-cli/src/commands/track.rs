@@ -290,11 +290,7 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         eprintln!("{}: {d}", source.name);
     }
     let cfg = load_config(args.config.as_deref())?;
-    let compute = args.compute.resolve()?;
-    if let Some(note) = args.compute.auto_precision_note(compute.precision) {
-        eprintln!("{note}");
-    }
-    let mut tracker = Tracker::from_config(&cfg, &args.weights, &compute)?;
+    let mut tracker = Tracker::from_config(&cfg, &args.weights, &args.compute.resolve()?)?;
     eprintln!(
         "model on {} kernels, {}",
         tracker.kernels(),
