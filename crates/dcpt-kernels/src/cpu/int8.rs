@@ -484,8 +484,8 @@ tile_256!(
     /// `vpmaddubsw` (u8 × s8 pairs → i16, exact for |w| ≤ 63) → `vpmaddwd` by ones (→ i32 sums of 4) →
     /// `vpaddd`.
     ///
-    /// What bounds it: the two multiplies per 32 multiply-adds, on the two ports that take them (80–91 GMAC/s
-    /// a thread on an AMD EPYC Zen 3; a 6-row tile ran no faster, so the loads are not the limit). Adding two
+    /// What bounds it: its multiplies, two per 32 multiply-adds (80–91 GMAC/s a thread on an AMD EPYC Zen 3;
+    /// a 6-row tile, with fewer loads per multiply-add, ran no faster, and fewer multiplies did). Adding two
     /// groups' `vpmaddubsw` in i16 before one `vpmaddwd` (three multiplies per 64) ran at 92–98 GMAC/s on one
     /// thread, but the forward on both only 0.97× as long (283 against 291 ms), and two pairs fit i16 only
     /// with weights |w| ≤ 32 (or activations ≤ 181 and weights ≤ 45): on the quickstart's models either cost
