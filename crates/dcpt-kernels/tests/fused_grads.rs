@@ -110,6 +110,27 @@ fn attention_matches_candle() {
     check("attention", &ours, &theirs, &[&qkv], 1e-5);
 }
 
+/// The int8 path's attention (numerators with the FMA exp, each output row divided by its sum afterwards)
+/// is the f32 one to a few units in the last place, on the paper's shape (320 tokens, 12 heads of 64) and a
+/// ragged one, with logits spread wide enough that the largest key dominates some rows.
+#[test]
+fn int8_path_attention_is_the_f32_one() {
+    use dcpt_kernels::Precision;
+    for (b, n, heads, hd, spread, seed) in [(1, 320, 12, 64, 1.0, 11), (2, 37, 3, 8, 4.0, 12)] {
+        let qkv = (randn(&[b, n, 3 * heads * hd], seed) * spread).unwrap();
+        let scale = (hd as f32).powf(-0.5);
+        let f32_path = ops::attention_with(&qkv, heads, scale, Precision::Fp32).unwrap();
+        let int8_path = ops::attention_with(&qkv, heads, scale, Precision::Int8).unwrap();
+        let scale = max_abs(&f32_path).max(1.0);
+        let diff = max_abs_diff(&int8_path, &f32_path);
+        assert!(diff <= 1e-5 * scale, "{b}×{n}, {heads} heads: diff {diff}");
+        assert!(
+            diff > 0.0 || n < 64,
+            "the two forms should differ in some last bit"
+        );
+    }
+}
+
 #[test]
 fn gelu_and_prelu_match_candle() {
     let x = Var::from_tensor(&(randn(&[4, 1000], 8) * 6.0).unwrap()).unwrap();

@@ -1009,7 +1009,7 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
             products.run(first, chunk, &mut scratch);
             match epilogue {
                 Epilogue::Bias(_) => {}
-                Epilogue::BiasGelu(_) => simd::gelu_at(tier, chunk),
+                Epilogue::BiasGelu(_) => simd::gelu_fma_at(tier, chunk),
                 Epilogue::BiasResidual { residual, .. } => chunk
                     .iter_mut()
                     .zip(&residual[first * n..])
@@ -1052,7 +1052,7 @@ pub fn linear_gelu_quantized_at(
         for r0 in (0..rows).step_by(MC) {
             let chunk = &mut chunk[..MC.min(rows - r0) * n];
             products.run(first + r0, chunk, &mut scratch);
-            simd::gelu_at(tier, chunk);
+            simd::gelu_fma_at(tier, chunk);
             for (r, row) in chunk.chunks_exact(n).enumerate() {
                 let i = r0 + r;
                 (scale[i], zero[i]) = quantize_row_at(tier, row, &mut data[i * kp..i * kp + n]);
@@ -1505,7 +1505,7 @@ mod tests {
             linear_at(tier, &a, &b, &mut out, Epilogue::Bias(&bias));
             assert_eq!(out, plain, "{tier}");
             let mut gelu = plain.clone();
-            simd::gelu(&mut gelu);
+            simd::gelu_fma_at(tier, &mut gelu);
             linear_at(tier, &a, &b, &mut out, Epilogue::BiasGelu(&bias));
             assert_eq!(out, gelu, "{tier}");
             let with_res: Vec<f32> = plain.iter().zip(&residual).map(|(p, r)| p + r).collect();

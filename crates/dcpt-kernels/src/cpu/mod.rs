@@ -16,9 +16,12 @@ pub mod nhwc;
 pub(crate) mod scratch;
 pub mod simd;
 
-/// Threads the multi-threaded routines split their work over (rayon's pool, as candle sizes it).
+/// Threads the multi-threaded routines split their work over: the rayon pool they run in (the global one,
+/// which candle sizes from `RAYON_NUM_THREADS` or the physical cores). Not `candle_core::utils::
+/// get_num_threads`, which works that size out again on every call (candle 0.11 reads `/proc/cpuinfo`
+/// each time): called by every op, it took 12% of a DCP block's time on two threads (AMD EPYC Zen 3).
 pub fn threads() -> usize {
-    candle_core::utils::get_num_threads().max(1)
+    rayon::current_num_threads().max(1)
 }
 
 /// The transpose of a row-major (rows, cols) matrix, row-major (cols, rows), copied in 32 × 32 tiles so that

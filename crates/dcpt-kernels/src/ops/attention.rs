@@ -15,6 +15,19 @@ use crate::cpu::simd;
 struct AttentionOp {
     heads: usize,
     scale: f32,
+    softmax: SoftmaxForm,
+}
+
+/// How the f32 forward forms softmax(scale·q·kᵀ)·v.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SoftmaxForm {
+    /// Each row of probabilities normalised, with the exact-bits exp ([`simd::softmax`]): the f32 path.
+    Normalised,
+    /// The rows' numerators with the FMA exp ([`simd::softmax_numerators`]), each output row of p·v
+    /// divided by its sum afterwards (head_dim multiplies a row instead of N): for the int8 path, whose
+    /// q, k and v carry quantisation errors far above the last bit these change. 0.65 against 0.91 ns a
+    /// score on one thread (AVX2, AMD EPYC Zen 3).
+    Numerators,
 }
 
 /// Where one head's q, k and v sit in a sample's (N, 3·D) block.
@@ -66,6 +79,29 @@ impl HeadLayout {
         );
         p.chunks_exact_mut(n).for_each(simd::softmax);
     }
+
+    /// The numerators of [`Self::probabilities`] into `p` (N, N) and each row's 1 / sum into `inv_sums`.
+    fn numerators(
+        &self,
+        sample: &[f32],
+        h: usize,
+        scale: f32,
+        p: &mut [f32],
+        inv_sums: &mut [f32],
+    ) {
+        let n = self.n;
+        gemm(
+            MatMut::row_major(p, n, n),
+            self.part(sample, 0, h),
+            self.part(sample, 1, h).t(),
+            1.0,
+            Store::Overwrite,
+            Threads::One,
+        );
+        for (row, inv) in p.chunks_exact_mut(n).zip(inv_sums.iter_mut()) {
+            *inv = 1.0 / simd::softmax_numerators(row, scale);
+        }
+    }
 }
 
 impl CustomOp1 for AttentionOp {
@@ -80,13 +116,17 @@ impl CustomOp1 for AttentionOp {
         let mut out = vec![0f32; b * n * d];
         let dst = SendPtr(out.as_mut_ptr());
         (0..b * self.heads).into_par_iter().for_each_init(
-            || vec![0f32; n * n],
-            |p, task| {
+            || (vec![0f32; n * n], vec![0f32; n]),
+            |(p, inv_sums), task| {
                 let (bi, h) = (task / self.heads, task % self.heads);
                 let sample = &src[bi * n * 3 * d..(bi + 1) * n * 3 * d];
-                hl.probabilities(sample, h, self.scale, p);
+                match self.softmax {
+                    SoftmaxForm::Normalised => hl.probabilities(sample, h, self.scale, p),
+                    SoftmaxForm::Numerators => hl.numerators(sample, h, self.scale, p, inv_sums),
+                }
+                let head_out = dst.get().wrapping_add(bi * n * d + h * hd);
                 // SAFETY: each task writes its own (N, hd) column block of its sample's rows of `out`.
-                let o = unsafe { MatMut::from_raw(dst.get().add(bi * n * d + h * hd), n, hd, d) };
+                let o = unsafe { MatMut::from_raw(head_out, n, hd, d) };
                 gemm(
                     o,
                     Mat::row_major(p, n, n),
@@ -95,6 +135,14 @@ impl CustomOp1 for AttentionOp {
                     Store::Overwrite,
                     Threads::One,
                 );
+                if self.softmax == SoftmaxForm::Numerators {
+                    for (r, &inv) in inv_sums.iter().enumerate() {
+                        // SAFETY: as above: row r of this task's column block.
+                        let row =
+                            unsafe { std::slice::from_raw_parts_mut(head_out.add(r * d), hd) };
+                        row.iter_mut().for_each(|v| *v *= inv);
+                    }
+                }
             },
         );
         Ok((CpuStorage::F32(out), Shape::from((b, n, d))))
@@ -176,8 +224,16 @@ impl CustomOp1 for AttentionOp {
 
 /// Multi-head attention core on the `qkv` projection (B, N, 3·D) → (B, N, D), heads concatenated, in f32.
 pub fn attention(qkv: &Tensor, heads: usize, scale: f32) -> Result<Tensor> {
+    attention_f32(qkv, heads, scale, SoftmaxForm::Normalised)
+}
+
+fn attention_f32(qkv: &Tensor, heads: usize, scale: f32, softmax: SoftmaxForm) -> Result<Tensor> {
     HeadLayout::new(qkv.shape(), heads)?;
-    qkv.contiguous()?.apply_op1(AttentionOp { heads, scale })
+    qkv.contiguous()?.apply_op1(AttentionOp {
+        heads,
+        scale,
+        softmax,
+    })
 }
 
 /// Softmax over the last dimension (candle's fused kernel has no backward).
@@ -219,8 +275,14 @@ pub fn attention_with(
     precision: Precision,
 ) -> Result<Tensor> {
     // int8 keeps attention's products in f32 (`Precision::Int8`).
-    if precision != Precision::Bf16 {
-        return attention(qkv, heads, scale);
+    match precision {
+        Precision::Fp32 => return attention(qkv, heads, scale),
+        // Inference only (int8 weights are frozen); a tracked qkv keeps the form its backward recomputes.
+        Precision::Int8 if !qkv.track_op() => {
+            return attention_f32(qkv, heads, scale, SoftmaxForm::Numerators)
+        }
+        Precision::Int8 => return attention(qkv, heads, scale),
+        Precision::Bf16 => {}
     }
     if qkv.track_op() {
         HeadLayout::new(qkv.shape(), heads)?;

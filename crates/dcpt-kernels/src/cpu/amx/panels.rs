@@ -220,9 +220,9 @@ pub(crate) struct PaddedMap<'a> {
 /// W (N × kh·kw·C, K ordered (ki, kj, c)) in `panels` and C (output positions × N, row `i` at `c[i·ldc..]`):
 /// the product of the im2row patches with W, with each tile's rows read straight from the map tap by tap
 /// instead of from a gathered patch matrix. The multiply-adds and their order are those of [`gemm`] on the
-/// patches (K blocks also end at tap boundaries, where a block's sums go through C and come back
-/// unchanged), so the result is the same to the bit, without writing and reading the patches (7 MiB for the
-/// corner head's first layer).
+/// patches (a block of K may end at another tap than the patches' blocks do, where its sums go through C
+/// and come back unchanged), so the result is the same to the bit, without writing and reading the patches
+/// (7 MiB for the corner head's first layer).
 pub(crate) fn conv(
     map: PaddedMap,
     (kh, kw): (usize, usize),
@@ -322,31 +322,58 @@ impl<'a> Product<'a> {
         }
     }
 
-    /// The length of the block of K from `k0`: [`KC`] at most, and for a convolution within one tap.
+    /// The length of the block of K from `k0`: [`KC`] at most; for a convolution, whole taps while a tap's
+    /// channels fit in [`KC`] (the small-channel DCP convolutions are then one block, their accumulators in
+    /// registers across every tap), else within one tap.
     fn block(&self, k0: usize) -> usize {
         let kc = KC.min(self.k - k0);
         match self.lhs {
             Lhs::Rows { .. } => kc,
+            // No channels: K = 0, one empty block.
+            Lhs::Taps { map, .. } if map.c == 0 => 0,
+            Lhs::Taps { map, .. } if map.c <= KC => kc / map.c * map.c,
             Lhs::Taps { map, .. } => kc.min(map.c - k0 % map.c),
         }
     }
 
-    /// The A rows of the sliver from output row `i0` for the block of K from `k0`, and their stride.
-    fn rows_a(&self, i0: usize, k0: usize) -> (&'a [f32], usize) {
+    /// The A rows of the sliver from output row `i0` for the block of K from `k0` (`kc` long): where its
+    /// first segment starts, the row stride, each segment's offset from that start, and the segments'
+    /// length. A matrix's block is one segment; a convolution's is one a tap, the taps' offsets taken from
+    /// `tap_offsets` (tap `t` of a position at `tap_offsets[t]` values from it).
+    fn rows_a<'t>(
+        &self,
+        i0: usize,
+        (k0, kc): (usize, usize),
+        tap_offsets: &'t [usize],
+    ) -> (&'a [f32], usize, &'t [usize], usize) {
+        const ONE: &[usize] = &[0];
+        if kc == 0 {
+            return (&[], 1, &[], 0);
+        }
         match self.lhs {
-            Lhs::Rows { a, lda } => (&a[i0 * lda + k0..], lda),
+            Lhs::Rows { a, lda } => (&a[i0 * lda + k0..], lda, ONE, kc),
             Lhs::Taps {
-                map,
-                kw,
-                out: (oh, ow),
+                map, out: (oh, ow), ..
             } => {
                 let (tap, c0) = (k0 / map.c, k0 % map.c);
-                let (ki, kj) = (tap / kw, tap % kw);
                 let (row, x) = (i0 / ow, i0 % ow);
                 let (b, y) = (row / oh, row % oh);
-                let p = (b * map.h + y + ki) * map.w + x + kj;
-                (&map.data[p * map.c + c0..], map.c)
+                let p = (b * map.h + y) * map.w + x;
+                let taps = kc.div_ceil(map.c);
+                let offsets = &tap_offsets[tap..tap + taps];
+                (&map.data[p * map.c + c0..], map.c, offsets, kc.min(map.c))
             }
+        }
+    }
+
+    /// For a convolution, tap `t`'s offset in a padded map from the position it is read for (`(ki, kj)` =
+    /// `(t / kw, t % kw)`); nothing for a matrix.
+    fn tap_offsets(&self) -> Vec<usize> {
+        match self.lhs {
+            Lhs::Rows { .. } => Vec::new(),
+            Lhs::Taps { map, kw, .. } => (0..self.k.checked_div(map.c).unwrap_or(0))
+                .map(|t| ((t / kw) * map.w + t % kw) * map.c)
+                .collect(),
         }
     }
 
@@ -390,6 +417,7 @@ impl Product<'_> {
     /// of K against every sliver.
     fn run(&self, panels: Range<usize>, slivers: Range<usize>) {
         let pw = self.kernel.width();
+        let tap_offsets = self.tap_offsets();
         // At least one block, so that K = 0 still writes the epilogue's values.
         let mut k0 = 0;
         loop {
@@ -402,11 +430,12 @@ impl Product<'_> {
                 let b = &self.panels[p * self.k * pw + k0 * pw..];
                 for s in slivers.clone() {
                     let (i0, rows) = self.sliver(s);
-                    let (a, lda) = self.rows_a(i0, k0);
+                    let (a, lda, offsets, segment) = self.rows_a(i0, (k0, kc), &tap_offsets);
                     let operands = Operands {
                         rows,
                         span,
-                        kc,
+                        segment,
+                        offsets,
                         a,
                         lda,
                         b,
@@ -549,12 +578,16 @@ macro_rules! by_rows {
     };
 }
 
-/// One tile's operands: `rows` rows of A (`kc` values each, `lda` apart) against `span` vectors of a panel's
-/// block of K (row `k` of the block at `b[k·w..]`, `w` the kernel's panel width).
+/// One tile's operands: `rows` rows of A (`lda` apart) against `span` vectors of a panel's block of K (row
+/// `k` of the block at `b[k·w..]`, `w` the kernel's panel width). The block's K is read from each row in
+/// segments of `segment` values (one for a matrix, one a tap for a convolution), in order.
 struct Operands<'a> {
     rows: usize,
     span: usize,
-    kc: usize,
+    /// Each segment's length in K: the block of K is `offsets.len()` segments, consecutive in the panel.
+    segment: usize,
+    /// Where each segment's values start in a row of A, from `a`.
+    offsets: &'a [usize],
     a: &'a [f32],
     lda: usize,
     b: &'a [f32],
@@ -568,27 +601,30 @@ impl Kernel {
     /// kernel's tier; `o.rows` ≤ the kernel's rows, `o.span` ≤ its vectors.
     unsafe fn multiply(&self, o: &Operands, tile: *mut f32, ldc: usize) {
         let width = self.width();
+        let kc = o.segment * o.offsets.len();
         debug_assert!(
             o.rows >= 1
                 && o.rows <= self.rows
                 && o.span >= 1
                 && o.span <= self.vectors
-                && o.a.len() >= (o.rows - 1) * o.lda + o.kc
-                && (o.kc == 0 || o.b.len() >= (o.kc - 1) * width + o.span * NR)
+                && o.offsets
+                    .iter()
+                    .all(|&off| o.a.len() >= (o.rows - 1) * o.lda + off + o.segment)
+                && (kc == 0 || o.b.len() >= (kc - 1) * width + o.span * NR)
         );
         #[cfg(target_arch = "x86_64")]
         {
-            let (kc, a, lda, b) = (o.kc, o.a.as_ptr(), o.lda, o.b.as_ptr());
+            let (seg, offs, a, lda, b) = (o.segment, o.offsets, o.a.as_ptr(), o.lda, o.b.as_ptr());
             let wide = matches!(self.tier, Isa::Avx512 | Isa::Amx);
             match (wide, o.span) {
                 (true, 3) => by_rows!(o.rows, tile_rows_avx512::3,
-                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                    (seg, offs, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
                 (true, 2) => by_rows!(o.rows, tile_rows_avx512::2,
-                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                    (seg, offs, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
                 (true, _) => by_rows!(o.rows, tile_rows_avx512::1,
-                    (kc, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
+                    (seg, offs, a, lda, b, width, tile, ldc); 8 7 6 5 4 3 2),
                 (false, _) => {
-                    by_rows!(o.rows, tile_rows_avx2, (kc, a, lda, b, tile, ldc); 6 5 4 3 2)
+                    by_rows!(o.rows, tile_rows_avx2, (seg, offs, a, lda, b, tile, ldc); 6 5 4 3 2)
                 }
             }
         }
@@ -600,12 +636,13 @@ impl Kernel {
     }
 }
 
-/// The AVX2 micro-kernel for `R` rows: the tile's 2·R vectors in registers for the whole block of K, one
-/// broadcast of A and two loads of B per k.
+/// The AVX2 micro-kernel for `R` rows: the tile's 2·R vectors in registers for the whole block of K (every
+/// segment of it), one broadcast of A and two loads of B per k.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_rows_avx2<const R: usize>(
-    kc: usize,
+    segment: usize,
+    offsets: &[usize],
     a: *const f32,
     lda: usize,
     b: *const f32,
@@ -618,13 +655,16 @@ unsafe fn tile_rows_avx2<const R: usize>(
         acc[0] = _mm256_loadu_ps(tile.add(r * ldc));
         acc[1] = _mm256_loadu_ps(tile.add(r * ldc + 8));
     }
-    for kk in 0..kc {
-        let b0 = _mm256_loadu_ps(b.add(kk * NR));
-        let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
-            acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
-            acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
+    for (s, &off) in offsets.iter().enumerate() {
+        let (a, b) = (a.add(off), b.add(s * segment * NR));
+        for kk in 0..segment {
+            let b0 = _mm256_loadu_ps(b.add(kk * NR));
+            let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
+            }
         }
     }
     for (r, acc) in acc.iter().enumerate() {
@@ -634,11 +674,13 @@ unsafe fn tile_rows_avx2<const R: usize>(
 }
 
 /// The AVX-512 micro-kernel for `R` rows and `P` vectors: the tile's R·P vectors in registers for the whole
-/// block of K, one broadcast of A and P loads of B per k.
+/// block of K (every segment of it), one broadcast of A and P loads of B per k.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile_rows_avx512<const R: usize, const P: usize>(
-    kc: usize,
+    segment: usize,
+    offsets: &[usize],
     a: *const f32,
     lda: usize,
     b: *const f32,
@@ -653,15 +695,18 @@ unsafe fn tile_rows_avx512<const R: usize, const P: usize>(
             *acc = _mm512_loadu_ps(tile.add(r * ldc + q * NR));
         }
     }
-    for kk in 0..kc {
-        let mut w = [_mm512_setzero_ps(); P];
-        for (q, w) in w.iter_mut().enumerate() {
-            *w = _mm512_loadu_ps(b.add(kk * width + q * NR));
-        }
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let x = _mm512_set1_ps(*a.add(r * lda + kk));
-            for (acc, w) in acc.iter_mut().zip(&w) {
-                *acc = _mm512_fmadd_ps(x, *w, *acc);
+    for (s, &off) in offsets.iter().enumerate() {
+        let (a, b) = (a.add(off), b.add(s * segment * width));
+        for kk in 0..segment {
+            let mut w = [_mm512_setzero_ps(); P];
+            for (q, w) in w.iter_mut().enumerate() {
+                *w = _mm512_loadu_ps(b.add(kk * width + q * NR));
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_ps(*a.add(r * lda + kk));
+                for (acc, w) in acc.iter_mut().zip(&w) {
+                    *acc = _mm512_fmadd_ps(x, *w, *acc);
+                }
             }
         }
     }
