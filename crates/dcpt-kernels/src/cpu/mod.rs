@@ -68,6 +68,18 @@ pub fn sum_partials(partials: impl IntoIterator<Item = Vec<f32>>, len: usize) ->
 
 #[cfg(test)]
 mod tests {
+    /// The routines split their work for the pool they run in: inside a pool of 3 they see 3, whatever the
+    /// machine's default, and outside it the global pool's size.
+    #[test]
+    fn threads_are_the_running_pools() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        assert_eq!(pool.install(super::threads), 3);
+        assert_eq!(super::threads(), rayon::current_num_threads());
+    }
+
     #[test]
     fn transpose_matches_definition() {
         let (r, c) = (37, 45);
