@@ -31,6 +31,8 @@
 
 use rayon::prelude::*;
 
+pub mod conv;
+
 use super::detect::{self, Isa};
 use super::simd;
 
