@@ -15,7 +15,6 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 
 use crate::dcp::ClueDirection;
-use dcpt_kernels::cpu::int8::conv::Int8Conv;
 use dcpt_kernels::cpu::nhwc::{self, Map};
 use dcpt_kernels::ops::{self as fused, Activation, Int8Weight, LinearWeight, PackedWeight};
 use dcpt_kernels::Backend;
@@ -321,52 +320,8 @@ impl PackedTower {
 pub struct PackedHead {
     pub(crate) embed_dim: usize,
     /// Both towers' first layers: outputs 0..C top-left, C..2C bottom-right.
-    pub(crate) first: HeadFirstLayer,
+    pub(crate) first: nhwc::Conv,
     pub(crate) towers: [PackedTower; 2],
-}
-
-/// The corner head's first layer (3×3, D → 2·C, 906M multiply-adds in the paper model: 86% of the head's):
-/// packed for the f32 or bf16 backend, or, for `--precision int8`, one int8 GEMM a tap ([`Int8Conv`]). The
-/// towers after it stay in f32 in every precision: 1.2 ms of the head's 12 on the AMD EPYC (Zen 3), where
-/// the int8 taps' quantisation and sums would cost about what their GEMMs save.
-pub(crate) enum HeadFirstLayer {
-    Packed(nhwc::Conv),
-    Int8(Int8Conv),
-}
-
-impl HeadFirstLayer {
-    fn out_channels(&self) -> usize {
-        match self {
-            Self::Packed(conv) => conv.out_channels(),
-            Self::Int8(conv) => conv.out_channels(),
-        }
-    }
-
-    fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        match self {
-            Self::Packed(conv) => conv.out_size(h, w),
-            Self::Int8(conv) => conv.out_size(h, w),
-        }
-    }
-
-    /// `relu(conv(x) + bias)` on the dense (B·s·s × D) tokens.
-    fn forward(&self, x: &[f32], (b, s, d): (usize, usize, usize), out: &mut [f32]) -> Result<()> {
-        match self {
-            Self::Packed(conv) => conv
-                .forward(Map::new(x, (b, s, s, d)), out, Activation::Relu)
-                .map_err(candle_core::Error::wrap),
-            Self::Int8(conv) => conv
-                .forward(x, (b, s, s), out, Activation::Relu)
-                .map_err(candle_core::Error::msg),
-        }
-    }
-
-    fn name(&self) -> &'static str {
-        match self {
-            Self::Packed(conv) => conv.backend().name(),
-            Self::Int8(_) => "int8",
-        }
-    }
 }
 
 impl PackedHead {
@@ -384,7 +339,11 @@ impl PackedHead {
         let both = self.first.out_channels();
         let (oh, ow) = self.first.out_size(s, s);
         let mut first = vec![0f32; b * oh * ow * both];
-        fused::with(tokens, |x| self.first.forward(x, (b, s, d), &mut first))??;
+        fused::with(tokens, |x| {
+            self.first
+                .forward(Map::new(x, (b, s, s, d)), &mut first, Activation::Relu)
+        })?
+        .map_err(candle_core::Error::wrap)?;
         let half = both / 2;
         let tower = |t: usize| {
             let x = Map::strided(&first[t * half..], (b, oh, ow, half), both);
@@ -400,6 +359,6 @@ impl PackedHead {
 
 impl std::fmt::Debug for PackedHead {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PackedHead(first layer {})", self.first.name())
+        write!(f, "PackedHead({})", self.first.backend().name())
     }
 }

@@ -3,12 +3,12 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::frozen::{HeadFirstLayer, HeadForm, PackedHead, PackedTower};
+use crate::frozen::{HeadForm, PackedHead, PackedTower};
 use crate::ops::Conv2d;
-use dcpt_kernels::cpu::int8::conv::Int8Conv;
 use dcpt_kernels::cpu::nhwc;
 use dcpt_kernels::ops::{self as fused, BatchNormInput, ChannelStats};
-use dcpt_kernels::{Kernels, ModelOptions, Precision};
+use dcpt_kernels::Backend;
+use dcpt_kernels::{Kernels, ModelOptions};
 
 pub const BATCH_NORM_EPS: f64 = 1e-5;
 pub const BATCH_NORM_MOMENTUM: f64 = 0.1;
@@ -327,7 +327,7 @@ impl CornerHead {
     pub fn freeze(&self) -> Result<Self> {
         let options = self.options;
         let form = if options.kernels == Kernels::Fused && !self.trainable() {
-            HeadForm::PositionMajor(std::sync::Arc::new(self.pack(options.precision)?))
+            HeadForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
         } else {
             self.form.clone()
         };
@@ -343,11 +343,9 @@ impl CornerHead {
             .any(|t| t.score.trainable() || t.layers.iter().any(ConvBnRelu::trainable))
     }
 
-    /// The head's weights with the BatchNorms (running statistics) folded in, packed for `precision`'s
-    /// backend, the first layer in int8 for [`Precision::Int8`] (public for the kernel tests, which also pack
-    /// for [`Precision::Fp32`]).
-    pub fn pack(&self, precision: Precision) -> Result<PackedHead> {
-        let backend = precision.backend();
+    /// The head's weights with the BatchNorms (running statistics) folded in, packed for `backend` (public
+    /// for the kernel tests, which also pack for [`Backend::Fp32`]).
+    pub fn pack(&self, backend: Backend) -> Result<PackedHead> {
         let towers = [&self.top_left, &self.bottom_right];
         // The towers' first layers read the same input: one GEMM with both sets of outputs gathers its
         // patches (the largest A of the head, 9·D wide) once.
@@ -366,16 +364,8 @@ impl CornerHead {
         if stride != 1 {
             candle_core::bail!("corner head: packing needs stride-1 convolutions, got {stride}")
         }
-        let affine = Some((&scale[..], &shift[..]));
-        let first = match precision {
-            Precision::Int8 => HeadFirstLayer::Int8(
-                Int8Conv::new(&w, dims, &b, padding, affine).map_err(candle_core::Error::msg)?,
-            ),
-            Precision::Fp32 | Precision::Bf16 => HeadFirstLayer::Packed(
-                nhwc::Conv::new(backend, &w, dims, &b, padding, affine)
-                    .map_err(candle_core::Error::wrap)?,
-            ),
-        };
+        let first = nhwc::Conv::new(backend, &w, dims, &b, padding, Some((&scale, &shift)))
+            .map_err(candle_core::Error::wrap)?;
         let pack_tower = |tower: &CornerTower| -> Result<PackedTower> {
             let layers = tower.layers[1..]
                 .iter()

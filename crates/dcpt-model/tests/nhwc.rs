@@ -461,39 +461,18 @@ fn packed_head_matches_the_per_layer_ops() {
                 max_rel < max_bound && frob < frob_bound,
                 "packed head {name} {which}: {max_rel:.2e} / {frob:.2e}"
             );
-            if name != "fp32" {
-                assert!(frob > 1e-6, "{name} packed head: no rounding visible");
+            if name == "bf16" {
+                assert!(frob > 1e-6, "bf16 packed head: no bf16 rounding visible");
             }
         }
     };
-    let packed = head.pack(Precision::Fp32).unwrap();
+    let packed = head.pack(Backend::Fp32).unwrap();
     check("fp32", packed.score_maps(&x).unwrap(), 1e-4, 1e-5);
-    if dcpt_kernels::cpu::detect::isa() >= dcpt_kernels::cpu::detect::Isa::Avx2 {
-        // int8's first layer: the codes' rounding, far below the scores' scale, and the frozen int8 head
-        // takes that path.
-        let packed = head.pack(Precision::Int8).unwrap();
-        check("int8", packed.score_maps(&x).unwrap(), 0.05, 0.01);
-        let options = ModelOptions {
-            kernels: Kernels::Fused,
-            precision: Precision::Int8,
-        };
-        let built = CornerHead::with_options(d, c, s, image, options, vb(&weights))
-            .unwrap()
-            .freeze()
-            .unwrap();
-        let ours = built.forward_tokens(&x, BatchNormMode::Eval).unwrap();
-        let (tl, _) = packed.score_maps(&x).unwrap();
-        assert_eq!(
-            errors(&ours.score_map_tl, &tl).0,
-            0.0,
-            "int8 head did not take its packed path"
-        );
-    }
     if !amx_or_skip("packed_head_matches_the_per_layer_ops (bf16 part)") {
         return;
     }
     let bound = HEAD_CHAIN * (2.0f64 / 3.0).sqrt() * U_BF16;
-    let packed = head.pack(Precision::Bf16).unwrap();
+    let packed = head.pack(Backend::AmxBf16).unwrap();
     check("bf16", packed.score_maps(&x).unwrap(), 1.0, bound);
     // The bf16 head, frozen, takes the packed path in Eval mode only.
     let options = ModelOptions {

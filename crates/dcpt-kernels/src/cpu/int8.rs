@@ -31,8 +31,6 @@
 
 use rayon::prelude::*;
 
-pub mod conv;
-
 use super::detect::{self, Isa};
 use super::simd;
 
