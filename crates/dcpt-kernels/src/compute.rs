@@ -81,11 +81,10 @@ pub enum Precision {
     /// Inference only: the ViT blocks' linear layers (qkv, attention projection, fc1, fc2: 54 of the paper
     /// model's 62 GFLOP) as int8 GEMMs with int32 accumulation ([`crate::cpu::int8`]): weights per output
     /// channel, symmetric, quantised and packed once when the model is frozen; activations per token, at
-    /// run time; scales, bias, GELU and residual in f32. The corner head's first layer likewise, as one int8
-    /// GEMM a tap ([`crate::cpu::int8::conv`]). Everything else (patch embedding, attention's
-    /// softmax(q·kᵀ)·v, LayerNorm, DCP blocks, the head's towers) runs in f32 as in [`Precision::Fp32`],
-    /// except that fc1's GELU and attention's exp use fused multiply-adds (a few units in the last place of
-    /// f32, far below the int8 codes' rounding; `simd::gelu_fma_at`, `ops::attention_with`). Needs AVX2.
+    /// run time; scales, bias, GELU and residual in f32. Everything else (patch embedding, attention's
+    /// softmax(q·kᵀ)·v, LayerNorm, DCP blocks, corner head) runs in f32 as in [`Precision::Fp32`], except
+    /// that fc1's GELU and attention's exp use fused multiply-adds (a few units in the last place of f32,
+    /// far below the int8 codes' rounding; `simd::gelu_fma_at`, `ops::attention_with`). Needs AVX2.
     Int8,
 }
 
