@@ -88,6 +88,10 @@ pub fn im2col(
     let per_channel = kh * kw * p;
     let fill = |(ci, rows): (usize, &mut [f32])| {
         let plane = &image[ci * h * w..(ci + 1) * h * w];
+        if stride == 1 {
+            stride_one_rows(plane, (h, w), (kh, kw), padding, (oh, ow), rows);
+            return;
+        }
         for ki in 0..kh {
             for kj in 0..kw {
                 let row = &mut rows[(ki * kw + kj) * p..(ki * kw + kj + 1) * p];
@@ -99,18 +103,6 @@ pub fn im2col(
                         continue;
                     }
                     let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    if stride == 1 {
-                        // Output columns whose input column kj + ox − pad lies inside the image: one copy.
-                        let lo = padding.saturating_sub(kj).min(ow);
-                        let hi = (w + padding).saturating_sub(kj).clamp(lo, ow);
-                        out_row[..lo].fill(0.0);
-                        out_row[hi..].fill(0.0);
-                        if hi > lo {
-                            let start = lo + kj - padding;
-                            out_row[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
-                        }
-                        continue;
-                    }
                     for (ox, v) in out_row.iter_mut().enumerate() {
                         let ix = (ox * stride + kj) as isize - padding as isize;
                         *v = if ix < 0 || ix >= w as isize {
@@ -131,6 +123,44 @@ pub fn im2col(
     debug_assert_eq!(cols.len(), c * kh * kw * p);
 }
 
+/// One channel's im2col rows for a stride-1 convolution. The maps are small (8 × 8 in the tiny model, 16 × 16 in
+/// the paper's head and prompts), so the rows are zeroed in one pass and only the part of each tap that lies
+/// inside the image is copied: per tap, the output rows whose input row exists and the output columns whose
+/// input column does, one copy per row, or one copy for all of them when the tap's columns are the image's.
+fn stride_one_rows(
+    plane: &[f32],
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    padding: usize,
+    (oh, ow): (usize, usize),
+    rows: &mut [f32],
+) {
+    let p = oh * ow;
+    rows.fill(0.0);
+    for ki in 0..kh {
+        // Output rows oy with input row oy + ki − pad inside the image.
+        let y_lo = padding.saturating_sub(ki).min(oh);
+        let y_hi = (h + padding).saturating_sub(ki).clamp(y_lo, oh);
+        for kj in 0..kw {
+            let x_lo = padding.saturating_sub(kj).min(ow);
+            let x_hi = (w + padding).saturating_sub(kj).clamp(x_lo, ow);
+            if y_hi == y_lo || x_hi == x_lo {
+                continue;
+            }
+            let row = &mut rows[(ki * kw + kj) * p..(ki * kw + kj + 1) * p];
+            let (iy0, ix0, n) = (y_lo + ki - padding, x_lo + kj - padding, x_hi - x_lo);
+            if n == w && n == ow {
+                row[y_lo * ow..y_hi * ow].copy_from_slice(&plane[iy0 * w..(iy0 + y_hi - y_lo) * w]);
+                continue;
+            }
+            for (dy, oy) in (y_lo..y_hi).enumerate() {
+                let src = (iy0 + dy) * w + ix0;
+                row[oy * ow + x_lo..oy * ow + x_hi].copy_from_slice(&plane[src..src + n]);
+            }
+        }
+    }
+}
+
 /// The adjoint of [`im2col`]: adds each column entry back onto the pixel it was read from.
 pub fn col2im(cols: &[f32], g: &ConvGeometry, image: &mut [f32]) {
     let p = g.positions();
@@ -148,6 +178,22 @@ pub fn col2im(cols: &[f32], g: &ConvGeometry, image: &mut [f32]) {
                     }
                     let dst = &mut plane[iy as usize * g.w..(iy as usize + 1) * g.w];
                     let src = &row[oy * g.ow..(oy + 1) * g.ow];
+                    if stride == 1 {
+                        // The output columns whose input column lies inside the image, as in `im2col`: one
+                        // contiguous add the compiler vectorises. Each pixel still receives its terms in the same
+                        // order, so the sums are the same bits as the general loop's.
+                        let lo = padding.saturating_sub(kj).min(g.ow);
+                        let hi = (g.w + padding).saturating_sub(kj).clamp(lo, g.ow);
+                        if hi > lo {
+                            let start = lo + kj - padding;
+                            for (d, &v) in
+                                dst[start..start + (hi - lo)].iter_mut().zip(&src[lo..hi])
+                            {
+                                *d += v;
+                            }
+                        }
+                        continue;
+                    }
                     for (ox, &v) in src.iter().enumerate() {
                         let ix = (ox * stride + kj) as isize - padding as isize;
                         if ix >= 0 && ix < g.w as isize {
@@ -167,7 +213,14 @@ mod im2col_tests {
     /// col2im is the adjoint of im2col: <im2col(x), y> = <x, col2im(y)> for any x and y.
     #[test]
     fn col2im_is_the_adjoint() {
-        for (k, stride, pad) in [(3, 1, 1), (3, 2, 1), (1, 1, 0), (5, 1, 2)] {
+        for (k, stride, pad) in [
+            (3, 1, 1),
+            (3, 2, 1),
+            (1, 1, 0),
+            (5, 1, 2),
+            (3, 1, 4),
+            (1, 1, 2),
+        ] {
             let g = ConvGeometry::new((1, 3, 6, 5), (2, 3, k, k), stride, pad).unwrap();
             let x: Vec<f32> = (0..g.image_len())
                 .map(|i| ((i * 37) % 17) as f32 - 8.0)
@@ -235,6 +288,50 @@ mod im2col_tests {
                     }
                 }
             }
+        }
+    }
+
+    /// col2im against its definition, term by term in the definition's order (channel, tap, output row, output
+    /// column), on values whose sums round: the stride-1 row adds must give the same bits as the general loop.
+    #[test]
+    fn col2im_is_the_definitions_bits() {
+        for (k, stride, pad) in [
+            (3, 1, 1),
+            (1, 1, 3),
+            (5, 1, 2),
+            (2, 1, 0),
+            (3, 2, 1),
+            (3, 1, 6),
+        ] {
+            let g = ConvGeometry::new((1, 3, 5, 4), (2, 3, k, k), stride, pad).unwrap();
+            let p = g.positions();
+            let cols: Vec<f32> = (0..g.patch_len() * p)
+                .map(|i| ((i * 7919) % 1013) as f32 * 0.0137 - 6.9)
+                .collect();
+            let mut expect = vec![0f32; g.image_len()];
+            for ci in 0..g.c {
+                for ki in 0..k {
+                    for kj in 0..k {
+                        for oy in 0..g.oh {
+                            for ox in 0..g.ow {
+                                let iy = (oy * stride + ki) as isize - pad as isize;
+                                let ix = (ox * stride + kj) as isize - pad as isize;
+                                if (0..g.h as isize).contains(&iy)
+                                    && (0..g.w as isize).contains(&ix)
+                                {
+                                    let row = (ci * k + ki) * k + kj;
+                                    expect[ci * g.h * g.w + iy as usize * g.w + ix as usize] +=
+                                        cols[row * p + oy * g.ow + ox];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            let mut got = vec![f32::NAN; g.image_len()];
+            col2im(&cols, &g, &mut got);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&expect), "k{k} s{stride} p{pad}");
         }
     }
 }
