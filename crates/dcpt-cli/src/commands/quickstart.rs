@@ -68,8 +68,10 @@ pub struct QuickstartArgs {
     /// Everything (data, runs, results, plots) goes under this folder; rerunning skips finished steps.
     #[arg(long, default_value = "quickstart")]
     pub out: PathBuf,
-    /// Training time budget in minutes, split 2:1 between the foundation and the prompt stage. The data
-    /// generation and the four evaluations come on top (about two minutes on two cores).
+    /// Training budget: each minute of it is a fixed number of training pairs per stage (see below), so every
+    /// machine trains the same models and a slower one takes longer. The default 10 trains for about 11.5 min on a
+    /// 2-core AMD EPYC Zen 3 (4.3 min the foundation, 7.2 the prompt stage); the data generation and the four
+    /// evaluations come on top (about two minutes).
     #[arg(long, default_value_t = 10.0)]
     pub minutes: f64,
     #[arg(long, default_value_t = 7)]
@@ -113,11 +115,19 @@ const SMOKE: DataSizes = DataSizes {
     benchmark: ("2", "10"),
 };
 
-/// Pairs a second the tiny config trains at on two cores (measured in release builds on an AMD EPYC Zen 3,
-/// 2026-12-17: 147 and, with 32-channel prompt blocks, 105); used to turn the time budget into a number of
-/// pairs, so a slower machine takes longer rather than learning less.
-const FOUNDATION_PAIRS_PER_SECOND: f64 = 150.0;
-const PROMPT_PAIRS_PER_SECOND: f64 = 105.0;
+/// Training pairs per minute of `--minutes`, per stage. The foundation's are those of every earlier release
+/// (60k pairs in the default budget). The prompt stage's are four times the earlier releases' (84k instead of
+/// 21k): on 384 real-photograph sequences at night (`scripts/photo_benchmark.py --sequences 384 --seed 27`, the
+/// same foundation) DCPT's gain over Base went from +8.05 and +5.86 (two prompt-stage seeds) at 21k pairs to
+/// +8.78 and +7.83 at 42k and +9.92 and +10.31 at 84k, and on the generated benchmark at night from 54.0 and
+/// 46.7 to 62.0 and 60.3, the day kept within 3 points of Base (NOTES.md, 2026-12-22).
+const FOUNDATION_PAIRS_PER_BUDGET_MINUTE: f64 = 6000.0;
+const PROMPT_PAIRS_PER_BUDGET_MINUTE: f64 = 8400.0;
+/// Pairs a second the tiny config trains at on two cores (release build, AMD EPYC Zen 3, 2026-12-22: the
+/// quickstart's foundation took 4.3 min for its 60k pairs, the prompt stage 7.2 for 84k), for the printed
+/// estimate of the training time.
+const FOUNDATION_PAIRS_PER_SECOND: f64 = 235.0;
+const PROMPT_PAIRS_PER_SECOND: f64 = 195.0;
 const EPOCHS: usize = 4;
 /// The prompt stage's learning rate, twice the config's: its fresh prompt blocks have only a few hundred steps.
 /// At the same pairs the quickstart's DCPT went from 44.1 to 57.4 success at night on its benchmark (and 38.9
@@ -180,9 +190,16 @@ fn non_empty_dir(p: &Path) -> bool {
         .unwrap_or(false)
 }
 
-/// Round a pair count to whole batches of 32.
-fn pairs(minutes: f64, per_second: f64) -> usize {
-    let n = (minutes * 60.0 * per_second / EPOCHS as f64) as usize;
+/// Estimated training time in minutes at the measured rates: the foundation and `prompt_stages` prompt stages.
+fn training_minutes(foundation_pairs: usize, prompt_pairs: usize, prompt_stages: usize) -> f64 {
+    let seconds = (foundation_pairs * EPOCHS) as f64 / FOUNDATION_PAIRS_PER_SECOND
+        + (prompt_stages * prompt_pairs * EPOCHS) as f64 / PROMPT_PAIRS_PER_SECOND;
+    seconds / 60.0
+}
+
+/// Pairs per epoch for a budget: whole batches of 32.
+fn pairs(minutes: f64, per_minute: f64) -> usize {
+    let n = (minutes * per_minute / EPOCHS as f64) as usize;
     (n / 32).max(2) * 32
 }
 
@@ -242,8 +259,8 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     } else {
         (
             &FULL,
-            pairs(a.minutes * 2.0 / 3.0, FOUNDATION_PAIRS_PER_SECOND),
-            pairs(a.minutes / 3.0, PROMPT_PAIRS_PER_SECOND),
+            pairs(a.minutes, FOUNDATION_PAIRS_PER_BUDGET_MINUTE),
+            pairs(a.minutes, PROMPT_PAIRS_PER_BUDGET_MINUTE),
             EPOCHS,
         )
     };
@@ -261,7 +278,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         a.scenes,
         a.night_model,
         s(&config),
-        a.minutes * (2.0 + variants.len() as f64) / 3.0,
+        training_minutes(foundation_pairs, prompt_pairs, variants.len()),
         if a.ablation { " (with the ablation rows)" } else { "" }
     );
 
@@ -527,9 +544,11 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         sizes.benchmark.0, sizes.benchmark.1, a.scenes, a.night_model
     );
     let note = format!(
-        "Synthetic benchmark ({sizes_note}), tiny model, {:.0} min of CPU training; the paper's numbers are for \
-         DCPT-B on the real benchmarks and are context, not a target.\n\n",
-        a.minutes * (2.0 + variants.len() as f64) / 3.0
+        "Synthetic benchmark ({sizes_note}), tiny model, a {}-minute training budget (about {:.0} min of training \
+         on a 2-core AMD EPYC Zen 3); the paper's numbers are for DCPT-B on the real benchmarks and are context, \
+         not a target.\n\n",
+        a.minutes,
+        training_minutes(foundation_pairs, prompt_pairs, variants.len())
     );
     let elapsed = steps.started.elapsed().as_secs_f64() / 60.0;
     let footer = format!(
