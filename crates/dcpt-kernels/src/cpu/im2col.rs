@@ -210,6 +210,16 @@ pub fn col2im(cols: &[f32], g: &ConvGeometry, image: &mut [f32]) {
 mod im2col_tests {
     use super::{col2im, im2col, ConvGeometry};
 
+    /// (kernel, stride, padding) cases on small maps, with paddings wider than the kernel.
+    const KERNELS_STRIDES_PADDINGS: [(usize, usize, usize); 6] = [
+        (3, 1, 1),
+        (1, 1, 3),
+        (5, 1, 2),
+        (2, 1, 0),
+        (3, 2, 1),
+        (3, 1, 6),
+    ];
+
     /// col2im is the adjoint of im2col: <im2col(x), y> = <x, col2im(y)> for any x and y.
     #[test]
     fn col2im_is_the_adjoint() {
@@ -251,14 +261,7 @@ mod im2col_tests {
     fn im2col_matches_definition() {
         let (c, h, w) = (2, 5, 4);
         let image: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
-        for (k, stride, pad) in [
-            (3, 1, 1),
-            (1, 1, 3),
-            (5, 1, 2),
-            (2, 1, 0),
-            (3, 2, 1),
-            (3, 1, 6),
-        ] {
+        for (k, stride, pad) in KERNELS_STRIDES_PADDINGS {
             let oh = (h + 2 * pad - k) / stride + 1;
             let ow = (w + 2 * pad - k) / stride + 1;
             let mut cols = vec![f32::NAN; c * k * k * oh * ow];
@@ -295,14 +298,7 @@ mod im2col_tests {
     /// column), on values whose sums round: the stride-1 row adds must give the same bits as the general loop.
     #[test]
     fn col2im_is_the_definitions_bits() {
-        for (k, stride, pad) in [
-            (3, 1, 1),
-            (1, 1, 3),
-            (5, 1, 2),
-            (2, 1, 0),
-            (3, 2, 1),
-            (3, 1, 6),
-        ] {
+        for (k, stride, pad) in KERNELS_STRIDES_PADDINGS {
             let g = ConvGeometry::new((1, 3, 5, 4), (2, 3, k, k), stride, pad).unwrap();
             let p = g.positions();
             let cols: Vec<f32> = (0..g.patch_len() * p)
