@@ -77,7 +77,8 @@ pub struct QuickstartArgs {
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
     /// Also train the paper's ablation rows (prompts without the gates, and with the prompt-prompt gate only)
-    /// and print the ablation table beside the paper's; adds about two thirds of the training time again.
+    /// and print the ablation table beside the paper's; adds two more prompt stages (about 14 min on a 2-core AMD
+    /// EPYC Zen 3).
     #[arg(long)]
     pub ablation: bool,
     /// Scene style of the training sets: patterns, photo-like, photos or mixed (see `dcpt data synth --help`).
