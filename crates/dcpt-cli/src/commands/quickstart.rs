@@ -120,8 +120,9 @@ const SMOKE: DataSizes = DataSizes {
 /// (60k pairs in the default budget). The prompt stage's are four times the earlier releases' (84k instead of
 /// 21k): on 384 real-photograph sequences at night (`scripts/photo_benchmark.py --sequences 384 --seed 27`, the
 /// same foundation) DCPT's gain over Base went from +8.05 and +5.86 (two prompt-stage seeds) at 21k pairs to
-/// +8.78 and +7.83 at 42k and +9.92 and +10.31 at 84k, and on the generated benchmark at night from 54.0 and
-/// 46.7 to 62.0 and 60.3, the day kept within 3 points of Base (NOTES.md, 2026-12-22).
+/// +8.78 and +7.83 at 42k and +9.92 and +10.31 at 84k (+9.63 with a third seed), and on the generated
+/// benchmark at night from 54.0 and 46.7 to 62.0 and 60.3, the day kept within 3 points of Base (NOTES.md,
+/// 2026-12-22).
 const FOUNDATION_PAIRS_PER_BUDGET_MINUTE: f64 = 6000.0;
 const PROMPT_PAIRS_PER_BUDGET_MINUTE: f64 = 8400.0;
 /// Pairs a second the tiny config trains at on two cores (release build, AMD EPYC Zen 3, 2026-12-22: the
