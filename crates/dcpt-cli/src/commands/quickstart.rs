@@ -267,6 +267,8 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         )
     };
 
+    let estimated_training = training_minutes(foundation_pairs, prompt_pairs, variants.len());
+
     let mut steps = Steps {
         // Data (5), foundation and its two evaluations (3), per prompted variant the same (3), scores (2), render.
         total: 5 + 3 + 3 * variants.len() + 2 + 1,
@@ -280,7 +282,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         a.scenes,
         a.night_model,
         s(&config),
-        training_minutes(foundation_pairs, prompt_pairs, variants.len()),
+        estimated_training,
         if a.ablation { " (with the ablation rows)" } else { "" }
     );
 
@@ -550,7 +552,7 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
          on a 2-core AMD EPYC Zen 3); the paper's numbers are for DCPT-B on the real benchmarks and are context, \
          not a target.\n\n",
         a.minutes,
-        training_minutes(foundation_pairs, prompt_pairs, variants.len())
+        estimated_training
     );
     let elapsed = steps.started.elapsed().as_secs_f64() / 60.0;
     let footer = format!(

@@ -171,6 +171,11 @@ pub fn col2im(cols: &[f32], g: &ConvGeometry, image: &mut [f32]) {
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &cols[((ci * g.kh + ki) * g.kw + kj) * p..][..p];
+                // Stride 1: the output columns whose input column lies inside the image, as in `im2col`, are
+                // one contiguous add per row that the compiler vectorises. Each pixel still receives its terms
+                // in the same order, so the sums are the same bits as the general loop's.
+                let lo = padding.saturating_sub(kj).min(g.ow);
+                let hi = (g.w + padding).saturating_sub(kj).clamp(lo, g.ow);
                 for oy in 0..g.oh {
                     let iy = (oy * stride + ki) as isize - padding as isize;
                     if iy < 0 || iy >= g.h as isize {
@@ -179,11 +184,6 @@ pub fn col2im(cols: &[f32], g: &ConvGeometry, image: &mut [f32]) {
                     let dst = &mut plane[iy as usize * g.w..(iy as usize + 1) * g.w];
                     let src = &row[oy * g.ow..(oy + 1) * g.ow];
                     if stride == 1 {
-                        // The output columns whose input column lies inside the image, as in `im2col`: one
-                        // contiguous add the compiler vectorises. Each pixel still receives its terms in the same
-                        // order, so the sums are the same bits as the general loop's.
-                        let lo = padding.saturating_sub(kj).min(g.ow);
-                        let hi = (g.w + padding).saturating_sub(kj).clamp(lo, g.ow);
                         if hi > lo {
                             let start = lo + kj - padding;
                             for (d, &v) in
