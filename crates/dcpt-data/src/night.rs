@@ -91,9 +91,10 @@ pub struct NightCamera {
 impl NightCamera {
     /// A random night for a scene of `scene_w` × `scene_h` pixels (where its lights are placed).
     pub fn random(rng: &mut ChaCha8Rng, scene_w: f32, scene_h: f32) -> Self {
-        let exposure = 0.02 * 15f32.powf(rng.random_range(0.0..1.0)); // 0.02–0.3, log-uniform
-                                                                      // Auto-exposure raises the gain to make up for part of the missing light, but only up to 2x:
-                                                                      // night frames stay at about 0.02-0.6 of day brightness, with the noise that implies.
+        // 0.02–0.3, log-uniform.
+        let exposure = 0.02 * 15f32.powf(rng.random_range(0.0..1.0));
+        // Auto-exposure raises the gain to make up for part of the missing light, but only up to 2x:
+        // night frames stay at about 0.02-0.6 of day brightness, with the noise that implies.
         let target = rng.random_range(0.03..0.25f32);
         let gain = (target / exposure).clamp(1.0, 2.0);
         let ambient_colour = ILLUMINANTS[rng.random_range(0..ILLUMINANTS.len())];
