@@ -21,7 +21,7 @@ every contender was slower and the one timed after ONNX Runtime int8 (OpenVINO) 
 With --onnx, the same model is exported to ONNX (opset 17, the TorchScript exporter) and also timed in the
 engines users deploy with, in the same rounds (pip install onnx onnxruntime openvino):
   * ONNX Runtime fp32, and int8 dynamic (MatMul weights int8 per channel, activations quantised per run),
-  * OpenVINO fp32 (INFERENCE_PRECISION_HINT f32), and bf16 where the CPU has AMX (the hint bf16).
+  * OpenVINO fp32 (INFERENCE_PRECISION_HINT f32), and bf16 where the CPU has AMX or AVX512_BF16 (the hint bf16).
 An engine whose package is missing is skipped with a note.
 """
 
@@ -284,7 +284,8 @@ def onnx_engines(model, z, x, threads, workdir):
 
         core = ov.Core()
         hints = [("fp32", "f32")]
-        if "amx_bf16" in cpu_flags():
+        # bf16 where the CPU multiplies it natively: AMX, or AVX512_BF16 (Cooper Lake, Zen 4 and later).
+        if {"amx_bf16", "avx512_bf16"} & cpu_flags():
             hints.append(("bf16", "bf16"))
         for label, hint in hints:
             config = {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY"}
@@ -314,7 +315,7 @@ def main():
     ap.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timing")
     ap.add_argument("--onnx", action="store_true",
                     help="also time the model exported to ONNX in ONNX Runtime (fp32, int8 dynamic) and OpenVINO "
-                         "(fp32, bf16 on AMX CPUs)")
+                         "(fp32, bf16 on CPUs with AMX or AVX512_BF16)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

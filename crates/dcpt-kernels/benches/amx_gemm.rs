@@ -124,14 +124,15 @@ fn main() {
     let args = parse_args();
     if !detect::available() {
         println!(
-            "AMX bf16 not available ({}): nothing to compare",
+            "the bf16 GEMMs cannot run here ({}): nothing to compare",
             detect::unavailable_reason().unwrap_or("unknown")
         );
         return;
     }
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
-        "amx_gemm: {} runs per point, epilogue {}, load average {}",
+        "amx_gemm: bf16 on {}, {} runs per point, epilogue {}, load average {}",
+        detect::bf16_unit().map_or("none", |u| u.name()),
         args.runs,
         args.epilogue,
         load.split_whitespace()
@@ -163,7 +164,7 @@ fn main() {
                 "unknown epilogue `{other}` (none, bias, gelu, residual)"
             )),
         };
-        let amx_w = PackedB::new(Backend::AmxBf16, n, k, &w).expect("pack bf16");
+        let amx_w = PackedB::new(Backend::Bf16, n, k, &w).expect("pack bf16");
         let f32_w = PackedB::new(Backend::Fp32, n, k, &w).expect("pack fp32");
         let flop = 2.0 * (m * n * k) as f64;
         for threads in [1, 2] {

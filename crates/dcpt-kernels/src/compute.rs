@@ -5,7 +5,7 @@
 
 use candle_core::{Device, Result};
 
-use crate::cpu::detect::Backend;
+use crate::cpu::detect::{Backend, Bf16Unit};
 
 /// Which implementation of the model's operations runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -130,8 +130,8 @@ pub enum Workload {
 /// a value rather than a query, so that the choice on every kind of CPU is testable on any one of them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Machine<'a> {
-    /// `Ok` where AMX can run ([`crate::cpu::detect::available`]), else the reason it cannot.
-    pub amx: std::result::Result<(), &'a str>,
+    /// What runs the bf16 GEMMs ([`crate::cpu::detect::bf16_unit`]), or why nothing can.
+    pub bf16: std::result::Result<Bf16Unit, &'a str>,
     /// The instruction-set tier of dcpt's own routines ([`crate::cpu::detect::isa`], after `DCPT_CPU`).
     pub tier: crate::cpu::detect::Isa,
 }
@@ -140,10 +140,7 @@ impl Machine<'static> {
     /// This machine and process (the `DCPT_CPU` cap and `DCPT_NO_AMX` included).
     pub fn here() -> Self {
         Self {
-            amx: match crate::cpu::detect::unavailable_reason() {
-                None => Ok(()),
-                Some(reason) => Err(reason),
-            },
+            bf16: crate::cpu::detect::bf16_unit(),
             tier: crate::cpu::detect::isa(),
         }
     }
@@ -161,7 +158,9 @@ impl PrecisionRequest {
         use crate::cpu::detect::Isa;
         match (self, kernels) {
             (PrecisionRequest::Fp32, _) => Ok(Precision::Fp32),
-            (PrecisionRequest::Auto, Kernels::Fused) if machine.amx.is_ok() => Ok(Precision::Bf16),
+            (PrecisionRequest::Auto, Kernels::Fused) if machine.bf16 == Ok(Bf16Unit::AmxTiles) => {
+                Ok(Precision::Bf16)
+            }
             (PrecisionRequest::Auto, Kernels::Fused)
                 if workload == Workload::Inference && machine.tier >= Isa::Avx2 =>
             {
@@ -169,13 +168,13 @@ impl PrecisionRequest {
             }
             (PrecisionRequest::Auto, _) => Ok(Precision::Fp32),
             (PrecisionRequest::Bf16, Kernels::Candle) => Err(ComputeError(
-                "--precision bf16 runs on the fused kernels' AMX backend; it cannot be combined with --kernels candle"
+                "--precision bf16 runs on the fused kernels' bf16 backend (AMX or AVX-512 BF16); it cannot be combined with --kernels candle"
                     .into(),
             )),
-            (PrecisionRequest::Bf16, Kernels::Fused) => match machine.amx {
-                Ok(()) => Ok(Precision::Bf16),
+            (PrecisionRequest::Bf16, Kernels::Fused) => match machine.bf16 {
+                Ok(_) => Ok(Precision::Bf16),
                 Err(reason) => Err(ComputeError(format!(
-                    "--precision bf16 needs AMX, which cannot run here: {reason}"
+                    "--precision bf16 needs AMX or AVX512_BF16, neither of which can run here: {reason}"
                 ))),
             },
             (PrecisionRequest::Int8, _) => Self::resolve_int8(kernels, machine.tier),
@@ -244,7 +243,7 @@ impl Precision {
     pub fn backend(self) -> Backend {
         match self {
             Precision::Fp32 => Backend::Fp32,
-            Precision::Bf16 => Backend::AmxBf16,
+            Precision::Bf16 => Backend::Bf16,
             Precision::Int8 => Backend::Fp32,
         }
     }
@@ -464,21 +463,25 @@ mod tests {
         use Precision::{Bf16, Fp32, Int8};
         use Workload::{Inference, Training};
         let no_amx = Err("no AMX here");
+        let tiles = Ok(Bf16Unit::AmxTiles);
+        let dots = Ok(Bf16Unit::Avx512Bf16);
         let cases = [
-            (Inference, Fused, Ok(()), Amx, Bf16),
-            (Training, Fused, Ok(()), Amx, Bf16),
+            (Inference, Fused, tiles, Amx, Bf16),
+            (Training, Fused, tiles, Amx, Bf16),
+            (Inference, Fused, dots, Avx512, Int8),
+            (Training, Fused, dots, Avx512, Fp32),
             (Inference, Fused, no_amx, Amx, Int8),
             (Inference, Fused, no_amx, Avx512, Int8),
             (Inference, Fused, no_amx, Avx2, Int8),
             (Inference, Fused, no_amx, Portable, Fp32),
             (Training, Fused, no_amx, Avx512, Fp32),
             (Training, Fused, no_amx, Avx2, Fp32),
-            (Inference, Candle, Ok(()), Amx, Fp32),
+            (Inference, Candle, tiles, Amx, Fp32),
             (Inference, Candle, no_amx, Avx2, Fp32),
             (Training, Candle, no_amx, Avx2, Fp32),
         ];
-        for (workload, kernels, amx, tier, expected) in cases {
-            let machine = Machine { amx, tier };
+        for (workload, kernels, bf16, tier, expected) in cases {
+            let machine = Machine { bf16, tier };
             assert_eq!(
                 PrecisionRequest::Auto.resolve(workload, kernels, machine),
                 Ok(expected),
@@ -492,7 +495,7 @@ mod tests {
         }
         // An explicit int8 follows the tier, whatever `auto` would pick.
         let machine = Machine {
-            amx: Ok(()),
+            bf16: tiles,
             tier: Portable,
         };
         let e = PrecisionRequest::Int8

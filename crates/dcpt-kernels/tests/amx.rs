@@ -26,7 +26,7 @@ fn amx_or_skip(test: &str) -> bool {
         return true;
     }
     println!(
-        "{test}: skipped, AMX not available ({})",
+        "{test}: skipped, the bf16 GEMMs cannot run here ({})",
         detect::unavailable_reason().unwrap_or("unknown")
     );
     false
@@ -231,7 +231,7 @@ fn amx_matches_f64_on_paper_and_awkward_shapes() {
     for (idx, &(m, n, k)) in PAPER_SHAPES.iter().chain(&AWKWARD_SHAPES).enumerate() {
         let p = Problem::random(m, n, k, idx as u64);
         let reference = p.reference();
-        let w = PackedB::new(Backend::AmxBf16, n, k, &p.w).unwrap();
+        let w = PackedB::new(Backend::Bf16, n, k, &p.w).unwrap();
         let c = p.run(&w, Kind::None);
         let frob = p.check(&c, Kind::None, &reference, U_BF16);
         println!("amx bf16 {m}×{n}×{k}: relative Frobenius error {frob:.3e}");
@@ -261,7 +261,7 @@ fn fp32_fallback_matches_f64() {
 #[test]
 fn every_epilogue_on_both_backends() {
     let backends: Vec<Backend> = if detect::available() {
-        vec![Backend::AmxBf16, Backend::Fp32]
+        vec![Backend::Bf16, Backend::Fp32]
     } else {
         amx_or_skip("every_epilogue_on_both_backends (AMX part)");
         vec![Backend::Fp32]
@@ -271,7 +271,7 @@ fn every_epilogue_on_both_backends() {
         let reference = p.reference();
         for &backend in &backends {
             let w = PackedB::new(backend, n, k, &p.w).unwrap();
-            let u_in = if backend == Backend::AmxBf16 {
+            let u_in = if backend == Backend::Bf16 {
                 U_BF16
             } else {
                 U_F32
@@ -306,7 +306,7 @@ fn amx_is_exact_on_bf16_representable_inputs() {
         let w: Vec<f32> = (0..n * k)
             .map(|_| rng.random_range(-3i32..=3) as f32 * 0.25)
             .collect();
-        let packed = PackedB::new(Backend::AmxBf16, n, k, &w).unwrap();
+        let packed = PackedB::new(Backend::Bf16, n, k, &w).unwrap();
         let mut c = vec![0f32; m * n];
         amx::gemm(m, &a, k, &packed, &mut c, n, Epilogue::None).unwrap();
         for i in 0..m {
@@ -329,7 +329,7 @@ fn threaded_amx_equals_single_threaded() {
     }
     for &(m, n, k) in &[(320, 3072, 768), (4096, 32, 64), (2000, 24, 200)] {
         let p = Problem::random(m, n, k, 3);
-        let w = PackedB::new(Backend::AmxBf16, n, k, &p.w).unwrap();
+        let w = PackedB::new(Backend::Bf16, n, k, &p.w).unwrap();
         let run_on = |threads: usize| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -353,7 +353,7 @@ fn threaded_amx_equals_single_threaded() {
 fn gemm_into_packed_input_equals_rounded_f32_output() {
     let mut backends = vec![Backend::Fp32];
     if amx_or_skip("gemm_into_packed_input_equals_rounded_f32_output (AMX part)") {
-        backends.push(Backend::AmxBf16);
+        backends.push(Backend::Bf16);
     }
     for backend in backends {
         for &(m, n, k) in &[(37, 50, 96), (320, 3072, 768), (16, 32, 32)] {
@@ -368,7 +368,7 @@ fn gemm_into_packed_input_equals_rounded_f32_output() {
                 for (j, &v) in row.iter().enumerate() {
                     let f = c[i * (n + 2) + j];
                     let expect = match backend {
-                        Backend::AmxBf16 => bf16_to_f32(bf16_bits(f)),
+                        Backend::Bf16 => bf16_to_f32(bf16_bits(f)),
                         Backend::Fp32 => f,
                     };
                     assert_eq!(v.to_bits(), expect.to_bits(), "{m}×{n}×{k} row {i} col {j}");
@@ -400,7 +400,7 @@ fn gemm_into_packed_input_equals_rounded_f32_output() {
 fn packed_a_rows_written_by_producers_match_from_f32() {
     let mut backends = vec![Backend::Fp32];
     if amx_or_skip("packed_a_rows_written_by_producers_match_from_f32 (AMX part)") {
-        backends.push(Backend::AmxBf16);
+        backends.push(Backend::Bf16);
     }
     let (m, k) = (45, 70);
     let a = uniform(&mut ChaCha8Rng::seed_from_u64(9), m * k, 2.0);
@@ -423,7 +423,7 @@ fn packed_a_rows_written_by_producers_match_from_f32() {
             let expect: Vec<f32> = a[i * k..(i + 1) * k]
                 .iter()
                 .map(|&v| match backend {
-                    Backend::AmxBf16 => bf16_to_f32(bf16_bits(v)),
+                    Backend::Bf16 => bf16_to_f32(bf16_bits(v)),
                     Backend::Fp32 => v,
                 })
                 .collect();
@@ -498,12 +498,16 @@ fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
     };
     assert_eq!(resolve(PrecisionRequest::Fp32), Backend::Fp32);
     let preferred = resolve(PrecisionRequest::Auto);
-    assert_eq!(preferred == Backend::AmxBf16, detect::available());
+    // `auto` takes bf16 on AMX tiles only; the AVX-512 BF16 unit runs an explicit bf16.
+    assert_eq!(
+        preferred == Backend::Bf16,
+        detect::bf16_unit() == Ok(detect::Bf16Unit::AmxTiles)
+    );
     let w = vec![0.5f32; 4 * 8];
-    match PackedB::new(Backend::AmxBf16, 4, 8, &w) {
+    match PackedB::new(Backend::Bf16, 4, 8, &w) {
         Ok(p) => {
             assert!(detect::available());
-            assert_eq!(p.backend(), Backend::AmxBf16);
+            assert_eq!(p.backend(), Backend::Bf16);
         }
         Err(e) => {
             assert!(!detect::available());
@@ -560,13 +564,13 @@ fn bad_shapes_are_errors_that_say_what_was_expected() {
     let mut a8 = PackedA::new(backend, 3, 8).unwrap();
     let err = a8.write_row(3, &[0.0; 8]).unwrap_err().to_string();
     assert!(err.contains("row 3"), "{err}");
-    if backend == Backend::AmxBf16 {
+    if backend == Backend::Bf16 {
         let fp32 = PackedA::new(Backend::Fp32, 3, 8).unwrap();
         let err = amx::gemm_packed(&fp32, &w, &mut c, 4, Epilogue::None)
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("packed for fp32 but the weight for amx-bf16"),
+            err.contains("packed for fp32 but the weight for bf16"),
             "{err}"
         );
     }

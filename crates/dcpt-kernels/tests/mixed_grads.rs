@@ -30,7 +30,7 @@ fn amx_or_skip(test: &str) -> bool {
         return true;
     }
     eprintln!(
-        "{test}: skipped, AMX not available ({})",
+        "{test}: skipped, the bf16 GEMMs cannot run here ({})",
         detect::unavailable_reason().unwrap_or("unknown")
     );
     false
@@ -102,7 +102,7 @@ fn trained_linear_in_bf16_is_within_the_rounding_bound() {
     let (x, w, b) = (var(&[m0, m1, k], 1), var(&[n, k], 2), var(&[n], 3));
     let ours = ops::linear(
         &x,
-        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        LinearWeight::Repacked(&w, Backend::Bf16),
         &b,
         Activation::None,
     )
@@ -148,7 +148,7 @@ fn frozen_linear_in_bf16_passes_gradients_to_its_input_only() {
     let (m, k, n) = (50, 96, 40);
     let x = var(&[m, k], 4);
     let (w, b) = (randn(&[n, k], 5), randn(&[n], 6));
-    let packed = PackedWeight::new(Backend::AmxBf16, &w).unwrap();
+    let packed = PackedWeight::new(Backend::Bf16, &w).unwrap();
     let ours = ops::linear(&x, LinearWeight::Packed(&packed), &b, Activation::Gelu).unwrap();
     let theirs = ops::linear(&x, LinearWeight::Stored(&w), &b, Activation::Gelu).unwrap();
     // GELU is 1-Lipschitz within a factor 1.13, so the forward stays within 1.13× the pre-activation bound.
@@ -187,7 +187,7 @@ fn trained_weight_is_repacked_after_an_update() {
     let (x, w, b) = (randn(&[20, 32], 1), var(&[16, 32], 2), randn(&[16], 3));
     let before = ops::linear(
         &x,
-        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        LinearWeight::Repacked(&w, Backend::Bf16),
         &b,
         Activation::None,
     )
@@ -195,7 +195,7 @@ fn trained_weight_is_repacked_after_an_update() {
     w.set(&(w.as_tensor() * 2.0).unwrap()).unwrap();
     let after = ops::linear(
         &x,
-        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        LinearWeight::Repacked(&w, Backend::Bf16),
         &b,
         Activation::None,
     )
@@ -277,7 +277,7 @@ fn transposed_packers_match_explicit_transposes() {
     let wt = dcpt_kernels::cpu::transpose(&w_v, n, k);
     let mut backends = vec![Backend::Fp32];
     if amx_or_skip("transposed_packers_match_explicit_transposes (AMX half)") {
-        backends.push(Backend::AmxBf16);
+        backends.push(Backend::Bf16);
     }
     for backend in backends {
         let reference = {
@@ -313,7 +313,7 @@ fn bf16_training_kernels_refuse_to_run_without_amx() {
         // The refusal path is the `Backend::check` of every AMX entry point; where AMX runs, check the
         // resolution that keeps training off it instead.
         let forced = dcpt_kernels::Machine {
-            amx: Err("forced: no AMX"),
+            bf16: Err("forced: no AMX"),
             tier: detect::isa(),
         };
         let training = dcpt_kernels::Workload::Training;
@@ -331,7 +331,7 @@ fn bf16_training_kernels_refuse_to_run_without_amx() {
     let (w, b) = (var(&[3, 8], 2), var(&[3], 3));
     let err = ops::linear(
         &x,
-        LinearWeight::Repacked(&w, Backend::AmxBf16),
+        LinearWeight::Repacked(&w, Backend::Bf16),
         &b,
         Activation::None,
     )

@@ -273,15 +273,15 @@ fn precision_requests_resolve_as_documented() {
     use dcpt_kernels::cpu::detect::Isa;
     use dcpt_model::{Machine, Precision, PrecisionRequest, Workload};
     let amx = Machine {
-        amx: Ok(()),
+        bf16: Ok(dcpt_kernels::cpu::detect::Bf16Unit::AmxTiles),
         tier: Isa::Amx,
     };
     let avx2 = Machine {
-        amx: Err("no AMX on this CPU"),
+        bf16: Err("no AMX on this CPU"),
         tier: Isa::Avx2,
     };
     let portable = Machine {
-        amx: Err("no AMX on this CPU"),
+        bf16: Err("no AMX on this CPU"),
         tier: Isa::Portable,
     };
     // auto: bf16 on the fused kernels where AMX runs, int8 for inference on AVX2, fp32 for training there and

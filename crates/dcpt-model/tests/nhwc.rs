@@ -37,7 +37,7 @@ fn amx_or_skip(test: &str) -> bool {
         return true;
     }
     println!(
-        "{test}: skipped, AMX not available ({})",
+        "{test}: skipped, the bf16 GEMMs cannot run here ({})",
         detect::unavailable_reason().unwrap_or("unknown")
     );
     false
@@ -227,8 +227,8 @@ fn amx_conv_matches_f64_within_the_bf16_bound() {
             (true, Activation::Relu),
             (false, Activation::PRelu(0.25)),
         ] {
-            let conv = p.conv(Backend::AmxBf16, affine);
-            assert_eq!(conv.backend(), Backend::AmxBf16);
+            let conv = p.conv(Backend::Bf16, affine);
+            assert_eq!(conv.backend(), Backend::Bf16);
             let name = format!("amx {dims:?} → {o}, k{k} p{pad}, affine {affine}, {act:?}");
             let worst = p.check(&name, &p.run(&conv, act), affine, act, U_BF16);
             // Inputs are not bf16-representable, so an AMX result equal to f64 everywhere would mean the
@@ -397,7 +397,7 @@ fn packed_dcp_block_matches_the_per_layer_ops() {
         return;
     }
     let bf16 = block
-        .pack(Backend::AmxBf16)
+        .pack(Backend::Bf16)
         .unwrap()
         .forward_tokens(&x)
         .unwrap();
@@ -472,7 +472,7 @@ fn packed_head_matches_the_per_layer_ops() {
         return;
     }
     let bound = HEAD_CHAIN * (2.0f64 / 3.0).sqrt() * U_BF16;
-    let packed = head.pack(Backend::AmxBf16).unwrap();
+    let packed = head.pack(Backend::Bf16).unwrap();
     check("bf16", packed.score_maps(&x).unwrap(), 1.0, bound);
     // The bf16 head, frozen, takes the packed path in Eval mode only.
     let options = ModelOptions {
@@ -504,7 +504,7 @@ fn packed_head_matches_the_per_layer_ops() {
 #[test]
 fn row_segments_must_start_and_end_on_tiles() {
     let backends: &[Backend] = if detect::available() {
-        &[Backend::AmxBf16, Backend::Fp32]
+        &[Backend::Bf16, Backend::Fp32]
     } else {
         &[Backend::Fp32]
     };

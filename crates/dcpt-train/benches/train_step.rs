@@ -345,7 +345,7 @@ fn parts(cfg: &ModelConfig, a: &Args) {
         time_pair(
             &format!("linear {name} ({m}×{k}·{k}×{n}), W trains"),
             Box::new(move || step(LinearWeight::Stored(&w1), &b1, &x1, &r1)),
-            Box::new(move || step(LinearWeight::Repacked(&w2, Backend::AmxBf16), &b2, &x2, &r2)),
+            Box::new(move || step(LinearWeight::Repacked(&w2, Backend::Bf16), &b2, &x2, &r2)),
         );
         // Prompt stage: W frozen, only dX (each precision reads the weight as the freeze step packs it, and
         // the transpose it packs on the first backward).
@@ -353,7 +353,7 @@ fn parts(cfg: &ModelConfig, a: &Args) {
         let bias_f = bias.as_tensor().detach();
         let packed_f32 = PackedWeight::new(Backend::Fp32, &frozen).unwrap();
         packed_f32.transposed().unwrap();
-        let packed = PackedWeight::new(Backend::AmxBf16, &frozen).unwrap();
+        let packed = PackedWeight::new(Backend::Bf16, &frozen).unwrap();
         packed.transposed().unwrap();
         let (x1, b1, r1) = (x.clone(), bias_f.clone(), r.clone());
         let (x2, b2, r2) = (x.clone(), bias_f, r.clone());
@@ -391,9 +391,7 @@ fn main() {
     }
     let a = args();
     if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
-        println!(
-            "train_step: bf16 needs AMX, which cannot run here ({reason}); nothing to compare"
-        );
+        println!("train_step: the bf16 GEMMs cannot run here ({reason}); nothing to compare");
         return;
     }
     let cfg = DcptConfig::from_toml_file(&a.config)

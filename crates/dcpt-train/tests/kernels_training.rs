@@ -84,7 +84,7 @@ fn both_stages_train_alike_on_both_kernel_sets() {
 fn both_stages_train_alike_in_bf16_and_fp32() {
     if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
         eprintln!(
-            "both_stages_train_alike_in_bf16_and_fp32: skipped, AMX not available ({reason})"
+            "both_stages_train_alike_in_bf16_and_fp32: skipped, the bf16 GEMMs cannot run here ({reason})"
         );
         return;
     }
@@ -120,7 +120,7 @@ fn both_stages_train_alike_in_bf16_and_fp32() {
 fn without_amx_training_falls_back_to_fp32() {
     // An AVX2 machine without AMX, where inference's `auto` is int8: training's is fp32.
     let no_amx = Machine {
-        amx: Err("forced for this test: no AMX"),
+        bf16: Err("forced for this test: no AMX"),
         tier: Isa::Avx2,
     };
     let auto = PrecisionRequest::Auto
@@ -144,7 +144,7 @@ fn without_amx_training_falls_back_to_fp32() {
         .to_string();
     assert!(err.contains("forced for this test"), "{err}");
     let amx = Machine {
-        amx: Ok(()),
+        bf16: Ok(dcpt_kernels::cpu::detect::Bf16Unit::AmxTiles),
         tier: Isa::Amx,
     };
     let err = PrecisionRequest::Bf16

@@ -101,7 +101,7 @@ impl Bf16Bounds {
 #[test]
 fn one_prompt_step_in_bf16_stays_within_the_rounding_bounds() {
     if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
-        eprintln!("one_prompt_step_in_bf16_stays_within_the_rounding_bounds: skipped, AMX not available ({reason})");
+        eprintln!("one_prompt_step_in_bf16_stays_within_the_rounding_bounds: skipped, the bf16 GEMMs cannot run here ({reason})");
         return;
     }
     one_prompt_step(ModelOptions {

@@ -1,31 +1,86 @@
 //! What this CPU and process can run, probed once: the instruction-set tier of our own SIMD routines
-//! ([`isa`], with the `DCPT_CPU` cap), AMX tiles (with the `DCPT_NO_AMX` cap and the Linux tile
-//! permission), the AVX-512 BF16 converter, and the [`Backend`] that the GEMMs run on. Nothing else in the
-//! crate asks the machine; [`crate::compute::Compute::resolve`] turns these answers into the one choice a
-//! model is built with.
+//! ([`isa`], with the `DCPT_CPU` cap), the unit the bf16 GEMMs run on ([`bf16_unit`]: AMX tiles, with the
+//! `DCPT_NO_AMX` cap and the Linux tile permission, else the AVX-512 BF16 dot products), and the [`Backend`]
+//! that the GEMMs run on. Nothing else in the crate asks the machine; [`crate::compute::Compute::resolve`] turns
+//! these answers into the one choice a model is built with.
 
 use std::sync::OnceLock;
 
-static DETECTED: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+static AMX: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+static BF16: OnceLock<std::result::Result<Bf16Unit, String>> = OnceLock::new();
 
-fn detect() -> &'static std::result::Result<(), String> {
-    DETECTED.get_or_init(probe)
+fn amx_probe() -> &'static std::result::Result<(), String> {
+    AMX.get_or_init(probe)
 }
 
-/// Set (to anything but `0`), AMX counts as unavailable in this process: `auto` takes fp32 and `bf16` is
-/// refused, as on a CPU without AMX (to run the fallback on one with it, or to rule bf16 out).
+/// Set (to anything but `0`), AMX counts as unavailable in this process: the bf16 GEMMs run on the AVX-512
+/// BF16 dot products where the CPU has them (as on a Zen 4), and otherwise `auto` takes fp32 and `bf16` is
+/// refused, as on a CPU without either.
 pub const DISABLE_ENV: &str = "DCPT_NO_AMX";
 
-/// Whether this process can run AMX bf16 tiles: the CPU has AMX-TILE and AMX-BF16, Linux granted the tile
-/// state and [`DISABLE_ENV`] is not set. Probed once per process; the first call asks the kernel for the
-/// permission.
-pub fn available() -> bool {
-    detect().is_ok()
+/// What runs the bf16 GEMMs (bf16 operands in the tile layouts of `cpu::amx`, f32 accumulation). The layouts,
+/// packers and epilogues are the same for both; only the micro-kernel of one output block differs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Unit {
+    /// AMX tiles (`tdpbf16ps`): Sapphire Rapids and later.
+    AmxTiles,
+    /// AVX-512 BF16 dot products (`vdpbf16ps` on 512-bit registers): Cooper Lake, Zen 4 and later, or an
+    /// AMX CPU capped below AMX.
+    Avx512Bf16,
 }
 
-/// Why [`available`] is false (`None` where AMX runs).
+impl Bf16Unit {
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Unit::AmxTiles => "amx",
+            Bf16Unit::Avx512Bf16 => "avx512-bf16",
+        }
+    }
+}
+
+/// The unit this process runs bf16 GEMMs on: AMX tiles where they may run ([`amx_available`]), else the
+/// AVX-512 BF16 dot products where the tier (after `DCPT_CPU`) is at least avx512 and the CPU has them, else
+/// why neither can run. Probed once per process.
+pub fn bf16_unit() -> std::result::Result<Bf16Unit, &'static str> {
+    BF16.get_or_init(|| match amx_probe() {
+        Ok(()) => Ok(Bf16Unit::AmxTiles),
+        #[cfg(target_arch = "x86_64")]
+        Err(_) if has_avx512_bf16() => Ok(Bf16Unit::Avx512Bf16),
+        Err(amx) => Err(format!(
+            "no AMX ({amx}) and no AVX-512 BF16 dot products ({})",
+            if cpu_has_avx512_bf16() {
+                format!("{CPU_CAP_ENV} caps this process at the {} tier", isa())
+            } else {
+                "the CPU has no AVX512_BF16".to_string()
+            }
+        )),
+    })
+    .as_ref()
+    .copied()
+    .map_err(String::as_str)
+}
+
+/// Whether this process can run the bf16 GEMMs ([`bf16_unit`]): on AMX tiles or on the AVX-512 BF16 dot
+/// products.
+pub fn available() -> bool {
+    bf16_unit().is_ok()
+}
+
+/// Why [`available`] is false (`None` where the bf16 GEMMs run).
 pub fn unavailable_reason() -> Option<&'static str> {
-    detect().as_ref().err().map(String::as_str)
+    bf16_unit().err()
+}
+
+/// Whether this process can run AMX bf16 tiles: the CPU has AMX-TILE and AMX-BF16, Linux granted the tile
+/// state, [`DISABLE_ENV`] is not set and `DCPT_CPU` does not cap below amx. Probed once per process; the
+/// first call asks the kernel for the permission.
+pub fn amx_available() -> bool {
+    amx_probe().is_ok()
+}
+
+/// Why [`amx_available`] is false (`None` where the tiles run).
+pub fn amx_unavailable_reason() -> Option<&'static str> {
+    amx_probe().as_ref().err().map(String::as_str)
 }
 
 /// Whether the CPU has AMX-TILE and AMX-BF16 (CPUID leaf 7), or which of them it lacks. Only the CPU: the
@@ -95,8 +150,8 @@ fn probe() -> std::result::Result<(), String> {
 /// is chosen once, with the rest of the [`crate::Compute`]; weights and activations are packed with it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
-    /// bf16 inputs, f32 accumulation, on AMX tiles.
-    AmxBf16,
+    /// bf16 inputs, f32 accumulation, on the [`bf16_unit`] (AMX tiles or AVX-512 BF16).
+    Bf16,
     /// f32 throughout: dcpt's panel GEMM on the AVX2 and AVX-512 tiers (`amx::panels`), the `gemm`
     /// crate on the portable one.
     Fp32,
@@ -105,22 +160,29 @@ pub enum Backend {
 impl Backend {
     pub fn name(self) -> &'static str {
         match self {
-            Backend::AmxBf16 => "amx-bf16",
+            Backend::Bf16 => "bf16",
             Backend::Fp32 => "fp32",
         }
     }
 }
 
-/// Whether the AVX-512 BF16 converter (with the byte/word and 256-bit forms its masked tails use) is there.
+/// Whether the AVX-512 BF16 instructions (the converter and `vdpbf16ps`, with the byte/word and 256-bit forms
+/// their masked tails use) run at this process's tier.
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn has_avx512_bf16() -> bool {
     static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        isa() >= Isa::Avx512
-            && std::arch::is_x86_feature_detected!("avx512bf16")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-    })
+    *HAS.get_or_init(|| isa() >= Isa::Avx512 && cpu_has_avx512_bf16())
+}
+
+/// Whether the CPU has AVX512_BF16 on top of the avx512 tier's F/BW/VL, whatever the cap.
+pub fn cpu_has_avx512_bf16() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    #[cfg(target_arch = "x86_64")]
+    return cpu_has_at(&HAS, Isa::Avx512, || {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    });
+    #[cfg(not(target_arch = "x86_64"))]
+    cpu_has_at(&HAS, Isa::Avx512, || false)
 }
 
 /// Whether the CPU has AVX-VNNI (`vpdpbusd` in the VEX encoding: Alder Lake and later, Sapphire Rapids, Zen 5).
@@ -167,7 +229,7 @@ pub enum Isa {
     Avx2,
     /// AVX-512 F/BW/VL (Skylake-SP and later, Zen 4).
     Avx512,
-    /// AVX-512 plus AMX tiles (Sapphire Rapids and later); whether the tiles may run is [`available`].
+    /// AVX-512 plus AMX tiles (Sapphire Rapids and later); whether the tiles may run is [`amx_available`].
     Amx,
 }
 

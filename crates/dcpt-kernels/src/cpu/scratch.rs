@@ -60,7 +60,7 @@ pub(crate) fn with_packed_scratch<const N: usize, R>(
     }
     let index = |slot: ScratchSlot| -> (usize, usize) {
         let b = match backend {
-            Backend::AmxBf16 => 0,
+            Backend::Bf16 => 0,
             Backend::Fp32 => 1,
         };
         (slot as usize, b)

@@ -26,7 +26,7 @@ pub fn attention(
     qkv: &[f32],
     out: &mut [f32],
 ) -> Result<()> {
-    Backend::AmxBf16.check()?;
+    Backend::Bf16.check()?;
     let d = heads * head_dim;
     let rows = batch * tokens;
     if qkv.len() != rows * 3 * d || out.len() != rows * d {
@@ -141,7 +141,7 @@ pub(super) unsafe fn attention_head(
     for (nt, panel) in s.v.chunks_exact_mut(key_panel).enumerate() {
         pack_vnni_columns(panel, nt, head_dim, n, |key| row(key, vc));
     }
-    let _tiles = Tiles::configure();
+    let unit = BlockUnit::start();
     let mut acc = Block([0.0; BLOCK * BLOCK]);
     let ldsc = s.score_ld;
     for mb in 0..token_tiles.div_ceil(2) {
@@ -152,7 +152,7 @@ pub(super) unsafe fn attention_head(
             let nt = (token_tiles - 2 * nb).min(2);
             let k = s.k[2 * nb * dim_panel..].as_ptr();
             let dst = s.scores[nb * BLOCK..].as_mut_ptr();
-            block_product(mt, nt, q, k, dim_panel, dim_steps, dst, ldsc);
+            unit.block_product(mt, nt, q, k, dim_panel, dim_steps, dst, ldsc);
         }
         // p holds the softmax numerators (in (0, 1], which suits bf16); each output row is divided by its sum
         // below: 64 divisions a query instead of a normalising pass over all its keys.
@@ -170,7 +170,7 @@ pub(super) unsafe fn attention_head(
         for db in 0..dim_tiles.div_ceil(2) {
             let nt = (dim_tiles - 2 * db).min(2);
             let v = s.v[2 * db * key_panel..].as_ptr();
-            block_product(
+            unit.block_product(
                 mt,
                 nt,
                 s.p.as_ptr(),

@@ -170,7 +170,7 @@ pub fn gemm_packed(
                 c: SendPtr(c.as_mut_ptr()),
                 ldc,
             };
-            amx_gemm(a.m, rows, b, tiles, sink, epilogue);
+            bf16_gemm(a.m, rows, b, tiles, sink, epilogue);
         }
         _ => unreachable!("backends checked above"),
     }
@@ -216,7 +216,7 @@ pub fn gemm_packed_into(
                 out: SendPtr(c.as_mut_ptr()),
                 panel: out_panel,
             };
-            amx_gemm(a.m, rows, b, tiles, sink, epilogue);
+            bf16_gemm(a.m, rows, b, tiles, sink, epilogue);
         }
         _ => unreachable!("backends checked above"),
     }
@@ -284,14 +284,14 @@ pub(super) fn split(range: Range<usize>, parts: usize, part: usize) -> Range<usi
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-pub(super) fn amx_gemm(_: usize, _: &[u16], _: &PackedB, _: &[u16], _: Sink, _: Epilogue) {
+pub(super) fn bf16_gemm(_: usize, _: &[u16], _: &PackedB, _: &[u16], _: Sink, _: Epilogue) {
     unreachable!("AMX operands are only packed on x86-64, where `available()` can hold")
 }
 
 /// The AMX GEMM over 32 × 32 output blocks: column blocks outermost so a 32-column weight panel stays in
 /// cache while A streams past it.
 #[cfg(target_arch = "x86_64")]
-pub(super) fn amx_gemm(
+pub(super) fn bf16_gemm(
     m: usize,
     a: &[u16],
     b: &PackedB,
@@ -306,8 +306,8 @@ pub(super) fn amx_gemm(
     let (m_blocks, n_blocks) = (m_tiles.div_ceil(2), n_tiles.div_ceil(2));
     let padded_rows = m_tiles * TILE_ROWS;
     let run = |n_range: Range<usize>, m_range: Range<usize>| {
-        // SAFETY: a PackedB for AMX exists only where `available()` held.
-        let _tiles = unsafe { Tiles::configure() };
+        // SAFETY: a bf16 PackedB exists only where `available()` held.
+        let unit = unsafe { BlockUnit::start() };
         let mut acc = Block([0.0; BLOCK * BLOCK]);
         for nb in n_range {
             let nt = (n_tiles - 2 * nb).min(2);
@@ -317,9 +317,9 @@ pub(super) fn amx_gemm(
                 let mt = (m_tiles - 2 * mb).min(2);
                 let a_ptr = a[2 * mb * panel..].as_ptr();
                 let acc_ptr = acc.0.as_mut_ptr();
-                // SAFETY: tiles configured above; the panels hold `k_tiles` tiles for each of the `mt` (`nt`)
-                // row (column) tiles the block reads.
-                unsafe { block_product(mt, nt, a_ptr, b_ptr, panel, k_tiles, acc_ptr, BLOCK) };
+                // SAFETY: the unit is started on this thread; the panels hold `k_tiles` tiles for each of the
+                // `mt` (`nt`) row (column) tiles the block reads.
+                unsafe { unit.block_product(mt, nt, a_ptr, b_ptr, panel, k_tiles, acc_ptr, BLOCK) };
                 let (m0, rows) = (mb * BLOCK, (m - mb * BLOCK).min(BLOCK));
                 epilogue.apply(&mut acc.0, m0, n0, rows, cols);
                 // SAFETY: block (m0, n0) is written by this task only; the sink was checked to cover M × N.

@@ -17,7 +17,7 @@ pub(super) const BLOCK: usize = 32;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AmxError {
-    #[error("the AMX bf16 backend was asked for, but it cannot run here: {0}")]
+    #[error("the bf16 backend (AMX or AVX-512 BF16) was asked for, but it cannot run here: {0}")]
     Unavailable(&'static str),
     #[error("{0}")]
     Shape(String),
@@ -30,10 +30,10 @@ pub(super) fn shape_error(msg: String) -> AmxError {
 }
 
 impl Backend {
-    /// Refuses the AMX backend where it cannot run (every AMX entry point checks before touching a tile).
+    /// Refuses the bf16 backend where it cannot run (every bf16 entry point checks before it multiplies).
     pub(crate) fn check(self) -> Result<()> {
         match (self, unavailable_reason()) {
-            (Backend::AmxBf16, Some(reason)) => Err(AmxError::Unavailable(reason)),
+            (Backend::Bf16, Some(reason)) => Err(AmxError::Unavailable(reason)),
             _ => Ok(()),
         }
     }

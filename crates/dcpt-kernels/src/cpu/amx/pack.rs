@@ -123,7 +123,7 @@ impl PackedB {
             )));
         }
         let weights = match backend {
-            Backend::AmxBf16 => {
+            Backend::Bf16 => {
                 let k_tiles = k.div_ceil(TILE_K);
                 let panel = k_tiles * TILE_LEN;
                 let mut data = vec![0u16; n.div_ceil(TILE_COLS) * panel];
@@ -149,7 +149,7 @@ impl PackedB {
 
     pub fn backend(&self) -> Backend {
         match self.weights {
-            Weights::Tiles(_) => Backend::AmxBf16,
+            Weights::Tiles(_) => Backend::Bf16,
             Weights::Fp32(_) | Weights::Panels(_) => Backend::Fp32,
         }
     }
@@ -224,12 +224,10 @@ impl PackedA {
     pub fn new(backend: Backend, m: usize, k: usize) -> Result<Self> {
         backend.check()?;
         let rows = match backend {
-            Backend::AmxBf16 => {
-                Rows::Tiles(vec![
-                    0;
-                    m.div_ceil(TILE_ROWS) * k.div_ceil(TILE_K) * TILE_LEN
-                ])
-            }
+            Backend::Bf16 => Rows::Tiles(vec![
+                0;
+                m.div_ceil(TILE_ROWS) * k.div_ceil(TILE_K) * TILE_LEN
+            ]),
             Backend::Fp32 => Rows::Fp32(vec![0.0; m * k]),
         };
         Ok(Self { m, k, rows })
@@ -255,7 +253,7 @@ impl PackedA {
     /// the backend has been checked).
     pub(crate) fn empty(backend: Backend) -> Self {
         match backend {
-            Backend::AmxBf16 => Self::empty_tiles(),
+            Backend::Bf16 => Self::empty_tiles(),
             Backend::Fp32 => Self {
                 m: 0,
                 k: 0,
@@ -266,7 +264,7 @@ impl PackedA {
 
     pub fn backend(&self) -> Backend {
         match self.rows {
-            Rows::Tiles(_) => Backend::AmxBf16,
+            Rows::Tiles(_) => Backend::Bf16,
             Rows::Fp32(_) => Backend::Fp32,
         }
     }

@@ -1,7 +1,9 @@
-//! The AMX tile registers: their configuration, the per-thread guard that loads and releases it, and the
-//! micro-kernel that multiplies one 32 × 32 output block.
+//! The micro-kernels that multiply one 32 × 32 output block of the bf16 GEMMs, on the [`Bf16Unit`] this
+//! process has: AMX tiles (their configuration, the per-thread guard that loads and releases it, the tile
+//! kernel) or the AVX-512 BF16 dot products on the same operand layouts. [`BlockUnit`] is the one branch.
 
 use super::layout::{TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS};
+use crate::cpu::detect::{bf16_unit, Bf16Unit};
 
 /// Palette 1 with all eight tiles at 16 rows × 64 bytes.
 #[repr(C, align(64))]
@@ -134,16 +136,73 @@ pub(super) unsafe fn prefetch_tile(tile: *const u16) {
     }
 }
 
-/// [`tile_block`] for an `mt` × `nt` block (1 or 2 tiles each way).
+/// The unit a thread multiplies bf16 blocks on, for as long as it lives: AMX tiles configured on this thread
+/// (released on drop), or the AVX-512 BF16 dot products.
+pub(super) enum BlockUnit {
+    Tiles(#[allow(dead_code)] Tiles),
+    DotProducts,
+}
+
+impl BlockUnit {
+    /// The process's [`bf16_unit`], made ready on this thread.
+    ///
+    /// # Safety
+    /// The bf16 backend was checked to run here ([`crate::cpu::detect::available`]).
+    #[cfg(target_arch = "x86_64")]
+    pub(super) unsafe fn start() -> Self {
+        match bf16_unit() {
+            Ok(Bf16Unit::AmxTiles) => BlockUnit::Tiles(Tiles::configure()),
+            Ok(Bf16Unit::Avx512Bf16) => BlockUnit::DotProducts,
+            Err(reason) => {
+                unreachable!("bf16 operands exist only where the bf16 GEMMs run: {reason}")
+            }
+        }
+    }
+
+    /// `acc = A·B` for an `mt` × `nt` block (1 or 2 tiles each way), as [`tile_block`] lays it out.
+    ///
+    /// # Safety
+    /// As for [`tile_block`].
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn block_product(
+        &self,
+        mt: usize,
+        nt: usize,
+        a: *const u16,
+        b: *const u16,
+        panel: usize,
+        k_tiles: usize,
+        acc: *mut f32,
+        acc_ld: usize,
+    ) {
+        match (self, mt, nt) {
+            (BlockUnit::Tiles(_), 2, 2) => tile_block::<2, 2>(a, b, panel, k_tiles, acc, acc_ld),
+            (BlockUnit::Tiles(_), 2, _) => tile_block::<2, 1>(a, b, panel, k_tiles, acc, acc_ld),
+            (BlockUnit::Tiles(_), _, 2) => tile_block::<1, 2>(a, b, panel, k_tiles, acc, acc_ld),
+            (BlockUnit::Tiles(_), _, _) => tile_block::<1, 1>(a, b, panel, k_tiles, acc, acc_ld),
+            (BlockUnit::DotProducts, _, 2) => dot_block::<2>(mt, a, b, panel, k_tiles, acc, acc_ld),
+            (BlockUnit::DotProducts, _, _) => dot_block::<1>(mt, a, b, panel, k_tiles, acc, acc_ld),
+        }
+    }
+}
+
+/// Rows of the output one pass of [`dot_block`] keeps in registers: 8 rows × 2 column vectors are 16
+/// accumulators, which leaves registers for the two B rows and the broadcast A pair, and enough independent
+/// sums to cover the dot product's latency at two a cycle.
+const DOT_ROWS: usize = 8;
+
+/// [`tile_block`] on the AVX-512 BF16 dot products, for `mt` row tiles and `NT` column tiles: the same
+/// operands and the same output. A B tile row is one k-pair for 16 columns, which is what `vdpbf16ps` takes:
+/// each (row, k-pair) of A is broadcast and multiplied into one accumulator per 16 columns.
 ///
 /// # Safety
-/// As for [`tile_block`].
+/// The CPU has AVX512_BF16; the pointers cover what they address.
 #[cfg(target_arch = "x86_64")]
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn block_product(
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn dot_block<const NT: usize>(
     mt: usize,
-    nt: usize,
     a: *const u16,
     b: *const u16,
     panel: usize,
@@ -151,10 +210,39 @@ pub(super) unsafe fn block_product(
     acc: *mut f32,
     acc_ld: usize,
 ) {
-    match (mt, nt) {
-        (2, 2) => tile_block::<2, 2>(a, b, panel, k_tiles, acc, acc_ld),
-        (2, _) => tile_block::<2, 1>(a, b, panel, k_tiles, acc, acc_ld),
-        (_, 2) => tile_block::<1, 2>(a, b, panel, k_tiles, acc, acc_ld),
-        _ => tile_block::<1, 1>(a, b, panel, k_tiles, acc, acc_ld),
+    use std::arch::x86_64::*;
+    let pairs = TILE_K / 2;
+    for tile in 0..mt {
+        for group in 0..TILE_ROWS / DOT_ROWS {
+            let a_rows = a.add(tile * panel + group * DOT_ROWS * TILE_K);
+            let mut sums = [[_mm512_setzero_ps(); NT]; DOT_ROWS];
+            for step in 0..k_tiles {
+                let a_step = a_rows.add(step * TILE_LEN);
+                let b_step = b.add(step * TILE_LEN);
+                for pair in 0..pairs {
+                    let b_rows: [__m512bh; NT] = std::array::from_fn(|c| {
+                        let row = b_step.add(c * panel + pair * 2 * TILE_COLS);
+                        std::mem::transmute::<__m512i, __m512bh>(_mm512_loadu_si512(row.cast()))
+                    });
+                    for (r, sums) in sums.iter_mut().enumerate() {
+                        let a_pair = a_step
+                            .add(r * TILE_K + 2 * pair)
+                            .cast::<i32>()
+                            .read_unaligned();
+                        let a_pair =
+                            std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(a_pair));
+                        for (sum, &b_row) in sums.iter_mut().zip(&b_rows) {
+                            *sum = _mm512_dpbf16_ps(*sum, a_pair, b_row);
+                        }
+                    }
+                }
+            }
+            for (r, sums) in sums.iter().enumerate() {
+                let row = acc.add((tile * TILE_ROWS + group * DOT_ROWS + r) * acc_ld);
+                for (c, &sum) in sums.iter().enumerate() {
+                    _mm512_storeu_ps(row.add(c * TILE_COLS), sum);
+                }
+            }
+        }
     }
 }

@@ -44,7 +44,7 @@ impl PackedB {
         backend.check()?;
         check_matrix("PackedB: rows", w.len(), n, k, ld)?;
         match backend {
-            Backend::AmxBf16 => {
+            Backend::Bf16 => {
                 let mut b = Self::empty_tiles();
                 b.repack_rows(n, k, w, ld)?;
                 Ok(b)
@@ -121,7 +121,7 @@ impl PackedB {
         backend.check()?;
         check_matrix("PackedB: transposed", bt.len(), k, n, ld)?;
         match backend {
-            Backend::AmxBf16 => {
+            Backend::Bf16 => {
                 let mut b = Self::empty_tiles();
                 b.repack_transposed(n, k, bt, ld)?;
                 Ok(b)
@@ -155,7 +155,7 @@ impl PackedA {
         backend.check()?;
         check_matrix("PackedA: transposed", at.len(), k, m, ld)?;
         match backend {
-            Backend::AmxBf16 => {
+            Backend::Bf16 => {
                 let mut a = Self::empty_tiles();
                 a.repack_transposed(m, k, at, ld)?;
                 Ok(a)
@@ -389,7 +389,7 @@ pub fn attention_train(
     out: &mut [f32],
     probs: &mut [f32],
 ) -> Result<()> {
-    Backend::AmxBf16.check()?;
+    Backend::Bf16.check()?;
     let d = heads * head_dim;
     let (rows, n) = (batch * tokens, tokens);
     if qkv.len() != rows * 3 * d || out.len() != rows * d || probs.len() != batch * heads * n * n {
@@ -470,7 +470,7 @@ pub fn attention_backward(
     grad: &[f32],
     dqkv: &mut [f32],
 ) -> Result<()> {
-    Backend::AmxBf16.check()?;
+    Backend::Bf16.check()?;
     let d = heads * head_dim;
     let (rows, n) = (batch * tokens, tokens);
     if qkv.len() != rows * 3 * d
