@@ -450,37 +450,53 @@ fn every_model_command_honours_kernels_candle() {
     assert!(profile(&["--precision", "fp32"]).contains("kernels: fused, precision: fp32"));
     // candle's ops have no bf16 path: the default (auto) is fp32 there on every CPU.
     assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
-    // bf16 where AMX runs; where it cannot, `auto` (also the default) takes int8 on AVX2 (fp32 below it) and
-    // an explicit bf16 says why.
+    // bf16 where AMX runs; where it cannot, `auto` (also the default) takes int8 on AVX2 (fp32 below it). An
+    // explicit bf16 runs on the AVX-512 BF16 dot products where the CPU has them, and elsewhere says why not.
+    use dcpt_kernels::cpu::detect::{self, Bf16Unit, Isa};
     let auto = profile(&["--precision", "auto"]);
     let default = profile(&[]);
-    let without_amx = if dcpt_kernels::cpu::detect::isa() >= dcpt_kernels::cpu::detect::Isa::Avx2 {
+    let without_amx = if detect::isa() >= Isa::Avx2 {
         "kernels: fused, precision: int8"
     } else {
         "kernels: fused, precision: fp32"
     };
-    match dcpt_kernels::cpu::detect::unavailable_reason() {
-        None => {
-            assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
-            assert!(
-                default.contains("kernels: fused, precision: bf16"),
-                "{default}"
-            );
-            assert!(profile(&["--precision", "bf16"]).contains("precision: bf16"));
+    if detect::bf16_unit() == Ok(Bf16Unit::AmxTiles) {
+        assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
+        assert!(
+            default.contains("kernels: fused, precision: bf16"),
+            "{default}"
+        );
+    } else {
+        assert!(auto.contains(without_amx), "{auto}");
+        assert!(default.contains(without_amx), "{default}");
+        // Where auto chose int8, the log says so and names the parity path; an explicit choice is not
+        // annotated.
+        let noted = default.contains("auto's choice on this CPU; --precision fp32");
+        assert_eq!(noted, without_amx.ends_with("int8"), "{default}");
+        assert!(!profile(&["--precision", "fp32"]).contains("auto's choice"));
+    }
+    let explicit_bf16 = |env: Option<&str>| {
+        let mut cmd = dcpt();
+        if let Some(var) = env {
+            cmd.env(var, "1");
         }
-        Some(reason) => {
-            assert!(auto.contains(without_amx), "{auto}");
-            assert!(default.contains(without_amx), "{default}");
-            // Where auto chose int8, the log says so and names the parity path; an explicit choice is not
-            // annotated.
-            let noted = default.contains("auto's choice on this CPU; --precision fp32");
-            assert_eq!(noted, without_amx.ends_with("int8"), "{default}");
-            assert!(!profile(&["--precision", "fp32"]).contains("auto's choice"));
-            let (ok, text) = run(dcpt()
-                .args(["profile", "--precision", "bf16", "--config"])
-                .arg(&config));
-            assert!(!ok && text.contains(reason), "{text}");
-        }
+        run(cmd
+            .args([
+                "profile",
+                "--runs",
+                "2",
+                "--warmup",
+                "1",
+                "--precision",
+                "bf16",
+                "--config",
+            ])
+            .arg(&config))
+    };
+    let (ok, text) = explicit_bf16(None);
+    match detect::unavailable_reason() {
+        None => assert!(ok && text.contains("precision: bf16"), "{text}"),
+        Some(reason) => assert!(!ok && text.contains(reason), "{text}"),
     }
     let (ok, text) = run(dcpt()
         .args([
@@ -494,18 +510,22 @@ fn every_model_command_honours_kernels_candle() {
         .arg(&config));
     assert!(!ok && text.contains("--kernels candle"), "{text}");
     // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to int8 (fp32 below AVX2), bf16
-    // is refused.
+    // runs on the AVX-512 BF16 dot products where the CPU has them and is refused elsewhere.
     let no_amx = |extra: &[&str]| {
         run(dcpt()
-            .env(dcpt_kernels::cpu::detect::DISABLE_ENV, "1")
+            .env(detect::DISABLE_ENV, "1")
             .args(["profile", "--runs", "2", "--warmup", "1", "--config"])
             .arg(&config)
             .args(extra))
     };
     let (ok, text) = no_amx(&[]);
     assert!(ok && text.contains(without_amx), "{text}");
-    let (ok, text) = no_amx(&["--precision", "bf16"]);
-    assert!(!ok && text.contains("DCPT_NO_AMX is set"), "{text}");
+    let (ok, text) = explicit_bf16(Some(detect::DISABLE_ENV));
+    if detect::isa() >= Isa::Avx512 && detect::cpu_has_avx512_bf16() {
+        assert!(ok && text.contains("precision: bf16"), "{text}");
+    } else {
+        assert!(!ok && text.contains("DCPT_NO_AMX is set"), "{text}");
+    }
 
     // forward
     let dev = candle_core::Device::Cpu;

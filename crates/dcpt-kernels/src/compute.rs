@@ -96,8 +96,10 @@ pub enum PrecisionRequest {
     Int8,
     /// The fastest format this machine runs on the fused kernels, among those whose cost in accuracy is
     /// measured and bounded (README): bf16 where AMX runs; for inference, int8 where the CPU has AVX2 (its
-    /// effect on the tracker's success is within ±1 point, `scripts/precision_shift.py`); fp32 otherwise, on
-    /// candle's kernels, and for training on CPUs without AMX.
+    /// effect on the tracker's success is within ±1 point, `scripts/precision_shift.py`); for training, bf16
+    /// also on the AVX-512 BF16 dot products (AMD EPYC Zen 5: a step 1.36–1.39× faster than fp32, where its
+    /// inference is slower than int8's); fp32 otherwise, on candle's kernels, and for training on CPUs with
+    /// neither.
     Auto,
 }
 
@@ -159,6 +161,11 @@ impl PrecisionRequest {
         match (self, kernels) {
             (PrecisionRequest::Fp32, _) => Ok(Precision::Fp32),
             (PrecisionRequest::Auto, Kernels::Fused) if machine.bf16 == Ok(Bf16Unit::AmxTiles) => {
+                Ok(Precision::Bf16)
+            }
+            (PrecisionRequest::Auto, Kernels::Fused)
+                if workload == Workload::Training && machine.bf16.is_ok() =>
+            {
                 Ok(Precision::Bf16)
             }
             (PrecisionRequest::Auto, Kernels::Fused)
@@ -455,7 +462,8 @@ mod tests {
     }
 
     /// `auto` on every kind of machine: bf16 where AMX runs; for inference int8 from AVX2 up (without AMX),
-    /// never for training; fp32 below AVX2 and on candle's kernels. Never an error.
+    /// never for training; for training bf16 on the AVX-512 BF16 dot products too; fp32 below AVX2 and on
+    /// candle's kernels. Never an error.
     #[test]
     fn auto_picks_the_fastest_bounded_format() {
         use crate::cpu::detect::Isa::{Amx, Avx2, Avx512, Portable};
@@ -469,7 +477,7 @@ mod tests {
             (Inference, Fused, tiles, Amx, Bf16),
             (Training, Fused, tiles, Amx, Bf16),
             (Inference, Fused, dots, Avx512, Int8),
-            (Training, Fused, dots, Avx512, Fp32),
+            (Training, Fused, dots, Avx512, Bf16),
             (Inference, Fused, no_amx, Amx, Int8),
             (Inference, Fused, no_amx, Avx512, Int8),
             (Inference, Fused, no_amx, Avx2, Int8),

@@ -144,7 +144,8 @@ fn packed_mlp_says_which_shapes_disagree() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("norm [31] and [32]"), "{e}");
-    // An f32 layer, frozen or not, has no packed weight to offer; nor has a bf16 layer before its freeze.
+    // An f32 layer offers its weight packed for the f32 GEMM once frozen, and none before; nor has a bf16
+    // layer before its freeze.
     let plain = Linear::new(
         uniform(&mut rng, &[4, 4], 0.1),
         uniform(&mut rng, &[4], 0.1),
@@ -152,7 +153,11 @@ fn packed_mlp_says_which_shapes_disagree() {
     )
     .unwrap();
     assert!(plain.packed().is_none());
-    assert!(plain.freeze().unwrap().packed().is_none());
+    let frozen = plain.freeze().unwrap();
+    assert_eq!(
+        frozen.packed().map(|(w, _)| w.packed.backend()),
+        Some(dcpt_kernels::cpu::detect::Backend::Fp32)
+    );
     let unfrozen = Linear::with_options(
         uniform(&mut rng, &[4, 4], 0.1),
         uniform(&mut rng, &[4], 0.1),

@@ -456,10 +456,10 @@ fn a_run_keeps_its_precision_across_resume() {
     let cfg = tiny(false);
     let init = initial_weights(dir.path(), &cfg);
     let t = recipe(Stage::Foundation, 3, 1);
-    let amx = dcpt_kernels::cpu::detect::available();
+    let bf16 = dcpt_kernels::cpu::detect::available();
     let options = dcpt_model::ModelOptions {
         kernels: Kernels::Fused,
-        precision: if amx {
+        precision: if bf16 {
             dcpt_model::Precision::Bf16
         } else {
             dcpt_model::Precision::Fp32

@@ -124,9 +124,9 @@ impl DeviceArgs {
 pub struct ComputeArgs {
     #[command(flatten)]
     pub device: DeviceArgs,
-    /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles, f32
-    /// accumulation: the patch embedding, the ViT blocks' linears and attention, the DCP and corner-head
-    /// convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
+    /// Number format of the model's matrix products on the fused kernels: fp32, bf16 (AMX tiles or the
+    /// AVX-512 BF16 dot products, f32 accumulation: the patch embedding, the ViT blocks' linears and
+    /// attention, the DCP and corner-head convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
     /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; it moves the
     /// tracker's success within ±1 point in the README's check) or auto (bf16 where this CPU has AMX, else int8
     /// where it has AVX2, else fp32). Default: auto; fp32 for `forward`, the parity tool. Pass fp32 for the

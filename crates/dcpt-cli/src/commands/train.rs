@@ -81,9 +81,9 @@ pub struct TrainArgs {
     #[command(flatten)]
     compute: super::common::DeviceArgs,
     /// Number format of the ViT blocks' GEMMs, forward and backward: fp32, bf16 (mixed precision: f32 master
-    /// weights, optimiser state, loss and reductions; bf16 GEMM inputs on AMX tiles with f32 accumulation) or
-    /// auto (bf16 where this CPU has AMX, else fp32: int8 does not train; the default). Recorded in run.json;
-    /// --resume keeps the run's.
+    /// weights, optimiser state, loss and reductions; bf16 GEMM inputs with f32 accumulation, on AMX tiles or
+    /// the AVX-512 BF16 dot products) or auto (bf16 where this CPU has either, else fp32: int8 does not train;
+    /// the default). Recorded in run.json; --resume keeps the run's.
     #[arg(long, default_value = "auto", value_parser = super::common::parse_precision)]
     precision: dcpt_model::PrecisionRequest,
     /// Threads decoding and cropping data (default: all cores).

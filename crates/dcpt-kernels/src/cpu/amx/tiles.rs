@@ -246,3 +246,133 @@ unsafe fn dot_block<const NT: usize>(
         }
     }
 }
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use crate::cpu::bf16::{bf16_bits, bf16_to_f32};
+    use crate::cpu::detect;
+
+    /// An `mt` × `nt` block over `k_tiles` steps of operands laid out as the packers write them, with the
+    /// exact sum of each output in f64.
+    struct Operands {
+        a: Vec<u16>,
+        b: Vec<u16>,
+        panel: usize,
+        k_tiles: usize,
+        exact: Vec<f64>,
+        magnitude: Vec<f64>,
+    }
+
+    fn operands(k_tiles: usize, seed: u64) -> Operands {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let panel = k_tiles * TILE_LEN;
+        let k = k_tiles * TILE_K;
+        let mut value = || bf16_bits(rng.random_range(-2f32..2.0));
+        // Two row panels of A and two column panels of B, each `k_tiles` tiles.
+        let a: Vec<u16> = (0..2 * panel).map(|_| value()).collect();
+        let b: Vec<u16> = (0..2 * panel).map(|_| value()).collect();
+        let a_at = |i: usize, p: usize| {
+            bf16_to_f32(
+                a[(i / TILE_ROWS) * panel
+                    + (p / TILE_K) * TILE_LEN
+                    + (i % TILE_ROWS) * TILE_K
+                    + p % TILE_K],
+            ) as f64
+        };
+        let b_at = |p: usize, j: usize| {
+            let pair = (p % TILE_K) / 2;
+            bf16_to_f32(
+                b[(j / TILE_COLS) * panel
+                    + (p / TILE_K) * TILE_LEN
+                    + pair * 2 * TILE_COLS
+                    + (j % TILE_COLS) * 2
+                    + p % 2],
+            ) as f64
+        };
+        let (mut exact, mut magnitude) = (vec![0.0; 32 * 32], vec![0.0; 32 * 32]);
+        for i in 0..32 {
+            for j in 0..32 {
+                for p in 0..k {
+                    exact[i * 32 + j] += a_at(i, p) * b_at(p, j);
+                    magnitude[i * 32 + j] += (a_at(i, p) * b_at(p, j)).abs();
+                }
+            }
+        }
+        Operands {
+            a,
+            b,
+            panel,
+            k_tiles,
+            exact,
+            magnitude,
+        }
+    }
+
+    /// The block of `unit` for every block shape, against the exact sums: within f32 accumulation over the
+    /// products (each exact in f32: bf16 × bf16 fits), and nothing written outside the block's tiles.
+    fn check_unit(unit: &BlockUnit, what: &str) {
+        for (k_tiles, seed) in [(1, 1), (3, 2), (24, 3)] {
+            let ops = operands(k_tiles, seed);
+            let k = (k_tiles * TILE_K) as f64;
+            for (mt, nt) in [(1, 1), (1, 2), (2, 1), (2, 2)] {
+                let acc_ld = 40;
+                let mut acc = vec![f32::NAN; 32 * acc_ld];
+                // SAFETY: the unit is started on this thread; the operands hold two panels of `k_tiles` tiles
+                // each and `acc` holds 32 rows of `acc_ld` values.
+                unsafe {
+                    unit.block_product(
+                        mt,
+                        nt,
+                        ops.a.as_ptr(),
+                        ops.b.as_ptr(),
+                        ops.panel,
+                        ops.k_tiles,
+                        acc.as_mut_ptr(),
+                        acc_ld,
+                    )
+                };
+                for i in 0..32 {
+                    for j in 0..acc_ld {
+                        let got = acc[i * acc_ld + j];
+                        if i >= mt * TILE_ROWS || j >= nt * TILE_COLS {
+                            assert!(
+                                got.is_nan(),
+                                "{what} {mt}×{nt}: wrote ({i}, {j}) outside the block"
+                            );
+                            continue;
+                        }
+                        let (exact, magnitude) = (ops.exact[i * 32 + j], ops.magnitude[i * 32 + j]);
+                        let bound = 2.0 * k * f32::EPSILON as f64 * magnitude + 1e-30;
+                        assert!(
+                            (got as f64 - exact).abs() <= bound,
+                            "{what} {mt}×{nt}, k = {k}: ({i}, {j}) = {got}, exact {exact}, bound {bound:e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The AVX-512 BF16 dot products on any CPU that has them (AMX machines included, whatever this
+    /// process's unit), and the AMX tiles where they run.
+    #[test]
+    fn both_block_units_give_the_exact_sums_of_the_bf16_products() {
+        if detect::cpu_has_avx512_bf16() {
+            check_unit(&BlockUnit::DotProducts, "avx512-bf16");
+        } else {
+            println!("avx512-bf16 block: skipped, the CPU has no AVX512_BF16");
+        }
+        if detect::amx_available() {
+            // SAFETY: the tile permission is held.
+            let tiles = BlockUnit::Tiles(unsafe { Tiles::configure() });
+            check_unit(&tiles, "amx");
+        } else {
+            println!(
+                "amx block: skipped, {}",
+                detect::amx_unavailable_reason().unwrap_or("unknown")
+            );
+        }
+    }
+}
