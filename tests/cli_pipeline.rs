@@ -336,7 +336,7 @@ fn train_precision_is_recorded_and_kept_by_resume() {
             .args(extra);
         cmd
     };
-    // bf16 is the AMX backend of the fused kernels: refused on candle's, before a run folder is made.
+    // bf16 is a backend of the fused kernels: refused on candle's, before a run folder is made.
     let refused = t.join("refused");
     let (ok, _, stderr) = run(&mut train(
         &refused,
@@ -345,7 +345,8 @@ fn train_precision_is_recorded_and_kept_by_resume() {
     assert!(!ok && stderr.contains("--kernels candle"), "{stderr}");
     assert!(!refused.join("run.json").exists());
 
-    // No --precision: auto, bf16 where AMX runs, fp32 elsewhere; recorded in run.json and kept by --resume.
+    // No --precision: auto, bf16 where AMX or the AVX-512 BF16 dot products run, fp32 elsewhere; recorded in
+    // run.json and kept by --resume.
     let expect = if dcpt_kernels::cpu::detect::available() {
         "bf16"
     } else {

@@ -446,7 +446,8 @@ fn bad_input_is_a_clear_error() {
 
 /// `DCPT_CPU` caps the tier: every tier this CPU has tracks the clip to the same boxes in fp32 within the
 /// parity tolerance (the fallback is exact up to the order of the GEMMs' sums), the AMX tiles are off below
-/// `amx`, and a value that is not a tier is refused by name.
+/// `amx` (bf16 then runs on the AVX-512 BF16 dot products where the CPU has them, and not at all below
+/// `avx512`), and a value that is not a tier is refused by name.
 #[test]
 fn every_cpu_tier_tracks_the_same_boxes() {
     use dcpt_kernels::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
@@ -474,12 +475,24 @@ fn every_cpu_tier_tracks_the_same_boxes() {
             &format!("{CPU_CAP_ENV}={tier}"),
         );
     }
-    let mut c = track(&weights);
-    c.args(["--precision", "bf16", "--out", "-", "--video"])
-        .arg(data().join("clip.mp4"))
-        .env(CPU_CAP_ENV, "avx512");
-    let err = run_err(&mut c);
-    assert!(err.contains("DCPT_CPU=avx512"), "{err}");
+    // bf16 below the amx tier: on the AVX-512 BF16 dot products under `avx512` where the CPU has them (a
+    // finite box every frame), and refused under `avx2` with the cap named.
+    let bf16_at = |tier: &str| {
+        let mut c = track(&weights);
+        c.args(["--precision", "bf16", "--out", "-", "--video"])
+            .arg(data().join("clip.mp4"))
+            .env(CPU_CAP_ENV, tier);
+        c
+    };
+    if cpu_isa() >= Isa::Avx512 && dcpt_kernels::cpu::detect::cpu_has_avx512_bf16() {
+        let (ok, stdout, stderr) = run(&mut bf16_at("avx512"));
+        assert!(ok, "bf16 at {CPU_CAP_ENV}=avx512: {stderr}");
+        let tracked = boxes(&stdout);
+        assert_eq!(tracked.len(), uncapped.len(), "bf16: frame count");
+        assert!(tracked.iter().flatten().all(|v| v.is_finite()), "{stdout}");
+    }
+    let err = run_err(&mut bf16_at("avx2"));
+    assert!(err.contains("DCPT_CPU=avx2"), "{err}");
     let mut c = track(&weights);
     c.args(["--out", "-", "--video"])
         .arg(data().join("clip.mp4"))

@@ -71,12 +71,14 @@ impl std::str::FromStr for Kernels {
 pub enum Precision {
     /// f32 throughout (the parity path).
     Fp32,
-    /// bf16 GEMM inputs with f32 accumulation on AMX tiles, f32 epilogues (bias, GELU, residual, softmax,
-    /// PReLU, folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
+    /// bf16 GEMM inputs with f32 accumulation on the process's bf16 unit (AMX tiles, or the AVX-512 BF16 dot
+    /// products: [`crate::cpu::detect::bf16_unit`]), f32 epilogues (bias, GELU, residual, softmax, PReLU,
+    /// folded BatchNorm + ReLU), for the block linears, attention, the DCP blocks' and the corner head's
     /// convolutions (`cpu::nhwc`) at inference. Frozen weights are converted and packed once, when the model is
     /// built. Where a gradient flows (training), the block linears and attention run as differentiable bf16 ops
-    /// ([`crate::ops::linear`], [`crate::ops::attention`]: forward, dX, dW and attention's backward on AMX; weights that train packed from their f32
-    /// masters in every call): mixed-precision training; the other layers then run in f32.
+    /// ([`crate::ops::linear`], [`crate::ops::attention`]: forward, dX, dW and attention's backward in bf16;
+    /// weights that train packed from their f32 masters in every call): mixed-precision training; the other
+    /// layers then run in f32.
     Bf16,
     /// Inference only: the ViT blocks' linear layers (qkv, attention projection, fc1, fc2: 54 of the paper
     /// model's 62 GFLOP) as int8 GEMMs with int32 accumulation ([`crate::cpu::int8`]): weights per output
@@ -242,7 +244,7 @@ impl From<candle_core::Error> for ComputeError {
 }
 
 impl Precision {
-    /// The engine that runs the GEMMs in this precision: bf16 on the AMX tiles, f32 through the `gemm` crate.
+    /// The engine that runs the GEMMs in this precision: bf16 on the bf16 unit, f32 on the fp32 GEMMs.
     /// In int8 the layers that are not int8 (everything but the ViT blocks' linears) run in f32, so their
     /// backend is f32; the int8 linears take their weights from the freeze step, not from a backend.
     /// The one mapping from the resolved choice to the kernels; a precision that names bf16 has been checked

@@ -1,10 +1,12 @@
-//! bf16 GEMM on Intel AMX tiles for the linear layers: `C = epilogue(A·Wᵀ)`, with W (N × K, `out × in`, as a
-//! linear layer stores it) converted to bf16 and packed once into the tile layout, and A (M × K) converted to
-//! bf16 as it is packed. Products accumulate in f32 tiles; the epilogue (bias, GELU, residual add) runs in f32
-//! on each 32 × 32 output block while it is still in L1.
+//! bf16 GEMM for the linear layers: `C = epilogue(A·Wᵀ)`, with W (N × K, `out × in`, as a linear layer stores
+//! it) converted to bf16 and packed once into the AMX tile layout, and A (M × K) converted to bf16 as it is
+//! packed. Products accumulate in f32; the epilogue (bias, GELU, residual add) runs in f32 on each 32 × 32
+//! output block while it is still in L1. Each block is multiplied on the process's bf16 unit (`tiles`): AMX
+//! tiles where they run, else the AVX-512 BF16 dot products, which read the same layouts (a B tile row is the
+//! (k, k+1) pairs of 16 columns that `vdpbf16ps` takes).
 //!
-//! Callers get a [`Backend`] from the resolved choice ([`crate::Precision::backend`]) and pack their weights with it. Where AMX is
-//! absent, or not wanted, the same types run the fp32 path (on the AVX2 and AVX-512 tiers dcpt's own GEMM
+//! Callers get a [`Backend`] from the resolved choice ([`crate::Precision::backend`]) and pack their weights with it. In f32
+//! the same types run the fp32 path (on the AVX2 and AVX-512 tiers dcpt's own GEMM
 //! on weights packed once into panels, [`panels`]; on the portable tier the `gemm` crate through `cpu::gemm`), so a model
 //! never branches on the CPU and the fallback can be forced in tests by passing [`Backend::Fp32`].
 //!
