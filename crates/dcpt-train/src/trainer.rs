@@ -338,13 +338,22 @@ impl Trainer {
     /// Continues the run in `run_dir` from its newest checkpoint (or from its start when none was written yet
     /// and the run has not moved). `epochs` may extend the run. The run keeps the precision and the kernels
     /// `run.json` records: other kernels are refused (they round differently, so the run would not continue
-    /// exactly), and a bf16 run cannot continue where bf16 cannot run (no AMX, or `kernels` candle).
+    /// exactly), and a bf16 run cannot continue where bf16 cannot run (neither AMX nor AVX-512 BF16).
     pub fn resume(
         run_dir: &Path,
         (device, kernels): (Device, Kernels),
         epochs: Option<usize>,
     ) -> Result<Self> {
         let info = read_run_info(run_dir)?;
+        // The kernels first: a bf16 run asked to go on candle's kernels is refused for the kernels, which
+        // is what was asked, not for bf16.
+        if let Some(recorded) = info.kernels.filter(|&k| k != kernels) {
+            return Err(TrainError::Usage(format!(
+                "{} trains on the {recorded} kernels (run.json); continuing it on the {kernels} kernels would not \
+                 resume it exactly (they round differently), so it continues on the {recorded} kernels only",
+                run_dir.display()
+            )));
+        }
         let precision = PrecisionRequest::from(info.precision)
             .resolve_here(Workload::Training, kernels)
             .map_err(|e| {
@@ -354,13 +363,6 @@ impl Trainer {
                     info.precision
                 ))
             })?;
-        if let Some(recorded) = info.kernels.filter(|&k| k != kernels) {
-            return Err(TrainError::Usage(format!(
-                "{} trains on the {recorded} kernels (run.json); continuing it on the {kernels} kernels would not \
-                 resume it exactly (they round differently), so it continues on the {recorded} kernels only",
-                run_dir.display()
-            )));
-        }
         let options = ModelOptions { kernels, precision };
         options.check_device(&device)?;
         let lock = RunLock::acquire(run_dir)?;

@@ -498,11 +498,16 @@ fn a_run_keeps_its_precision_across_resume() {
     }
     drop(resumed);
 
-    // A bf16 run cannot continue on candle's kernels (nor without AMX): refused, naming the run's precision.
+    // A bf16 run recorded on candle's kernels cannot continue (bf16 is a fused backend; nor can it where
+    // neither bf16 unit runs): refused, naming the run's precision. (A run recorded on the fused kernels and
+    // resumed on candle's is refused for the kernels first.)
     let run_json = split.join("run.json");
     let text = std::fs::read_to_string(&run_json).unwrap();
-    let bf16 = text.replace("\"precision\": \"fp32\"", "\"precision\": \"bf16\"");
+    let bf16 = text
+        .replace("\"precision\": \"fp32\"", "\"precision\": \"bf16\"")
+        .replace("\"kernels\": \"fused\"", "\"kernels\": \"candle\"");
     assert!(bf16.contains("\"precision\": \"bf16\""), "{text}");
+    assert!(bf16.contains("\"kernels\": \"candle\""), "{text}");
     std::fs::write(&run_json, bf16).unwrap();
     let err = Trainer::resume(&split, (Device::Cpu, Kernels::Candle), None)
         .err()
