@@ -9,8 +9,9 @@
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|int8|auto`: the model's matrix products on the fused kernels (auto by default:
-//!   bf16 where this CPU has AMX, else fp32; int8: the ViT blocks' linears as int8 GEMMs);
+//! * `--precision fp32|bf16|int8|auto`: the model's matrix products on the fused kernels (auto by default,
+//!   resolved for inference as `dcpt` resolves it: bf16 where this CPU has AMX, else int8 from AVX2 up, else
+//!   fp32; int8: the ViT blocks' linears as int8 GEMMs);
 //! * `--compare-precision`: the forward in fp32 and in bf16 (in int8 with `--precision int8`; same weights,
 //!   same input), timed in alternating rounds, with the largest differences of the boxes and score maps
 //!   between the two;
