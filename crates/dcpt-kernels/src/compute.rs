@@ -257,6 +257,16 @@ impl Precision {
         }
     }
 
+    /// What runs this precision's products on the fused kernels in this process, for logs and benches: the
+    /// bf16 unit and the SIMD tier (`avx512-bf16 at the avx512 tier`), which set its speed.
+    pub fn runs_on(self) -> String {
+        let tier = crate::cpu::detect::isa();
+        match (self, crate::cpu::detect::bf16_unit()) {
+            (Precision::Bf16, Ok(unit)) => format!("{} at the {tier} tier", unit.name()),
+            _ => format!("the {tier} tier"),
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Precision::Fp32 => "fp32",

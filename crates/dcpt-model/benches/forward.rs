@@ -263,10 +263,10 @@ fn main() {
         dcpt_kernels::cpu::gemm::backend().to_string()
     };
     println!(
-        "threads {}, GEMM {gemm}, kernels {}, precision {}",
+        "threads {}, GEMM {gemm}, kernels {}, precision {precision} (on {})",
         candle_core::utils::get_num_threads(),
         args.kernels,
-        precision
+        precision.runs_on()
     );
     let report = |name: &str, secs: f64, flop: f64| {
         println!(

@@ -437,8 +437,13 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|| "paper (DCPT-B/256)".into())
     );
     let model = tracker.predictor().model();
+    // On the fused kernels, which bf16 unit and SIMD tier ran: they set the speed printed below.
+    let runs_on = match model.kernels() {
+        dcpt_model::Kernels::Fused => format!(" (on {})", model.precision().runs_on()),
+        dcpt_model::Kernels::Candle => String::new(),
+    };
     println!(
-        "device: {}, kernels: {}, precision: {}",
+        "device: {}, kernels: {}, precision: {}{runs_on}",
         args.compute.device_spec(),
         model.kernels(),
         model.precision()
