@@ -9,7 +9,7 @@
 //! `dcpt-kernels`, where it lives), and a model is built with it ([`load_model_on`]).
 //!
 //! Building makes the plain network; its inference form is one explicit step, [`Dcpt::freeze`]: the weights
-//! that track no gradient transposed (f32) or packed for the AMX tiles (bf16) once, and in bf16 the DCP blocks
+//! that track no gradient transposed (f32) or packed in the bf16 tile layout once, and in bf16 the DCP blocks
 //! and the corner head packed position-major with the BatchNorms folded in ([`frozen`]). Loading a checkpoint
 //! ([`load_model_on`]) builds and freezes; [`Dcpt::for_training`] freezes the frozen part of a training model
 //! the same way.
