@@ -3,6 +3,7 @@
 //! kernel) or the AVX-512 BF16 dot products on the same operand layouts. [`BlockUnit`] is the one branch.
 
 use super::layout::{TILE_COLS, TILE_K, TILE_LEN, TILE_ROWS};
+#[cfg(target_arch = "x86_64")]
 use crate::cpu::detect::{bf16_unit, Bf16Unit};
 
 /// Palette 1 with all eight tiles at 16 rows × 64 bytes.
@@ -138,17 +139,19 @@ pub(super) unsafe fn prefetch_tile(tile: *const u16) {
 
 /// The unit a thread multiplies bf16 blocks on, for as long as it lives: AMX tiles configured on this thread
 /// (released on drop), or the AVX-512 BF16 dot products.
+#[cfg(target_arch = "x86_64")]
 pub(super) enum BlockUnit {
+    /// Held for its `Drop`, which releases the tiles.
     Tiles(#[allow(dead_code)] Tiles),
     DotProducts,
 }
 
+#[cfg(target_arch = "x86_64")]
 impl BlockUnit {
     /// The process's [`bf16_unit`], made ready on this thread.
     ///
     /// # Safety
     /// The bf16 backend was checked to run here ([`crate::cpu::detect::available`]).
-    #[cfg(target_arch = "x86_64")]
     pub(super) unsafe fn start() -> Self {
         match bf16_unit() {
             Ok(Bf16Unit::AmxTiles) => BlockUnit::Tiles(Tiles::configure()),
@@ -163,7 +166,6 @@ impl BlockUnit {
     ///
     /// # Safety
     /// As for [`tile_block`].
-    #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn block_product(
@@ -191,6 +193,7 @@ impl BlockUnit {
 /// Rows of the output one pass of [`dot_block`] keeps in registers: 8 rows × 2 column vectors are 16
 /// accumulators, which leaves registers for the two B rows and the broadcast A pair, and enough independent
 /// sums to cover the dot product's latency at two a cycle.
+#[cfg(target_arch = "x86_64")]
 const DOT_ROWS: usize = 8;
 
 /// [`tile_block`] on the AVX-512 BF16 dot products, for `mt` row tiles and `NT` column tiles: the same
