@@ -9,7 +9,7 @@ of the same generator as it takes:
   - it generates, per --seed, a night benchmark and the same scenes by day (`dcpt data synth --format
     uavdark135`, the quickstart's frame count, seeds the quickstart does not train on),
   - tracks each of them with each tracker in fp32 and in bf16 (`dcpt eval --precision`, both at once; the other
-    format is --precision: bf16 or int8),
+    format is --precision: bf16, int8 or int8-bf16),
   - and prints, per tracker and benchmark, both runs' success and precision and the paired bf16 − fp32
     difference over the sequences of all seeds: its mean, standard error and 95% interval (normal
     approximation: meant for hundreds of sequences or more), and what the interval says
@@ -86,7 +86,7 @@ def main():
     )
     p.add_argument("--bench", action="append", choices=["night", "day"], help="default: both")
     p.add_argument("--work", default="precision-shift", help="folder for the benchmarks and the results")
-    p.add_argument("--precision", default="bf16", choices=["bf16", "int8"], help="the format compared with fp32")
+    p.add_argument("--precision", default="bf16", choices=["bf16", "int8", "int8-bf16"], help="the format compared with fp32")
     p.add_argument("--criterion", type=float, default=CRITERION, help="points either side of 0 (default 0.5)")
     args = p.parse_args()
     benches = args.bench or ["night", "day"]

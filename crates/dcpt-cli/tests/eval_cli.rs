@@ -450,15 +450,19 @@ fn every_model_command_honours_kernels_candle() {
     assert!(profile(&["--precision", "fp32"]).contains("kernels: fused, precision: fp32"));
     // candle's ops have no bf16 path: the default (auto) is fp32 there on every CPU.
     assert!(profile(&["--kernels", "candle"]).contains("kernels: candle, precision: fp32"));
-    // bf16 where AMX runs; where it cannot, `auto` (also the default) takes int8 on AVX2 (fp32 below it). An
-    // explicit bf16 runs on the AVX-512 BF16 dot products where the CPU has them, and elsewhere says why not.
+    // bf16 where AMX runs; where it cannot, `auto` (also the default) takes int8-bf16 on the AVX-512 BF16 dot
+    // products, int8 on other AVX2 CPUs (fp32 below AVX2). An explicit bf16 runs on the dot products where the
+    // CPU has them, and elsewhere says why not.
     use dcpt_kernels::cpu::detect::{self, Bf16Unit, Isa};
     let auto = profile(&["--precision", "auto"]);
     let default = profile(&[]);
-    let without_amx = if detect::isa() >= Isa::Avx2 {
-        "kernels: fused, precision: int8"
+    // What auto takes without the AMX tiles (here, or under DCPT_NO_AMX), up to the " (on …)" that follows.
+    let without_amx = if detect::isa() >= Isa::Avx512 && detect::cpu_has_avx512_bf16() {
+        "kernels: fused, precision: int8-bf16 ("
+    } else if detect::isa() >= Isa::Avx2 {
+        "kernels: fused, precision: int8 ("
     } else {
-        "kernels: fused, precision: fp32"
+        "kernels: fused, precision: fp32 ("
     };
     if detect::bf16_unit() == Ok(Bf16Unit::AmxTiles) {
         assert!(auto.contains("kernels: fused, precision: bf16"), "{auto}");
@@ -469,10 +473,10 @@ fn every_model_command_honours_kernels_candle() {
     } else {
         assert!(auto.contains(without_amx), "{auto}");
         assert!(default.contains(without_amx), "{default}");
-        // Where auto chose int8, the log says so and names the parity path; an explicit choice is not
-        // annotated.
+        // Where auto chose int8 or int8-bf16, the log says so and names the parity path; an explicit choice
+        // is not annotated.
         let noted = default.contains("auto's choice on this CPU; --precision fp32");
-        assert_eq!(noted, without_amx.ends_with("int8"), "{default}");
+        assert_eq!(noted, !without_amx.contains("fp32"), "{default}");
         assert!(!profile(&["--precision", "fp32"]).contains("auto's choice"));
     }
     let explicit_bf16 = |env: Option<&str>| {
@@ -509,8 +513,9 @@ fn every_model_command_honours_kernels_candle() {
         ])
         .arg(&config));
     assert!(!ok && text.contains("--kernels candle"), "{text}");
-    // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to int8 (fp32 below AVX2), bf16
-    // runs on the AVX-512 BF16 dot products where the CPU has them and is refused elsewhere.
+    // DCPT_NO_AMX takes the no-AMX path on any CPU: the default falls back to int8-bf16 on the AVX-512 BF16
+    // dot products, else int8 (fp32 below AVX2); bf16 runs on the dot products where the CPU has them and is
+    // refused elsewhere.
     let no_amx = |extra: &[&str]| {
         run(dcpt()
             .env(detect::DISABLE_ENV, "1")

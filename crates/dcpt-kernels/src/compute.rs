@@ -88,20 +88,28 @@ pub enum Precision {
     /// that fc1's GELU and attention's exp use fused multiply-adds (a few units in the last place of f32,
     /// far below the int8 codes' rounding; `simd::gelu_fma_at`, `ops::attention_with`). Needs AVX2.
     Int8,
+    /// Inference only: the ViT blocks' linear layers in int8 as in [`Precision::Int8`]; attention's q·kᵀ and
+    /// p·v, the patch embedding and the corner head's convolutions on the bf16 unit as in [`Precision::Bf16`];
+    /// the DCP blocks ([`Self::dcp_backend`]), LayerNorm, softmax, gates and epilogues in f32. On a CPU with
+    /// the AVX-512 BF16 dot products the int8 GEMMs are faster than the bf16 ones, and those other products
+    /// faster in bf16 than in f32. Needs AVX2 and a bf16 unit.
+    #[serde(rename = "int8-bf16")]
+    Int8Bf16,
 }
 
-/// `--precision fp32|bf16|int8|auto` as asked, before it meets the machine.
+/// `--precision fp32|bf16|int8|int8-bf16|auto` as asked, before it meets the machine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PrecisionRequest {
     Fp32,
     Bf16,
     Int8,
+    Int8Bf16,
     /// The fastest format this machine runs on the fused kernels, among those whose cost in accuracy is
-    /// measured and bounded (README): bf16 where AMX runs; for inference, int8 where the CPU has AVX2 (its
-    /// effect on the tracker's success is within ±1 point, `scripts/precision_shift.py`); for training, bf16
-    /// also on the AVX-512 BF16 dot products (AMD EPYC Zen 5: a step 1.36–1.39× faster than fp32, where its
-    /// inference is slower than int8's); fp32 otherwise, on candle's kernels, and for training on CPUs with
-    /// neither.
+    /// measured and bounded (README): bf16 where AMX runs; for inference, int8-bf16 where the bf16 unit is the
+    /// AVX-512 BF16 dot products (AMD EPYC Zen 5: faster than int8 and than bf16) and int8 on other CPUs with
+    /// AVX2 (the effect of each on the tracker's success is within ±1 point, `scripts/precision_shift.py`);
+    /// for training, bf16 also on the dot products (Zen 5: a step 1.36–1.39× faster than fp32); fp32
+    /// otherwise, on candle's kernels, and for training on CPUs with neither bf16 unit.
     Auto,
 }
 
@@ -113,9 +121,10 @@ impl std::str::FromStr for PrecisionRequest {
             "fp32" => Ok(PrecisionRequest::Fp32),
             "bf16" => Ok(PrecisionRequest::Bf16),
             "int8" => Ok(PrecisionRequest::Int8),
+            "int8-bf16" => Ok(PrecisionRequest::Int8Bf16),
             "auto" => Ok(PrecisionRequest::Auto),
             other => Err(format!(
-                "unknown precision `{other}`: expected fp32, bf16, int8 or auto"
+                "unknown precision `{other}`: expected fp32, bf16, int8, int8-bf16 or auto"
             )),
         }
     }
@@ -171,6 +180,13 @@ impl PrecisionRequest {
                 Ok(Precision::Bf16)
             }
             (PrecisionRequest::Auto, Kernels::Fused)
+                if workload == Workload::Inference
+                    && machine.bf16 == Ok(Bf16Unit::Avx512Bf16)
+                    && machine.tier >= Isa::Avx2 =>
+            {
+                Ok(Precision::Int8Bf16)
+            }
+            (PrecisionRequest::Auto, Kernels::Fused)
                 if workload == Workload::Inference && machine.tier >= Isa::Avx2 =>
             {
                 Ok(Precision::Int8)
@@ -187,6 +203,16 @@ impl PrecisionRequest {
                 ))),
             },
             (PrecisionRequest::Int8, _) => Self::resolve_int8(kernels, machine.tier),
+            (PrecisionRequest::Int8Bf16, _) => {
+                Self::resolve_int8(kernels, machine.tier)
+                    .map_err(|e| ComputeError(e.0.replacen("int8", "int8-bf16", 1)))?;
+                match machine.bf16 {
+                    Ok(_) => Ok(Precision::Int8Bf16),
+                    Err(reason) => Err(ComputeError(format!(
+                        "--precision int8-bf16 runs its layers other than the int8 linears on AMX or AVX512_BF16, neither of which can run here: {reason}; --precision int8 keeps them in f32"
+                    ))),
+                }
+            }
         }
     }
 
@@ -246,7 +272,8 @@ impl From<candle_core::Error> for ComputeError {
 impl Precision {
     /// The engine that runs the GEMMs in this precision: bf16 on the bf16 unit, f32 on the fp32 GEMMs.
     /// In int8 the layers that are not int8 (everything but the ViT blocks' linears) run in f32, so their
-    /// backend is f32; the int8 linears take their weights from the freeze step, not from a backend.
+    /// backend is f32, and in int8-bf16 on the bf16 unit; the int8 linears take their weights from the
+    /// freeze step, not from a backend.
     /// The one mapping from the resolved choice to the kernels; a precision that names bf16 has been checked
     /// against the machine by [`PrecisionRequest::resolve`].
     pub fn backend(self) -> Backend {
@@ -254,7 +281,25 @@ impl Precision {
             Precision::Fp32 => Backend::Fp32,
             Precision::Bf16 => Backend::Bf16,
             Precision::Int8 => Backend::Fp32,
+            Precision::Int8Bf16 => Backend::Bf16,
         }
+    }
+
+    /// The engine of the DCP blocks' convolutions: [`Self::backend`], except in int8-bf16, where they stay
+    /// f32. Measured on the AMD EPYC Zen 5 (`forward -- --breakdown-only`, three alternations): the twelve
+    /// blocks take 5.5–5.6 ms in f32 against 6.6–7.3 ms on the AVX-512 BF16 dot products, whose 32 × 32
+    /// blocks fit the 32- and 64-channel maps poorly, while attention and the head run 1.4× and 1.9× faster
+    /// in bf16. (bf16 itself keeps them in bf16: that precision is one format throughout, as gated.)
+    pub fn dcp_backend(self) -> Backend {
+        match self {
+            Precision::Int8Bf16 => Backend::Fp32,
+            other => other.backend(),
+        }
+    }
+
+    /// Whether the ViT blocks' linear layers are int8 GEMMs (inference only: they have no backward).
+    pub fn int8_linears(self) -> bool {
+        matches!(self, Precision::Int8 | Precision::Int8Bf16)
     }
 
     /// What runs this precision's products on the fused kernels in this process, for logs and benches: the
@@ -263,6 +308,9 @@ impl Precision {
         let tier = crate::cpu::detect::isa();
         match (self, crate::cpu::detect::bf16_unit()) {
             (Precision::Bf16, Ok(unit)) => format!("{} at the {tier} tier", unit.name()),
+            (Precision::Int8Bf16, Ok(unit)) => {
+                format!("the {tier} tier, its bf16 layers on {}", unit.name())
+            }
             _ => format!("the {tier} tier"),
         }
     }
@@ -272,6 +320,7 @@ impl Precision {
             Precision::Fp32 => "fp32",
             Precision::Bf16 => "bf16",
             Precision::Int8 => "int8",
+            Precision::Int8Bf16 => "int8-bf16",
         }
     }
 }
@@ -303,6 +352,7 @@ impl From<Precision> for PrecisionRequest {
             Precision::Fp32 => PrecisionRequest::Fp32,
             Precision::Bf16 => PrecisionRequest::Bf16,
             Precision::Int8 => PrecisionRequest::Int8,
+            Precision::Int8Bf16 => PrecisionRequest::Int8Bf16,
         }
     }
 }
@@ -362,8 +412,9 @@ pub struct Compute {
 impl Compute {
     /// Resolves `request` on this machine for inference (a training run resolves its precision with
     /// [`Workload::Training`]): the device must exist in this build, the fused kernels run on the CPU only, and
-    /// `auto` precision is bf16 where AMX runs the fused kernels, int8 where the CPU has AVX2, fp32 otherwise
-    /// ([`PrecisionRequest::Auto`]). An impossible request is an error that says why.
+    /// `auto` precision is bf16 where AMX runs the fused kernels, int8-bf16 on the AVX-512 BF16 dot products,
+    /// int8 where the CPU has AVX2, fp32 otherwise ([`PrecisionRequest::Auto`]). An impossible request is an
+    /// error that says why.
     pub fn resolve(request: &ComputeRequest) -> std::result::Result<Self, ComputeError> {
         crate::cpu::detect::check_cpu_cap().map_err(ComputeError)?;
         let device = parse_device(&request.device)?;
@@ -473,14 +524,14 @@ mod tests {
         assert_eq!((c.kernels, c.precision), (Kernels::Candle, Precision::Fp32));
     }
 
-    /// `auto` on every kind of machine: bf16 where AMX runs; for inference int8 from AVX2 up (without AMX),
-    /// never for training; for training bf16 on the AVX-512 BF16 dot products too; fp32 below AVX2 and on
-    /// candle's kernels. Never an error.
+    /// `auto` on every kind of machine: bf16 where AMX runs; for inference int8-bf16 on the AVX-512 BF16 dot
+    /// products and int8 from AVX2 up elsewhere (without AMX), never for training; for training bf16 on the
+    /// dot products too; fp32 below AVX2 and on candle's kernels. Never an error.
     #[test]
     fn auto_picks_the_fastest_bounded_format() {
         use crate::cpu::detect::Isa::{Amx, Avx2, Avx512, Portable};
         use Kernels::{Candle, Fused};
-        use Precision::{Bf16, Fp32, Int8};
+        use Precision::{Bf16, Fp32, Int8, Int8Bf16};
         use Workload::{Inference, Training};
         let no_amx = Err("no AMX here");
         let tiles = Ok(Bf16Unit::AmxTiles);
@@ -488,7 +539,7 @@ mod tests {
         let cases = [
             (Inference, Fused, tiles, Amx, Bf16),
             (Training, Fused, tiles, Amx, Bf16),
-            (Inference, Fused, dots, Avx512, Int8),
+            (Inference, Fused, dots, Avx512, Int8Bf16),
             (Training, Fused, dots, Avx512, Bf16),
             (Inference, Fused, no_amx, Amx, Int8),
             (Inference, Fused, no_amx, Avx512, Int8),
@@ -546,5 +597,73 @@ mod tests {
             PrecisionRequest::Int8
         );
         assert_eq!(Precision::Int8.backend(), Backend::Fp32);
+    }
+
+    /// int8-bf16 needs what int8 needs and a bf16 unit: each refusal names its own reason, and the format
+    /// runs its non-int8 layers on the bf16 backend. Neither int8 form trains.
+    #[test]
+    fn int8_bf16_needs_avx2_and_a_bf16_unit() {
+        use crate::cpu::detect::Isa::{Amx, Avx2, Avx512, Portable};
+        use Precision::{Bf16, Fp32, Int8, Int8Bf16};
+        use Workload::{Inference, Training};
+        assert_eq!("int8-bf16".parse(), Ok(PrecisionRequest::Int8Bf16));
+        let e = "int8bf16".parse::<PrecisionRequest>().unwrap_err();
+        assert!(e.contains("int8, int8-bf16 or auto"), "{e}");
+        let resolve = |bf16, tier| {
+            PrecisionRequest::Int8Bf16.resolve(Inference, Kernels::Fused, Machine { bf16, tier })
+        };
+        assert_eq!(
+            resolve(Ok(Bf16Unit::Avx512Bf16), Avx512),
+            Ok(Precision::Int8Bf16)
+        );
+        assert_eq!(
+            resolve(Ok(Bf16Unit::AmxTiles), Amx),
+            Ok(Precision::Int8Bf16)
+        );
+        let e = resolve(Err("no AMX and no AVX512_BF16 on this CPU"), Avx2).unwrap_err();
+        assert!(e.0.contains("--precision int8-bf16 runs its layers"), "{e}");
+        assert!(e.0.contains("no AMX and no AVX512_BF16 on this CPU"), "{e}");
+        assert!(e.0.contains("--precision int8 keeps them in f32"), "{e}");
+        let e = resolve(Ok(Bf16Unit::AmxTiles), Portable).unwrap_err();
+        assert!(e.0.contains("--precision int8-bf16 needs AVX2"), "{e}");
+        let e = PrecisionRequest::Int8Bf16
+            .resolve(
+                Inference,
+                Kernels::Candle,
+                Machine {
+                    bf16: Ok(Bf16Unit::AmxTiles),
+                    tier: Amx,
+                },
+            )
+            .unwrap_err();
+        assert!(e.0.contains("--kernels candle"), "{e}");
+        // Resolving is not refusing to train: that is the trainer's (`int8_linears`), checked there.
+        assert_eq!(
+            PrecisionRequest::Int8Bf16.resolve(
+                Training,
+                Kernels::Fused,
+                Machine {
+                    bf16: Ok(Bf16Unit::Avx512Bf16),
+                    tier: Avx512
+                }
+            ),
+            Ok(Precision::Int8Bf16)
+        );
+        assert_eq!(Precision::Int8Bf16.backend(), Backend::Bf16);
+        assert_eq!(Precision::Int8Bf16.dcp_backend(), Backend::Fp32);
+        for p in [Fp32, Bf16, Int8] {
+            assert_eq!(p.dcp_backend(), p.backend());
+        }
+        assert!(Precision::Int8Bf16.int8_linears() && Precision::Int8.int8_linears());
+        assert!(!Precision::Bf16.int8_linears() && !Precision::Fp32.int8_linears());
+        assert_eq!(
+            PrecisionRequest::from(Precision::Int8Bf16),
+            PrecisionRequest::Int8Bf16
+        );
+        assert_eq!(Precision::Int8Bf16.to_string(), "int8-bf16");
+        // The name a result manifest records is the flag that continues it.
+        for p in [Fp32, Bf16, Int8, Int8Bf16] {
+            assert_eq!(p.name().parse(), Ok(PrecisionRequest::from(p)));
+        }
     }
 }

@@ -4,15 +4,16 @@
 //! cargo bench -p dcpt-model --bench forward [-- [CONFIG.toml] [--runs N] [--train-batch B] [--no-train]
 //!                                             [--compare] [--breakdown] [--breakdown-only]
 //!                                             [--forward-only] [--kernels fused|candle]
-//!                                             [--precision fp32|bf16|int8|auto] [--compare-precision]]
+//!                                             [--precision fp32|bf16|int8|int8-bf16|auto] [--compare-precision]]
 //! ```
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|int8|auto`: the model's matrix products on the fused kernels (auto by default,
-//!   resolved for inference as `dcpt` resolves it: bf16 where this CPU has AMX, else int8 from AVX2 up, else
-//!   fp32; int8: the ViT blocks' linears as int8 GEMMs);
-//! * `--compare-precision`: the forward in fp32 and in bf16 (in int8 with `--precision int8`; same weights,
+//! * `--precision fp32|bf16|int8|int8-bf16|auto`: the model's matrix products on the fused kernels (auto by default,
+//!   resolved for inference as `dcpt` resolves it: bf16 where this CPU has AMX, else int8-bf16 on the AVX-512
+//!   BF16 dot products, else int8 from AVX2 up, else fp32; int8: the ViT blocks' linears as int8 GEMMs;
+//!   int8-bf16: those in int8 and the other products in bf16);
+//! * `--compare-precision`: the forward in fp32 and in bf16 (in int8 or int8-bf16 when named; same weights,
 //!   same input), timed in alternating rounds, with the largest differences of the boxes and score maps
 //!   between the two;
 //! * `--compare`: the forward on both kernel sets (a model on each, same weights), timed in alternating
@@ -115,7 +116,7 @@ fn parse_args() -> Result<Args, String> {
             "--precision" => {
                 args.precision = it
                     .next()
-                    .ok_or("--precision needs fp32, bf16, int8 or auto")?
+                    .ok_or("--precision needs fp32, bf16, int8, int8-bf16 or auto")?
                     .parse()?
             }
             "--kernels" => {
@@ -301,8 +302,8 @@ fn main() {
         println!("speed-up of the fused kernels: {:.2}x", plain / fast);
     } else if args.compare_precision {
         let other = match precision {
-            Precision::Int8 => Precision::Int8,
-            _ => Precision::Bf16,
+            Precision::Fp32 => Precision::Bf16,
+            other => other,
         };
         compare_precision(&build, other, &template, &search, runs, gflop);
     } else {
@@ -362,7 +363,7 @@ fn main() {
 }
 
 /// Median time of each piece of the forward at batch 1.
-/// The forward in fp32 and in `other` (bf16 or int8) on the fused kernels, alternating, and how far the other's
+/// The forward in fp32 and in `other` (bf16, int8 or int8-bf16) on the fused kernels, alternating, and how far the other's
 /// outputs are from fp32's.
 fn compare_precision(
     build: &dyn Fn(ModelOptions) -> Dcpt,
@@ -372,7 +373,7 @@ fn compare_precision(
     runs: usize,
     gflop: f64,
 ) {
-    if other == Precision::Bf16 {
+    if other.backend() == dcpt_kernels::Backend::Bf16 {
         if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
             println!("no bf16 comparison: {reason}");
             return;

@@ -226,12 +226,15 @@ impl DcpBlock {
     }
 
     /// The block frozen: on the fused kernels, a block whose parameters are all frozen packs them once and
-    /// runs position-major ([`PackedDcp`]: bf16 on the AMX tiles, f32 otherwise, where it also saves the
-    /// NCHW im2col copies and the per-op tensors); any other block keeps its per-layer ops.
+    /// runs position-major ([`PackedDcp`] on the precision's `dcp_backend`: the bf16 unit in bf16, f32 in
+    /// the other precisions, where it also saves the NCHW im2col copies and the per-op tensors); any other
+    /// block keeps its per-layer ops.
     pub fn freeze(&self) -> Result<Self> {
         let options = self.options;
         let form = if options.kernels == Kernels::Fused && !self.trainable() {
-            DcpForm::PositionMajor(std::sync::Arc::new(self.pack(options.backend())?))
+            DcpForm::PositionMajor(std::sync::Arc::new(
+                self.pack(options.precision.dcp_backend())?,
+            ))
         } else {
             self.form.clone()
         };

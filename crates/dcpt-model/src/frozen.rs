@@ -40,7 +40,9 @@ impl LinearForm {
     /// The form a layer is built with: stored in f32, repacked in every call in bf16.
     pub fn built(precision: dcpt_kernels::Precision) -> Self {
         match precision {
-            dcpt_kernels::Precision::Fp32 | dcpt_kernels::Precision::Int8 => Self::Stored,
+            dcpt_kernels::Precision::Fp32
+            | dcpt_kernels::Precision::Int8
+            | dcpt_kernels::Precision::Int8Bf16 => Self::Stored,
             dcpt_kernels::Precision::Bf16 => Self::Repacked(precision.backend()),
         }
     }
@@ -52,7 +54,9 @@ impl LinearForm {
             dcpt_kernels::Precision::Bf16 | dcpt_kernels::Precision::Fp32 => {
                 Self::Packed(PackedWeight::new(precision.backend(), weight)?)
             }
-            dcpt_kernels::Precision::Int8 => Self::Int8(Int8Weight::new(weight)?),
+            dcpt_kernels::Precision::Int8 | dcpt_kernels::Precision::Int8Bf16 => {
+                Self::Int8(Int8Weight::new(weight)?)
+            }
         })
     }
 

@@ -284,10 +284,22 @@ fn precision_requests_resolve_as_documented() {
         bf16: Err("no AMX on this CPU"),
         tier: Isa::Portable,
     };
-    // auto: bf16 on the fused kernels where AMX runs, int8 for inference on AVX2, fp32 for training there and
-    // on candle's kernels; the forced fallback is never an error.
+    let dots = Machine {
+        bf16: Ok(dcpt_kernels::cpu::detect::Bf16Unit::Avx512Bf16),
+        tier: Isa::Avx512,
+    };
+    // auto: bf16 on the fused kernels where AMX runs, int8-bf16 for inference on the AVX-512 BF16 dot
+    // products and int8 on other AVX2 CPUs, fp32 for training without a bf16 unit and on candle's kernels;
+    // the forced fallback is never an error.
     for (workload, kernels, machine, expected) in [
         (Workload::Inference, Kernels::Fused, amx, Precision::Bf16),
+        (
+            Workload::Inference,
+            Kernels::Fused,
+            dots,
+            Precision::Int8Bf16,
+        ),
+        (Workload::Training, Kernels::Fused, dots, Precision::Bf16),
         (Workload::Inference, Kernels::Fused, avx2, Precision::Int8),
         (Workload::Training, Kernels::Fused, avx2, Precision::Fp32),
         (
@@ -329,7 +341,7 @@ fn precision_requests_resolve_as_documented() {
     assert!("fp16"
         .parse::<PrecisionRequest>()
         .unwrap_err()
-        .contains("fp32, bf16, int8 or auto"));
+        .contains("fp32, bf16, int8, int8-bf16 or auto"));
 }
 
 /// bf16 (AMX) against fp32 on the same fused model: the boxes agree to a fraction of a pixel of the crop, the
@@ -367,20 +379,32 @@ fn bf16_forward_stays_close_to_fp32() {
 /// with the reason, where int8 cannot run (below AVX2).
 #[test]
 fn int8_forward_stays_close_to_fp32() {
-    use dcpt_model::{ModelOptions, Precision, PrecisionRequest};
-    if let Err(e) =
-        PrecisionRequest::Int8.resolve_here(dcpt_model::Workload::Inference, Kernels::Fused)
-    {
-        eprintln!("skipped int8_forward_stays_close_to_fp32: {e}");
-        return;
-    }
+    int8_forward_close_to_fp32(dcpt_model::PrecisionRequest::Int8);
+}
+
+/// The same bounds for int8-bf16 (its other products in bf16). Skipped, with the reason, where it cannot run
+/// (below AVX2, or without a bf16 unit).
+#[test]
+fn int8_bf16_forward_stays_close_to_fp32() {
+    int8_forward_close_to_fp32(dcpt_model::PrecisionRequest::Int8Bf16);
+}
+
+fn int8_forward_close_to_fp32(request: dcpt_model::PrecisionRequest) {
+    use dcpt_model::ModelOptions;
+    let precision = match request.resolve_here(dcpt_model::Workload::Inference, Kernels::Fused) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("skipped the {request:?} forward against fp32: {e}");
+            return;
+        }
+    };
     let (build, cfg) = same_weights("tiny.toml");
     let fp32 = build(ModelOptions::fp32(Kernels::Fused));
     let int8 = build(ModelOptions {
         kernels: Kernels::Fused,
-        precision: Precision::Int8,
+        precision,
     });
-    assert_eq!(int8.precision(), Precision::Int8);
+    assert_eq!(int8.precision(), precision);
     let z = randn(&[2, 3, cfg.template_size, cfg.template_size], 26);
     let s = randn(&[2, 3, cfg.search_size, cfg.search_size], 27);
     let (a, b) = (fp32.forward(&z, &s).unwrap(), int8.forward(&z, &s).unwrap());
@@ -389,7 +413,7 @@ fn int8_forward_stays_close_to_fp32() {
     let br = max_abs_diff(&a.score_map_br, &b.score_map_br) / max_abs(&a.score_map_br);
     let tokens = max_abs_diff(&a.backbone_out, &b.backbone_out) / max_abs(&a.backbone_out);
     eprintln!(
-        "int8 vs fp32: pred_boxes {boxes:.2e}, score maps {tl:.2e} and {br:.2e} of their max, \
+        "{precision} vs fp32: pred_boxes {boxes:.2e}, score maps {tl:.2e} and {br:.2e} of their max, \
          backbone_out {tokens:.2e} of its max"
     );
     assert!(boxes < 5e-3, "boxes moved by {boxes} of the crop");
@@ -401,5 +425,22 @@ fn int8_forward_stays_close_to_fp32() {
         tokens < 5e-2,
         "backbone tokens differ by {tokens} of their scale"
     );
-    assert!(tokens > 0.0, "int8 ran the fp32 path");
+    assert!(tokens > 0.0, "{precision} ran the fp32 path");
+    if precision == dcpt_model::Precision::Int8Bf16 {
+        // The DCP blocks stay f32 (`Precision::dcp_backend`), the head is on the bf16 unit.
+        let layers = format!("{int8:?}");
+        assert!(
+            layers.contains("PackedDcp(fp32") && !layers.contains("PackedDcp(bf16"),
+            "DCP blocks not all f32"
+        );
+        assert!(layers.contains("PackedHead(bf16)"), "head not on bf16");
+        // Its int8 linears are int8's, its other products not f32's.
+        let int8 = build(ModelOptions {
+            kernels: Kernels::Fused,
+            precision: dcpt_model::Precision::Int8,
+        });
+        let c = int8.forward(&z, &s).unwrap();
+        let apart = max_abs_diff(&b.score_map_tl, &c.score_map_tl);
+        assert!(apart > 0.0, "int8-bf16 ran int8's f32 layers");
+    }
 }

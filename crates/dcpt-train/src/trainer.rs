@@ -236,12 +236,12 @@ impl Trainer {
     ) -> Result<Self> {
         let options = options.into();
         options.check_device(&device)?;
-        if options.precision == Precision::Int8 {
-            return Err(TrainError::Usage(
-                "int8 is an inference format (its GEMMs have no backward): train in fp32 or bf16, then track or \
-                 evaluate the weights with --precision int8"
-                    .into(),
-            ));
+        if options.precision.int8_linears() {
+            return Err(TrainError::Usage(format!(
+                "{} is an inference format (its int8 GEMMs have no backward): train in fp32 or bf16, then track or \
+                 evaluate the weights with --precision {}",
+                options.precision, options.precision
+            )));
         }
         train.validate().map_err(|e| TrainError::Config {
             origin: "training options".into(),

@@ -173,38 +173,42 @@ fn prompt_stage_changes_only_prompt_parameters() {
     assert_eq!(out.pred_boxes.dims(), [4, 1, 4]);
 }
 
-/// int8 is an inference format: a run asked for in it is refused before its folder is made, with the way out.
+/// int8 and int8-bf16 are inference formats: a run asked for in either is refused before its folder is made,
+/// with the way out.
 #[test]
 fn int8_training_is_refused_with_the_way_out() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny(false);
     let init = initial_weights(dir.path(), &cfg);
-    let run_dir = dir.path().join("int8");
-    let options = dcpt_model::ModelOptions {
-        kernels: Kernels::Fused,
-        precision: dcpt_model::Precision::Int8,
-    };
-    let e = Trainer::create(
-        &run_dir,
-        &cfg,
-        recipe(Stage::Foundation, 1, 1),
-        Stage::Foundation,
-        Initialisation::Checkpoint(init),
-        (Device::Cpu, options),
-        vec![],
-    )
-    .err()
-    .expect("int8 training must be refused")
-    .to_string();
-    assert!(
-        e.contains("int8 is an inference format") && e.contains("--precision int8"),
-        "{e}"
-    );
-    assert!(
-        !run_dir.exists(),
-        "the refused run left {}",
-        run_dir.display()
-    );
+    for precision in [dcpt_model::Precision::Int8, dcpt_model::Precision::Int8Bf16] {
+        let run_dir = dir.path().join(precision.name());
+        let options = dcpt_model::ModelOptions {
+            kernels: Kernels::Fused,
+            precision,
+        };
+        let e = Trainer::create(
+            &run_dir,
+            &cfg,
+            recipe(Stage::Foundation, 1, 1),
+            Stage::Foundation,
+            Initialisation::Checkpoint(init.clone()),
+            (Device::Cpu, options),
+            vec![],
+        )
+        .err()
+        .expect("int8 training must be refused")
+        .to_string();
+        assert!(
+            e.contains(&format!("{precision} is an inference format"))
+                && e.contains(&format!("--precision {precision}")),
+            "{e}"
+        );
+        assert!(
+            !run_dir.exists(),
+            "the refused run left {}",
+            run_dir.display()
+        );
+    }
 }
 
 #[test]

@@ -89,7 +89,7 @@ pub fn resolve_compute(
     })?)
 }
 
-/// `--precision fp32|bf16|int8|auto`.
+/// `--precision fp32|bf16|int8|int8-bf16|auto`.
 pub fn parse_precision(s: &str) -> Result<PrecisionRequest, String> {
     s.parse()
 }
@@ -128,9 +128,10 @@ pub struct ComputeArgs {
     /// AVX-512 BF16 dot products, f32 accumulation: the patch embedding, the ViT blocks' linears and
     /// attention, the DCP and corner-head convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
     /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; it moves the
-    /// tracker's success within ±1 point in the README's check) or auto (bf16 where this CPU has AMX, else int8
-    /// where it has AVX2, else fp32). Default: auto; fp32 for `forward`, the parity tool. Pass fp32 for the
-    /// authors' boxes.
+    /// tracker's success within ±1 point in the README's check), int8-bf16 (those linears in int8, the
+    /// other products in bf16; needs AVX2 and a bf16 unit) or auto (bf16 where this CPU has AMX, else
+    /// int8-bf16 where it has the AVX-512 BF16 dot products, else int8 where it has AVX2, else fp32).
+    /// Default: auto; fp32 for `forward`, the parity tool. Pass fp32 for the authors' boxes.
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<dcpt_model::PrecisionRequest>,
 }
@@ -154,7 +155,7 @@ impl ComputeArgs {
     }
 
     /// A note for the log where `--precision` was left to `auto` and it chose another format than fp32 (bf16 on
-    /// AMX, int8 on other AVX2 CPUs): published numbers are fp32's, so say how to get them.
+    /// AMX, int8-bf16 on the AVX-512 BF16 dot products, int8 on other AVX2 CPUs): published numbers are fp32's, so say how to get them.
     fn auto_precision_note(&self, resolved: dcpt_model::Precision) -> Option<String> {
         let asked_auto = matches!(self.precision, None | Some(PrecisionRequest::Auto));
         (asked_auto && resolved != dcpt_model::Precision::Fp32).then(|| {

@@ -274,15 +274,15 @@ pub fn attention_with(
     scale: f32,
     precision: Precision,
 ) -> Result<Tensor> {
-    // int8 keeps attention's products in f32 (`Precision::Int8`).
-    match precision {
-        Precision::Fp32 => return attention(qkv, heads, scale),
+    // int8 keeps attention's products in f32 (`Precision::Int8`), int8-bf16 runs them as bf16 does.
+    match (precision, qkv.track_op()) {
+        (Precision::Fp32, _) => return attention(qkv, heads, scale),
         // Inference only (int8 weights are frozen); a tracked qkv keeps the form its backward recomputes.
-        Precision::Int8 if !qkv.track_op() => {
+        (Precision::Int8 | Precision::Int8Bf16, true) => return attention(qkv, heads, scale),
+        (Precision::Int8, false) => {
             return attention_f32(qkv, heads, scale, SoftmaxForm::Numerators)
         }
-        Precision::Int8 => return attention(qkv, heads, scale),
-        Precision::Bf16 => {}
+        (Precision::Bf16, _) | (Precision::Int8Bf16, false) => {}
     }
     if qkv.track_op() {
         HeadLayout::new(qkv.shape(), heads)?;
