@@ -251,7 +251,8 @@ impl EvalManifest {
             out.push("model/tracker configuration".into());
         }
         if self.precision != other.precision {
-            // `auto` resolves per machine (bf16 on AMX, int8 on other AVX2 CPUs): say how to match the folder.
+            // `auto` resolves per machine (bf16 on AMX, int8-bf16 or int8 on other AVX2 CPUs): say how to match
+            // the folder.
             out.push(format!(
                 "precision {} vs {} (--precision {} continues them)",
                 other.precision, self.precision, other.precision

@@ -29,7 +29,8 @@
 //!
 //! let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny.toml"));
 //! let cfg = DcptConfig::from_toml_file(path)?.model;
-//! // The CPU in f32, on any machine (`PrecisionRequest::Auto` takes bf16 where AMX runs, int8 on AVX2).
+//! // The CPU in f32, on any machine (`PrecisionRequest::Auto` takes bf16 where AMX runs, int8-bf16 on the
+//! // AVX-512 BF16 dot products, int8 on other AVX2 CPUs).
 //! let compute = Compute::resolve(&ComputeRequest {
 //!     precision: PrecisionRequest::Fp32,
 //!     ..Default::default()

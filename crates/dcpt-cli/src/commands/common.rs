@@ -76,7 +76,8 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
 
 /// The device and how the model computes on it, resolved once by the library ([`Compute::resolve`]):
 /// `--kernels` as given (else fused on the CPU, candle's ops elsewhere), the precision asked for on this
-/// machine for inference (`auto`: bf16 where AMX runs the fused kernels, int8 on AVX2, fp32 otherwise).
+/// machine for inference (`auto`: bf16 where AMX runs the fused kernels, int8-bf16 on the AVX-512 BF16 dot
+/// products, int8 on other AVX2 CPUs, fp32 otherwise).
 pub fn resolve_compute(
     device_spec: &str,
     kernels: Option<Kernels>,
@@ -155,7 +156,8 @@ impl ComputeArgs {
     }
 
     /// A note for the log where `--precision` was left to `auto` and it chose another format than fp32 (bf16 on
-    /// AMX, int8-bf16 on the AVX-512 BF16 dot products, int8 on other AVX2 CPUs): published numbers are fp32's, so say how to get them.
+    /// AMX, int8-bf16 on the AVX-512 BF16 dot products, int8 on other AVX2 CPUs): published numbers are
+    /// fp32's, so say how to get them.
     fn auto_precision_note(&self, resolved: dcpt_model::Precision) -> Option<String> {
         let asked_auto = matches!(self.precision, None | Some(PrecisionRequest::Auto));
         (asked_auto && resolved != dcpt_model::Precision::Fp32).then(|| {
