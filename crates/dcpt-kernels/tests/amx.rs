@@ -13,7 +13,7 @@
 use dcpt_kernels::cpu::amx::{self, AmxError, Backend, Epilogue, PackedA, PackedB};
 use dcpt_kernels::cpu::bf16::{bf16_bits, bf16_to_f32, to_bf16};
 use dcpt_kernels::cpu::detect;
-use dcpt_kernels::{Kernels, PrecisionRequest, Workload};
+use dcpt_kernels::{Kernels, Precision, PrecisionRequest, Workload};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -498,11 +498,17 @@ fn backend_resolves_to_fp32_where_amx_is_absent_or_unwanted() {
     };
     assert_eq!(resolve(PrecisionRequest::Fp32), Backend::Fp32);
     let preferred = resolve(PrecisionRequest::Auto);
-    // `auto` takes bf16 on AMX tiles only; the AVX-512 BF16 unit runs an explicit bf16.
-    assert_eq!(
-        preferred == Backend::Bf16,
-        detect::bf16_unit() == Ok(detect::Bf16Unit::AmxTiles)
-    );
+    // `auto` takes bf16 on the AMX tiles and int8-bf16 (its non-int8 layers on the bf16 backend) on the
+    // AVX-512 BF16 unit; without either it stays on the fp32 backend (int8 or fp32).
+    assert_eq!(preferred == Backend::Bf16, detect::bf16_unit().is_ok());
+    let auto = PrecisionRequest::Auto
+        .resolve_here(Workload::Inference, Kernels::Fused)
+        .unwrap();
+    match detect::bf16_unit() {
+        Ok(detect::Bf16Unit::AmxTiles) => assert_eq!(auto, Precision::Bf16),
+        Ok(detect::Bf16Unit::Avx512Bf16) => assert_eq!(auto, Precision::Int8Bf16),
+        Err(_) => assert!(matches!(auto, Precision::Int8 | Precision::Fp32), "{auto}"),
+    }
     let w = vec![0.5f32; 4 * 8];
     match PackedB::new(Backend::Bf16, 4, 8, &w) {
         Ok(p) => {

@@ -9,10 +9,10 @@
 //!
 //! * forward at batch 1 (full, and with the template tokens embedded once as the tracker does);
 //! * `--kernels fused|candle`: which implementation every timing uses (fused, the CPU default);
-//! * `--precision fp32|bf16|int8|int8-bf16|auto`: the model's matrix products on the fused kernels (auto by default,
-//!   resolved for inference as `dcpt` resolves it: bf16 where this CPU has AMX, else int8-bf16 on the AVX-512
-//!   BF16 dot products, else int8 from AVX2 up, else fp32; int8: the ViT blocks' linears as int8 GEMMs;
-//!   int8-bf16: those in int8 and the other products in bf16);
+//! * `--precision fp32|bf16|int8|int8-bf16|auto`: the model's matrix products on the fused kernels (auto by
+//!   default, resolved for inference as `dcpt` resolves it: bf16 where this CPU has AMX, else int8-bf16 on the
+//!   AVX-512 BF16 dot products, else int8 from AVX2 up, else fp32; int8: the ViT blocks' linears as int8 GEMMs;
+//!   int8-bf16: those in int8, attention, the patch embedding and the head in bf16);
 //! * `--compare-precision`: the forward in fp32 and in bf16 (in int8 or int8-bf16 when named; same weights,
 //!   same input), timed in alternating rounds, with the largest differences of the boxes and score maps
 //!   between the two;
@@ -363,8 +363,8 @@ fn main() {
 }
 
 /// Median time of each piece of the forward at batch 1.
-/// The forward in fp32 and in `other` (bf16, int8 or int8-bf16) on the fused kernels, alternating, and how far the other's
-/// outputs are from fp32's.
+/// The forward in fp32 and in `other` (bf16, int8 or int8-bf16) on the fused kernels, alternating, and how far
+/// the other's outputs are from fp32's.
 fn compare_precision(
     build: &dyn Fn(ModelOptions) -> Dcpt,
     other: Precision,
