@@ -204,8 +204,7 @@ impl PrecisionRequest {
             },
             (PrecisionRequest::Int8, _) => Self::resolve_int8(kernels, machine.tier),
             (PrecisionRequest::Int8Bf16, _) => {
-                Self::resolve_int8(kernels, machine.tier)
-                    .map_err(|e| ComputeError(e.0.replacen("int8", "int8-bf16", 1)))?;
+                Self::check_int8_gemm("int8-bf16", kernels, machine.tier)?;
                 match machine.bf16 {
                     Ok(_) => Ok(Precision::Int8Bf16),
                     Err(reason) => Err(ComputeError(format!(
@@ -232,12 +231,21 @@ impl PrecisionRequest {
         kernels: Kernels,
         tier: crate::cpu::detect::Isa,
     ) -> std::result::Result<Precision, ComputeError> {
+        Self::check_int8_gemm("int8", kernels, tier).map(|()| Precision::Int8)
+    }
+
+    /// Whether the int8 GEMM of `--precision {flag}` (int8 or int8-bf16) runs on `kernels` at `tier`; the
+    /// refusal names the flag.
+    fn check_int8_gemm(
+        flag: &str,
+        kernels: Kernels,
+        tier: crate::cpu::detect::Isa,
+    ) -> std::result::Result<(), ComputeError> {
         use crate::cpu::detect::{cpu_isa, Isa, CPU_CAP_ENV};
         if kernels != Kernels::Fused {
-            return Err(ComputeError(
-                "--precision int8 runs on the fused CPU kernels' int8 GEMM; it cannot be combined with --kernels candle (or a CUDA device)"
-                    .into(),
-            ));
+            return Err(ComputeError(format!(
+                "--precision {flag} runs on the fused CPU kernels' int8 GEMM; it cannot be combined with --kernels candle (or a CUDA device)"
+            )));
         }
         if tier < Isa::Avx2 {
             let why = if cpu_isa() >= Isa::Avx2 {
@@ -246,10 +254,10 @@ impl PrecisionRequest {
                 "this CPU has no AVX2 with FMA".to_string()
             };
             return Err(ComputeError(format!(
-                "--precision int8 needs AVX2 (its GEMM uses vpmaddubsw), which cannot run here: {why}"
+                "--precision {flag} needs AVX2 (its GEMM uses vpmaddubsw), which cannot run here: {why}"
             )));
         }
-        Ok(Precision::Int8)
+        Ok(())
     }
 }
 

@@ -129,8 +129,8 @@ pub struct ComputeArgs {
     /// AVX-512 BF16 dot products, f32 accumulation: the patch embedding, the ViT blocks' linears and
     /// attention, the DCP and corner-head convolutions; norms, gates and softmax stay f32), int8 (the ViT blocks' linears as int8 GEMMs: weights
     /// per channel, activations per token, int32 sums; everything else f32; needs AVX2; it moves the
-    /// tracker's success within ±1 point in the README's check), int8-bf16 (those linears in int8, the
-    /// other products in bf16; needs AVX2 and a bf16 unit) or auto (bf16 where this CPU has AMX, else
+    /// tracker's success within ±1 point in the README's check), int8-bf16 (those linears in int8;
+    /// attention, the patch embedding and the corner head in bf16; needs AVX2 and a bf16 unit) or auto (bf16 where this CPU has AMX, else
     /// int8-bf16 where it has the AVX-512 BF16 dot products, else int8 where it has AVX2, else fp32).
     /// Default: auto; fp32 for `forward`, the parity tool. Pass fp32 for the authors' boxes.
     #[arg(long, value_parser = parse_precision)]
