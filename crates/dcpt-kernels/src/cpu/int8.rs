@@ -155,6 +155,20 @@ impl QuantizedRows {
     }
 }
 
+/// Half of the values from which f32's spacing is 2 (1.5 · 2^23): adding it to an |x| ≤ 2^22 lands where the
+/// spacing is exactly 1, so the sum is x rounded to the nearest integer, ties to even.
+const ROUND_SHIFT: f32 = 12_582_912.0;
+
+/// `x.round_ties_even()` for |x| ≤ 2^22, as two additions in the default rounding mode. `round_ties_even` is a
+/// call to libm's `rintf` where the build targets plain x86-64 (no SSE4.1 `roundss`): it was 3.8% of a
+/// forward run's samples, in packing the int8 weights when the model is frozen (0.4 s of its start).
+/// The weight codes it rounds are at most [`WEIGHT_MAX`] in magnitude. (A negative value that rounds to zero
+/// gives +0 where `round_ties_even` gives −0: the same code.)
+#[inline]
+fn round_small_ties_even(x: f32) -> f32 {
+    (x + ROUND_SHIFT) - ROUND_SHIFT
+}
+
 /// `q ← round(x/s) + z` clamped to 0..=255 over the range [min(x, 0), max(x, 0)]; returns (s, z). A row with
 /// a value that is not finite gets a NaN scale, so that its outputs are NaN as the f32 product's would be.
 #[inline(always)]
@@ -360,9 +374,8 @@ impl PackedI8 {
             let panel = &mut panels[p * kp * NR..(p + 1) * kp * NR];
             let mut sum = 0i32;
             for (kk, &v) in row.iter().enumerate() {
-                let q = (v * inv)
-                    .round_ties_even()
-                    .clamp(-WEIGHT_MAX as f32, WEIGHT_MAX as f32) as i32;
+                let q = round_small_ties_even(v * inv).clamp(-WEIGHT_MAX as f32, WEIGHT_MAX as f32)
+                    as i32;
                 sum += q;
                 panel[(kk / KG) * KG * NR + c * KG + kk % KG] = q as i8;
             }
@@ -1349,6 +1362,41 @@ mod tests {
                 gemm_i32_with(kernel, &a, &b),
                 portable,
                 "{kernel} at the extremes"
+            );
+        }
+    }
+
+    /// The packer's rounding is `round_ties_even` on the whole range of weight codes and beyond: every tie
+    /// (k + 0.5) to even, the neighbours of each tie, random values, signed zeros, and the range's ends.
+    #[test]
+    fn small_rounding_is_round_ties_even() {
+        let mut xs: Vec<f32> = (-600..=600)
+            .flat_map(|i| {
+                let tie = i as f32 * 0.5;
+                [
+                    tie,
+                    f32::from_bits(tie.to_bits() + 1),
+                    f32::from_bits(tie.to_bits().saturating_sub(1)),
+                ]
+            })
+            .collect();
+        xs.extend(random(5000, 12, 200.0));
+        xs.extend([
+            0.0,
+            -0.0,
+            4_194_304.0,
+            -4_194_304.0,
+            4_194_303.5,
+            -4_194_303.5,
+            1e-30,
+            -1e-30,
+        ]);
+        for x in xs {
+            assert_eq!(
+                round_small_ties_even(x),
+                x.round_ties_even(),
+                "{x:e} ({:#x})",
+                x.to_bits()
             );
         }
     }
