@@ -237,10 +237,10 @@ impl Trainer {
         let options = options.into();
         options.check_device(&device)?;
         if options.precision.int8_linears() {
+            let precision = options.precision;
             return Err(TrainError::Usage(format!(
-                "{} is an inference format (its int8 GEMMs have no backward): train in fp32 or bf16, then track or \
-                 evaluate the weights with --precision {}",
-                options.precision, options.precision
+                "{precision} is an inference format (its int8 GEMMs have no backward): train in fp32 or bf16, then \
+                 track or evaluate the weights with --precision {precision}"
             )));
         }
         train.validate().map_err(|e| TrainError::Config {

@@ -610,7 +610,7 @@ fn ensure_trained(weights: &Path) -> anyhow::Result<()> {
 }
 
 /// The quickstart trains and tracks in fp32 on every CPU, although `auto` (bf16 on AMX; on other AVX2 CPUs
-/// int8 for tracking, and bf16 for training where AVX512_BF16 runs) is the default elsewhere: the tiny model
+/// int8-bf16 or int8 for tracking, and bf16 for training where AVX512_BF16 runs) is the default elsewhere: the tiny model
 /// trained no faster in bf16 (on AMX), its four evaluations take about a
 /// minute, and on its 10 sequences bf16 changes which ones are kept (DCPT night success 49.4 fp32, 65.7 bf16,
 /// where thousands of such scenes show no shift: NOTES.md), so the printed table would depend on the CPU it
