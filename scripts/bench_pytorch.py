@@ -249,7 +249,11 @@ def cpu_flags():
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
+                    flags = set(line.split(":", 1)[1].split())
+                    if os.environ.get("DCPT_AS_AVX2_CPU"):
+                        # Under scripts/as-avx2-cpu, whose CPUID mask /proc/cpuinfo does not show.
+                        flags = {f for f in flags if not f.startswith(("avx512", "amx", "avx_vnni"))}
+                    return flags
     except OSError:
         pass
     return set()
