@@ -218,7 +218,9 @@ fn cpu_has_at(cell: &OnceLock<bool>, tier: Isa, feature: impl FnOnce() -> bool) 
 /// AMX machine runs and times the AVX2 tier with `DCPT_CPU=avx2`, and the tests cover every tier the machine
 /// has. A cap above what the CPU has changes nothing. It caps our own routines and the bf16 units (`avx512`
 /// on an AMX CPU runs bf16 on the AVX-512 BF16 dot products, `avx2` runs no bf16); where f32 GEMMs run on
-/// the `gemm` crate (the portable tier, attention's), it detects for itself, as candle's own kernels do.
+/// the `gemm` crate (the portable tier, attention's), it detects for itself, as candle's own kernels do, and the
+/// int8 GEMM takes a VNNI form wherever the CPU has one. `scripts/as-avx2-cpu` hides the features from CPUID
+/// itself, for all of these at once (and for other engines).
 pub const CPU_CAP_ENV: &str = "DCPT_CPU";
 
 /// The instruction-set tiers of our CPU routines, in order: each includes the ones before it.
