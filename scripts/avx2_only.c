@@ -10,9 +10,9 @@
 // clears the bits, writes the registers and steps over the instruction. The setting is inherited by threads
 // and forks and reset by exec, where LD_PRELOAD sets it again. A program's own SIGSEGV handler (rustc installs
 // one, for its backtraces) is taken over here: `sigaction` and `signal` for SIGSEGV record it, and every fault
-// that is not a CPUID goes on to it. What this does not change: the cache sizes and the core (timings are of
-// this machine's core running AVX2 code, not of another CPU), XGETBV's state bits, and what glibc chose
-// before this ran (its memcpy stays the AVX-512 one).
+// that is not a CPUID goes on to it. What this does not change: the core (timings are of this machine's core
+// running AVX2 code, not of another CPU), the cache sizes in sysfs (`as-avx2-cpu --zen3-caches` changes those),
+// XGETBV's state bits, and what glibc chose before this ran (its memcpy stays the AVX-512 one).
 
 #define _GNU_SOURCE
 #include <asm/prctl.h>
