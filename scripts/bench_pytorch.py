@@ -259,6 +259,22 @@ def cpu_flags():
     return set()
 
 
+def cpu_model():
+    """The CPU's name from /proc/cpuinfo, and how this run sees it (results say what produced them)."""
+    name = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    if os.environ.get("DCPT_AS_AVX2_CPU"):
+        name += " as an AVX2-only CPU (scripts/as-avx2-cpu: AVX-512, VNNI, AVX512_BF16 and AMX hidden from CPUID)"
+    return name
+
+
 def onnx_engines(model, z, x, threads, workdir):
     """Name -> zero-argument function running the exported model once, for each engine that is installed."""
     path = os.path.join(workdir, "dcpt_like.onnx")
@@ -336,8 +352,8 @@ def main():
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             model(z, x)
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"{sum(p.numel() for p in model.parameters()):,} parameters")
+    print(f"{cpu_model()}; torch {torch.__version__} (kernels: {torch.backends.cpu.get_cpu_capability()}), "
+          f"{torch.get_num_threads()} threads, {sum(p.numel() for p in model.parameters()):,} parameters")
     modes = {"pytorch fp32": fp32} if args.no_bf16 else {"pytorch fp32": fp32, "pytorch bf16 autocast": bf16}
     workdir = tempfile.TemporaryDirectory()
     if args.onnx:
