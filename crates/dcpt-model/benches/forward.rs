@@ -362,7 +362,6 @@ fn main() {
     }
 }
 
-/// Median time of each piece of the forward at batch 1.
 /// The forward in fp32 and in `other` (bf16, int8 or int8-bf16) on the fused kernels, alternating, and how far
 /// the other's outputs are from fp32's.
 fn compare_precision(
@@ -429,6 +428,7 @@ fn compare_precision(
     println!("speed-up of {other}: {:.2}x", t32 / t16);
 }
 
+/// Median time of each piece of the forward at batch 1.
 fn breakdown(
     m: &ModelConfig,
     varmap: &VarMap,
