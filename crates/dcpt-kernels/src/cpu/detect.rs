@@ -209,6 +209,22 @@ pub fn cpu_has_avx512_vnni() -> bool {
     cpu_has_at(&HAS, Isa::Avx512, || false)
 }
 
+/// Whether the CPU has AMX-INT8 (`tdpbusd`: CPUID.(EAX=7,ECX=0):EDX bit 25) on top of the amx tier, and
+/// AVX512-VNNI (the int8 GEMM's rows and k left over from whole tiles), whatever the cap. Only the CPU: whether
+/// the tiles may run is [`amx_available`].
+pub fn cpu_has_amx_int8() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    return cpu_has_at(&HAS, Isa::Amx, || {
+        // `cpuid` is a safe function in current Rust and an unsafe one in older releases.
+        #[allow(unused_unsafe)]
+        let edx = unsafe { std::arch::x86_64::__cpuid_count(7, 0) }.edx;
+        edx & (1 << 25) != 0 && cpu_has_avx512_vnni()
+    });
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    cpu_has_at(&HAS, Isa::Amx, || false)
+}
+
 /// A CPU feature that needs the CPU's own tier at least `tier`, probed once into `cell`.
 fn cpu_has_at(cell: &OnceLock<bool>, tier: Isa, feature: impl FnOnce() -> bool) -> bool {
     *cell.get_or_init(|| cpu_isa() >= tier && feature())

@@ -26,11 +26,17 @@
 //! panels at once in its wide tile, [`WideTileFn`]) give the same int32 sums bit for bit
 //! (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from the tier
 //! ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the avx2 tier
-//! takes AVX-VNNI where the CPU has it. The AVX512-VNNI form has run on an Intel Xeon (Ice Lake); the
-//! AVX-VNNI form has not yet run on a CPU that has it; AMX-INT8 is not written.
+//! takes AVX-VNNI where the CPU has it. The AMX-INT8 form (`tdpbusd` on tiles of 16 rows × 64 k, two row
+//! tiles × two panels a block, [`crate::cpu::amx`]'s tile configuration) reads the same operands: the
+//! row-major codes are the A tile layout and a panel's 16 groups of 64 bytes are one B tile; the rows and k
+//! left over from whole tiles go to the AVX512-VNNI tile. The AVX512-VNNI form has run on an Intel Xeon (Ice
+//! Lake) and an AMD EPYC (Zen 5); AVX-VNNI on the Zen 5; AMX-INT8 only under `scripts/as-amx-cpu`, which
+//! emulates the tiles (its sums are tested there against the portable form's; its speed is unmeasured).
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use super::amx;
 use super::detect::{self, Isa};
 use super::simd;
 
@@ -738,19 +744,23 @@ pub enum Int8Kernel {
     AvxVnni,
     /// `vpdpbusd`, EVEX form on 512-bit registers (AVX512-VNNI: Cascade Lake and later, Zen 4).
     Avx512Vnni,
+    /// `tdpbusd` on AMX tiles (AMX-INT8: Sapphire Rapids and later) for whole tiles of 16 rows × 64 k, the
+    /// AVX512-VNNI form for the rows and k left over.
+    AmxInt8,
 }
 
 impl Int8Kernel {
     /// Every form, slowest first.
-    pub const ALL: [Int8Kernel; 4] = [
+    pub const ALL: [Int8Kernel; 5] = [
         Int8Kernel::Portable,
         Int8Kernel::Avx2,
         Int8Kernel::AvxVnni,
         Int8Kernel::Avx512Vnni,
+        Int8Kernel::AmxInt8,
     ];
 
-    /// The fastest form at `tier` (the AVX-512 one from the avx512 tier up, AVX-VNNI from avx2), where the CPU
-    /// has its instructions.
+    /// The fastest form at `tier` (AMX-INT8 at the amx tier, the AVX-512 one from avx512, AVX-VNNI from avx2),
+    /// where the CPU has its instructions (and, for the tiles, the process their permission).
     pub fn for_tier(tier: Isa) -> Self {
         Self::ALL
             .into_iter()
@@ -765,6 +775,7 @@ impl Int8Kernel {
             Int8Kernel::Portable => Isa::Portable,
             Int8Kernel::Avx2 | Int8Kernel::AvxVnni => Isa::Avx2,
             Int8Kernel::Avx512Vnni => Isa::Avx512,
+            Int8Kernel::AmxInt8 => Isa::Amx,
         }
     }
 
@@ -780,6 +791,7 @@ impl Int8Kernel {
             Int8Kernel::Avx2 => detect::cpu_isa() >= Isa::Avx2,
             Int8Kernel::AvxVnni => detect::cpu_has_avx_vnni(),
             Int8Kernel::Avx512Vnni => detect::cpu_has_avx512_vnni(),
+            Int8Kernel::AmxInt8 => detect::cpu_has_amx_int8() && detect::amx_available(),
         }
     }
 
@@ -789,6 +801,7 @@ impl Int8Kernel {
             Int8Kernel::Avx2 => "avx2 (vpmaddubsw)",
             Int8Kernel::AvxVnni => "avx-vnni (vpdpbusd)",
             Int8Kernel::Avx512Vnni => "avx512-vnni (vpdpbusd)",
+            Int8Kernel::AmxInt8 => "amx-int8 (tdpbusd)",
         }
     }
 
@@ -808,7 +821,7 @@ impl Int8Kernel {
             Int8Kernel::Portable => {}
             Int8Kernel::Avx2 => return tile_avx2,
             Int8Kernel::AvxVnni => return tile_avx_vnni,
-            Int8Kernel::Avx512Vnni => return tile_avx512_vnni,
+            Int8Kernel::Avx512Vnni | Int8Kernel::AmxInt8 => return tile_avx512_vnni,
         }
         tile_portable
     }
@@ -855,13 +868,107 @@ pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec
 struct Sums {
     tile: TileFn,
     wide: Option<WideTileFn>,
+    /// Whole tiles of [`AMX_ROWS`] rows on AMX-INT8 ([`Int8Kernel::AmxInt8`]).
+    amx: bool,
 }
+
+/// Rows of one AMX tile of sums (and of activation codes).
+const AMX_ROWS: usize = 16;
+/// Groups of 4 k in one `tdpbusd` step: a tile row of 64 activation codes.
+const AMX_STEP_GROUPS: usize = 16;
 
 impl Sums {
     fn new(kernel: Int8Kernel) -> Self {
         Self {
             tile: kernel.tile(),
             wide: kernel.wide_tile(),
+            amx: kernel == Int8Kernel::AmxInt8,
+        }
+    }
+
+    /// Rows of a chunk of `rows` that AMX tiles take: whole tiles of [`AMX_ROWS`], where K (padded to `kp`)
+    /// holds at least one whole step.
+    fn amx_rows(&self, rows: usize, kp: usize) -> usize {
+        if self.amx && kp / KG >= AMX_STEP_GROUPS {
+            rows / AMX_ROWS * AMX_ROWS
+        } else {
+            0
+        }
+    }
+
+    /// `out` ← the int32 sums of `rows` rows from `first` (a multiple of [`AMX_ROWS`]) against `nt` (1 or 2)
+    /// neighbouring panels from `panels` (`panel_len` bytes apart), as [`MR`]-row tiles, one panel's
+    /// `rows / MR` tiles after the other's: AMX-INT8 over the whole steps of 64 k, the 4-row tile adding the
+    /// groups left over.
+    ///
+    /// # Safety
+    /// The form is [`Int8Kernel::AmxInt8`] and runs here; the tiles are configured on this thread
+    /// (`amx::Tiles::configure`).
+    #[cfg(target_arch = "x86_64")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn amx_sums(
+        &self,
+        a: &QuantizedRows,
+        panels: &[i8],
+        panel_len: usize,
+        nt: usize,
+        first: usize,
+        rows: usize,
+        out: &mut [Tile],
+    ) {
+        let groups = a.kp / KG;
+        let steps = groups / AMX_STEP_GROUPS;
+        let done = steps * AMX_STEP_GROUPS;
+        let per_panel = rows / MR;
+        assert!(
+            (1..=2).contains(&nt)
+                && rows.is_multiple_of(AMX_ROWS)
+                && steps > 0
+                && first + rows <= a.m
+                && out.len() >= nt * per_panel
+                && panel_len >= groups * KG * NR
+                && panels.len() >= (nt - 1) * panel_len + groups * KG * NR,
+            "int8 amx sums: {rows} rows from {first} of {}, {nt} panels of {panel_len} bytes in {}",
+            a.m,
+            panels.len()
+        );
+        let (out0, out1) = out.split_at_mut(per_panel);
+        let b = panels.as_ptr();
+        for r0 in (0..rows).step_by(2 * AMX_ROWS) {
+            let rows_a = a.data[(first + r0) * a.kp..].as_ptr();
+            let t0 = r0 / MR;
+            let o = [
+                out0[t0..].as_mut_ptr() as *mut i32,
+                if nt == 2 {
+                    out1[t0..].as_mut_ptr() as *mut i32
+                } else {
+                    std::ptr::null_mut()
+                },
+            ];
+            // SAFETY: the assert above bounds the rows, panels and tiles the block reads and writes.
+            match (rows - r0 >= 2 * AMX_ROWS, nt == 2) {
+                (true, true) => amx::int8_tile_block::<2, 2>(rows_a, a.kp, b, panel_len, steps, o),
+                (true, false) => amx::int8_tile_block::<2, 1>(rows_a, a.kp, b, panel_len, steps, o),
+                (false, true) => amx::int8_tile_block::<1, 2>(rows_a, a.kp, b, panel_len, steps, o),
+                (false, false) => {
+                    amx::int8_tile_block::<1, 1>(rows_a, a.kp, b, panel_len, steps, o)
+                }
+            }
+        }
+        if done < groups {
+            for (q, tiles) in [out0, &mut out1[..]].into_iter().take(nt).enumerate() {
+                let panel = &panels[q * panel_len + done * KG * NR..];
+                for (t, acc) in tiles[..per_panel].iter_mut().enumerate() {
+                    let i0 = first + t * MR;
+                    (self.tile)(
+                        &a.data[i0 * a.kp + done * KG..],
+                        a.kp,
+                        panel,
+                        groups - done,
+                        acc,
+                    );
+                }
+            }
         }
     }
 
@@ -905,7 +1012,18 @@ impl Sums {
                 };
             }
         }
-        self.narrow(a, panel, first, &mut sums[wide_tiles..], wide_tiles);
+        let amx_tiles = self.amx_rows(rows, a.kp) / MR;
+        #[cfg(target_arch = "x86_64")]
+        if amx_tiles > 0 {
+            // SAFETY: `amx` is set only for the AMX form, and the caller runs forms that run here; the tiles
+            // are configured for these products.
+            unsafe {
+                let _tiles = amx::Tiles::configure();
+                self.amx_sums(a, panel, panel.len(), 1, first, amx_tiles * MR, sums);
+            }
+        }
+        let done = wide_tiles + amx_tiles;
+        self.narrow(a, panel, first, &mut sums[done..], done);
     }
 
     /// `sums` (zeroed here) ← the int32 sums of the [`MR`]-row tiles from tile `skip` of the rows from
@@ -938,6 +1056,8 @@ impl Sums {
 /// codes.
 struct ChunkScratch {
     sums: Vec<Tile>,
+    /// The AMX form's tiles of sums for two panels.
+    amx: Vec<Tile>,
     interleaved: Vec<u8>,
     /// Each wide tile's sums between blocks of K ([`WIDE_K_GROUPS`]), in two halves (read one, write the
     /// other).
@@ -957,6 +1077,7 @@ impl ChunkScratch {
         };
         Self {
             sums: vec![[[0i32; NR]; MR]; MC / MR],
+            amx: vec![[[0i32; NR]; MR]; if sums_of.amx { 2 * MC / MR } else { 0 }],
             interleaved: vec![0u8; interleaved],
             carried: vec![0i32; carried],
         }
@@ -1171,29 +1292,64 @@ impl<'a> Products<'a> {
                 }
             }
         }
+        // The AMX form: whole tiles of 16 rows against two panels at a time.
+        let amx_rows = self.sums_of.amx_rows(rows, a.kp);
+        #[cfg(target_arch = "x86_64")]
+        if amx_rows > 0 {
+            let per_panel = amx_rows / MR;
+            // SAFETY: `amx` is set only for the AMX form, which `for_tier` hands out where it runs.
+            let _tiles = unsafe { amx::Tiles::configure() };
+            for p0 in (0..b.panels()).step_by(2) {
+                let nt = 2.min(b.panels() - p0);
+                let sums = &mut scratch.amx[..nt * per_panel];
+                let panels = &b.panels[p0 * b.panel_len()..];
+                // SAFETY: as above; the tiles were configured on this thread.
+                unsafe {
+                    self.sums_of
+                        .amx_sums(a, panels, b.panel_len(), nt, first, amx_rows, sums)
+                };
+                for (q, tiles) in sums.chunks_exact(per_panel).enumerate() {
+                    self.dequantise(tiles, 0, p0 + q, (first, amx_rows), chunk);
+                }
+            }
+        }
         // The rows left to the MR-row tiles, panel by panel.
-        if wide_rows == rows {
+        let block_rows = wide_rows + amx_rows;
+        if block_rows == rows {
             return;
         }
+        let skip = block_rows / MR;
         for p in 0..b.panels() {
-            let (c0, cols) = (p * NR, (n - p * NR).min(NR));
-            let panel = b.panel(p);
-            let weights = (
-                &b.scale[c0..c0 + cols],
-                &b.col_sums[c0..c0 + cols],
-                &self.bias[c0..c0 + cols],
-            );
-            let skip = wide_rows / MR;
             let sums = &mut scratch.sums[..rows.div_ceil(MR) - skip];
-            self.sums_of.narrow(a, panel, first, sums, skip);
-            for (blk, acc) in sums.iter().enumerate() {
-                let r0 = (skip + blk) * MR;
-                for (r, sums) in acc.iter().enumerate().take(rows - r0) {
-                    let i = first + r0 + r;
-                    let dst = &mut chunk[(r0 + r) * n + c0..][..cols];
-                    // SAFETY: `dequant_fn` hands out the AVX2 form only where the tier has it.
-                    unsafe { (self.dequant)(&sums[..cols], a.zero[i], a.scale[i], weights, dst) };
-                }
+            self.sums_of.narrow(a, b.panel(p), first, sums, skip);
+            self.dequantise(sums, skip, p, (first, rows), chunk);
+        }
+    }
+
+    /// The chunk's rows of `tiles` (the [`MR`]-row tiles from tile `skip` of the chunk's `rows` rows from
+    /// `first`, against panel `p`) dequantised into `chunk`, with the bias.
+    fn dequantise(
+        &self,
+        tiles: &[Tile],
+        skip: usize,
+        p: usize,
+        (first, rows): (usize, usize),
+        chunk: &mut [f32],
+    ) {
+        let (a, b, n) = (self.a, self.b, self.b.n);
+        let (c0, cols) = (p * NR, (n - p * NR).min(NR));
+        let weights = (
+            &b.scale[c0..c0 + cols],
+            &b.col_sums[c0..c0 + cols],
+            &self.bias[c0..c0 + cols],
+        );
+        for (blk, acc) in tiles.iter().enumerate() {
+            let r0 = (skip + blk) * MR;
+            for (r, sums) in acc.iter().enumerate().take(rows - r0) {
+                let i = first + r0 + r;
+                let dst = &mut chunk[(r0 + r) * n + c0..][..cols];
+                // SAFETY: `dequant_fn` hands out the AVX2 form only where the tier has it.
+                unsafe { (self.dequant)(&sums[..cols], a.zero[i], a.scale[i], weights, dst) };
             }
         }
     }

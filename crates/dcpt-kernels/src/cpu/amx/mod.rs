@@ -31,4 +31,6 @@ pub use attention::attention;
 pub use gemm::{gemm, gemm_packed, gemm_packed_into, Epilogue};
 pub use layout::AmxError;
 pub use pack::{PackedA, PackedB, RowBlock};
+#[cfg(target_arch = "x86_64")]
+pub(crate) use tiles::{int8_tile_block, Tiles};
 pub use train::{attention_backward, attention_train};

@@ -27,13 +27,13 @@ pub(super) static TILE_CONFIG: TileConfig = tile_config();
 /// The tile configuration loaded on this thread for as long as the guard lives. Tile state is per thread:
 /// every thread that runs tile instructions (rayon workers included) takes one, and dropping it releases the
 /// tiles so that the thread stops carrying 8 KiB of extra XSAVE state.
-pub(super) struct Tiles(std::marker::PhantomData<*const ()>);
+pub(crate) struct Tiles(std::marker::PhantomData<*const ()>);
 
 impl Tiles {
     /// # Safety
     /// [`available`] must have returned true (the process holds the tile permission).
     #[cfg(target_arch = "x86_64")]
-    pub(super) unsafe fn configure() -> Self {
+    pub(crate) unsafe fn configure() -> Self {
         std::arch::asm!(
             "ldtilecfg [{cfg}]",
             cfg = in(reg) &TILE_CONFIG as *const TileConfig,
@@ -119,6 +119,81 @@ pub(super) unsafe fn tile_block<const MT: usize, const NT: usize>(
     }
     if MT == 2 && NT == 2 {
         let p = acc.add(TILE_ROWS * acc_ld + TILE_COLS);
+        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+}
+
+/// Bytes of k in one step of [`int8_tile_block`]: a tile row of u8 activation codes (16 groups of 4 k).
+#[cfg(target_arch = "x86_64")]
+const INT8_STEP_K: usize = 64;
+
+/// One block of `MT` × `NT` int32 accumulator tiles (up to 32 rows × 32 channels) of the int8 GEMM
+/// (`cpu::int8`), on AMX-INT8: `out = A·B` over `k_steps` steps of [`INT8_STEP_K`] k, each step a `tdpbusd`
+/// (u8 activations × s8 weights, four products summed into each i32 lane, no saturation; the exact sums of
+/// every other form). `a`: the block's first row of codes, rows `lda` bytes apart (the row-major codes are
+/// already the A tile layout). `b`: the first panel's weights from the block's first k (a panel stores 64
+/// bytes a group of 4 k, 16 channels × 4 bytes, which is a B tile row; a step is 16 groups, 1 KiB); the second
+/// panel `panel` bytes later. Accumulator tile (i, j) is stored at `out[j]` + 16·i rows, rows 16 i32 apart.
+///
+/// # Safety
+/// Tiles configured on this thread ([`Tiles::configure`]) on a CPU with AMX-INT8; the pointers cover
+/// `16·MT` rows of `k_steps · 64` bytes, `NT` panels of `k_steps` KiB and `16·MT` rows of 16 i32 at `out[..NT]`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn int8_tile_block<const MT: usize, const NT: usize>(
+    a: *const u8,
+    lda: usize,
+    b: *const i8,
+    panel: usize,
+    k_steps: usize,
+    out: [*mut i32; 2],
+) {
+    use std::arch::asm;
+    // tmm0..3: accumulators (row tile, panel) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
+    asm!("tilezero tmm0", options(nostack, nomem));
+    if NT == 2 {
+        asm!("tilezero tmm1", options(nostack, nomem));
+    }
+    if MT == 2 {
+        asm!("tilezero tmm2", options(nostack, nomem));
+    }
+    if MT == 2 && NT == 2 {
+        asm!("tilezero tmm3", options(nostack, nomem));
+    }
+    let b_stride = 64usize; // one group of 4 k for 16 channels
+    let a1_offset = TILE_ROWS * lda;
+    for step in 0..k_steps {
+        let a0 = a.add(step * INT8_STEP_K);
+        let b0 = b.add(step * TILE_ROWS * b_stride);
+        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) lda, options(nostack, readonly));
+        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) b_stride, options(nostack, readonly));
+        asm!("tdpbusd tmm0, tmm4, tmm6", options(nostack, nomem));
+        if NT == 2 {
+            let b1 = b0.add(panel);
+            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) b1, s = in(reg) b_stride, options(nostack, readonly));
+            asm!("tdpbusd tmm1, tmm4, tmm7", options(nostack, nomem));
+        }
+        if MT == 2 {
+            let a1 = a0.add(a1_offset);
+            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) a1, s = in(reg) lda, options(nostack, readonly));
+            asm!("tdpbusd tmm2, tmm5, tmm6", options(nostack, nomem));
+            if NT == 2 {
+                asm!("tdpbusd tmm3, tmm5, tmm7", options(nostack, nomem));
+            }
+        }
+    }
+    let ld = TILE_COLS * 4; // 16 i32 a row
+    let second = TILE_ROWS * TILE_COLS; // the second row tile, 16 rows on
+    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) out[0], s = in(reg) ld, options(nostack));
+    if NT == 2 {
+        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) out[1], s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 {
+        let p = out[0].add(second);
+        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 && NT == 2 {
+        let p = out[1].add(second);
         asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
     }
 }
