@@ -250,9 +250,13 @@ def cpu_flags():
             for line in f:
                 if line.startswith("flags"):
                     flags = set(line.split(":", 1)[1].split())
+                    # Under scripts/as-cpu, whose CPUID mask /proc/cpuinfo does not show.
                     if os.environ.get("DCPT_AS_AVX2_CPU"):
-                        # Under scripts/as-avx2-cpu, whose CPUID mask /proc/cpuinfo does not show.
                         flags = {f for f in flags if not f.startswith(("avx512", "amx", "avx_vnni"))}
+                    elif os.environ.get("DCPT_AS_AVX512_CPU"):
+                        kept = {"avx512f", "avx512dq", "avx512cd", "avx512bw", "avx512vl"}
+                        flags = {f for f in flags
+                                 if f in kept or not f.startswith(("avx512", "amx", "avx_vnni"))}
                     return flags
     except OSError:
         pass
@@ -272,6 +276,9 @@ def cpu_model():
         pass
     if os.environ.get("DCPT_AS_AVX2_CPU"):
         name += " as an AVX2-only CPU (scripts/as-avx2-cpu: AVX-512, VNNI, AVX512_BF16 and AMX hidden from CPUID)"
+    elif os.environ.get("DCPT_AS_AVX512_CPU"):
+        name += (" as a first AVX-512 CPU (scripts/as-cpu avx512: VNNI, AVX512_BF16, FP16, AMX, IFMA and VBMI "
+                 "hidden from CPUID)")
     return name
 
 
@@ -337,6 +344,9 @@ def main():
                     help="also time the model exported to ONNX in ONNX Runtime (fp32, int8 dynamic) and OpenVINO "
                          "(fp32, bf16 on CPUs with AMX or AVX512_BF16)")
     args = ap.parse_args()
+    if os.environ.get("DCPT_AS_AMX_CPU"):
+        sys.exit("bench_pytorch.py: under scripts/as-amx-cpu the AMX tiles are emulated in software, so no timing "
+                 "made here means anything; run it without the shim")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -1,11 +1,15 @@
-// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of two modes chosen by
-// DCPT_SHIM_MODE. Use it through `scripts/as-avx2-cpu` and `scripts/as-amx-cpu` (both `scripts/as-cpu`).
+// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of three modes chosen by
+// DCPT_SHIM_MODE. Use it through `scripts/as-cpu` (`scripts/as-avx2-cpu` and `scripts/as-amx-cpu` are two of
+// its modes).
 //
 // * `avx2`: an AVX2 CPU. The CPUID bits of the AVX-512 family, VNNI (both encodings), AVX512_BF16, AVX-512
 //   FP16 and AMX read as absent. Everything that picks its kernels from CPUID then takes its AVX2 ones: dcpt and
 //   the `gemm` crate inside it, ONNX Runtime's MLAS, OpenVINO and oneDNN, PyTorch. So one AVX-512 machine can
 //   time every engine side by side as an AVX2-only CPU (an AMD Zen 3, an Intel before Ice Lake) runs them,
 //   which `DCPT_CPU=avx2` alone cannot do: it caps only dcpt's own routines.
+// * `avx512`: an AVX-512 CPU of the first generation (an Intel Skylake-SP or -X): AVX-512 F, DQ, CD, BW and VL
+//   kept, everything the `avx2` mode hides beyond them hidden (VNNI in both encodings, AVX512_BF16, FP16, AMX,
+//   IFMA, VBMI). dcpt then runs its avx512 tier with the AVX2 int8 form and no bf16 unit.
 // * `amx`: an AVX-512 CPU with AMX (AMX-TILE, AMX-BF16, AMX-INT8), the tiles emulated in software, so that
 //   dcpt's AMX code runs, and is tested, on a machine without them. CPUID reports the three bits; Linux's
 //   permission request for the tile state (`arch_prctl(ARCH_REQ_XCOMP_PERM, XTILEDATA)` through libc's
@@ -56,7 +60,7 @@
 
 #define BIT(n) (1u << (n))
 
-enum mode { MODE_AVX2, MODE_AMX };
+enum mode { MODE_AVX2, MODE_AVX512, MODE_AMX };
 static enum mode mode;
 
 // Leaf 7, subleaf 0. EBX: AVX512F, DQ, IFMA, PF, ER, CD, BW, VL.
@@ -69,6 +73,8 @@ static const unsigned LEAF7_EDX = BIT(2) | BIT(3) | BIT(8) | BIT(22) | BIT(23) |
 static const unsigned LEAF7_1_EAX = BIT(4) | BIT(5) | BIT(21) | BIT(23);
 // EDX: AVX-VNNI-INT8, AVX-NE-CONVERT, AMX-COMPLEX, AVX-VNNI-INT16, AVX10.
 static const unsigned LEAF7_1_EDX = BIT(4) | BIT(5) | BIT(8) | BIT(10) | BIT(19);
+// What `avx512` mode keeps of leaf 7's EBX: AVX512F, DQ, CD, BW, VL (Skylake-SP's AVX-512).
+static const unsigned SKYLAKE_EBX = BIT(16) | BIT(17) | BIT(28) | BIT(30) | BIT(31);
 // What `amx` mode adds to leaf 7, subleaf 0, EDX: AMX-BF16, AMX-TILE, AMX-INT8.
 static const unsigned AMX_EDX = BIT(22) | BIT(24) | BIT(25);
 
@@ -98,7 +104,7 @@ static void cpuid_shown(unsigned leaf, unsigned sub, unsigned r[4]) {
         return;
     }
     if (leaf == 7 && sub == 0) {
-        r[1] &= ~LEAF7_EBX;
+        r[1] &= mode == MODE_AVX512 ? ~(LEAF7_EBX & ~SKYLAKE_EBX) : ~LEAF7_EBX;
         r[2] &= ~LEAF7_ECX;
         r[3] &= ~LEAF7_EDX;
     } else if (leaf == 7 && sub == 1) {
@@ -521,8 +527,10 @@ __attribute__((constructor)) static void start(void) {
         mode = MODE_AMX;
     } else if (m && strcmp(m, "avx2") == 0) {
         mode = MODE_AVX2;
+    } else if (m && strcmp(m, "avx512") == 0) {
+        mode = MODE_AVX512;
     } else {
-        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2 or amx, not %s\n", m ? m : "(unset)");
+        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2, avx512 or amx, not %s\n", m ? m : "(unset)");
         exit(97);
     }
     install(SIGSEGV, on_segv, &program_segv);
@@ -530,13 +538,15 @@ __attribute__((constructor)) static void start(void) {
         perror("cpu_shim: CPUID faulting is not available here (no cpuid_fault in /proc/cpuinfo?)");
         exit(97);
     }
-    if (mode == MODE_AMX) {
+    if (mode != MODE_AVX2) {
         unsigned r[4];
         cpuid_real(7, 0, r);
-        if ((r[1] & (BIT(16) | BIT(30) | BIT(31))) != (BIT(16) | BIT(30) | BIT(31))) {
-            fprintf(stderr, "cpu_shim: emulated AMX needs a CPU with AVX-512 F, BW and VL\n");
+        if ((r[1] & SKYLAKE_EBX) != SKYLAKE_EBX) {
+            fprintf(stderr, "cpu_shim: %s mode needs a CPU with AVX-512 F, DQ, CD, BW and VL\n", m);
             exit(97);
         }
+    }
+    if (mode == MODE_AMX) {
         install(SIGILL, on_ill, &program_ill);
     }
     installed = 1;

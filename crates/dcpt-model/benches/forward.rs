@@ -269,6 +269,9 @@ fn main() {
         args.kernels,
         precision.runs_on()
     );
+    if std::env::var_os("DCPT_AS_AMX_CPU").is_some() {
+        println!("AMX emulated in software (scripts/as-amx-cpu): these times are not the CPU's");
+    }
     let report = |name: &str, secs: f64, flop: f64| {
         println!(
             "{name:44} median {:8.2} ms  ({:6.1} GFLOP/s of {:.2} GFLOP)",
