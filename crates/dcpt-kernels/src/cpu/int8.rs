@@ -527,30 +527,55 @@ tile_256!(
     |acc, a, b| _mm256_dpbusd_avx_epi32(acc, a, b)
 );
 
-/// `vpdpbusd` on 512-bit registers (AVX512-VNNI): a group's 16 channels × 4 k are one register, so one
-/// instruction per row and group.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn tile_avx512_vnni(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
-    use std::arch::x86_64::*;
-    assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
-    let mut acc = [_mm512_setzero_si512(); MR];
-    for (acc, o) in acc.iter_mut().zip(out.iter()) {
-        *acc = _mm512_loadu_si512(o.as_ptr() as *const _);
-    }
-    let (ap, bp) = (a.as_ptr(), b.as_ptr());
-    for g in 0..groups {
-        // SAFETY: the assert above bounds every offset read here.
-        let bv = _mm512_loadu_si512(bp.add(g * KG * NR) as *const _);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
-            *acc = _mm512_dpbusd_epi32(*acc, av, bv);
+/// A 512-bit tile: [`MR`] rows × 16 channels, a group's 16 channels × 4 k in one register, so one `$dot(acc,
+/// a, b)` per row and group (adding to each lane the four products of the broadcast activation bytes `a` and
+/// its channel's weight bytes in `b`). The AVX512-VNNI and AVX-512BW forms differ only in that step.
+macro_rules! tile_512 {
+    ($(#[$doc:meta])* $name:ident, $features:literal, $dot:expr) => {
+        $(#[$doc])*
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(a: &[u8], lda: usize, b: &[i8], groups: usize, out: &mut Tile) {
+            use std::arch::x86_64::*;
+            assert!(a.len() >= (MR - 1) * lda + groups * KG && b.len() >= groups * KG * NR);
+            let dot = $dot;
+            let mut acc = [_mm512_setzero_si512(); MR];
+            for (acc, o) in acc.iter_mut().zip(out.iter()) {
+                *acc = _mm512_loadu_si512(o.as_ptr() as *const _);
+            }
+            let (ap, bp) = (a.as_ptr(), b.as_ptr());
+            for g in 0..groups {
+                // SAFETY: the assert above bounds every offset read here.
+                let bv = _mm512_loadu_si512(bp.add(g * KG * NR) as *const _);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_epi32((ap.add(r * lda + g * KG) as *const i32).read_unaligned());
+                    *acc = dot(*acc, av, bv);
+                }
+            }
+            for (o, acc) in out.iter_mut().zip(&acc) {
+                _mm512_storeu_si512(o.as_mut_ptr() as *mut _, *acc);
+            }
         }
-    }
-    for (o, acc) in out.iter_mut().zip(&acc) {
-        _mm512_storeu_si512(o.as_mut_ptr() as *mut _, *acc);
-    }
+    };
 }
+
+tile_512!(
+    /// `vpdpbusd` on 512-bit registers (AVX512-VNNI).
+    tile_avx512_vnni,
+    "avx512f,avx512vnni",
+    |acc, a, b| _mm512_dpbusd_epi32(acc, a, b)
+);
+
+tile_512!(
+    /// `vpmaddubsw` → `vpmaddwd` by ones → `vpaddd` on 512-bit registers (AVX-512BW: the AVX2 form at twice
+    /// the width, for AVX-512 CPUs without VNNI such as Intel Skylake-SP).
+    tile_avx512bw,
+    "avx512f,avx512bw",
+    {
+        let ones = _mm512_set1_epi16(1);
+        move |acc, a, b| _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, b), ones))
+    }
+);
 
 /// Rows of the wide tile ([`WideTileFn`]): two [`MR`]-row tiles at once.
 const WIDE_ROWS: usize = 2 * MR;
@@ -598,129 +623,157 @@ enum WideOut<'a> {
     },
 }
 
-/// The AVX512-VNNI form on 8 rows and up to three panels: up to 24 accumulators, one weight load per panel
-/// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over a block of K (up to
+/// A wide tile ([`WideTileFn`]) on 8 rows and up to three panels: up to 24 accumulators, one weight load per
+/// panel and 8 broadcasts per group (11 loads to 24 `$dot`s), kept in registers over a block of K (up to
 /// [`WIDE_K_GROUPS`] groups; the span's block of panels stays in L1 for the chunk's wide tiles) and
-/// dequantised from there after the last block: 199–250 GMAC/s a thread on the ViT-B block shapes. With the
-/// 4-row tile of one panel (4 accumulators) `vpdpbusd`'s latency left the form at 73–115, and 16 rows of one
-/// panel (17 loads to 16 `vpdpbusd`) at 125–150 (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench
-/// int8_gemm`).
-///
-/// # Safety
-/// The CPU has AVX-512 F and VNNI; `Dequant`'s `dst` addresses [`WIDE_ROWS`] rows of `cols` writable values
-/// `ld` apart.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn wide_tile_avx512_vnni(
-    a: &[u8],
-    b: &[i8],
-    panel_len: usize,
-    span: usize,
-    groups: usize,
-    carried: Option<&[i32]>,
-    out: WideOut,
-) {
-    match span {
-        3 => wide_tile_avx512_vnni_span::<3>(a, b, panel_len, groups, carried, out),
-        2 => wide_tile_avx512_vnni_span::<2>(a, b, panel_len, groups, carried, out),
-        _ => wide_tile_avx512_vnni_span::<1>(a, b, panel_len, groups, carried, out),
-    }
+/// dequantised from there after the last block. `$span` is the form on `P` panels, `$name` picks it.
+macro_rules! wide_tile_512 {
+    ($(#[$doc:meta])* $name:ident, $span:ident, $features:literal, $dot:expr) => {
+        $(#[$doc])*
+        ///
+        /// # Safety
+        /// The CPU has the form's instructions; `Dequant`'s `dst` addresses [`WIDE_ROWS`] rows of `cols`
+        /// writable values `ld` apart.
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(
+            a: &[u8],
+            b: &[i8],
+            panel_len: usize,
+            span: usize,
+            groups: usize,
+            carried: Option<&[i32]>,
+            out: WideOut,
+        ) {
+            match span {
+                3 => $span::<3>(a, b, panel_len, groups, carried, out),
+                2 => $span::<2>(a, b, panel_len, groups, carried, out),
+                _ => $span::<1>(a, b, panel_len, groups, carried, out),
+            }
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $span<const P: usize>(
+            a: &[u8],
+            b: &[i8],
+            panel_len: usize,
+            groups: usize,
+            carried: Option<&[i32]>,
+            out: WideOut,
+        ) {
+            use std::arch::x86_64::*;
+            assert!(
+                a.len() >= groups * KG * WIDE_ROWS
+                    && b.len() >= (P - 1) * panel_len + groups * KG * NR
+                    && panel_len >= groups * KG * NR
+                    && carried.is_none_or(|c| c.len() >= WIDE_SUMS)
+            );
+            let dot = $dot;
+            let mut acc = [[_mm512_setzero_si512(); P]; WIDE_ROWS];
+            if let Some(c) = carried {
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    for (q, acc) in acc.iter_mut().enumerate() {
+                        *acc = _mm512_loadu_si512(c.as_ptr().add((r * WIDE_PANELS + q) * NR) as *const _);
+                    }
+                }
+            }
+            let (ap, bp) = (a.as_ptr(), b.as_ptr());
+            for g in 0..groups {
+                // SAFETY: the assert above bounds every offset read here.
+                let mut w = [_mm512_setzero_si512(); P];
+                for (q, w) in w.iter_mut().enumerate() {
+                    *w = _mm512_loadu_si512(bp.add(q * panel_len + g * KG * NR) as *const _);
+                }
+                let ag = ap.add(g * KG * WIDE_ROWS);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_epi32((ag.add(r * KG) as *const i32).read_unaligned());
+                    for (acc, w) in acc.iter_mut().zip(&w) {
+                        *acc = dot(*acc, av, *w);
+                    }
+                }
+            }
+            match out {
+                WideOut::Sums(tiles) => {
+                    assert!(P == 1 && tiles.len() == WIDE_ROWS / MR);
+                    for (r, acc) in acc.iter().enumerate() {
+                        _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, acc[0]);
+                    }
+                }
+                WideOut::Carry(c) => {
+                    assert!(c.len() >= WIDE_SUMS);
+                    for (r, acc) in acc.iter().enumerate() {
+                        for (q, acc) in acc.iter().enumerate() {
+                            _mm512_storeu_si512(
+                                c.as_mut_ptr().add((r * WIDE_PANELS + q) * NR) as *mut _,
+                                *acc,
+                            );
+                        }
+                    }
+                }
+                WideOut::Dequant {
+                    zero,
+                    scale,
+                    weights: (w_scale, col_sums, bias),
+                    dst,
+                    ld,
+                    cols,
+                } => {
+                    assert!(
+                        zero.len() >= WIDE_ROWS
+                            && scale.len() >= WIDE_ROWS
+                            && cols > (P - 1) * NR
+                            && cols <= P * NR
+                            && w_scale.len() >= cols
+                            && col_sums.len() >= cols
+                            && bias.len() >= cols
+                    );
+                    for q in 0..P {
+                        let c0 = q * NR;
+                        let n = (cols - c0).min(NR);
+                        let mask: __mmask16 = ((1u32 << n) - 1) as u16;
+                        let w_scale = _mm512_maskz_loadu_ps(mask, w_scale.as_ptr().add(c0));
+                        let col_sums = _mm512_maskz_loadu_epi32(mask, col_sums.as_ptr().add(c0));
+                        let bias = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
+                        for (r, acc) in acc.iter().enumerate() {
+                            let z = _mm512_mullo_epi32(_mm512_set1_epi32(zero[r]), col_sums);
+                            let v = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[q], z));
+                            let k = _mm512_mul_ps(_mm512_set1_ps(scale[r]), w_scale);
+                            let y = _mm512_add_ps(_mm512_mul_ps(v, k), bias);
+                            _mm512_mask_storeu_ps(dst.add(r * ld + c0), mask, y);
+                        }
+                    }
+                }
+            }
+        }
+    };
 }
 
-/// [`wide_tile_avx512_vnni`] on `P` panels.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vnni")]
-unsafe fn wide_tile_avx512_vnni_span<const P: usize>(
-    a: &[u8],
-    b: &[i8],
-    panel_len: usize,
-    groups: usize,
-    carried: Option<&[i32]>,
-    out: WideOut,
-) {
-    use std::arch::x86_64::*;
-    assert!(
-        a.len() >= groups * KG * WIDE_ROWS
-            && b.len() >= (P - 1) * panel_len + groups * KG * NR
-            && panel_len >= groups * KG * NR
-            && carried.is_none_or(|c| c.len() >= WIDE_SUMS)
-    );
-    let mut acc = [[_mm512_setzero_si512(); P]; WIDE_ROWS];
-    if let Some(c) = carried {
-        for (r, acc) in acc.iter_mut().enumerate() {
-            for (q, acc) in acc.iter_mut().enumerate() {
-                *acc = _mm512_loadu_si512(c.as_ptr().add((r * WIDE_PANELS + q) * NR) as *const _);
-            }
-        }
+wide_tile_512!(
+    /// The AVX512-VNNI form on 8 rows and up to three panels: up to 24 accumulators, one weight load per panel
+    /// and 8 broadcasts per group (11 loads to 24 `vpdpbusd`), kept in registers over a block of K (up to
+    /// [`WIDE_K_GROUPS`] groups; the span's block of panels stays in L1 for the chunk's wide tiles) and
+    /// dequantised from there after the last block: 199–250 GMAC/s a thread on the ViT-B block shapes. With the
+    /// 4-row tile of one panel (4 accumulators) `vpdpbusd`'s latency left the form at 73–115, and 16 rows of one
+    /// panel (17 loads to 16 `vpdpbusd`) at 125–150 (Intel Xeon, Ice Lake, `cargo bench -p dcpt-kernels --bench
+    /// int8_gemm`).
+    wide_tile_avx512_vnni,
+    wide_tile_avx512_vnni_span,
+    "avx512f,avx512vnni",
+    |acc, a, b| _mm512_dpbusd_epi32(acc, a, b)
+);
+
+wide_tile_512!(
+    /// The AVX-512BW form (`vpmaddubsw` → `vpmaddwd` by ones → `vpaddd`) of the wide tile: two multiplies where
+    /// VNNI has one, for AVX-512 CPUs without VNNI (Intel Skylake-SP and -X).
+    wide_tile_avx512bw,
+    wide_tile_avx512bw_span,
+    "avx512f,avx512bw",
+    {
+        let ones = _mm512_set1_epi16(1);
+        move |acc, a, b| _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_maddubs_epi16(a, b), ones))
     }
-    let (ap, bp) = (a.as_ptr(), b.as_ptr());
-    for g in 0..groups {
-        // SAFETY: the assert above bounds every offset read here.
-        let mut w = [_mm512_setzero_si512(); P];
-        for (q, w) in w.iter_mut().enumerate() {
-            *w = _mm512_loadu_si512(bp.add(q * panel_len + g * KG * NR) as *const _);
-        }
-        let ag = ap.add(g * KG * WIDE_ROWS);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_epi32((ag.add(r * KG) as *const i32).read_unaligned());
-            for (acc, w) in acc.iter_mut().zip(&w) {
-                *acc = _mm512_dpbusd_epi32(*acc, av, *w);
-            }
-        }
-    }
-    match out {
-        WideOut::Sums(tiles) => {
-            assert!(P == 1 && tiles.len() == WIDE_ROWS / MR);
-            for (r, acc) in acc.iter().enumerate() {
-                _mm512_storeu_si512(tiles[r / MR][r % MR].as_mut_ptr() as *mut _, acc[0]);
-            }
-        }
-        WideOut::Carry(c) => {
-            assert!(c.len() >= WIDE_SUMS);
-            for (r, acc) in acc.iter().enumerate() {
-                for (q, acc) in acc.iter().enumerate() {
-                    _mm512_storeu_si512(
-                        c.as_mut_ptr().add((r * WIDE_PANELS + q) * NR) as *mut _,
-                        *acc,
-                    );
-                }
-            }
-        }
-        WideOut::Dequant {
-            zero,
-            scale,
-            weights: (w_scale, col_sums, bias),
-            dst,
-            ld,
-            cols,
-        } => {
-            assert!(
-                zero.len() >= WIDE_ROWS
-                    && scale.len() >= WIDE_ROWS
-                    && cols > (P - 1) * NR
-                    && cols <= P * NR
-                    && w_scale.len() >= cols
-                    && col_sums.len() >= cols
-                    && bias.len() >= cols
-            );
-            for q in 0..P {
-                let c0 = q * NR;
-                let n = (cols - c0).min(NR);
-                let mask: __mmask16 = ((1u32 << n) - 1) as u16;
-                let w_scale = _mm512_maskz_loadu_ps(mask, w_scale.as_ptr().add(c0));
-                let col_sums = _mm512_maskz_loadu_epi32(mask, col_sums.as_ptr().add(c0));
-                let bias = _mm512_maskz_loadu_ps(mask, bias.as_ptr().add(c0));
-                for (r, acc) in acc.iter().enumerate() {
-                    let z = _mm512_mullo_epi32(_mm512_set1_epi32(zero[r]), col_sums);
-                    let v = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[q], z));
-                    let k = _mm512_mul_ps(_mm512_set1_ps(scale[r]), w_scale);
-                    let y = _mm512_add_ps(_mm512_mul_ps(v, k), bias);
-                    _mm512_mask_storeu_ps(dst.add(r * ld + c0), mask, y);
-                }
-            }
-        }
-    }
-}
+);
 
 /// `WIDE_ROWS` rows of codes from `rows` (stride `kp` bytes, `kp` a multiple of 4) interleaved group by group
 /// into `out` for a [`WideTileFn`].
@@ -742,6 +795,8 @@ pub enum Int8Kernel {
     Avx2,
     /// `vpdpbusd`, VEX form (AVX-VNNI: Alder Lake and later, Sapphire Rapids, Zen 5).
     AvxVnni,
+    /// `vpmaddubsw` → `vpmaddwd` → `vpaddd` on 512-bit registers (AVX-512BW without VNNI: Skylake-SP/X).
+    Avx512Bw,
     /// `vpdpbusd`, EVEX form on 512-bit registers (AVX512-VNNI: Cascade Lake and later, Zen 4).
     Avx512Vnni,
     /// `tdpbusd` on AMX tiles (AMX-INT8: Sapphire Rapids and later) for whole tiles of 16 rows × 64 k, the
@@ -751,16 +806,18 @@ pub enum Int8Kernel {
 
 impl Int8Kernel {
     /// Every form, slowest first.
-    pub const ALL: [Int8Kernel; 5] = [
+    pub const ALL: [Int8Kernel; 6] = [
         Int8Kernel::Portable,
         Int8Kernel::Avx2,
         Int8Kernel::AvxVnni,
+        Int8Kernel::Avx512Bw,
         Int8Kernel::Avx512Vnni,
         Int8Kernel::AmxInt8,
     ];
 
-    /// The fastest form at `tier` (AMX-INT8 at the amx tier, the AVX-512 one from avx512, AVX-VNNI from avx2),
-    /// where the CPU has its instructions (and, for the tiles, the process their permission).
+    /// The fastest form at `tier` (AMX-INT8 at the amx tier, the AVX-512 ones from avx512, VNNI before BW,
+    /// AVX-VNNI from avx2), where the CPU has its instructions (and, for the tiles, the process their
+    /// permission).
     pub fn for_tier(tier: Isa) -> Self {
         Self::ALL
             .into_iter()
@@ -774,7 +831,7 @@ impl Int8Kernel {
         match self {
             Int8Kernel::Portable => Isa::Portable,
             Int8Kernel::Avx2 | Int8Kernel::AvxVnni => Isa::Avx2,
-            Int8Kernel::Avx512Vnni => Isa::Avx512,
+            Int8Kernel::Avx512Bw | Int8Kernel::Avx512Vnni => Isa::Avx512,
             Int8Kernel::AmxInt8 => Isa::Amx,
         }
     }
@@ -790,6 +847,8 @@ impl Int8Kernel {
             Int8Kernel::Portable => true,
             Int8Kernel::Avx2 => detect::cpu_isa() >= Isa::Avx2,
             Int8Kernel::AvxVnni => detect::cpu_has_avx_vnni(),
+            // The avx512 tier is F, BW and VL.
+            Int8Kernel::Avx512Bw => detect::cpu_isa() >= Isa::Avx512,
             Int8Kernel::Avx512Vnni => detect::cpu_has_avx512_vnni(),
             Int8Kernel::AmxInt8 => detect::cpu_has_amx_int8() && detect::amx_available(),
         }
@@ -800,17 +859,20 @@ impl Int8Kernel {
             Int8Kernel::Portable => "portable",
             Int8Kernel::Avx2 => "avx2 (vpmaddubsw)",
             Int8Kernel::AvxVnni => "avx-vnni (vpdpbusd)",
+            Int8Kernel::Avx512Bw => "avx512bw (vpmaddubsw)",
             Int8Kernel::Avx512Vnni => "avx512-vnni (vpdpbusd)",
             Int8Kernel::AmxInt8 => "amx-int8 (tdpbusd)",
         }
     }
 
-    /// The form's wide tile, where it has one (the VNNI form on 512-bit registers, whose 4-row tile leaves
-    /// most of `vpdpbusd`'s throughput unused).
+    /// The form's wide tile, where it has one (the forms on 512-bit registers, whose 4-row tile leaves most of
+    /// the multiplies' throughput unused).
     fn wide_tile(self) -> Option<WideTileFn> {
         #[cfg(target_arch = "x86_64")]
-        if self == Int8Kernel::Avx512Vnni {
-            return Some(wide_tile_avx512_vnni);
+        match self {
+            Int8Kernel::Avx512Vnni => return Some(wide_tile_avx512_vnni),
+            Int8Kernel::Avx512Bw => return Some(wide_tile_avx512bw),
+            _ => {}
         }
         None
     }
@@ -821,6 +883,7 @@ impl Int8Kernel {
             Int8Kernel::Portable => {}
             Int8Kernel::Avx2 => return tile_avx2,
             Int8Kernel::AvxVnni => return tile_avx_vnni,
+            Int8Kernel::Avx512Bw => return tile_avx512bw,
             Int8Kernel::Avx512Vnni | Int8Kernel::AmxInt8 => return tile_avx512_vnni,
         }
         tile_portable
