@@ -4,7 +4,7 @@
 //! `DCPT_EXPECT_CPU=avx512`, and under `scripts/as-amx-cpu` (AMX-TILE, AMX-BF16 and AMX-INT8 shown, the
 //! tiles emulated) with `DCPT_EXPECT_CPU=amx`. This test is what shows that such a pass really ran every
 //! kernel in the form it was meant to: AVX2 (ours, and the `gemm` crate's, which read the same CPUID), as on
-//! an AMD Zen 3; AVX-512 with the AVX2 int8 form and no bf16 unit, as on an Intel Skylake-SP; or AMX tiles
+//! an AMD Zen 3; AVX-512 with the AVX-512BW int8 form and no bf16 unit, as on an Intel Skylake-SP; or AMX tiles
 //! for bf16 and int8, as on an Intel Sapphire Rapids.
 
 use dcpt_kernels::compute::{Kernels, Machine, PrecisionRequest, Workload};
@@ -57,7 +57,7 @@ fn detection_reports_the_cpu_the_run_expects() {
                 assert!(!std::arch::is_x86_feature_detected!("avx512vnni"));
                 assert!(!std::arch::is_x86_feature_detected!("avx512bf16"));
             }
-            assert_eq!(Int8Kernel::for_tier(detect::isa()), Int8Kernel::Avx2);
+            assert_eq!(Int8Kernel::for_tier(detect::isa()), Int8Kernel::Avx512Bw);
             assert!(detect::bf16_unit().is_err(), "a bf16 unit runs");
             assert_eq!(auto().unwrap(), Precision::Int8, "auto for inference");
         }
