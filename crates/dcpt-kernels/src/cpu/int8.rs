@@ -22,16 +22,18 @@
 //!
 //! Kernels ([`Int8Kernel`]): the portable (scalar) micro-kernel is the reference; the AVX2 one (`vpmaddubsw`
 //! → `vpmaddwd` by ones → `vpaddd`, [`MR`] × [`NR`] i32 accumulators in 8 registers), the AVX-VNNI one
-//! (`vpdpbusd`, VEX) and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row, and on 8 rows × 3
-//! panels at once in its wide tile, [`WideTileFn`]) give the same int32 sums bit for bit
+//! (`vpdpbusd`, VEX), the AVX-512BW one (the AVX2 form on 512-bit registers, for AVX-512 CPUs without VNNI)
+//! and the AVX512-VNNI one (`vpdpbusd` on one 512-bit register per row; both 512-bit forms also on 8 rows × 3
+//! panels at once in a wide tile, [`WideTileFn`]) give the same int32 sums bit for bit
 //! (`every_tier_gives_the_portable_sums` runs every form the machine has). The form comes from the tier
 //! ([`detect::isa`], with the `DCPT_CPU` cap): the best one at or below it that the CPU has, so the avx2 tier
 //! takes AVX-VNNI where the CPU has it. The AMX-INT8 form (`tdpbusd` on tiles of 16 rows × 64 k, two row
 //! tiles × two panels a block, [`crate::cpu::amx`]'s tile configuration) reads the same operands: the
 //! row-major codes are the A tile layout and a panel's 16 groups of 64 bytes are one B tile; the rows and k
 //! left over from whole tiles go to the AVX512-VNNI tile. The AVX512-VNNI form has run on an Intel Xeon (Ice
-//! Lake) and an AMD EPYC (Zen 5); AVX-VNNI on the Zen 5; AMX-INT8 only under `scripts/as-amx-cpu`, which
-//! emulates the tiles (its sums are tested there against the portable form's; its speed is unmeasured).
+//! Lake) and an AMD EPYC (Zen 5); AVX-VNNI on the Zen 5; AVX-512BW on the Zen 5 (and there under `scripts/as-cpu
+//! avx512`, as a CPU without VNNI); AMX-INT8 only under `scripts/as-amx-cpu`, which emulates the tiles (its
+//! sums are tested there against the portable form's; its speed is unmeasured).
 
 use rayon::prelude::*;
 
