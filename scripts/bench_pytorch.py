@@ -255,6 +255,8 @@ def cpu_flags():
                         flags = {f for f in flags if not f.startswith(("avx512", "amx", "avx_vnni"))}
                     elif os.environ.get("DCPT_AS_AVX512_CPU"):
                         kept = {"avx512f", "avx512dq", "avx512cd", "avx512bw", "avx512vl"}
+                        if os.environ["DCPT_AS_AVX512_CPU"] == "avx512-vnni":
+                            kept.add("avx512_vnni")
                         flags = {f for f in flags
                                  if f in kept or not f.startswith(("avx512", "amx", "avx_vnni"))}
                     return flags
@@ -276,6 +278,9 @@ def cpu_model():
         pass
     if os.environ.get("DCPT_AS_AVX2_CPU"):
         name += " as an AVX2-only CPU (scripts/as-avx2-cpu: AVX-512, VNNI, AVX512_BF16 and AMX hidden from CPUID)"
+    elif os.environ.get("DCPT_AS_AVX512_CPU") == "avx512-vnni":
+        name += (" as an AVX-512 CPU with VNNI and without AVX512_BF16 (scripts/as-cpu avx512-vnni: AVX-VNNI, "
+                 "AVX512_BF16, FP16, AMX, IFMA and VBMI hidden from CPUID)")
     elif os.environ.get("DCPT_AS_AVX512_CPU"):
         name += (" as a first AVX-512 CPU (scripts/as-cpu avx512: VNNI, AVX512_BF16, FP16, AMX, IFMA and VBMI "
                  "hidden from CPUID)")

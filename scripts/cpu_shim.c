@@ -1,4 +1,4 @@
-// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of three modes chosen by
+// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of four modes chosen by
 // DCPT_SHIM_MODE. Use it through `scripts/as-cpu` (`scripts/as-avx2-cpu` and `scripts/as-amx-cpu` are two of
 // its modes).
 //
@@ -9,7 +9,9 @@
 //   which `DCPT_CPU=avx2` alone cannot do: it caps only dcpt's own routines.
 // * `avx512`: an AVX-512 CPU of the first generation (an Intel Skylake-SP or -X): AVX-512 F, DQ, CD, BW and VL
 //   kept, everything the `avx2` mode hides beyond them hidden (VNNI in both encodings, AVX512_BF16, FP16, AMX,
-//   IFMA, VBMI). dcpt then runs its avx512 tier with the AVX2 int8 form and no bf16 unit.
+//   IFMA, VBMI). dcpt then runs its avx512 tier with the AVX-512BW int8 form and no bf16 unit.
+// * `avx512-vnni`: the same with AVX512_VNNI kept (an Intel Cascade Lake): the avx512 tier with the VNNI int8
+//   form and no bf16 unit.
 // * `amx`: an AVX-512 CPU with AMX (AMX-TILE, AMX-BF16, AMX-INT8), the tiles emulated in software, so that
 //   dcpt's AMX code runs, and is tested, on a machine without them. CPUID reports the three bits; Linux's
 //   permission request for the tile state (`arch_prctl(ARCH_REQ_XCOMP_PERM, XTILEDATA)` through libc's
@@ -60,7 +62,7 @@
 
 #define BIT(n) (1u << (n))
 
-enum mode { MODE_AVX2, MODE_AVX512, MODE_AMX };
+enum mode { MODE_AVX2, MODE_AVX512, MODE_AVX512_VNNI, MODE_AMX };
 static enum mode mode;
 
 // Leaf 7, subleaf 0. EBX: AVX512F, DQ, IFMA, PF, ER, CD, BW, VL.
@@ -73,8 +75,10 @@ static const unsigned LEAF7_EDX = BIT(2) | BIT(3) | BIT(8) | BIT(22) | BIT(23) |
 static const unsigned LEAF7_1_EAX = BIT(4) | BIT(5) | BIT(21) | BIT(23);
 // EDX: AVX-VNNI-INT8, AVX-NE-CONVERT, AMX-COMPLEX, AVX-VNNI-INT16, AVX10.
 static const unsigned LEAF7_1_EDX = BIT(4) | BIT(5) | BIT(8) | BIT(10) | BIT(19);
-// What `avx512` mode keeps of leaf 7's EBX: AVX512F, DQ, CD, BW, VL (Skylake-SP's AVX-512).
+// What the `avx512` modes keep of leaf 7's EBX: AVX512F, DQ, CD, BW, VL (Skylake-SP's AVX-512), and what
+// `avx512-vnni` keeps of its ECX: AVX512_VNNI (Cascade Lake's addition).
 static const unsigned SKYLAKE_EBX = BIT(16) | BIT(17) | BIT(28) | BIT(30) | BIT(31);
+static const unsigned CASCADE_LAKE_ECX = BIT(11);
 // What `amx` mode adds to leaf 7, subleaf 0, EDX: AMX-BF16, AMX-TILE, AMX-INT8.
 static const unsigned AMX_EDX = BIT(22) | BIT(24) | BIT(25);
 
@@ -104,8 +108,8 @@ static void cpuid_shown(unsigned leaf, unsigned sub, unsigned r[4]) {
         return;
     }
     if (leaf == 7 && sub == 0) {
-        r[1] &= mode == MODE_AVX512 ? ~(LEAF7_EBX & ~SKYLAKE_EBX) : ~LEAF7_EBX;
-        r[2] &= ~LEAF7_ECX;
+        r[1] &= mode == MODE_AVX2 ? ~LEAF7_EBX : ~(LEAF7_EBX & ~SKYLAKE_EBX);
+        r[2] &= mode == MODE_AVX512_VNNI ? ~(LEAF7_ECX & ~CASCADE_LAKE_ECX) : ~LEAF7_ECX;
         r[3] &= ~LEAF7_EDX;
     } else if (leaf == 7 && sub == 1) {
         r[0] &= ~LEAF7_1_EAX;
@@ -529,8 +533,11 @@ __attribute__((constructor)) static void start(void) {
         mode = MODE_AVX2;
     } else if (m && strcmp(m, "avx512") == 0) {
         mode = MODE_AVX512;
+    } else if (m && strcmp(m, "avx512-vnni") == 0) {
+        mode = MODE_AVX512_VNNI;
     } else {
-        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2, avx512 or amx, not %s\n", m ? m : "(unset)");
+        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2, avx512, avx512-vnni or amx, not %s\n",
+                m ? m : "(unset)");
         exit(97);
     }
     install(SIGSEGV, on_segv, &program_segv);
@@ -543,6 +550,10 @@ __attribute__((constructor)) static void start(void) {
         cpuid_real(7, 0, r);
         if ((r[1] & SKYLAKE_EBX) != SKYLAKE_EBX) {
             fprintf(stderr, "cpu_shim: %s mode needs a CPU with AVX-512 F, DQ, CD, BW and VL\n", m);
+            exit(97);
+        }
+        if (mode == MODE_AVX512_VNNI && !(r[2] & CASCADE_LAKE_ECX)) {
+            fprintf(stderr, "cpu_shim: avx512-vnni mode needs a CPU with AVX512_VNNI\n");
             exit(97);
         }
     }
