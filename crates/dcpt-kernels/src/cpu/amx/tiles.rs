@@ -51,6 +51,70 @@ impl Drop for Tiles {
     }
 }
 
+/// Zeroes the accumulator tiles of an `MT` × `NT` block: tmm0..3 hold (row tile, column tile) = (0,0) (0,1)
+/// (1,0) (1,1); tmm4, 5 take the A tiles and tmm6, 7 the B tiles of a step ([`block_step!`]).
+///
+/// # Safety
+/// Tiles configured on this thread.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn zero_block<const MT: usize, const NT: usize>() {
+    use std::arch::asm;
+    asm!("tilezero tmm0", options(nostack, nomem));
+    if NT == 2 {
+        asm!("tilezero tmm1", options(nostack, nomem));
+    }
+    if MT == 2 {
+        asm!("tilezero tmm2", options(nostack, nomem));
+    }
+    if MT == 2 && NT == 2 {
+        asm!("tilezero tmm3", options(nostack, nomem));
+    }
+}
+
+/// One k step of an `$mt` × `$nt` block: the A tiles at `$a0` (and `$a1`), rows `$sa` bytes apart, the B tiles at
+/// `$b0` (and `$b1`), rows `$sb` apart, multiplied into the accumulators by the tile product `$dp` (a mnemonic).
+#[cfg(target_arch = "x86_64")]
+macro_rules! block_step {
+    ($dp:literal, $mt:expr, $nt:expr, ($a0:expr, $a1:expr, $sa:expr), ($b0:expr, $b1:expr, $sb:expr)) => {{
+        use std::arch::asm;
+        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) $a0, s = in(reg) $sa, options(nostack, readonly));
+        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) $b0, s = in(reg) $sb, options(nostack, readonly));
+        asm!(concat!($dp, " tmm0, tmm4, tmm6"), options(nostack, nomem));
+        if $nt == 2 {
+            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) $b1, s = in(reg) $sb, options(nostack, readonly));
+            asm!(concat!($dp, " tmm1, tmm4, tmm7"), options(nostack, nomem));
+        }
+        if $mt == 2 {
+            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) $a1, s = in(reg) $sa, options(nostack, readonly));
+            asm!(concat!($dp, " tmm2, tmm5, tmm6"), options(nostack, nomem));
+            if $nt == 2 {
+                asm!(concat!($dp, " tmm3, tmm5, tmm7"), options(nostack, nomem));
+            }
+        }
+    }};
+}
+
+/// Stores the accumulator tiles of an `MT` × `NT` block: tile (i, j) at `at[2·i + j]`, rows `ld` bytes apart.
+///
+/// # Safety
+/// Tiles configured on this thread; each pointer of the block covers 16 rows of 64 bytes `ld` apart.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn store_block<const MT: usize, const NT: usize, T>(at: [*mut T; 4], ld: usize) {
+    use std::arch::asm;
+    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) at[0], s = in(reg) ld, options(nostack));
+    if NT == 2 {
+        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) at[1], s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 {
+        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) at[2], s = in(reg) ld, options(nostack));
+    }
+    if MT == 2 && NT == 2 {
+        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) at[3], s = in(reg) ld, options(nostack));
+    }
+}
+
 /// One output block of `MT` × `NT` accumulator tiles (up to 32 × 32): `acc = A·B` over `k_tiles` steps of 32.
 /// `a` and `b` point at the first tile of the block's first row and column panels; the second row (column)
 /// panel starts `panel` elements later; within a panel the k steps are consecutive tiles. `acc` is a 32 × 32
@@ -68,18 +132,7 @@ pub(super) unsafe fn tile_block<const MT: usize, const NT: usize>(
     acc: *mut f32,
     acc_ld: usize,
 ) {
-    use std::arch::asm;
-    // tmm0..3: accumulators (row block, column block) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
-    asm!("tilezero tmm0", options(nostack, nomem));
-    if NT == 2 {
-        asm!("tilezero tmm1", options(nostack, nomem));
-    }
-    if MT == 2 {
-        asm!("tilezero tmm2", options(nostack, nomem));
-    }
-    if MT == 2 && NT == 2 {
-        asm!("tilezero tmm3", options(nostack, nomem));
-    }
+    zero_block::<MT, NT>();
     let stride = 2 * TILE_K; // bytes per tile row, A and B alike
     for step in 0..k_tiles {
         let a0 = a.add(step * TILE_LEN);
@@ -90,37 +143,23 @@ pub(super) unsafe fn tile_block<const MT: usize, const NT: usize>(
                 prefetch_tile(a0.add(panel + PREFETCH_STEPS * TILE_LEN));
             }
         }
-        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) stride, options(nostack, readonly));
-        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) stride, options(nostack, readonly));
-        asm!("tdpbf16ps tmm0, tmm4, tmm6", options(nostack, nomem));
-        if NT == 2 {
-            let b1 = b0.add(panel);
-            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) b1, s = in(reg) stride, options(nostack, readonly));
-            asm!("tdpbf16ps tmm1, tmm4, tmm7", options(nostack, nomem));
-        }
-        if MT == 2 {
-            let a1 = a0.add(panel);
-            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) a1, s = in(reg) stride, options(nostack, readonly));
-            asm!("tdpbf16ps tmm2, tmm5, tmm6", options(nostack, nomem));
-            if NT == 2 {
-                asm!("tdpbf16ps tmm3, tmm5, tmm7", options(nostack, nomem));
-            }
-        }
+        block_step!(
+            "tdpbf16ps",
+            MT,
+            NT,
+            (a0, a0.add(panel), stride),
+            (b0, b0.add(panel), stride)
+        );
     }
-    let ld = acc_ld * 4;
-    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) acc, s = in(reg) ld, options(nostack));
-    if NT == 2 {
-        let p = acc.add(TILE_COLS);
-        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) p, s = in(reg) ld, options(nostack));
-    }
-    if MT == 2 {
-        let p = acc.add(TILE_ROWS * acc_ld);
-        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
-    }
-    if MT == 2 && NT == 2 {
-        let p = acc.add(TILE_ROWS * acc_ld + TILE_COLS);
-        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
-    }
+    let below = TILE_ROWS * acc_ld;
+    // Only the block's own tiles are written (wrapping: the others' addresses may lie past the block).
+    let at = [
+        acc,
+        acc.wrapping_add(TILE_COLS),
+        acc.wrapping_add(below),
+        acc.wrapping_add(below + TILE_COLS),
+    ];
+    store_block::<MT, NT, f32>(at, acc_ld * 4);
 }
 
 /// Bytes of k in one step of [`int8_tile_block`]: a tile row of u8 activation codes (16 groups of 4 k).
@@ -148,54 +187,27 @@ pub(crate) unsafe fn int8_tile_block<const MT: usize, const NT: usize>(
     k_steps: usize,
     out: [*mut i32; 2],
 ) {
-    use std::arch::asm;
-    // tmm0..3: accumulators (row tile, panel) = (0,0) (0,1) (1,0) (1,1); tmm4, 5: A; tmm6, 7: B.
-    asm!("tilezero tmm0", options(nostack, nomem));
-    if NT == 2 {
-        asm!("tilezero tmm1", options(nostack, nomem));
-    }
-    if MT == 2 {
-        asm!("tilezero tmm2", options(nostack, nomem));
-    }
-    if MT == 2 && NT == 2 {
-        asm!("tilezero tmm3", options(nostack, nomem));
-    }
+    zero_block::<MT, NT>();
     let b_stride = 64usize; // one group of 4 k for 16 channels
-    let a1_offset = TILE_ROWS * lda;
     for step in 0..k_steps {
         let a0 = a.add(step * INT8_STEP_K);
         let b0 = b.add(step * TILE_ROWS * b_stride);
-        asm!("tileloadd tmm4, [{p} + {s}]", p = in(reg) a0, s = in(reg) lda, options(nostack, readonly));
-        asm!("tileloadd tmm6, [{p} + {s}]", p = in(reg) b0, s = in(reg) b_stride, options(nostack, readonly));
-        asm!("tdpbusd tmm0, tmm4, tmm6", options(nostack, nomem));
-        if NT == 2 {
-            let b1 = b0.add(panel);
-            asm!("tileloadd tmm7, [{p} + {s}]", p = in(reg) b1, s = in(reg) b_stride, options(nostack, readonly));
-            asm!("tdpbusd tmm1, tmm4, tmm7", options(nostack, nomem));
-        }
-        if MT == 2 {
-            let a1 = a0.add(a1_offset);
-            asm!("tileloadd tmm5, [{p} + {s}]", p = in(reg) a1, s = in(reg) lda, options(nostack, readonly));
-            asm!("tdpbusd tmm2, tmm5, tmm6", options(nostack, nomem));
-            if NT == 2 {
-                asm!("tdpbusd tmm3, tmm5, tmm7", options(nostack, nomem));
-            }
-        }
+        block_step!(
+            "tdpbusd",
+            MT,
+            NT,
+            (a0, a0.add(TILE_ROWS * lda), lda),
+            (b0, b0.add(panel), b_stride)
+        );
     }
-    let ld = TILE_COLS * 4; // 16 i32 a row
-    let second = TILE_ROWS * TILE_COLS; // the second row tile, 16 rows on
-    asm!("tilestored [{p} + {s}], tmm0", p = in(reg) out[0], s = in(reg) ld, options(nostack));
-    if NT == 2 {
-        asm!("tilestored [{p} + {s}], tmm1", p = in(reg) out[1], s = in(reg) ld, options(nostack));
-    }
-    if MT == 2 {
-        let p = out[0].add(second);
-        asm!("tilestored [{p} + {s}], tmm2", p = in(reg) p, s = in(reg) ld, options(nostack));
-    }
-    if MT == 2 && NT == 2 {
-        let p = out[1].add(second);
-        asm!("tilestored [{p} + {s}], tmm3", p = in(reg) p, s = in(reg) ld, options(nostack));
-    }
+    let below = TILE_ROWS * TILE_COLS; // the second row tile, 16 rows of 16 i32 on
+    let at = [
+        out[0],
+        out[1],
+        out[0].wrapping_add(below),
+        out[1].wrapping_add(below),
+    ];
+    store_block::<MT, NT, i32>(at, TILE_COLS * 4);
 }
 
 /// How many k steps ahead [`tile_block`] asks for its A tiles. A streams from L2 while the weight panel stays
