@@ -252,7 +252,9 @@ def cpu_flags():
                     flags = set(line.split(":", 1)[1].split())
                     # Under scripts/as-cpu, whose CPUID mask /proc/cpuinfo does not show.
                     if os.environ.get("DCPT_AS_AVX2_CPU"):
-                        flags = {f for f in flags if not f.startswith(("avx512", "amx", "avx_vnni"))}
+                        keep = {"avx_vnni"} if os.environ["DCPT_AS_AVX2_CPU"] == "avx2-vnni" else set()
+                        flags = {f for f in flags
+                                 if f in keep or not f.startswith(("avx512", "amx", "avx_vnni"))}
                     elif os.environ.get("DCPT_AS_AVX512_CPU"):
                         kept = {"avx512f", "avx512dq", "avx512cd", "avx512bw", "avx512vl"}
                         if os.environ["DCPT_AS_AVX512_CPU"] == "avx512-vnni":
@@ -276,7 +278,10 @@ def cpu_model():
                     break
     except OSError:
         pass
-    if os.environ.get("DCPT_AS_AVX2_CPU"):
+    if os.environ.get("DCPT_AS_AVX2_CPU") == "avx2-vnni":
+        name += (" as an AVX2 CPU with AVX-VNNI (scripts/as-cpu avx2-vnni: AVX-512, AVX512_BF16 and AMX hidden "
+                 "from CPUID)")
+    elif os.environ.get("DCPT_AS_AVX2_CPU"):
         name += " as an AVX2-only CPU (scripts/as-avx2-cpu: AVX-512, VNNI, AVX512_BF16 and AMX hidden from CPUID)"
     elif os.environ.get("DCPT_AS_AVX512_CPU") == "avx512-vnni":
         name += (" as an AVX-512 CPU with VNNI and without AVX512_BF16 (scripts/as-cpu avx512-vnni: AVX-VNNI, "

@@ -1,4 +1,4 @@
-// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of four modes chosen by
+// An LD_PRELOAD shim that changes the CPU this process (and what it starts) sees, in one of five modes chosen by
 // DCPT_SHIM_MODE. Use it through `scripts/as-cpu` (`scripts/as-avx2-cpu` and `scripts/as-amx-cpu` are two of
 // its modes).
 //
@@ -7,6 +7,8 @@
 //   the `gemm` crate inside it, ONNX Runtime's MLAS, OpenVINO and oneDNN, PyTorch. So one AVX-512 machine can
 //   time every engine side by side as an AVX2-only CPU (an AMD Zen 3, an Intel before Ice Lake) runs them,
 //   which `DCPT_CPU=avx2` alone cannot do: it caps only dcpt's own routines.
+// * `avx2-vnni`: the same with AVX-VNNI kept (an Intel Alder Lake and later client CPUs: AVX2 and `vpdpbusd` in
+//   its VEX form, no AVX-512).
 // * `avx512`: an AVX-512 CPU of the first generation (an Intel Skylake-SP or -X): AVX-512 F, DQ, CD, BW and VL
 //   kept, everything the `avx2` mode hides beyond them hidden (VNNI in both encodings, AVX512_BF16, FP16, AMX,
 //   IFMA, VBMI). dcpt then runs its avx512 tier with the AVX-512BW int8 form and no bf16 unit.
@@ -62,7 +64,7 @@
 
 #define BIT(n) (1u << (n))
 
-enum mode { MODE_AVX2, MODE_AVX512, MODE_AVX512_VNNI, MODE_AMX };
+enum mode { MODE_AVX2, MODE_AVX2_VNNI, MODE_AVX512, MODE_AVX512_VNNI, MODE_AMX };
 static enum mode mode;
 
 // Leaf 7, subleaf 0. EBX: AVX512F, DQ, IFMA, PF, ER, CD, BW, VL.
@@ -79,6 +81,8 @@ static const unsigned LEAF7_1_EDX = BIT(4) | BIT(5) | BIT(8) | BIT(10) | BIT(19)
 // `avx512-vnni` keeps of its ECX: AVX512_VNNI (Cascade Lake's addition).
 static const unsigned SKYLAKE_EBX = BIT(16) | BIT(17) | BIT(28) | BIT(30) | BIT(31);
 static const unsigned CASCADE_LAKE_ECX = BIT(11);
+// What `avx2-vnni` keeps of leaf 7, subleaf 1's EAX: AVX-VNNI (an Intel Alder Lake's addition to AVX2).
+static const unsigned AVX_VNNI_EAX = BIT(4);
 // What `amx` mode adds to leaf 7, subleaf 0, EDX: AMX-BF16, AMX-TILE, AMX-INT8.
 static const unsigned AMX_EDX = BIT(22) | BIT(24) | BIT(25);
 
@@ -108,11 +112,11 @@ static void cpuid_shown(unsigned leaf, unsigned sub, unsigned r[4]) {
         return;
     }
     if (leaf == 7 && sub == 0) {
-        r[1] &= mode == MODE_AVX2 ? ~LEAF7_EBX : ~(LEAF7_EBX & ~SKYLAKE_EBX);
+        r[1] &= mode == MODE_AVX2 || mode == MODE_AVX2_VNNI ? ~LEAF7_EBX : ~(LEAF7_EBX & ~SKYLAKE_EBX);
         r[2] &= mode == MODE_AVX512_VNNI ? ~(LEAF7_ECX & ~CASCADE_LAKE_ECX) : ~LEAF7_ECX;
         r[3] &= ~LEAF7_EDX;
     } else if (leaf == 7 && sub == 1) {
-        r[0] &= ~LEAF7_1_EAX;
+        r[0] &= mode == MODE_AVX2_VNNI ? ~(LEAF7_1_EAX & ~AVX_VNNI_EAX) : ~LEAF7_1_EAX;
         r[3] &= ~LEAF7_1_EDX;
     } else if (leaf == 0x24) {
         // The AVX10 leaf: nothing to report without its bit.
@@ -531,12 +535,14 @@ __attribute__((constructor)) static void start(void) {
         mode = MODE_AMX;
     } else if (m && strcmp(m, "avx2") == 0) {
         mode = MODE_AVX2;
+    } else if (m && strcmp(m, "avx2-vnni") == 0) {
+        mode = MODE_AVX2_VNNI;
     } else if (m && strcmp(m, "avx512") == 0) {
         mode = MODE_AVX512;
     } else if (m && strcmp(m, "avx512-vnni") == 0) {
         mode = MODE_AVX512_VNNI;
     } else {
-        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2, avx512, avx512-vnni or amx, not %s\n",
+        fprintf(stderr, "cpu_shim: DCPT_SHIM_MODE must be avx2, avx2-vnni, avx512, avx512-vnni or amx, not %s\n",
                 m ? m : "(unset)");
         exit(97);
     }
@@ -545,7 +551,14 @@ __attribute__((constructor)) static void start(void) {
         perror("cpu_shim: CPUID faulting is not available here (no cpuid_fault in /proc/cpuinfo?)");
         exit(97);
     }
-    if (mode != MODE_AVX2) {
+    if (mode == MODE_AVX2_VNNI) {
+        unsigned r[4];
+        cpuid_real(7, 1, r);
+        if (!(r[0] & AVX_VNNI_EAX)) {
+            fprintf(stderr, "cpu_shim: avx2-vnni mode needs a CPU with AVX-VNNI\n");
+            exit(97);
+        }
+    } else if (mode != MODE_AVX2) {
         unsigned r[4];
         cpuid_real(7, 0, r);
         if ((r[1] & SKYLAKE_EBX) != SKYLAKE_EBX) {
