@@ -579,23 +579,44 @@ tile_512!(
     }
 );
 
-/// Rows of the wide tile ([`WideTileFn`]): two [`MR`]-row tiles at once.
+/// Rows of the 512-bit forms' wide tile ([`WideTileFn`]): two [`MR`]-row tiles at once.
 const WIDE_ROWS: usize = 2 * MR;
-/// The most neighbouring panels a wide tile spans.
+/// The most neighbouring panels the 512-bit forms' wide tile spans.
 const WIDE_PANELS: usize = 3;
-/// The int32 sums one wide tile carries from a block of K to the next (rows × panels × lanes).
+/// The int32 sums the 512-bit forms' wide tile carries from a block of K to the next (rows × panels × lanes).
 const WIDE_SUMS: usize = WIDE_ROWS * WIDE_PANELS * NR;
+/// Rows of the AVX-VNNI form's wide tile: two halves of 6 rows against one panel, each half 12 accumulators
+/// (6 rows × 2 registers: enough independent sums to cover `vpdpbusd`'s latency at two a cycle, with the two
+/// weight registers and the broadcast in the 16 that AVX2 has); 12 is a multiple of [`MR`].
+const AVX_VNNI_WIDE_ROWS: usize = 12;
+
+/// A form's wide tile and its shape.
+#[derive(Clone, Copy)]
+struct WideForm {
+    tile: WideTileFn,
+    /// Rows one tile takes (a multiple of [`MR`]), their codes interleaved by [`interleave_rows`].
+    rows: usize,
+    /// The most neighbouring panels one tile spans.
+    panels: usize,
+}
+
+impl WideForm {
+    /// The int32 sums one tile carries from a block of K to the next (rows × panels × lanes).
+    fn sums(&self) -> usize {
+        self.rows * self.panels * NR
+    }
+}
 /// Groups of 4 k per block of K for the wide tiles: a span's block of weights (3 panels × K = 768, 36 KiB)
 /// stays in L1 while the chunk's four wide tiles pass it. Over the whole of fc2's K = 3072 (144 KiB) each
 /// tile streamed the span from L2, and fc2 ran at 199–209 GMAC/s a thread against 222–250 for the
 /// K = 768 shapes (Intel Xeon, Ice Lake).
 const WIDE_K_GROUPS: usize = 192;
 
-/// The int32 sums of [`WIDE_ROWS`] rows against `span` (≤ [`WIDE_PANELS`]) neighbouring panels over a block
-/// of K (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`), from the rows' codes interleaved by
-/// [`interleave_rows`] (`a[(g·WIDE_ROWS + r)·4..]` holds row `r`'s group `g`), so that the broadcasts come from
-/// one stream at fixed offsets; the sums start from `carried` (a previous block of K's [`WideOut::Carry`])
-/// or from zero, and go to `out`.
+/// The int32 sums of a form's rows ([`WideForm::rows`], R) against `span` (≤ [`WideForm::panels`])
+/// neighbouring panels over a block of K (`groups` groups of 4 k; panel `q` of the span at `b[q·panel_len..]`),
+/// from the rows' codes interleaved by [`interleave_rows`] (`a[(g·R + r)·4..]` holds row `r`'s group `g`), so
+/// that the broadcasts come from one stream at fixed offsets; the sums start from `carried` (a previous block
+/// of K's [`WideOut::Carry`]) or from zero, and go to `out`.
 type WideTileFn = unsafe fn(
     a: &[u8],
     b: &[i8],
@@ -610,10 +631,10 @@ type WideTileFn = unsafe fn(
 enum WideOut<'a> {
     /// Into the [`MR`]-row tiles of a span of one panel (what the forms are compared by).
     Sums(&'a mut [Tile]),
-    /// Kept for the next block of K: [`WIDE_SUMS`] values, row by row, each row's span of panels.
+    /// Kept for the next block of K: [`WideForm::sums`] values, row by row, each row's span of panels.
     Carry(&'a mut [i32]),
     /// Dequantised straight from the registers, as [`dequant_portable`] computes them, into `cols` (≤ 16 ·
-    /// span) columns of [`WIDE_ROWS`] rows at `dst` (stride `ld`): the rows' zero points and scales, the span's
+    /// span) columns of the form's rows at `dst` (stride `ld`): the rows' zero points and scales, the span's
     /// columns' weights.
     Dequant {
         zero: &'a [i32],
@@ -777,13 +798,101 @@ wide_tile_512!(
     }
 );
 
-/// `WIDE_ROWS` rows of codes from `rows` (stride `kp` bytes, `kp` a multiple of 4) interleaved group by group
+/// `count` rows of codes from `rows` (stride `kp` bytes, `kp` a multiple of 4) interleaved group by group
 /// into `out` for a [`WideTileFn`].
-fn interleave_rows(rows: &[u8], kp: usize, out: &mut [u8]) {
-    for r in 0..WIDE_ROWS {
+fn interleave_rows(rows: &[u8], kp: usize, count: usize, out: &mut [u8]) {
+    for r in 0..count {
         let row = &rows[r * kp..(r + 1) * kp];
         for (g, group) in row.chunks_exact(KG).enumerate() {
-            out[(g * WIDE_ROWS + r) * KG..][..KG].copy_from_slice(group);
+            out[(g * count + r) * KG..][..KG].copy_from_slice(group);
+        }
+    }
+}
+
+/// The AVX-VNNI form's wide tile ([`AVX_VNNI_WIDE_ROWS`] rows × one panel, in two halves of 6 rows): 12
+/// accumulators a half where its 4-row tile has 8, which leaves `vpdpbusd`'s latency uncovered. The sums go
+/// through memory once at the end of a block of K (12 × 16 values) and are dequantised by [`dequant_avx2`].
+///
+/// # Safety
+/// The CPU has AVX2, FMA and AVX-VNNI; `Dequant`'s `dst` addresses [`AVX_VNNI_WIDE_ROWS`] rows of `cols`
+/// writable values `ld` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avxvnni")]
+unsafe fn wide_tile_avx_vnni(
+    a: &[u8],
+    b: &[i8],
+    panel_len: usize,
+    span: usize,
+    groups: usize,
+    carried: Option<&[i32]>,
+    out: WideOut,
+) {
+    use std::arch::x86_64::*;
+    const ROWS: usize = AVX_VNNI_WIDE_ROWS;
+    const HALF: usize = ROWS / 2;
+    assert!(
+        span == 1
+            && a.len() >= groups * KG * ROWS
+            && b.len() >= groups * KG * NR
+            && panel_len >= groups * KG * NR
+            && carried.is_none_or(|c| c.len() >= ROWS * NR)
+    );
+    let mut sums = [[0i32; NR]; ROWS];
+    if let Some(c) = carried {
+        for (r, row) in sums.iter_mut().enumerate() {
+            row.copy_from_slice(&c[r * NR..(r + 1) * NR]);
+        }
+    }
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
+    for (h, half) in sums.chunks_exact_mut(HALF).enumerate() {
+        let r0 = h * HALF;
+        let mut acc = [[_mm256_setzero_si256(); 2]; HALF];
+        for (acc, row) in acc.iter_mut().zip(half.iter()) {
+            acc[0] = _mm256_loadu_si256(row.as_ptr() as *const __m256i);
+            acc[1] = _mm256_loadu_si256(row.as_ptr().add(8) as *const __m256i);
+        }
+        for g in 0..groups {
+            // SAFETY: the assert above bounds every offset read here.
+            let b0 = _mm256_loadu_si256(bp.add(g * KG * NR) as *const __m256i);
+            let b1 = _mm256_loadu_si256(bp.add(g * KG * NR + 32) as *const __m256i);
+            let ag = ap.add((g * ROWS + r0) * KG);
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let av = _mm256_set1_epi32((ag.add(r * KG) as *const i32).read_unaligned());
+                acc[0] = _mm256_dpbusd_avx_epi32(acc[0], av, b0);
+                acc[1] = _mm256_dpbusd_avx_epi32(acc[1], av, b1);
+            }
+        }
+        for (acc, row) in acc.iter().zip(half.iter_mut()) {
+            _mm256_storeu_si256(row.as_mut_ptr() as *mut __m256i, acc[0]);
+            _mm256_storeu_si256(row.as_mut_ptr().add(8) as *mut __m256i, acc[1]);
+        }
+    }
+    match out {
+        WideOut::Sums(tiles) => {
+            assert!(tiles.len() == ROWS / MR);
+            for (r, row) in sums.iter().enumerate() {
+                tiles[r / MR][r % MR] = *row;
+            }
+        }
+        WideOut::Carry(c) => {
+            assert!(c.len() >= ROWS * NR);
+            for (r, row) in sums.iter().enumerate() {
+                c[r * NR..(r + 1) * NR].copy_from_slice(row);
+            }
+        }
+        WideOut::Dequant {
+            zero,
+            scale,
+            weights,
+            dst,
+            ld,
+            cols,
+        } => {
+            assert!(zero.len() >= ROWS && scale.len() >= ROWS && (1..=NR).contains(&cols));
+            for (r, row) in sums.iter().enumerate() {
+                let dst = std::slice::from_raw_parts_mut(dst.add(r * ld), cols);
+                dequant_avx2(&row[..cols], zero[r], scale[r], weights, dst);
+            }
         }
     }
 }
@@ -867,14 +976,28 @@ impl Int8Kernel {
         }
     }
 
-    /// The form's wide tile, where it has one (the forms on 512-bit registers, whose 4-row tile leaves most of
-    /// the multiplies' throughput unused).
-    fn wide_tile(self) -> Option<WideTileFn> {
+    /// The form's wide tile, where it has one (the VNNI forms and the 512-bit ones, whose 4-row tile leaves
+    /// part of the multiplies' throughput unused).
+    fn wide_tile(self) -> Option<WideForm> {
         #[cfg(target_arch = "x86_64")]
-        match self {
-            Int8Kernel::Avx512Vnni => return Some(wide_tile_avx512_vnni),
-            Int8Kernel::Avx512Bw => return Some(wide_tile_avx512bw),
-            _ => {}
+        {
+            let wide_512 = |tile| WideForm {
+                tile,
+                rows: WIDE_ROWS,
+                panels: WIDE_PANELS,
+            };
+            match self {
+                Int8Kernel::Avx512Vnni => return Some(wide_512(wide_tile_avx512_vnni)),
+                Int8Kernel::Avx512Bw => return Some(wide_512(wide_tile_avx512bw)),
+                Int8Kernel::AvxVnni => {
+                    return Some(WideForm {
+                        tile: wide_tile_avx_vnni,
+                        rows: AVX_VNNI_WIDE_ROWS,
+                        panels: 1,
+                    })
+                }
+                _ => {}
+            }
         }
         None
     }
@@ -912,8 +1035,9 @@ pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec
     let sums_of = Sums::new(kernel);
     let mut out = vec![0i32; m * n];
     let mut scratch = ChunkScratch::new(&sums_of, a.kp);
-    for first in (0..m).step_by(MC) {
-        let rows = MC.min(m - first);
+    let chunk = sums_of.chunk_rows();
+    for first in (0..m).step_by(chunk) {
+        let rows = chunk.min(m - first);
         scratch.load(&sums_of, a, first, rows);
         for p in 0..b.panels() {
             let sums = &mut scratch.sums[..rows.div_ceil(MR)];
@@ -928,11 +1052,11 @@ pub fn gemm_i32_with(kernel: Int8Kernel, a: &QuantizedRows, b: &PackedI8) -> Vec
     out
 }
 
-/// How one kernel form sums a chunk of rows against a panel: wide tiles while [`WIDE_ROWS`] rows remain (where
-/// the form has them), then [`MR`]-row tiles.
+/// How one kernel form sums a chunk of rows against a panel: wide tiles while their rows remain (where the
+/// form has them), then [`MR`]-row tiles.
 struct Sums {
     tile: TileFn,
-    wide: Option<WideTileFn>,
+    wide: Option<WideForm>,
     /// Whole tiles of [`AMX_ROWS`] rows on AMX-INT8 ([`Int8Kernel::AmxInt8`]).
     amx: bool,
 }
@@ -1039,11 +1163,12 @@ impl Sums {
 
     /// Rows of a chunk of `rows` that the wide tiles take.
     fn wide_rows(&self, rows: usize) -> usize {
-        if self.wide.is_some() {
-            rows / WIDE_ROWS * WIDE_ROWS
-        } else {
-            0
-        }
+        self.wide.map_or(0, |w| rows / w.rows * w.rows)
+    }
+
+    /// Rows a task takes at a time ([`MC`] rounded up to whole wide tiles).
+    fn chunk_rows(&self) -> usize {
+        self.wide.map_or(MC, |w| MC.div_ceil(w.rows) * w.rows)
     }
 
     /// `sums` (zeroed here; one tile per [`MR`] rows) ← the int32 sums of rows `first..first + rows` of `a`
@@ -1059,13 +1184,13 @@ impl Sums {
         let wide_tiles = self.wide_rows(rows) / MR;
         if let Some(wide) = self.wide {
             for (w, acc) in sums[..wide_tiles]
-                .chunks_exact_mut(WIDE_ROWS / MR)
+                .chunks_exact_mut(wide.rows / MR)
                 .enumerate()
             {
-                let rows_a = &interleaved[w * WIDE_ROWS * a.kp..];
+                let rows_a = &interleaved[w * wide.rows * a.kp..];
                 // SAFETY: `wide_tile` hands out the form of a kernel that runs here.
                 unsafe {
-                    wide(
+                    (wide.tile)(
                         rows_a,
                         panel,
                         panel.len(),
@@ -1117,8 +1242,8 @@ impl Sums {
     }
 }
 
-/// A task's buffers for its chunks of up to [`MC`] rows: the tiles of sums and the wide tiles' interleaved
-/// codes.
+/// A task's buffers for its chunks of rows ([`Sums::chunk_rows`]): the tiles of sums and the wide tiles'
+/// interleaved codes.
 struct ChunkScratch {
     sums: Vec<Tile>,
     /// The AMX form's tiles of sums for two panels.
@@ -1133,16 +1258,19 @@ impl ChunkScratch {
     /// For `sums_of`'s form at K padded to `kp` (the interleaved codes and the carried sums only where the
     /// form has wide tiles, the latter only where K spans more than one block).
     fn new(sums_of: &Sums, kp: usize) -> Self {
-        let wide = sums_of.wide.is_some();
-        let interleaved = if wide { MC * kp } else { 0 };
-        let carried = if wide && kp / KG > WIDE_K_GROUPS {
-            2 * MC / WIDE_ROWS * WIDE_SUMS
+        let chunk = sums_of.chunk_rows();
+        let interleaved = if sums_of.wide.is_some() {
+            chunk * kp
         } else {
             0
         };
+        let carried = match sums_of.wide {
+            Some(w) if kp / KG > WIDE_K_GROUPS => 2 * chunk / w.rows * w.sums(),
+            _ => 0,
+        };
         Self {
-            sums: vec![[[0i32; NR]; MR]; MC / MR],
-            amx: vec![[[0i32; NR]; MR]; if sums_of.amx { 2 * MC / MR } else { 0 }],
+            sums: vec![[[0i32; NR]; MR]; chunk / MR],
+            amx: vec![[[0i32; NR]; MR]; if sums_of.amx { 2 * chunk / MR } else { 0 }],
             interleaved: vec![0u8; interleaved],
             carried: vec![0i32; carried],
         }
@@ -1150,10 +1278,16 @@ impl ChunkScratch {
 
     /// Interleaves the chunk's rows that the wide tiles take (once per chunk: every panel reads them).
     fn load(&mut self, sums_of: &Sums, a: &QuantizedRows, first: usize, rows: usize) {
-        let block = WIDE_ROWS * a.kp;
-        for w in 0..sums_of.wide_rows(rows) / WIDE_ROWS {
-            let src = &a.data[(first + w * WIDE_ROWS) * a.kp..][..block];
-            interleave_rows(src, a.kp, &mut self.interleaved[w * block..(w + 1) * block]);
+        let Some(wide) = sums_of.wide else { return };
+        let block = wide.rows * a.kp;
+        for w in 0..sums_of.wide_rows(rows) / wide.rows {
+            let src = &a.data[(first + w * wide.rows) * a.kp..][..block];
+            interleave_rows(
+                src,
+                a.kp,
+                wide.rows,
+                &mut self.interleaved[w * block..(w + 1) * block],
+            );
         }
     }
 }
@@ -1203,8 +1337,9 @@ pub fn linear_at(tier: Isa, a: &QuantizedRows, b: &PackedI8, out: &mut [f32], ep
     let task = |(t, out): (usize, &mut [f32])| {
         let first = t * products.rows_per_task;
         let mut scratch = ChunkScratch::new(&products.sums_of, a.kp);
-        for (c, chunk) in out.chunks_mut(MC * n).enumerate() {
-            let first = first + c * MC;
+        let rows = products.sums_of.chunk_rows();
+        for (c, chunk) in out.chunks_mut(rows * n).enumerate() {
+            let first = first + c * rows;
             products.run(first, chunk, &mut scratch);
             match epilogue {
                 Epilogue::Bias(_) => {}
@@ -1246,10 +1381,11 @@ pub fn linear_gelu_quantized_at(
     let task = |(t, ((data, scale), zero)): RowsTask| {
         let first = t * products.rows_per_task;
         let mut scratch = ChunkScratch::new(&products.sums_of, a.kp);
-        let mut chunk = vec![0f32; MC * n];
+        let chunk_rows = products.sums_of.chunk_rows();
+        let mut chunk = vec![0f32; chunk_rows * n];
         let rows = scale.len();
-        for r0 in (0..rows).step_by(MC) {
-            let chunk = &mut chunk[..MC.min(rows - r0) * n];
+        for r0 in (0..rows).step_by(chunk_rows) {
+            let chunk = &mut chunk[..chunk_rows.min(rows - r0) * n];
             products.run(first + r0, chunk, &mut scratch);
             simd::gelu_fma_at(tier, chunk);
             for (r, row) in chunk.chunks_exact(n).enumerate() {
@@ -1310,11 +1446,11 @@ impl<'a> Products<'a> {
         let wide_rows = self.sums_of.wide_rows(rows);
         scratch.load(&self.sums_of, a, first, rows);
         if let Some(wide) = self.sums_of.wide {
-            // The wide tiles: spans of up to three panels, block of K by block of K, the sums carried in
-            // between and dequantised after the last block.
-            let groups = a.kp / KG;
-            for p0 in (0..b.panels()).step_by(WIDE_PANELS) {
-                let span = WIDE_PANELS.min(b.panels() - p0);
+            // The wide tiles: spans of up to `wide.panels` panels, block of K by block of K, the sums carried
+            // in between and dequantised after the last block.
+            let (groups, sums_len) = (a.kp / KG, wide.sums());
+            for p0 in (0..b.panels()).step_by(wide.panels) {
+                let span = wide.panels.min(b.panels() - p0);
                 let (c0, cols) = (p0 * NR, (n - p0 * NR).min(span * NR));
                 let weights = (
                     &b.scale[c0..c0 + cols],
@@ -1333,26 +1469,27 @@ impl<'a> Products<'a> {
                     } else {
                         (even, odd)
                     };
-                    for w in 0..wide_rows / WIDE_ROWS {
-                        let (r0, i0) = (w * WIDE_ROWS, first + w * WIDE_ROWS);
-                        let carried =
-                            (block > 0).then(|| &from[w * WIDE_SUMS..(w + 1) * WIDE_SUMS]);
+                    for w in 0..wide_rows / wide.rows {
+                        let (r0, i0) = (w * wide.rows, first + w * wide.rows);
+                        let carried = (block > 0).then(|| &from[w * sums_len..(w + 1) * sums_len]);
                         let out = if g1 < groups {
-                            WideOut::Carry(&mut to[w * WIDE_SUMS..(w + 1) * WIDE_SUMS])
+                            WideOut::Carry(&mut to[w * sums_len..(w + 1) * sums_len])
                         } else {
                             WideOut::Dequant {
-                                zero: &a.zero[i0..i0 + WIDE_ROWS],
-                                scale: &a.scale[i0..i0 + WIDE_ROWS],
+                                zero: &a.zero[i0..i0 + wide.rows],
+                                scale: &a.scale[i0..i0 + wide.rows],
                                 weights,
                                 dst: chunk[r0 * n + c0..].as_mut_ptr(),
                                 ld: n,
                                 cols,
                             }
                         };
-                        let rows_a = &scratch.interleaved[(w * a.kp + g0 * KG) * WIDE_ROWS..];
+                        let rows_a = &scratch.interleaved[(w * a.kp + g0 * KG) * wide.rows..];
                         // SAFETY: `wide_tile` hands out the form of a kernel that runs here; the tile's rows
                         // and columns lie inside the chunk.
-                        unsafe { wide(rows_a, panels, b.panel_len(), span, g1 - g0, carried, out) };
+                        unsafe {
+                            (wide.tile)(rows_a, panels, b.panel_len(), span, g1 - g0, carried, out)
+                        };
                     }
                 }
             }
