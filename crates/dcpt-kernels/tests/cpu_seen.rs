@@ -1,6 +1,6 @@
 //! The CPU a run was told it is on is the one detection reports. `.ci/run` runs the suite again where it can:
 //! under `scripts/as-avx2-cpu` (AVX-512, VNNI, AVX512_BF16 and AMX hidden from CPUID) with
-//! `DCPT_EXPECT_CPU=avx2`, under `scripts/as-cpu avx512` (AVX-512 without VNNI, BF16 or AMX) and
+//! `DCPT_EXPECT_CPU=avx2` (and `as-cpu avx2-vnni`, AVX-VNNI kept, with `avx2-vnni`), under `scripts/as-cpu avx512` (AVX-512 without VNNI, BF16 or AMX) and
 //! `avx512-vnni` (with VNNI) with `DCPT_EXPECT_CPU` set to the same, and under `scripts/as-amx-cpu` (AMX-TILE, AMX-BF16 and AMX-INT8 shown, the
 //! tiles emulated) with `DCPT_EXPECT_CPU=amx`. This test is what shows that such a pass really ran every
 //! kernel in the form it was meant to: AVX2 (ours, and the `gemm` crate's, which read the same CPUID), as on
@@ -14,7 +14,7 @@ use dcpt_kernels::cpu::int8::Int8Kernel;
 use dcpt_kernels::Precision;
 
 /// What the run expects: `avx2` is an AVX2 + FMA CPU with nothing above it (no AVX-512, VNNI, AVX512_BF16
-/// or AMX), as `scripts/as-avx2-cpu` presents this one; `avx512` an AVX-512 CPU without VNNI, AVX512_BF16
+/// or AMX), as `scripts/as-avx2-cpu` presents this one (`avx2-vnni`: the same with AVX-VNNI); `avx512` an AVX-512 CPU without VNNI, AVX512_BF16
 /// or AMX, as `scripts/as-cpu avx512` does (`avx512-vnni`: the same with AVX512-VNNI); `amx` an AVX-512 CPU whose AMX tiles run (bf16 and int8), as
 /// `scripts/as-amx-cpu` does.
 const EXPECT_ENV: &str = "DCPT_EXPECT_CPU";
@@ -28,9 +28,10 @@ fn detection_reports_the_cpu_the_run_expects() {
     let auto =
         || PrecisionRequest::Auto.resolve(Workload::Inference, Kernels::Fused, Machine::here());
     match expected.as_str() {
-        "avx2" => {
+        "avx2" | "avx2-vnni" => {
+            let vnni = expected == "avx2-vnni";
             assert_eq!(detect::cpu_isa(), Isa::Avx2, "the CPU's own tier");
-            assert!(!detect::cpu_has_avx_vnni(), "AVX-VNNI is visible");
+            assert_eq!(detect::cpu_has_avx_vnni(), vnni, "AVX-VNNI");
             assert!(!detect::cpu_has_avx512_vnni(), "AVX512-VNNI is visible");
             assert!(!detect::cpu_has_avx512_bf16(), "AVX512_BF16 is visible");
             assert!(!detect::amx_available(), "AMX is available");
@@ -41,7 +42,12 @@ fn detection_reports_the_cpu_the_run_expects() {
                 assert!(std::arch::is_x86_feature_detected!("avx2"));
                 assert!(std::arch::is_x86_feature_detected!("fma"));
             }
-            assert_eq!(Int8Kernel::for_tier(detect::isa()), Int8Kernel::Avx2);
+            let form = if vnni {
+                Int8Kernel::AvxVnni
+            } else {
+                Int8Kernel::Avx2
+            };
+            assert_eq!(Int8Kernel::for_tier(detect::isa()), form);
             assert!(detect::bf16_unit().is_err(), "a bf16 unit runs");
             assert_eq!(auto().unwrap(), Precision::Int8, "auto for inference");
         }
@@ -81,6 +87,8 @@ fn detection_reports_the_cpu_the_run_expects() {
             assert_eq!(Int8Kernel::for_tier(detect::isa()), Int8Kernel::AmxInt8);
             assert_eq!(auto().unwrap(), Precision::Bf16, "auto for inference");
         }
-        other => panic!("{EXPECT_ENV}={other:?}: expected avx2, avx512, avx512-vnni or amx"),
+        other => {
+            panic!("{EXPECT_ENV}={other:?}: expected avx2, avx2-vnni, avx512, avx512-vnni or amx")
+        }
     }
 }
