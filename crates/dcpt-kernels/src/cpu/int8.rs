@@ -580,14 +580,18 @@ tile_512!(
 );
 
 /// Rows of the 512-bit forms' wide tile ([`WideTileFn`]): two [`MR`]-row tiles at once.
+#[cfg(target_arch = "x86_64")]
 const WIDE_ROWS: usize = 2 * MR;
 /// The most neighbouring panels the 512-bit forms' wide tile spans.
+#[cfg(target_arch = "x86_64")]
 const WIDE_PANELS: usize = 3;
 /// The int32 sums the 512-bit forms' wide tile carries from a block of K to the next (rows × panels × lanes).
+#[cfg(target_arch = "x86_64")]
 const WIDE_SUMS: usize = WIDE_ROWS * WIDE_PANELS * NR;
 /// Rows of the AVX-VNNI form's wide tile: two halves of 6 rows against one panel, each half 12 accumulators
 /// (6 rows × 2 registers: enough independent sums to cover `vpdpbusd`'s latency at two a cycle, with the two
 /// weight registers and the broadcast in the 16 that AVX2 has); 12 is a multiple of [`MR`].
+#[cfg(target_arch = "x86_64")]
 const AVX_VNNI_WIDE_ROWS: usize = 12;
 
 /// A form's wide tile and its shape.
