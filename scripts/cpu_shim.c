@@ -24,7 +24,7 @@
 //   rounded to nearest even, denormal results flushed to zero; the integer forms wrap in 32 bits). One
 //   instruction costs microseconds, so this is for correctness, never for timing. XGETBV still says the OS
 //   holds no tile state: programs that check it (std's `is_x86_feature_detected!`, oneDNN, PyTorch) see no AMX.
-//   The real CPU must have AVX-512 F, BW and VL (dcpt's amx tier uses them beside the tiles).
+//   The real CPU must have AVX-512 F, DQ, CD, BW and VL (dcpt's amx tier uses them beside the tiles).
 //
 // How: Linux's CPUID faulting (`arch_prctl(ARCH_SET_CPUID, 0)`, the `cpuid_fault` flag in /proc/cpuinfo) makes
 // every CPUID instruction of the thread raise SIGSEGV; the handler runs the real CPUID with faulting lifted,
