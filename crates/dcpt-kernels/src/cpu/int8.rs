@@ -956,7 +956,8 @@ impl Int8Kernel {
         self.tier() <= detect::isa() && self.cpu_has()
     }
 
-    /// Whether the CPU (whatever the cap) has its instructions.
+    /// Whether the CPU (whatever the cap) has its instructions; for the AMX form also whether this process may
+    /// run the tiles at all (Linux's permission, and `DCPT_NO_AMX`, which [`detect::amx_available`] probes).
     fn cpu_has(self) -> bool {
         match self {
             Int8Kernel::Portable => true,
