@@ -120,9 +120,9 @@ const SMOKE: DataSizes = DataSizes {
 /// (60k pairs in the default budget). The prompt stage's are four times the earlier releases' (84k instead of
 /// 21k): on 384 real-photograph sequences at night (`scripts/photo_benchmark.py --sequences 384 --seed 27`, the
 /// same foundation) DCPT's gain over Base went from +8.05 and +5.86 (two prompt-stage seeds) at 21k pairs to
-/// +8.78 and +7.83 at 42k and +9.92 and +10.31 at 84k (+9.63 with a third seed), and on the generated
-/// benchmark at night from 54.0 and 46.7 to 62.0 and 60.3, the day kept within 3 points of Base (NOTES.md,
-/// 2026-12-22).
+/// +8.78 and +7.83 at 42k and +9.92 and +10.31 at 84k (+9.63 with a third seed; all with the 4:4:1 night mix of
+/// then), and on the generated benchmark at night from 54.0 and 46.7 to 62.0 and 60.3, the day kept within 3
+/// points of Base (NOTES.md, 2026-12-22).
 const FOUNDATION_PAIRS_PER_BUDGET_MINUTE: f64 = 6000.0;
 const PROMPT_PAIRS_PER_BUDGET_MINUTE: f64 = 8400.0;
 /// Pairs a second the tiny config trains at on two cores (release build, AMD EPYC Zen 3, 2026-12-22: the
@@ -431,11 +431,16 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         train_p.push(s(&out.join("configs").join(v.config_file)));
         train_p.push("--foundation".into());
         train_p.push(s(&foundation_weights));
-        // Night and day mixed as the authors do (night sets 4 each, day sets 1): prompts tuned on night alone
-        // forget the day.
+        // Night and day mixed, as the authors do: prompts tuned on night alone forget the day. Of the night, three
+        // quarters are the night videos and one quarter the BDD100K-format stills (the authors' 4:4 put the
+        // two at half each). Same foundation and data on 384 real-photograph sequences at night, three
+        // prompt-stage seeds each on a Zen 3 class CPU: DCPT's gain over Base +10.09, +10.62, +11.94 (mean
+        // 10.88) against 4:4's +9.92, +10.31, +9.63 (mean 9.95), the generated table's targets held at every
+        // seed (NOTES.md, eighteenth session). A likely reason, not tested: a still's template and search come
+        // from the same frame, so its pairs teach no motion or change of view, which the videos do.
         for (format, dir, ratio) in [
-            ("bdd100k-night", &night_images, 4),
-            ("got10k", &night_videos, 4),
+            ("bdd100k-night", &night_images, 2),
+            ("got10k", &night_videos, 6),
             ("got10k", &day_videos, 1),
         ] {
             train_p.push("--data".into());
