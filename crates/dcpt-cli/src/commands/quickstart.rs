@@ -432,12 +432,13 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         train_p.push("--foundation".into());
         train_p.push(s(&foundation_weights));
         // Night and day mixed, as the authors do: prompts tuned on night alone forget the day. Of the night, three
-        // quarters are the night videos and one quarter the BDD100K-format stills (the authors' 4:4 put the
-        // two at half each). Same foundation and data on 384 real-photograph sequences at night, three
+        // quarters are the night videos and one quarter the BDD100K-format stills (before, 4:4 after the authors:
+        // half each). Same foundation and data on 384 real-photograph sequences at night, three
         // prompt-stage seeds each on a Zen 3 class CPU: DCPT's gain over Base +10.09, +10.62, +11.94 (mean
-        // 10.88) against 4:4's +9.92, +10.31, +9.63 (mean 9.95), the generated table's targets held at every
-        // seed (NOTES.md, eighteenth session). A likely reason, not tested: a still's template and search come
-        // from the same frame, so its pairs teach no motion or change of view, which the videos do.
+        // 10.88) against 4:4's +9.92, +10.31, +9.63 (mean 9.95), and on a Zen 5 +11.20, +11.83, +11.84 (mean
+        // 11.62) against 10.87, the generated table's targets held at every seed (NOTES.md, eighteenth session).
+        // A likely reason, not tested: a still's template and search come from the same frame, so its pairs
+        // teach no motion or change of view, which the videos do.
         for (format, dir, ratio) in [
             ("bdd100k-night", &night_images, 2),
             ("got10k", &night_videos, 6),
