@@ -12,7 +12,9 @@ and the corner head. Weights are random; only the time matters.
 
 With --ours, our binary runs beside this script in `--serve` mode (model built once) and the forwards are
 interleaved one by one (PyTorch fp32, PyTorch bf16, ours, ...) so that every contender sees the same machine
-load; each time is the median over all its runs. Before each timed run the script idles for --settle seconds
+load; each time is the median over all its runs. Each ratio is also given paired by turn (a turn is one run of
+every contender in a row): the geometric mean of the turns' ratios with its 95% interval, which tells a ratio
+target met from one that the load's swings leave unresolved. Before each timed run the script idles for --settle seconds
 (0.2): the engines' worker threads spin after a run (ONNX Runtime's pool, OpenVINO's, our rayon pool) and
 would otherwise run on the cores during the next contender's timing. Without it (AMD EPYC Zen 3, 2 cores)
 every contender was slower and the one timed after ONNX Runtime int8 (OpenVINO) by 43%. Our binary is the executable that
@@ -405,7 +407,19 @@ def main():
         print(f"{name:32s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
     for o in ours:
         for name in modes:
-            print(f"ratio {o} / {name}: {med[o] / med[name]:.3f}")
+            mean, lo, hi = paired_ratio(samples[o], samples[name])
+            print(f"ratio {o} / {name}: {med[o] / med[name]:.3f} (paired by turn: {mean:.3f}, 95% "
+                  f"[{lo:.3f}, {hi:.3f}] over {len(samples[o])} turns)")
+
+
+def paired_ratio(ours, theirs):
+    """The geometric mean of the per-turn ratios ours[i] / theirs[i] and its 95% interval (normal approximation
+    on the log ratios). A turn is one run of every contender back to back, so the machine's load, which moves
+    both, largely cancels in each ratio; the interval says whether a ratio target is met or unresolved."""
+    logs = [math.log(a / b) for a, b in zip(ours, theirs)]
+    mean = statistics.fmean(logs)
+    half = 1.959964 * statistics.stdev(logs) / math.sqrt(len(logs)) if len(logs) > 1 else float("inf")
+    return math.exp(mean), math.exp(mean - half), math.exp(mean + half)
 
 
 if __name__ == "__main__":
