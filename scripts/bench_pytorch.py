@@ -28,6 +28,7 @@ An engine whose package is missing is skipped with a note.
 """
 
 import argparse
+import json
 import math
 import os
 import re
@@ -355,6 +356,9 @@ def main():
     ap.add_argument("--onnx", action="store_true",
                     help="also time the model exported to ONNX in ONNX Runtime (fp32, int8 dynamic) and OpenVINO "
                          "(fp32, bf16 on CPUs with AMX or AVX512_BF16)")
+    ap.add_argument("--samples", metavar="FILE",
+                    help="also write every run's time, per contender in run order, as JSON (seconds; with the CPU "
+                         "model and the command line), for other tools to read")
     args = ap.parse_args()
     if os.environ.get("DCPT_AS_AMX_CPU"):
         sys.exit("bench_pytorch.py: under scripts/as-amx-cpu the AMX tiles are emulated in software, so no timing "
@@ -402,6 +406,12 @@ def main():
         print(f"after round {r + 1}: {line}", flush=True)
     for proc in ours.values():
         proc.close()
+    if args.samples:
+        record = {"cpu": cpu_model(), "argv": sys.argv, "seconds": samples}
+        tmp = args.samples + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f, indent=1)
+        os.replace(tmp, args.samples)
     med = {n: statistics.median(s) for n, s in samples.items()}
     for name, m in med.items():
         print(f"{name:32s} median {m * 1e3:8.2f} ms over {len(samples[name])} runs")
