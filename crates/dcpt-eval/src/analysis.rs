@@ -101,10 +101,11 @@ fn with_row_context(
             path: anno_path.to_path_buf(),
             message: err.to_string(),
         },
+        // The prediction's NaN rows were refused above, so the annotation row is the likely cause.
         MeasureError::NanOverlap { row } => EvalError::Parse {
-            path: pred_path.to_path_buf(),
+            path: anno_path.to_path_buf(),
             line: row + 1,
-            message: format!("{err} against {}", anno_path.display()),
+            message: format!("{err} (prediction {})", pred_path.display()),
         },
     }
 }

@@ -58,7 +58,7 @@ pub enum MeasureError {
     NegativeSize { row: usize },
     #[error("no annotation row is valid (every row is NaN or has w or h ≤ 0), so the sequence has no frames to score")]
     NoValidFrames,
-    #[error("overlap of frame {} is NaN (empty union)", row + 1)]
+    #[error("the overlap of frame {} is NaN: the annotation row has a NaN coordinate with a positive size, or a coordinate is infinite (pytracking stops here too: \"Nans in calculated overlap\")", row + 1)]
     NanOverlap { row: usize },
 }
 
@@ -110,16 +110,36 @@ fn centre(b: &BoxXywh) -> [f64; 2] {
     [b[0] + 0.5 * (b[2] - 1.0), b[1] + 0.5 * (b[3] - 1.0)]
 }
 
-/// IoU of two boxes with inclusive pixel corners (a box of width w covers pixels x .. x + w − 1).
+/// IoU of two boxes with inclusive pixel corners (a box of width w covers pixels x .. x + w − 1). A NaN
+/// coordinate gives NaN, as torch's elementwise max, min and clamp in pytracking's `calc_iou_overlap` do
+/// (`f64::max` and `min` would drop it and score such a frame as if the coordinate were not there).
 pub fn iou(p: &BoxXywh, a: &BoxXywh) -> f64 {
-    let tl = [p[0].max(a[0]), p[1].max(a[1])];
+    let tl = [max_nan(p[0], a[0]), max_nan(p[1], a[1])];
     let br = [
-        (p[0] + p[2] - 1.0).min(a[0] + a[2] - 1.0),
-        (p[1] + p[3] - 1.0).min(a[1] + a[3] - 1.0),
+        min_nan(p[0] + p[2] - 1.0, a[0] + a[2] - 1.0),
+        min_nan(p[1] + p[3] - 1.0, a[1] + a[3] - 1.0),
     ];
-    let inter = (br[0] - tl[0] + 1.0).max(0.0) * (br[1] - tl[1] + 1.0).max(0.0);
+    let inter = max_nan(br[0] - tl[0] + 1.0, 0.0) * max_nan(br[1] - tl[1] + 1.0, 0.0);
     let union = p[2] * p[3] + a[2] * a[3] - inter;
     inter / union
+}
+
+/// `a.max(b)`, NaN if either is.
+fn max_nan(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.max(b)
+    }
+}
+
+/// `a.min(b)`, NaN if either is.
+fn min_nan(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.min(b)
+    }
 }
 
 /// Centre error in pixels.

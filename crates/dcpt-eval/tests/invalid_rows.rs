@@ -121,3 +121,42 @@ fn score_notes_invalid_rows_and_padded_or_cut_results() {
     );
     assert!(table.contains("t / a: 2 result rows"), "{table}");
 }
+
+/// An annotation row with a NaN coordinate but a positive size is a valid frame whose overlap is NaN:
+/// pytracking stops there ("Nans in calculated overlap"), and so do we, instead of scoring the frame as if
+/// the coordinate were not there (which the NaN-dropping `f64::max` once did: a hit in success, a miss in
+/// precision).
+#[test]
+fn a_nan_coordinate_with_a_positive_size_is_an_error_in_either_kind() {
+    let mut anno = annotation();
+    anno[1] = [NAN, 10.0, 20.0, 20.0];
+    for kind in [DatasetKind::Uav, DatasetKind::Other] {
+        assert_eq!(
+            sequence_errors(&prediction(), &anno, kind).unwrap_err(),
+            MeasureError::NanOverlap { row: 1 }
+        );
+    }
+    assert!(dcpt_eval::measures::iou(&[NAN, 10.0, 20.0, 20.0], &[10.0, 10.0, 20.0, 20.0]).is_nan());
+    assert!(dcpt_eval::measures::iou(&[10.0, 10.0, 20.0, 20.0], &[10.0, NAN, 20.0, 20.0]).is_nan());
+}
+
+#[test]
+fn score_names_the_annotation_line_of_a_nan_coordinate() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    std::fs::create_dir_all(root.join("anno")).unwrap();
+    std::fs::write(
+        root.join("anno/a.txt"),
+        "10,10,20,20\n10,NaN,20,20\n10,10,20,20\n",
+    )
+    .unwrap();
+    let out = ResultDir::new(root.join("results/t"));
+    out.write_sequence("a", &[[10.0, 10.0, 20.0, 20.0]; 3], &[0.1; 3])
+        .unwrap();
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, false).expect("open");
+    let err = score_trackers(&bench, std::slice::from_ref(&out))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("anno/a.txt") && err.contains(":2"), "{err}");
+    assert!(err.contains("NaN"), "{err}");
+}
