@@ -59,15 +59,32 @@ fn main() -> std::process::ExitCode {
     match run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) if e.downcast_ref::<commands::Interrupted>().is_some() => {
-            eprintln!("{e:#}");
+            eprintln!("{}", error_chain(&e));
             std::process::ExitCode::from(commands::INTERRUPTED_EXIT)
         }
         Err(e) => {
-            // `{:#}` prints the whole chain of causes on one line each, without a backtrace.
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes on one line, without a backtrace, each cause once. Our libraries' errors say the
+/// file and then the cause (`frames/00001.jpg: No such file or directory (os error 2)`) and also hand the cause
+/// out as their `source()`, for programs that walk the chain; anyhow's `{:#}` would print it a second time.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.ends_with(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
 
 /// Runs candle's own element-wise ops on the calling thread (sets `CANDLE_NUM_THREADS=1` unless the user
@@ -95,5 +112,42 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Profile(args) => commands::eval::profile(args),
         Command::Data(args) => commands::data::run(args),
         Command::Train(args) => commands::train::run(args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    /// As our libraries' `thiserror` types with `#[error("{path}: {source}")]` are.
+    #[derive(Debug)]
+    struct WithPath {
+        path: String,
+        source: std::io::Error,
+    }
+
+    impl std::fmt::Display for WithPath {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "{}: {}", self.path, self.source)
+        }
+    }
+
+    impl std::error::Error for WithPath {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.source)
+        }
+    }
+
+    #[test]
+    fn a_cause_the_message_already_ends_with_is_printed_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "not found");
+        let e = anyhow::Error::new(WithPath {
+            path: "a.txt".into(),
+            source: io,
+        })
+        .context("reading the annotation");
+        assert_eq!(error_chain(&e), "reading the annotation: a.txt: not found");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_chain(&plain), "outer: inner");
     }
 }

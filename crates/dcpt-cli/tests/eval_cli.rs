@@ -335,7 +335,10 @@ fn eval_results_are_tied_to_the_weights_that_made_them() {
         msg.contains("have no annotation file") && msg.contains("night03"),
         "{msg}"
     );
-    assert!(msg.contains("the last 1 frames are not tracked"), "{msg}");
+    assert!(
+        msg.contains("the last 1 frames (00005.png) are not tracked"),
+        "{msg}"
+    );
 }
 
 #[test]

@@ -517,15 +517,19 @@ impl Benchmark {
         Ok(())
     }
 
-    /// The ground truth of a sequence; sequences need at least one row and a positive first box.
+    /// The ground truth of a sequence; sequences need at least one row and a first box that can start the
+    /// tracker (finite values, positive size: [`bbox::is_valid`]).
     pub fn annotation(&self, seq: &SequenceInfo) -> Result<Vec<BoxXywh>> {
         let anno = read_box_rows(&seq.anno_path)?;
         let first = anno[0];
-        if !bbox::has_positive_size(&first) {
+        if !bbox::is_valid(&first) {
             return Err(DataError::parse(
                 &seq.anno_path,
                 1,
-                format!("the first box initialises the tracker and needs a positive size, got {first:?}"),
+                format!(
+                    "the first box initialises the tracker and needs finite values and a positive size, got \
+                     {first:?}"
+                ),
             ));
         }
         Ok(anno)
@@ -585,18 +589,80 @@ impl Benchmark {
         }
         let note = (frames.len() > anno_len).then(|| {
             format!(
-                "{} frames in {} but {anno_len} annotation rows in {}: the last {} frames are not tracked \
+                "{} frames in {} but {anno_len} annotation rows in {}: the last {} frames ({}) are not tracked \
                  (annotation shorter than the frames)",
                 frames.len(),
                 dir.display(),
                 seq.anno_path.display(),
-                frames.len() - anno_len
+                frames.len() - anno_len,
+                span_of(&frames[anno_len..]),
             )
         });
         frames.truncate(anno_len);
+        check_numbering(dir, &frames)?;
         crate::image_io::check_one_size(&frames)?;
         Ok((frames, note))
     }
+}
+
+/// `first.jpg` or `first.jpg to last.jpg`.
+fn span_of(frames: &[PathBuf]) -> String {
+    match frames {
+        [] => String::new(),
+        [one] => file_name(one),
+        [first, .., last] => format!("{} to {}", file_name(first), file_name(last)),
+    }
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
+}
+
+/// Frames are matched to annotation rows by their order, so where every frame is named by a number (`00001.jpg`,
+/// as in every benchmark here) the numbers must run on without a gap or a repeat: a missing or renamed frame
+/// would otherwise shift every later frame onto the next row's box without a word. Names that are not all
+/// numbers are taken in their order as they are.
+fn check_numbering(dir: &Path, frames: &[PathBuf]) -> Result<()> {
+    let numbers: Option<Vec<u64>> = frames
+        .iter()
+        .map(|f| {
+            let stem = f.file_stem()?.to_str()?;
+            if stem.is_empty() || !stem.bytes().all(|b| b.is_ascii_digit()) {
+                return None;
+            }
+            stem.parse().ok()
+        })
+        .collect();
+    let Some(numbers) = numbers else {
+        return Ok(());
+    };
+    for (i, pair) in numbers.windows(2).enumerate() {
+        let (prev, next) = (pair[0], pair[1]);
+        if next == prev + 1 {
+            continue;
+        }
+        let what = if next == prev {
+            "two frames with the same number".to_string()
+        } else if next == prev + 2 {
+            format!("frame number {} is missing", prev + 1)
+        } else {
+            format!("frame numbers {} to {} are missing", prev + 1, next - 1)
+        };
+        return Err(DataError::format(
+            dir,
+            format!(
+                "{} follows {}: {what}, and frames are matched to the annotation's rows in order (row {} would get \
+                 frame {})",
+                file_name(&frames[i + 1]),
+                file_name(&frames[i]),
+                i + 2,
+                file_name(&frames[i + 1]),
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// UAV123's attribute order in its `att/<seq>.txt` files.
@@ -614,3 +680,50 @@ pub const UAV123_ATTRIBUTES: [&str; 12] = [
     "Camera Motion",
     "Similar Object",
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn paths(names: &[&str]) -> Vec<PathBuf> {
+        names.iter().map(|n| PathBuf::from("seq").join(n)).collect()
+    }
+
+    #[test]
+    fn numbered_frames_must_run_on_without_gaps_or_repeats() {
+        let dir = Path::new("seq");
+        check_numbering(dir, &paths(&["00001.jpg", "00002.jpg", "00003.jpg"])).unwrap();
+        check_numbering(dir, &paths(&["0300.jpg", "0301.jpg"])).unwrap();
+        let gap = check_numbering(dir, &paths(&["00001.jpg", "00002.jpg", "00005.jpg"]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            gap.contains("00005.jpg follows 00002.jpg: frame numbers 3 to 4 are missing")
+                && gap.contains("row 3 would get frame 00005.jpg"),
+            "{gap}"
+        );
+        let repeat = check_numbering(dir, &paths(&["1.jpg", "1.png", "2.jpg"]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            repeat.contains("two frames with the same number"),
+            "{repeat}"
+        );
+        let one = check_numbering(dir, &paths(&["00001.jpg", "00003.jpg"]))
+            .unwrap_err()
+            .to_string();
+        assert!(one.contains("frame number 2 is missing"), "{one}");
+        // Names that are not all numbers are taken in their order.
+        check_numbering(dir, &paths(&["img_a.jpg", "img_c.jpg"])).unwrap();
+        check_numbering(dir, &paths(&["00001.jpg", "cover.jpg"])).unwrap();
+    }
+
+    #[test]
+    fn untracked_frames_are_named() {
+        assert_eq!(span_of(&paths(&["00081.jpg"])), "00081.jpg");
+        assert_eq!(
+            span_of(&paths(&["00081.jpg", "00082.jpg", "00083.jpg"])),
+            "00081.jpg to 00083.jpg"
+        );
+    }
+}

@@ -36,6 +36,14 @@ pub enum EvalError {
         sequences: Vec<(String, dcpt_data::DataError)>,
     },
 
+    /// Tracking one sequence of a benchmark failed part way (the sequences before it are written and kept).
+    #[error("sequence {sequence} (annotation {}): {source}", anno.display())]
+    InSequence {
+        sequence: String,
+        anno: PathBuf,
+        source: Box<EvalError>,
+    },
+
     #[error("reading {}", path.display())]
     ReadDir {
         path: PathBuf,

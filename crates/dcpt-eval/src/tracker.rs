@@ -335,6 +335,11 @@ pub fn run_benchmark<P: BoxPredictor>(
         });
         let run = track_frames(tracker, &frames, anno[0], |index| {
             progress(Progress::Frame { index })
+        })
+        .map_err(|source| EvalError::InSequence {
+            sequence: seq.name.clone(),
+            anno: seq.anno_path.clone(),
+            source: Box::new(source),
         })?;
         out.write_sequence(&seq.name, &run.boxes, &run.times)?;
         manifest.sequences.insert(

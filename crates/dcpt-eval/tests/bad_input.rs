@@ -102,17 +102,7 @@ fn missing_frames_are_reported_with_the_folder() {
     let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
     let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
     let out = ResultDir::new(root.join("results/t"));
-    let weights = root.join("weights.bin");
-    std::fs::write(&weights, b"w").unwrap();
-    let mut manifest = dcpt_eval::EvalManifest::new(
-        "uavdark135",
-        &weights,
-        serde_json::Value::Null,
-        "fp32",
-        "cpu",
-        &root,
-    )
-    .unwrap();
+    let mut manifest = fresh_manifest(&root);
     let msg = TrackPlan::read(&bench)
         .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
         .expect_err("missing frame")
@@ -124,6 +114,63 @@ fn missing_frames_are_reported_with_the_folder() {
     assert!(
         !out.is_done("seq01"),
         "no result written for a failed sequence"
+    );
+}
+
+/// The manifest of a fresh results folder for `root`'s benchmark.
+fn fresh_manifest(root: &std::path::Path) -> dcpt_eval::EvalManifest {
+    let weights = root.join("weights.bin");
+    std::fs::write(&weights, b"w").unwrap();
+    dcpt_eval::EvalManifest::new(
+        "uavdark135",
+        &weights,
+        serde_json::Value::Null,
+        "fp32",
+        "cpu",
+        root,
+    )
+    .unwrap()
+}
+
+/// Frames are matched to annotation rows in order: a renamed (or missing) frame in the middle would shift every
+/// later frame onto the next row's box, so it is refused before anything is tracked, naming the gap.
+#[test]
+fn a_gap_in_the_frame_numbers_is_refused_before_tracking() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 1, 5);
+    let frames = root.join("data_seq/seq01");
+    std::fs::rename(frames.join("00003.png"), frames.join("00006.png")).unwrap();
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
+    let msg = TrackPlan::read(&bench).err().expect("a gap").to_string();
+    assert!(
+        msg.contains("data_seq/seq01")
+            && msg.contains("00004.png follows 00002.png: frame number 3 is missing"),
+        "{msg}"
+    );
+}
+
+/// An error part way through a sequence (here the crop of an initial box too large to cut) names the
+/// sequence and its annotation.
+#[test]
+fn an_error_while_tracking_names_the_sequence() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 1, 3);
+    let anno = root.join("anno/seq01.txt");
+    std::fs::write(&anno, "10,10,1e30,1e30\n10,10,20,20\n10,10,20,20\n").unwrap();
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
+    let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
+    let out = ResultDir::new(root.join("results/t"));
+    let mut manifest = fresh_manifest(&root);
+    let msg = TrackPlan::read(&bench)
+        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
+        .expect_err("absurd crop")
+        .to_string();
+    assert!(
+        msg.starts_with(&format!("sequence seq01 (annotation {})", anno.display()))
+            && msg.contains("crop"),
+        "{msg}"
     );
 }
 
