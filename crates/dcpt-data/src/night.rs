@@ -20,7 +20,7 @@
 //! Everything random comes from the caller's `ChaCha8Rng`, consumed in a fixed order, so a seed gives the same
 //! bytes on every run.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use image::{codecs::jpeg::JpegEncoder, Rgb, RgbImage};
 use rand::{Rng, SeedableRng};
@@ -261,18 +261,42 @@ pub fn render_frame_folder(input: &Path, output: &Path, seed: u64) -> Result<usi
             "output folder already holds frames; choose a new folder",
         ));
     }
+    let names: Vec<PathBuf> = frames
+        .iter()
+        .map(|f| Path::new(f.file_name().unwrap_or_default()).with_extension("jpg"))
+        .collect();
+    // `1.png` and `1.jpg` would both become `1.jpg`, the second overwriting the first.
+    let mut seen = std::collections::BTreeMap::new();
+    for (frame, name) in frames.iter().zip(&names) {
+        if let Some(earlier) = seen.insert(name, frame) {
+            return Err(DataError::format(
+                input,
+                format!(
+                    "{} and {} would both be written as {}: rename one",
+                    file_label(earlier),
+                    file_label(frame),
+                    name.display()
+                ),
+            ));
+        }
+    }
     std::fs::create_dir_all(output).map_err(|e| DataError::io(output, e))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let camera = NightCamera::random(&mut rng, w as f32, h as f32);
-    for frame in &frames {
+    for (frame, name) in frames.iter().zip(&names) {
         let day = crate::image_io::read_rgb(frame)?;
         let night = camera.render(&day, IDENTITY, &mut rng)?;
-        let name = Path::new(frame.file_name().unwrap_or_default()).with_extension("jpg");
         let path = output.join(name);
         let bytes = crate::synth::encode_jpeg(&night)?;
         dcpt_io::write_atomic(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
     }
     Ok(frames.len())
+}
+
+fn file_label(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
 }
 
 /// Compresses and decodes a frame as a drone's JPEG downlink does.
@@ -506,5 +530,14 @@ mod tests {
             msg.contains("empty") && msg.contains("no JPEG or PNG"),
             "{msg}"
         );
+        // Two inputs that would be written under one name: refused before anything is written.
+        crate::image_io::write_png(&frame(), &day.join("00002.jpg")).unwrap();
+        let out = dir.path().join("f");
+        let msg = render_frame_folder(&day, &out, 5).unwrap_err().to_string();
+        assert!(
+            msg.contains("00002.jpg and 00002.png would both be written as 00002.jpg"),
+            "{msg}"
+        );
+        assert!(!out.exists());
     }
 }
