@@ -85,22 +85,17 @@ pub struct TrackArgs {
 const CLE_THRESHOLD: f64 = 20.0;
 
 pub fn parse_init(text: &str) -> anyhow::Result<BoxXywh> {
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--init {text:?}: expected four numbers x,y,w,h"))?;
-    match values.as_slice() {
-        &[x, y, w, h] if !dcpt_data::bbox::is_finite(&[x, y, w, h]) => {
-            bail!("--init {text:?}: values must be finite, got {x},{y},{w},{h}")
-        }
-        &[x, y, w, h] if dcpt_data::bbox::has_positive_size(&[x, y, w, h]) => Ok([x, y, w, h]),
-        [_, _, _, _] => bail!("--init {text:?}: width and height must be positive"),
-        _ => bail!(
-            "--init {text:?}: expected four numbers x,y,w,h, got {}",
-            values.len()
-        ),
+    // The box files' row parser: the fields may be split by commas, semicolons, spaces or tabs.
+    let b = dcpt_data::box_rows::parse_box(text)
+        .map_err(|e| anyhow::anyhow!("--init {text:?}: {e}"))?;
+    let [x, y, w, h] = b;
+    if !dcpt_data::bbox::is_finite(&b) {
+        bail!("--init {text:?}: values must be finite, got {x},{y},{w},{h}")
     }
+    if !dcpt_data::bbox::has_positive_size(&b) {
+        bail!("--init {text:?}: width and height must be positive")
+    }
+    Ok(b)
 }
 
 /// Ctrl-C: the first press stops after the current frame and writes what was tracked; a second ends at once.
@@ -581,6 +576,10 @@ mod tests {
     #[test]
     fn init_parsing() {
         assert_eq!(parse_init("1, 2,3,4").unwrap(), [1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(
+            parse_init("30 20 20\t20").unwrap(),
+            [30.0, 20.0, 20.0, 20.0]
+        );
         assert!(parse_init("1,2,3").is_err());
         assert!(parse_init("1,2,0,4").is_err());
         assert!(parse_init("nan,2,3,4").is_err());
