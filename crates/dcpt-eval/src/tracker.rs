@@ -137,6 +137,13 @@ impl<P: BoxPredictor> Tracker<P> {
         let crop = crop_target(frame, prev, p.search_factor, p.search_size)?;
         let search = image_to_tensor(&crop.image, self.predictor.device())?;
         let pred = self.predictor.predict(&search)?;
+        if !pred.iter().all(|v| v.is_finite()) {
+            // Clipping would turn it into a box at the frame's edge that looks like a result.
+            return Err(EvalError::Predictor(format!(
+                "the network's box for this frame is not finite: {pred:?} (a NaN or infinite weight or \
+                 activation)"
+            )));
+        }
         let mapped = map_box_back(pred, prev, crop.resize_factor, p.search_size);
         let (w, h) = frame.dimensions();
         let state = clip_box(mapped, h as f64, w as f64, CLIP_MARGIN);

@@ -234,3 +234,44 @@ fn unknown_benchmark_name_lists_known_ones() {
         BenchmarkKind::Nat2021L
     );
 }
+
+/// A predictor whose network has gone NaN.
+struct NanPredictor(candle_core::Device);
+
+impl dcpt_eval::BoxPredictor for NanPredictor {
+    fn set_template(&mut self, _: &candle_core::Tensor) -> dcpt_eval::Result<()> {
+        Ok(())
+    }
+
+    fn predict(&mut self, _: &candle_core::Tensor) -> dcpt_eval::Result<[f32; 4]> {
+        Ok([f32::NAN, 0.5, 0.1, 0.1])
+    }
+
+    fn device(&self) -> &candle_core::Device {
+        &self.0
+    }
+}
+
+/// A non-finite box from the network is an error, not a box clipped to the frame's edge that reads as a result.
+#[test]
+fn a_non_finite_prediction_is_an_error() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 1, 3);
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
+    let mut tracker = Tracker::new(
+        NanPredictor(candle_core::Device::Cpu),
+        TrackerParams::default(),
+    );
+    let out = ResultDir::new(root.join("results/t"));
+    let mut manifest = fresh_manifest(&root);
+    let msg = TrackPlan::read(&bench)
+        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
+        .expect_err("NaN box")
+        .to_string();
+    assert!(
+        msg.starts_with("sequence seq01") && msg.contains("not finite"),
+        "{msg}"
+    );
+    assert!(!out.is_done("seq01"));
+}

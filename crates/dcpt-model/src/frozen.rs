@@ -15,6 +15,7 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 
 use crate::dcp::ClueDirection;
+use dcpt_kernels::cpu::activation::relu;
 use dcpt_kernels::cpu::nhwc::{self, Map};
 use dcpt_kernels::ops::{self as fused, Activation, Int8Weight, LinearWeight, PackedWeight};
 use dcpt_kernels::Backend;
@@ -232,13 +233,7 @@ impl PackedDcp {
             let hidden: Vec<f32> = self
                 .squeeze
                 .chunks_exact(c)
-                .map(|w| {
-                    w.iter()
-                        .zip(&pooled)
-                        .map(|(a, b)| a * b)
-                        .sum::<f32>()
-                        .max(0.0)
-                })
+                .map(|w| relu(w.iter().zip(&pooled).map(|(a, b)| a * b).sum::<f32>()))
                 .collect();
             let weights: Vec<f32> = self
                 .excite

@@ -4,6 +4,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::storage::{slice, tensor, with};
+use crate::cpu::activation::relu;
 
 /// Per-channel statistics a BatchNorm normalises with.
 #[derive(Debug, Clone)]
@@ -83,7 +84,7 @@ impl CustomOp3 for BatchNormReluOp {
                 o[ci * p..(ci + 1) * p]
                     .iter_mut()
                     .zip(&x[ci * p..(ci + 1) * p])
-                    .for_each(|(o, &v)| *o = (v * scale + shift).max(0.0));
+                    .for_each(|(o, &v)| *o = relu(v * scale + shift));
             }
         }
         Ok((CpuStorage::F32(out), xl.shape().clone()))
