@@ -188,6 +188,21 @@ fn bdd100k_keeps_night_boxes_over_50px() {
     .unwrap();
     let ds2 = load_bdd100k_night(&alt, None).unwrap();
     assert_eq!(ds2.sequences.len(), expect);
+    // Images without a box (`labels` null, or lanes only) are counted, not dropped silently.
+    let mut with_empty: Vec<serde_json::Value> = night.iter().map(|v| (*v).clone()).collect();
+    let mut no_labels = with_empty[0].clone();
+    no_labels["labels"] = serde_json::Value::Null;
+    let mut lanes = with_empty[0].clone();
+    lanes["labels"] = serde_json::json!([{"category": "lane", "poly2d": []}]);
+    with_empty.extend([no_labels, lanes]);
+    fs::write(
+        alt.join("annotations/bdd100k_night.json"),
+        serde_json::to_string(&with_empty).unwrap(),
+    )
+    .unwrap();
+    let ds3 = load_bdd100k_night(&alt, None).unwrap();
+    assert_eq!(ds3.sequences.len(), expect);
+    assert_eq!(ds3.report.skips["night image without box labels"], 2);
     // Broken JSON is an error naming the file and line.
     fs::write(
         alt.join("annotations/bdd100k_night.json"),

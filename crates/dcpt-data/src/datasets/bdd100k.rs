@@ -15,6 +15,8 @@ use crate::error::{DataError, Result};
 
 /// Boxes must be larger than this on both sides.
 pub const BDD_MIN_SIDE: f64 = 50.0;
+/// The skip reason of a night image without a `box2d` label (a rule of the format, not damage).
+pub(crate) const NO_BOXES: &str = "night image without box labels";
 
 #[derive(Deserialize)]
 pub(crate) struct LabelledImage {
@@ -99,6 +101,10 @@ pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
         let path = image_dir.join(&img.name);
         let labels = img.labels.unwrap_or_default();
         if labels.iter().all(|l| l.box2d.is_none()) {
+            // Lanes and drivable areas only, or no labels at all (`null`, `[]`): nothing to track in it.
+            report.skip(NO_BOXES, || {
+                format!("{}: {}", labels_path.display(), img.name)
+            });
             continue;
         }
         if !path.is_file() {

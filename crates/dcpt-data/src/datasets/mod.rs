@@ -115,7 +115,7 @@ pub struct LoadReport {
 }
 
 /// Skip reasons that are rules of a format, not damage (BDD100K-Night boxes too small to track, SPEC §8).
-pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side"];
+pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side", bdd100k::NO_BOXES];
 
 const MAX_EXAMPLES: usize = 40;
 const EXAMPLES_PER_REASON: usize = 3;
