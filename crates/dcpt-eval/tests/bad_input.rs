@@ -99,21 +99,10 @@ fn missing_frames_are_reported_with_the_folder() {
     let root = path_of(&dir);
     write_benchmark(&root, 1, 4);
     std::fs::remove_file(root.join("data_seq/seq01/00004.png")).unwrap();
-    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
-    let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
-    let out = ResultDir::new(root.join("results/t"));
-    let mut manifest = fresh_manifest(&root);
-    let msg = TrackPlan::read(&bench)
-        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
-        .expect_err("missing frame")
-        .to_string();
+    let msg = tracking_error(&root, BrightBoxPredictor::new());
     assert!(
         msg.contains("data_seq/seq01") && msg.contains("3 frames for 4 annotation rows"),
         "{msg}"
-    );
-    assert!(
-        !out.is_done("seq01"),
-        "no result written for a failed sequence"
     );
 }
 
@@ -130,6 +119,23 @@ fn fresh_manifest(root: &std::path::Path) -> dcpt_eval::EvalManifest {
         root,
     )
     .unwrap()
+}
+
+/// Tracks `root`'s benchmark with `predictor` into `results/t` and returns the error it ends with.
+fn tracking_error(root: &std::path::Path, predictor: impl dcpt_eval::BoxPredictor) -> String {
+    let bench = Benchmark::open(BenchmarkKind::UavDark135, root, true).expect("open");
+    let mut tracker = Tracker::new(predictor, TrackerParams::default());
+    let out = ResultDir::new(root.join("results/t"));
+    let mut manifest = fresh_manifest(root);
+    let err = TrackPlan::read(&bench)
+        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
+        .expect_err("tracking should fail")
+        .to_string();
+    assert!(
+        !out.is_done("seq01"),
+        "no result written for a failed sequence"
+    );
+    err
 }
 
 /// Frames are matched to annotation rows in order: a renamed (or missing) frame in the middle would shift every
@@ -159,14 +165,7 @@ fn an_error_while_tracking_names_the_sequence() {
     write_benchmark(&root, 1, 3);
     let anno = root.join("anno/seq01.txt");
     std::fs::write(&anno, "10,10,1e30,1e30\n10,10,20,20\n10,10,20,20\n").unwrap();
-    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
-    let mut tracker = Tracker::new(BrightBoxPredictor::new(), TrackerParams::default());
-    let out = ResultDir::new(root.join("results/t"));
-    let mut manifest = fresh_manifest(&root);
-    let msg = TrackPlan::read(&bench)
-        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
-        .expect_err("absurd crop")
-        .to_string();
+    let msg = tracking_error(&root, BrightBoxPredictor::new());
     assert!(
         msg.starts_with(&format!("sequence seq01 (annotation {})", anno.display()))
             && msg.contains("crop"),
@@ -258,20 +257,9 @@ fn a_non_finite_prediction_is_an_error() {
     let dir = tempdir();
     let root = path_of(&dir);
     write_benchmark(&root, 1, 3);
-    let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, true).expect("open");
-    let mut tracker = Tracker::new(
-        NanPredictor(candle_core::Device::Cpu),
-        TrackerParams::default(),
-    );
-    let out = ResultDir::new(root.join("results/t"));
-    let mut manifest = fresh_manifest(&root);
-    let msg = TrackPlan::read(&bench)
-        .and_then(|plan| run_benchmark(&mut tracker, &bench, plan, &out, &mut manifest, |_| {}))
-        .expect_err("NaN box")
-        .to_string();
+    let msg = tracking_error(&root, NanPredictor(candle_core::Device::Cpu));
     assert!(
         msg.starts_with("sequence seq01") && msg.contains("not finite"),
         "{msg}"
     );
-    assert!(!out.is_done("seq01"));
 }
