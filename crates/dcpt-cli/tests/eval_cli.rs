@@ -247,6 +247,15 @@ fn profile_reports_params_flops_fps() {
         text.contains("parameters:") && text.contains("FLOPs per forward") && text.contains("fps"),
         "{text}"
     );
+    // The times say what produced them: the CPU's model and the threads, beside the device.
+    let named = match dcpt_model::cpu_model() {
+        Some(model) => format!("device: cpu ({model}, "),
+        None => "device: cpu (".to_string(),
+    };
+    assert!(
+        text.contains(&named) && text.contains(" threads), kernels:"),
+        "{text}"
+    );
 }
 
 /// Results are tied to what made them: other weights under the same name are refused (or replaced with

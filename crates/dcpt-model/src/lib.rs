@@ -66,6 +66,8 @@ pub use checkpoint::{
     load_model, load_model_on, load_model_with_kernels, load_model_with_options, MissingKeys,
 };
 pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
+/// The CPU's model name and the threads the fused kernels split their work over: what timings report beside them.
+pub use dcpt_kernels::cpu::{detect::cpu_model, threads as cpu_threads};
 pub use dcpt_kernels::{
     parse_device, Compute, ComputeError, ComputeRequest, Kernels, Machine, ModelOptions, Precision,
     PrecisionRequest, Workload,

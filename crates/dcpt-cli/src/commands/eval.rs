@@ -443,8 +443,9 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         dcpt_model::Kernels::Candle => String::new(),
     };
     println!(
-        "device: {}, kernels: {}, precision: {}{runs_on}",
+        "device: {}{}, kernels: {}, precision: {}{runs_on}",
         args.compute.device_spec(),
+        cpu_named(args.compute.device_spec()),
         model.kernels(),
         model.precision()
     );
@@ -461,4 +462,16 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         1.0 / median_step
     );
     Ok(())
+}
+
+/// ` (CPU model, N threads)` after a CPU device, so that the times printed beside it say what produced them.
+pub(crate) fn cpu_named(device: &str) -> String {
+    if device != "cpu" {
+        return String::new();
+    }
+    let threads = dcpt_model::cpu_threads();
+    match dcpt_model::cpu_model() {
+        Some(model) => format!(" ({model}, {threads} threads)"),
+        None => format!(" ({threads} threads)"),
+    }
 }

@@ -554,17 +554,18 @@ pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
         sizes.benchmark.0, sizes.benchmark.1, a.scenes, a.night_model
     );
     let note = format!(
-        "Synthetic benchmark ({sizes_note}), tiny model, a {}-minute training budget (about {:.0} min of training \
-         on a 2-core AMD EPYC Zen 3); the paper's numbers are for DCPT-B on the real benchmarks and are context, \
+        "Synthetic benchmark ({sizes_note}), tiny model, a {}-minute training budget (sized to about {:.0} min of \
+         training on a 2-core AMD EPYC Zen 3, where it was measured); the paper's numbers are for DCPT-B on the real benchmarks and are context, \
          not a target.\n\n",
         a.minutes,
         estimated_training
     );
     let elapsed = steps.started.elapsed().as_secs_f64() / 60.0;
     let footer = format!(
-        "\nSide by side at night: {} (still frame: {}). This run took {elapsed:.1} min.\n",
+        "\nSide by side at night: {} (still frame: {}). This run took {elapsed:.1} min on {}.\n",
         s(&video),
-        s(&still)
+        s(&still),
+        dcpt_model::cpu_model().unwrap_or_else(|| "a CPU that gives no model name".into())
     );
     dcpt_io::write_atomic(&summary, format!("{note}{table}{footer}").as_bytes())
         .with_context(|| format!("writing {}", summary.display()))?;

@@ -78,6 +78,35 @@ pub fn amx_available() -> bool {
     amx_probe().is_ok()
 }
 
+/// The CPU's name as its maker gives it (CPUID's brand string, e.g. `AMD EPYC 7B13` or `Intel(R) Xeon(R)
+/// Platinum 8481C CPU @ 2.70GHz`), so that timings and results can say what produced them; `None` where the
+/// CPU gives none (or on other architectures).
+pub fn cpu_model() -> Option<String> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::__cpuid;
+        // `cpuid` is a safe function in current Rust and an unsafe one in older releases.
+        #[allow(unused_unsafe)]
+        let max_extended = unsafe { __cpuid(0x8000_0000) }.eax;
+        if max_extended < 0x8000_0004 {
+            return None;
+        }
+        let mut bytes = Vec::with_capacity(48);
+        for leaf in 0x8000_0002u32..=0x8000_0004 {
+            #[allow(unused_unsafe)]
+            let r = unsafe { __cpuid(leaf) };
+            for word in [r.eax, r.ebx, r.ecx, r.edx] {
+                bytes.extend_from_slice(&word.to_le_bytes());
+            }
+        }
+        let text = String::from_utf8_lossy(&bytes);
+        let name = text.trim_matches(|c: char| c == '\0' || c.is_whitespace());
+        (!name.is_empty()).then(|| name.split_whitespace().collect::<Vec<_>>().join(" "))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    None
+}
+
 /// Why [`amx_available`] is false (`None` where the tiles run).
 pub fn amx_unavailable_reason() -> Option<&'static str> {
     amx_probe().as_ref().err().map(String::as_str)
@@ -334,4 +363,22 @@ pub fn isa() -> Isa {
 /// Whether [`CPU_CAP_ENV`] holds a tier (or nothing); the error names the variable and the tiers.
 pub fn check_cpu_cap() -> std::result::Result<(), String> {
     cpu_cap().map(|_| ())
+}
+
+#[cfg(test)]
+mod cpu_model_tests {
+    /// The brand string is the one Linux shows as `model name` (which it also reads from CPUID).
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    #[test]
+    fn cpu_model_is_the_model_name_linux_shows() {
+        let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+            return;
+        };
+        let Some(line) = info.lines().find(|l| l.starts_with("model name")) else {
+            return;
+        };
+        let shown = line.split_once(':').map(|(_, v)| v).unwrap_or_default();
+        let shown = shown.split_whitespace().collect::<Vec<_>>().join(" ");
+        assert_eq!(super::cpu_model().as_deref(), Some(shown.as_str()));
+    }
 }
