@@ -639,13 +639,14 @@ fn check_numbering(dir: &Path, frames: &[PathBuf]) -> Result<()> {
         return Ok(());
     };
     for (i, pair) in numbers.windows(2).enumerate() {
+        // Sorted by value (`natural_cmp`), so next ≥ prev; saturating, so that no name can overflow.
         let (prev, next) = (pair[0], pair[1]);
-        if next == prev + 1 {
+        if next == prev.saturating_add(1) && next != prev {
             continue;
         }
-        let what = if next == prev {
+        let what = if next <= prev {
             "two frames with the same number".to_string()
-        } else if next == prev + 2 {
+        } else if next == prev.saturating_add(2) {
             format!("frame number {} is missing", prev + 1)
         } else {
             format!("frame numbers {} to {} are missing", prev + 1, next - 1)
@@ -713,6 +714,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(one.contains("frame number 2 is missing"), "{one}");
+        let huge = format!("{}.jpg", u64::MAX);
+        let top = check_numbering(dir, &paths(&[&huge, &huge]))
+            .unwrap_err()
+            .to_string();
+        assert!(top.contains("two frames with the same number"), "{top}");
         // Names that are not all numbers are taken in their order.
         check_numbering(dir, &paths(&["img_a.jpg", "img_c.jpg"])).unwrap();
         check_numbering(dir, &paths(&["00001.jpg", "cover.jpg"])).unwrap();
