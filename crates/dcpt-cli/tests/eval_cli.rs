@@ -926,3 +926,46 @@ fn walk(p: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+/// `render` refuses a NaN result row with its file and line, as `score` does.
+#[test]
+fn render_refuses_a_nan_result_row() {
+    let dir = workdir("render_nan");
+    let bench = dir.join("UAVDark135");
+    write_benchmark(&bench);
+    let tracker = dir.join("results/nan");
+    std::fs::create_dir_all(&tracker).unwrap();
+    for entry in std::fs::read_dir(bench.join("anno")).unwrap() {
+        let anno = entry.unwrap().path();
+        let mut rows: Vec<String> = std::fs::read_to_string(&anno)
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect();
+        rows[1] = "NaN,NaN,NaN,NaN".into();
+        std::fs::write(
+            tracker.join(anno.file_name().unwrap()),
+            rows.join("\n") + "\n",
+        )
+        .unwrap();
+    }
+    let (ok, msg) = run(dcpt()
+        .args([
+            "render",
+            "--bench",
+            "uavdark135",
+            "--trackers",
+            "nan",
+            "--data-root",
+        ])
+        .arg(&bench)
+        .arg("--results")
+        .arg(dir.join("results"))
+        .arg("--out")
+        .arg(dir.join("r.gif")));
+    assert!(
+        !ok && msg.contains(".txt:2: the result box is NaN"),
+        "{msg}"
+    );
+    assert!(!dir.join("r.gif").exists());
+}

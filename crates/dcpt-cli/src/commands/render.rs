@@ -88,6 +88,15 @@ fn read_sequence(
     let mut tracks = Vec::with_capacity(dirs.len());
     for d in dirs {
         let boxes = d.read_boxes(&seq.name)?;
+        // As `score` refuses them: a NaN box has no place to draw and no overlap to compare.
+        if let Some(row) = boxes.iter().position(|b| b.iter().any(|v| v.is_nan())) {
+            bail!(
+                "{}:{}: the result box is NaN ({:?}); results are boxes of tracked frames",
+                d.boxes_path(&seq.name).display(),
+                row + 1,
+                boxes[row]
+            );
+        }
         if boxes.len() != anno.len() {
             bail!(
                 "{}: {} boxes, but the annotation {} has {} rows; track the sequence again",
