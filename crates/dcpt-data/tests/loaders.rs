@@ -88,6 +88,31 @@ fn got10k_reads_labels_and_counts_awkward_rows() {
     assert!(load_got10k(&root, Some("nonsense")).is_err());
 }
 
+/// A label value outside GOT-10k's range (absence 0/1, cover 0–8) skips its sequence with the file named,
+/// instead of reading as "absent" or "visible".
+#[test]
+fn got10k_label_values_out_of_range_skip_the_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("got10k");
+    common::synth("got10k", &root, 2, 30, false, 4);
+    let seq = root.join("train/GOT-10k_Train_000001");
+    let absence = fs::read_to_string(seq.join("absence.label")).unwrap();
+    let mut rows: Vec<&str> = absence.lines().collect();
+    rows[2] = "2";
+    fs::write(seq.join("absence.label"), rows.join("\n") + "\n").unwrap();
+    let ds = load_got10k(&root, None).unwrap();
+    assert_eq!(ds.sequences.len(), 1);
+    assert!(
+        ds.report
+            .examples
+            .iter()
+            .any(|e| e.contains("absence.label")
+                && e.contains("label 3 is 2, but these labels run from 0 to 1")),
+        "{:?}",
+        ds.report.examples
+    );
+}
+
 /// Whether frame `i` of a GOT-10k folder is marked visible by its labels (before the frame went missing).
 fn expect_visible_raw(dir: &std::path::Path, i: usize) -> bool {
     let a = fs::read_to_string(dir.join("absence.label")).unwrap();

@@ -135,8 +135,9 @@ fn load_sequence(train: &Path, name: &str) -> Result<(Sequence, LoadReport)> {
     let gt = dir.join("groundtruth.txt");
     let boxes = read_box_file(&gt, &mut report)?;
     let n = boxes.len();
-    let absence = label_file(&dir.join("absence.label"), n, &mut report)?;
-    let cover = label_file(&dir.join("cover.label"), n, &mut report)?;
+    // GOT-10k's values: absence 0 (present) or 1 (absent); cover 0 (fully covered) to 8 (fully visible).
+    let absence = label_file(&dir.join("absence.label"), n, 1, &mut report)?;
+    let cover = label_file(&dir.join("cover.label"), n, 8, &mut report)?;
     let frames = Frames::Numbered {
         dir: dir.clone(),
         first: 1,
@@ -158,9 +159,15 @@ fn load_sequence(train: &Path, name: &str) -> Result<(Sequence, LoadReport)> {
     Ok((seq, report))
 }
 
-/// A per-frame label file; when it is missing or has the wrong length, visibility falls back to the boxes and
-/// the fact is counted.
-fn label_file(path: &Path, n: usize, report: &mut LoadReport) -> Result<Option<Vec<u32>>> {
+/// A per-frame label file of values 0..=`max`; when it is missing, visibility falls back to the boxes and the
+/// fact is counted. The wrong length, or a value beyond `max` (another file's values, or damage), is an error
+/// that skips the sequence.
+fn label_file(
+    path: &Path,
+    n: usize,
+    max: u32,
+    report: &mut LoadReport,
+) -> Result<Option<Vec<u32>>> {
     if !path.is_file() {
         report.skip("label file missing (visibility from boxes only)", || {
             path.display().to_string()
@@ -172,6 +179,16 @@ fn label_file(path: &Path, n: usize, report: &mut LoadReport) -> Result<Option<V
         return Err(DataError::format(
             path,
             format!("{} labels for {n} rows of groundtruth.txt", flags.len()),
+        ));
+    }
+    if let Some(i) = flags.iter().position(|&v| v > max) {
+        return Err(DataError::format(
+            path,
+            format!(
+                "label {} is {}, but these labels run from 0 to {max}",
+                i + 1,
+                flags[i]
+            ),
         ));
     }
     Ok(Some(flags))
