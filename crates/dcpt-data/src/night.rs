@@ -280,17 +280,31 @@ pub fn render_frame_folder(input: &Path, output: &Path, seed: u64) -> Result<usi
             ));
         }
     }
-    std::fs::create_dir_all(output).map_err(|e| DataError::io(output, e))?;
+    let created = !output.exists();
+    dcpt_io::create_dir_all(output).map_err(|e| DataError::io(output, e))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let camera = NightCamera::random(&mut rng, w as f32, h as f32);
-    for (frame, name) in frames.iter().zip(&names) {
+    let mut written = Vec::with_capacity(frames.len());
+    let rendered = frames.iter().zip(&names).try_for_each(|(frame, name)| {
         let day = crate::image_io::read_rgb(frame)?;
         let night = camera.render(&day, IDENTITY, &mut rng)?;
         let path = output.join(name);
         let bytes = crate::synth::encode_jpeg(&night)?;
         dcpt_io::write_atomic(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
+        written.push(path);
+        Ok(())
+    });
+    if rendered.is_err() {
+        // A part of a sequence is no sequence, and a rerun into the same folder would be refused: take back
+        // what this run wrote, so the folder is as it was before.
+        for path in &written {
+            let _ = std::fs::remove_file(path);
+        }
+        if created {
+            let _ = std::fs::remove_dir(output);
+        }
     }
-    Ok(frames.len())
+    rendered.map(|()| frames.len())
 }
 
 fn file_label(path: &Path) -> String {
@@ -539,5 +553,43 @@ mod tests {
             "{msg}"
         );
         assert!(!out.exists());
+    }
+
+    /// A frame that cannot be read half way through takes back the frames written before it, so the folder is
+    /// as it was and the same command can run again once the frame is fixed.
+    #[test]
+    fn a_failed_render_leaves_no_frames_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let day = dir.path().join("day");
+        std::fs::create_dir_all(&day).unwrap();
+        for k in 1..=3 {
+            crate::image_io::write_png(&frame(), &day.join(format!("{k:05}.png"))).unwrap();
+        }
+        let good = std::fs::read(day.join("00003.png")).unwrap();
+        std::fs::write(day.join("00003.png"), &good[..good.len() / 2]).unwrap();
+        for existed in [false, true] {
+            let out = dir.path().join(format!("out-{existed}"));
+            if existed {
+                std::fs::create_dir_all(&out).unwrap();
+                std::fs::write(out.join("notes.txt"), b"mine").unwrap();
+            }
+            let msg = render_frame_folder(&day, &out, 5).unwrap_err().to_string();
+            assert!(msg.contains("00003.png"), "{msg}");
+            if existed {
+                let left: Vec<_> = std::fs::read_dir(&out)
+                    .unwrap()
+                    .flatten()
+                    .map(|e| e.file_name())
+                    .collect();
+                assert_eq!(left, vec![std::ffi::OsString::from("notes.txt")]);
+            } else {
+                assert!(!out.exists());
+            }
+        }
+        std::fs::write(day.join("00003.png"), &good).unwrap();
+        assert_eq!(
+            render_frame_folder(&day, &dir.path().join("out-true"), 5).unwrap(),
+            3
+        );
     }
 }

@@ -1004,7 +1004,7 @@ fn encode_jpeg_at(img: &RgbImage, quality: u8) -> Result<Vec<u8>> {
 }
 
 fn mkdir(p: &Path) -> Result<()> {
-    std::fs::create_dir_all(p).map_err(|e| DataError::io(p, e))
+    dcpt_io::create_dir_all(p).map_err(|e| DataError::io(p, e))
 }
 
 fn write_file(p: &Path, bytes: &[u8]) -> Result<()> {

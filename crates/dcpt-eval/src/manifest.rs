@@ -316,7 +316,7 @@ impl ResultDir {
     /// Takes the folder's lock (creating the folder), held until the returned lock is dropped: a second run
     /// into the folder is refused while the first lives.
     pub fn lock(&self) -> Result<dcpt_io::DirLock> {
-        std::fs::create_dir_all(&self.dir).map_err(|e| EvalError::io(&self.dir, e))?;
+        dcpt_io::create_dir_all(&self.dir).map_err(|e| EvalError::io(&self.dir, e))?;
         dcpt_io::DirLock::acquire(&self.dir, LOCK_FILE).map_err(|e| match e {
             dcpt_io::LockError::Held { lock, pid } => EvalError::Locked { lock, pid },
             dcpt_io::LockError::Io { path, source } => EvalError::io(path, source),
@@ -441,7 +441,7 @@ impl ResultDir {
 
     /// Record the run, atomically, before its first result is written (and after each sequence).
     pub fn write_manifest(&self, manifest: &EvalManifest) -> Result<()> {
-        std::fs::create_dir_all(&self.dir).map_err(|e| EvalError::io(&self.dir, e))?;
+        dcpt_io::create_dir_all(&self.dir).map_err(|e| EvalError::io(&self.dir, e))?;
         let text = serde_json::to_string_pretty(manifest).map_err(|e| EvalError::BadFile {
             path: self.manifest_path(),
             message: e.to_string(),

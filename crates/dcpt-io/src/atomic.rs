@@ -55,10 +55,23 @@ pub fn remove_stale_temp_siblings(path: &Path) -> usize {
     removed
 }
 
+/// Creates `dir` and its parents, as `std::fs::create_dir_all`. Where a file stands in the way the OS says only
+/// "File exists"; the error then names that file, since the path a caller reports is the one beneath it.
+pub fn create_dir_all(dir: impl AsRef<Path>) -> std::io::Result<()> {
+    let dir = dir.as_ref();
+    std::fs::create_dir_all(dir).map_err(|e| match dir.ancestors().find(|a| a.is_file()) {
+        Some(file) => std::io::Error::new(
+            std::io::ErrorKind::NotADirectory,
+            format!("{} is a file, not a folder", file.display()),
+        ),
+        None => e,
+    })
+}
+
 /// Writes `bytes` to `path` atomically, creating the parent directory. On failure the temporary file is
 /// removed and the target is untouched.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    std::fs::create_dir_all(parent_dir(path))?;
+    create_dir_all(parent_dir(path))?;
     let tmp = temp_sibling(path);
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
@@ -106,6 +119,19 @@ mod tests {
         }
         assert_eq!(remove_stale_temp_siblings(&p), 1);
         assert!(!dead.exists() && mine.exists() && other.exists());
+    }
+
+    #[test]
+    fn a_file_where_a_folder_should_be_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("plots");
+        std::fs::write(&file, b"x").unwrap();
+        let err = write_atomic(&file.join("sub/success.png"), b"png").unwrap_err();
+        assert_eq!(err.kind(), std::io::ErrorKind::NotADirectory);
+        assert_eq!(
+            err.to_string(),
+            format!("{} is a file, not a folder", file.display())
+        );
     }
 
     #[test]

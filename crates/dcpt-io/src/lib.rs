@@ -21,7 +21,7 @@ pub mod paths;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-pub use atomic::{remove_stale_temp_siblings, temp_sibling, write_atomic};
+pub use atomic::{create_dir_all, remove_stale_temp_siblings, temp_sibling, write_atomic};
 use candle_core::{Device, Tensor};
 pub use lock::{DirLock, LockError};
 

@@ -296,7 +296,7 @@ impl Trainer {
             }
         }
 
-        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+        dcpt_io::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
         let lock = RunLock::acquire(run_dir)?;
         // Again under the lock: another process may have started in the folder meanwhile.
         refuse_existing()?;
@@ -737,14 +737,14 @@ impl Trainer {
     /// Writes a checkpoint of the current position and prunes old ones; returns its directory.
     pub fn save_checkpoint(&mut self) -> Result<PathBuf> {
         let dir = self.run_dir.join("checkpoints");
-        std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+        dcpt_io::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
         let name = format!("step-{:08}", self.state.step);
         let target = dir.join(&name);
         let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
         }
-        std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+        dcpt_io::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
         save_varmap(&self.varmap, &tmp.join("weights.safetensors"))?;
         self.optimiser.save(&tmp.join("optimizer.safetensors"))?;
         write_json(&tmp.join("state.json"), &self.state)?;

@@ -119,7 +119,7 @@ impl Renderer {
                 (Sink::Gif(enc, delay), Some(tmp))
             }
             RenderTarget::PngDir(d) => {
-                std::fs::create_dir_all(d).map_err(|e| VideoError::output("creating", d, e))?;
+                dcpt_io::create_dir_all(d).map_err(|e| VideoError::output("creating", d, e))?;
                 (Sink::PngDir, None)
             }
         };

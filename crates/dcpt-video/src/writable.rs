@@ -16,7 +16,7 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
     }
     let tmp = temp_sibling(path);
     if let Some(parent) = tmp.parent() {
-        std::fs::create_dir_all(parent)
+        dcpt_io::create_dir_all(parent)
             .map_err(|e| VideoError::output("cannot create the folder for", path, e))?;
     }
     File::create(&tmp).map_err(|e| VideoError::output("cannot write", path, e))?;
@@ -26,6 +26,6 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
 
 /// Create `dir` if needed and check that files can be made in it.
 pub fn check_writable_dir(dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| VideoError::output("cannot create", dir, e))?;
+    dcpt_io::create_dir_all(dir).map_err(|e| VideoError::output("cannot create", dir, e))?;
     check_writable_file(&dir.join("probe"))
 }

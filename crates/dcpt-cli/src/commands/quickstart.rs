@@ -231,7 +231,7 @@ fn read_scores(json: &Path, tracker: &str) -> anyhow::Result<Scores> {
 pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.minutes > 0.0, "--minutes must be positive");
     let out = a.out.clone();
-    std::fs::create_dir_all(out.join("configs"))
+    dcpt_io::create_dir_all(out.join("configs"))
         .with_context(|| format!("creating {}", out.join("configs").display()))?;
     let variants: Vec<&Variant> = if a.ablation {
         VARIANTS.iter().collect()
