@@ -54,7 +54,7 @@ fn data_check_decodes_n_frames_a_sequence_and_fails_on_problems() {
     let clean = check(&root, "2");
     assert!(clean.status.success(), "{}", text(&clean));
     assert!(
-        text(&clean).contains("decoded      4 of 4 sampled frames"),
+        text(&clean).contains("decoded      4 of 4 sampled visible frames"),
         "{}",
         text(&clean)
     );
@@ -68,9 +68,23 @@ fn data_check_decodes_n_frames_a_sequence_and_fails_on_problems() {
     let msg = text(&damaged);
     assert_eq!(damaged.status.code(), Some(1), "{msg}");
     assert!(
-        msg.contains("00000012.jpg") && msg.contains("truncated JPEG") && msg.contains("problems"),
+        msg.contains("00000012.jpg")
+            && msg.contains("truncated JPEG")
+            && msg.contains("1 problem in"),
         "{msg}"
     );
+    std::fs::write(&frame, &bytes).unwrap();
+
+    // A missing frame is one problem, counted once: the decode pass does not count it again as unreadable.
+    std::fs::remove_file(&frame).unwrap();
+    let missing = check(&root, "24");
+    let msg = text(&missing);
+    assert_eq!(missing.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("1  missing frame") && msg.contains("error: 1 problem in"),
+        "{msg}"
+    );
+    assert!(!msg.contains("unreadable frame"), "{msg}");
     std::fs::write(&frame, &bytes).unwrap();
 
     // A NaN row is a counted skip, and a problem for the exit status.
@@ -258,7 +272,7 @@ fn data_check_reports_mixed_frame_sizes_in_a_benchmark() {
     let msg = text(&mixed);
     assert_eq!(mixed.status.code(), Some(1), "{msg}");
     assert!(
-        msg.contains("1 problems")
+        msg.contains("1 problem in")
             && msg.contains("sequence with frames of mixed sizes")
             && msg.contains("synth002/00005.jpg: 200x100")
             && msg.contains("sequences    2"),
@@ -374,7 +388,7 @@ fn data_check_counts_a_sequence_named_in_non_utf8() {
     let msg = text(&out);
     assert_eq!(out.status.code(), Some(1), "{msg}");
     assert!(
-        msg.contains("1 problems")
+        msg.contains("1 problem in")
             && msg.contains("sequences    2")
             && msg.contains("name not UTF-8 (sequence left out)")
             && msg.contains("synth\u{FFFD}03.txt"),
@@ -458,4 +472,67 @@ fn data_synth_takes_scene_style_and_night_model() {
         assert!(text(&o).contains(needle), "{needle}: {}", text(&o));
     }
     assert!(!bad.exists());
+}
+
+/// `--data` given relative to where a run starts is recorded as an absolute folder, so `--resume` works from
+/// any folder, and a resume's `--data` naming the same folder another way is the same data. `--max-steps 0` is
+/// refused, not one step.
+#[test]
+fn a_run_started_with_relative_data_resumes_from_anywhere() {
+    let tmp = tempfile::tempdir().unwrap();
+    let start = tmp.path().join("start");
+    synth_got10k(&start.join("day"), "2", "20");
+    let out = tmp.path().join("run");
+    let o = train(&out, "got10k=day", &["--epochs", "2"])
+        .current_dir(&start)
+        .args(["--max-steps", "1"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let day = std::fs::canonicalize(start.join("day")).unwrap();
+    assert_eq!(
+        info["data"][0],
+        format!("got10k={}:1", day.display()),
+        "{info}"
+    );
+
+    let resume = |data: Option<&str>| {
+        let mut cmd = dcpt();
+        cmd.current_dir(tmp.path())
+            .args(["train", "--quiet", "--max-steps", "1", "--resume"])
+            .arg(&out);
+        if let Some(d) = data {
+            cmd.args(["--data", d]);
+        }
+        cmd.output().unwrap()
+    };
+    let o = resume(None);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = resume(Some("got10k=start/./day:1"));
+    assert!(o.status.success(), "{}", text(&o));
+    let o = resume(Some("got10k=start/day:2"));
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("--data differs from the run's"),
+        "{}",
+        text(&o)
+    );
+
+    let o = train(
+        &tmp.path().join("zero"),
+        "got10k=start/day",
+        &["--max-steps", "0"],
+    )
+    .current_dir(tmp.path())
+    .output()
+    .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("--max-steps") && text(&o).contains("at least 1"),
+        "{}",
+        text(&o)
+    );
+    assert!(!tmp.path().join("zero").exists());
 }

@@ -7,9 +7,19 @@ use std::path::Path;
 use crate::bbox::BoxXywh;
 use crate::error::{DataError, Result};
 
-/// The whole of a text file, the error naming it.
+/// The whole of a text file, the error naming it, without the byte-order mark an editor on Windows may put
+/// first (it would make the first row's first number unreadable).
 pub(crate) fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    Ok(match without_bom(&text) {
+        rest if rest.len() < text.len() => rest.to_string(),
+        _ => text,
+    })
+}
+
+/// `text` after a leading byte-order mark, if any.
+fn without_bom(text: &str) -> &str {
+    text.strip_prefix('\u{feff}').unwrap_or(text)
 }
 
 /// Splits one annotation row on commas, semicolons, tabs or spaces (any mix).
@@ -40,7 +50,7 @@ pub fn parse_box(line: &str) -> std::result::Result<BoxXywh, String> {
 /// Parses a whole box file strictly: every non-blank line must be a row (error with file and line otherwise);
 /// NaN rows are kept as NaN. An empty file is an error. `path` only names the file in errors.
 pub fn parse_box_rows(text: &str, path: &Path) -> Result<Vec<BoxXywh>> {
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let text = without_bom(text);
     let mut boxes = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {

@@ -516,3 +516,121 @@ fn training_folders_named_in_non_utf8_are_counted() {
     let ds = load_lasot(&root, None).unwrap();
     assert_eq!(ds.report.skips[dcpt_data::datasets::NOT_UTF8], 1);
 }
+
+/// What a user's files get wrong beyond a bad row, counted with the file named instead of moving boxes or
+/// stopping the load: a COCO image id listed twice, an ExDark annotation that is not UTF-8, LaSOT folders that are
+/// no sequence, a GOT-10k name listed twice, and a byte-order mark before a training box file's first row.
+#[test]
+fn damaged_listings_are_counted_not_misread() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path();
+    let img = image::RgbImage::from_pixel(64, 48, image::Rgb([90, 120, 30]));
+
+    // COCO: id 1 names two files; its annotation cannot say which, so both are left out; id 2 is kept.
+    fs::create_dir_all(base.join("coco/annotations")).unwrap();
+    fs::create_dir_all(base.join("coco/train2017")).unwrap();
+    for f in ["a.jpg", "b.jpg", "c.jpg"] {
+        img.save(base.join("coco/train2017").join(f)).unwrap();
+    }
+    fs::write(
+        base.join("coco/annotations/instances_train2017.json"),
+        r#"{"images":[{"id":1,"file_name":"a.jpg"},{"id":1,"file_name":"b.jpg"},{"id":2,"file_name":"c.jpg"}],
+            "annotations":[{"id":10,"image_id":1,"bbox":[1,2,20,10]},{"id":11,"image_id":2,"bbox":[3,4,20,10]}]}"#,
+    )
+    .unwrap();
+    let coco = dataset_from_spec("coco", &base.join("coco"), None).unwrap();
+    assert_eq!(coco.num_sequences(), 1);
+    assert_eq!(coco.sequence(0).boxes[0], [3.0, 4.0, 20.0, 10.0]);
+    let r = coco.report();
+    assert_eq!(
+        r.skips["image id listed twice (its images and annotations left out)"],
+        1
+    );
+    assert_eq!(r.skips["annotation of an image id listed twice"], 1);
+    assert!(
+        r.examples
+            .iter()
+            .any(|e| e.contains("image id 1 is") && e.contains("a.jpg") && e.contains("b.jpg")),
+        "{:?}",
+        r.examples
+    );
+
+    // ExDark: one annotation file not UTF-8 leaves out its image; the other loads.
+    fs::create_dir_all(base.join("exdark/ExDark/Bus")).unwrap();
+    fs::create_dir_all(base.join("exdark/ExDark_Annno/Bus")).unwrap();
+    for f in ["c.jpg", "d.jpg"] {
+        img.save(base.join("exdark/ExDark/Bus").join(f)).unwrap();
+    }
+    fs::write(
+        base.join("exdark/ExDark_Annno/Bus/d.jpg.txt"),
+        "% bbGt version=3\nBus 10 20 30 20\n",
+    )
+    .unwrap();
+    fs::write(
+        base.join("exdark/ExDark_Annno/Bus/c.jpg.txt"),
+        b"% bbGt version=3\nBus 1 2 30 20 caf\xe9\n",
+    )
+    .unwrap();
+    let ex = dataset_from_spec("exdark", &base.join("exdark"), None).unwrap();
+    assert_eq!(ex.num_sequences(), 1);
+    assert_eq!(ex.report().skips["unreadable annotation file"], 1);
+    assert!(
+        ex.report().examples[0].contains("c.jpg.txt"),
+        "{:?}",
+        ex.report().examples
+    );
+
+    // LaSOT: a folder not named after its class and one without groundtruth.txt are counted; a hidden one is not.
+    let lasot = base.join("lasot");
+    common::synth("lasot", &lasot, 2, 25, false, 6);
+    let class_dir = fs::read_dir(&lasot)
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path();
+    let class = class_dir
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    for odd in [
+        "Other-99".to_string(),
+        format!("{class}-98"),
+        ".cache".to_string(),
+    ] {
+        fs::create_dir_all(class_dir.join(odd)).unwrap();
+    }
+    let l = load_lasot(&lasot, None).unwrap();
+    assert_eq!(l.sequences.len(), 2);
+    assert_eq!(l.report.skips["folder not named <class>-<n> (left out)"], 1);
+    assert_eq!(l.report.skips["sequence folder without groundtruth.txt"], 1);
+    assert_eq!(l.report.total_skipped(), 2, "{:?}", l.report.skips);
+
+    // GOT-10k: a name listed twice loads once; a BOM before the first row reads as the row.
+    let got = base.join("got10k");
+    common::synth("got10k", &got, 2, 30, false, 4);
+    let list = got.join("train/list.txt");
+    let names = fs::read_to_string(&list).unwrap();
+    let first = names.lines().next().unwrap().to_string();
+    fs::write(&list, format!("{names}{first}\n")).unwrap();
+    let gt = got.join("train").join(&first).join("groundtruth.txt");
+    let rows = fs::read_to_string(&gt).unwrap();
+    fs::write(&gt, format!("\u{feff}{rows}")).unwrap();
+    let g = load_got10k(&got, None).unwrap();
+    assert_eq!(g.sequences.len(), 2);
+    assert_eq!(
+        g.report.skips["sequence listed twice in list.txt (loaded once)"],
+        1
+    );
+    assert_eq!(g.report.problems(), 1, "{:?}", g.report.skips);
+    let seq = g.sequences.iter().find(|s| s.name == first).unwrap();
+    let row0: Vec<f64> = rows
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(seq.boxes[0].to_vec(), row0);
+}

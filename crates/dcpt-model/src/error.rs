@@ -79,6 +79,12 @@ pub enum ModelError {
         size: usize,
     },
 
+    #[error(
+        "the template batch holds {template} images and the search batch {search}: give equal batches, or one \
+         template for every search image"
+    )]
+    BatchMismatch { template: usize, search: usize },
+
     #[error("tensor `{name}` is needed by the network but not among the weights")]
     MissingTensor { name: String },
 

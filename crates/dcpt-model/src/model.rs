@@ -126,7 +126,8 @@ impl Dcpt {
         search: &Tensor,
     ) -> std::result::Result<(), ModelError> {
         check_image_batch("template", template, self.cfg.template_size)?;
-        check_image_batch("search", search, self.cfg.search_size)
+        check_image_batch("search", search, self.cfg.search_size)?;
+        check_batches(template.dim(0)?, search.dim(0)?)
     }
 
     pub fn backbone(&self) -> &Backbone {
@@ -158,6 +159,7 @@ impl Dcpt {
         options: &ForwardOptions,
     ) -> Result<DcptOutput> {
         check_image_batch("search", search, self.cfg.search_size)
+            .and_then(|()| check_batches(template_tokens.dim(0)?, search.dim(0)?))
             .map_err(candle_core::Error::wrap)?;
         let mut trace = BlockTrace::default();
         let backbone_out = self.backbone.forward_embedded(
@@ -197,6 +199,15 @@ fn check_image_batch(
             found: found.to_vec(),
             size,
         }),
+    }
+}
+
+/// One template for all search images (it broadcasts), or one for each.
+fn check_batches(template: usize, search: usize) -> std::result::Result<(), ModelError> {
+    if template == 1 || template == search {
+        Ok(())
+    } else {
+        Err(ModelError::BatchMismatch { template, search })
     }
 }
 

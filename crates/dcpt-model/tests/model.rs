@@ -459,6 +459,34 @@ fn empty_or_misshapen_input_batches_are_refused_on_both_kernels() {
                 "{kernels:?}: {msg}"
             );
         }
+        // One template broadcasts over the search batch; two templates for one search image is no pairing.
+        let (two, one) = (z(&[2, 3, 64, 64]), z(&[1, 3, 128, 128]));
+        let err = model.check_inputs(&two, &one).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ModelError::BatchMismatch {
+                    template: 2,
+                    search: 1
+                }
+            ),
+            "{kernels:?}: {err}"
+        );
+        let msg = model.forward(&two, &one).unwrap_err().to_string();
+        assert!(
+            msg.contains("the template batch holds 2 images and the search batch 1"),
+            "{kernels:?}: {msg}"
+        );
+        let (template, searches) = (z(&[1, 3, 64, 64]), z(&[2, 3, 128, 128]));
+        model.check_inputs(&template, &searches).unwrap();
+        assert_eq!(
+            model
+                .forward(&template, &searches)
+                .unwrap()
+                .pred_boxes
+                .dims(),
+            &[2, 1, 4]
+        );
     }
 }
 

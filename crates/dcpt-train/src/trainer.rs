@@ -125,6 +125,66 @@ impl RunLock {
     }
 }
 
+/// What a new run's folder may already hold: the files of a run of this program that stopped before its first
+/// checkpoint (started again in place), and hidden temporary files.
+const RUN_FILES: [&str; 5] = [
+    "run.json",
+    "config.toml",
+    "train.jsonl",
+    "lock",
+    "checkpoints",
+];
+
+/// A new run may start in a folder that does not exist, is empty, or holds a run that never reached a
+/// checkpoint. It may not start over a run with checkpoints (resume it), over a finished run's weights (whose
+/// log and config it would replace, leaving them beside weights of another run), or in a folder of other files.
+fn refuse_existing_run(run_dir: &Path) -> Result<()> {
+    if run_dir.join("run.json").exists() && latest_checkpoint(run_dir)?.is_some() {
+        return Err(TrainError::Usage(format!(
+            "{} already holds a run with checkpoints; continue it with --resume {0}, or choose another --out",
+            run_dir.display()
+        )));
+    }
+    if run_dir.join("weights.safetensors").exists() {
+        return Err(TrainError::Usage(format!(
+            "{} holds a finished run (weights.safetensors); choose another --out, or move its files away to train \
+             there again",
+            run_dir.display()
+        )));
+    }
+    let entries = match std::fs::read_dir(run_dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotADirectory => {
+            return Err(TrainError::Usage(format!(
+                "{} is a file; --out names the folder of a run",
+                run_dir.display()
+            )))
+        }
+        Err(e) => return Err(TrainError::io(run_dir, e)),
+    };
+    let mut foreign: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|name| !name.starts_with('.') && !RUN_FILES.contains(&name.as_str()))
+        .collect();
+    if !foreign.is_empty() {
+        foreign.sort();
+        let more = if foreign.len() > 3 {
+            format!(" and {} more", foreign.len() - 3)
+        } else {
+            String::new()
+        };
+        foreign.truncate(3);
+        return Err(TrainError::Usage(format!(
+            "{} is not the folder of a run: it holds {}{more}; choose a new or empty folder for --out",
+            run_dir.display(),
+            foreign.join(", ")
+        )));
+    }
+    Ok(())
+}
+
 /// Leftovers of a checkpoint write that was killed: `checkpoints/.step-N.PID.tmp` directories.
 fn remove_partial_checkpoints(run_dir: &Path) -> Result<()> {
     let dir = run_dir.join("checkpoints");
@@ -247,16 +307,7 @@ impl Trainer {
             origin: "training options".into(),
             message: format!("[train] {e}"),
         })?;
-        let refuse_existing = || -> Result<()> {
-            if run_dir.join("run.json").exists() && latest_checkpoint(run_dir)?.is_some() {
-                return Err(TrainError::Usage(format!(
-                    "{} already holds a run with checkpoints; continue it with --resume {0}, or choose another \
-                     --out",
-                    run_dir.display()
-                )));
-            }
-            Ok(())
-        };
+        let refuse_existing = || refuse_existing_run(run_dir);
         refuse_existing()?;
         let mut config = config.clone();
         if stage == Stage::Foundation {
@@ -371,13 +422,6 @@ impl Trainer {
         let config = DcptConfig::from_toml_file(&config_path)?;
         let mut train =
             TrainConfig::from_config(&config, info.stage, &config_path.display().to_string())?;
-        if let Some(e) = epochs {
-            if e == 0 {
-                return Err(TrainError::Usage("--epochs must be at least 1".into()));
-            }
-            train.epochs = e;
-            write_resolved_config(run_dir, &config, &train, info.stage)?;
-        }
         let checkpoint = latest_checkpoint(run_dir)?.ok_or_else(|| {
             TrainError::checkpoint(
                 run_dir.join("checkpoints"),
@@ -403,6 +447,20 @@ impl Trainer {
                     state.seed, train.seed
                 ),
             ));
+        }
+        if let Some(e) = epochs {
+            // The position is `state.epoch` whole epochs and `step_in_epoch` steps into the next: a run may end
+            // where it stands only at an epoch's end, and cannot be taken back to before it.
+            let reached = state.epoch + usize::from(state.step_in_epoch > 0);
+            if e < reached.max(1) {
+                return Err(TrainError::Usage(format!(
+                    "--epochs {e} is fewer than the {reached} epoch(s) this run has reached (step {}): --epochs \
+                     can only extend a run",
+                    state.step
+                )));
+            }
+            train.epochs = e;
+            write_resolved_config(run_dir, &config, &train, info.stage)?;
         }
         let (varmap, _) = fresh_varmap_model(&config.model, &device)?;
         // Every tensor of the run's model, by name and shape, buffers included.
@@ -602,6 +660,7 @@ impl Trainer {
                 let stop_requested = self.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst));
                 let budget_spent = max_steps.is_some_and(|m| summary.steps_run >= m);
                 if (stop_requested || budget_spent) && self.state.step_in_epoch < steps_per_epoch {
+                    sync_log(&log, &self.run_dir)?;
                     let checkpoint = self.save_checkpoint()?;
                     progress.finish(
                         &meter,
@@ -616,6 +675,7 @@ impl Trainer {
             }
             self.state.epoch += 1;
             self.state.step_in_epoch = 0;
+            sync_log(&log, &self.run_dir)?;
             let checkpoint = self.save_checkpoint()?;
             summary.epoch_losses.push(meter.mean_loss());
             progress.finish(&meter, lr, "");
@@ -877,21 +937,39 @@ fn append_record(log: &mut std::fs::File, run_dir: &Path, record: &StepRecord) -
         .map_err(|e| TrainError::io(&path, e))
 }
 
-/// Drops log records past `step` (written after the checkpoint a run resumes from), atomically.
+/// The log on disk up to its last record, before a checkpoint is written: a power cut can then tear only
+/// records past the checkpoint, which a resume drops ([`truncate_log`]).
+fn sync_log(log: &std::fs::File, run_dir: &Path) -> Result<()> {
+    log.sync_data()
+        .map_err(|e| TrainError::io(run_dir.join("train.jsonl"), e))
+}
+
+/// Drops log records past `step` (written after the checkpoint a run resumes from), atomically. A last line
+/// cut short (no line end: a write stopped by a full disk or a power cut) is one of those, as the log is
+/// synced before every checkpoint; a damaged line anywhere else is an error.
 fn truncate_log(path: &Path, step: u64) -> Result<()> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
         Err(e) => return Err(TrainError::io(path, e)),
     };
+    let torn_tail = !text.is_empty() && !text.ends_with('\n');
+    let lines: Vec<&str> = text.lines().collect();
     let mut kept = String::with_capacity(text.len());
-    for (i, line) in text.lines().enumerate() {
+    for (i, line) in lines.iter().enumerate() {
         if line.trim().is_empty() {
             continue;
         }
-        let record: StepRecord = serde_json::from_str(line).map_err(|e| {
-            TrainError::checkpoint(path, format!("line {}: not a step record: {e}", i + 1))
-        })?;
+        let record: StepRecord = match serde_json::from_str(line) {
+            Ok(r) => r,
+            Err(_) if torn_tail && i + 1 == lines.len() => break,
+            Err(e) => {
+                return Err(TrainError::checkpoint(
+                    path,
+                    format!("line {}: not a step record: {e}", i + 1),
+                ))
+            }
+        };
         if record.step <= step {
             kept.push_str(line);
             kept.push('\n');

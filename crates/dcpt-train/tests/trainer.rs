@@ -257,6 +257,12 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     );
     assert_eq!(first.state().step, 2);
     drop(first);
+    // A record cut short by a power cut or a full disk (no line end) lies past the checkpoint: the resume
+    // drops it as it drops whole records written after the checkpoint.
+    let log = split_dir.join("train.jsonl");
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str(r#"{"step":3,"epoch":0,"lr":0.001,"lo"#);
+    std::fs::write(&log, text).unwrap();
 
     let mut resumed =
         quiet(Trainer::resume(&split_dir, (Device::Cpu, Kernels::Fused), None).unwrap());
@@ -521,4 +527,106 @@ fn a_run_keeps_its_precision_across_resume() {
         err.contains("bf16") && err.contains("--kernels candle"),
         "{err}"
     );
+}
+
+/// `--epochs` on a resume may extend a run or end it at the epoch it stands at, never take it back: a run two
+/// steps into its second epoch cannot become a one-epoch run (it would write its mid-epoch position as final
+/// weights), and the refusal leaves config.toml as it was.
+#[test]
+fn resume_refuses_fewer_epochs_than_reached() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(false);
+    let t = recipe(Stage::Foundation, 2, 3);
+    let run = dir.path().join("short");
+    let mut trainer = quiet(
+        Trainer::create(
+            &run,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Scratch,
+            (Device::Cpu, Kernels::Fused),
+            vec![],
+        )
+        .unwrap(),
+    );
+    trainer.run(&mut source(&cfg, &t), Some(3)).unwrap();
+    drop(trainer);
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    let msg = Trainer::resume(&run, (Device::Cpu, Kernels::Fused), Some(1))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        msg.contains("--epochs 1 is fewer than the 2 epoch(s) this run has reached (step 3)"),
+        "{msg}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("config.toml")).unwrap(),
+        config
+    );
+    let mut resumed = quiet(Trainer::resume(&run, (Device::Cpu, Kernels::Fused), Some(2)).unwrap());
+    assert_eq!(
+        resumed.run(&mut source(&cfg, &t), None).unwrap().steps_run,
+        1
+    );
+    assert!(run.join("weights.safetensors").is_file());
+}
+
+/// A new run starts only in a folder that is new, empty, or holds a run that never reached a checkpoint: not
+/// over a finished run whose checkpoints were deleted (its log and config would be replaced beside its
+/// weights), and not among other files.
+#[test]
+fn a_new_run_refuses_a_finished_run_or_a_folder_of_other_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(false);
+    let t = recipe(Stage::Foundation, 1, 1);
+    let create = |run: &Path| {
+        Trainer::create(
+            run,
+            &cfg,
+            t.clone(),
+            Stage::Foundation,
+            Initialisation::Scratch,
+            (Device::Cpu, Kernels::Fused),
+            vec![],
+        )
+    };
+    let run = dir.path().join("done");
+    let mut trainer = quiet(create(&run).unwrap());
+    trainer.run(&mut source(&cfg, &t), None).unwrap();
+    drop(trainer);
+    std::fs::remove_dir_all(run.join("checkpoints")).unwrap();
+    let log = std::fs::read(run.join("train.jsonl")).unwrap();
+    let msg = create(&run).err().unwrap().to_string();
+    assert!(
+        msg.contains("holds a finished run (weights.safetensors)"),
+        "{msg}"
+    );
+    assert_eq!(std::fs::read(run.join("train.jsonl")).unwrap(), log);
+
+    let docs = dir.path().join("documents");
+    std::fs::create_dir_all(docs.join("photos")).unwrap();
+    for f in ["a.txt", "b.txt", "c.txt", "d.txt"] {
+        std::fs::write(docs.join(f), b"mine").unwrap();
+    }
+    let msg = create(&docs).err().unwrap().to_string();
+    assert!(
+        msg.contains("is not the folder of a run: it holds a.txt, b.txt, c.txt and 2 more"),
+        "{msg}"
+    );
+    assert!(!docs.join("run.json").exists() && !docs.join("lock").exists());
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    assert!(create(&file)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("is a file"));
+
+    // An empty folder, and a run stopped before its first checkpoint (its files only), start as before.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    drop(create(&empty).unwrap());
+    drop(create(&empty).unwrap());
 }

@@ -139,10 +139,13 @@ pub struct ComputeArgs {
 
 impl ComputeArgs {
     /// Where and how the model computes, `--precision` defaulting to auto (eval, track, profile); where auto
-    /// chose bf16 or int8, says so on stderr ([`Self::auto_precision_note`]).
-    pub fn resolve(&self) -> anyhow::Result<Compute> {
+    /// chose bf16 or int8, says so on stderr ([`Self::auto_precision_note`]) unless `quiet`.
+    pub fn resolve(&self, quiet: bool) -> anyhow::Result<Compute> {
         let compute = self.resolve_or(PrecisionRequest::Auto)?;
-        if let Some(note) = self.auto_precision_note(compute.precision) {
+        if let Some(note) = self
+            .auto_precision_note(compute.precision)
+            .filter(|_| !quiet)
+        {
             eprintln!("{note}");
         }
         Ok(compute)

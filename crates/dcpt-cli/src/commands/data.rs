@@ -88,8 +88,9 @@ pub struct CheckArgs {
     /// Format-specific split (GOT-10k train_full|train|val|vottrain|votval, LaSOT train, BDD/COCO train|val).
     #[arg(long)]
     split: Option<String>,
-    /// Decode this many frames of every sequence, spread evenly from its first to its last frame, to catch
-    /// truncated or corrupt images (0: decode nothing).
+    /// Decode this many frames of every sequence, spread evenly from its first to its last visible frame (the
+    /// frames pairs are drawn from; a missing one is already counted), to catch truncated or corrupt images
+    /// (0: decode nothing).
     #[arg(long, default_value_t = 2)]
     decode: usize,
 }
@@ -194,7 +195,12 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     let mut unreadable = Vec::new();
     if a.decode > 0 {
         for si in 0..ds.num_sequences() {
-            for fi in spread(ds.sequence(si).num_frames(), a.decode) {
+            let seq = ds.sequence(si);
+            let visible: Vec<usize> = (0..seq.num_frames()).filter(|&f| seq.visible[f]).collect();
+            for fi in spread(visible.len(), a.decode)
+                .into_iter()
+                .map(|k| visible[k])
+            {
                 match ds.load_frame(si, fi) {
                     Ok(_) => decoded += 1,
                     Err(e) => unreadable.push(e.to_string()),
@@ -202,7 +208,7 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
             }
         }
         println!(
-            "decoded      {decoded} of {} sampled frames ({} a sequence)",
+            "decoded      {decoded} of {} sampled visible frames ({} a sequence)",
             decoded + unreadable.len(),
             a.decode
         );
@@ -237,7 +243,8 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     let problems = report.problems() + unreadable.len();
     if problems > 0 {
         bail!(
-            "{problems} problems in {} as {} (listed above)",
+            "{problems} problem{} in {} as {} (listed above)",
+            if problems == 1 { "" } else { "s" },
             a.root.display(),
             a.format
         );

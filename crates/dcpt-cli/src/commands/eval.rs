@@ -230,7 +230,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     super::common::refuse_output_in_benchmark("--out/--name", &args.out.join(&name), &bench)?;
     let out = ResultDir::new(args.out.join(&name));
     // Resolved here so that the manifest records the precision the boxes are made in (auto → bf16, int8 or fp32).
-    let compute = args.compute.resolve()?;
+    let compute = args.compute.resolve(args.quiet)?;
     let mut manifest = EvalManifest::new(
         kind.id(),
         &args.weights,
@@ -390,7 +390,7 @@ pub fn profile(args: ProfileArgs) -> anyhow::Result<()> {
         bail!("--runs must be at least 1");
     }
     let cfg = load_config(args.config.as_deref())?;
-    let compute = args.compute.resolve()?;
+    let compute = args.compute.resolve(false)?;
     let dev = compute.device.clone();
     let model = match &args.weights {
         Some(w) => dcpt_model::load_model_on(&cfg.model, w, &compute)

@@ -77,6 +77,7 @@ pub struct TrackArgs {
     pub times: Option<PathBuf>,
     #[command(flatten)]
     pub compute: super::common::ComputeArgs,
+    /// Only errors, warnings and results (boxes to stdout, the --gt scores line): no progress bar or status.
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -281,16 +282,19 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         (None, None) => bail!("pass --frames DIR, --frames - or --video FILE"),
     };
     let mut source = source.select(Selection::new(args.start, args.every, args.max_frames)?);
-    if let Some(d) = source.decoder() {
+    let quiet = args.quiet;
+    if let Some(d) = source.decoder().filter(|_| !quiet) {
         eprintln!("{}: {d}", source.name);
     }
     let cfg = load_config(args.config.as_deref())?;
-    let mut tracker = Tracker::from_config(&cfg, &args.weights, &args.compute.resolve()?)?;
-    eprintln!(
-        "model on {} kernels, {}",
-        tracker.kernels(),
-        tracker.precision()
-    );
+    let mut tracker = Tracker::from_config(&cfg, &args.weights, &args.compute.resolve(quiet)?)?;
+    if !quiet {
+        eprintln!(
+            "model on {} kernels, {}",
+            tracker.kernels(),
+            tracker.precision()
+        );
+    }
     let stop = install_interrupt();
 
     let fps = args
@@ -370,11 +374,13 @@ fn write_outputs(
     } else {
         args.out.display().to_string()
     };
-    eprintln!(
-        "{n} frames of {source_name} ({}x{}), {fps:.1} fps (crop + forward + map back), boxes: {out_name}",
-        run.size.0, run.size.1
-    );
-    if live {
+    if !args.quiet {
+        eprintln!(
+            "{n} frames of {source_name} ({}x{}), {fps:.1} fps (crop + forward + map back), boxes: {out_name}",
+            run.size.0, run.size.1
+        );
+    }
+    if live && !args.quiet {
         let mut sorted = steps.to_vec();
         sorted.sort_by(f64::total_cmp);
         if let (Some(max), false) = (sorted.last(), sorted.is_empty()) {
@@ -388,11 +394,13 @@ fn write_outputs(
             );
         }
     }
-    if let Some(t) = &args.times {
+    if let Some(t) = args.times.as_ref().filter(|_| !args.quiet) {
         eprintln!("per-frame seconds: {}", t.display());
     }
     if let Some((target, frames)) = render.map(RenderSink::finish).transpose()?.flatten() {
-        eprintln!("rendered {frames} frames: {}", target.path().display());
+        if !args.quiet {
+            eprintln!("rendered {frames} frames: {}", target.path().display());
+        }
     }
     if let Some(gt) = gt {
         write_gt_report(args, run, gt, plots_dir, source_name)?;
@@ -557,6 +565,9 @@ fn write_gt_report(
          norm. precision {:.2}",
         scores.success_auc, scores.precision_20px, scores.norm_precision_02
     );
+    if args.quiet {
+        return Ok(());
+    }
     eprintln!(
         "CLE plot: {}; scores: {}",
         files

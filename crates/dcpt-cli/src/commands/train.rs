@@ -54,8 +54,8 @@ pub struct TrainArgs {
     /// Foundation stage: start every weight from its fresh initialisation instead of MAE.
     #[arg(long)]
     from_scratch: bool,
-    /// Prompt stage: the trained foundation (RUN_DIR/weights.safetensors, a checkpoint's weights.safetensors,
-    /// or an official .pth.tar).
+    /// Prompt stage: the trained foundation (its run folder, RUN_DIR/weights.safetensors, a checkpoint's
+    /// weights.safetensors, or an official .pth.tar).
     #[arg(long)]
     foundation: Option<PathBuf>,
     /// Continue the run in this directory exactly where its last checkpoint left it.
@@ -76,7 +76,7 @@ pub struct TrainArgs {
     #[arg(long)]
     seed: Option<u64>,
     /// Stop (with a checkpoint, as on Ctrl-C) after this many optimiser steps.
-    #[arg(long)]
+    #[arg(long, value_parser = parse_positive_u64)]
     max_steps: Option<u64>,
     #[command(flatten)]
     compute: super::common::DeviceArgs,
@@ -134,8 +134,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             }
             let recorded = &read_run_info(run_dir)?.data;
             let data = if a.data.is_empty() {
+                check_recorded_data_resolves(recorded, run_dir)?;
                 recorded.clone()
-            } else if &a.data != recorded {
+            } else if !same_data(&a.data, recorded)? {
                 bail!(
                     "--data differs from the run's ({}); an exact resume needs the same data (leave --data out)",
                     recorded.join(" ")
@@ -204,7 +205,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
                 stage,
                 init,
                 (device, options),
-                a.data.clone(),
+                recorded_data(&a.data)?,
             )?;
             (trainer, source)
         }
@@ -239,11 +240,17 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             trainer.optimiser().len(),
             trainer.run_dir().display()
         );
-        if trainer.state().step > 0 {
+        let state = trainer.state();
+        if state.step > 0 && state.epoch >= recipe.epochs {
+            eprintln!(
+                "the run has finished its {} epochs (step {}); writing its final weights",
+                recipe.epochs, state.step
+            );
+        } else if state.step > 0 {
             eprintln!(
                 "resuming after step {} (epoch {})",
-                trainer.state().step,
-                trainer.state().epoch + 1
+                state.step,
+                state.epoch + 1
             );
         }
     }
@@ -291,6 +298,11 @@ fn parse_positive(s: &str) -> Result<usize, String> {
     }
 }
 
+/// [`parse_positive`] for a count of steps.
+fn parse_positive_u64(s: &str) -> Result<u64, String> {
+    parse_positive(s).map(|v| v as u64)
+}
+
 /// `--lr`: a positive finite number.
 fn parse_learning_rate(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
@@ -332,6 +344,71 @@ fn check_recipe_flags(recipe: &TrainConfig, a: &TrainArgs, origin: &str) -> anyh
     bail!("{}: {}", source(&e.key), e.message)
 }
 
+/// The `--data` specs as a run records them: each folder made absolute (canonical) and the ratio written out,
+/// so that `--resume` finds the data from any working folder. A folder whose absolute path is not UTF-8 is kept
+/// as given.
+fn recorded_data(data: &[String]) -> anyhow::Result<Vec<String>> {
+    data.iter()
+        .map(|given| {
+            let mut spec: DataSpec = given.parse()?;
+            let absolute = std::fs::canonicalize(&spec.root)
+                .with_context(|| format!("--data {given}: {}", spec.root.display()))?;
+            if absolute.to_str().is_none() {
+                return Ok(given.clone());
+            }
+            spec.root = absolute;
+            Ok(spec.to_string())
+        })
+        .collect()
+}
+
+/// Whether `--data` given to a resume names the run's data: the same formats, splits and ratios in the same
+/// order, and the same folders. A folder counts as the same when both paths lead to it, or when the run
+/// recorded a relative path (runs before absolute paths were recorded) that the given path ends with.
+fn same_data(given: &[String], recorded: &[String]) -> anyhow::Result<bool> {
+    if given.len() != recorded.len() {
+        return Ok(false);
+    }
+    for (g, r) in given.iter().zip(recorded) {
+        let g: DataSpec = g.parse()?;
+        let r: DataSpec = r.parse()?;
+        if (&g.format, &g.split, g.ratio) != (&r.format, &r.split, r.ratio) {
+            return Ok(false);
+        }
+        let same_folder = match (
+            std::fs::canonicalize(&g.root),
+            std::fs::canonicalize(&r.root),
+        ) {
+            (Ok(a), Ok(b)) => a == b,
+            (Ok(a), Err(_)) => r.root.is_relative() && a.ends_with(&r.root),
+            _ => false,
+        };
+        if !same_folder {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// A run recorded before folders were made absolute may name its data relative to where it was started: say
+/// so, instead of the loader's "not found".
+fn check_recorded_data_resolves(
+    recorded: &[String],
+    run_dir: &std::path::Path,
+) -> anyhow::Result<()> {
+    for r in recorded {
+        let spec: DataSpec = r.parse()?;
+        if spec.root.is_relative() && !spec.root.exists() {
+            bail!(
+                "{}/run.json records --data {r}, a folder relative to where the run was started, and it is not \
+                 found from here: resume from that folder, or pass --data with its path",
+                run_dir.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 fn open_data(
     data: &[String],
     config: &dcpt_model::DcptConfig,
@@ -367,6 +444,20 @@ fn initialisation(a: &TrainArgs, stage: Stage) -> anyhow::Result<Initialisation>
                 .foundation
                 .clone()
                 .context("the prompt stage needs --foundation PATH (a trained foundation)")?;
+            // A foundation run's folder stands for its final weights, as its help says.
+            let path = if path.is_dir() {
+                let weights = path.join("weights.safetensors");
+                if !weights.is_file() {
+                    bail!(
+                        "--foundation {}: a folder without weights.safetensors (a finished foundation run's \
+                         folder, or its weights file, is expected)",
+                        path.display()
+                    );
+                }
+                weights
+            } else {
+                path
+            };
             Ok(Initialisation::Foundation(path))
         }
     }

@@ -10,6 +10,9 @@ use serde::Deserialize;
 use super::{image_sample, read_text, Dataset, LoadReport};
 use crate::error::{DataError, Result};
 
+/// The skip reason for the second (and later) image listed under one id.
+const DUPLICATE_ID: &str = "image id listed twice (its images and annotations left out)";
+
 #[derive(Deserialize)]
 struct Instances {
     images: Vec<ImageInfo>,
@@ -56,7 +59,27 @@ pub fn load_coco(root: &Path, split: Option<&str>) -> Result<Dataset> {
     let mut files: HashMap<u64, Option<Arc<PathBuf>>> = HashMap::new();
     for im in &inst.images {
         let p = image_dir.join(&im.file_name);
-        files.insert(im.id, Some(Arc::new(p)));
+        // An id listed twice cannot say which image its annotations belong to: both are left out (`None`).
+        match files.entry(im.id) {
+            std::collections::hash_map::Entry::Vacant(v) => {
+                v.insert(Some(Arc::new(p)));
+            }
+            std::collections::hash_map::Entry::Occupied(mut o) => {
+                let first = o.get_mut().take();
+                report.skip(DUPLICATE_ID, || {
+                    format!(
+                        "{}: image id {} is {} and {}",
+                        ann_path.display(),
+                        im.id,
+                        first.map_or_else(
+                            || "another file".to_string(),
+                            |f| f.display().to_string()
+                        ),
+                        p.display()
+                    )
+                });
+            }
+        }
     }
     let mut checked: HashMap<u64, bool> = HashMap::new();
     let mut sequences = Vec::new();
@@ -64,16 +87,30 @@ pub fn load_coco(root: &Path, split: Option<&str>) -> Result<Dataset> {
         if a.iscrowd != 0 {
             continue;
         }
-        let Some(Some(path)) = files.get(&a.image_id) else {
-            report.skip("annotation names a missing image id", || {
-                format!(
-                    "{}: annotation {} image_id {}",
-                    ann_path.display(),
-                    a.id,
-                    a.image_id
-                )
-            });
-            continue;
+        let path = match files.get(&a.image_id) {
+            Some(Some(path)) => path,
+            Some(None) => {
+                report.skip("annotation of an image id listed twice", || {
+                    format!(
+                        "{}: annotation {} image_id {}",
+                        ann_path.display(),
+                        a.id,
+                        a.image_id
+                    )
+                });
+                continue;
+            }
+            None => {
+                report.skip("annotation names a missing image id", || {
+                    format!(
+                        "{}: annotation {} image_id {}",
+                        ann_path.display(),
+                        a.id,
+                        a.image_id
+                    )
+                });
+                continue;
+            }
         };
         let exists = *checked.entry(a.image_id).or_insert_with(|| path.is_file());
         if !exists {

@@ -51,7 +51,14 @@ pub fn load_exdark(root: &Path) -> Result<Dataset> {
             continue;
         }
         let image = Arc::new(image);
-        let text = read_text(&ann)?;
+        // One damaged file (not UTF-8, unreadable) leaves out its image, not the dataset.
+        let text = match read_text(&ann) {
+            Ok(text) => text,
+            Err(e) => {
+                report.skip("unreadable annotation file", || e.to_string());
+                continue;
+            }
+        };
         for (i, line) in text.lines().enumerate() {
             let line = line.trim();
             if line.is_empty() || line.starts_with('%') {

@@ -64,8 +64,15 @@ pub fn load_got10k(root: &Path, split: Option<&str>) -> Result<Dataset> {
         return Err(DataError::format(&list_path, "list.txt names no sequence"));
     }
     names.sort();
-
+    // A name listed twice would be loaded twice (drawn twice as often) and shift the official splits' indices.
+    let listed = names.len();
+    names.dedup();
     let mut report = LoadReport::default();
+    for _ in names.len()..listed {
+        report.skip("sequence listed twice in list.txt (loaded once)", || {
+            list_path.display().to_string()
+        });
+    }
     let chosen: Vec<String> = match split {
         None | Some("all") => names.clone(),
         Some(s) => {

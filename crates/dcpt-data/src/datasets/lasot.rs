@@ -30,7 +30,18 @@ pub fn load_lasot(root: &Path, split: Option<&str>) -> Result<Dataset> {
                 for (n, seq_dir) in seqs.named {
                     let named_after_class =
                         n.rsplit_once('-').map(|(c, _)| c) == Some(class.as_str());
-                    if named_after_class && seq_dir.join("groundtruth.txt").is_file() {
+                    if n.starts_with('.') {
+                        // A hidden folder (an editor's or a sync tool's) is no sequence and no damage.
+                        continue;
+                    } else if !named_after_class {
+                        report.skip("folder not named <class>-<n> (left out)", || {
+                            seq_dir.display().to_string()
+                        });
+                    } else if !seq_dir.join("groundtruth.txt").is_file() {
+                        report.skip("sequence folder without groundtruth.txt", || {
+                            seq_dir.display().to_string()
+                        });
+                    } else {
                         names.push(n);
                     }
                 }
