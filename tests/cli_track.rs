@@ -70,13 +70,19 @@ fn track(weights: &Path) -> Command {
 }
 
 fn track_from(weights: &Path, init: &str) -> Command {
+    let mut c = track_saying_how(weights, init);
+    c.arg("--quiet");
+    c
+}
+
+/// `dcpt track` without `--quiet`: its status lines and measures on stderr.
+fn track_saying_how(weights: &Path, init: &str) -> Command {
     let mut c = dcpt();
     c.arg("track")
         .args(["--init", init, "--weights"])
         .arg(weights)
         .arg("--config")
-        .arg(repo().join("configs/tiny.toml"))
-        .arg("--quiet");
+        .arg(repo().join("configs/tiny.toml"));
     c
 }
 
@@ -204,21 +210,37 @@ fn video_tracks_like_its_frames_renders_and_scores() {
     for i in 0..30 {
         stream.extend(std::fs::read(data().join(format!("clip_ffmpeg/{i:06}.png"))).unwrap());
     }
-    let mut child = track(&w)
-        .args(["--frames", "-", "--out", "-"])
-        .arg("--times")
-        .arg(t.path().join("latency.txt"))
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    child.stdin.take().unwrap().write_all(&stream).unwrap();
-    let out = child.wait_with_output().unwrap();
+    let live = |quiet: bool| {
+        let mut cmd = if quiet {
+            track(&w)
+        } else {
+            track_saying_how(&w, INIT)
+        };
+        let mut child = cmd
+            .args(["--frames", "-", "--out", "-"])
+            .arg("--times")
+            .arg(t.path().join("latency.txt"))
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        child.stdin.take().unwrap().write_all(&stream).unwrap();
+        child.wait_with_output().unwrap()
+    };
+    let out = live(false);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert_eq!(boxes(&String::from_utf8_lossy(&out.stdout)), from_ffmpeg);
-    assert!(stderr.contains("latency"), "{stderr}");
+    assert!(
+        stderr.contains("latency") && stderr.contains("model on"),
+        "{stderr}"
+    );
+    // --quiet: the boxes and nothing else.
+    let out = live(true);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && stderr.is_empty(), "{stderr}");
+    assert_eq!(boxes(&String::from_utf8_lossy(&out.stdout)), from_ffmpeg);
     assert_eq!(
         std::fs::read_to_string(t.path().join("latency.txt"))
             .unwrap()

@@ -19,8 +19,12 @@ const MAX_MOOV: u64 = 512 << 20;
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Container {
     /// MP4 or MOV whose box structure is complete; `video` is the sample-entry code of the first video track
-    /// (`avc1` is H.264), `None` when there is no video track.
-    Mp4 { video: Option<[u8; 4]> },
+    /// (`avc1` is H.264), `None` when there is no video track. `fragmented`: its samples are (also) in movie
+    /// fragments (top-level `moof` boxes, as streaming recorders and browsers write), not all in `moov`'s index.
+    Mp4 {
+        video: Option<[u8; 4]>,
+        fragmented: bool,
+    },
     /// Another format recognised by its signature (for messages), or `None` for data that is no known video.
     Other(Option<&'static str>),
 }
@@ -183,6 +187,7 @@ pub fn probe(path: &Path) -> Result<Container> {
     }
     let mut pos = 0u64;
     let mut moov = None;
+    let mut fragmented = false;
     while pos < len {
         let mut header = [0u8; 16];
         let n = (len - pos).min(16) as usize;
@@ -214,6 +219,7 @@ pub fn probe(path: &Path) -> Result<Container> {
                 ),
             ));
         }
+        fragmented |= &kind == b"moof";
         if &kind == b"moov" {
             if size > MAX_MOOV {
                 return Err(VideoError::bad_file(
@@ -240,6 +246,7 @@ pub fn probe(path: &Path) -> Result<Container> {
     check_tree(b"moov", &moov, "").map_err(|m| VideoError::bad_file(path, m))?;
     Ok(Container::Mp4 {
         video: video_codec(&moov),
+        fragmented,
     })
 }
 
@@ -283,10 +290,23 @@ mod tests {
         assert_eq!(
             probe_bytes(&file).unwrap(),
             Container::Mp4 {
-                video: Some(*b"hvc1")
+                video: Some(*b"hvc1"),
+                fragmented: false,
             }
         );
         assert_eq!(codec_name(b"hvc1"), "H.265/HEVC (hvc1)");
+        // A fragmented file: an empty moov, then the samples in moof + mdat pairs.
+        let mut frag = boxed(b"ftyp", b"isom\0\0\0\0");
+        frag.extend(video_moov(b"avc1"));
+        frag.extend(boxed(b"moof", &[0; 8]));
+        frag.extend(boxed(b"mdat", &[1, 2, 3]));
+        assert_eq!(
+            probe_bytes(&frag).unwrap(),
+            Container::Mp4 {
+                video: Some(*b"avc1"),
+                fragmented: true,
+            }
+        );
     }
 
     #[test]

@@ -15,7 +15,7 @@ pub enum VideoError {
     BadFile { path: PathBuf, message: String },
 
     /// A format that is not decoded in-process and no `ffmpeg` to hand it to.
-    #[error("{}: {what} is not decoded in-process (only 8-bit 4:2:0 progressive H.264 in MP4/MOV is) and no `ffmpeg` was found ({}); install ffmpeg (e.g. `apt install ffmpeg`, `brew install ffmpeg`, or `pip install imageio-ffmpeg`) and put it on PATH or set DCPT_FFMPEG=/path/to/ffmpeg, or convert the video elsewhere with `ffmpeg -i IN -c:v libx264 -pix_fmt yuv420p OUT.mp4`", path.display(), crate::ffmpeg::where_looked())]
+    #[error("{}: {what} is not decoded in-process (only 8-bit 4:2:0 progressive H.264 in MP4/MOV, unfragmented, is) and no `ffmpeg` was found ({}); install ffmpeg (e.g. `apt install ffmpeg`, `brew install ffmpeg`, or `pip install imageio-ffmpeg`) and put it on PATH or set DCPT_FFMPEG=/path/to/ffmpeg, or convert the video elsewhere with `ffmpeg -i IN -c:v libx264 -pix_fmt yuv420p OUT.mp4`", path.display(), crate::ffmpeg::where_looked())]
     NeedsFfmpeg { path: PathBuf, what: String },
 
     /// An H.264 MP4/MOV the in-process decoder does not take (see [`crate::sps::Sps::not_in_process`], or a
