@@ -102,6 +102,48 @@ fn data_check_decodes_n_frames_a_sequence_and_fails_on_problems() {
     );
 }
 
+/// Boxes no loader can fault without the image: wholly off the frame, or normalised to 0..1. `data check`
+/// compares them with the frames it decodes and fails, naming the frame.
+#[test]
+fn data_check_flags_boxes_off_their_frames_or_normalised() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("got");
+    synth_got10k(&root, "2", "20");
+    let seq = root.join("train/GOT-10k_Train_000001");
+    let gt = seq.join("groundtruth.txt");
+    let rows = std::fs::read_to_string(&gt).unwrap();
+    let normalised: Vec<String> = rows
+        .lines()
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            format!(
+                "{},{},{},{}",
+                v[0] / 1e3,
+                v[1] / 1e3,
+                v[2] / 1e3,
+                v[3] / 1e3
+            )
+        })
+        .collect();
+    std::fs::write(&gt, normalised.join("\n")).unwrap();
+    let gt2 = root.join("train/GOT-10k_Train_000002/groundtruth.txt");
+    let far: Vec<&str> = rows.lines().map(|_| "100000,100000,40,40").collect();
+    std::fs::write(&gt2, far.join("\n")).unwrap();
+    let o = check(&root, "2");
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("suspect      4 boxes of the decoded frames")
+            && msg.contains("2  box outside its frame")
+            && msg.contains("2  box under a pixel on a side (coordinates normalised to 0..1?)")
+            && msg.contains(
+                "GOT-10k_Train_000002/00000001.jpg: box [100000.0, 100000.0, 40.0, 40.0]"
+            )
+            && msg.contains("error: 4 problems in"),
+        "{msg}"
+    );
+}
+
 fn train(out: &Path, data: &str, extra: &[&str]) -> Command {
     let mut cmd = dcpt();
     cmd.args(["train", "--stage", "foundation", "--config"])

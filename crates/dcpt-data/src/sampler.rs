@@ -7,6 +7,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
+use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -194,6 +195,9 @@ impl PairSampler {
     pub fn sample(&self, epoch: u64, index: u64) -> Result<ProcessedPair> {
         let mut rng = self.rng_for(epoch, index);
         let mut last_error = None;
+        // For the error when every attempt fails: how many crops were rejected, and the last one.
+        let mut rejected = 0usize;
+        let mut last_rejected = None;
         let tspec = self.cfg.template_spec();
         let sspec = self.cfg.search_spec();
         for _ in 0..self.cfg.max_attempts {
@@ -225,6 +229,19 @@ impl PairSampler {
                 }
             };
             let patch = self.cfg.patch_size;
+            let mut reject = |frame: usize, img: &RgbImage| {
+                self.stats.rejected_crops.fetch_add(1, Ordering::Relaxed);
+                rejected += 1;
+                last_rejected = Some(format!(
+                    "{} sequence {} frame {} box {:?} in a {}x{} image",
+                    ds.name(),
+                    seq.name,
+                    frame + 1,
+                    seq.boxes[frame],
+                    img.width(),
+                    img.height()
+                ));
+            };
             let Some(t) = crop_frame(
                 &template_img,
                 seq.boxes[d.template_frame],
@@ -233,7 +250,7 @@ impl PairSampler {
                 &mut rng,
             )?
             else {
-                self.stats.rejected_crops.fetch_add(1, Ordering::Relaxed);
+                reject(d.template_frame, &template_img);
                 continue;
             };
             let Some(s) = crop_frame(
@@ -244,15 +261,26 @@ impl PairSampler {
                 &mut rng,
             )?
             else {
-                self.stats.rejected_crops.fetch_add(1, Ordering::Relaxed);
+                reject(d.search_frame, search_img);
                 continue;
             };
             return Ok(augment_pair(&self.cfg, t, s, &mut rng));
         }
+        let unreadable = self.cfg.max_attempts - rejected;
+        let mut why = Vec::new();
+        if let Some(example) = last_rejected {
+            why.push(format!(
+                "{rejected} crops held no image around the box (a box outside its frame, or far smaller than a \
+                 pixel of the crop: boxes in another frame's size or normalised to 0..1?), the last: {example}"
+            ));
+        }
+        if let Some(e) = last_error.filter(|_| unreadable > 0) {
+            why.push(format!("{unreadable} frames unreadable, the last: {e}"));
+        }
         Err(DataError::Empty(format!(
-            "sample {index} of epoch {epoch}: no valid pair in {} attempts{}",
+            "sample {index} of epoch {epoch}: no valid pair in {} attempts: {}",
             self.cfg.max_attempts,
-            last_error.map_or(String::new(), |e| format!("; last error: {e}"))
+            why.join("; ")
         )))
     }
 }

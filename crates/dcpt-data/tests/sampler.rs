@@ -225,3 +225,33 @@ fn unreadable_frames_are_counted_not_fatal() {
         .load(std::sync::atomic::Ordering::Relaxed);
     assert!(bad > 0);
 }
+
+/// Boxes that lie outside their frames (another video's annotation, coordinates in another frame size) leave
+/// every crop without image: the error says so and names a sequence, frame and box, not only "no valid pair".
+#[test]
+fn boxes_outside_their_frames_are_named_when_no_pair_can_be_cut() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("got");
+    common::synth("got10k", &root, 1, 30, false, 6);
+    let seq = std::fs::read_dir(root.join("train"))
+        .unwrap()
+        .flatten()
+        .find(|e| e.path().is_dir())
+        .unwrap()
+        .path();
+    let rows: Vec<String> = (0..30)
+        .map(|_| "1000000,1000000,50,50".to_string())
+        .collect();
+    std::fs::write(seq.join("groundtruth.txt"), rows.join("\n")).unwrap();
+    let ds = dataset_from_spec("got10k", &root, None).unwrap();
+    let sampler = PairSampler::new(vec![(ds, 1.0)], small_cfg(), 3).unwrap();
+    let msg = sampler.sample(0, 0).unwrap_err().to_string();
+    let name = seq.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(
+        msg.contains("crops held no image around the box")
+            && msg.contains(&format!("got10k sequence {name} frame"))
+            && msg.contains("[1000000.0, 1000000.0, 50.0, 50.0]"),
+        "{msg}"
+    );
+    assert!(!msg.contains("unreadable"), "{msg}");
+}

@@ -193,6 +193,8 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     // Decode a spread of frames of every sequence: unreadable images only show up when read.
     let mut decoded = 0;
     let mut unreadable = Vec::new();
+    // Boxes that cannot be right for the frame they were decoded with: (reason, examples).
+    let mut bad_boxes: std::collections::BTreeMap<&str, Vec<String>> = Default::default();
     if a.decode > 0 {
         for si in 0..ds.num_sequences() {
             let seq = ds.sequence(si);
@@ -202,7 +204,18 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
                 .map(|k| visible[k])
             {
                 match ds.load_frame(si, fi) {
-                    Ok(_) => decoded += 1,
+                    Ok(img) => {
+                        decoded += 1;
+                        if let Some(why) = box_fault(seq.boxes[fi], img.width(), img.height()) {
+                            bad_boxes.entry(why).or_default().push(format!(
+                                "{}: box {:?} in a {}x{} frame",
+                                ds.frame_path(si, fi).display(),
+                                seq.boxes[fi],
+                                img.width(),
+                                img.height()
+                            ));
+                        }
+                    }
                     Err(e) => unreadable.push(e.to_string()),
                 }
             }
@@ -215,6 +228,7 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     }
 
     let report = ds.report();
+    let bad_box_count: usize = bad_boxes.values().map(Vec::len).sum();
     if report.skips.is_empty() && unreadable.is_empty() {
         println!("skipped      nothing");
     } else {
@@ -231,8 +245,27 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
                 unreadable.len()
             );
         }
+    }
+    if !bad_boxes.is_empty() {
+        println!("suspect      {bad_box_count} boxes of the decoded frames:");
+        for (why, examples) in &bad_boxes {
+            println!("  {:>8}  {why}", examples.len());
+        }
+    }
+    let box_examples = bad_boxes
+        .iter()
+        .flat_map(|(why, ex)| ex.iter().take(3).map(move |e| format!("{why}: {e}")));
+    let examples: Vec<String> = report
+        .examples
+        .iter()
+        .cloned()
+        .chain(unreadable.iter().cloned())
+        .chain(box_examples)
+        .take(25)
+        .collect();
+    if !examples.is_empty() {
         println!("first occurrences:");
-        for e in report.examples.iter().chain(unreadable.iter()).take(25) {
+        for e in examples {
             println!("  {e}");
         }
     }
@@ -240,7 +273,7 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
         bail!("nothing usable in {} as {}", a.root.display(), a.format);
     }
     // Scripts gate on the exit status: any damaged row, missing file or unreadable frame fails the check.
-    let problems = report.problems() + unreadable.len();
+    let problems = report.problems() + unreadable.len() + bad_box_count;
     if problems > 0 {
         bail!(
             "{problems} problem{} in {} as {} (listed above)",
@@ -253,6 +286,19 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
 }
 
 /// `count` frame indices spread evenly over `0..len`, first and last included (all of them when `count ≥ len`).
+/// What is wrong with a box for a frame of `w` × `h` pixels that no loader can tell without the image: none
+/// of it on the frame, or a side under a pixel (coordinates normalised to 0..1 look like this).
+fn box_fault(b: [f64; 4], w: u32, h: u32) -> Option<&'static str> {
+    let [x, y, bw, bh] = b;
+    if x >= f64::from(w) || y >= f64::from(h) || x + bw <= 0.0 || y + bh <= 0.0 {
+        Some("box outside its frame")
+    } else if bw < 1.0 || bh < 1.0 {
+        Some("box under a pixel on a side (coordinates normalised to 0..1?)")
+    } else {
+        None
+    }
+}
+
 fn spread(len: usize, count: usize) -> Vec<usize> {
     match (len, count) {
         (0, _) | (_, 0) => Vec::new(),
@@ -264,7 +310,29 @@ fn spread(len: usize, count: usize) -> Vec<usize> {
 
 #[cfg(test)]
 mod tests {
-    use super::spread;
+    use super::{box_fault, spread};
+
+    #[test]
+    fn boxes_off_the_frame_or_under_a_pixel_are_faults() {
+        assert_eq!(box_fault([10.0, 10.0, 20.0, 20.0], 64, 48), None);
+        // Partly outside is a real target at the frame's edge.
+        assert_eq!(box_fault([-10.0, 40.0, 20.0, 20.0], 64, 48), None);
+        for outside in [
+            [64.0, 0.0, 5.0, 5.0],
+            [0.0, 48.0, 5.0, 5.0],
+            [-5.0, 0.0, 5.0, 5.0],
+            [1e30, 1e30, 1e30, 1e30],
+        ] {
+            assert_eq!(
+                box_fault(outside, 64, 48),
+                Some("box outside its frame"),
+                "{outside:?}"
+            );
+        }
+        assert!(box_fault([0.1, 0.2, 0.3, 0.25], 64, 48)
+            .unwrap()
+            .contains("normalised"));
+    }
 
     #[test]
     fn spread_covers_first_and_last_frames() {
