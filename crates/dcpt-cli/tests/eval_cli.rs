@@ -214,7 +214,7 @@ fn track_writes_boxes_and_renders() {
     let boxes = dir.join("boxes.txt");
     let text = run_ok(
         dcpt()
-            .args(["track", "--quiet", "--init", "60,40,30,22", "--frames"])
+            .args(["track", "--init", "60,40,30,22", "--frames"])
             .arg(dir.join("bench/data_seq/night01"))
             .arg("--weights")
             .arg(&weights)
@@ -590,7 +590,6 @@ fn every_model_command_honours_kernels_candle() {
         dcpt()
             .args([
                 "track",
-                "--quiet",
                 "--kernels",
                 "candle",
                 "--init",
