@@ -588,13 +588,7 @@ fn every_model_command_honours_kernels_candle() {
     write_benchmark(&bench);
     let text = run_ok(
         dcpt()
-            .args([
-                "track",
-                "--kernels",
-                "candle",
-                "--init",
-                "60,40,30,22",
-            ])
+            .args(["track", "--kernels", "candle", "--init", "60,40,30,22"])
             .arg("--frames")
             .arg(bench.join("data_seq/night01"))
             .arg("--weights")

@@ -353,6 +353,11 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
     let sh = dataset_from_spec("shift-night", &base.join("shift"), None).unwrap();
     assert_eq!(sh.num_sequences(), 1);
     assert_eq!(sh.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
+    // The daytime frame is counted as left out by the format's rule, not as damage.
+    let not_night = "not tagged night (this loader keeps night images only)";
+    assert_eq!(sh.report().skips[not_night], 1);
+    assert!(dcpt_data::datasets::BY_DESIGN_SKIPS.contains(&not_night));
+    assert_eq!(sh.report().problems(), 0);
 }
 
 /// A generated UAVDark135 benchmark with `seqs` sequences of `frames` frames (`synth001`, ...).

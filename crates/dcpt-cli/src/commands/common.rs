@@ -68,7 +68,8 @@ pub fn refuse_output_in_benchmark(
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
     match path {
         Some(p) => {
-            DcptConfig::from_toml_file(p).with_context(|| format!("reading config {}", p.display()))
+            // The library's error names the file (and line) already.
+            DcptConfig::from_toml_file(p).context("reading the config")
         }
         None => Ok(DcptConfig::paper()),
     }

@@ -260,12 +260,19 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let summary = summary?;
     if progress != ProgressMode::Quiet {
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "-".into());
+        // One step's loss swings with its batch (and a step without a valid GIoU term drops it): over two or
+        // more epochs, their means say where the run went.
+        let loss = match summary.epoch_losses.as_slice() {
+            [first, .., last] => format!("epoch mean loss {first:.4} -> {last:.4}"),
+            _ => format!(
+                "loss {} -> {} (first and last step)",
+                fmt(summary.first_loss),
+                fmt(summary.last_loss)
+            ),
+        };
         eprintln!(
-            "{} steps this session, loss {} -> {}, {:.1} samples/s",
-            summary.steps_run,
-            fmt(summary.first_loss),
-            fmt(summary.last_loss),
-            summary.samples_per_s
+            "{} steps this session, {loss}, {:.1} samples/s",
+            summary.steps_run, summary.samples_per_s
         );
     }
     match summary.outcome {

@@ -96,7 +96,12 @@ pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
         match night {
             Some(true) => {}
             None if prefiltered => {}
-            _ => continue,
+            _ => {
+                report.skip(super::NOT_NIGHT, || {
+                    format!("{}: {}", labels_path.display(), img.name)
+                });
+                continue;
+            }
         }
         let path = image_dir.join(&img.name);
         let labels = img.labels.unwrap_or_default();

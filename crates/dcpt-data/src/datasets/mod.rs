@@ -114,8 +114,11 @@ pub struct LoadReport {
     pub examples: Vec<String>,
 }
 
+/// Images the night-only loaders (BDD100K-Night, SHIFT-Night) leave out by their time-of-day tag.
+pub(crate) const NOT_NIGHT: &str = "not tagged night (this loader keeps night images only)";
+
 /// Skip reasons that are rules of a format, not damage (BDD100K-Night boxes too small to track, SPEC §8).
-pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side", bdd100k::NO_BOXES];
+pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side", bdd100k::NO_BOXES, NOT_NIGHT];
 
 const MAX_EXAMPLES: usize = 40;
 const EXAMPLES_PER_REASON: usize = 3;

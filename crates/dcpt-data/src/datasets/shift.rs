@@ -73,10 +73,16 @@ pub fn load_shift_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
                 .any(|k| a.get(*k).and_then(|v| v.as_str()) == Some("night"))
         });
         if !night {
+            report.skip(super::NOT_NIGHT, || {
+                format!("{}: {}", labels_path.display(), frame.name)
+            });
             continue;
         }
         let labels = frame.labels.unwrap_or_default();
         if labels.iter().all(|l| l.box2d.is_none()) {
+            report.skip(super::bdd100k::NO_BOXES, || {
+                format!("{}: {}", labels_path.display(), frame.name)
+            });
             continue;
         }
         let video = frame.video_name.clone().unwrap_or_default();
