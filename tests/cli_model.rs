@@ -86,6 +86,48 @@ fn forward_reproduces_the_reference_outputs() {
             .unwrap();
         assert!(d.to_scalar::<f32>().unwrap() < 1e-3, "{name}");
     }
+
+    // --compare fails, for scripts, where a comparison cannot be made or (with --tolerance) is not met.
+    let forward = |compare: &std::path::Path, tolerance: &str| {
+        dcpt()
+            .args(["forward", "--config"])
+            .arg(repo().join("configs/reference-depth2.toml"))
+            .arg("--weights")
+            .arg(r.join("dcpt_depth2_official.pth.tar"))
+            .arg("--inputs")
+            .arg(r.join("dcpt_depth2_io.safetensors"))
+            .arg("--out")
+            .arg(&out_path)
+            .arg("--compare")
+            .arg(compare)
+            .args(["--tolerance", tolerance])
+            .output()
+            .unwrap()
+    };
+    let o = forward(&r.join("dcpt_depth2_io.safetensors"), "1e-3");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut shifted = theirs.clone();
+    let boxes = (&theirs["output.pred_boxes"] + 0.5).unwrap();
+    shifted.insert("output.pred_boxes".into(), boxes);
+    let inputs_only: std::collections::HashMap<String, candle_core::Tensor> = theirs
+        .iter()
+        .filter(|(k, _)| k.starts_with("input."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    for (tensors, expected) in [
+        (
+            shifted,
+            "beyond --tolerance 1e-3: output.pred_boxes (5.000e-1)",
+        ),
+        (inputs_only, "none of the"),
+    ] {
+        let file = tmp.path().join("compare.safetensors");
+        candle_core::safetensors::save(&tensors, &file).unwrap();
+        let o = forward(&file, "1e-3");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains(expected), "{err}");
+    }
 }
 
 #[test]

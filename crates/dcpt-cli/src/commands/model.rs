@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use candle_core::Tensor;
 use clap::Args;
 use dcpt_model::checkpoint::{convert_to_safetensors, expected_tensors, load_model, read_tensors};
@@ -132,9 +132,13 @@ pub struct ForwardArgs {
     /// Where to write the outputs (safetensors, names as in the reference files).
     #[arg(long)]
     pub out: PathBuf,
-    /// Compare every output with the tensor of the same name in this file and print the max differences.
+    /// Compare every output with the tensor of the same name in this file and print the max differences;
+    /// fails when no output is in it, or one has another shape.
     #[arg(long)]
     pub compare: Option<PathBuf>,
+    /// With --compare: also fail when an output's max |diff| exceeds this (or is NaN).
+    #[arg(long, requires = "compare")]
+    pub tolerance: Option<f32>,
     #[command(flatten)]
     pub compute: super::common::ComputeArgs,
 }
@@ -200,28 +204,66 @@ pub fn forward(args: ForwardArgs) -> anyhow::Result<()> {
         let mut names: Vec<&String> = outputs.keys().collect();
         names.sort();
         println!("{:<24} {:>12} {:>12}", "tensor", "max |diff|", "max |ref|");
+        let (mut compared, mut misshapen, mut beyond) = (0, Vec::new(), Vec::new());
         for name in names {
             match theirs.get(name) {
                 Some(r) if r.dims() == outputs[name].dims() => {
                     let r = r.to_dtype(candle_core::DType::F32)?;
-                    let diff = (&outputs[name] - &r)?
-                        .abs()?
-                        .flatten_all()?
-                        .max(0)?
-                        .to_scalar::<f32>()?;
-                    let scale = r.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-                    println!("{name:<24} {diff:>12.3e} {scale:>12.3e}");
+                    let diff = max_abs(&(&outputs[name] - &r)?)?;
+                    println!("{name:<24} {diff:>12.3e} {:>12.3e}", max_abs(&r)?);
+                    compared += 1;
+                    // A NaN difference is beyond any tolerance.
+                    if args.tolerance.is_some_and(|t| diff.is_nan() || diff > t) {
+                        beyond.push(format!("{name} ({diff:.3e})"));
+                    }
                 }
-                Some(r) => println!(
-                    "{name:<24} shape {:?} vs ours {:?}",
-                    r.dims(),
-                    outputs[name].dims()
-                ),
+                Some(r) => {
+                    println!(
+                        "{name:<24} shape {:?} vs ours {:?}",
+                        r.dims(),
+                        outputs[name].dims()
+                    );
+                    misshapen.push(name.as_str());
+                }
                 None => println!("{name:<24} (not in {})", reference.display()),
             }
         }
+        let reference = reference.display();
+        if compared + misshapen.len() == 0 {
+            let mut theirs: Vec<&String> = theirs.keys().collect();
+            theirs.sort();
+            theirs.truncate(5);
+            bail!(
+                "--compare {reference}: none of the {} outputs is in it (it holds {theirs:?}…)",
+                outputs.len()
+            );
+        }
+        if !misshapen.is_empty() {
+            bail!(
+                "--compare {reference}: {} differ in shape",
+                misshapen.join(", ")
+            );
+        }
+        if let (false, Some(t)) = (beyond.is_empty(), args.tolerance) {
+            bail!(
+                "--compare {reference}: beyond --tolerance {t:e}: {}",
+                beyond.join(", ")
+            );
+        }
     }
     Ok(())
+}
+
+/// The largest |value| of a tensor (NaN where it holds one).
+fn max_abs(t: &candle_core::Tensor) -> anyhow::Result<f32> {
+    let v = t.flatten_all()?.to_vec1::<f32>()?;
+    Ok(v.iter().fold(0.0f32, |m, x| {
+        if x.is_nan() || m.is_nan() {
+            f32::NAN
+        } else {
+            m.max(x.abs())
+        }
+    }))
 }
 
 #[derive(Args)]
