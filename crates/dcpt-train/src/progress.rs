@@ -120,14 +120,20 @@ impl EpochProgress {
         }
     }
 
-    pub fn finish(self, meter: &EpochMeter, lr: f64, note: &str) {
+    /// The epoch's last line: `done` at its end, `stopped` (with `note` saying where) when the run stops in it.
+    /// Its means cover this session's steps of the epoch.
+    pub fn finish(self, meter: &EpochMeter, lr: f64, stopped: bool, note: &str) {
         match self.mode {
             ProgressMode::Bar => {
                 if let Some(bar) = self.bar {
-                    bar.finish_with_message(format!("{} {note}", meter.summary(lr)));
+                    let ended = if stopped { "stopped " } else { "" };
+                    bar.finish_with_message(format!("{} {ended}{note}", meter.summary(lr)));
                 }
             }
-            ProgressMode::Plain => eprintln!("{} done: {} {note}", self.label, meter.summary(lr)),
+            ProgressMode::Plain => {
+                let ended = if stopped { "stopped" } else { "done" };
+                eprintln!("{} {ended}: {} {note}", self.label, meter.summary(lr))
+            }
             ProgressMode::Quiet => {}
         }
     }

@@ -665,7 +665,8 @@ impl Trainer {
                     progress.finish(
                         &meter,
                         lr,
-                        &format!("(stopped; checkpoint {})", checkpoint.display()),
+                        true,
+                        &format!("(checkpoint {})", checkpoint.display()),
                     );
                     summary.outcome = RunOutcome::Interrupted { checkpoint };
                     summary.samples_per_s =
@@ -678,7 +679,7 @@ impl Trainer {
             sync_log(&log, &self.run_dir)?;
             let checkpoint = self.save_checkpoint()?;
             summary.epoch_losses.push(meter.mean_loss());
-            progress.finish(&meter, lr, "");
+            progress.finish(&meter, lr, false, "");
             let stop_requested = self.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst));
             let budget_spent = max_steps.is_some_and(|m| summary.steps_run >= m);
             if (stop_requested || budget_spent) && self.state.epoch < self.train.epochs {
