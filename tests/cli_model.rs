@@ -49,7 +49,7 @@ fn forward_reproduces_the_reference_outputs() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let out_path = tmp.path().join("out.safetensors");
-    let stdout = run_ok(
+    let forward = |compare: &std::path::Path, tolerance: &str| {
         dcpt()
             .args(["forward", "--config"])
             .arg(repo().join("configs/reference-depth2.toml"))
@@ -60,8 +60,14 @@ fn forward_reproduces_the_reference_outputs() {
             .arg("--out")
             .arg(&out_path)
             .arg("--compare")
-            .arg(r.join("dcpt_depth2_io.safetensors")),
-    );
+            .arg(compare)
+            .args(["--tolerance", tolerance])
+            .output()
+            .unwrap()
+    };
+    let o = forward(&r.join("dcpt_depth2_io.safetensors"), "1e-3");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("output.pred_boxes"), "{stdout}");
     let ours = candle_core::safetensors::load(&out_path, &candle_core::Device::Cpu).unwrap();
     let theirs = candle_core::safetensors::load(
@@ -88,24 +94,6 @@ fn forward_reproduces_the_reference_outputs() {
     }
 
     // --compare fails, for scripts, where a comparison cannot be made or (with --tolerance) is not met.
-    let forward = |compare: &std::path::Path, tolerance: &str| {
-        dcpt()
-            .args(["forward", "--config"])
-            .arg(repo().join("configs/reference-depth2.toml"))
-            .arg("--weights")
-            .arg(r.join("dcpt_depth2_official.pth.tar"))
-            .arg("--inputs")
-            .arg(r.join("dcpt_depth2_io.safetensors"))
-            .arg("--out")
-            .arg(&out_path)
-            .arg("--compare")
-            .arg(compare)
-            .args(["--tolerance", tolerance])
-            .output()
-            .unwrap()
-    };
-    let o = forward(&r.join("dcpt_depth2_io.safetensors"), "1e-3");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mut shifted = theirs.clone();
     let boxes = (&theirs["output.pred_boxes"] + 0.5).unwrap();
     shifted.insert("output.pred_boxes".into(), boxes);

@@ -89,19 +89,12 @@ pub fn load_coco(root: &Path, split: Option<&str>) -> Result<Dataset> {
         }
         let path = match files.get(&a.image_id) {
             Some(Some(path)) => path,
-            Some(None) => {
-                report.skip("annotation of an image id listed twice", || {
-                    format!(
-                        "{}: annotation {} image_id {}",
-                        ann_path.display(),
-                        a.id,
-                        a.image_id
-                    )
-                });
-                continue;
-            }
-            None => {
-                report.skip("annotation names a missing image id", || {
+            unusable => {
+                let reason = match unusable {
+                    Some(None) => "annotation of an image id listed twice",
+                    _ => "annotation names a missing image id",
+                };
+                report.skip(reason, || {
                     format!(
                         "{}: annotation {} image_id {}",
                         ann_path.display(),
