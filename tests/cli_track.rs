@@ -155,6 +155,29 @@ fn video_tracks_like_its_frames_renders_and_scores() {
     assert!(std::fs::read_to_string(t.path().join("plots/cle.svg"))
         .unwrap()
         .contains("20 px"));
+    assert!(!out.contains("rows past its end"), "{out}");
+    // Ground truth with rows beyond the video's last frame (another video's?) gets a note; the frames are
+    // scored as before.
+    let long_gt = t.path().join("long_gt.txt");
+    let mut rows = std::fs::read_to_string(data().join("groundtruth.txt")).unwrap();
+    rows.push_str("1,1,10,10\n1,1,10,10\n");
+    std::fs::write(&long_gt, rows).unwrap();
+    let out = run_ok(
+        track(&w)
+            .arg("--video")
+            .arg(data().join("clip.mp4"))
+            .arg("--out")
+            .arg(t.path().join("long.txt"))
+            .arg("--gt")
+            .arg(&long_gt)
+            .arg("--plots")
+            .arg(t.path().join("plots-long")),
+    );
+    assert!(
+        out.contains("has 32 rows but")
+            && out.contains("has 30 frames; the rows past its end are not scored"),
+        "{out}"
+    );
 
     // The rendered video decodes back to the same number of frames, at the clip's size.
     let mut rendered = open_video(&t.path().join("annotated.mp4")).unwrap();

@@ -282,6 +282,17 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         (None, None) => bail!("pass --frames DIR, --frames - or --video FILE"),
     };
     let mut source = source.select(Selection::new(args.start, args.every, args.max_frames)?);
+    // Rows past the source's last frame are never scored: a longer file is likely another video's.
+    if let (Some(rows), Some(frames)) = (gt.as_ref().map(Vec::len), source.frames_in_source()) {
+        if rows > frames {
+            eprintln!(
+                "note: {} has {rows} rows but {} has {frames} frames; the rows past its end are not scored (the \
+                 ground truth of another video?)",
+                args.gt.as_deref().unwrap_or(Path::new("--gt")).display(),
+                source.name
+            );
+        }
+    }
     let quiet = args.quiet;
     if let Some(d) = source.decoder().filter(|_| !quiet) {
         eprintln!("{}: {d}", source.name);
