@@ -578,3 +578,44 @@ fn a_run_started_with_relative_data_resumes_from_anywhere() {
     );
     assert!(!tmp.path().join("zero").exists());
 }
+
+/// `data synth` fills a hidden sibling and renames it into place when whole: killed part way, it leaves no folder
+/// that looks like a dataset (the quickstart skips a data step whose folder is there), and the next run clears
+/// the dead run's leftovers.
+#[cfg(unix)]
+#[test]
+fn a_killed_synth_leaves_no_partial_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("day");
+    let mut child = dcpt()
+        .args(["data", "synth", "--format", "got10k", "--out"])
+        .arg(&out)
+        .args(["--sequences", "400", "--frames", "30", "--quiet"])
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let finished = out.exists();
+    if finished {
+        // It finished before the kill: then it is whole.
+        let list = std::fs::read_to_string(out.join("train/list.txt")).unwrap();
+        assert_eq!(list.lines().count(), 400);
+    }
+    let leftovers = || {
+        std::fs::read_dir(tmp.path())
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(".day."))
+            .count()
+    };
+    let o = dcpt()
+        .args(["data", "synth", "--format", "got10k", "--out"])
+        .arg(tmp.path().join("day"))
+        .args(["--sequences", "2", "--frames", "20", "--quiet"])
+        .output()
+        .unwrap();
+    // Into the folder a killed run left free; refused where the first run finished.
+    assert_eq!(o.status.success(), !finished, "{}", text(&o));
+    assert_eq!(leftovers(), 0);
+}

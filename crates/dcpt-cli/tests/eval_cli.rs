@@ -317,6 +317,52 @@ fn eval_results_are_tied_to_the_weights_that_made_them() {
     let resumed = eval(&weights_b, &["--name", "t"]);
     assert!(text(&resumed).contains("tracked 0 sequences, 2 already done"));
 
+    // A damaged time file only feeds FPS: scoring notes it and goes on, and a resume tracks that sequence again.
+    let times = results.join("t/night01_time.txt");
+    std::fs::write(&times, b"0.01\n0.0\xff\n").unwrap();
+    let scored = dcpt()
+        .args(["score", "--bench", "uavdark135", "--data-root"])
+        .arg(&dir)
+        .arg("--results")
+        .arg(&results)
+        .args(["--trackers", "t"])
+        .output()
+        .unwrap();
+    let msg = text(&scored);
+    assert!(
+        scored.status.success()
+            && msg.contains("night01_time.txt")
+            && msg.contains("left out of FPS"),
+        "{msg}"
+    );
+    let resumed = eval(&weights_b, &["--name", "t"]);
+    assert!(
+        text(&resumed).contains("tracked 1 sequences, 1 already done"),
+        "{}",
+        text(&resumed)
+    );
+    assert!(dcpt_eval::results::read_times(&times).is_ok());
+
+    // A manifest that records no sequence yet (a run killed in its first), beside a file of the user's: the run
+    // starts, leaving the file alone.
+    std::fs::write(results.join("t/notes.txt"), "mine\n").unwrap();
+    let manifest_path = results.join("t/manifest.json");
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest_path).unwrap()).unwrap();
+    manifest["sequences"] = serde_json::json!({});
+    std::fs::write(&manifest_path, manifest.to_string()).unwrap();
+    let restarted = eval(&weights_b, &["--name", "t"]);
+    assert!(
+        restarted.status.success()
+            && text(&restarted).contains("tracked 2 sequences, 0 already done"),
+        "{}",
+        text(&restarted)
+    );
+    assert_eq!(
+        std::fs::read_to_string(results.join("t/notes.txt")).unwrap(),
+        "mine\n"
+    );
+
     // Results nobody recorded: refused.
     std::fs::create_dir_all(results.join("old")).unwrap();
     std::fs::write(results.join("old/night01.txt"), "1,1,1,1\n").unwrap();

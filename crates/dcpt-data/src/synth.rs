@@ -216,13 +216,36 @@ pub fn write_dataset(cfg: &SynthConfig) -> Result<SynthSummary> {
             ));
         }
     }
-    mkdir(&cfg.out)?;
-    match cfg.format.as_str() {
-        "got10k" => write_got10k(cfg),
-        "lasot" => write_lasot(cfg),
-        "uavdark135" => write_uavdark(cfg),
-        _ => write_bdd(cfg),
+    // Written into a hidden sibling and renamed into place when whole: an interrupted run leaves no folder that
+    // looks like a dataset with part of its sequences (a rerun of the quickstart skips a folder that is there).
+    dcpt_io::remove_stale_temp_siblings(&cfg.out);
+    let staging = dcpt_io::temp_sibling(&cfg.out);
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(|e| DataError::io(&staging, e))?;
     }
+    let staged = SynthConfig {
+        out: staging.clone(),
+        ..cfg.clone()
+    };
+    mkdir(&staging)?;
+    let written = match cfg.format.as_str() {
+        "got10k" => write_got10k(&staged),
+        "lasot" => write_lasot(&staged),
+        "uavdark135" => write_uavdark(&staged),
+        _ => write_bdd(&staged),
+    }
+    .and_then(|summary| {
+        if cfg.out.exists() {
+            // Empty (checked above): the rename needs the name free.
+            std::fs::remove_dir(&cfg.out).map_err(|e| DataError::io(&cfg.out, e))?;
+        }
+        std::fs::rename(&staging, &cfg.out).map_err(|e| DataError::io(&cfg.out, e))?;
+        Ok(summary)
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    written
 }
 
 // ---- scenes ----

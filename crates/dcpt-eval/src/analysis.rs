@@ -175,7 +175,17 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
                     }
                 ));
             }
-            match tracker.read_times(name)? {
+            // The times only feed the FPS column: an unreadable file leaves the sequence out of it, as a
+            // file of the wrong length does, instead of stopping the scores.
+            let times = match tracker.read_times(name) {
+                Ok(times) => times,
+                Err(e) => {
+                    note(format!("{e}: left out of FPS"));
+                    unmatched_times.push(name.clone());
+                    continue;
+                }
+            };
+            match times {
                 Some(times) if times.len() == pred.len() => {
                     frames += times.len();
                     seconds += times.iter().sum::<f64>();

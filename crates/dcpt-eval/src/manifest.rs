@@ -267,10 +267,13 @@ impl EvalManifest {
         let Some(record) = self.sequences.get(seq) else {
             return false;
         };
+        // The times too: a damaged time file is tracked again, as damaged boxes are, so the FPS stays whole.
+        let frames = record.data.frames;
         record.data == *data
+            && out.read_boxes(seq).is_ok_and(|boxes| boxes.len() == frames)
             && out
-                .read_boxes(seq)
-                .is_ok_and(|boxes| boxes.len() == record.data.frames)
+                .read_times(seq)
+                .is_ok_and(|times| times.is_some_and(|t| t.len() == frames))
     }
 }
 
@@ -393,16 +396,11 @@ impl ResultDir {
             found.sequences.keys().any(|s| self.is_done(s))
         };
         if !has_results {
-            // A run that stopped before its first sequence: nothing of it to keep or mix. Other `.txt` files
-            // are not its own.
-            let others = txt_files(self)?.len();
-            return Ok(if others == 0 {
-                FolderState::Empty
-            } else {
-                FolderState::Unknown {
-                    result_files: others,
-                }
-            });
+            // A run that stopped before it recorded a sequence: nothing of it to keep or mix, so start. Its
+            // manifest says the folder is a run's: `.txt` files beside it are the user's (left alone, as they are
+            // once a sequence is recorded) or the unrecorded result of a run killed between writing a sequence
+            // and recording it (tracked again, as an unrecorded sequence is in a resumed run).
+            return Ok(FolderState::Empty);
         }
         let mut diff = manifest.differences(&found);
         if found.is_legacy() {

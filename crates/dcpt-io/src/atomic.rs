@@ -20,8 +20,9 @@ pub fn temp_sibling(path: &Path) -> PathBuf {
     parent_dir(path).join(format!(".{name}.{}.tmp", std::process::id()))
 }
 
-/// Remove the temporary siblings of `path` (see [`temp_sibling`]) left by processes that no longer run (a
-/// `kill -9`, a power cut), so a later write to the same name cleans up after them. A file whose process still
+/// Remove the temporary siblings of `path` (see [`temp_sibling`]: files, or folders being filled before they
+/// are renamed into place) left by processes that no longer run (a `kill -9`, a power cut), so a later write to
+/// the same name cleans up after them. A file whose process still
 /// runs is left alone, and so is every file where liveness cannot be told (no `/proc`: not Linux). Returns how
 /// many were removed.
 pub fn remove_stale_temp_siblings(path: &Path) -> usize {
@@ -48,9 +49,16 @@ pub fn remove_stale_temp_siblings(path: &Path) -> usize {
             continue;
         };
         let alive = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
-        if !alive && std::fs::remove_file(entry.path()).is_ok() {
-            removed += 1;
+        if alive {
+            continue;
         }
+        let path = entry.path();
+        let gone = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed += usize::from(gone.is_ok());
     }
     removed
 }
@@ -119,6 +127,16 @@ mod tests {
         }
         assert_eq!(remove_stale_temp_siblings(&p), 1);
         assert!(!dead.exists() && mine.exists() && other.exists());
+        // A folder being filled before its rename (a generated dataset), of a dead process and of this one.
+        let data = dir.path().join("day");
+        let dead_dir = dir.path().join(".day.4999999.tmp");
+        let mine_dir = temp_sibling(&data);
+        for d in [&dead_dir, &mine_dir] {
+            std::fs::create_dir_all(d.join("train")).unwrap();
+            std::fs::write(d.join("train/list.txt"), b"half").unwrap();
+        }
+        assert_eq!(remove_stale_temp_siblings(&data), 1);
+        assert!(!dead_dir.exists() && mine_dir.exists());
     }
 
     #[test]
