@@ -17,7 +17,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let init: Vec<f64> = init.split(',').map(str::parse).collect::<Result<_, _>>()?;
     let init: [f64; 4] = init.try_into().map_err(|_| "the box is x,y,w,h")?;
 
-    // The CPU with its default kernels; precision `auto` (bf16 where AMX runs, fp32 elsewhere).
+    // The CPU with its default kernels; precision `auto`: bf16 where AMX runs, int8-bf16 on the AVX-512 BF16
+    // dot products, int8 on other AVX2 CPUs, fp32 otherwise (`--precision fp32` in `dcpt` gives the authors' boxes).
     let compute = Compute::resolve(&ComputeRequest::default())?;
     let mut tracker =
         Tracker::from_files(&PathBuf::from(config), &PathBuf::from(weights), &compute)?;
@@ -27,12 +28,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let run = track_stream(&mut tracker, &mut source, &mut boxes, &options);
     run.outcome?;
+    // Frame 0 is the initialisation; the rate is over the tracking steps after it.
+    let steps = run.boxes.len() - 1;
     let seconds: f64 = run.times.iter().skip(1).sum();
-    eprintln!(
-        "{} frames of {}, {:.1} fps",
-        run.boxes.len(),
-        source.name,
-        (run.boxes.len() - 1) as f64 / seconds
-    );
+    let rate = if steps > 0 {
+        format!("{:.1} fps", steps as f64 / seconds)
+    } else {
+        "no tracking step (one frame)".to_string()
+    };
+    eprintln!("{} frames of {}, {rate}", run.boxes.len(), source.name);
     Ok(())
 }

@@ -235,8 +235,28 @@ fn quickstart_smoke_size_runs_every_step() {
     let still = image::open(tmp.path().join("qs/night-side-by-side.png")).unwrap();
     assert_eq!(still.width(), 2 * 320 + 4);
     assert!(width as u32 <= still.width());
-    // `dcpt render` names what is missing.
+    // A rerun with other options would skip every step as done and describe options its models were not made
+    // with: refused. The same options resume (everything skipped); out-of-range minutes are refused.
     let qs = tmp.path().join("qs");
+    let (ok, _, stderr) = run(dcpt()
+        .args(["quickstart", "--smoke", "--seed", "8", "--out"])
+        .arg(&qs));
+    assert!(
+        !ok && stderr.contains("holds a quickstart made with other options"),
+        "{stderr}"
+    );
+    let again = run_ok(dcpt().args(["quickstart", "--smoke", "--out"]).arg(&qs));
+    assert!(again.contains("| DCPT |"), "{again}");
+    for minutes in ["inf", "NaN", "0", "2000"] {
+        let (ok, _, stderr) = run(dcpt()
+            .args(["quickstart", "--minutes", minutes, "--out"])
+            .arg(tmp.path().join("qs-minutes")));
+        assert!(
+            !ok && stderr.contains("--minutes must be"),
+            "{minutes}: {stderr}"
+        );
+    }
+    // `dcpt render` names what is missing.
     let (ok, _, stderr) = run(dcpt()
         .args(["render", "--bench", "uavdark135", "--data-root"])
         .arg(qs.join("data/uavdark135-night"))

@@ -14,6 +14,8 @@ use crate::error::{Error, Result};
 /// searched around the previous box and the new box clipped to the frame.
 pub struct Tracker {
     inner: dcpt_eval::Tracker<DcptPredictor>,
+    /// The first frame's width and height: every frame of a run has them (boxes are carried in its pixels).
+    frame_size: Option<(u32, u32)>,
 }
 
 impl Tracker {
@@ -31,6 +33,7 @@ impl Tracker {
     pub fn from_config(config: &DcptConfig, weights: &Path, compute: &Compute) -> Result<Self> {
         Ok(Self {
             inner: dcpt_eval::load_tracker(config, weights, compute)?,
+            frame_size: None,
         })
     }
 
@@ -39,16 +42,50 @@ impl Tracker {
         let params = dcpt_eval::tracker_params(config);
         Self {
             inner: dcpt_eval::Tracker::new(DcptPredictor::new(model, device), params),
+            frame_size: None,
         }
     }
 
-    /// Start on `frame` with the target at `init` (finite, positive size).
+    /// Start on `frame` with the target at `init`: finite, a positive size, inside the frame (the template is
+    /// cut around it). The frame is at least the clip margin (10 px) on each side, so that a box can be kept
+    /// inside it at that size.
     pub fn initialize(&mut self, frame: &RgbImage, init: BoxXywh) -> Result<()> {
-        Ok(self.inner.initialize(frame, init)?)
+        let (width, height) = frame.dimensions();
+        let margin = dcpt_eval::tracker::CLIP_MARGIN;
+        if f64::from(width) < margin || f64::from(height) < margin {
+            return Err(Error::FrameTooSmall {
+                width,
+                height,
+                margin,
+            });
+        }
+        if dcpt_data::bbox::is_valid(&init) {
+            crate::stream::check_init_inside(init, width, height).map_err(|_| {
+                Error::InitOutside {
+                    init,
+                    width,
+                    height,
+                }
+            })?;
+        }
+        self.inner.initialize(frame, init)?;
+        self.frame_size = Some((width, height));
+        Ok(())
     }
 
-    /// The target's box in `frame`, the next frame after the last one seen.
+    /// The target's box in `frame`, the next frame after the last one seen; `frame` has the first frame's size.
     pub fn track(&mut self, frame: &RgbImage) -> Result<BoxXywh> {
+        if let Some((first_width, first_height)) = self.frame_size {
+            let (width, height) = frame.dimensions();
+            if (width, height) != (first_width, first_height) {
+                return Err(Error::FrameSize {
+                    width,
+                    height,
+                    first_width,
+                    first_height,
+                });
+            }
+        }
         Ok(self.inner.track(frame)?)
     }
 

@@ -101,3 +101,40 @@ fn stop_flag_and_bad_init_end_the_run() {
     assert!(err.contains("outside the first frame (320x180)"), "{err}");
     assert!(run.boxes.is_empty());
 }
+
+/// The library's `Tracker` refuses, as `track_stream` does, what would give boxes that mean nothing: an initial
+/// box outside the first frame, a frame of another size than the first, and frames under the clip margin
+/// (no box of its size fits in them).
+#[test]
+fn tracker_refuses_boxes_outside_other_sizes_and_tiny_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = tracker(dir.path());
+    let frame = |w: u32, h: u32| dcpt::RgbImage::from_pixel(w, h, dcpt::Rgb([90, 60, 30]));
+    let msg = t
+        .initialize(&frame(160, 120), [500.0, 500.0, 20.0, 20.0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("lies outside the first frame (160x120) and does not overlap it"),
+        "{msg}"
+    );
+    let msg = t
+        .initialize(&frame(5, 5), [1.0, 1.0, 3.0, 3.0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("a 5x5 frame") && msg.contains("at least 10 px"),
+        "{msg}"
+    );
+    assert!(t.state().is_none());
+
+    t.initialize(&frame(160, 120), [40.0, 40.0, 30.0, 30.0])
+        .unwrap();
+    let msg = t.track(&frame(32, 24)).unwrap_err().to_string();
+    assert!(
+        msg.contains("a 32x24 frame after a first frame of 160x120"),
+        "{msg}"
+    );
+    let [x, y, w, h] = t.track(&frame(160, 120)).unwrap();
+    assert!(x >= 0.0 && y >= 0.0 && x + w <= 160.0 && y + h <= 120.0);
+}

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use clap::{Args, Parser};
 use dcpt_data::synth::{NightModel, Scenes};
 
@@ -228,11 +228,56 @@ fn read_scores(json: &Path, tracker: &str) -> anyhow::Result<Scores> {
     })
 }
 
+/// The options that shape a quickstart's data and models, kept in its folder: a rerun resumes only what they
+/// made (`--ablation` only adds rows, so it is not among them).
+fn options_record(a: &QuickstartArgs) -> serde_json::Value {
+    serde_json::json!({
+        "minutes": a.minutes,
+        "seed": a.seed,
+        "scenes": a.scenes.to_string(),
+        "night_model": a.night_model.to_string(),
+        "smoke": a.smoke,
+    })
+}
+
+/// A rerun into a quickstart's folder must ask for what that folder holds: its steps are skipped as done, and the
+/// summary would describe options its models were not made with.
+fn check_same_options(out: &Path, a: &QuickstartArgs) -> anyhow::Result<()> {
+    let path = out.join("quickstart.json");
+    let wanted = options_record(a);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let found: serde_json::Value = serde_json::from_str(&text).with_context(|| {
+                format!("{}: not a quickstart's options record", path.display())
+            })?;
+            if found != wanted {
+                bail!(
+                    "{} holds a quickstart made with other options ({found}; asked: {wanted}); rerun with those \
+                     options to resume it, or choose another --out",
+                    out.display()
+                );
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            dcpt_io::write_atomic(&path, wanted.to_string().as_bytes())
+                .with_context(|| format!("writing {}", path.display()))
+        }
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
 pub fn run(a: QuickstartArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(a.minutes > 0.0, "--minutes must be positive");
+    // A day of training is past any use of the tiny model, and keeps the pair counts far from overflowing.
+    anyhow::ensure!(
+        a.minutes > 0.0 && a.minutes <= 1440.0,
+        "--minutes must be a positive number of minutes, at most 1440 (a day); got {}",
+        a.minutes
+    );
     let out = a.out.clone();
     dcpt_io::create_dir_all(out.join("configs"))
         .with_context(|| format!("creating {}", out.join("configs").display()))?;
+    check_same_options(&out, &a)?;
     let variants: Vec<&Variant> = if a.ablation {
         VARIANTS.iter().collect()
     } else {

@@ -386,8 +386,14 @@ fn write_outputs(
         args.out.display().to_string()
     };
     if !args.quiet {
+        // One frame is the initial box only: no tracking step ran to time.
+        let rate = if n > 1 {
+            format!("{fps:.1} fps (crop + forward + map back)")
+        } else {
+            "the initial box only (no tracking step)".to_string()
+        };
         eprintln!(
-            "{n} frames of {source_name} ({}x{}), {fps:.1} fps (crop + forward + map back), boxes: {out_name}",
+            "{n} frames of {source_name} ({}x{}), {rate}, boxes: {out_name}",
             run.size.0, run.size.1
         );
     }
