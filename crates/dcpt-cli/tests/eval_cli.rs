@@ -362,6 +362,14 @@ fn eval_results_are_tied_to_the_weights_that_made_them() {
         std::fs::read_to_string(results.join("t/notes.txt")).unwrap(),
         "mine\n"
     );
+    // The other kernels' boxes differ in the last digits and their speed by several times: not mixed in.
+    let candle = eval(&weights_b, &["--name", "t", "--kernels", "candle"]);
+    let msg = text(&candle);
+    assert_eq!(candle.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("kernels fused vs candle (--kernels fused continues them)"),
+        "{msg}"
+    );
 
     // Results nobody recorded: refused.
     std::fs::create_dir_all(results.join("old")).unwrap();

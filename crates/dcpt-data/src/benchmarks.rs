@@ -485,11 +485,12 @@ impl Benchmark {
     /// error that lists the known ones.
     pub fn select(&mut self, names: &[String]) -> Result<()> {
         let mut chosen: Vec<SequenceInfo> = Vec::with_capacity(names.len());
-        for name in names {
-            if chosen.iter().any(|s| &s.name == name) {
+        // `a, b` and `a,b,` as typed in a shell mean `a,b`.
+        for name in names.iter().map(|n| n.trim()).filter(|n| !n.is_empty()) {
+            if chosen.iter().any(|s| s.name == name) {
                 continue;
             }
-            match self.sequences.iter().find(|s| &s.name == name) {
+            match self.sequences.iter().find(|s| s.name == name) {
                 Some(s) => chosen.push(s.clone()),
                 None => {
                     let known: Vec<&str> = self

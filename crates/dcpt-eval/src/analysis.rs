@@ -120,6 +120,7 @@ pub fn score_trackers(bench: &Benchmark, trackers: &[ResultDir]) -> Result<Repor
             bench.root.display()
         )));
     }
+    crate::results::check_result_names(bench.sequences.iter().map(|s| s.name.as_str()))?;
     let kind = crate::benchmarks::dataset_kind(bench.kind);
     let mut annos: Vec<(String, std::path::PathBuf, Vec<BoxXywh>)> =
         Vec::with_capacity(bench.sequences.len());

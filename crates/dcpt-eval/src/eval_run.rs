@@ -120,6 +120,7 @@ pub fn plan_result_dir(
     data: &BTreeMap<String, SequenceData>,
     replace: bool,
 ) -> Result<Preparation> {
+    crate::results::check_result_names(bench.sequences.iter().map(|s| s.name.as_str()))?;
     Ok(match out.folder_state(manifest, bench, data)? {
         FolderState::Empty => Preparation::Started,
         FolderState::Matches => Preparation::Resumed,

@@ -41,6 +41,11 @@ pub struct EvalManifest {
     pub precision: String,
     /// Device the run used (informative).
     pub device: String,
+    /// Which implementation of the model's operations ran (`fused`, `candle`): their boxes differ in the last
+    /// digits and their speeds by several times, so the two are not mixed in one folder. Absent in manifests
+    /// written before it was recorded (then not compared).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<String>,
     /// The benchmark root (informative: what is compared is each sequence's [`SequenceData`], so a benchmark
     /// that moved resumes, and another one under the same path does not).
     pub data_root: PathBuf,
@@ -219,6 +224,7 @@ impl EvalManifest {
             config,
             precision: precision.into(),
             device: device.into(),
+            kernels: None,
             data_root: data_root.to_path_buf(),
             sequences: BTreeMap::new(),
         })
@@ -257,6 +263,13 @@ impl EvalManifest {
                 "precision {} vs {} (--precision {} continues them)",
                 other.precision, self.precision, other.precision
             ));
+        }
+        if let (Some(theirs), Some(ours)) = (&other.kernels, &self.kernels) {
+            if theirs != ours {
+                out.push(format!(
+                    "kernels {theirs} vs {ours} (--kernels {theirs} continues them)"
+                ));
+            }
         }
         out
     }
@@ -335,7 +348,10 @@ impl ResultDir {
         let manifest: EvalManifest =
             serde_json::from_str(&text).map_err(|e| EvalError::BadFile {
                 path: p.clone(),
-                message: format!("not an eval manifest: {e}"),
+                message: format!(
+                    "not an eval manifest: {e}. Nothing says what made the results beside it, so they are \
+                     neither used nor deleted: evaluate under another --name (or --out), or remove the folder"
+                ),
             })?;
         if manifest.format != MANIFEST_FORMAT && !manifest.is_legacy() {
             return Err(EvalError::BadFile {

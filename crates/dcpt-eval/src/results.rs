@@ -41,6 +41,23 @@ pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     Ok(times)
 }
 
+/// Sequences whose result files would share a name: `X_time.txt` is sequence `X`'s times and sequence
+/// `X_time`'s boxes. Such a benchmark is refused before anything is tracked or scored.
+pub fn check_result_names<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<()> {
+    let names: std::collections::BTreeSet<&str> = names.into_iter().collect();
+    for name in &names {
+        if let Some(base) = name.strip_suffix("_time") {
+            if names.contains(base) {
+                return Err(EvalError::Invalid(format!(
+                    "sequences {base:?} and {name:?} would both write {name}.txt (the first's times, the \
+                     second's boxes): rename one, or leave one out with --sequences"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Write `contents` to `path` atomically (the one implementation: [`dcpt_io::write_atomic`]), so readers
 /// see either the old file or the whole new one.
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<()> {
@@ -128,5 +145,22 @@ impl ResultDir {
         } else {
             Ok(None)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::check_result_names;
+
+    #[test]
+    fn a_sequence_named_after_another_ones_time_file_is_refused() {
+        assert!(check_result_names(["a", "b_time", "time"]).is_ok());
+        let msg = check_result_names(["a_time", "b", "a"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("\"a\" and \"a_time\" would both write a_time.txt"),
+            "{msg}"
+        );
     }
 }

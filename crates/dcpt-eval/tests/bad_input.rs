@@ -214,6 +214,12 @@ fn unknown_sequence_in_subset_is_an_error_listing_known_ones() {
         msg.contains("seq09") && msg.contains("seq01, seq02"),
         "{msg}"
     );
+    // Spaces around a name and an empty name (`a, b,` as typed) are not names.
+    bench
+        .select(&["seq02".into(), " seq01".into(), "".into()])
+        .expect("subset");
+    let names: Vec<&str> = bench.sequences.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["seq02", "seq01"]);
     bench.select(&["seq02".into()]).expect("subset");
     assert_eq!(bench.sequences.len(), 1);
 }

@@ -160,14 +160,17 @@ fn print_and_write_report(
 
 /// Resume, start or clear `out` for this run (the decision is the library's: [`dcpt_eval::plan_result_dir`]
 /// only reads, [`dcpt_eval::prepare_result_dir`] acts); refuse in this command's words.
-fn check_preparation(out: &ResultDir, prepared: Preparation) -> anyhow::Result<()> {
+/// `acted`: `prepared` is what was done (said), not what would be done (the plan, before the model loads).
+fn check_preparation(out: &ResultDir, prepared: Preparation, acted: bool) -> anyhow::Result<()> {
     match prepared {
         Preparation::Resumed | Preparation::Started => Ok(()),
         Preparation::Cleared { removed } => {
-            eprintln!(
-                "--retrack: removed {removed} files of another run from {}",
-                out.dir.display()
-            );
+            if acted {
+                eprintln!(
+                    "--retrack: removed {removed} files of another run from {}",
+                    out.dir.display()
+                );
+            }
             Ok(())
         }
         Preparation::Refused {
@@ -239,6 +242,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         args.compute.device_spec(),
         &args.data_root,
     )?;
+    manifest.kernels = Some(compute.kernels.to_string());
     // What each sequence would be tracked on: a resume keeps only results made from the same files.
     let plan = TrackPlan::read(&bench).map_err(with_untrackable_hint)?;
     let data = plan.data();
@@ -247,6 +251,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     check_preparation(
         &out,
         plan_result_dir(&out, &manifest, &bench, data, args.retrack)?,
+        false,
     )?;
     let mut tracker = load_tracker(&cfg, &args.weights, &compute)?;
     let _lock = out
@@ -256,6 +261,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     check_preparation(
         &out,
         prepare_result_dir(&out, &mut manifest, &bench, data, args.retrack)?,
+        true,
     )?;
     eprintln!(
         "{} from {}: {} sequences -> {}",
