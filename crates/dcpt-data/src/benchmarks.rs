@@ -141,6 +141,8 @@ pub struct Attributes {
     pub dir: PathBuf,
     pub names: Vec<String>,
     pub flags: BTreeMap<String, Vec<bool>>,
+    /// What was not read as written (a file left out, names that do not fit the flags), for a warning.
+    pub problems: Vec<String>,
 }
 
 /// A benchmark found on disk.
@@ -445,6 +447,7 @@ impl Benchmark {
             Vec::new()
         };
         let mut flags = BTreeMap::new();
+        let mut problems = Vec::new();
         // A flag file whose name is not UTF-8 names no sequence a benchmark can hold (see `not_utf8`).
         for p in entries(&dir, Path::is_file).ok()? {
             let Some(stem) = p.file_stem().and_then(|s| s.to_str()) else {
@@ -453,20 +456,30 @@ impl Benchmark {
             if stem == "names" || p.extension().and_then(|e| e.to_str()) != Some("txt") {
                 continue;
             }
-            let Ok(text) = std::fs::read_to_string(&p) else {
-                continue;
+            let text = match std::fs::read_to_string(&p) {
+                Ok(text) => text,
+                Err(e) => {
+                    problems.push(format!("{}: {e} (left out)", p.display()));
+                    continue;
+                }
             };
-            let values: Option<Vec<bool>> = text
+            let values: std::result::Result<Vec<bool>, &str> = text
                 .split(|c: char| c == ',' || c.is_whitespace())
                 .filter(|s| !s.is_empty())
                 .map(|s| match s {
-                    "0" => Some(false),
-                    "1" => Some(true),
-                    _ => None,
+                    "0" => Ok(false),
+                    "1" => Ok(true),
+                    other => Err(other),
                 })
                 .collect();
-            if let Some(v) = values {
-                flags.insert(stem.to_string(), v);
+            match values {
+                Ok(v) => {
+                    flags.insert(stem.to_string(), v);
+                }
+                Err(bad) => problems.push(format!(
+                    "{}: {bad:?} is not a 0/1 flag (the sequence is in no attribute plot)",
+                    p.display()
+                )),
             }
         }
         if flags.is_empty() {
@@ -476,9 +489,21 @@ impl Benchmark {
         let names = if names.len() == width {
             names
         } else {
+            if !names.is_empty() {
+                problems.push(format!(
+                    "{} names {} attributes but the flag files hold {width}: numbered instead",
+                    names_path.display(),
+                    names.len()
+                ));
+            }
             (1..=width).map(|i| format!("attribute {i}")).collect()
         };
-        Some(Attributes { dir, names, flags })
+        Some(Attributes {
+            dir,
+            names,
+            flags,
+            problems,
+        })
     }
 
     /// Keep only the named sequences, in the order given, each once (`a,b,b` is `a,b`); unknown names are an

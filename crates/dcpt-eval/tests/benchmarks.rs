@@ -99,6 +99,22 @@ fn attribute_files_are_read_with_names() {
         ["Illumination Variation", "Low Ambient Intensity"]
     );
     assert_eq!(attrs.flags["seq01"], [true, false]);
+    assert!(attrs.problems.is_empty(), "{:?}", attrs.problems);
+
+    // A flag that is not 0/1 leaves its file out, and names that do not fit the flags are numbered: both said.
+    std::fs::write(root.join("att/seq02.txt"), "1,2\n").unwrap();
+    std::fs::write(root.join("att/names.txt"), "A\nB\nC\n").unwrap();
+    let bench = Benchmark::open(BenchmarkKind::Nat2021, &root, false).expect("open");
+    let attrs = bench.attributes.as_ref().expect("attributes");
+    assert!(!attrs.flags.contains_key("seq02"));
+    assert_eq!(attrs.names, ["attribute 1", "attribute 2"]);
+    assert_eq!(attrs.problems.len(), 2, "{:?}", attrs.problems);
+    assert!(
+        attrs.problems[0].contains("seq02.txt: \"2\" is not a 0/1 flag")
+            && attrs.problems[1].contains("names 3 attributes but the flag files hold 2"),
+        "{:?}",
+        attrs.problems
+    );
 }
 
 #[cfg(unix)]

@@ -226,7 +226,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             bench.unannotated.join(", ")
         );
     }
-    warn_not_utf8(&bench);
+    warn_left_out(&bench);
     let cfg = load_config(args.config.as_deref())?;
     // The benchmark is read only: a result folder inside it (or holding it) would write box files among its
     // frames and annotations.
@@ -335,7 +335,12 @@ fn with_untrackable_hint(e: dcpt_eval::EvalError) -> anyhow::Error {
     }
 }
 
-fn warn_not_utf8(bench: &Benchmark) {
+/// What the benchmark reader left out, said before anything is tracked or scored: sequence files named in
+/// something other than UTF-8, and attribute files that could not be read as written.
+fn warn_left_out(bench: &Benchmark) {
+    for problem in bench.attributes.iter().flat_map(|a| &a.problems) {
+        eprintln!("warning: attributes: {problem}");
+    }
     if !bench.not_utf8.is_empty() {
         let paths: Vec<String> = bench
             .not_utf8
@@ -357,7 +362,7 @@ pub fn score(args: ScoreArgs) -> anyhow::Result<()> {
     if !args.sequences.is_empty() {
         bench.select(&args.sequences)?;
     }
-    warn_not_utf8(&bench);
+    warn_left_out(&bench);
     let names = if args.trackers.is_empty() {
         discover_trackers(&args.results)?
     } else {
