@@ -12,7 +12,7 @@ use crate::bbox::{self, BoxXywh};
 use crate::box_rows::read_box_rows;
 use crate::error::{DataError, Result};
 pub use crate::listing::list_frames;
-use crate::listing::{entries, is_image, split_by_name, sub_dirs, Named};
+use crate::listing::{entries, file_name, is_image, split_by_name, sub_dirs, Named};
 
 /// The benchmarks `dcpt eval` and `dcpt score` know.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -638,12 +638,6 @@ fn span_of(frames: &[PathBuf]) -> String {
         [one] => file_name(one),
         [first, .., last] => format!("{} to {}", file_name(first), file_name(last)),
     }
-}
-
-fn file_name(path: &Path) -> String {
-    path.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| path.display().to_string())
 }
 
 /// Frames are matched to annotation rows by their order, so where every frame is named by a number (`00001.jpg`,

@@ -124,6 +124,13 @@ pub fn split_by_name(
     out
 }
 
+/// A file's name for a message (lossy where it is not UTF-8), or the whole path where it has none.
+pub(crate) fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
+}
+
 /// Sub-folders of `dir`, sorted by the bytes of their names.
 pub fn sub_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
     entries(dir, Path::is_dir)

@@ -273,8 +273,8 @@ pub fn render_frame_folder(input: &Path, output: &Path, seed: u64) -> Result<usi
                 input,
                 format!(
                     "{} and {} would both be written as {}: rename one",
-                    file_label(earlier),
-                    file_label(frame),
+                    crate::listing::file_name(earlier),
+                    crate::listing::file_name(frame),
                     name.display()
                 ),
             ));
@@ -305,12 +305,6 @@ pub fn render_frame_folder(input: &Path, output: &Path, seed: u64) -> Result<usi
         }
     }
     rendered.map(|()| frames.len())
-}
-
-fn file_label(path: &Path) -> String {
-    path.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| path.display().to_string())
 }
 
 /// Compresses and decodes a frame as a drone's JPEG downlink does.

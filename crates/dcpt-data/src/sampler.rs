@@ -229,18 +229,11 @@ impl PairSampler {
                 }
             };
             let patch = self.cfg.patch_size;
+            // Only where the crop was: the words are made once, if every attempt fails.
             let mut reject = |frame: usize, img: &RgbImage| {
                 self.stats.rejected_crops.fetch_add(1, Ordering::Relaxed);
                 rejected += 1;
-                last_rejected = Some(format!(
-                    "{} sequence {} frame {} box {:?} in a {}x{} image",
-                    ds.name(),
-                    seq.name,
-                    frame + 1,
-                    seq.boxes[frame],
-                    img.width(),
-                    img.height()
-                ));
+                last_rejected = Some((d.dataset, d.sequence, frame, img.dimensions()));
             };
             let Some(t) = crop_frame(
                 &template_img,
@@ -268,7 +261,16 @@ impl PairSampler {
         }
         let unreadable = self.cfg.max_attempts - rejected;
         let mut why = Vec::new();
-        if let Some(example) = last_rejected {
+        if let Some((dataset, sequence, frame, (w, h))) = last_rejected {
+            let ds = &self.datasets[dataset];
+            let seq = ds.sequence(sequence);
+            let example = format!(
+                "{} sequence {} frame {} box {:?} in a {w}x{h} image",
+                ds.name(),
+                seq.name,
+                frame + 1,
+                seq.boxes[frame]
+            );
             why.push(format!(
                 "{rejected} crops held no image around the box (a box outside its frame, or far smaller than a \
                  pixel of the crop: boxes in another frame's size or normalised to 0..1?), the last: {example}"

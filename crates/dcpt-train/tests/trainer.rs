@@ -86,6 +86,19 @@ fn snapshot(varmap: &VarMap) -> BTreeMap<String, Vec<u64>> {
         .collect()
 }
 
+/// A foundation-stage run from fresh weights on the fused kernels, the shape most tests here need.
+fn scratch_foundation(run: &Path, cfg: &DcptConfig, t: TrainConfig) -> dcpt_train::Result<Trainer> {
+    Trainer::create(
+        run,
+        cfg,
+        t,
+        Stage::Foundation,
+        Initialisation::Scratch,
+        (Device::Cpu, Kernels::Fused),
+        vec![],
+    )
+}
+
 fn quiet(mut trainer: Trainer) -> Trainer {
     trainer.set_progress(ProgressMode::Quiet);
     trainer
@@ -312,18 +325,7 @@ fn non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint() {
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 2, 3);
     let run = dir.path().join("nan");
-    let mut trainer = quiet(
-        Trainer::create(
-            &run,
-            &cfg,
-            t.clone(),
-            Stage::Foundation,
-            Initialisation::Scratch,
-            (Device::Cpu, Kernels::Fused),
-            vec![],
-        )
-        .unwrap(),
-    );
+    let mut trainer = quiet(scratch_foundation(&run, &cfg, t.clone()).unwrap());
     let mut src = source(&cfg, &t);
     // Epoch 1 (0-based), micro-batch 1: the first optimiser step of that epoch, global step 3.
     src.poison_at = Some((1, 1));
@@ -364,18 +366,7 @@ fn stop_flag_checkpoints_the_exact_position() {
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 4, 1);
     let run = dir.path().join("stop");
-    let mut trainer = quiet(
-        Trainer::create(
-            &run,
-            &cfg,
-            t.clone(),
-            Stage::Foundation,
-            Initialisation::Scratch,
-            (Device::Cpu, Kernels::Fused),
-            vec![],
-        )
-        .unwrap(),
-    );
+    let mut trainer = quiet(scratch_foundation(&run, &cfg, t.clone()).unwrap());
     trainer.set_stop_flag(Arc::new(AtomicBool::new(true)));
     let summary = trainer.run(&mut source(&cfg, &t), None).unwrap();
     let RunOutcome::Interrupted { checkpoint } = summary.outcome else {
@@ -393,19 +384,11 @@ fn stop_flag_checkpoints_the_exact_position() {
         .filter(|e| e.file_name().to_string_lossy().contains("tmp"))
         .collect();
     assert!(leftovers.is_empty());
-    assert!(Trainer::create(
-        &run,
-        &cfg,
-        t,
-        Stage::Foundation,
-        Initialisation::Scratch,
-        (Device::Cpu, Kernels::Fused),
-        vec![]
-    )
-    .err()
-    .unwrap()
-    .to_string()
-    .contains("--resume"));
+    assert!(scratch_foundation(&run, &cfg, t)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("--resume"));
 }
 
 #[test]
@@ -417,18 +400,7 @@ fn short_foundation_run_lowers_the_loss() {
     t.lr_drop_epoch = 2;
     t.backbone_lr_multiplier = 1.0;
     let run = dir.path().join("fall");
-    let mut trainer = quiet(
-        Trainer::create(
-            &run,
-            &cfg,
-            t.clone(),
-            Stage::Foundation,
-            Initialisation::Scratch,
-            (Device::Cpu, Kernels::Fused),
-            vec![],
-        )
-        .unwrap(),
-    );
+    let mut trainer = quiet(scratch_foundation(&run, &cfg, t.clone()).unwrap());
     let summary = trainer.run(&mut source(&cfg, &t), None).unwrap();
     let log = read_log(&run.join("train.jsonl")).unwrap();
     assert_eq!(log.len(), 24);
@@ -538,18 +510,7 @@ fn resume_refuses_fewer_epochs_than_reached() {
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 2, 3);
     let run = dir.path().join("short");
-    let mut trainer = quiet(
-        Trainer::create(
-            &run,
-            &cfg,
-            t.clone(),
-            Stage::Foundation,
-            Initialisation::Scratch,
-            (Device::Cpu, Kernels::Fused),
-            vec![],
-        )
-        .unwrap(),
-    );
+    let mut trainer = quiet(scratch_foundation(&run, &cfg, t.clone()).unwrap());
     trainer.run(&mut source(&cfg, &t), Some(3)).unwrap();
     drop(trainer);
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
@@ -581,17 +542,7 @@ fn a_new_run_refuses_a_finished_run_or_a_folder_of_other_files() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny(false);
     let t = recipe(Stage::Foundation, 1, 1);
-    let create = |run: &Path| {
-        Trainer::create(
-            run,
-            &cfg,
-            t.clone(),
-            Stage::Foundation,
-            Initialisation::Scratch,
-            (Device::Cpu, Kernels::Fused),
-            vec![],
-        )
-    };
+    let create = |run: &Path| scratch_foundation(run, &cfg, t.clone());
     let run = dir.path().join("done");
     let mut trainer = quiet(create(&run).unwrap());
     trainer.run(&mut source(&cfg, &t), None).unwrap();

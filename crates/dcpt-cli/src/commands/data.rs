@@ -285,7 +285,6 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `count` frame indices spread evenly over `0..len`, first and last included (all of them when `count ≥ len`).
 /// What is wrong with a box for a frame of `w` × `h` pixels that no loader can tell without the image: none
 /// of it on the frame, or a side under a pixel (coordinates normalised to 0..1 look like this).
 fn box_fault(b: [f64; 4], w: u32, h: u32) -> Option<&'static str> {
@@ -299,6 +298,7 @@ fn box_fault(b: [f64; 4], w: u32, h: u32) -> Option<&'static str> {
     }
 }
 
+/// `count` frame indices spread evenly over `0..len`, first and last included (all of them when `count ≥ len`).
 fn spread(len: usize, count: usize) -> Vec<usize> {
     match (len, count) {
         (0, _) | (_, 0) => Vec::new(),
