@@ -36,7 +36,7 @@ pub mod cpu;
 pub mod ops;
 
 pub use compute::{
-    parse_device, Compute, ComputeError, ComputeRequest, Kernels, Machine, ModelOptions, Precision,
-    PrecisionRequest, Workload,
+    parse_device, run_on_device, Compute, ComputeError, ComputeRequest, Kernels, Machine,
+    ModelOptions, Precision, PrecisionRequest, Workload,
 };
 pub use cpu::detect::Backend;

@@ -69,8 +69,8 @@ pub use config::{DcptConfig, ModelConfig, PromptConfig, TrackerConfig};
 /// The CPU's model name and the threads the fused kernels split their work over: what timings report beside them.
 pub use dcpt_kernels::cpu::{detect::cpu_model, threads as cpu_threads};
 pub use dcpt_kernels::{
-    parse_device, Compute, ComputeError, ComputeRequest, Kernels, Machine, ModelOptions, Precision,
-    PrecisionRequest, Workload,
+    parse_device, run_on_device, Compute, ComputeError, ComputeRequest, Kernels, Machine,
+    ModelOptions, Precision, PrecisionRequest, Workload,
 };
 pub use error::{ModelError, Result};
 pub use head::BatchNormMode;

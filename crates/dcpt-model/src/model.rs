@@ -145,14 +145,29 @@ impl Dcpt {
         search: &Tensor,
         options: &ForwardOptions,
     ) -> Result<DcptOutput> {
-        check_image_batch("template", template, self.cfg.template_size)
-            .map_err(candle_core::Error::wrap)?;
-        let template_tokens = self.backbone.embed_template(template)?;
-        self.forward_embedded(&template_tokens, search, options)
+        let run = || {
+            check_image_batch("template", template, self.cfg.template_size)
+                .map_err(candle_core::Error::wrap)?;
+            let template_tokens = self.backbone.embed_template(template)?;
+            self.forward_embedded(&template_tokens, search, options)
+        };
+        dcpt_kernels::run_on_device(search.device(), run)
     }
 
-    /// Forward with template tokens embedded once per sequence by [`Backbone::embed_template`].
+    /// Forward with template tokens embedded once per sequence by [`Backbone::embed_template`]. Both forwards
+    /// run on a worker of the CPU's thread pool ([`dcpt_kernels::run_on_device`]).
     pub fn forward_embedded(
+        &self,
+        template_tokens: &Tensor,
+        search: &Tensor,
+        options: &ForwardOptions,
+    ) -> Result<DcptOutput> {
+        dcpt_kernels::run_on_device(search.device(), || {
+            self.forward_embedded_here(template_tokens, search, options)
+        })
+    }
+
+    fn forward_embedded_here(
         &self,
         template_tokens: &Tensor,
         search: &Tensor,

@@ -16,7 +16,8 @@
 //! * `--parts`: the ViT block's pieces with a gradient flowing (each block linear and attention, forward +
 //!   backward), fp32 against bf16 alternating, to see what the speed-up is made of; `--parts-attention`:
 //!   only attention;
-//! * `--only fp32|bf16`: one precision alone, no comparison (to run under a profiler).
+//! * `--only fp32|bf16`: one precision alone, no comparison (to run under a profiler; `--only fp32` also on CPUs
+//!   without bf16 GEMMs, such as AVX2-only ones).
 //!
 //! Besides wall time, each step's CPU time (all threads of the process) is printed: on a shared machine it
 //! does not count the time other processes hold the cores.
@@ -191,19 +192,21 @@ fn stage_bench(cfg: &ModelConfig, stage: Stage, a: &Args) {
             let masks = draw_drop_path(&rates, b, &mut rng, &device).unwrap();
             let cpu_start = cpu_seconds();
             let (t_all, (t_f, t_b, t_o, loss)) = seconds(|| {
-                let (t_f, out) = seconds(|| r.actor.forward(&batch, Some(masks)).unwrap());
-                let loss = out.loss.values().unwrap().total;
-                let (t_b, grads) = seconds(|| out.loss.total.backward().unwrap());
-                let (t_o, ()) = seconds(|| {
-                    // As `dcpt train` does it: the clip coefficient applied inside AdamW's update.
-                    let grads = r.optimiser.gradients(&grads);
-                    let (_, clip) = clip_coefficient(&grads, 0.1).unwrap();
-                    r.optimiser
-                        .step_with_grad_scale(&grads, 1e-4, clip)
-                        .unwrap();
-                    apply_running_stats(&varmap, &out.running_stats).unwrap();
-                });
-                (t_f, t_b, t_o, loss)
+                dcpt_kernels::run_on_device(&device, || {
+                    let (t_f, out) = seconds(|| r.actor.forward(&batch, Some(masks)).unwrap());
+                    let loss = out.loss.values().unwrap().total;
+                    let (t_b, grads) = seconds(|| out.loss.total.backward().unwrap());
+                    let (t_o, ()) = seconds(|| {
+                        // As `dcpt train` does it: the clip coefficient applied inside AdamW's update.
+                        let grads = r.optimiser.gradients(&grads);
+                        let (_, clip) = clip_coefficient(&grads, 0.1).unwrap();
+                        r.optimiser
+                            .step_with_grad_scale(&grads, 1e-4, clip)
+                            .unwrap();
+                        apply_running_stats(&varmap, &out.running_stats).unwrap();
+                    });
+                    (t_f, t_b, t_o, loss)
+                })
             });
             let cpu = cpu_seconds() - cpu_start;
             assert!(loss.is_finite(), "{} loss {loss}", r.name);
@@ -390,9 +393,15 @@ fn main() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     let a = args();
-    if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
-        println!("train_step: the bf16 GEMMs cannot run here ({reason}); nothing to compare");
-        return;
+    // fp32 alone runs anywhere; anything with bf16 needs its GEMMs.
+    if a.only != Some(Precision::Fp32) || a.parts {
+        if let Some(reason) = dcpt_kernels::cpu::detect::unavailable_reason() {
+            println!(
+                "train_step: the bf16 GEMMs cannot run here ({reason}); nothing to compare \
+                 (`--only fp32` times the fp32 step alone)"
+            );
+            return;
+        }
     }
     let cfg = DcptConfig::from_toml_file(&a.config)
         .unwrap_or_else(|e| panic!("{}: {e}", a.config.display()))

@@ -24,6 +24,22 @@ pub fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
+/// `f()` run on a worker of the rayon pool (the global one, unless the caller is already a worker of some
+/// pool, where it runs in place): a forward is a few hundred parallel operations, and each one started from a
+/// thread outside the pool wakes the workers, sleeps until they finish and is woken again, while from a worker
+/// the caller takes its own share of the work and only the other workers are woken. On an AMD EPYC (Zen 5, as
+/// an AVX2-only CPU, 2 threads) the int8 forward took 0.95–0.96× as long this way (paired by run, 30–40
+/// runs); the fp32 forward, with fewer and longer operations, the same. A panic in `f` reaches the caller.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    let mut out = None;
+    // A scope entered from outside the pool runs its body on a worker and blocks the caller until it ends.
+    rayon::scope(|_| out = Some(f()));
+    out.expect("a scope runs its body before it returns")
+}
+
 /// The transpose of a row-major (rows, cols) matrix, row-major (cols, rows), copied in 32 × 32 tiles so that
 /// both sides stay in cache.
 pub fn transpose(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
@@ -78,6 +94,27 @@ mod tests {
             .unwrap();
         assert_eq!(pool.install(super::threads), 3);
         assert_eq!(super::threads(), rayon::current_num_threads());
+    }
+
+    /// `on_pool` runs its closure on a worker of the global pool from outside it, in place from inside a
+    /// pool, returns its value and passes a panic on.
+    #[test]
+    fn on_pool_runs_on_a_worker() {
+        assert_eq!(rayon::current_thread_index(), None);
+        let (index, threads) = super::on_pool(|| (rayon::current_thread_index(), super::threads()));
+        assert!(index.is_some());
+        assert_eq!(threads, rayon::current_num_threads());
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let inner = pool.install(|| {
+            let here = std::thread::current().id();
+            super::on_pool(|| (std::thread::current().id() == here, super::threads()))
+        });
+        assert_eq!(inner, (true, 3));
+        let panicked = std::panic::catch_unwind(|| super::on_pool(|| panic!("inside")));
+        assert!(panicked.is_err());
     }
 
     #[test]
