@@ -3,10 +3,12 @@ use std::path::PathBuf;
 /// What can go wrong loading a tracker or tracking a frame.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("reading config {}", path.display())]
+    /// The config TOML at `path` could not be read or parsed; `error` names the file (and the line, for a
+    /// parse error), so it is the whole message.
+    #[error("{error}")]
     Config {
         path: PathBuf,
-        source: dcpt_model::ModelError,
+        error: dcpt_model::ModelError,
     },
 
     /// The initial box must lie inside the first frame: the template is cut around it.

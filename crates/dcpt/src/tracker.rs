@@ -22,9 +22,9 @@ impl Tracker {
     /// The tracker of the config TOML at `config` with the weights at `weights` (safetensors or an official
     /// `.pth.tar`), computing as `compute` says ([`Compute::resolve`], or [`Compute::cpu_fp32`]).
     pub fn from_files(config: &Path, weights: &Path, compute: &Compute) -> Result<Self> {
-        let cfg = DcptConfig::from_toml_file(config).map_err(|source| Error::Config {
+        let cfg = DcptConfig::from_toml_file(config).map_err(|error| Error::Config {
             path: config.to_path_buf(),
-            source,
+            error,
         })?;
         Self::from_config(&cfg, weights, compute)
     }

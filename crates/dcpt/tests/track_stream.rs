@@ -138,3 +138,30 @@ fn tracker_refuses_boxes_outside_other_sizes_and_tiny_frames() {
     let [x, y, w, h] = t.track(&frame(160, 120)).unwrap();
     assert!(x >= 0.0 && y >= 0.0 && x + w <= 160.0 && y + h <= 120.0);
 }
+
+/// A config that cannot be read or parsed is named once in the error, with the line of a parse error.
+#[test]
+fn config_errors_name_the_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("none.safetensors");
+    let missing = dir.path().join("missing.toml");
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[model]\ndepth = \"two\"\n").unwrap();
+    for (path, expect) in [(&missing, "No such file"), (&bad, "line 2")] {
+        let err = match Tracker::from_files(path, &weights, &Compute::cpu_fp32()) {
+            Err(e) => e,
+            Ok(_) => panic!("{} loaded", path.display()),
+        };
+        assert!(matches!(&err, dcpt::Error::Config { path: p, .. } if p == path));
+        // The message and its sources, as `anyhow`'s `{:#}` prints them.
+        let mut chain = err.to_string();
+        let mut cause = std::error::Error::source(&err);
+        while let Some(c) = cause {
+            chain += &format!(": {c}");
+            cause = c.source();
+        }
+        let name = path.display().to_string();
+        assert_eq!(chain.matches(&name).count(), 1, "{chain}");
+        assert!(chain.contains(expect), "{chain}");
+    }
+}
