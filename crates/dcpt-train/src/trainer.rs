@@ -714,8 +714,9 @@ impl Trainer {
             }
             let stream = (self.state.step * accum as u64) + micro as u64;
             let masks = self.drop_path_masks(stream, batch.len())?;
-            // Forward, loss and backward on a worker of the pool (`dcpt_kernels::run_on_device`): the tiny
-            // model's prompt step took 0.90–0.95× as long so (AMD EPYC Zen 5, natively and as an AVX2-only CPU).
+            // Forward, loss and backward on a worker of the pool, the others kept polling it
+            // (`dcpt_kernels::run_on_device`): the quickstart's prompt stage ran 1.06–1.13× as many samples a
+            // second so (AMD EPYC Zen 5, 150-step runs alternated), with the same weights.
             let (actor, varmap) = (&self.actor, &self.varmap);
             let pass = run_on_device(&self.device, || -> Result<_> {
                 let out = actor.forward(&batch, masks)?;

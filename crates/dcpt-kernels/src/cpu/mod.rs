@@ -24,20 +24,52 @@ pub fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
-/// `f()` run on a worker of the rayon pool (the global one, unless the caller is already a worker of some
-/// pool, where it runs in place): a forward is a few hundred parallel operations, and each one started from a
-/// thread outside the pool wakes the workers, sleeps until they finish and is woken again, while from a worker
-/// the caller takes its own share of the work and only the other workers are woken. On an AMD EPYC (Zen 5, as
-/// an AVX2-only CPU, 2 threads) the int8 forward took 0.95–0.96× as long this way (paired by run, 30–40
-/// runs); the fp32 forward, with fewer and longer operations, the same. A panic in `f` reaches the caller.
+/// `f()` run on a worker of the rayon pool (the global one), with the pool's other workers kept awake until
+/// it returns; in place where the caller is already a worker of some pool. A forward is a few hundred parallel
+/// operations with short serial stretches between them. Started from a thread outside the pool, each one wakes
+/// the workers and sleeps until they are done; and a worker idle for a few tens of microseconds goes to sleep,
+/// so that the next operation waits for it to be woken: on a shared virtual machine that can take
+/// milliseconds, since a sleeping vCPU gives its core back to the host. So `f` runs on a worker, which takes
+/// its own share of each operation, while every other worker polls the pool for work
+/// ([`rayon::yield_now`]) and yields the core to any other runnable thread (the data loader's, in training)
+/// between polls. On an AMD EPYC (Zen 5, 2 threads; alternated run by run with the plain call in one
+/// process) the int8 forward took 0.95× as long as an AVX2-only CPU and the int8-bf16 one 0.93× natively;
+/// ONNX Runtime's thread pool also spins between operations. A panic in `f` reaches the caller.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
     }
+    let done = std::sync::atomic::AtomicBool::new(false);
     let mut out = None;
     // A scope entered from outside the pool runs its body on a worker and blocks the caller until it ends.
-    rayon::scope(|_| out = Some(f()));
+    rayon::scope(|s| {
+        let home = rayon::current_thread_index();
+        let done = &done;
+        for _ in 1..rayon::current_num_threads() {
+            s.spawn(move |_| {
+                if rayon::current_thread_index() == home {
+                    return;
+                }
+                while !done.load(std::sync::atomic::Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::thread::yield_now();
+                    }
+                }
+            });
+        }
+        let _stop = StopSpinning(&done);
+        out = Some(f());
+    });
     out.expect("a scope runs its body before it returns")
+}
+
+/// Ends [`on_pool`]'s spinning workers when its closure returns or unwinds.
+struct StopSpinning<'a>(&'a std::sync::atomic::AtomicBool);
+
+impl Drop for StopSpinning<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, std::sync::atomic::Ordering::Release);
+    }
 }
 
 /// The transpose of a row-major (rows, cols) matrix, row-major (cols, rows), copied in 32 × 32 tiles so that
@@ -113,8 +145,58 @@ mod tests {
             super::on_pool(|| (std::thread::current().id() == here, super::threads()))
         });
         assert_eq!(inner, (true, 3));
+        // A panic ends the polling workers too (or this test would hang) and reaches the caller.
         let panicked = std::panic::catch_unwind(|| super::on_pool(|| panic!("inside")));
         assert!(panicked.is_err());
+        // Nested calls run in place.
+        assert_eq!(super::on_pool(|| super::on_pool(|| 7)), 7);
+    }
+
+    /// Inside `on_pool` the other workers take part: one half of a join waits for the other half to start on
+    /// another thread. And calls from several threads at once all finish with their own results.
+    #[test]
+    fn on_pool_workers_take_part_and_calls_overlap() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::time::{Duration, Instant};
+        if rayon::current_num_threads() < 2 {
+            return; // one worker: nothing to share with
+        }
+        let both = super::on_pool(|| {
+            let started = AtomicBool::new(false);
+            let (waited, other) = rayon::join(
+                || {
+                    let t = Instant::now();
+                    while !started.load(Ordering::Acquire) && t.elapsed() < Duration::from_secs(10)
+                    {
+                        std::hint::spin_loop();
+                    }
+                    (started.load(Ordering::Acquire), std::thread::current().id())
+                },
+                || {
+                    started.store(true, Ordering::Release);
+                    std::thread::current().id()
+                },
+            );
+            waited.0 && waited.1 != other
+        });
+        assert!(
+            both,
+            "the second half of the join did not run on another worker"
+        );
+        let sums: Vec<u64> = std::thread::scope(|s| {
+            let calls: Vec<_> = (0..4u64)
+                .map(|i| {
+                    s.spawn(move || {
+                        super::on_pool(|| {
+                            use rayon::prelude::*;
+                            (0..10_000u64).into_par_iter().map(|v| v * i).sum::<u64>()
+                        })
+                    })
+                })
+                .collect();
+            calls.into_iter().map(|c| c.join().unwrap()).collect()
+        });
+        assert_eq!(sums, (0..4u64).map(|i| i * 49_995_000).collect::<Vec<_>>());
     }
 
     #[test]
