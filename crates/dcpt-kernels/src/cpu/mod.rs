@@ -57,7 +57,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
                 }
             });
         }
-        let _stop = StopSpinning(&done);
+        let _stop = StopSpinning(done);
         out = Some(f());
     });
     out.expect("a scope runs its body before it returns")
