@@ -16,6 +16,9 @@ pub mod nhwc;
 pub(crate) mod scratch;
 pub mod simd;
 
+use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, Ordering};
+
 /// Threads the multi-threaded routines split their work over: the rayon pool they run in (the global one,
 /// which candle sizes from `RAYON_NUM_THREADS` or the physical cores). Not `candle_core::utils::
 /// get_num_threads`, which works that size out again on every call (candle 0.11 reads `/proc/cpuinfo`
@@ -39,36 +42,57 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
     }
-    let done = std::sync::atomic::AtomicBool::new(false);
+    let done = AtomicBool::new(false);
     let mut out = None;
     // A scope entered from outside the pool runs its body on a worker and blocks the caller until it ends.
     rayon::scope(|s| {
-        let home = rayon::current_thread_index();
         let done = &done;
         for _ in 1..rayon::current_num_threads() {
             s.spawn(move |_| {
-                if rayon::current_thread_index() == home {
-                    return;
-                }
-                while !done.load(std::sync::atomic::Ordering::Acquire) {
+                // A worker that runs a body or a poller of some call polls no more: a poller stacked on a
+                // suspended body would hold that body until its own call ends, and two such (each call's
+                // poller on the other's body, with two callers at once) would wait for each other forever.
+                let Some(_busy) = Busy::enter() else { return };
+                while !done.load(Ordering::Acquire) {
                     if rayon::yield_now() != Some(rayon::Yield::Executed) {
                         std::thread::yield_now();
                     }
                 }
             });
         }
-        let _stop = StopSpinning(done);
+        let _stop = StopPolling(done);
+        let _busy = Busy::enter();
         out = Some(f());
     });
     out.expect("a scope runs its body before it returns")
 }
 
-/// Ends [`on_pool`]'s spinning workers when its closure returns or unwinds.
-struct StopSpinning<'a>(&'a std::sync::atomic::AtomicBool);
+thread_local! {
+    /// Whether this thread is running an [`on_pool`] body or poller.
+    static BUSY: Cell<bool> = const { Cell::new(false) };
+}
 
-impl Drop for StopSpinning<'_> {
+/// This thread's [`BUSY`] mark, taken while one body or poller runs (`None` if one already does here).
+struct Busy;
+
+impl Busy {
+    fn enter() -> Option<Self> {
+        (!BUSY.with(|b| b.replace(true))).then_some(Busy)
+    }
+}
+
+impl Drop for Busy {
     fn drop(&mut self) {
-        self.0.store(true, std::sync::atomic::Ordering::Release);
+        BUSY.with(|b| b.set(false));
+    }
+}
+
+/// Ends [`on_pool`]'s polling workers when its closure returns or unwinds.
+struct StopPolling<'a>(&'a AtomicBool);
+
+impl Drop for StopPolling<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
     }
 }
 
@@ -153,7 +177,7 @@ mod tests {
     }
 
     /// Inside `on_pool` the other workers take part: one half of a join waits for the other half to start on
-    /// another thread. And calls from several threads at once all finish with their own results.
+    /// another thread. And calls from several threads at once all finish, with their own results.
     #[test]
     fn on_pool_workers_take_part_and_calls_overlap() {
         use std::sync::atomic::{AtomicBool, Ordering};
@@ -183,20 +207,44 @@ mod tests {
             both,
             "the second half of the join did not run on another worker"
         );
+        // Several callers at once, each call's joins slow enough on one side that the other side is stolen:
+        // the pollers of one call land on workers running another call's body (what once could deadlock).
         let sums: Vec<u64> = std::thread::scope(|s| {
             let calls: Vec<_> = (0..4u64)
                 .map(|i| {
                     s.spawn(move || {
-                        super::on_pool(|| {
-                            use rayon::prelude::*;
-                            (0..10_000u64).into_par_iter().map(|v| v * i).sum::<u64>()
-                        })
+                        (0..40)
+                            .map(|_| {
+                                super::on_pool(|| {
+                                    use rayon::prelude::*;
+                                    (0..16u64)
+                                        .into_par_iter()
+                                        .map(|v| {
+                                            let (a, b) = rayon::join(
+                                                || {
+                                                    std::thread::sleep(Duration::from_micros(100));
+                                                    v * i
+                                                },
+                                                || v + i,
+                                            );
+                                            a + b
+                                        })
+                                        .sum::<u64>()
+                                })
+                            })
+                            .sum::<u64>()
                     })
                 })
                 .collect();
             calls.into_iter().map(|c| c.join().unwrap()).collect()
         });
-        assert_eq!(sums, (0..4u64).map(|i| i * 49_995_000).collect::<Vec<_>>());
+        // Σ_v (v·i + v + i) over v < 16, 40 times.
+        assert_eq!(
+            sums,
+            (0..4u64)
+                .map(|i| 40 * (120 * i + 120 + 16 * i))
+                .collect::<Vec<_>>()
+        );
     }
 
     #[test]
