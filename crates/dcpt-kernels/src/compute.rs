@@ -10,8 +10,8 @@ use crate::cpu::detect::{Backend, Bf16Unit};
 /// `f()` run from where `device`'s work is best started: on the CPU, a worker of the thread pool with the
 /// other workers kept awake ([`crate::cpu::on_pool`]: each parallel operation inside then splits its work with
 /// the calling worker at once, instead of waking the pool from outside and waiting); elsewhere in place (a
-/// CUDA stream is fed from the caller's thread). The model's forward runs this way, and `dcpt train` runs each pass (forward, loss, backward) and
-/// optimiser step so.
+/// CUDA stream is fed from the caller's thread). The model's forwards run this way, and `dcpt train` runs each
+/// pass (forward, loss, backward) and optimiser step so.
 pub fn run_on_device<R: Send>(device: &Device, f: impl FnOnce() -> R + Send) -> R {
     if device.is_cpu() {
         crate::cpu::on_pool(f)
