@@ -36,8 +36,9 @@ pub fn threads() -> usize {
 /// its own share of each operation, while every other worker polls the pool for work
 /// ([`rayon::yield_now`]) and yields the core to any other runnable thread (the data loader's, in training)
 /// between polls. On an AMD EPYC (Zen 5, 2 threads; alternated run by run with the plain call in one
-/// process) the int8 forward took 0.95× as long as an AVX2-only CPU and the int8-bf16 one 0.93× natively;
-/// ONNX Runtime's thread pool also spins between operations. A panic in `f` reaches the caller.
+/// process) the int8 forward took 0.95× the plain call's time with the CPU masked as AVX2-only, and the
+/// int8-bf16 one 0.93× natively; ONNX Runtime's thread pool also spins between operations. A panic in `f`
+/// reaches the caller.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
