@@ -145,13 +145,12 @@ impl Dcpt {
         search: &Tensor,
         options: &ForwardOptions,
     ) -> Result<DcptOutput> {
-        let run = || {
+        dcpt_kernels::run_on_device(search.device(), || {
             check_image_batch("template", template, self.cfg.template_size)
                 .map_err(candle_core::Error::wrap)?;
             let template_tokens = self.backbone.embed_template(template)?;
-            self.forward_embedded(&template_tokens, search, options)
-        };
-        dcpt_kernels::run_on_device(search.device(), run)
+            self.forward_embedded_here(&template_tokens, search, options)
+        })
     }
 
     /// Forward with template tokens embedded once per sequence by [`Backbone::embed_template`]. Both forwards
