@@ -18,7 +18,7 @@ mod atomic;
 mod lock;
 pub mod paths;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 pub use atomic::{create_dir_all, remove_stale_temp_siblings, temp_sibling, write_atomic};
@@ -59,17 +59,48 @@ pub fn save_safetensors(
         .collect::<candle_core::Result<_>>()
         .map_err(tensor_err)?;
     cpu.sort_by(|a, b| a.0.cmp(b.0));
-    let bytes =
-        safetensors::serialize(cpu.iter().map(|(n, t)| (*n, t)), metadata).map_err(|e| {
-            SaveError::Serialize {
-                path: path.into(),
-                message: e.to_string(),
-            }
-        })?;
+    let serialize_err = |message: String| SaveError::Serialize {
+        path: path.into(),
+        message,
+    };
+    let bytes = safetensors::serialize(cpu.iter().map(|(n, t)| (*n, t)), metadata)
+        .map_err(|e| serialize_err(e.to_string()))?;
+    let bytes = with_sorted_header(bytes).map_err(serialize_err)?;
     write_atomic(path, &bytes).map_err(|source| SaveError::Io {
         path: path.into(),
         source,
     })
+}
+
+/// The same safetensors file with its JSON header's keys, and those of its metadata, in sorted order.
+///
+/// safetensors writes the metadata map in `HashMap` order, which changes from one process to the next, so two
+/// runs that save the same tensors and metadata wrote different bytes (a checkpoint's checksum then says nothing
+/// about whether two runs agree). The header only names offsets into the data, so reordering it moves no byte of
+/// data.
+fn with_sorted_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    const LEN: usize = std::mem::size_of::<u64>();
+    let header_len = bytes
+        .get(..LEN)
+        .and_then(|b| usize::try_from(u64::from_le_bytes(b.try_into().ok()?)).ok())
+        .filter(|&n| LEN.checked_add(n).is_some_and(|end| end <= bytes.len()))
+        .ok_or("the serialised header's length is out of range")?;
+    let data_start = LEN + header_len;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[LEN..data_start]).map_err(|e| e.to_string())?;
+    if let Some(metadata) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, String> =
+            serde_json::from_value(metadata.take()).map_err(|e| e.to_string())?;
+        *metadata = serde_json::to_value(sorted).map_err(|e| e.to_string())?;
+    }
+    let mut json = serde_json::to_vec(&header).map_err(|e| e.to_string())?;
+    // safetensors aligns the data to 8 bytes and pads the header with spaces to get there.
+    json.resize(json.len().next_multiple_of(LEN), b' ');
+    let mut out = Vec::with_capacity(LEN + json.len() + bytes.len() - data_start);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[data_start..]);
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -99,5 +130,71 @@ mod tests {
             back["x"].to_vec2::<f32>().unwrap(),
             t.t().unwrap().to_vec2::<f32>().unwrap()
         );
+    }
+
+    #[test]
+    fn the_same_tensors_and_metadata_give_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let tensors: HashMap<String, Tensor> = ["b.weight", "a.bias", "c"]
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                let t = Tensor::arange(i as f32, i as f32 + 5.0, &Device::Cpu).unwrap();
+                (name.to_string(), t)
+            })
+            .collect();
+        let keys: Vec<String> = (0..16).map(|i| format!("key{i:02}")).collect();
+        let save = |name: &str, order: &mut dyn Iterator<Item = &String>| {
+            // Each map gets its own random hasher keys, so the two iterate in different orders.
+            let metadata: HashMap<String, String> = order
+                .map(|k| (k.clone(), format!("value of {k}")))
+                .collect();
+            let p = dir.path().join(name);
+            save_safetensors(&p, &tensors, Some(metadata)).unwrap();
+            std::fs::read(p).unwrap()
+        };
+        let first = save("first.safetensors", &mut keys.iter());
+        let second = save("second.safetensors", &mut keys.iter().rev());
+        assert!(first == second, "two saves of the same content differ");
+
+        let header_len = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        assert_eq!(
+            (8 + header_len) % 8,
+            0,
+            "the data must start 8-byte aligned"
+        );
+        let header = std::str::from_utf8(&first[8..8 + header_len]).unwrap();
+        let at: Vec<usize> = keys
+            .iter()
+            .map(|k| header.find(k.as_str()).unwrap())
+            .collect();
+        assert!(
+            at.windows(2).all(|w| w[0] < w[1]),
+            "metadata keys unsorted: {header}"
+        );
+
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&first).unwrap();
+        let stored = meta.metadata().as_ref().unwrap();
+        assert_eq!(stored.len(), keys.len());
+        assert_eq!(stored["key07"], "value of key07");
+        let back = candle_core::safetensors::load_buffer(&first, &Device::Cpu).unwrap();
+        assert_eq!(back.len(), tensors.len());
+        for (name, t) in &tensors {
+            assert_eq!(
+                back[name].to_vec1::<f32>().unwrap(),
+                t.to_vec1::<f32>().unwrap(),
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_save_without_metadata_stays_readable() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.safetensors");
+        let t = Tensor::new(&[[1u8, 2], [3, 4]], &Device::Cpu).unwrap();
+        save_safetensors(&p, &HashMap::from([("m".to_string(), t)]), None).unwrap();
+        let back = candle_core::safetensors::load(&p, &Device::Cpu).unwrap();
+        assert_eq!(back["m"].to_vec2::<u8>().unwrap(), [[1, 2], [3, 4]]);
     }
 }

@@ -317,6 +317,13 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     let f1 = std::fs::read(straight_dir.join("weights.safetensors")).unwrap();
     let f2 = std::fs::read(split_dir.join("weights.safetensors")).unwrap();
     assert_eq!(f1, f2, "final weight files differ");
+    // The optimiser's file too, metadata and all: a checksum of a checkpoint says whether two runs agree.
+    let last = |run: &std::path::Path| latest_checkpoint(run).unwrap().unwrap();
+    let (last_a, last_b) = (last(&straight_dir), last(&split_dir));
+    assert_eq!(last_a.file_name(), last_b.file_name());
+    let o1 = std::fs::read(last_a.join("optimizer.safetensors")).unwrap();
+    let o2 = std::fs::read(last_b.join("optimizer.safetensors")).unwrap();
+    assert!(o1 == o2, "final optimizer files differ");
 }
 
 #[test]
