@@ -59,46 +59,56 @@ pub fn save_safetensors(
         .collect::<candle_core::Result<_>>()
         .map_err(tensor_err)?;
     cpu.sort_by(|a, b| a.0.cmp(b.0));
-    let serialize_err = |message: String| SaveError::Serialize {
+    let bytes = serialize_sorted(&cpu, metadata).map_err(|message| SaveError::Serialize {
         path: path.into(),
         message,
-    };
-    let bytes = safetensors::serialize(cpu.iter().map(|(n, t)| (*n, t)), metadata)
-        .map_err(|e| serialize_err(e.to_string()))?;
-    let bytes = with_sorted_header(bytes).map_err(serialize_err)?;
+    })?;
     write_atomic(path, &bytes).map_err(|source| SaveError::Io {
         path: path.into(),
         source,
     })
 }
 
-/// The same safetensors file with its JSON header's keys, and those of its metadata, in sorted order.
+/// safetensors' own file for `tensors` with `metadata` written in sorted order.
 ///
 /// safetensors writes the metadata map in `HashMap` order, which changes from one process to the next, so two
-/// runs that save the same tensors and metadata wrote different bytes (a checkpoint's checksum then says nothing
-/// about whether two runs agree). The header only names offsets into the data, so reordering it moves no byte of
-/// data.
-fn with_sorted_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+/// runs that saved the same tensors and metadata wrote different bytes (a checkpoint's checksum then said nothing
+/// about whether two runs agree). So the tensors are serialised without metadata and the sorted map is put
+/// first in the header, where safetensors puts it: with at most one key the bytes are what safetensors writes.
+/// The header only names offsets into the data, so its length may change.
+fn serialize_sorted(
+    tensors: &[(&str, Tensor)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>, String> {
     const LEN: usize = std::mem::size_of::<u64>();
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (*n, t)), None)
+        .map_err(|e| e.to_string())?;
+    let Some(metadata) = metadata else {
+        return Ok(bytes);
+    };
     let header_len = bytes
         .get(..LEN)
         .and_then(|b| usize::try_from(u64::from_le_bytes(b.try_into().ok()?)).ok())
         .filter(|&n| LEN.checked_add(n).is_some_and(|end| end <= bytes.len()))
         .ok_or("the serialised header's length is out of range")?;
     let data_start = LEN + header_len;
-    let mut header: BTreeMap<String, serde_json::Value> =
-        serde_json::from_slice(&bytes[LEN..data_start]).map_err(|e| e.to_string())?;
-    if let Some(metadata) = header.get_mut("__metadata__") {
-        let sorted: BTreeMap<String, String> =
-            serde_json::from_value(metadata.take()).map_err(|e| e.to_string())?;
-        *metadata = serde_json::to_value(sorted).map_err(|e| e.to_string())?;
+    // `{` then the tensors' entries (none: `}`), padded with spaces.
+    let entries = bytes[LEN..data_start]
+        .trim_ascii_end()
+        .strip_prefix(b"{")
+        .ok_or("the serialised header is not a JSON object")?;
+    let sorted: BTreeMap<String, String> = metadata.into_iter().collect();
+    let mut header = b"{\"__metadata__\":".to_vec();
+    header.extend(serde_json::to_vec(&sorted).map_err(|e| e.to_string())?);
+    if entries != b"}" {
+        header.push(b',');
     }
-    let mut json = serde_json::to_vec(&header).map_err(|e| e.to_string())?;
+    header.extend_from_slice(entries);
     // safetensors aligns the data to 8 bytes and pads the header with spaces to get there.
-    json.resize(json.len().next_multiple_of(LEN), b' ');
-    let mut out = Vec::with_capacity(LEN + json.len() + bytes.len() - data_start);
-    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
-    out.extend_from_slice(&json);
+    header.resize(header.len().next_multiple_of(LEN), b' ');
+    let mut out = Vec::with_capacity(LEN + header.len() + bytes.len() - data_start);
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(&header);
     out.extend_from_slice(&bytes[data_start..]);
     Ok(out)
 }
@@ -186,6 +196,30 @@ mod tests {
                 "{name}"
             );
         }
+    }
+
+    #[test]
+    fn one_metadata_key_gives_safetensors_own_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let t = |v: f32| Tensor::new(&[v, v + 1.0], &Device::Cpu).unwrap();
+        let tensors = HashMap::from([("z".to_string(), t(1.0)), ("a.b".to_string(), t(3.0))]);
+        let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
+        let p = dir.path().join("one.safetensors");
+        save_safetensors(&p, &tensors, Some(metadata.clone())).unwrap();
+        let mut sorted: Vec<_> = tensors.iter().collect();
+        sorted.sort_by_key(|(name, _)| name.as_str());
+        let theirs =
+            safetensors::serialize(sorted.iter().map(|(n, t)| (n.as_str(), *t)), Some(metadata))
+                .unwrap();
+        assert!(std::fs::read(&p).unwrap() == theirs);
+        // And metadata without any tensor.
+        let empty = dir.path().join("empty.safetensors");
+        let metadata = HashMap::from([("k".to_string(), "v".to_string())]);
+        save_safetensors(&empty, &HashMap::new(), Some(metadata)).unwrap();
+        let bytes = std::fs::read(&empty).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        assert_eq!(meta.metadata().as_ref().unwrap()["k"], "v");
+        assert!(meta.tensors().is_empty());
     }
 
     #[test]
