@@ -237,6 +237,61 @@ fn track_writes_boxes_and_renders() {
 }
 
 #[test]
+fn track_refuses_a_file_another_run_writes_and_a_frame_gap_under_gt() {
+    let dir = workdir("track_guard");
+    write_benchmark(&dir.join("bench"));
+    let (config, weights) = tiny_weights(&dir);
+    let frames = dir.join("bench/data_seq/night01");
+    let gt = dir.join("bench/anno/night01.txt");
+    let track = |frames: &Path, out: &Path, extra: &[&str]| {
+        let mut cmd = dcpt();
+        cmd.args(["track", "-q", "--init", "60,40,30,22", "--frames"])
+            .arg(frames)
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(out)
+            .args(extra);
+        run(&mut cmd)
+    };
+
+    // Another writer holds the file (as a running `dcpt track` does): refused, the file untouched.
+    let boxes = dir.join("boxes.txt");
+    std::fs::write(&boxes, "1,2,3,4\n").unwrap();
+    let held = std::fs::File::open(&boxes).unwrap();
+    held.try_lock().unwrap();
+    let (ok, text) = track(&frames, &boxes, &[]);
+    assert!(
+        !ok && text.contains("being written by another `dcpt track`"),
+        "{text}"
+    );
+    assert_eq!(std::fs::read_to_string(&boxes).unwrap(), "1,2,3,4\n");
+    drop(held);
+    let (ok, text) = track(&frames, &boxes, &[]);
+    assert!(ok, "{text}");
+    assert_eq!(std::fs::read_to_string(&boxes).unwrap().lines().count(), 4);
+
+    // A hidden companion file (macOS's `._` AppleDouble) is no frame.
+    std::fs::write(frames.join("._00001.png"), b"\x00\x05\x16\x07Mac OS X").unwrap();
+    let (ok, text) = track(&frames, &boxes, &[]);
+    assert!(ok, "{text}");
+
+    // A missing frame would shift every later box onto another frame's row of --gt.
+    std::fs::remove_file(frames.join("00002.png")).unwrap();
+    let gt_arg = gt.to_str().unwrap();
+    let plots = dir.join("plots");
+    let plots_arg = plots.to_str().unwrap();
+    let (ok, text) = track(&frames, &boxes, &["--gt", gt_arg, "--plots", plots_arg]);
+    assert!(!ok && text.contains("frame number 2 is missing"), "{text}");
+    // Without ground truth the folder is tracked as it is.
+    let (ok, text) = track(&frames, &boxes, &[]);
+    assert!(ok, "{text}");
+    assert_eq!(std::fs::read_to_string(&boxes).unwrap().lines().count(), 3);
+}
+
+#[test]
 fn profile_reports_params_flops_fps() {
     let text = run_ok(
         dcpt()

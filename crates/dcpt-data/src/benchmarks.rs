@@ -644,7 +644,7 @@ fn span_of(frames: &[PathBuf]) -> String {
 /// as in every benchmark here) the numbers must run on without a gap or a repeat: a missing or renamed frame
 /// would otherwise shift every later frame onto the next row's box without a word. Names that are not all
 /// numbers are taken in their order as they are.
-fn check_numbering(dir: &Path, frames: &[PathBuf]) -> Result<()> {
+pub fn check_numbering(dir: &Path, frames: &[PathBuf]) -> Result<()> {
     let numbers: Option<Vec<u64>> = frames
         .iter()
         .map(|f| {

@@ -80,18 +80,23 @@ pub fn entries(dir: &Path, keep: impl Fn(&Path) -> bool) -> Result<Vec<PathBuf>>
     Ok(out)
 }
 
-/// JPEG and PNG files, by extension (any case).
+/// JPEG and PNG files, by extension (any case), that are not hidden: macOS writes a `._name.jpg` companion (its
+/// AppleDouble metadata, not an image) beside every file it copies to an exFAT, FAT or network drive.
 pub fn is_image(p: &Path) -> bool {
-    matches!(
-        p.extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase())
-            .as_deref(),
-        Some("jpg" | "jpeg" | "png")
-    )
+    let hidden = p
+        .file_name()
+        .is_some_and(|n| n.as_encoded_bytes().starts_with(b"."));
+    !hidden
+        && matches!(
+            p.extension()
+                .and_then(|e| e.to_str())
+                .map(|e| e.to_ascii_lowercase())
+                .as_deref(),
+            Some("jpg" | "jpeg" | "png")
+        )
 }
 
-/// The JPEG/PNG files of a folder in frame order ([`natural_cmp`] of their names), whatever their names'
+/// The JPEG/PNG files of a folder ([`is_image`]) in frame order ([`natural_cmp`] of their names), whatever their names'
 /// encoding.
 pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut frames = entries(dir, |p| p.is_file() && is_image(p))?;

@@ -432,6 +432,27 @@ fn zero_padded_frame_names_keep_their_order() {
 }
 
 #[test]
+fn hidden_files_are_not_frames() {
+    use dcpt_data::benchmarks::list_frames;
+    let dir = tempfile::tempdir().unwrap();
+    // What macOS leaves beside every file it copies to an exFAT or network drive, and other hidden files.
+    for name in [
+        "00001.jpg",
+        "00002.jpg",
+        "._00001.jpg",
+        "._00002.jpg",
+        ".hidden.png",
+        ".jpg",
+    ] {
+        fs::write(dir.path().join(name), b"x").unwrap();
+    }
+    assert_eq!(
+        file_names(&list_frames(dir.path()).unwrap()),
+        ["00001.jpg", "00002.jpg"]
+    );
+}
+
+#[test]
 fn a_benchmark_sequence_of_mixed_frame_sizes_is_refused_and_counted() {
     use dcpt_data::benchmarks::{Benchmark, BenchmarkKind};
     let dir = tempfile::tempdir().unwrap();

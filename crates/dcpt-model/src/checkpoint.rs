@@ -133,8 +133,13 @@ fn sniff(path: &Path) -> Result<CheckpointFormat> {
     }))
 }
 
-/// All tensors of a checkpoint, as stored (dtype unchanged). For `.pth` files the state dict is taken from the
-/// `net` entry when there is one (the authors' format), else the top-level dict itself.
+/// Where a `.pth` file's state dict may sit, in the order looked at: `net` (the authors' pytracking trainer),
+/// `model` (the MAE release and timm-style training scripts), `state_dict` (PyTorch Lightning); else it is the
+/// top-level dict itself.
+pub const STATE_DICT_KEYS: [&str; 3] = ["net", "model", "state_dict"];
+
+/// All tensors of a checkpoint, as stored (dtype unchanged). For `.pth` files the state dict is the first entry
+/// of [`STATE_DICT_KEYS`] that holds tensors, else the top-level dict itself.
 pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     let bad = |e: candle_core::Error| ModelError::NotACheckpoint {
         path: path.into(),
@@ -146,9 +151,14 @@ pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
             Ok(tensors.into_iter().collect())
         }
         CheckpointFormat::TorchZip => {
-            let pth = match candle_core::pickle::PthTensors::new(path, Some("net")) {
-                Ok(p) if !p.tensor_infos().is_empty() => p,
-                Ok(_) | Err(_) => candle_core::pickle::PthTensors::new(path, None).map_err(bad)?,
+            let under_key = STATE_DICT_KEYS.iter().find_map(|key| {
+                candle_core::pickle::PthTensors::new(path, Some(key))
+                    .ok()
+                    .filter(|p| !p.tensor_infos().is_empty())
+            });
+            let pth = match under_key {
+                Some(p) => p,
+                None => candle_core::pickle::PthTensors::new(path, None).map_err(bad)?,
             };
             let mut out = BTreeMap::new();
             let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
@@ -161,8 +171,10 @@ pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
             if out.is_empty() {
                 return Err(ModelError::NotACheckpoint {
                     path: path.into(),
-                    message: "a PyTorch file without any tensors under `net` or at the top level"
-                        .into(),
+                    message: format!(
+                        "a PyTorch file without any tensors under {} or at the top level",
+                        STATE_DICT_KEYS.map(|k| format!("`{k}`")).join(", ")
+                    ),
                 });
             }
             Ok(out)

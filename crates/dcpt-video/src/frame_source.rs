@@ -139,6 +139,14 @@ impl FrameSource {
         self.selection
     }
 
+    /// The frame files, in order, when the source is a folder.
+    pub fn folder_frames(&self) -> Option<&[PathBuf]> {
+        match &self.frames {
+            Frames::Folder(f) => Some(f),
+            _ => None,
+        }
+    }
+
     /// Frames in the source, when known before reading them all.
     pub fn frames_in_source(&self) -> Option<usize> {
         match &self.frames {

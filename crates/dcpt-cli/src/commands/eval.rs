@@ -254,9 +254,14 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         false,
     )?;
     let mut tracker = load_tracker(&cfg, &args.weights, &compute)?;
-    let _lock = out
-        .lock()
-        .with_context(|| format!("{} is in use by another `dcpt eval`", out.dir.display()))?;
+    // Only a held lock means another run: a full or read-only disk fails here too, and says so itself.
+    let _lock = out.lock().map_err(|e| match e {
+        dcpt_eval::EvalError::Locked { .. } => anyhow::Error::new(e).context(format!(
+            "{} is in use by another `dcpt eval`",
+            out.dir.display()
+        )),
+        e => e.into(),
+    })?;
     // Again under the lock: another run may have written there meanwhile.
     check_preparation(
         &out,

@@ -139,6 +139,8 @@ fn progress(quiet: bool, total: Option<usize>) -> ProgressBar {
 
 /// A file written one flushed line at a time, created (replacing an older one) at the first line, so that a
 /// run that fails before its first frame leaves an older file alone and a run that is killed keeps every line.
+/// The writer holds the file's lock (`flock`) from then on: a second `dcpt track` writing to the same file is
+/// refused before it truncates anything, instead of interleaving its lines with the first one's.
 struct LineFile {
     path: PathBuf,
     file: Option<File>,
@@ -158,10 +160,45 @@ impl LineFile {
             |e: std::io::Error| -> SinkError { format!("writing {}: {e}", path.display()).into() };
         let file = match self.file.as_mut() {
             Some(f) => f,
-            None => self.file.insert(File::create(path).map_err(context)?),
+            None => {
+                // Opened without truncating: only the lock's holder may empty it.
+                let file = std::fs::OpenOptions::new()
+                    .write(true)
+                    .create(true)
+                    .truncate(false)
+                    .open(path)
+                    .map_err(context)?;
+                match file.try_lock() {
+                    Ok(()) => {}
+                    Err(std::fs::TryLockError::WouldBlock) => return Err(in_use(path).into()),
+                    Err(std::fs::TryLockError::Error(e)) => return Err(context(e)),
+                }
+                file.set_len(0).map_err(context)?;
+                self.file.insert(file)
+            }
         };
         file.write_all(line.as_bytes()).map_err(context)?;
         file.flush().map_err(context)
+    }
+}
+
+fn in_use(path: &Path) -> String {
+    format!(
+        "{} is being written by another `dcpt track` (it holds the file's lock): wait for it to finish, or \
+         write to another file",
+        path.display()
+    )
+}
+
+/// Refuses a file that another `dcpt track` is writing ([`LineFile`] holds its lock), before the model loads.
+fn refuse_file_in_use(path: &Path) -> anyhow::Result<()> {
+    let Ok(file) = File::open(path) else {
+        return Ok(()); // not there yet (or unreadable: the write says why)
+    };
+    match file.try_lock() {
+        Err(std::fs::TryLockError::WouldBlock) => bail!(in_use(path)),
+        // Released when `file` closes.
+        Ok(()) | Err(std::fs::TryLockError::Error(_)) => Ok(()),
     }
 }
 
@@ -261,12 +298,14 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     refuse_outputs_over_inputs(&args, render.as_ref(), &plots_dir, to_stdout)?;
     if !to_stdout {
         check_writable_file(&args.out)?;
+        refuse_file_in_use(&args.out)?;
     }
     if let Some(r) = &render {
         r.check_writable()?;
     }
     if let Some(t) = &args.times {
         check_writable_file(t)?;
+        refuse_file_in_use(t)?;
     }
     let gt = match &args.gt {
         Some(path) => {
@@ -281,6 +320,16 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
         (Some(dir), None) => FrameSource::folder_or_stdin(dir)?,
         (None, None) => bail!("pass --frames DIR, --frames - or --video FILE"),
     };
+    // The ground truth's rows meet the frames in order, so a missing or renamed numbered frame would score every
+    // later box against another frame's row: refused as `eval` refuses it.
+    if let (Some(_), Some(frames), Some(dir)) = (&gt, source.folder_frames(), &args.frames) {
+        dcpt_data::benchmarks::check_numbering(dir, frames).with_context(|| {
+            format!(
+                "--gt {}",
+                args.gt.as_deref().unwrap_or(Path::new("")).display()
+            )
+        })?;
+    }
     let mut source = source.select(Selection::new(args.start, args.every, args.max_frames)?);
     // Rows past the source's last frame are never scored: a longer file is likely another video's.
     if let (Some(rows), Some(frames)) = (gt.as_ref().map(Vec::len), source.frames_in_source()) {
