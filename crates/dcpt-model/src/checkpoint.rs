@@ -13,6 +13,7 @@ use candle_nn::{VarBuilder, VarMap};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::model::Dcpt;
+pub use crate::pth::STATE_DICT_KEYS;
 pub use crate::tensors::{TensorKind, TensorSpec};
 use dcpt_kernels::{Kernels, ModelOptions};
 
@@ -133,42 +134,40 @@ fn sniff(path: &Path) -> Result<CheckpointFormat> {
     }))
 }
 
-/// Where a `.pth` file's state dict may sit, in the order looked at: `net` (the authors' pytracking trainer),
-/// `model` (the MAE release and timm-style training scripts), `state_dict` (PyTorch Lightning); else it is the
-/// top-level dict itself.
-pub const STATE_DICT_KEYS: [&str; 3] = ["net", "model", "state_dict"];
+/// A checkpoint's tensors as stored (dtype unchanged), and the entries that are tensors this reader cannot
+/// build, `(name, why)` (PyTorch storages of bool, int32, complex … values; none in safetensors files).
+#[derive(Debug)]
+pub struct StoredTensors {
+    pub tensors: BTreeMap<String, Tensor>,
+    pub unreadable: Vec<(String, String)>,
+}
 
-/// All tensors of a checkpoint, as stored (dtype unchanged). For `.pth` files the state dict is the first entry
-/// of [`STATE_DICT_KEYS`] that holds tensors, else the top-level dict itself.
+/// All tensors of a checkpoint ([`read_stored`]); the entries it cannot read are left out. For `.pth` files the
+/// state dict is the first entry of [`STATE_DICT_KEYS`] that holds tensors, else the top-level dict itself.
 pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let bad = |e: candle_core::Error| ModelError::NotACheckpoint {
-        path: path.into(),
-        message: e.to_string(),
-    };
+    Ok(read_stored(path)?.tensors)
+}
+
+/// All tensors of a checkpoint, as stored, and the entries it cannot read. For `.pth` files the state dict is
+/// the first entry of [`STATE_DICT_KEYS`] that holds tensors, else the top-level dict itself
+/// ([`crate::pth::read_pth`]).
+pub fn read_stored(path: &Path) -> Result<StoredTensors> {
     match sniff(path)? {
         CheckpointFormat::Safetensors => {
-            let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(bad)?;
-            Ok(tensors.into_iter().collect())
+            let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| {
+                ModelError::NotACheckpoint {
+                    path: path.into(),
+                    message: e.to_string(),
+                }
+            })?;
+            Ok(StoredTensors {
+                tensors: tensors.into_iter().collect(),
+                unreadable: Vec::new(),
+            })
         }
         CheckpointFormat::TorchZip => {
-            let under_key = STATE_DICT_KEYS.iter().find_map(|key| {
-                candle_core::pickle::PthTensors::new(path, Some(key))
-                    .ok()
-                    .filter(|p| !p.tensor_infos().is_empty())
-            });
-            let pth = match under_key {
-                Some(p) => p,
-                None => candle_core::pickle::PthTensors::new(path, None).map_err(bad)?,
-            };
-            let mut out = BTreeMap::new();
-            let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
-            names.sort();
-            for name in names {
-                if let Some(t) = pth.get(name).map_err(bad)? {
-                    out.insert(name.clone(), t);
-                }
-            }
-            if out.is_empty() {
+            let contents = crate::pth::read_pth(path)?;
+            if contents.tensors.is_empty() && contents.unreadable.is_empty() {
                 return Err(ModelError::NotACheckpoint {
                     path: path.into(),
                     message: format!(
@@ -177,7 +176,10 @@ pub fn read_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
                     ),
                 });
             }
-            Ok(out)
+            Ok(StoredTensors {
+                tensors: contents.tensors,
+                unreadable: contents.unreadable,
+            })
         }
     }
 }
@@ -237,9 +239,26 @@ pub fn read_checked(
     device: &Device,
 ) -> Result<HashMap<String, Tensor>> {
     let specs = expected_tensors(cfg)?;
-    let stored = strip_data_parallel_prefix(path, read_tensors(path)?);
+    let StoredTensors {
+        tensors: stored,
+        unreadable,
+    } = strip_data_parallel_prefix(path, read_stored(path)?);
     let mut out = HashMap::new();
     for spec in &specs {
+        if let Some((_, why)) = unreadable.iter().find(|(name, _)| *name == spec.name) {
+            return Err(ModelError::NotACheckpoint {
+                path: path.into(),
+                message: format!(
+                    "tensor `{}` cannot be read ({why}); the model needs it as {}",
+                    spec.name,
+                    if spec.dtype == DType::I64 {
+                        "an integer tensor"
+                    } else {
+                        "a float tensor"
+                    }
+                ),
+            });
+        }
         let Some(t) = stored.get(&spec.name) else {
             continue; // a prompt tensor `missing` allows to be absent
         };
@@ -265,7 +284,8 @@ pub fn read_checked(
         out.insert(spec.name.clone(), t.to_device(device)?);
     }
     // After the shapes: a shared tensor of another shape says more about a wrong config than the key lists.
-    check_keys(path, &specs, &stored, missing)?;
+    let unreadable_names: Vec<&str> = unreadable.iter().map(|(n, _)| n.as_str()).collect();
+    check_keys(path, &specs, &stored, &unreadable_names, missing)?;
     Ok(out)
 }
 
@@ -274,11 +294,12 @@ pub const DATA_PARALLEL_PREFIX: &str = "module.";
 
 /// `stored` with the [`DATA_PARALLEL_PREFIX`] removed when every key has it (a checkpoint saved from a
 /// wrapped model), which is said on stderr; unchanged otherwise.
-fn strip_data_parallel_prefix(
-    path: &Path,
-    stored: BTreeMap<String, Tensor>,
-) -> BTreeMap<String, Tensor> {
-    if stored.is_empty() || !stored.keys().all(|k| k.starts_with(DATA_PARALLEL_PREFIX)) {
+fn strip_data_parallel_prefix(path: &Path, stored: StoredTensors) -> StoredTensors {
+    let mut names = stored
+        .tensors
+        .keys()
+        .chain(stored.unreadable.iter().map(|(n, _)| n));
+    if stored.tensors.is_empty() || !names.all(|k| k.starts_with(DATA_PARALLEL_PREFIX)) {
         return stored;
     }
     eprintln!(
@@ -286,10 +307,19 @@ fn strip_data_parallel_prefix(
          reading the keys without it",
         path.display()
     );
-    stored
-        .into_iter()
-        .map(|(k, v)| (k[DATA_PARALLEL_PREFIX.len()..].to_string(), v))
-        .collect()
+    let strip = |k: String| k[DATA_PARALLEL_PREFIX.len()..].to_string();
+    StoredTensors {
+        tensors: stored
+            .tensors
+            .into_iter()
+            .map(|(k, v)| (strip(k), v))
+            .collect(),
+        unreadable: stored
+            .unreadable
+            .into_iter()
+            .map(|(k, why)| (strip(k), why))
+            .collect(),
+    }
 }
 
 /// Exactly the expected keys (up to `missing`), or an error that names what differs and, where the difference is
@@ -298,6 +328,7 @@ fn check_keys(
     path: &Path,
     specs: &[TensorSpec],
     stored: &BTreeMap<String, Tensor>,
+    unreadable: &[&str],
     missing: MissingKeys,
 ) -> Result<()> {
     use crate::params::is_prompt_tensor;
@@ -310,8 +341,10 @@ fn check_keys(
         .collect();
     let unexpected: Vec<String> = stored
         .keys()
-        .filter(|k| !expected.contains(k.as_str()))
-        .cloned()
+        .map(String::as_str)
+        .chain(unreadable.iter().copied())
+        .filter(|k| !expected.contains(k))
+        .map(String::from)
         .collect();
     if missing_names.is_empty() && unexpected.is_empty() {
         return Ok(());
@@ -492,16 +525,33 @@ pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
     Ok(dcpt_io::save_safetensors(path, &tensors, Some(metadata))?)
 }
 
-/// Converts any readable checkpoint to safetensors, keeping names and stored dtypes. A float tensor holding NaN
-/// or ±∞ is refused (naming it) before anything is written: every loader would refuse the result.
-pub fn convert_to_safetensors(input: &Path, output: &Path) -> Result<usize> {
-    let tensors = read_tensors(input)?;
+/// What [`convert_to_safetensors`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Conversion {
+    /// Tensors written.
+    pub written: usize,
+    /// Tensor entries of the input that could not be read and so are not in the output, `(name, why)`.
+    pub left_out: Vec<(String, String)>,
+}
+
+/// Converts any readable checkpoint to safetensors, keeping stored dtypes and names (less the
+/// [`DATA_PARALLEL_PREFIX`] where every name has it, as the loaders read them). A float tensor holding NaN or ±∞
+/// is refused (naming it) before anything is written: every loader would refuse the result. Entries this
+/// reader cannot build are left out and returned by name.
+pub fn convert_to_safetensors(input: &Path, output: &Path) -> Result<Conversion> {
+    let StoredTensors {
+        tensors,
+        unreadable,
+    } = strip_data_parallel_prefix(input, read_stored(input)?);
     for (name, t) in &tensors {
         if t.dtype().is_float() {
             refuse_non_finite(input, name, &t.to_dtype(DType::F32)?)?;
         }
     }
-    let n = tensors.len();
+    let written = tensors.len();
     dcpt_io::save_safetensors(output, &tensors.into_iter().collect(), None)?;
-    Ok(n)
+    Ok(Conversion {
+        written,
+        left_out: unreadable,
+    })
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Tensor;
 use candle_nn::VarMap;
 
-use crate::checkpoint::read_tensors;
+use crate::checkpoint::read_stored;
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::pos_embed::template_and_search_pos_embed;
@@ -55,7 +55,10 @@ pub fn init_backbone_from_mae(
     varmap: &VarMap,
     path: &Path,
 ) -> Result<MaeInitReport> {
-    let stored = read_tensors(path)?;
+    let crate::checkpoint::StoredTensors {
+        tensors: stored,
+        unreadable,
+    } = read_stored(path)?;
     let data = varmap.data().lock().map_err(|_| ModelError::Lock)?;
     let mut report = MaeInitReport {
         source: path.into(),
@@ -83,6 +86,22 @@ pub fn init_backbone_from_mae(
             .unwrap_or(k)
             .to_string()
     };
+    // An encoder tensor that cannot be read would keep its fresh initialisation without a word.
+    for (key, why) in &unreadable {
+        let key = stripped(key);
+        let encoder = ["blocks.", "patch_embed.", "norm."]
+            .iter()
+            .any(|p| key.starts_with(p))
+            || key == "cls_token"
+            || key == "pos_embed";
+        if encoder {
+            return Err(ModelError::NotACheckpoint {
+                path: path.into(),
+                message: format!("encoder tensor `{key}` cannot be read ({why})"),
+            });
+        }
+        report.ignored.push(key);
+    }
     let mut saw_blocks = false;
     for (key, value) in &stored {
         let key = stripped(key);

@@ -58,6 +58,7 @@ pub mod onnx;
 pub mod ops;
 pub mod params;
 pub mod pos_embed;
+pub mod pth;
 pub mod reference;
 pub mod tensors;
 pub mod vit;

@@ -240,11 +240,13 @@ fn save_and_reload_gives_identical_outputs() {
     .unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let converted = tmp.path().join("converted.safetensors");
-    dcpt_model::checkpoint::convert_to_safetensors(
+    let conversion = dcpt_model::checkpoint::convert_to_safetensors(
         &dir.join("dcpt_depth2_official.pth.tar"),
         &converted,
     )
     .unwrap();
+    assert_eq!(conversion.written, 185);
+    assert!(conversion.left_out.is_empty(), "{conversion:?}");
     let reloaded = load_model(&cfg.model, &converted, &device).unwrap();
     let io =
         candle_core::safetensors::load(dir.join("dcpt_depth2_io.safetensors"), &device).unwrap();

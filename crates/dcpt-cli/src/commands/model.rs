@@ -290,7 +290,8 @@ pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
         let cfg = load_config(Some(c))?;
         load_model(&cfg.model, &args.weights, &candle_core::Device::Cpu)?;
     }
-    let n = convert_to_safetensors(&args.weights, &args.out)?;
+    let conversion = convert_to_safetensors(&args.weights, &args.out)?;
+    let n = conversion.written;
     let dtypes: std::collections::BTreeSet<String> = read_tensors(&args.out)?
         .values()
         .map(|t| format!("{:?}", t.dtype()))
@@ -300,6 +301,20 @@ pub fn convert(args: ConvertArgs) -> anyhow::Result<()> {
         dtypes.into_iter().collect::<Vec<_>>().join(", "),
         args.out.display()
     );
+    if !conversion.left_out.is_empty() {
+        let names: Vec<String> = conversion
+            .left_out
+            .iter()
+            .map(|(name, why)| format!("`{name}` ({why})"))
+            .collect();
+        eprintln!(
+            "warning: {} tensor entries of {} could not be read and are not in {}: {}",
+            names.len(),
+            args.weights.display(),
+            args.out.display(),
+            names.join(", ")
+        );
+    }
     if let Some(c) = &args.config {
         println!("checked: loads into the model of {}", c.display());
     }
