@@ -6,10 +6,15 @@
 //! A tracker fed such a frame loses its target with nothing said, so the file is checked for completeness before
 //! it is decoded: a JPEG must end its last scan with an end-of-image marker, a PNG must reach its `IEND` chunk.
 //! Every failure names the file.
+//!
+//! A JPEG's EXIF orientation tag is applied, as OpenCV's `imread` applies it (pytracking and the authors' code
+//! read frames with it): a camera or phone still stored sideways is tracked, scored and drawn upright, in the
+//! frame its annotator saw. [`image_size`] reports the size after it.
 
+use std::io::{BufRead, Seek};
 use std::path::{Path, PathBuf};
 
-use image::RgbImage;
+use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 
 use crate::error::{DataError, Result};
 
@@ -67,8 +72,52 @@ pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage> {
     if let Some(reason) = incomplete_reason(bytes) {
         return Err(image_error(reason));
     }
-    let img = image::load_from_memory(bytes).map_err(|e| image_error(e.to_string()))?;
-    Ok(img.to_rgb8())
+    let reader = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| image_error(e.to_string()))?;
+    decode_oriented(reader)
+        .map(|img| img.to_rgb8())
+        .map_err(|e| image_error(describe(e)))
+}
+
+/// Decode an image of a known format with its EXIF orientation applied (the reader of [`decode_rgb`], for
+/// streams whose format is known from their bytes); the decoder's message on failure.
+pub fn decode_rgb_as(
+    bytes: &[u8],
+    format: image::ImageFormat,
+) -> std::result::Result<RgbImage, String> {
+    decode_oriented(ImageReader::with_format(
+        std::io::Cursor::new(bytes),
+        format,
+    ))
+    .map(|img| img.to_rgb8())
+    .map_err(describe)
+}
+
+fn decode_oriented<R: BufRead + Seek>(reader: ImageReader<R>) -> image::ImageResult<DynamicImage> {
+    let mut decoder = reader.into_decoder()?;
+    let orientation = decoder.orientation()?;
+    let mut img = DynamicImage::from_decoder(decoder)?;
+    img.apply_orientation(orientation);
+    Ok(img)
+}
+
+/// The decoder's message, with its memory limit said as what it is (not this machine's memory).
+fn describe(e: image::ImageError) -> String {
+    match e {
+        image::ImageError::Limits(l) => format!(
+            "{l}: decoding it would take more than the image decoder's limit of 512 MiB (the `image` crate's \
+             default, against decompression bombs); a frame this large is far beyond what the tracker needs, \
+             so scale it down"
+        ),
+        e => e.to_string(),
+    }
+}
+
+/// Whether an orientation turns the picture by 90° (so width and height trade places).
+fn turns_sideways(o: image::metadata::Orientation) -> bool {
+    use image::metadata::Orientation::*;
+    matches!(o, Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH)
 }
 
 /// Read and decode an image file strictly (see [`decode_rgb`]).
@@ -77,18 +126,32 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     decode_rgb(&bytes, path)
 }
 
-/// The width and height an image file declares in its header, without decoding it.
+/// The width and height of an image file as [`read_rgb`] gives it (its EXIF orientation applied), from its
+/// header, without decoding it.
 pub fn image_size(path: &Path) -> Result<(u32, u32)> {
     let image_error = |message: String| DataError::Image {
         path: path.to_path_buf(),
         message,
     };
-    image::ImageReader::open(path)
+    if std::fs::metadata(path).is_ok_and(|m| m.len() == 0) {
+        return Err(image_error("empty file".into()));
+    }
+    let reader = ImageReader::open(path)
         .map_err(|e| DataError::io(path, e))?
         .with_guessed_format()
-        .map_err(|e| DataError::io(path, e))?
-        .into_dimensions()
-        .map_err(|e| image_error(e.to_string()))
+        .map_err(|e| DataError::io(path, e))?;
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| image_error(describe(e)))?;
+    let (w, h) = decoder.dimensions();
+    let orientation = decoder
+        .orientation()
+        .map_err(|e| image_error(describe(e)))?;
+    Ok(if turns_sideways(orientation) {
+        (h, w)
+    } else {
+        (w, h)
+    })
 }
 
 /// The error for a frame whose size differs from the first frame of its sequence, or `Ok` when they agree.
@@ -197,6 +260,49 @@ mod tests {
                 && msg.contains("40x30"),
             "{msg}"
         );
+    }
+
+    /// `jpeg` with an EXIF block whose orientation tag is `orientation`, put where cameras put it (after SOI).
+    fn with_exif_orientation(jpeg: &[u8], orientation: u8) -> Vec<u8> {
+        let mut exif = b"Exif\0\0II*\0\x08\0\0\0".to_vec();
+        exif.extend([1, 0]); // one IFD entry: Orientation (0x0112), SHORT, 1 value
+        exif.extend([0x12, 0x01, 3, 0, 1, 0, 0, 0, orientation, 0, 0, 0]);
+        exif.extend([0, 0, 0, 0]); // no next IFD
+        let mut out = jpeg[..2].to_vec();
+        out.extend([0xFF, 0xE1]);
+        out.extend(((exif.len() + 2) as u16).to_be_bytes());
+        out.extend(exif);
+        out.extend(&jpeg[2..]);
+        out
+    }
+
+    #[test]
+    fn the_exif_orientation_is_applied_as_opencv_applies_it() {
+        let jpeg = encoded(image::ImageFormat::Jpeg);
+        let stored = decode_rgb(&jpeg, Path::new("f.jpg")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        // EXIF 6: the stored picture is turned 90° clockwise for display; 3: by 180°; 8: 90° counter-clockwise;
+        // 1: as stored.
+        let upright: [(u8, RgbImage); 4] = [
+            (1, stored.clone()),
+            (3, image::imageops::rotate180(&stored)),
+            (6, image::imageops::rotate90(&stored)),
+            (8, image::imageops::rotate270(&stored)),
+        ];
+        for (orientation, want) in upright {
+            let bytes = with_exif_orientation(&jpeg, orientation);
+            let got = decode_rgb(&bytes, Path::new("f.jpg")).unwrap();
+            assert!(got == want, "orientation {orientation}");
+            let path = dir.path().join(format!("{orientation}.jpg"));
+            std::fs::write(&path, &bytes).unwrap();
+            assert_eq!(
+                image_size(&path).unwrap(),
+                want.dimensions(),
+                "{orientation}"
+            );
+            assert!(read_rgb(&path).unwrap() == want);
+            assert!(decode_rgb_as(&bytes, image::ImageFormat::Jpeg).unwrap() == want);
+        }
     }
 
     #[test]

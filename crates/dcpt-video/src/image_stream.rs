@@ -235,8 +235,7 @@ impl<R: BufRead> ImageStream<R> {
             StreamFormat::Jpeg => image::ImageFormat::Jpeg,
             StreamFormat::Png => image::ImageFormat::Png,
         };
-        image::load_from_memory_with_format(&encoded.bytes, format)
-            .map(|i| i.to_rgb8())
+        dcpt_data::image_io::decode_rgb_as(&encoded.bytes, format)
             .map_err(|e| VideoError::Stream {
                 stream: self.name.clone(),
                 index: self.index - 1,
