@@ -174,6 +174,27 @@ fn failed_starts_leave_nothing_or_a_restartable_folder() {
         assert_eq!(o.status.code(), Some(1), "{}", text(&o));
         assert!(!out.exists(), "{bad}: {} was created", out.display());
     }
+    // Data whose every row the reader refuses: the error says what it left out, and why.
+    let broken = tmp.path().join("broken");
+    synth_got10k(&broken, "2", "25");
+    for seq in ["GOT-10k_Train_000001", "GOT-10k_Train_000002"] {
+        let gt = broken.join("train").join(seq).join("groundtruth.txt");
+        // Decimal commas, as a spreadsheet in some locales writes them: "103,3156;43,5975;...".
+        let rows = std::fs::read_to_string(&gt).unwrap().replace(',', ";").replace('.', ",");
+        std::fs::write(&gt, rows).unwrap();
+    }
+    let o = train(&out, &format!("got10k={}:1", broken.display()), &["--epochs", "1"])
+        .output()
+        .unwrap();
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{msg}");
+    assert!(
+        msg.contains("no sequence to sample from")
+            && msg.contains("malformed box row")
+            && msg.contains("groundtruth.txt:1"),
+        "{msg}"
+    );
+    assert!(!out.exists(), "{} was created", out.display());
 
     // A start killed before (or during) its first checkpoint: run.json, no checkpoint, a partial one.
     let o = train(&out, &data, &["--epochs", "1"]).output().unwrap();

@@ -183,7 +183,22 @@ impl LoaderSource {
             train.seed,
             workers,
             Device::Cpu,
-        )?;
+        )
+        .map_err(|e| match e {
+            // Nothing left to sample from: what the readers skipped is why, so it goes with the error.
+            dcpt_data::DataError::Empty(message) => {
+                let skips = skip_lines(&load_reports);
+                if skips.is_empty() {
+                    dcpt_data::DataError::Empty(message)
+                } else {
+                    dcpt_data::DataError::Empty(format!(
+                        "{message}; what the readers left out:\n{}",
+                        skips.join("\n")
+                    ))
+                }
+            }
+            e => e,
+        })?;
         Ok(Self {
             loader,
             load_reports,
@@ -224,21 +239,25 @@ impl LoaderSource {
 
     /// The load skips as lines for the console (nothing when nothing was skipped).
     pub fn skip_lines(&self) -> Vec<String> {
-        let mut out = Vec::new();
-        for (spec, r) in &self.load_reports {
-            if r.skips.is_empty() {
-                continue;
-            }
-            out.push(format!("{spec}: skipped {} items", r.total_skipped()));
-            for (reason, count) in &r.skips {
-                out.push(format!("  {count:>8}  {reason}"));
-            }
-            for e in r.examples.iter().take(5) {
-                out.push(format!("  e.g. {e}"));
-            }
-        }
-        out
+        skip_lines(&self.load_reports)
     }
+}
+
+fn skip_lines(load_reports: &[(String, dcpt_data::LoadReport)]) -> Vec<String> {
+    let mut out = Vec::new();
+    for (spec, r) in load_reports {
+        if r.skips.is_empty() {
+            continue;
+        }
+        out.push(format!("{spec}: skipped {} items", r.total_skipped()));
+        for (reason, count) in &r.skips {
+            out.push(format!("  {count:>8}  {reason}"));
+        }
+        for e in r.examples.iter().take(5) {
+            out.push(format!("  e.g. {e}"));
+        }
+    }
+    out
 }
 
 impl BatchSource for LoaderSource {
