@@ -180,12 +180,19 @@ fn failed_starts_leave_nothing_or_a_restartable_folder() {
     for seq in ["GOT-10k_Train_000001", "GOT-10k_Train_000002"] {
         let gt = broken.join("train").join(seq).join("groundtruth.txt");
         // Decimal commas, as a spreadsheet in some locales writes them: "103,3156;43,5975;...".
-        let rows = std::fs::read_to_string(&gt).unwrap().replace(',', ";").replace('.', ",");
+        let rows = std::fs::read_to_string(&gt)
+            .unwrap()
+            .replace(',', ";")
+            .replace('.', ",");
         std::fs::write(&gt, rows).unwrap();
     }
-    let o = train(&out, &format!("got10k={}:1", broken.display()), &["--epochs", "1"])
-        .output()
-        .unwrap();
+    let o = train(
+        &out,
+        &format!("got10k={}:1", broken.display()),
+        &["--epochs", "1"],
+    )
+    .output()
+    .unwrap();
     let msg = text(&o);
     assert_eq!(o.status.code(), Some(1), "{msg}");
     assert!(

@@ -8,13 +8,33 @@ use crate::bbox::BoxXywh;
 use crate::error::{DataError, Result};
 
 /// The whole of a text file, the error naming it, without the byte-order mark an editor on Windows may put
-/// first (it would make the first row's first number unreadable).
+/// first (it would make the first row's first number unreadable), and with the lone carriage returns that end
+/// lines in classic Mac OS files (and some spreadsheet exports) made line ends (`str::lines` splits only at
+/// `\n`, so such a file read as one long line).
 pub(crate) fn read_text(path: &Path) -> Result<String> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    Ok(match without_bom(&text) {
+    let text = match without_bom(&text) {
         rest if rest.len() < text.len() => rest.to_string(),
         _ => text,
-    })
+    };
+    Ok(with_lone_cr_as_line_ends(text))
+}
+
+/// `text` with each `\r` not followed by `\n` replaced by `\n` (Windows' `\r\n` is left to `str::lines`).
+fn with_lone_cr_as_line_ends(text: String) -> String {
+    if !text.contains('\r') {
+        return text;
+    }
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        if c == '\r' && chars.peek() != Some(&'\n') {
+            out.push('\n');
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 /// `text` after a leading byte-order mark, if any.
@@ -80,5 +100,22 @@ mod tests {
         assert!(parse_box("1,2,3").is_err());
         assert!(parse_box("1,2,x,4").is_err());
         assert!(parse_box("NaN,NaN,NaN,NaN").unwrap()[0].is_nan());
+    }
+
+    #[test]
+    fn unix_windows_and_classic_mac_line_ends_read_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, text) in [
+            ("unix", "1,2,3,4\n5,6,7,8\n"),
+            ("windows", "\u{feff}1,2,3,4\r\n5,6,7,8\r\n"),
+            ("mac", "1,2,3,4\r5,6,7,8\r"),
+            ("mixed", "1,2,3,4\r\n5,6,7,8\r"),
+        ] {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            let text = read_text(&p).unwrap();
+            let rows: Vec<&str> = text.lines().collect();
+            assert_eq!(rows, ["1,2,3,4", "5,6,7,8"], "{name}");
+        }
     }
 }

@@ -65,6 +65,17 @@ pub fn refuse_output_in_benchmark(
 }
 
 /// The configuration at `path`, or the paper's DCPT-B/256 when none is given.
+/// `path` as a shell reads it back: as it is when it holds only characters no shell treats specially, else in
+/// single quotes (a `'` inside written `'\''`), so a printed command can be pasted as it is.
+pub fn shell_quoted(path: &Path) -> String {
+    let text = path.to_string_lossy();
+    let plain = |c: char| c.is_ascii_alphanumeric() || "/._-+=:,@%".contains(c);
+    if !text.is_empty() && text.chars().all(plain) {
+        return text.into_owned();
+    }
+    format!("'{}'", text.replace('\'', r"'\''"))
+}
+
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<DcptConfig> {
     match path {
         Some(p) => {
@@ -174,5 +185,30 @@ impl ComputeArgs {
     /// The `--device` as given (for messages and manifests).
     pub fn device_spec(&self) -> &str {
         &self.device.device
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shell_quoting_reads_back_as_the_path() {
+        assert_eq!(
+            shell_quoted(Path::new("runs/prompt-1.5")),
+            "runs/prompt-1.5"
+        );
+        assert_eq!(shell_quoted(Path::new("my data/ночь")), "'my data/ночь'");
+        assert_eq!(shell_quoted(Path::new("it's")), r"'it'\''s'");
+        assert_eq!(shell_quoted(Path::new("")), "''");
+        // What sh makes of each.
+        for p in ["my data/run ü", "it's here", "a$b`c\"d", "plain/path"] {
+            let out = std::process::Command::new("sh")
+                .arg("-c")
+                .arg(format!("printf %s {}", shell_quoted(Path::new(p))))
+                .output()
+                .unwrap();
+            assert_eq!(String::from_utf8(out.stdout).unwrap(), p);
+        }
     }
 }

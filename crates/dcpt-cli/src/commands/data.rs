@@ -269,8 +269,19 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
             println!("  {e}");
         }
     }
-    if usable == 0 || stats.visible_boxes == 0 {
+    if stats.visible_boxes == 0 {
         bail!("nothing usable in {} as {}", a.root.display(), a.format);
+    }
+    if usable == 0 {
+        // The rule is the training sampler's; a benchmark's short sequences are still tracked by `dcpt eval`.
+        bail!(
+            "nothing in {} as {} can be sampled for training: no sequence has >= {} frames with more than {} \
+             visible (`dcpt eval` tracks sequences of any length)",
+            a.root.display(),
+            a.format,
+            cfg.min_sequence_frames,
+            cfg.min_visible_frames_exclusive
+        );
     }
     // Scripts gate on the exit status: any damaged row, missing file or unreadable frame fails the check.
     let problems = report.problems() + unreadable.len() + bad_box_count;

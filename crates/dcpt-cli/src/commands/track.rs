@@ -400,10 +400,10 @@ pub fn track(args: TrackArgs) -> anyhow::Result<()> {
     }
     match outcome {
         Err(e) if run.boxes.is_empty() => Err(e),
-        Err(e) => Err(e.context(format!(
-            "stopped after {} tracked frames (written out)",
-            run.boxes.len()
-        ))),
+        Err(e) => Err(e.context(match run.boxes.len() {
+            1 => "stopped after 1 tracked frame".to_string(),
+            n => format!("stopped after {n} tracked frames"),
+        })),
         Ok(()) if interrupted => {
             eprintln!(
                 "interrupted: {} frames tracked and written",

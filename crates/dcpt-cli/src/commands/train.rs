@@ -282,7 +282,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             let message = format!(
                 "stopped after writing checkpoint {}; continue with: dcpt train --resume {}",
                 checkpoint.display(),
-                trainer.run_dir().display()
+                super::common::shell_quoted(trainer.run_dir())
             );
             // A budget (--max-steps) reached is a normal end; Ctrl-C ends with the shell's SIGINT status.
             if trainer.stop_requested() {
