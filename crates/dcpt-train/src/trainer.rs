@@ -819,9 +819,16 @@ impl Trainer {
             std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
         }
         dcpt_io::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        save_varmap(&self.varmap, &tmp.join("weights.safetensors"))?;
-        self.optimiser.save(&tmp.join("optimizer.safetensors"))?;
-        write_json(&tmp.join("state.json"), &self.state)?;
+        let written = save_varmap(&self.varmap, &tmp.join("weights.safetensors"))
+            .map_err(TrainError::from)
+            .and_then(|()| self.optimiser.save(&tmp.join("optimizer.safetensors")))
+            .and_then(|()| write_json(&tmp.join("state.json"), &self.state));
+        if let Err(e) = written {
+            // A full disk, typically: the half-written checkpoint goes (the next start would remove it anyway), so
+            // that what is left is the last whole one.
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
         if target.exists() {
             std::fs::remove_dir_all(&target).map_err(|e| TrainError::io(&target, e))?;
         }

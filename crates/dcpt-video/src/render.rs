@@ -167,7 +167,9 @@ impl Renderer {
             }
             Some(Sink::PngDir) | None => None,
         };
-        if let (Some(file), Some(tmp)) = (file, self.tmp.take()) {
+        // `self.tmp` stays set until the rename, so that a failure on the way (a full disk) leaves no
+        // temporary file behind ([`Drop`]).
+        if let (Some(file), Some(tmp)) = (file, self.tmp.clone()) {
             let file = file
                 .into_inner()
                 .map_err(|e| VideoError::output("writing", &tmp, e.into_error()))?;
@@ -178,6 +180,7 @@ impl Renderer {
                 to: path.clone(),
                 source,
             })?;
+            self.tmp = None;
         }
         Ok(self.target.clone())
     }
