@@ -1,5 +1,5 @@
 //! Reading and writing weights under the official parameter names: the `net` dict of the authors'
-//! `.pth`/`.pth.tar` files (PyTorch zip pickles, read without Python) or flat safetensors files.
+//! `.pth`/`.pth.tar` files (PyTorch zip pickles, read without Python: [`crate::pth`]) or flat safetensors files.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;

@@ -268,7 +268,8 @@ fn max_abs(t: &candle_core::Tensor) -> anyhow::Result<f32> {
 
 #[derive(Args)]
 pub struct ConvertArgs {
-    /// An official .pth/.pth.tar checkpoint (the `net` dict is taken) or any readable checkpoint.
+    /// An official .pth/.pth.tar checkpoint (the `net` dict is taken; else `model`, `state_dict` or the top
+    /// level) or any readable checkpoint.
     #[arg(long)]
     pub weights: PathBuf,
     #[arg(long)]
