@@ -144,6 +144,38 @@ fn data_check_flags_boxes_off_their_frames_or_normalised() {
     );
 }
 
+/// A few sub-pixel boxes among normal ones are in real releases (COCO train2017 has some): a note, no failure.
+#[test]
+fn data_check_notes_a_few_sub_pixel_boxes_without_failing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("got");
+    synth_got10k(&root, "1", "20");
+    let gt = root.join("train/GOT-10k_Train_000001/groundtruth.txt");
+    let rows: Vec<String> = std::fs::read_to_string(&gt)
+        .unwrap()
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            let v: Vec<&str> = l.split(',').collect();
+            if i % 2 == 0 {
+                format!("{},{},0.5,{}", v[0], v[1], v[3])
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    std::fs::write(&gt, rows.join("\n")).unwrap();
+    let o = check(&root, "4");
+    let msg = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{msg}");
+    assert!(
+        msg.contains("note ")
+            && msg.contains("under a pixel on a side")
+            && !msg.contains("suspect"),
+        "{msg}"
+    );
+}
+
 fn train(out: &Path, data: &str, extra: &[&str]) -> Command {
     let mut cmd = dcpt();
     cmd.args(["train", "--stage", "foundation", "--config"])

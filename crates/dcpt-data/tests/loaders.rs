@@ -291,13 +291,17 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
             {"id":10,"image_id":1,"bbox":[1,2,20,10],"iscrowd":0,"segmentation":[[1,2,3]]},
             {"id":11,"image_id":1,"bbox":[1,2,20,10],"iscrowd":1},
             {"id":12,"image_id":1,"bbox":[1,2,-3,10],"iscrowd":0},
-            {"id":13,"image_id":7,"bbox":[1,2,3,10],"iscrowd":0}]}"#,
+            {"id":13,"image_id":7,"bbox":[1,2,3,10],"iscrowd":0},
+            {"id":918,"image_id":1,"bbox":[29.65,38.33,1.03,0.0],"iscrowd":0}]}"#,
     )
     .unwrap();
     let coco = dataset_from_spec("coco", &base.join("coco"), None).unwrap();
     assert_eq!(coco.num_sequences(), 1);
     assert_eq!(coco.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
-    assert_eq!(coco.report().total_skipped(), 2);
+    assert_eq!(coco.report().total_skipped(), 3);
+    // A zero-height box is in the release itself (train2017's annotation 918): left out, no damage.
+    assert_eq!(coco.report().skips["box of zero width or height"], 1);
+    assert_eq!(coco.report().problems(), 2);
 
     // TrackingNet: frames 0.jpg.. and an anno with one malformed row.
     let tn = base.join("tn/TRAIN_0");
@@ -319,24 +323,30 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
     assert_eq!(t.report().skips["malformed box row"], 1);
     assert!(t.load_frame(0, 24).is_ok());
 
-    // ExDark: bbGt annotation next to the image folder.
+    // ExDark: bbGt annotation next to the image folder; like the authors' loader, only boxes over 50 px on both
+    // sides are used (a rule, not damage).
+    let large = image::RgbImage::from_pixel(200, 150, image::Rgb([90, 120, 30]));
     fs::create_dir_all(base.join("exdark/ExDark/Car")).unwrap();
     fs::create_dir_all(base.join("exdark/ExDark_Annno/Car")).unwrap();
-    img.save(base.join("exdark/ExDark/Car/2015_0001.jpg"))
+    large
+        .save(base.join("exdark/ExDark/Car/2015_0001.jpg"))
         .unwrap();
     fs::write(
         base.join("exdark/ExDark_Annno/Car/2015_0001.jpg.txt"),
-        "% bbGt version=3\nCar 5 6 30 20 0 0 0 0 0 0 0\nCar 5 x 30 20 0 0 0 0 0 0 0\n",
+        "% bbGt version=3\nCar 5 6 60 51 0 0 0 0 0 0 0\nCar 5 x 30 20 0 0 0 0 0 0 0\nCar 5 6 30 70 0 0 0 0 0 0 0\n",
     )
     .unwrap();
     let ex = dataset_from_spec("exdark", &base.join("exdark"), None).unwrap();
     assert_eq!(ex.num_sequences(), 1);
-    assert_eq!(ex.sequence(0).boxes[0], [5.0, 6.0, 30.0, 20.0]);
+    assert_eq!(ex.sequence(0).boxes[0], [5.0, 6.0, 60.0, 51.0]);
     assert!(ex.report().examples[0].contains("2015_0001.jpg.txt:3"));
+    assert_eq!(ex.report().skips["box 50 px or less on a side"], 1);
+    assert_eq!(ex.report().problems(), 1);
 
     // SHIFT: Scalabel det_2d.json, night frames only.
     fs::create_dir_all(base.join("shift/img/0001-abc")).unwrap();
-    img.save(base.join("shift/img/0001-abc/00000000_img_front.jpg"))
+    large
+        .save(base.join("shift/img/0001-abc/00000000_img_front.jpg"))
         .unwrap();
     img.save(base.join("shift/img/0001-abc/00000010_img_front.jpg"))
         .unwrap();
@@ -344,7 +354,8 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
         base.join("shift/det_2d.json"),
         r#"{"frames":[
           {"name":"00000000_img_front.jpg","videoName":"0001-abc","attributes":{"timeofday_coarse":"night"},
-           "labels":[{"id":"1","category":"car","box2d":{"x1":1,"y1":2,"x2":21,"y2":12}}]},
+           "labels":[{"id":"1","category":"car","box2d":{"x1":1,"y1":2,"x2":81,"y2":62}},
+                     {"id":"2","category":"truck","box2d":{"x1":10,"y1":20,"x2":45,"y2":34}}]},
           {"name":"00000010_img_front.jpg","videoName":"0001-abc","attributes":{"timeofday_coarse":"daytime"},
            "labels":[{"id":"1","category":"car","box2d":{"x1":1,"y1":2,"x2":21,"y2":12}}]}],
           "config":{}}"#,
@@ -352,10 +363,11 @@ fn coco_trackingnet_exdark_shift_read_their_formats() {
     .unwrap();
     let sh = dataset_from_spec("shift-night", &base.join("shift"), None).unwrap();
     assert_eq!(sh.num_sequences(), 1);
-    assert_eq!(sh.sequence(0).boxes[0], [1.0, 2.0, 20.0, 10.0]);
-    // The daytime frame is counted as left out by the format's rule, not as damage.
+    assert_eq!(sh.sequence(0).boxes[0], [1.0, 2.0, 80.0, 60.0]);
+    // The daytime frame and the 35×14 truck are counted as left out by the format's rules, not as damage.
     let not_night = "not tagged night (this loader keeps night images only)";
     assert_eq!(sh.report().skips[not_night], 1);
+    assert_eq!(sh.report().skips["box 50 px or less on a side"], 1);
     assert!(dcpt_data::datasets::BY_DESIGN_SKIPS.contains(&not_night));
     assert_eq!(sh.report().problems(), 0);
 }
@@ -589,7 +601,7 @@ fn damaged_listings_are_counted_not_misread() {
     }
     fs::write(
         base.join("exdark/ExDark_Annno/Bus/d.jpg.txt"),
-        "% bbGt version=3\nBus 10 20 30 20\n",
+        "% bbGt version=3\nBus 10 20 60 60\n",
     )
     .unwrap();
     fs::write(

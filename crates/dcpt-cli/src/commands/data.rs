@@ -195,10 +195,14 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     let mut unreadable = Vec::new();
     // Boxes that cannot be right for the frame they were decoded with: (reason, examples).
     let mut bad_boxes: std::collections::BTreeMap<&str, Vec<String>> = Default::default();
+    // Sub-pixel boxes are told apart below: a few are in real releases (COCO train2017 has some), coordinates
+    // normalised to 0..1 make every box of their file so.
+    let mut sub_pixel = Vec::new();
     if a.decode > 0 {
         for si in 0..ds.num_sequences() {
             let seq = ds.sequence(si);
             let visible: Vec<usize> = (0..seq.num_frames()).filter(|&f| seq.visible[f]).collect();
+            let (mut seq_decoded, mut seq_sub_pixel) = (0, Vec::new());
             for fi in spread(visible.len(), a.decode)
                 .into_iter()
                 .map(|k| visible[k])
@@ -206,19 +210,33 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
                 match ds.load_frame(si, fi) {
                     Ok(img) => {
                         decoded += 1;
+                        seq_decoded += 1;
                         if let Some(why) = box_fault(seq.boxes[fi], img.width(), img.height()) {
-                            bad_boxes.entry(why).or_default().push(format!(
+                            let example = format!(
                                 "{}: box {:?} in a {}x{} frame",
                                 ds.frame_path(si, fi).display(),
                                 seq.boxes[fi],
                                 img.width(),
                                 img.height()
-                            ));
+                            );
+                            if why == SUB_PIXEL {
+                                seq_sub_pixel.push(example);
+                            } else {
+                                bad_boxes.entry(why).or_default().push(example);
+                            }
                         }
                     }
                     Err(e) => unreadable.push(e.to_string()),
                 }
             }
+            // A video sequence all of whose decoded boxes are sub-pixel is a normalised file.
+            if ds.is_video() && !seq_sub_pixel.is_empty() && seq_sub_pixel.len() == seq_decoded {
+                bad_boxes
+                    .entry(SUB_PIXEL)
+                    .or_default()
+                    .append(&mut seq_sub_pixel);
+            }
+            sub_pixel.append(&mut seq_sub_pixel);
         }
         println!(
             "decoded      {decoded} of {} sampled visible frames ({} a sequence)",
@@ -227,6 +245,20 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
         );
     }
 
+    // An image dataset is one annotation file: normalised, most of its boxes would be sub-pixel.
+    if !ds.is_video() && sub_pixel.len() * 2 > decoded {
+        bad_boxes
+            .entry(SUB_PIXEL)
+            .or_default()
+            .append(&mut sub_pixel);
+    }
+    if let Some(first) = sub_pixel.first() {
+        println!(
+            "note         {} of the {decoded} decoded boxes are under a pixel on a side, among boxes that are \
+             not (as real releases have a few; not counted as a problem), e.g. {first}",
+            sub_pixel.len()
+        );
+    }
     let report = ds.report();
     let bad_box_count: usize = bad_boxes.values().map(Vec::len).sum();
     if report.skips.is_empty() && unreadable.is_empty() {
@@ -296,6 +328,8 @@ fn check(a: CheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+const SUB_PIXEL: &str = "box under a pixel on a side (coordinates normalised to 0..1?)";
+
 /// What is wrong with a box for a frame of `w` × `h` pixels that no loader can tell without the image: none
 /// of it on the frame, or a side under a pixel (coordinates normalised to 0..1 look like this).
 fn box_fault(b: [f64; 4], w: u32, h: u32) -> Option<&'static str> {
@@ -303,7 +337,7 @@ fn box_fault(b: [f64; 4], w: u32, h: u32) -> Option<&'static str> {
     if x >= f64::from(w) || y >= f64::from(h) || x + bw <= 0.0 || y + bh <= 0.0 {
         Some("box outside its frame")
     } else if bw < 1.0 || bh < 1.0 {
-        Some("box under a pixel on a side (coordinates normalised to 0..1?)")
+        Some(SUB_PIXEL)
     } else {
         None
     }

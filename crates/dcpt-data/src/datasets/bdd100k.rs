@@ -1,4 +1,5 @@
-//! BDD100K-Night: single-image samples, one per box over 50 px on both sides, from night-time images.
+//! BDD100K-Night: single-image samples, one per box over 50 px on both sides ([`super::NIGHT_MIN_SIDE`]), from
+//! night-time images.
 //!
 //! Two layouts: the official release `<root>/images/100k/{train,val}/<name>.jpg` with
 //! `<root>/labels/bdd100k_labels_images_{train,val}.json`, keeping images whose `attributes.timeofday` is
@@ -13,8 +14,6 @@ use serde::Deserialize;
 use super::{image_sample, read_text, Dataset, LoadReport};
 use crate::error::{DataError, Result};
 
-/// Boxes must be larger than this on both sides.
-pub const BDD_MIN_SIDE: f64 = 50.0;
 /// The skip reason of a night image without a `box2d` label (a rule of the format, not damage).
 pub(crate) const NO_BOXES: &str = "night image without box labels";
 
@@ -122,15 +121,15 @@ pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
                 continue;
             };
             let bbox = [b.x1, b.y1, b.x2 - b.x1, b.y2 - b.y1];
-            if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
-                report.skip("NaN or negative box", || {
-                    format!("{}: {} label {k}", labels_path.display(), img.name)
-                });
-                continue;
-            }
-            if bbox[2] <= BDD_MIN_SIDE || bbox[3] <= BDD_MIN_SIDE {
-                report.skip("box 50 px or less on a side", || {
-                    format!("{} label {k}: {:.0}x{:.0}", img.name, bbox[2], bbox[3])
+            if let Some(reason) = super::night_box_skip(&bbox) {
+                report.skip(reason, || {
+                    format!(
+                        "{}: {} label {k}: {:.0}x{:.0}",
+                        labels_path.display(),
+                        img.name,
+                        bbox[2],
+                        bbox[3]
+                    )
                 });
                 continue;
             }

@@ -124,8 +124,8 @@ pub fn load_coco(root: &Path, split: Option<&str>) -> Result<Dataset> {
                 continue;
             }
         };
-        if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
-            report.skip("NaN or negative box", || {
+        if let Some(reason) = super::box_skip(&bbox) {
+            report.skip(reason, || {
                 format!("{}: annotation {}: {bbox:?}", ann_path.display(), a.id)
             });
             continue;

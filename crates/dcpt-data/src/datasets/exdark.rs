@@ -1,7 +1,8 @@
 //! ExDark: `<root>/ExDark/<Class>/<image>` with per-image annotation files
 //! `<root>/ExDark_Annno/<Class>/<image>.txt` (the release's own spelling; any folder whose name starts with
 //! `ExDark_Ann` is accepted). Each file starts with a `% bbGt` header, then one `<class> left top width height
-//! …` row per object. One single-image sample per box.
+//! …` row per object. One single-image sample per box larger than 50 px on both sides
+//! ([`super::NIGHT_MIN_SIDE`], as the authors' loader keeps them).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -81,10 +82,8 @@ pub fn load_exdark(root: &Path) -> Result<Dataset> {
                     continue;
                 }
             };
-            if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
-                report.skip("NaN or negative box", || {
-                    format!("{}:{}: {bbox:?}", ann.display(), i + 1)
-                });
+            if let Some(reason) = super::night_box_skip(&bbox) {
+                report.skip(reason, || format!("{}:{}: {bbox:?}", ann.display(), i + 1));
                 continue;
             }
             sequences.push(image_sample(

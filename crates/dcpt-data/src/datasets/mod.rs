@@ -118,7 +118,34 @@ pub struct LoadReport {
 pub(crate) const NOT_NIGHT: &str = "not tagged night (this loader keeps night images only)";
 
 /// Skip reasons that are rules of a format, not damage (BDD100K-Night boxes too small to track, SPEC §8).
-pub const BY_DESIGN_SKIPS: &[&str] = &["box 50 px or less on a side", bdd100k::NO_BOXES, NOT_NIGHT];
+pub const BY_DESIGN_SKIPS: &[&str] = &[SMALL_BOX, ZERO_SIZE_BOX, bdd100k::NO_BOXES, NOT_NIGHT];
+
+/// The night image datasets (BDD100K-Night, ExDark, SHIFT-Night) use only boxes larger than this on both sides,
+/// as the authors' loaders do (`valid = (w > 50) & (h > 50)` in each): the smallest objects of street scenes
+/// are too small a target for a 128-pixel template.
+pub const NIGHT_MIN_SIDE: f64 = 50.0;
+/// The skip reason of a night dataset's box of [`NIGHT_MIN_SIDE`] or less on a side.
+pub(crate) const SMALL_BOX: &str = "box 50 px or less on a side";
+/// The skip reason of a box of zero width or height: real releases hold such annotations (COCO train2017 has
+/// two), which every loader leaves out, so they are no damage.
+pub(crate) const ZERO_SIZE_BOX: &str = "box of zero width or height";
+
+/// Why an image dataset's `x,y,w,h` box is left out, or `None` to keep it: values that are not finite or a
+/// negative size (damage), or a zero size (as released).
+pub(crate) fn box_skip(bbox: &[f64; 4]) -> Option<&'static str> {
+    if !bbox.iter().all(|v| v.is_finite()) || bbox[2] < 0.0 || bbox[3] < 0.0 {
+        Some("NaN or negative box")
+    } else if bbox[2] == 0.0 || bbox[3] == 0.0 {
+        Some(ZERO_SIZE_BOX)
+    } else {
+        None
+    }
+}
+
+/// [`box_skip`] and then the night datasets' [`NIGHT_MIN_SIDE`].
+pub(crate) fn night_box_skip(bbox: &[f64; 4]) -> Option<&'static str> {
+    box_skip(bbox).or((bbox[2] <= NIGHT_MIN_SIDE || bbox[3] <= NIGHT_MIN_SIDE).then_some(SMALL_BOX))
+}
 
 const MAX_EXAMPLES: usize = 40;
 const EXAMPLES_PER_REASON: usize = 3;

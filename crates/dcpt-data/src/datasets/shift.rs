@@ -1,7 +1,8 @@
 //! SHIFT-Night: the discrete-sequence front-camera set in Scalabel form, `det_2d.json` (`{"frames": [{name,
 //! videoName, attributes: {timeofday_coarse}, labels: [{box2d}]}]}`) with images under `img/<videoName>/<name>`
 //! (or `<videoName>/<name>`) beside it. Frames whose time of day is `night` are kept; like the other night image
-//! sets, each box is a single-image sample.
+//! sets, each box larger than 50 px on both sides ([`super::NIGHT_MIN_SIDE`], as the authors' loader keeps them)
+//! is a single-image sample.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -102,13 +103,15 @@ pub fn load_shift_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
         for (k, l) in labels.iter().enumerate() {
             let Some(b) = l.box2d else { continue };
             let bbox = [b.x1, b.y1, b.x2 - b.x1, b.y2 - b.y1];
-            if !bbox.iter().all(|v| v.is_finite()) || bbox[2] <= 0.0 || bbox[3] <= 0.0 {
-                report.skip("NaN or negative box", || {
+            if let Some(reason) = super::night_box_skip(&bbox) {
+                report.skip(reason, || {
                     format!(
-                        "{}: {}/{} label {k}",
+                        "{}: {}/{} label {k}: {:.0}x{:.0}",
                         labels_path.display(),
                         video,
-                        frame.name
+                        frame.name,
+                        bbox[2],
+                        bbox[3]
                     )
                 });
                 continue;
