@@ -68,10 +68,21 @@ impl BenchmarkKind {
     /// Folder names the release may be unpacked under, tried below the given root.
     fn release_dirs(&self) -> &'static [&'static str] {
         match self {
-            Self::UavDark135 => &["UAVDark135"],
+            // The release unpacks to `UAVDark135_TSP_out/`.
+            Self::UavDark135 => &[
+                "UAVDark135",
+                "UAVDark135_TSP_out",
+                "UAVDark135/UAVDark135_TSP_out",
+            ],
             Self::DarkTrack2021 => &["DarkTrack2021"],
             Self::Nat2021 => &["NAT2021", "test", "NAT2021/test"],
-            Self::Nat2021L => &["NAT2021L", "NAT2021-L", "NAT2021_L", "test_L"],
+            Self::Nat2021L => &[
+                "NAT2021L",
+                "NAT2021-L",
+                "NAT2021_L",
+                "test_L",
+                "NAT2021/test_L",
+            ],
             Self::Uav123 => &["UAV123", "Dataset_UAV123/UAV123"],
             Self::Otb => &[],
         }
@@ -80,6 +91,9 @@ impl BenchmarkKind {
     fn anno_dirs(&self) -> &'static [&'static str] {
         match self {
             Self::Uav123 => &["anno/UAV123", "anno"],
+            // UAVDark135 ships its first and its revised boxes; the authors' (and every) evaluation reads the
+            // revised ones.
+            Self::UavDark135 => &["anno_revise", "anno", "annotations"],
             _ => &["anno", "anno_revise", "annotations"],
         }
     }
@@ -89,6 +103,8 @@ impl BenchmarkKind {
         match self {
             Self::Uav123 => &["data_seq/UAV123", "data_seq"],
             Self::Otb => &["", "data_seq", "sequences"],
+            // UAVDark135's release spells it `Sequences`.
+            Self::UavDark135 => &["data_seq", "sequences", "Sequences", ""],
             _ => &["data_seq", "sequences", ""],
         }
     }
@@ -342,6 +358,19 @@ impl Benchmark {
                 }
             }
         }
+        // Release folders that are not there were passed over; naming them says where else the layout may be.
+        let absent: Vec<String> = kind
+            .release_dirs()
+            .iter()
+            .filter(|d| !root.join(d).is_dir())
+            .map(|d| format!("{}/", root.join(d).display()))
+            .collect();
+        if !absent.is_empty() {
+            looked_for.push(format!(
+                "the same in release folders, none of which is there: {}",
+                absent.join(", ")
+            ));
+        }
         Err(DataError::Layout {
             benchmark: kind.title().to_string(),
             root: root.to_path_buf(),
@@ -591,6 +620,24 @@ impl Benchmark {
             )));
         };
         let mut frames = list_frames(dir)?;
+        // A release folder may hold frames before the first annotated one (the toolkit's `startFrame`).
+        let mut head_note = None;
+        if let Some(first) = first_annotated_frame(self.kind, &seq.name) {
+            let before = frames
+                .iter()
+                .take_while(|f| frame_number(f).is_some_and(|n| n < first))
+                .count();
+            if before > 0 {
+                head_note = Some(format!(
+                    "the first {before} frames of {} ({}) come before frame {first}, where the benchmark's annotation \
+                     of {} starts: not tracked",
+                    dir.display(),
+                    span_of(&frames[..before]),
+                    seq.name
+                ));
+                frames.drain(..before);
+            }
+        }
         if let Some((start, end)) = seq.frame_range {
             if end > frames.len() {
                 return Err(DataError::Benchmark(format!(
@@ -627,8 +674,33 @@ impl Benchmark {
         frames.truncate(anno_len);
         check_numbering(dir, &frames)?;
         crate::image_io::check_one_size(&frames)?;
+        let note = match (head_note, note) {
+            (Some(head), Some(tail)) => Some(format!("{head}; {tail}")),
+            (head, tail) => head.or(tail),
+        };
         Ok((frames, note))
     }
+}
+
+/// Sequences annotated from a later frame than their folder's first, as the benchmarks' own sequence lists give
+/// them (`startFrame` in the toolkits' and the authors' evaluation code): `(benchmark, sequence, first frame)`.
+const FIRST_ANNOTATED_FRAMES: &[(BenchmarkKind, &str, u64)] =
+    &[(BenchmarkKind::Nat2021, "N04035", 27)];
+
+fn first_annotated_frame(kind: BenchmarkKind, sequence: &str) -> Option<u64> {
+    FIRST_ANNOTATED_FRAMES
+        .iter()
+        .find(|(k, name, _)| *k == kind && *name == sequence)
+        .map(|&(_, _, first)| first)
+}
+
+/// The number a frame file is named by (`000027.jpg` → 27), if its stem is all digits.
+fn frame_number(frame: &Path) -> Option<u64> {
+    let stem = frame.file_stem()?.to_str()?;
+    if stem.is_empty() || !stem.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    stem.parse().ok()
 }
 
 /// `first.jpg` or `first.jpg to last.jpg`.
@@ -645,16 +717,7 @@ fn span_of(frames: &[PathBuf]) -> String {
 /// would otherwise shift every later frame onto the next row's box without a word. Names that are not all
 /// numbers are taken in their order as they are.
 pub fn check_numbering(dir: &Path, frames: &[PathBuf]) -> Result<()> {
-    let numbers: Option<Vec<u64>> = frames
-        .iter()
-        .map(|f| {
-            let stem = f.file_stem()?.to_str()?;
-            if stem.is_empty() || !stem.bytes().all(|b| b.is_ascii_digit()) {
-                return None;
-            }
-            stem.parse().ok()
-        })
-        .collect();
+    let numbers: Option<Vec<u64>> = frames.iter().map(|f| frame_number(f)).collect();
     let Some(numbers) = numbers else {
         return Ok(());
     };

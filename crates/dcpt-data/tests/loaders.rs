@@ -196,6 +196,19 @@ fn bdd100k_keeps_night_boxes_over_50px() {
     for s in &ds.sequences {
         assert!(s.boxes[0][2] > 50.0 && s.boxes[0][3] > 50.0);
     }
+    // The 2020 labels (`labels/det_20/det_train.json`, the same list) give the same samples.
+    let det_20 = dir.path().join("bdd_det_20");
+    fs::create_dir_all(det_20.join("labels/det_20")).unwrap();
+    fs::create_dir_all(det_20.join("images")).unwrap();
+    fs::rename(root.join("images/100k"), det_20.join("images/100k")).unwrap();
+    fs::copy(
+        root.join("labels/bdd100k_labels_images_train.json"),
+        det_20.join("labels/det_20/det_train.json"),
+    )
+    .unwrap();
+    let ds_20 = load_bdd100k_night(&det_20, None).unwrap();
+    assert_eq!(ds_20.sequences.len(), expect);
+    fs::rename(det_20.join("images/100k"), root.join("images/100k")).unwrap();
     // The authors' layout gives the same samples from a pre-filtered file.
     let alt = dir.path().join("bdd_authors");
     fs::create_dir_all(alt.join("annotations")).unwrap();

@@ -35,6 +35,97 @@ fn nat2021_release_folder_below_root_is_found() {
 }
 
 #[test]
+fn uavdark135_as_released_reads_the_revised_annotations() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    // `UAVDark135_TSP_out/{Sequences, anno, anno_revise}`, as the release unpacks.
+    let base = root.join("UAVDark135_TSP_out");
+    write_benchmark(&base, 2, 3);
+    std::fs::rename(base.join("data_seq"), base.join("Sequences")).unwrap();
+    std::fs::create_dir_all(base.join("anno_revise")).unwrap();
+    let revised = "9,9,20,20\n9,9,20,20\n9,9,20,20\n";
+    for seq in ["seq01", "seq02"] {
+        std::fs::write(base.join("anno_revise").join(format!("{seq}.txt")), revised).unwrap();
+    }
+    for need_frames in [true, false] {
+        let bench = Benchmark::open(BenchmarkKind::UavDark135, &root, need_frames).expect("open");
+        assert_eq!(bench.base, base);
+        assert_eq!(bench.anno_dir, base.join("anno_revise"), "{need_frames}");
+        let seq = &bench.sequences[0];
+        assert_eq!(bench.annotation(seq).unwrap()[0], [9.0, 9.0, 20.0, 20.0]);
+        if need_frames {
+            assert_eq!(
+                seq.frames_dir.as_deref(),
+                Some(base.join("Sequences/seq01").as_path())
+            );
+        }
+    }
+    // Other benchmarks keep `anno/` first (DarkTrack2021's evaluation reads it).
+    std::fs::rename(&base, root.join("DarkTrack2021")).unwrap();
+    std::fs::rename(
+        root.join("DarkTrack2021/Sequences"),
+        root.join("DarkTrack2021/data_seq"),
+    )
+    .unwrap();
+    let bench = Benchmark::open(BenchmarkKind::DarkTrack2021, &root, true).expect("open");
+    assert_eq!(bench.anno_dir, root.join("DarkTrack2021/anno"));
+}
+
+#[test]
+fn nat2021_n04035_starts_at_frame_27_as_its_toolkit_says() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root, 1, 4);
+    let frames = root.join("data_seq/N04035");
+    std::fs::rename(root.join("data_seq/seq01"), &frames).unwrap();
+    std::fs::rename(root.join("anno/seq01.txt"), root.join("anno/N04035.txt")).unwrap();
+    // The release folder holds frames 1..=30; the annotation's 4 rows are frames 27..=30.
+    let stored: Vec<_> = list_frames(&frames).unwrap();
+    for (i, f) in stored.iter().enumerate() {
+        std::fs::rename(f, frames.join(format!("{:06}.png", 27 + i))).unwrap();
+    }
+    for n in 1..27 {
+        std::fs::copy(
+            frames.join("000027.png"),
+            frames.join(format!("{n:06}.png")),
+        )
+        .unwrap();
+    }
+    let bench = Benchmark::open(BenchmarkKind::Nat2021, &root, true).expect("open");
+    let seq = &bench.sequences[0];
+    let (tracked, note) = bench.frames_with_note(seq, 4).unwrap();
+    let names: Vec<String> = tracked
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        names,
+        ["000027.png", "000028.png", "000029.png", "000030.png"]
+    );
+    let note = note.expect("the frames before 27 are said");
+    assert!(
+        note.contains("first 26 frames") && note.contains("000001.png to 000026.png"),
+        "{note}"
+    );
+    // A folder that starts at the annotation's first frame is read as it is.
+    for n in 1..27 {
+        std::fs::remove_file(frames.join(format!("{n:06}.png"))).unwrap();
+    }
+    let (tracked, note) = bench.frames_with_note(seq, 4).unwrap();
+    assert_eq!(tracked.len(), 4);
+    assert!(note.is_none(), "{note:?}");
+}
+
+#[test]
+fn nat2021l_is_found_below_the_nat2021_folder() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    write_benchmark(&root.join("NAT2021/test_L"), 1, 3);
+    let bench = Benchmark::open(BenchmarkKind::Nat2021L, &root, true).expect("open");
+    assert_eq!(bench.base, root.join("NAT2021/test_L"));
+}
+
+#[test]
 fn otb_layout_with_img_folders() {
     let dir = tempdir();
     let root = path_of(&dir);

@@ -85,7 +85,8 @@ pub struct CheckArgs {
     format: String,
     #[arg(long)]
     root: PathBuf,
-    /// Format-specific split (GOT-10k train_full|train|val|vottrain|votval, LaSOT train, BDD/COCO train|val).
+    /// Format-specific split (GOT-10k train_full|train|val|vottrain|votval, LaSOT train, BDD/COCO/SHIFT train|val,
+    /// TrackingNet chunks such as 0,1,2 for TRAIN_0..TRAIN_2).
     #[arg(long)]
     split: Option<String>,
     /// Decode this many frames of every sequence, spread evenly from its first to its last visible frame (the

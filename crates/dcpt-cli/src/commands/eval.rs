@@ -269,9 +269,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         true,
     )?;
     eprintln!(
-        "{} from {}: {} sequences -> {}",
+        "{} from {} (annotations {}): {} sequences -> {}",
         kind.title(),
         bench.base.display(),
+        bench.anno_dir.display(),
         bench.sequences.len(),
         out.dir.display()
     );

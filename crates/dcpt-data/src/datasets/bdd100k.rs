@@ -2,7 +2,8 @@
 //! night-time images.
 //!
 //! Two layouts: the official release `<root>/images/100k/{train,val}/<name>.jpg` with
-//! `<root>/labels/bdd100k_labels_images_{train,val}.json`, keeping images whose `attributes.timeofday` is
+//! `<root>/labels/bdd100k_labels_images_{train,val}.json` (or the 2020 labels `<root>/labels/det_20/det_{train,val}.json`,
+//! the same list), keeping images whose `attributes.timeofday` is
 //! `night`; or the authors' `<root>/images/<name>` with a pre-filtered `<root>/annotations/bdd100k_night.json`.
 //! Lane and drivable-area labels carry `poly2d` instead of `box2d` and are not boxes.
 
@@ -57,10 +58,17 @@ pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
     let official = root
         .join("labels")
         .join(format!("bdd100k_labels_images_{split}.json"));
+    // The 2020 detection labels (`bdd100k_det_20_labels_trainval.zip`), the same list of labelled images.
+    let det_20 = root
+        .join("labels")
+        .join("det_20")
+        .join(format!("det_{split}.json"));
     let authors = root.join("annotations").join("bdd100k_night.json");
-    let (labels_path, image_dir, prefiltered) = if official.is_file() {
+    let (labels_path, image_dir, prefiltered) = if let Some(labels) =
+        [&official, &det_20].into_iter().find(|p| p.is_file())
+    {
         (
-            official,
+            labels.clone(),
             root.join("images").join("100k").join(split),
             false,
         )
@@ -70,8 +78,9 @@ pub fn load_bdd100k_night(root: &Path, split: Option<&str>) -> Result<Dataset> {
         return Err(DataError::format(
             root,
             format!(
-                "no BDD100K labels: looked for {} (official layout) and {} (authors' layout)",
+                "no BDD100K labels: looked for {} and {} (official layouts) and {} (authors' layout)",
                 official.display(),
+                det_20.display(),
                 authors.display()
             ),
         ));
