@@ -358,6 +358,30 @@ impl Benchmark {
                 }
             }
         }
+        // The OTB100 release itself (`<Seq>/groundtruth_rect.txt`) is not an OTB-style folder: its sequences need
+        // the toolkit's table (start frames such as David's 300, Jogging's two targets in one folder), which
+        // this reader does not have. Said as such, not as a layout that was not found.
+        if kind == BenchmarkKind::Otb {
+            let release = sub_dirs(root).unwrap_or_default().into_iter().find(|d| {
+                entries(d, |p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("groundtruth_rect") && n.ends_with(".txt"))
+                })
+                .is_ok_and(|found| !found.is_empty())
+            });
+            if let Some(seq) = release {
+                return Err(DataError::Benchmark(format!(
+                    "{} looks like the OTB100 release ({}/groundtruth_rect*.txt), which `otb` does not read: its \
+                     sequences need the toolkit's table of start frames and targets (David starts at frame 300, \
+                     Jogging holds two targets), not built in here. `otb` reads OTB-style folders: \
+                     <root>/anno/<seq>.txt with the frames in <root>/<seq>/ (or <seq>/img/), one row per frame \
+                     from the folder's first",
+                    root.display(),
+                    seq.display()
+                )));
+            }
+        }
         // Release folders that are not there were passed over; naming them says where else the layout may be.
         let absent: Vec<String> = kind
             .release_dirs()

@@ -126,6 +126,21 @@ fn nat2021l_is_found_below_the_nat2021_folder() {
 }
 
 #[test]
+fn the_otb100_release_layout_is_refused_saying_why() {
+    let dir = tempdir();
+    let root = path_of(&dir);
+    std::fs::create_dir_all(root.join("David/img")).unwrap();
+    std::fs::write(root.join("David/groundtruth_rect.txt"), "1,2,3,4\n").unwrap();
+    let msg = Benchmark::open(BenchmarkKind::Otb, &root, true)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("OTB100 release") && msg.contains("start frames") && msg.contains("anno/<seq>.txt"),
+        "{msg}"
+    );
+}
+
+#[test]
 fn otb_layout_with_img_folders() {
     let dir = tempdir();
     let root = path_of(&dir);
