@@ -135,7 +135,9 @@ fn the_otb100_release_layout_is_refused_saying_why() {
         .unwrap_err()
         .to_string();
     assert!(
-        msg.contains("OTB100 release") && msg.contains("start frames") && msg.contains("anno/<seq>.txt"),
+        msg.contains("OTB100 release")
+            && msg.contains("start frames")
+            && msg.contains("anno/<seq>.txt"),
         "{msg}"
     );
 }
