@@ -226,7 +226,8 @@ fn unannotated_frame_folders(
 pub type Uav123Ranges = BTreeMap<String, (String, usize, usize)>;
 
 /// UAV123 frame ranges from the toolkit's `configSeqs.m`: entries with `'name','bird1_1'`, `'path',...'bird1\'`,
-/// `'startFrame',1,'endFrame',253`.
+/// `'startFrame',1,'endFrame',253`. The file declares several cell arrays (`seqUAV20L = {...}`, `seqUAV123 = {...}`)
+/// over the same folders with their own ranges; where `seqUAV123` is one of them only its entries are taken.
 pub fn parse_uav123_config(text: &str, path: &Path) -> Result<Uav123Ranges> {
     fn quoted_after<'a>(line: &'a str, key: &str) -> Option<&'a str> {
         let at = line.find(&format!("'{key}'"))? + key.len() + 2;
@@ -241,9 +242,22 @@ pub fn parse_uav123_config(text: &str, path: &Path) -> Result<Uav123Ranges> {
         let digits: String = rest.chars().take_while(|c| c.is_ascii_digit()).collect();
         digits.parse().ok()
     }
+    /// The cell array a line opens (`seqUAV123 = {struct(...`), if it opens one.
+    fn opened_cell(line: &str) -> Option<&str> {
+        let (name, rest) = line.split_once('=')?;
+        let name = name.trim();
+        let is_name =
+            !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        (is_name && rest.trim_start().starts_with('{')).then_some(name)
+    }
+    let only_uav123 = text.lines().any(|l| opened_cell(l) == Some("seqUAV123"));
+    let mut cell: Option<&str> = None;
     let mut out = BTreeMap::new();
     for (i, line) in text.lines().enumerate() {
-        if !line.contains("'startFrame'") {
+        if let Some(name) = opened_cell(line) {
+            cell = Some(name);
+        }
+        if !line.contains("'startFrame'") || (only_uav123 && cell != Some("seqUAV123")) {
             continue;
         }
         let bad = |what: &str| {

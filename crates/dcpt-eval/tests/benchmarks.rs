@@ -158,6 +158,21 @@ fn otb_layout_with_img_folders() {
 }
 
 #[test]
+fn uav123_ranges_come_from_its_own_list_not_uav20l() {
+    // The toolkit's file declares UAV20L's full-length sequences before UAV123's, over the same folders.
+    let text = "function seqs=configSeqs\n\n\
+                seqUAV20L = {struct('name','bike1','path','D:\\data_seq\\UAV123\\bike1\\','startFrame',2,'endFrame',9,'nz',6,'ext','jpg'),...\n\
+                struct('name','car1','path','D:\\data_seq\\UAV123\\car1\\','startFrame',1,'endFrame',9,'nz',6,'ext','jpg')};\n\n\
+                seqUAV123={struct('name','bike1','path','D:\\data_seq\\UAV123\\bike1\\','startFrame',1,'endFrame',8,'nz',6,'ext','jpg'),...\n\
+                struct('name','car1_1','path','D:\\data_seq\\UAV123\\car1\\','startFrame',1,'endFrame',4,'nz',6,'ext','jpg')};\n\n\
+                seqs = seqUAV123;\n";
+    let ranges = parse_uav123_config(text, std::path::Path::new("configSeqs.m")).expect("parse");
+    assert_eq!(ranges.len(), 2, "{ranges:?}");
+    assert_eq!(ranges["bike1"], ("bike1".to_string(), 1, 8));
+    assert_eq!(ranges["car1_1"], ("car1".to_string(), 1, 4));
+}
+
+#[test]
 fn uav123_ranges_split_a_shared_folder() {
     let text = "seqs={struct('name','bird1_1','path',[seqUAV123 'bird1\\'],'startFrame',2,'endFrame',3,'nz',6,'ext','jpg','init_rect',[0,0,0,0]),...\n\
                 struct('name','car1','path','data_seq/UAV123/car1/','startFrame',1,'endFrame',2,'nz',6,'ext','jpg'),...\n";
